@@ -1,0 +1,23 @@
+"""Geometry: voxel grids and camera frames. Every frame conversion of the project lives here."""
+
+from hybridocc.geometry.camera import (
+    DEPTH_EPS,
+    Rays,
+    SphericalMapping,
+    direction_angles,
+    image_transform_matrix,
+    intrinsic_4x4,
+    lidar2cam_from_sensor2lidar,
+    lidar2img_from_legacy,
+    lidar2img_from_v1,
+    pixel_rays,
+    project_points,
+    unproject_pixels,
+)
+from hybridocc.geometry.grid import NUSCENES_GRID, OCC3D_GRID, SEMANTICKITTI_GRID, VoxelGrid
+
+__all__ = [
+    "DEPTH_EPS", "Rays", "SphericalMapping", "direction_angles", "image_transform_matrix", "intrinsic_4x4",
+    "lidar2cam_from_sensor2lidar", "lidar2img_from_legacy", "lidar2img_from_v1", "pixel_rays",
+    "project_points", "unproject_pixels", "NUSCENES_GRID", "OCC3D_GRID", "SEMANTICKITTI_GRID", "VoxelGrid",
+]
