@@ -1,0 +1,19 @@
+"""Configuration: frozen dataclasses (schema), YAML presets holding deltas, a strict loader."""
+
+from hybridocc.config.loader import (
+    ConfigError,
+    config_hash,
+    dump_yaml,
+    from_dict,
+    load_config,
+    load_resolved,
+    presets,
+    save_config,
+    to_dict,
+)
+from hybridocc.config.schema import Config
+
+__all__ = [
+    "Config", "ConfigError", "config_hash", "dump_yaml", "from_dict", "load_config", "load_resolved",
+    "presets", "save_config", "to_dict",
+]

@@ -1,0 +1,222 @@
+"""Strict config loading: YAML deltas over the dataclass defaults, ``--set a.b=c`` overrides.
+
+Every error is one line naming the key, the source (file or ``--set``) and what was expected.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import tempfile
+import types
+import typing
+from pathlib import Path
+from typing import Any, Union
+
+import yaml
+
+from hybridocc.config.schema import Config
+
+PRESET_DIR = Path(__file__).resolve().parent / "presets"
+
+
+class ConfigError(ValueError):
+    """A config value or key is wrong; the message names the key and where it came from."""
+
+
+def presets() -> list[str]:
+    return sorted(p.stem for p in PRESET_DIR.glob("*.yaml"))
+
+
+# ---------------------------------------------------------------------------------- type checking
+def _check_bounds(value, meta, key: str, source: str) -> None:
+    items = value if isinstance(value, (tuple, list)) else [value]
+    for v in items:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            continue
+        if meta.get("ge") is not None and v < meta["ge"]:
+            raise ConfigError(f"{source}: '{key}' = {value!r} is out of range: expected >= {meta['ge']}")
+        if meta.get("gt") is not None and v <= meta["gt"]:
+            raise ConfigError(f"{source}: '{key}' = {value!r} is out of range: expected > {meta['gt']}")
+        if meta.get("le") is not None and v > meta["le"]:
+            raise ConfigError(f"{source}: '{key}' = {value!r} is out of range: expected <= {meta['le']}")
+    if meta.get("choices") is not None and value not in meta["choices"]:
+        raise ConfigError(f"{source}: '{key}' = {value!r} is not one of {list(meta['choices'])}")
+    if meta.get("length") is not None and isinstance(value, tuple) and len(value) != meta["length"]:
+        raise ConfigError(f"{source}: '{key}' needs {meta['length']} values, got {len(value)}")
+
+
+def _type_name(tp) -> str:
+    return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
+
+
+def _coerce(value: Any, tp, key: str, source: str):
+    """Check ``value`` against the annotation ``tp``; return it in canonical form (tuples for sequences)."""
+    origin = typing.get_origin(tp)
+    if origin in (Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _coerce(value, arg, key, source)
+            except ConfigError as exc:
+                errors.append(str(exc))
+        raise ConfigError(f"{source}: '{key}' = {value!r} has the wrong type: expected {_type_name(tp)}")
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{source}: '{key}' = {value!r} has the wrong type: expected a list")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], f"{key}[{i}]", source) for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ConfigError(f"{source}: '{key}' needs {len(args)} values, got {len(value)}")
+        return tuple(_coerce(v, a, f"{key}[{i}]", source) for i, (v, a) in enumerate(zip(value, args)))
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{source}: '{key}' = {value!r} has the wrong type: expected true/false")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{source}: '{key}' = {value!r} has the wrong type: expected an integer")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{source}: '{key}' = {value!r} has the wrong type: expected a number")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{source}: '{key}' = {value!r} has the wrong type: expected a string")
+        return value
+    raise ConfigError(f"{source}: '{key}': unsupported annotation {tp}")
+
+
+def _merge(obj, delta: dict, prefix: str, source: str):
+    """Return a copy of dataclass ``obj`` with ``delta`` (a nested dict) applied, strictly."""
+    if not isinstance(delta, dict):
+        raise ConfigError(f"{source}: '{prefix or '<root>'}' must be a mapping, got {type(delta).__name__}")
+    hints = typing.get_type_hints(type(obj))
+    fields = {f.name: f for f in dataclasses.fields(obj)}
+    changes = {}
+    for name, value in delta.items():
+        key = f"{prefix}.{name}" if prefix else str(name)
+        if name not in fields:
+            near = ", ".join(sorted(fields))
+            raise ConfigError(f"{source}: unknown key '{key}' (known here: {near})")
+        current = getattr(obj, name)
+        if dataclasses.is_dataclass(current):
+            changes[name] = _merge(current, value, key, source)
+            continue
+        coerced = _coerce(value, hints[name], key, source)
+        _check_bounds(coerced, fields[name].metadata, key, source)
+        changes[name] = coerced
+    return dataclasses.replace(obj, **changes)
+
+
+# ------------------------------------------------------------------------------------ public API
+def _read_yaml(path: Path) -> dict:
+    if not path.is_file():
+        raise ConfigError(f"{path}: config file not found")
+    try:
+        with open(path) as fh:
+            data = yaml.safe_load(fh)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: top level must be a mapping of sections, got {type(data).__name__}")
+    return data
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """``"a.b.c=value"`` -> (["a", "b", "c"], YAML-parsed value)."""
+    if "=" not in text:
+        raise ConfigError(f"--set {text!r}: expected KEY=VALUE, e.g. train.lr=1e-4")
+    key, raw = text.split("=", 1)
+    key = key.strip()
+    if not key or any(not part for part in key.split(".")):
+        raise ConfigError(f"--set {text!r}: malformed key")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError:
+        value = raw
+    # YAML reads 1e-4 as a string; accept numeric strings for numbers.
+    if isinstance(value, str):
+        try:
+            value = float(value) if any(c in value for c in ".eE") else int(value)
+        except ValueError:
+            pass
+    return key.split("."), value
+
+
+def _nest(parts: list[str], value) -> dict:
+    out: dict = value
+    for part in reversed(parts):
+        out = {part: out}
+    return out
+
+
+def load_config(
+    preset: str | None = None, config_file: str | os.PathLike | None = None, overrides: list[str] | tuple = ()
+) -> Config:
+    """Defaults <- preset YAML <- config file YAML <- ``--set`` overrides, each checked strictly."""
+    cfg = Config()
+    if preset is not None:
+        path = PRESET_DIR / f"{preset}.yaml"
+        if not path.is_file():
+            raise ConfigError(f"unknown preset '{preset}' (available: {', '.join(presets())})")
+        cfg = _merge(cfg, _read_yaml(path), "", str(path))
+    if config_file is not None:
+        path = Path(config_file)
+        cfg = _merge(cfg, _read_yaml(path), "", str(path))
+    for text in overrides:
+        parts, value = parse_override(text)
+        cfg = _merge(cfg, _nest(parts, value), "", f"--set {text}")
+    return cfg
+
+
+def to_dict(cfg) -> dict:
+    """Plain nested dict (tuples become lists) — the resolved, serialisable config."""
+    def conv(v):
+        if dataclasses.is_dataclass(v):
+            return {f.name: conv(getattr(v, f.name)) for f in dataclasses.fields(v)}
+        if isinstance(v, tuple):
+            return [conv(x) for x in v]
+        return v
+
+    return conv(cfg)
+
+
+def from_dict(data: dict, source: str = "<dict>") -> Config:
+    """Inverse of :func:`to_dict` (strict)."""
+    return _merge(Config(), data, "", source)
+
+
+def dump_yaml(cfg: Config) -> str:
+    return yaml.safe_dump(to_dict(cfg), sort_keys=False)
+
+
+def save_config(cfg: Config, path: str | os.PathLike) -> None:
+    """Write the resolved config as YAML, atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as fh:
+        fh.write(dump_yaml(cfg))
+    os.replace(tmp, path)
+
+
+def load_resolved(path: str | os.PathLike) -> Config:
+    """Load a resolved config written by :func:`save_config` (every key present)."""
+    return from_dict(_read_yaml(Path(path)), str(path))
+
+
+def config_hash(cfg: Config) -> str:
+    import hashlib
+
+    return hashlib.sha256(json.dumps(to_dict(cfg), sort_keys=True).encode()).hexdigest()[:16]

@@ -1,0 +1,252 @@
+"""The configuration tree: frozen dataclasses, one docstring under every field.
+
+Defaults are the paper's SurroundOcc-nuScenes HybridOcc setting (§IV-C); presets in ``presets/*.yaml``
+hold only deltas from these defaults. Constraints (ranges, choices) live in each field's metadata and are
+enforced by :mod:`hybridocc.config.loader`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional
+
+
+def F(default, *, ge=None, gt=None, le=None, choices=None, length=None):
+    """A dataclass field with validation metadata (``ge``/``gt``/``le`` bounds apply element-wise to lists)."""
+    meta = {"ge": ge, "gt": gt, "le": le, "choices": choices, "length": length}
+    if isinstance(default, (list, dict)):
+        return field(default_factory=lambda d=default: type(d)(d), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+DATASETS = ("surroundocc", "occ3d", "semantickitti", "synthetic")
+
+
+@dataclass(frozen=True)
+class GridConfig:
+    lo: tuple[float, float, float] = F((-50.0, -50.0, -5.0), length=3)
+    """Lower corner of the finest occupancy grid (x, y, z) in metres, in the dataset's grid frame."""
+    hi: tuple[float, float, float] = F((50.0, 50.0, 3.0), length=3)
+    """Upper corner of the grid (x, y, z) in metres."""
+    shape: tuple[int, int, int] = F((200, 200, 16), ge=1, length=3)
+    """Voxels of the finest level (X, Y, Z); each coarser level halves every axis."""
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    dataset: str = F("surroundocc", choices=DATASETS)
+    """Which loader: surroundocc (nuScenes infos + SurroundOcc .npy), occ3d, semantickitti, synthetic
+    (the embedded benchmark, read by the same nuScenes loader)."""
+    root: str = ""
+    """Dataset root folder; relative info/image paths resolve against it. Overridden by ``--data``."""
+    train_info: str = "nuscenes_infos_train.pkl"
+    """Training infos pkl (legacy BEVFormer/SurroundOcc or mmdet3d v1 layout), relative to root."""
+    val_info: str = "nuscenes_infos_val.pkl"
+    """Validation infos pkl, relative to root."""
+    occ_root: str = ""
+    """Folder that holds the GT files when the infos carry no occ_path ('' = use occ_path as given)."""
+    image_hw: Optional[tuple[int, int]] = F(None, ge=1, length=2)
+    """Resize every image to (H, W) before padding; None keeps the native size (SurroundOcc: 900x1600)."""
+    pad_divisor: int = F(32, ge=1)
+    """Pad bottom/right with zeros to a multiple of this."""
+    mean: tuple[float, float, float] = F((103.530, 116.280, 123.675), length=3)
+    """Per-channel mean subtracted from 0..255 pixel values (caffe BGR order when to_rgb is False)."""
+    std: tuple[float, float, float] = F((1.0, 1.0, 1.0), gt=0.0, length=3)
+    """Per-channel std the pixels are divided by."""
+    to_rgb: bool = False
+    """Feed RGB (True) or BGR (False, the caffe / FCOS3D convention)."""
+    photometric_aug: bool = True
+    """Brightness/contrast/saturation/hue/channel-swap jitter on training images (SurroundOcc's)."""
+    cameras: tuple[str, ...] = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
+    """Camera names, in this order."""
+    grid: GridConfig = field(default_factory=GridConfig)
+    """The finest occupancy grid."""
+    num_classes: int = F(17, ge=2)
+    """Model classes including class 0 = empty (nuScenes 17, Occ3D 18, SemanticKITTI 20)."""
+    depth_max: float = F(60.0, gt=0.0)
+    """LiDAR points farther than this (camera z-depth, metres) are not used for depth supervision."""
+    num_workers: int = F(2, ge=0)
+    """DataLoader worker processes."""
+    max_samples: int = F(0, ge=0)
+    """Use only the first N samples of each split (0 = all); for quick experiments."""
+
+
+@dataclass(frozen=True)
+class BackboneConfig:
+    name: str = "resnet101"
+    """timm model name (features_only): resnet18/50/101, efficientnet_b7, ..."""
+    out_indices: tuple[int, ...] = (2, 3, 4)
+    """Backbone stages fed to the FPN (timm feature indices; (2, 3, 4) = C3..C5 of a ResNet)."""
+    frozen_stages: int = F(1, ge=-1)
+    """Freeze the stem and this many stages (-1: nothing frozen)."""
+    norm_eval: bool = True
+    """Keep every BatchNorm frozen in eval mode (SurroundOcc does)."""
+    pretrained: str = ""
+    """Local checkpoint (.pth/.safetensors; timm or mmdet key layout, e.g. FCOS3D R101); '' = random init."""
+    fpn_channels: int = F(256, ge=8)
+    """FPN width (256 in the paper)."""
+    num_levels: int = F(4, ge=1, le=4)
+    """FPN outputs X1..X4 (coarsest first); extra levels come from stride-2 convs."""
+
+
+@dataclass(frozen=True)
+class TransformerConfig:
+    enabled: bool = True
+    """Ablation switch: False = no Transformer branch (a NeRF-only volume)."""
+    embed_dims: tuple[int, ...] = F((256, 256, 128, 64), ge=8, length=4)
+    """Query width per volume level V1..V4."""
+    ffn_ratio: int = F(2, ge=1)
+    """FFN hidden width = ratio x embed dim."""
+    num_layers: tuple[int, ...] = F((6, 3, 1, 3), ge=0, length=4)
+    """Spatial cross-attention layers per level (paper: 6, 3, 1, 3)."""
+    num_points: tuple[int, ...] = F((8, 4, 4, 4), ge=1, length=4)
+    """Deformable sampling points per level (paper: 8, 4, 4, 4)."""
+    num_heads: int = F(8, ge=1)
+    """Attention heads."""
+    sparse_conv: bool = True
+    """Ablation switch: submanifold sparse 3D conv after each attention layer of the sparse levels."""
+    conv_backend: str = F("auto", choices=("auto", "spconv", "torch"))
+    """Sparse conv implementation: spconv when importable (auto), or the pure-PyTorch reference."""
+    threshold: float = F(0.5, gt=0.0, le=1.0)
+    """θ: a voxel is occupied when 1 - p_empty >= θ; children of occupied voxels become queries."""
+    max_queries: tuple[int, ...] = F((0, 0, 0, 0), ge=0, length=4)
+    """Cap on sparse queries per sample and level (0 = no cap); the most confident are kept."""
+    query_chunk: int = F(32768, ge=256)
+    """Queries per deformable-attention chunk (bounds memory)."""
+    dropout: float = F(0.1, ge=0.0, le=1.0)
+    """Dropout in attention output and FFN."""
+
+
+@dataclass(frozen=True)
+class NerfConfig:
+    enabled: bool = True
+    """Ablation switch: False = no NeRF branch (no implicit proposals, no L_imp)."""
+    field: str = F("resnet", choices=("resnet", "tiny"))
+    """Density field: SceneRF ResnetFC (512 wide, 3 blocks) or Instant-NGP-style tiny MLP."""
+    width: int = F(512, ge=8)
+    """Field width (tiny: typically 64)."""
+    num_blocks: int = F(3, ge=1)
+    """ResNet blocks (resnet) / hidden layers (tiny)."""
+    pe_freqs: int = F(6, ge=0)
+    """Positional-encoding frequencies (pi * 2^k, k < pe_freqs)."""
+    sampler: str = F("occupancy_aware", choices=("occupancy_aware", "probabilistic", "hierarchical", "uniform"))
+    """Ray sampler (paper ablation, Table V)."""
+    points_per_ray: int = F(32, ge=2)
+    """Samples kept per ray (16/32/64 in the ablation; hierarchical uses it per pass)."""
+    num_candidates: int = F(128, ge=2)
+    """Uniform candidates per ray before occupancy-aware selection."""
+    rays_per_camera: int = F(512, ge=1)
+    """Training rays per camera, drawn among pixels with LiDAR depth."""
+    near: float = F(0.5, gt=0.0)
+    """Ray start (camera z-depth, metres)."""
+    far: float = F(60.0, gt=0.0)
+    """Ray end (camera z-depth, metres)."""
+    margin_deg: tuple[float, float] = F((8.0, 20.0), ge=0.0, length=2)
+    """Spherical-grid FOV extension (vertical, horizontal) in degrees on each side (SceneRF)."""
+    bce_voxels: int = F(4096, ge=2)
+    """Voxels per sample and level for the occupancy BCE (half occupied, half empty)."""
+    proposal_chunk: int = F(65536, ge=256)
+    """Points per chunk when evaluating implicit proposals at voxel centres."""
+    shared_field: bool = False
+    """One field for all levels instead of one per level."""
+
+
+@dataclass(frozen=True)
+class SurroundOccConfig:
+    embed_dims: tuple[int, ...] = F((512, 256, 128), ge=8, length=3)
+    """Query width of the three attention levels, coarse (25x25x2) -> fine (100x100x8)."""
+    num_layers: tuple[int, ...] = F((6, 3, 1), ge=1, length=3)
+    """Encoder layers per level, coarse -> fine."""
+    num_points: tuple[int, ...] = F((8, 4, 2), ge=1, length=3)
+    """Deformable points per level, coarse -> fine."""
+    decoder_dims: tuple[int, ...] = F((256, 128, 64, 32), ge=8, length=4)
+    """3D decoder output widths at the four volume scales, coarse -> fine."""
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    arch: str = F("hybridocc", choices=("hybridocc", "surroundocc"))
+    """hybridocc (this paper) or surroundocc (the dense baseline built from the same parts)."""
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    transformer: TransformerConfig = field(default_factory=TransformerConfig)
+    nerf: NerfConfig = field(default_factory=NerfConfig)
+    surroundocc: SurroundOccConfig = field(default_factory=SurroundOccConfig)
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    level_decay: float = F(0.5, gt=0.0, le=1.0)
+    """α_l = decay^(L - l): 0.125, 0.25, 0.5, 1.0 coarse -> fine."""
+    beta_imp: float = F(0.5, ge=0.0)
+    """β in L = L_exp + β L_imp."""
+    scal: bool = False
+    """Add SurroundOcc/MonoScene geo_scal + sem_scal to every level's CE."""
+    silog_lambda: float = F(0.85, ge=0.0, le=1.0)
+    """λ of the SILog depth loss."""
+    depth_weight: float = F(1.0, ge=0.0)
+    """Weight of SILog inside L_imp."""
+    bce_weight: float = F(1.0, ge=0.0)
+    """Weight of the occupancy BCE inside L_imp."""
+    empty_weight: float = F(1.0, gt=0.0)
+    """CE weight of class 0 (empty); others 1. 1.0 = unweighted CE as in SurroundOcc."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    epochs: int = F(24, ge=1)
+    """Training epochs (paper: 24 nuScenes, 30 SemanticKITTI)."""
+    max_steps: int = F(0, ge=0)
+    """Stop after this many optimizer steps (0 = epochs decide)."""
+    batch_size: int = F(1, ge=1)
+    """Samples per process per step (paper: 4 GPUs x 1)."""
+    accumulate: int = F(1, ge=1)
+    """Gradient-accumulation micro-batches per optimizer step."""
+    lr: float = F(2e-4, gt=0.0)
+    """AdamW learning rate."""
+    weight_decay: float = F(0.01, ge=0.0)
+    """AdamW weight decay."""
+    backbone_lr_mult: float = F(0.1, ge=0.0)
+    """Learning-rate multiplier of the image backbone."""
+    warmup_steps: int = F(500, ge=0)
+    """Linear warm-up steps from lr * warmup_ratio."""
+    warmup_ratio: float = F(1.0 / 3.0, ge=0.0, le=1.0)
+    """Starting fraction of lr during warm-up."""
+    min_lr_ratio: float = F(1e-3, ge=0.0, le=1.0)
+    """Cosine schedule floor as a fraction of lr."""
+    grad_clip: float = F(35.0, ge=0.0)
+    """Max L2 gradient norm (0 = no clipping)."""
+    bf16: bool = False
+    """bfloat16 autocast for the forward pass."""
+    seed: int = 0
+    """Seed of every RNG (python, numpy, torch, sampler)."""
+    log_every: int = F(10, ge=1)
+    """Steps between log records."""
+    val_every: int = F(0, ge=0)
+    """Steps between validations (0 = once per epoch)."""
+    ckpt_every: int = F(0, ge=0)
+    """Steps between checkpoints (0 = once per epoch)."""
+    keep_last: int = F(3, ge=1)
+    """Checkpoints kept in the run folder."""
+    max_nonfinite: int = F(5, ge=1)
+    """Stop after this many consecutive steps with a non-finite loss or gradient."""
+    deterministic: bool = False
+    """torch.use_deterministic_algorithms (CPU exact-resume tests use it)."""
+    threads: int = F(0, ge=0)
+    """torch intra-op threads per process (0 = torch default)."""
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    metric: str = F("ssc", choices=("ssc", "occ3d"))
+    """ssc: SC IoU + SSC mIoU (SurroundOcc/SemanticKITTI); occ3d: camera-mask mIoU."""
+    max_samples: int = F(0, ge=0)
+    """Evaluate at most this many samples (0 = all)."""
+
+
+@dataclass(frozen=True)
+class Config:
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
