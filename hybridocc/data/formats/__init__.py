@@ -1,0 +1,51 @@
+"""On-disk formats: readers and (atomic) writers for the real dataset files.
+
+SurroundOcc GT .npy, Occ3D labels.npz, SemanticKITTI packed voxels / labels / calib / poses, LiDAR
+.bin, images, nuScenes info pkls (legacy and mmdet3d v1) through a restricted unpickler.
+"""
+
+from hybridocc.data.formats._io import FormatError, atomic_write
+from hybridocc.data.formats.lidar import read_lidar_bin, write_lidar_bin
+from hybridocc.data.formats.nuscenes_infos import (
+    CameraRecord,
+    SampleRecord,
+    ego2lidar_from_lidar2ego,
+    load_infos,
+    order_cameras,
+    pose_matrix,
+    quaternion_to_rotation,
+    rotation_to_quaternion,
+    write_legacy_infos,
+)
+from hybridocc.data.formats.occ3d import (
+    OCC3D_FREE,
+    OCC3D_GRID_SHAPE,
+    OCC3D_NUM_CLASSES,
+    OCC3D_NUM_MODEL_CLASSES,
+    Occ3DLabels,
+    model_to_occ3d,
+    occ3d_to_model,
+    read_occ3d_npz,
+    write_occ3d_npz,
+)
+from hybridocc.data.formats.safe_pickle import SafeUnpickler, UnsafePickleError, safe_load_pickle, safe_loads
+from hybridocc.data.formats.surroundocc import (
+    SURROUNDOCC_GRID_SHAPE,
+    SURROUNDOCC_NUM_CLASSES,
+    dense_to_rows,
+    read_surroundocc_npy,
+    rows_to_dense,
+    write_surroundocc_npy,
+)
+
+__all__ = [
+    "FormatError", "atomic_write",
+    "read_lidar_bin", "write_lidar_bin",
+    "CameraRecord", "SampleRecord", "ego2lidar_from_lidar2ego", "load_infos", "order_cameras", "pose_matrix",
+    "quaternion_to_rotation", "rotation_to_quaternion", "write_legacy_infos",
+    "OCC3D_FREE", "OCC3D_GRID_SHAPE", "OCC3D_NUM_CLASSES", "OCC3D_NUM_MODEL_CLASSES", "Occ3DLabels",
+    "model_to_occ3d", "occ3d_to_model", "read_occ3d_npz", "write_occ3d_npz",
+    "SafeUnpickler", "UnsafePickleError", "safe_load_pickle", "safe_loads",
+    "SURROUNDOCC_GRID_SHAPE", "SURROUNDOCC_NUM_CLASSES", "dense_to_rows", "read_surroundocc_npy", "rows_to_dense",
+    "write_surroundocc_npy",
+]

@@ -1,0 +1,132 @@
+"""Occ3D-nuScenes ground truth ``labels.npz`` (anchors §2.1) and the model-label mapping.
+
+File: compressed npz with ``semantics``, ``mask_lidar``, ``mask_camera``, each (200, 200, 16) uint8,
+ego frame, [x, y, z] order. Semantics 0 = others, 1..16 = the nuScenes classes, 17 = free.
+The model always sees "class 0 = empty", so datasets map at the boundary: 17 -> 0, 0 -> 17,
+1..16 unchanged (``occ3d_to_model``; ``model_to_occ3d`` is the inverse).
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from hybridocc.data.formats._io import FormatError, atomic_write, require_file
+
+OCC3D_GRID_SHAPE = (200, 200, 16)
+OCC3D_FREE = 17
+OCC3D_OTHERS = 0
+OCC3D_NUM_CLASSES = 18
+"""Classes in the file (0..17, 17 = free)."""
+OCC3D_NUM_MODEL_CLASSES = 18
+"""Classes the model predicts after mapping (0 = free/empty, 1..16, 17 = others)."""
+OCC3D_KEYS = ("semantics", "mask_lidar", "mask_camera")
+IGNORE_LABEL = 255
+
+
+@dataclass
+class Occ3DLabels:
+    """semantics (X, Y, Z) uint8 in Occ3D indices (17 = free); masks (X, Y, Z) bool."""
+
+    semantics: np.ndarray
+    mask_lidar: np.ndarray
+    mask_camera: np.ndarray
+
+
+def _check_array(arr: np.ndarray, key: str, shape: tuple[int, ...], max_value: int, source: str) -> np.ndarray:
+    if tuple(arr.shape) != tuple(shape):
+        raise FormatError(f"{source}: '{key}' has shape {tuple(arr.shape)}, expected {tuple(shape)}")
+    if not (arr.dtype == bool or np.issubdtype(arr.dtype, np.integer)):
+        raise FormatError(f"{source}: '{key}' has dtype {arr.dtype}, expected an integer dtype (uint8)")
+    if arr.size and (arr.min() < 0 or arr.max() > max_value):
+        raise FormatError(
+            f"{source}: '{key}' has values in [{int(arr.min())}, {int(arr.max())}], expected 0..{max_value}"
+        )
+    return arr
+
+
+def read_occ3d_npz(path: str | os.PathLike, shape: tuple[int, int, int] = OCC3D_GRID_SHAPE) -> Occ3DLabels:
+    """Read an Occ3D ``labels.npz`` -> Occ3DLabels (semantics uint8 0..17, masks bool)."""
+    p = require_file(path, "Occ3D labels file")
+    try:
+        with np.load(p, allow_pickle=False) as npz:
+            if not hasattr(npz, "files"):
+                raise FormatError(f"{p}: expected an .npz archive with keys {list(OCC3D_KEYS)}, got a single array")
+            missing = [k for k in OCC3D_KEYS if k not in npz.files]
+            if missing:
+                raise FormatError(f"{p}: missing key(s) {missing}; found {sorted(npz.files)}")
+            arrays = {k: npz[k] for k in OCC3D_KEYS}
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as err:
+        if isinstance(err, FormatError):
+            raise
+        raise FormatError(f"{p}: not a readable .npz archive ({err})") from err
+    sem = _check_array(arrays["semantics"], "semantics", shape, OCC3D_FREE, str(p)).astype(np.uint8)
+    ml = _check_array(arrays["mask_lidar"], "mask_lidar", shape, 1, str(p)).astype(bool)
+    mc = _check_array(arrays["mask_camera"], "mask_camera", shape, 1, str(p)).astype(bool)
+    return Occ3DLabels(semantics=sem, mask_lidar=ml, mask_camera=mc)
+
+
+def write_occ3d_npz(
+    path: str | os.PathLike, semantics: np.ndarray, mask_lidar: np.ndarray, mask_camera: np.ndarray
+) -> Path:
+    """Write a compressed ``labels.npz`` with exactly the three Occ3D keys, all uint8 (atomic).
+
+    semantics (X, Y, Z) in Occ3D indices 0..17; masks (X, Y, Z) bool or 0/1.
+    """
+    sem = np.asarray(semantics)
+    shape = tuple(sem.shape)
+    if len(shape) != 3:
+        raise ValueError(f"{path}: semantics must be (X, Y, Z), got shape {shape}")
+    arrays = {}
+    for key, arr, max_value in (
+        ("semantics", sem, OCC3D_FREE),
+        ("mask_lidar", np.asarray(mask_lidar), 1),
+        ("mask_camera", np.asarray(mask_camera), 1),
+    ):
+        try:
+            arrays[key] = _check_array(arr, key, shape, max_value, str(path)).astype(np.uint8)
+        except FormatError as err:
+            raise ValueError(str(err)) from None
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    return atomic_write(path, lambda fh: fh.write(buf.getvalue()))
+
+
+def _lut(pairs: dict[int, int]) -> np.ndarray:
+    lut = np.full(256, -1, dtype=np.int16)
+    for src, dst in pairs.items():
+        lut[src] = dst
+    lut[IGNORE_LABEL] = IGNORE_LABEL
+    return lut
+
+
+_TO_MODEL = _lut({**{c: c for c in range(1, 17)}, OCC3D_FREE: 0, OCC3D_OTHERS: 17})
+_TO_OCC3D = _lut({**{c: c for c in range(1, 17)}, 0: OCC3D_FREE, 17: OCC3D_OTHERS})
+
+
+def _apply(lut: np.ndarray, labels: np.ndarray, name: str) -> np.ndarray:
+    arr = np.asarray(labels)
+    if not (arr.dtype == bool or np.issubdtype(arr.dtype, np.integer)):
+        raise ValueError(f"{name}: expected integer labels, got dtype {arr.dtype}")
+    if arr.size and (arr.min() < 0 or arr.max() > 255):
+        raise ValueError(f"{name}: labels must be in 0..17 or 255, got range [{int(arr.min())}, {int(arr.max())}]")
+    out = lut[arr.astype(np.int64)]
+    if (out < 0).any():
+        bad = int(arr.reshape(-1)[np.argmax(out.reshape(-1) < 0)])
+        raise ValueError(f"{name}: label {bad} is not in 0..17 or 255")
+    return out.astype(np.uint8)
+
+
+def occ3d_to_model(semantics: np.ndarray) -> np.ndarray:
+    """Occ3D indices -> model indices (any shape) uint8: 17 (free) -> 0, 0 (others) -> 17, 1..16 kept, 255 kept."""
+    return _apply(_TO_MODEL, semantics, "occ3d_to_model")
+
+
+def model_to_occ3d(labels: np.ndarray) -> np.ndarray:
+    """Inverse of ``occ3d_to_model``: 0 -> 17 (free), 17 -> 0 (others), 1..16 kept, 255 kept."""
+    return _apply(_TO_OCC3D, labels, "model_to_occ3d")
