@@ -1,0 +1,1 @@
+"""HybridOcc model parts: image backbone + FPN, voxel transformer, NeRF branch, heads (DESIGN.md §3)."""

@@ -1,0 +1,252 @@
+"""Image backbone wrapping ``timm.create_model(..., features_only=True)``, and the backbone+FPN composite.
+
+Stage freezing (``frozen_stages``, mmdet ResNet semantics: -1 nothing, 0 the stem, k the stem and the
+first k stages). The timm module names of each supported family:
+
+- ``resnet`` (resnet*, resnext*, wide_resnet*, ...): stem ``conv1`` + ``bn1``; stages ``layer1`` .. ``layer4``.
+- ``efficientnet`` (efficientnet_*, mobilenetv3_*, ...): stem ``conv_stem`` + ``bn1``; stages ``blocks[0]`` ..
+  ``blocks[n-1]`` (7 for EfficientNet; stage k = ``blocks[k-1]``).
+
+The family is recognised from the module names the timm feature model has, not from the model name.
+A frozen module has ``requires_grad=False`` on all its parameters and stays in eval mode (BN statistics
+and dropout fixed) whatever ``train()`` is called with, as mmdet does.
+
+Known deviations from SurroundOcc's R101 (anchors.md §1.2): the DCNv2 convolutions of stages 3-4 are
+plain 3x3 convolutions here (DCN is not reproduced: the ``conv_offset`` weights of such checkpoints are
+reported as unexpected by :func:`~hybridocc.model.backbone.checkpoint.load_pretrained`). Caffe-style
+ResNets (stride on the first 1x1 conv of a bottleneck, as in FCOS3D's ``r101_dcn_fcos3d_pretrain.pth``)
+are supported by ``style="caffe"``; with the default ``style="pytorch"`` (timm, stride on the 3x3) such
+weights still load (identical names and shapes) but the stride sits on a different conv. Caffe-style
+weights also expect BGR input normalised with mean (103.53, 116.28, 123.675) and std 1 (the data
+pipeline's job, not this module's).
+"""
+
+from __future__ import annotations
+
+from torch import Tensor, nn
+
+from hybridocc.compat import import_timm
+
+_FAMILIES: dict[str, tuple[tuple[str, ...], str]] = {
+    # family: (stem module names, how the stages are found)
+    "resnet": (("conv1", "bn1"), "layers"),
+    "efficientnet": (("conv_stem", "bn1"), "blocks"),
+}
+_STYLES = ("pytorch", "caffe")
+
+
+def detect_family(body: nn.Module) -> str | None:
+    """Name of the stage-naming family of a timm feature model (table in the module docstring), or None."""
+    children = dict(body.named_children())
+    if "conv1" in children and "bn1" in children and "layer1" in children:
+        return "resnet"
+    if "conv_stem" in children and "bn1" in children and isinstance(children.get("blocks"), nn.Sequential):
+        return "efficientnet"
+    return None
+
+
+def stage_module_names(body: nn.Module, family: str) -> tuple[list[str], list[str]]:
+    """(stem module names, stage module names in order) of ``body`` for ``family``; only modules present
+    (timm's ``features_only`` drops ResNet stages after the last requested output)."""
+    stem, kind = _FAMILIES[family]
+    children = dict(body.named_children())
+    if kind == "layers":
+        stages = [f"layer{i}" for i in range(1, 5) if f"layer{i}" in children]
+    else:
+        stages = [f"blocks.{i}" for i in range(len(children["blocks"]))]
+    return list(stem), stages
+
+
+def frozen_module_names(body: nn.Module, model_name: str, frozen_stages: int) -> list[str]:
+    """Names (relative to ``body``) of the modules that ``frozen_stages`` freezes."""
+    if frozen_stages < -1:
+        raise ValueError(f"frozen_stages must be >= -1, got {frozen_stages}")
+    if frozen_stages == -1:
+        return []
+    family = detect_family(body)
+    if family is None:
+        names = [n for n, _ in body.named_children()]
+        raise ValueError(
+            f"frozen_stages={frozen_stages} is not supported for timm model {model_name!r} "
+            f"({type(body).__name__} with top-level modules {names}); supported families: {sorted(_FAMILIES)} "
+            "(module names conv1/bn1/layer1.. or conv_stem/bn1/blocks); use frozen_stages=-1"
+        )
+    stem, stages = stage_module_names(body, family)
+    if frozen_stages > len(stages):
+        raise ValueError(
+            f"frozen_stages={frozen_stages} exceeds the {len(stages)} stages present in {model_name!r} "
+            f"({stages}); with features_only, stages after the last out_index are not built"
+        )
+    return stem + stages[:frozen_stages]
+
+
+def to_caffe_style(body: nn.Module) -> int:
+    """Move each strided ResNet bottleneck's stride from its 3x3 conv (``conv2``) to its first 1x1 conv
+    (``conv1``), in place. Output sizes are unchanged (1x1/s2 and 3x3/s2/pad1 both give ceil(H/2)).
+    Basic blocks (resnet18/34) have no 1x1 conv and are left as they are (mmdet ignores the style there
+    too). Returns the number of blocks changed."""
+    changed = 0
+    for name, block in body.named_modules():
+        conv1, conv2 = getattr(block, "conv1", None), getattr(block, "conv2", None)
+        if not (isinstance(conv1, nn.Conv2d) and isinstance(conv2, nn.Conv2d) and hasattr(block, "conv3")):
+            continue
+        if tuple(conv2.stride) == (1, 1):
+            continue
+        aa = getattr(block, "aa", None)
+        if aa is not None and not isinstance(aa, nn.Identity):
+            raise ValueError(f"style='caffe' is not supported for anti-aliased bottleneck {name!r}")
+        if conv1.kernel_size != (1, 1) or tuple(conv1.stride) != (1, 1):
+            raise ValueError(f"style='caffe' expects a 1x1 stride-1 conv1 in bottleneck {name!r}, got {conv1}")
+        conv1.stride, conv2.stride = tuple(conv2.stride), (1, 1)
+        changed += 1
+    return changed
+
+
+def _batchnorms(module: nn.Module) -> list[nn.Module]:
+    return [m for m in module.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+
+
+class ImageBackbone(nn.Module):
+    """A timm feature extractor (``pretrained=False``; weights only from a local file).
+
+    name: timm model name ('resnet18', 'resnet50', 'resnet101', 'efficientnet_b7', ...).
+    out_indices: timm feature indices (ResNet: 1..4 = layer1..layer4 = strides 4..32).
+    frozen_stages: -1 none, 0 stem, k stem + first k stages (module docstring table).
+    norm_eval: every BatchNorm stays in eval mode (running stats fixed) and its affine parameters get
+        ``requires_grad=False`` (SurroundOcc freezes all BN: ``requires_grad=False`` + ``norm_eval=True``).
+    pretrained_path: local .pth/.pt/.safetensors loaded with ``load_pretrained(..., key_map="auto")``;
+        the report is kept in ``self.load_report``. A file from which no tensor maps is an error.
+    style: "pytorch" (timm) or "caffe" (stride on the bottleneck's first 1x1 conv; ResNet family only).
+
+    ``channels`` / ``strides``: per output, read from timm's ``feature_info``, fine -> coarse.
+    forward(images (B*N, 3, H, W)) -> list of (B*N, channels[i], ~H/strides[i], ~W/strides[i]).
+    """
+
+    def __init__(
+        self,
+        name: str,
+        out_indices: tuple[int, ...],
+        frozen_stages: int = -1,
+        norm_eval: bool = False,
+        pretrained_path: str | None = None,
+        style: str = "pytorch",
+    ) -> None:
+        super().__init__()
+        if style not in _STYLES:
+            raise ValueError(f"style must be one of {_STYLES}, got {style!r}")
+        out_indices = tuple(int(i) for i in out_indices)
+        if not out_indices:
+            raise ValueError("out_indices must name at least one feature level")
+        timm = import_timm()
+        try:
+            body = timm.create_model(name, pretrained=False, features_only=True, out_indices=out_indices)
+        except RuntimeError as err:  # timm: "Unknown model (...)"
+            raise ValueError(f"timm cannot build backbone {name!r}: {err}") from err
+        except (IndexError, AssertionError) as err:
+            raise ValueError(f"out_indices {out_indices} are invalid for timm model {name!r}: {err}") from err
+        self.name = name
+        self.body = body
+        self.channels: list[int] = [int(c) for c in body.feature_info.channels()]
+        self.strides: list[int] = [int(s) for s in body.feature_info.reduction()]
+        self.family = detect_family(body)
+        self.style = style
+        if style == "caffe":
+            if self.family != "resnet":
+                raise ValueError(f"style='caffe' applies to ResNet bottlenecks only, not to {name!r}")
+            to_caffe_style(body)
+        self.frozen_stages = int(frozen_stages)
+        self.norm_eval = bool(norm_eval)
+        self._frozen_names = frozen_module_names(body, name, self.frozen_stages)
+        for mod_name in self._frozen_names:
+            for p in body.get_submodule(mod_name).parameters():
+                p.requires_grad_(False)
+        if self.norm_eval:
+            for bn in _batchnorms(body):
+                for p in bn.parameters():
+                    p.requires_grad_(False)
+        self.load_report = None
+        if pretrained_path is not None:
+            from hybridocc.model.backbone.checkpoint import load_pretrained
+
+            self.load_report = load_pretrained(self, pretrained_path, key_map="auto")
+            if self.load_report.mapped == 0:
+                raise ValueError(
+                    f"pretrained_path {pretrained_path!r}: no tensor matched backbone {name!r} "
+                    f"({self.load_report.summary()})"
+                )
+        self.train()
+
+    @property
+    def frozen_module_names(self) -> list[str]:
+        """Modules (relative to ``self.body``) frozen by ``frozen_stages``."""
+        return list(self._frozen_names)
+
+    def train(self, mode: bool = True) -> "ImageBackbone":
+        super().train(mode)
+        if mode:
+            for mod_name in self._frozen_names:
+                self.body.get_submodule(mod_name).eval()
+            if self.norm_eval:
+                for bn in _batchnorms(self.body):
+                    bn.eval()
+        return self
+
+    def forward(self, images: Tensor) -> list[Tensor]:
+        """images (B*N, 3, H, W) -> feature maps fine -> coarse, (B*N, channels[i], H_i, W_i)."""
+        if images.dim() != 4 or images.shape[1] != 3:
+            raise ValueError(f"ImageBackbone expects images (B*N, 3, H, W), got shape {tuple(images.shape)}")
+        return list(self.body(images))
+
+
+class BackboneFPN(nn.Module):
+    """Backbone + FPN over all cameras at once.
+
+    forward(images (B, N, 3, H, W)) -> list of L tensors (B, N, C, H_l, W_l), COARSEST FIRST
+    (``out_strides`` in the same order). Reshapes are views: no image or feature copies.
+    """
+
+    def __init__(self, backbone: ImageBackbone, fpn: nn.Module) -> None:
+        super().__init__()
+        in_channels = list(getattr(fpn, "in_channels", []))
+        in_strides = list(getattr(fpn, "in_strides", []))
+        if in_channels != list(backbone.channels) or in_strides != list(backbone.strides):
+            raise ValueError(
+                f"FPN expects channels {in_channels} / strides {in_strides} but the backbone gives "
+                f"channels {backbone.channels} / strides {backbone.strides}"
+            )
+        self.backbone = backbone
+        self.fpn = fpn
+
+    @property
+    def out_channels(self) -> int:
+        return int(self.fpn.out_channels)
+
+    @property
+    def out_strides(self) -> list[int]:
+        """Strides of the outputs, coarse -> fine."""
+        return list(self.fpn.out_strides)
+
+    def forward(self, images: Tensor) -> list[Tensor]:
+        if images.dim() != 5 or images.shape[2] != 3:
+            raise ValueError(f"BackboneFPN expects images (B, N, 3, H, W), got shape {tuple(images.shape)}")
+        b, n = images.shape[:2]
+        feats = self.backbone(images.flatten(0, 1))
+        outs = self.fpn(feats)
+        del feats
+        return [o.unflatten(0, (b, n)) for o in outs]
+
+
+def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
+    """Number of parameter elements of ``module`` (only those with requires_grad if ``trainable_only``)."""
+    return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only)
+
+
+__all__ = [
+    "BackboneFPN",
+    "ImageBackbone",
+    "count_parameters",
+    "detect_family",
+    "frozen_module_names",
+    "stage_module_names",
+    "to_caffe_style",
+]
