@@ -1,0 +1,420 @@
+"""Submanifold sparse 3D convolution with a backend switch: spconv when usable, pure PyTorch otherwise.
+
+Sparse tensors are :class:`SparseVoxels`: features (M, C) at active sites indices (M, 4) int32
+``[batch, x, y, z]`` of a grid ``spatial_shape = (X, Y, Z)``. Flat key of a site:
+``((b * X + x) * Y + y) * Z + z`` (C order, batch outermost).
+
+:class:`SubMConv3d` computes, at every active site ``s`` and only there (output rows in input order),
+``out[s] = bias + sum_{o in kernel} W[:, o] @ in[s + o - k // 2]`` over the active neighbours: the
+cross-correlation of ``F.conv3d(dense, W, padding=k // 2)`` evaluated at the active sites, where
+``dense`` is zero outside them.
+
+Weight layout, identical for both backends (so a state_dict is portable): spconv's
+``weight (out, kx, ky, kz, in)``; the dense equivalent is ``weight.permute(0, 4, 1, 2, 3)``.
+
+Backends:
+- ``"torch"``: a rulebook (for each kernel offset, the pairs (input row, output row) of active
+  neighbours) built from the sorted flat keys with ``torch.searchsorted``, or a dense int32 lookup
+  table of B*X*Y*Z entries when that is below :data:`DENSE_LOOKUP_LIMIT`; then per offset a gather,
+  a matmul and an ``index_add_`` (each output row receives at most one contribution per offset, so
+  the result is deterministic). A custom autograd function keeps only features, weight and the
+  rulebook for backward; no dense X*Y*Z*C tensor is ever made. The rulebook is cached on the
+  :class:`SparseVoxels` and shared by :meth:`SparseVoxels.replace_features` and the conv output.
+- ``"spconv"``: ``spconv.pytorch`` (via :func:`hybridocc.compat.import_spconv`). spconv 2.3.8's CPU
+  build is only correct in float32 (float64 gives wrong sums) and reads indices ignoring strides
+  (a non-contiguous index tensor silently gives wrong neighbours); both are guarded here.
+- ``"auto"``: spconv when importable and usable for the input's device and dtype, else torch.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+from torch.autograd.function import once_differentiable
+
+from hybridocc.compat import import_spconv
+
+BACKENDS = ("auto", "spconv", "torch")
+# Above this many B*X*Y*Z cells the torch backend uses sorted keys + searchsorted instead of a table.
+DENSE_LOOKUP_LIMIT = 8 * 1024 * 1024
+_SPCONV_CPU_DTYPES = (torch.float32,)
+_SPCONV_CUDA_DTYPES = (torch.float32, torch.float16)
+
+
+# ----------------------------------------------------------------------------- container
+class SparseVoxels:
+    """Active sites of a batch of voxel grids and their features.
+
+    features (M, C) float; indices (M, 4) integer ``[batch, x, y, z]`` (stored as contiguous int32);
+    spatial_shape (X, Y, Z); batch_size B. Sites must be unique and inside the grid; ``check=True``
+    verifies this (one sort of the flat keys, reused by the torch backend). Treat as immutable:
+    derived tensors (rulebooks) are cached per instance and shared with :meth:`replace_features`.
+    """
+
+    def __init__(self, features: Tensor, indices: Tensor, spatial_shape: Sequence[int], batch_size: int,
+                 *, check: bool = True, _cache: dict | None = None) -> None:
+        if not isinstance(features, Tensor) or features.dim() != 2 or not features.is_floating_point():
+            raise ValueError(f"SparseVoxels.features: expected a float tensor (M, C), got "
+                             f"{getattr(features, 'shape', type(features))} {getattr(features, 'dtype', '')}")
+        if not isinstance(indices, Tensor) or indices.dim() != 2 or indices.shape[1] != 4:
+            raise ValueError(f"SparseVoxels.indices: expected (M, 4) [batch, x, y, z], got "
+                             f"{tuple(getattr(indices, 'shape', ()))}")
+        if indices.is_floating_point() or indices.is_complex() or indices.dtype == torch.bool:
+            raise ValueError(f"SparseVoxels.indices: expected an integer tensor, got dtype {indices.dtype}")
+        if indices.shape[0] != features.shape[0]:
+            raise ValueError(f"SparseVoxels: {features.shape[0]} feature rows but {indices.shape[0]} index rows")
+        if indices.device != features.device:
+            raise ValueError(f"SparseVoxels: indices on {indices.device}, features on {features.device}")
+        shape = tuple(int(s) for s in spatial_shape)
+        if len(shape) != 3 or min(shape) < 1:
+            raise ValueError(f"SparseVoxels.spatial_shape: expected 3 positive ints (X, Y, Z), got {spatial_shape}")
+        if int(batch_size) < 1:
+            raise ValueError(f"SparseVoxels.batch_size: expected >= 1, got {batch_size}")
+        if int(batch_size) * math.prod(shape) >= 2 ** 62:
+            raise ValueError(f"SparseVoxels: grid {shape} x batch {batch_size} too large for int64 keys")
+        self.features = features
+        # contiguous int32: spconv requires int32 and ignores strides (e.g. of ``mask.nonzero().int()``)
+        self.indices = indices.to(torch.int32).contiguous()
+        self.spatial_shape = shape
+        self.batch_size = int(batch_size)
+        self._cache: dict = {} if _cache is None else _cache
+        if check:
+            self._check_sites()
+
+    # ------------------------------------------------------------------ basics
+    @property
+    def num_active(self) -> int:
+        return self.features.shape[0]
+
+    @property
+    def num_channels(self) -> int:
+        return self.features.shape[1]
+
+    @property
+    def device(self) -> torch.device:
+        return self.features.device
+
+    def __repr__(self) -> str:
+        return (f"SparseVoxels(M={self.num_active}, C={self.num_channels}, spatial_shape={self.spatial_shape}, "
+                f"batch_size={self.batch_size}, dtype={self.features.dtype}, device={self.device})")
+
+    def replace_features(self, features: Tensor) -> "SparseVoxels":
+        """Same sites (and cached rulebooks), new features (M, C')."""
+        if features.dim() != 2 or features.shape[0] != self.num_active:
+            raise ValueError(f"replace_features: expected ({self.num_active}, C), got {tuple(features.shape)}")
+        return SparseVoxels(features, self.indices, self.spatial_shape, self.batch_size, check=False,
+                            _cache=self._cache)
+
+    def flat_keys(self) -> Tensor:
+        """(M,) int64 flat keys ``((b * X + x) * Y + y) * Z + z``."""
+        if "keys" not in self._cache:
+            _, y, z = self.spatial_shape
+            x_dim = self.spatial_shape[0]
+            i = self.indices.long()
+            self._cache["keys"] = ((i[:, 0] * x_dim + i[:, 1]) * y + i[:, 2]) * z + i[:, 3]
+        return self._cache["keys"]
+
+    def sorted_keys(self) -> tuple[Tensor, Tensor]:
+        """(sorted keys (M,), permutation (M,)) with ``keys[perm] == sorted``."""
+        if "sorted" not in self._cache:
+            self._cache["sorted"] = torch.sort(self.flat_keys(), stable=True)
+        return self._cache["sorted"]
+
+    def _check_sites(self) -> None:
+        if self.num_active == 0:
+            return
+        lo = self.indices.amin(dim=0).tolist()
+        hi = self.indices.amax(dim=0).tolist()
+        limits = (self.batch_size, *self.spatial_shape)
+        for axis, name in enumerate(("batch", "x", "y", "z")):
+            if lo[axis] < 0 or hi[axis] >= limits[axis]:
+                raise ValueError(f"SparseVoxels.indices[:, {axis}] ({name}) spans [{lo[axis]}, {hi[axis]}], "
+                                 f"expected within [0, {limits[axis] - 1}]")
+        keys, _ = self.sorted_keys()
+        if self.num_active > 1 and bool((keys[1:] == keys[:-1]).any()):
+            raise ValueError("SparseVoxels.indices: duplicate sites (each [batch, x, y, z] must appear once)")
+
+    # ------------------------------------------------------------------ dense conversion
+    @classmethod
+    def from_dense(cls, dense: Tensor, mask: Tensor) -> "SparseVoxels":
+        """dense (B, C, X, Y, Z), mask (B, X, Y, Z) bool -> sites where mask, in C order of [b, x, y, z]."""
+        if dense.dim() != 5 or mask.shape != (dense.shape[0], *dense.shape[2:]) or mask.dtype != torch.bool:
+            raise ValueError(f"from_dense: expected dense (B, C, X, Y, Z) and bool mask (B, X, Y, Z), got "
+                             f"{tuple(dense.shape)} and {tuple(mask.shape)} {mask.dtype}")
+        idx = mask.nonzero()
+        feats = dense.permute(0, 2, 3, 4, 1)[mask]
+        return cls(feats, idx, dense.shape[2:], dense.shape[0], check=False)
+
+    def to_dense(self) -> Tensor:
+        """(B, C, X, Y, Z), zeros at inactive sites. Memory heavy: for tests and small grids."""
+        x, y, z = self.spatial_shape
+        out = self.features.new_zeros(self.batch_size * x * y * z, self.num_channels)
+        out = out.index_put((self.flat_keys(),), self.features)
+        return out.view(self.batch_size, x, y, z, self.num_channels).permute(0, 4, 1, 2, 3)
+
+
+# ----------------------------------------------------------------------------- rulebook (torch backend)
+def _kernel_tuple(kernel_size: int | Sequence[int]) -> tuple[int, int, int]:
+    ks = (kernel_size,) * 3 if isinstance(kernel_size, int) else tuple(int(k) for k in kernel_size)
+    if len(ks) != 3 or any(k < 1 or k % 2 == 0 for k in ks):
+        raise ValueError(f"kernel_size: submanifold conv needs odd sizes (one or three ints), got {kernel_size}")
+    return ks
+
+
+class SubMRulebook:
+    """For each flat kernel offset k (C order over (kx, ky, kz)): rows ``in_rows[k]`` feed
+    ``out_rows[k]`` through ``weight[:, k]``. The centre offset maps every row to itself and is
+    stored as ``None``."""
+
+    def __init__(self, kernel_size: tuple[int, int, int], in_rows: list[Tensor | None],
+                 out_rows: list[Tensor | None]) -> None:
+        self.kernel_size = kernel_size
+        self.in_rows = in_rows
+        self.out_rows = out_rows
+        self.center = len(in_rows) // 2
+
+    @property
+    def num_pairs(self) -> int:
+        return sum(int(r.numel()) for r in self.in_rows if r is not None)
+
+
+def build_subm_rulebook(voxels: SparseVoxels, kernel_size: int | Sequence[int], lookup: str = "auto") -> SubMRulebook:
+    """Neighbour pairs of every active site for a submanifold kernel.
+
+    lookup: ``"dense"`` (int32 table over all B*X*Y*Z cells), ``"sorted"`` (searchsorted on the
+    sorted keys) or ``"auto"`` (dense below :data:`DENSE_LOOKUP_LIMIT` cells). Only half of the
+    offsets are searched; offset -d is the mirror of offset d (swap input and output rows).
+    """
+    ks = _kernel_tuple(kernel_size)
+    if lookup not in ("auto", "dense", "sorted"):
+        raise ValueError(f"lookup: expected 'auto', 'dense' or 'sorted', got {lookup!r}")
+    x_dim, y_dim, z_dim = voxels.spatial_shape
+    cells = voxels.batch_size * x_dim * y_dim * z_dim
+    if lookup == "auto":
+        lookup = "dense" if cells <= DENSE_LOOKUP_LIMIT else "sorted"
+    n_offsets = ks[0] * ks[1] * ks[2]
+    in_rows: list[Tensor | None] = [None] * n_offsets
+    out_rows: list[Tensor | None] = [None] * n_offsets
+    m = voxels.num_active
+    device = voxels.device
+    if m == 0:
+        empty = torch.zeros(0, dtype=torch.long, device=device)
+        for k in range(n_offsets):
+            if k != n_offsets // 2:
+                in_rows[k], out_rows[k] = empty, empty
+        return SubMRulebook(ks, in_rows, out_rows)
+
+    keys = voxels.flat_keys()
+    coords = voxels.indices[:, 1:].long()
+    shape = torch.tensor(voxels.spatial_shape, device=device)
+    rows = torch.arange(m, device=device)
+    if lookup == "dense":
+        table = torch.full((cells,), -1, dtype=torch.int32, device=device)
+        table[keys] = rows.to(torch.int32)
+    else:
+        sorted_keys, perm = voxels.sorted_keys()
+    strides = torch.tensor([y_dim * z_dim, z_dim, 1], device=device)
+    for k in range(n_offsets // 2):  # offsets before the centre; the rest are their mirrors
+        i, j, l = k // (ks[1] * ks[2]), (k // ks[2]) % ks[1], k % ks[2]
+        delta = torch.tensor([i - ks[0] // 2, j - ks[1] // 2, l - ks[2] // 2], device=device)
+        moved = coords + delta
+        valid = ((moved >= 0) & (moved < shape)).all(dim=1)
+        nkeys = torch.where(valid, keys + (delta * strides).sum(), keys)
+        if lookup == "dense":
+            found_row = table[nkeys].long()
+            hit = valid & (found_row >= 0)
+        else:
+            pos = torch.searchsorted(sorted_keys, nkeys).clamp_max(m - 1)
+            hit = valid & (sorted_keys[pos] == nkeys)
+            found_row = perm[pos]
+        out_k = rows[hit]          # output site s ...
+        in_k = found_row[hit]      # ... reads its neighbour s + delta
+        in_rows[k], out_rows[k] = in_k, out_k
+        mirror = n_offsets - 1 - k  # offset -delta: the neighbour reads s
+        in_rows[mirror], out_rows[mirror] = out_k, in_k
+    return SubMRulebook(ks, in_rows, out_rows)
+
+
+class _SubMConvFunction(torch.autograd.Function):
+    """features (M, Cin), weight (Cout, K, Cin), rulebook -> (M, Cout). Saves only the inputs."""
+
+    @staticmethod
+    def forward(ctx, features: Tensor, weight: Tensor, rulebook: SubMRulebook) -> Tensor:
+        ctx.save_for_backward(features, weight)
+        ctx.rulebook = rulebook
+        c = rulebook.center
+        out = features @ weight[:, c].t()
+        for k, (rin, rout) in enumerate(zip(rulebook.in_rows, rulebook.out_rows)):
+            if k == c or rin.numel() == 0:
+                continue
+            out.index_add_(0, rout, features[rin] @ weight[:, k].t())
+        return out
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out: Tensor):
+        features, weight = ctx.saved_tensors
+        rulebook: SubMRulebook = ctx.rulebook
+        need_f, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        grad_out = grad_out.contiguous()
+        c = rulebook.center
+        grad_f = grad_out @ weight[:, c] if need_f else None
+        grad_w = torch.zeros_like(weight) if need_w else None
+        if need_w:
+            grad_w[:, c] = grad_out.t() @ features
+        for k, (rin, rout) in enumerate(zip(rulebook.in_rows, rulebook.out_rows)):
+            if k == c or rin.numel() == 0:
+                continue
+            g = grad_out[rout]
+            if need_f:
+                grad_f.index_add_(0, rin, g @ weight[:, k])
+            if need_w:
+                grad_w[:, k] = g.t() @ features[rin]
+        return grad_f, grad_w, None
+
+
+def subm_conv3d_torch(voxels: SparseVoxels, weight: Tensor, lookup: str = "auto") -> Tensor:
+    """Pure-PyTorch submanifold conv. weight (out, kx, ky, kz, in) -> features (M, out), no bias."""
+    ks = tuple(int(k) for k in weight.shape[1:4])
+    key = ("torch_rulebook", ks, lookup)
+    if key not in voxels._cache:
+        voxels._cache[key] = build_subm_rulebook(voxels, ks, lookup)
+    flat_w = weight.reshape(weight.shape[0], -1, weight.shape[-1])  # (out, K, in)
+    with torch.autocast(device_type=voxels.device.type, enabled=False):
+        return _SubMConvFunction.apply(voxels.features, flat_w, voxels._cache[key])
+
+
+# ----------------------------------------------------------------------------- spconv backend
+@functools.lru_cache(maxsize=1)
+def _spconv_module():
+    return import_spconv()
+
+
+def _spconv_usable(device: torch.device, dtype: torch.dtype) -> tuple[bool, str]:
+    sp = _spconv_module()
+    if sp is None:
+        return False, "spconv is not importable"
+    if device.type == "cpu":
+        ok = dtype in _SPCONV_CPU_DTYPES
+        return ok, "" if ok else f"spconv on CPU supports {_SPCONV_CPU_DTYPES}, got {dtype}"
+    if device.type == "cuda":
+        from spconv.cppconstants import CPU_ONLY_BUILD
+
+        if CPU_ONLY_BUILD:
+            return False, "the installed spconv is a CPU-only build (install spconv-cuXXX for CUDA tensors)"
+        ok = dtype in _SPCONV_CUDA_DTYPES
+        return ok, "" if ok else f"spconv on CUDA supports {_SPCONV_CUDA_DTYPES}, got {dtype}"
+    return False, f"spconv does not support device {device}"
+
+
+@functools.lru_cache(maxsize=64)
+def _spconv_engine(in_channels: int, out_channels: int, kernel_size: tuple[int, int, int]):
+    """A spconv SubMConv3d used only for its conv routine (its own weight is never read)."""
+    sp = _spconv_module()
+    return sp.SubMConv3d(in_channels, out_channels, list(kernel_size), bias=False,
+                         indice_key=_spconv_key(kernel_size))
+
+
+def _spconv_key(kernel_size: tuple[int, int, int]) -> str:
+    return "hybridocc_subm_{}x{}x{}".format(*kernel_size)
+
+
+def subm_conv3d_spconv(voxels: SparseVoxels, weight: Tensor, training: bool) -> Tensor:
+    """spconv submanifold conv. weight (out, kx, ky, kz, in) -> features (M, out), no bias."""
+    sp = _spconv_module()
+    out_ch, ks, in_ch = weight.shape[0], tuple(weight.shape[1:4]), weight.shape[4]
+    engine = _spconv_engine(in_ch, out_ch, ks)
+    cache_key = ("spconv_indice_dict",)
+    indice_dict = voxels._cache.get(cache_key)
+    tensor = sp.SparseConvTensor(voxels.features.contiguous(), voxels.indices, list(voxels.spatial_shape),
+                                 voxels.batch_size, indice_dict=dict(indice_dict) if indice_dict else None)
+    result = engine._conv_forward(training, tensor, weight.contiguous(), None)
+    voxels._cache[cache_key] = result.indice_dict  # rulebook reused by later convs on the same sites
+    return result.features
+
+
+# ----------------------------------------------------------------------------- backend selection
+def sparse_conv_backend_available(device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32) -> str:
+    """Backend that ``backend="auto"`` uses for tensors of this device and dtype: "spconv" or "torch"."""
+    ok, _ = _spconv_usable(torch.device(device), dtype)
+    return "spconv" if ok else "torch"
+
+
+def _resolve_backend(backend: str, device: torch.device, dtype: torch.dtype) -> str:
+    if backend == "torch":
+        return "torch"
+    ok, why = _spconv_usable(device, dtype)
+    if backend == "spconv" and not ok:
+        raise ValueError(f"SubMConv3d(backend='spconv'): {why}; use backend='torch' or 'auto'")
+    return "spconv" if ok else "torch"
+
+
+# ----------------------------------------------------------------------------- module
+class SubMConv3d(nn.Module):
+    """Submanifold 3D convolution on :class:`SparseVoxels`; outputs at the input sites, same order.
+
+    weight (out_channels, kx, ky, kz, in_channels) (spconv layout, for both backends); bias (out,).
+    Init: uniform(-1/sqrt(fan_in), 1/sqrt(fan_in)) for weight and bias, fan_in = in * kx * ky * kz.
+    backend: "auto" | "spconv" | "torch" (chosen per call for "auto", see the module docstring).
+    Under autocast the computation runs in the autocast dtype.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int | Sequence[int] = 3,
+                 bias: bool = False, backend: str = "auto") -> None:
+        super().__init__()
+        if backend not in BACKENDS:
+            raise ValueError(f"SubMConv3d.backend: expected one of {BACKENDS}, got {backend!r}")
+        if in_channels < 1 or out_channels < 1:
+            raise ValueError(f"SubMConv3d: channels must be >= 1, got {in_channels} -> {out_channels}")
+        if backend == "spconv" and _spconv_module() is None:
+            raise ValueError("SubMConv3d(backend='spconv'): spconv is not importable")
+        self.in_channels = int(in_channels)
+        self.out_channels = int(out_channels)
+        self.kernel_size = _kernel_tuple(kernel_size)
+        self.backend = backend
+        self.weight = nn.Parameter(torch.empty(out_channels, *self.kernel_size, in_channels))
+        self.bias = nn.Parameter(torch.empty(out_channels)) if bias else None
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        bound = 1.0 / math.sqrt(self.in_channels * math.prod(self.kernel_size))
+        nn.init.uniform_(self.weight, -bound, bound)
+        if self.bias is not None:
+            nn.init.uniform_(self.bias, -bound, bound)
+
+    def extra_repr(self) -> str:
+        return (f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, "
+                f"bias={self.bias is not None}, backend={self.backend!r}")
+
+    def resolved_backend(self, voxels: SparseVoxels) -> str:
+        """The backend this module would use for ``voxels`` ("spconv" or "torch")."""
+        return _resolve_backend(self.backend, voxels.device, self._compute_dtype(voxels))
+
+    def _compute_dtype(self, voxels: SparseVoxels) -> torch.dtype:
+        dev = voxels.device.type
+        if torch.is_autocast_enabled(dev):
+            return torch.get_autocast_dtype(dev)
+        return voxels.features.dtype
+
+    def forward(self, voxels: SparseVoxels) -> SparseVoxels:
+        if not isinstance(voxels, SparseVoxels):
+            raise ValueError(f"SubMConv3d: expected SparseVoxels, got {type(voxels).__name__}")
+        if voxels.num_channels != self.in_channels:
+            raise ValueError(f"SubMConv3d: input has {voxels.num_channels} channels, expected {self.in_channels}")
+        dtype = self._compute_dtype(voxels)
+        weight = self.weight.to(dtype)
+        src = voxels if voxels.features.dtype == dtype else voxels.replace_features(voxels.features.to(dtype))
+        if voxels.num_active == 0:
+            out = src.features @ weight[:, self.kernel_size[0] // 2, self.kernel_size[1] // 2,
+                                        self.kernel_size[2] // 2].t()
+        elif _resolve_backend(self.backend, voxels.device, dtype) == "spconv":
+            out = subm_conv3d_spconv(src, weight, self.training)
+        else:
+            out = subm_conv3d_torch(src, weight)
+        if self.bias is not None:
+            out = out + self.bias.to(dtype)
+        return voxels.replace_features(out)
