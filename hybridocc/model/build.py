@@ -1,0 +1,83 @@
+"""The ONLY place that turns a Config into modules."""
+
+from __future__ import annotations
+
+from torch import nn
+
+from hybridocc.config import Config
+from hybridocc.geometry import VoxelGrid
+from hybridocc.model.backbone import FPN, BackboneFPN, ImageBackbone
+from hybridocc.model.criterion import HybridOccCriterion
+from hybridocc.model.hybridocc import HybridOcc, ProjectedFeatureHead, SurroundOccModel
+from hybridocc.model.transformer import TransformerLevel
+from hybridocc.model.transformer.surroundocc import SurroundOccVolume
+
+
+def build_grid(cfg: Config) -> VoxelGrid:
+    g = cfg.data.grid
+    return VoxelGrid(g.lo, g.hi, g.shape)
+
+
+def build_encoder(cfg: Config) -> BackboneFPN:
+    b = cfg.model.backbone
+    backbone = ImageBackbone(b.name, b.out_indices, b.frozen_stages, b.norm_eval, b.pretrained or None)
+    fpn = FPN(backbone.channels, backbone.strides, b.fpn_channels, max(b.num_levels, len(backbone.channels)))
+    return BackboneFPN(backbone, fpn)
+
+
+def _check_levels(cfg: Config, encoder: BackboneFPN, needed: int) -> None:
+    have = len(encoder.out_strides)
+    if have < needed:
+        raise ValueError(f"model.backbone: the FPN gives {have} levels but the model needs {needed} "
+                         f"(raise model.backbone.num_levels)")
+
+
+def build_model(cfg: Config) -> nn.Module:
+    """Config -> HybridOcc or SurroundOccModel (random init unless backbone.pretrained is set)."""
+    grid = build_grid(cfg)
+    grids = grid.pyramid(4)
+    encoder = build_encoder(cfg)
+    num_cams = len(cfg.data.cameras)
+    c_in = encoder.out_channels
+    if cfg.model.arch == "surroundocc":
+        s, t = cfg.model.surroundocc, cfg.model.transformer
+        _check_levels(cfg, encoder, 3)
+        volume = SurroundOccVolume(grids, c_in, s.embed_dims, s.num_layers, s.num_points, s.decoder_dims,
+                                   t.num_heads, t.ffn_ratio, t.dropout, cfg.data.num_classes, num_cams, t.query_chunk)
+        return SurroundOccModel(encoder, volume, grids, cfg.data.num_classes)
+
+    _check_levels(cfg, encoder, 4)
+    t, n = cfg.model.transformer, cfg.model.nerf
+    levels = None
+    if t.enabled:
+        levels = nn.ModuleList(
+            TransformerLevel(grids[l], c_in, t.embed_dims[l], None if l == 0 else t.embed_dims[l - 1],
+                             t.num_layers[l], t.num_heads, t.num_points[l], t.ffn_ratio, t.dropout,
+                             cfg.data.num_classes, num_cams, t.sparse_conv, t.conv_backend, t.query_chunk)
+            for l in range(4)
+        )
+    nerf = None
+    if n.enabled:
+        from hybridocc.model.nerf import NerfBranch
+
+        nerf = NerfBranch(
+            feat_channels=c_in, levels=3, field=n.field, width=n.width, num_blocks=n.num_blocks,
+            pe_freqs=n.pe_freqs, pe_scale=n.far, sampler=n.sampler, points_per_ray=n.points_per_ray,
+            num_candidates=n.num_candidates, rays_per_camera=n.rays_per_camera, near=n.near, far=n.far,
+            margin_deg=n.margin_deg, proposal_chunk=n.proposal_chunk, bce_voxels=n.bce_voxels,
+            shared_field=n.shared_field,
+        )
+    head = None if t.enabled else ProjectedFeatureHead(c_in, t.embed_dims[-1], cfg.data.num_classes)
+    return HybridOcc(encoder, grids, levels, nerf, cfg.data.num_classes, t.threshold, t.max_queries, head)
+
+
+def build_criterion(cfg: Config) -> HybridOccCriterion:
+    import torch
+
+    l = cfg.loss
+    weights = None
+    if l.empty_weight != 1.0:
+        weights = torch.ones(cfg.data.num_classes)
+        weights[0] = l.empty_weight
+    return HybridOccCriterion(4, l.level_decay, l.beta_imp, l.scal, l.silog_lambda, l.depth_weight,
+                              l.bce_weight, weights)

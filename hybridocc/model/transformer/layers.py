@@ -1,0 +1,86 @@
+"""Encoder layers over voxel queries: SCA -> LN -> FFN -> LN -> (dense | sparse) 3D conv."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from hybridocc.model.transformer.attention import FFN, SpatialCrossAttention
+from hybridocc.model.transformer.queries import QuerySet
+from hybridocc.ops.sparse_conv import SparseVoxels, SubMConv3d
+
+
+def _groups(channels: int, preferred: int = 16) -> int:
+    g = min(preferred, channels)
+    while channels % g:
+        g -= 1
+    return g
+
+
+class DenseConvBlock(nn.Module):
+    """2 x [Conv3d 3x3x3 (no bias) -> GroupNorm -> ReLU] with a residual (SurroundOcc's per-layer conv).
+
+    Operates on queries that cover the whole grid of every batch element, in QuerySet.dense order.
+    """
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Conv3d(dim, dim, 3, padding=1, bias=False), nn.GroupNorm(_groups(dim), dim), nn.ReLU(inplace=True),
+            nn.Conv3d(dim, dim, 3, padding=1, bias=False), nn.GroupNorm(_groups(dim), dim), nn.ReLU(inplace=True),
+        )
+
+    def forward(self, x: Tensor, qs: QuerySet) -> Tensor:
+        """x (B*X*Y*Z, C) in dense order -> same shape."""
+        b, (gx, gy, gz), c = qs.batch_size, qs.grid.shape, x.shape[1]
+        vol = x.view(b, gx, gy, gz, c).permute(0, 4, 1, 2, 3)
+        out = self.net(vol).permute(0, 2, 3, 4, 1).reshape(-1, c)
+        return x + out
+
+
+class SparseConvBlock(nn.Module):
+    """2 x [submanifold SubMConv3d 3x3x3 -> LayerNorm -> ReLU] with a residual, over the selected voxels only."""
+
+    def __init__(self, dim: int, backend: str = "auto"):
+        super().__init__()
+        self.conv1 = SubMConv3d(dim, dim, 3, bias=False, backend=backend)
+        self.conv2 = SubMConv3d(dim, dim, 3, bias=False, backend=backend)
+        self.norm1, self.norm2 = nn.LayerNorm(dim), nn.LayerNorm(dim)
+
+    def forward(self, x: Tensor, qs: QuerySet) -> Tensor:
+        if x.shape[0] == 0:
+            return x
+        idx = torch.cat([qs.batch.unsqueeze(1), qs.index], 1).int()
+        sv = SparseVoxels(x, idx, qs.grid.shape, qs.batch_size)
+        out = self.conv1(sv)  # the rulebook is built once and shared through replace_features
+        h = torch.relu(self.norm1(out.features))
+        h = torch.relu(self.norm2(self.conv2(out.replace_features(h)).features))
+        return x + h
+
+
+class VoxelEncoderLayer(nn.Module):
+    """One encoder layer: cross_attn -> LayerNorm -> FFN -> LayerNorm -> conv (anchors §1.7 order)."""
+
+    def __init__(self, dim: int, ffn_dim: int, num_heads: int, num_points: int, num_levels: int = 1,
+                 dropout: float = 0.1, conv: str | None = "sparse", conv_backend: str = "auto",
+                 chunk_size: int = 32768):
+        super().__init__()
+        self.cross_attn = SpatialCrossAttention(dim, num_heads, num_levels, num_points, dropout, chunk_size)
+        self.norm1, self.norm2 = nn.LayerNorm(dim), nn.LayerNorm(dim)
+        self.ffn = FFN(dim, ffn_dim, dropout)
+        if conv == "dense":
+            self.conv: nn.Module | None = DenseConvBlock(dim)
+        elif conv == "sparse":
+            self.conv = SparseConvBlock(dim, conv_backend)
+        elif conv is None:
+            self.conv = None
+        else:
+            raise ValueError(f"VoxelEncoderLayer: conv must be 'dense', 'sparse' or None, got {conv!r}")
+
+    def forward(self, query: Tensor, qs: QuerySet, ref_uv: Tensor, visible: Tensor, value: Tensor,
+                spatial_shapes: Tensor) -> Tensor:
+        q = self.cross_attn(query, qs.batch, ref_uv, visible, value, spatial_shapes, qs.batch_size)
+        q = self.norm2(self.ffn(self.norm1(q)))
+        if self.conv is not None:
+            q = self.conv(q, qs)
+        return q

@@ -1,0 +1,91 @@
+"""One volume level of the coarse-to-fine Transformer branch (paper eq. 1)."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from hybridocc.geometry import VoxelGrid
+from hybridocc.model.transformer.attention import flatten_levels, project_queries
+from hybridocc.model.transformer.layers import VoxelEncoderLayer
+from hybridocc.model.transformer.queries import QuerySet
+
+
+class OccupancyHead(nn.Module):
+    """h(.): per-level MLP predicting the semantic classes (class 0 = empty)."""
+
+    def __init__(self, dim: int, num_classes: int):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(dim, dim), nn.ReLU(inplace=True), nn.Linear(dim, num_classes))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.net(x)
+
+
+class TransformerLevel(nn.Module):
+    """Level l: queries (dense for V1, sparse for V2..V4) attend to X_l of every camera.
+
+    Dense level: learned per-voxel query embeddings. Sparse level: a query is initialised from its parent's
+    feature (up(Q_{l-1,s}), a learned "empty parent" vector when the parent was not selected) plus an MLP
+    embedding of its normalised voxel centre. Output O_l = h(Q_l,s + up(Q_{l-1,s})).
+    """
+
+    def __init__(self, grid: VoxelGrid, in_channels: int, dim: int, prev_dim: int | None, num_layers: int,
+                 num_heads: int, num_points: int, ffn_ratio: int, dropout: float, num_classes: int,
+                 num_cams: int, sparse_conv: bool = True, conv_backend: str = "auto", chunk_size: int = 32768):
+        super().__init__()
+        self.grid, self.dense = grid, prev_dim is None
+        self.transfer = nn.Sequential(nn.Conv2d(in_channels, dim, 1), nn.ReLU(inplace=True))
+        self.cams_embed = nn.Parameter(torch.randn(num_cams, dim))
+        if self.dense:
+            self.embed = nn.Embedding(grid.num_voxels, dim)
+            conv = "dense"
+        else:
+            self.pos = nn.Sequential(nn.Linear(3, dim), nn.ReLU(inplace=True), nn.Linear(dim, dim))
+            self.up_proj = nn.Linear(prev_dim, dim)
+            self.skip_proj = nn.Linear(prev_dim, dim)
+            self.empty_parent = nn.Parameter(torch.zeros(prev_dim))
+            conv = "sparse" if sparse_conv else None
+        self.layers = nn.ModuleList(
+            VoxelEncoderLayer(dim, dim * ffn_ratio, num_heads, num_points, 1, dropout, conv, conv_backend, chunk_size)
+            for _ in range(num_layers)
+        )
+        self.dim = dim
+        self.head = OccupancyHead(dim, num_classes) if num_classes > 0 else None
+
+    def value(self, feats: Tensor) -> tuple[Tensor, Tensor]:
+        """feats (B, N, C_in, h, w) -> value (B, N, h*w, dim) with camera embeddings, spatial_shapes (1, 2)."""
+        b, n = feats.shape[:2]
+        x = self.transfer(feats.flatten(0, 1)).unflatten(0, (b, n))
+        value, shapes = flatten_levels([x])
+        return value + self.cams_embed[:n, None, :], shapes
+
+    def forward(self, feats: Tensor, qs: QuerySet, lidar2img: Tensor, image_hw: tuple[int, int],
+                prev: tuple[Tensor, QuerySet] | None = None) -> tuple[Tensor, Tensor]:
+        """feats (B, N, C_in, h, w); qs: this level's queries -> (features (M, dim), logits (M, classes) or
+        None when built with num_classes=0)."""
+        if self.dense:
+            if qs.size != qs.batch_size * self.grid.num_voxels:
+                raise ValueError("dense level expects QuerySet.dense(...) queries")
+            query = self.embed.weight.repeat(qs.batch_size, 1)
+            skip = None
+        else:
+            if prev is None:
+                raise ValueError("a sparse level needs the previous level's (features, QuerySet)")
+            prev_feat, prev_qs = prev
+            rows = qs.parents_in(prev_qs)
+            gathered = prev_feat[rows.clamp_min(0)] if prev_feat.shape[0] else prev_feat.new_zeros(rows.shape[0], prev_feat.shape[1])
+            parent = torch.where((rows >= 0).unsqueeze(1), gathered, self.empty_parent.expand_as(gathered))
+            query = self.up_proj(parent) + self.pos(qs.normalized())
+            skip = self.skip_proj(parent)
+        if qs.size == 0:
+            empty = feats.new_zeros(0, self.dim)
+            return empty, (self.head(empty) if self.head is not None else None)
+        value, shapes = self.value(feats)
+        ref_uv, visible = project_queries(qs.centers(), qs.batch, lidar2img, image_hw)
+        for layer in self.layers:
+            query = layer(query, qs, ref_uv, visible, value, shapes)
+        if self.head is None:
+            return query, None
+        out = query if skip is None else query + skip
+        return query, self.head(out)
