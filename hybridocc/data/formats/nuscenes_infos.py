@@ -239,7 +239,10 @@ def _legacy_camera(cam: dict, name: str, where: str, res: _Resolver) -> CameraRe
     return CameraRecord(name=name, image_path=path, cam_intrinsic=k, lidar2cam=l2c)
 
 
-def _legacy_sample(info: Any, where: str, res: _Resolver, occ_res: _Resolver) -> SampleRecord:
+def _legacy_sample(
+    info: Any, where: str, res: _Resolver, occ_res: _Resolver, fix_v1_lidar2cam: bool = False
+) -> SampleRecord:
+    """Legacy info dict -> SampleRecord (fix_v1_lidar2cam is unused: legacy infos store sensor2lidar)."""
     cams = _get(info, "cams", where)
     if not isinstance(cams, dict):
         raise FormatError(f"{where}.cams: expected a dict of cameras, got {type(cams).__name__}")
@@ -259,12 +262,14 @@ def _legacy_sample(info: Any, where: str, res: _Resolver, occ_res: _Resolver) ->
     )
 
 
-def _v1_camera(img: dict, name: str, where: str, res: _Resolver) -> CameraRecord:
-    k_raw = np.asarray(_get(img, "cam2img", where), dtype=np.float64)
-    k4 = intrinsic_4x4(_matrix(k_raw, k_raw.shape, f"{where}.cam2img")) if k_raw.ndim == 2 else None
-    if k4 is None or k_raw.shape not in ((3, 3), (3, 4), (4, 4)):
+def _v1_camera(img: dict, name: str, where: str, res: _Resolver, l2c: np.ndarray) -> CameraRecord:
+    try:
+        k_raw = np.asarray(_get(img, "cam2img", where), dtype=np.float64)
+    except (TypeError, ValueError):
+        raise FormatError(f"{where}.cam2img: expected a numeric matrix") from None
+    if k_raw.shape not in ((3, 3), (3, 4), (4, 4)):
         raise FormatError(f"{where}.cam2img: expected shape (3, 3), (3, 4) or (4, 4), got {k_raw.shape}")
-    l2c = _matrix(_get(img, "lidar2cam", where), (4, 4), f"{where}.lidar2cam")
+    k4 = intrinsic_4x4(_matrix(k_raw, k_raw.shape, f"{where}.cam2img"))
     k3, offset = k4[:3, :3], k4[:3, 3]
     if np.any(offset != 0):  # fold a projection offset (e.g. KITTI P2 baseline) into lidar2cam, losslessly
         shift = np.eye(4)
@@ -274,29 +279,71 @@ def _v1_camera(img: dict, name: str, where: str, res: _Resolver) -> CameraRecord
     return CameraRecord(name=name, image_path=path, cam_intrinsic=k3, lidar2cam=l2c)
 
 
-def _v1_sample(entry: Any, where: str, res: _Resolver, occ_res: _Resolver) -> SampleRecord:
+def _fixed_lidar2cam(l2c: np.ndarray) -> np.ndarray:
+    """Undo the pre-PR-#2110 mmdet3d conversion: stored t = -t_cam2lidar, correct t = -R^-1 t_cam2lidar."""
+    out = l2c.copy()
+    out[:3, 3] = l2c[:3, :3] @ l2c[:3, 3]
+    return out
+
+
+def _has_pre_2110_lidar2cam(l2cs: list[np.ndarray], c2es: list[np.ndarray], l2e: np.ndarray) -> bool:
+    """True if the stored lidar2cam translations are far (> 0.5 m on average) from the static calibration
+    inv(cam2ego) @ lidar2ego while the bug-corrected ones are at least twice as close. The static chain
+    ignores ego motion between the camera and LiDAR timestamps (a few tens of cm at driving speed)."""
+    stored, fixed = [], []
+    for l2c, c2e in zip(l2cs, c2es):
+        static = (np.linalg.inv(c2e) @ l2e)[:3, 3]
+        stored.append(np.linalg.norm(l2c[:3, 3] - static))
+        fixed.append(np.linalg.norm(_fixed_lidar2cam(l2c)[:3, 3] - static))
+    return float(np.mean(stored)) > 0.5 and float(np.mean(fixed)) < 0.5 * float(np.mean(stored))
+
+
+def _v1_sample(
+    entry: Any, where: str, res: _Resolver, occ_res: _Resolver, fix_v1_lidar2cam: bool = False
+) -> SampleRecord:
     images = _get(entry, "images", where)
     if not isinstance(images, dict):
         raise FormatError(f"{where}.images: expected a dict of cameras, got {type(images).__name__}")
     names = [n for n in order_cameras(list(images)) if isinstance(images[n], dict) and images[n].get("img_path")]
-    cameras = [_v1_camera(images[n], n, f"{where}.images[{n}]", res) for n in names]
     lidar = entry.get("lidar_points") or {}
     l2e = lidar.get("lidar2ego")
+    l2e = None if l2e is None else _matrix(l2e, (4, 4), f"{where}.lidar_points.lidar2ego")
+    l2cs = [_matrix(_get(images[n], "lidar2cam", f"{where}.images[{n}]"), (4, 4), f"{where}.images[{n}].lidar2cam")
+            for n in names]
+    c2es = [images[n].get("cam2ego") for n in names]
+    if l2e is not None and names and all(c is not None for c in c2es):
+        c2es = [_matrix(c, (4, 4), f"{where}.images[{n}].cam2ego") for c, n in zip(c2es, names)]
+        if _has_pre_2110_lidar2cam(l2cs, c2es, l2e):
+            if not fix_v1_lidar2cam:
+                raise FormatError(
+                    f"{where}.images[*].lidar2cam: translations disagree with cam2ego/lidar2ego by ~1 m and match "
+                    "the known mmdet3d update_infos_to_v2 bug (translation stored as -t instead of -R^-1 t, fixed "
+                    "in mmdet3d PR #2110): re-convert the infos or pass fix_v1_lidar2cam=True"
+                )
+            l2cs = [_fixed_lidar2cam(m) for m in l2cs]
+    cameras = [_v1_camera(images[n], n, f"{where}.images[{n}]", res, m) for n, m in zip(names, l2cs)]
     occ = entry.get("occ_path") or entry.get("occ_gt_path") or ""
     return SampleRecord(
         token=str(entry.get("token", entry.get("sample_idx", ""))),
         lidar_path=res.v1(lidar.get("lidar_path", ""), "LIDAR_TOP", f"{where}.lidar_points.lidar_path"),
         occ_path=occ_res.legacy(occ, f"{where}.occ_path"),
         cameras=cameras,
-        lidar2ego=None if l2e is None else _matrix(l2e, (4, 4), f"{where}.lidar_points.lidar2ego"),
+        lidar2ego=l2e,
         timestamp=float(entry.get("timestamp", 0.0)),
     )
 
 
 def load_infos(
-    path: str | os.PathLike, data_root: str | os.PathLike | None = None, occ_root: str | os.PathLike | None = None
+    path: str | os.PathLike,
+    data_root: str | os.PathLike | None = None,
+    occ_root: str | os.PathLike | None = None,
+    fix_v1_lidar2cam: bool = False,
 ) -> list[SampleRecord]:
-    """Read a legacy or mmdet3d-v1 nuScenes info pkl -> SampleRecords (paths resolved, see module doc)."""
+    """Read a legacy or mmdet3d-v1 nuScenes info pkl -> SampleRecords (paths resolved, see module doc).
+
+    v1 pkls converted by mmdet3d before PR #2110 (Dec 2022) store a wrong lidar2cam translation; when
+    ``cam2ego`` and ``lidar2ego`` are present this is detected and raises, unless ``fix_v1_lidar2cam``.
+    """
     p = as_path(path)
     data = safe_load_pickle(p)
     root = None if data_root is None else as_path(data_root)
@@ -323,7 +370,7 @@ def load_infos(
     records = []
     for i, entry in enumerate(entries):
         try:
-            records.append(build(entry, f"{prefix}[{i}]", res, occ_res))
+            records.append(build(entry, f"{prefix}[{i}]", res, occ_res, fix_v1_lidar2cam))
         except FormatError as err:
             raise FormatError(f"{p}: {err}") from None
     return records
