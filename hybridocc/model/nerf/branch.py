@@ -1,0 +1,409 @@
+"""The NeRF branch (paper §III-C, DESIGN.md §3): per level l (V2..V4) and per camera, a density field
+on [spherical image feature, PE(camera-frame point)] that is
+
+- trained by rendering depth along rays through LiDAR pixels (``forward_level`` returns rendered and
+  target depths) and by BCE on occupancy at sampled voxel centres (it returns the densities there and
+  their 0/1 targets; the losses live in ``hybridocc.losses``), and
+- queried at every voxel centre of the level, fused over cameras by max, to propose occupied voxels
+  (``propose``).
+
+Geometry. Rays live in the camera frame: origin 0, direction K^-1 [u, v, 1] (``pixel_rays`` on
+cam2img), so a sample's t is its camera z-depth, and the rendered value is z = t. The densities are
+per metre along the ray: rendering uses the distances t * |direction| for the alphas (SceneRF does
+the same, anchors §3.7), which keeps sigma consistent with the voxel occupancy 1 - exp(-sigma * s_l).
+The same rays in the grid frame (``pixel_rays`` on cam2img @ lidar2cam) look up the guide volume.
+Grid-frame voxel centres go to each camera's frame with lidar2cam.
+
+Voxel size s_l in 1 - exp(-sigma * s_l): the mean of the three edge lengths (all three datasets have
+cubic voxels, where it is simply the edge).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from hybridocc.geometry import Rays, VoxelGrid, pixel_rays
+from hybridocc.model.nerf.encoding import PositionalEncoding
+from hybridocc.model.nerf.fields import GaussianHead, ResnetField, TinyField
+from hybridocc.model.nerf.render import density_to_occupancy, render_depth
+from hybridocc.model.nerf.sampling import (
+    HierarchicalSampler,
+    OccupancyAwareSampler,
+    ProbabilisticSampler,
+    _rand,
+    closest_mean_distance,
+    uniform_depths,
+)
+from hybridocc.model.nerf.spherical import SphericalFeatures
+
+FIELDS = ("resnet", "tiny")
+SAMPLERS = ("occupancy_aware", "probabilistic", "hierarchical", "uniform")
+
+
+@dataclass
+class NerfLevelOutput:
+    """What one level of the NeRF branch returns for the losses. R rays, S samples per ray, Q voxel
+    evaluations for BCE (one per (voxel, camera that sees it))."""
+
+    level: int
+    """Index into the branch's levels (0 = the first NeRF level, V2)."""
+    depth_pred: Tensor
+    """(R,) rendered camera z-depth."""
+    depth_target: Tensor
+    """(R,) LiDAR z-depth at the ray's pixel (near <= target <= far)."""
+    ray_batch: Tensor
+    """(R,) long batch element of each ray."""
+    ray_camera: Tensor
+    """(R,) long camera index of each ray."""
+    ray_pixel: Tensor
+    """(R, 2) pixel centre (u, v) of each ray in the input image."""
+    t: Tensor
+    """(R, S) sample camera z-depths, sorted."""
+    weights: Tensor
+    """(R, S) rendering weights (sum <= 1)."""
+    sigma: Tensor
+    """(R, S) densities at the samples."""
+    bce_sigma: Tensor
+    """(Q,) densities at sampled voxel centres of this level."""
+    bce_target: Tensor
+    """(Q,) float 1 = occupied voxel, 0 = empty."""
+    bce_batch: Tensor
+    """(Q,) long batch element."""
+    bce_camera: Tensor
+    """(Q,) long camera in whose frame and features sigma was evaluated."""
+    bce_voxel: Tensor
+    """(Q,) long flat voxel index in this level's grid."""
+    voxel_size: float
+    """s_l (metres) of this level, for occupancy = 1 - exp(-sigma * s_l)."""
+    gaussian_means: Tensor | None = None
+    """(R, G) probabilistic sampler's Gaussian means (z-depth), None for other samplers."""
+    gaussian_stds: Tensor | None = None
+    """(R, G) their standard deviations."""
+
+    @property
+    def num_rays(self) -> int:
+        return int(self.depth_pred.shape[0])
+
+    @property
+    def bce_occupancy(self) -> Tensor:
+        """(Q,) occupancy probability 1 - exp(-sigma * s_l). For a stable BCE use the density directly:
+        -log p = -log(-expm1(-x)), -log(1 - p) = x with x = sigma * s_l."""
+        return density_to_occupancy(self.bce_sigma, self.voxel_size)
+
+    def gaussian_distance(self) -> Tensor | None:
+        """(R,) |closest Gaussian mean - LiDAR depth| (the 'gaussian' loss term), None without Gaussians."""
+        if self.gaussian_means is None:
+            return None
+        return closest_mean_distance(self.gaussian_means, self.depth_target)
+
+
+def _check_cams(name: str, m: Tensor, b: int, n: int) -> None:
+    if m.shape != (b, n, 4, 4):
+        raise ValueError(f"NerfBranch: {name} must be ({b}, {n}, 4, 4), got {tuple(m.shape)}")
+
+
+def _voxel_size(grid: VoxelGrid) -> float:
+    return float(sum(grid.voxel_size) / 3.0)
+
+
+class NerfBranch(nn.Module):
+    """Per-level NeRF branch; one density field per level (one shared if ``shared_field``).
+
+    feat_channels: C of the image feature maps X_l; levels: number of NeRF levels (3 for V2..V4);
+    field: 'resnet' (SceneRF ResnetFC, width default 512, num_blocks default 3) or 'tiny' (width
+    default 64, num_blocks = hidden layers default 2); pe_freqs / pe_scale: positional encoding of
+    camera-frame points divided by pe_scale (default: far); sampler: 'occupancy_aware' (num_candidates
+    uniform candidates -> points_per_ray), 'probabilistic' (points_per_ray / 2 uniform + num_gaussians
+    Gaussians sharing the other half), 'hierarchical' (points_per_ray / 2 coarse + the rest fine) or
+    'uniform'; rays_per_camera: LiDAR pixels per camera per step; near, far: sampling range (metres of
+    z-depth, LiDAR targets outside it are dropped); margin_deg: (vertical, horizontal) sphere margin;
+    proposal_chunk: points per field call in ``propose``; bce_voxels: voxels per sample for BCE.
+    """
+
+    def __init__(
+        self,
+        feat_channels: int,
+        levels: int = 3,
+        field: str = "resnet",
+        width: int | None = None,
+        num_blocks: int | None = None,
+        pe_freqs: int = 6,
+        pe_scale: float | None = None,
+        sampler: str = "occupancy_aware",
+        points_per_ray: int = 32,
+        num_candidates: int = 128,
+        rays_per_camera: int = 1024,
+        near: float = 0.5,
+        far: float = 60.0,
+        margin_deg: tuple[float, float] = (8.0, 20.0),
+        proposal_chunk: int = 65536,
+        bce_voxels: int = 4096,
+        shared_field: bool = False,
+        num_gaussians: int = 4,
+        gaussian_base_std: float = 2.0,
+        gaussian_eps: float = 1.5,
+    ) -> None:
+        super().__init__()
+        if field not in FIELDS:
+            raise ValueError(f"NerfBranch: field must be one of {FIELDS}, got {field!r}")
+        if sampler not in SAMPLERS:
+            raise ValueError(f"NerfBranch: sampler must be one of {SAMPLERS}, got {sampler!r}")
+        if feat_channels < 1 or levels < 1 or points_per_ray < 2 or rays_per_camera < 1:
+            raise ValueError(
+                f"NerfBranch: need feat_channels, levels, rays_per_camera >= 1 and points_per_ray >= 2, got "
+                f"{feat_channels}, {levels}, {rays_per_camera}, {points_per_ray}"
+            )
+        if not far > near >= 0:
+            raise ValueError(f"NerfBranch: need 0 <= near < far, got near={near}, far={far}")
+        if proposal_chunk < 1 or bce_voxels < 0:
+            raise ValueError(f"NerfBranch: need proposal_chunk >= 1 and bce_voxels >= 0, got {proposal_chunk}, {bce_voxels}")
+        self.feat_channels, self.levels = int(feat_channels), int(levels)
+        self.field_kind, self.sampler_kind = field, sampler
+        self.points_per_ray, self.rays_per_camera = int(points_per_ray), int(rays_per_camera)
+        self.near, self.far = float(near), float(far)
+        self.margin_deg = (float(margin_deg[0]), float(margin_deg[1]))
+        self.proposal_chunk, self.bce_voxels = int(proposal_chunk), int(bce_voxels)
+        self.shared_field = bool(shared_field)
+
+        self.pe = PositionalEncoding(pe_freqs, include_input=True, scale=float(pe_scale) if pe_scale else self.far)
+        feat_dim, in_dim = self.feat_channels + 1, self.pe.out_dim  # +1: the sphere validity channel
+        num_fields = 1 if shared_field else self.levels
+        if field == "resnet":
+            make = lambda: ResnetField(feat_dim, in_dim, width or 512, num_blocks or 3)  # noqa: E731
+        else:
+            make = lambda: TinyField(feat_dim, in_dim, width or 64, num_blocks or 2)  # noqa: E731
+        self.fields = nn.ModuleList(make() for _ in range(num_fields))
+
+        self.occupancy_sampler = self.hierarchical_sampler = self.probabilistic_sampler = None
+        self.gaussian_heads = None
+        if sampler == "occupancy_aware":
+            self.occupancy_sampler = OccupancyAwareSampler(num_candidates, points_per_ray)
+        elif sampler == "hierarchical":
+            coarse = points_per_ray // 2
+            self.hierarchical_sampler = HierarchicalSampler(coarse, points_per_ray - coarse)
+        elif sampler == "probabilistic":
+            uni = points_per_ray // 2
+            per = (points_per_ray - uni) // num_gaussians
+            if per < 1:
+                raise ValueError(f"NerfBranch: points_per_ray={points_per_ray} too small for {num_gaussians} Gaussians")
+            self.probabilistic_sampler = ProbabilisticSampler(
+                points_per_ray - num_gaussians * per, num_gaussians, per, gaussian_base_std, gaussian_eps, gaussian_eps
+            )
+            self.gaussian_heads = nn.ModuleList(GaussianHead(feat_dim, in_dim) for _ in range(num_fields))
+
+    # ------------------------------------------------------------------------------ helpers
+    def field_for(self, level_idx: int) -> nn.Module:
+        if not 0 <= level_idx < self.levels:
+            raise ValueError(f"NerfBranch: level_idx must be in [0, {self.levels}), got {level_idx}")
+        return self.fields[0 if self.shared_field else level_idx]
+
+    def _gaussian_head(self, level_idx: int) -> nn.Module:
+        return self.gaussian_heads[0 if self.shared_field else level_idx]
+
+    def _evaluate(self, field: nn.Module, sphere: SphericalFeatures, camera: Tensor, points: Tensor) -> Tensor:
+        """Field at camera-frame points (..., 3), each in camera ``camera`` (...) flat b * N + n -> sigma (...)."""
+        feat, _ = sphere.lookup_flat(camera.reshape(-1), points.reshape(-1, 3))
+        sigma = field(feat.to(points.dtype), self.pe(points.reshape(-1, 3)))
+        return sigma.reshape(points.shape[:-1])
+
+    def _select_rays(self, depth: Tensor, generator: torch.Generator | None) -> tuple[Tensor, Tensor, Tensor]:
+        """depth (B, N, H, W) -> pixels (B, N, k, 2) centres, target (B, N, k), selected (B, N, k) bool.
+
+        Up to rays_per_camera pixels per camera, uniformly without replacement among the pixels with
+        near <= depth <= far (random keys, invalid pixels keyed -1, top-k)."""
+        b, n, h, w = depth.shape
+        flat = depth.reshape(b, n, h * w)
+        valid = (flat > 0) & (flat >= self.near) & (flat <= self.far) & torch.isfinite(flat)
+        k = min(self.rays_per_camera, h * w)
+        keys = torch.where(valid, _rand(tuple(flat.shape), generator, depth.device), torch.full_like(flat, -1.0))
+        top = keys.topk(k, dim=-1)
+        idx = top.indices
+        pixels = torch.stack([(idx % w).to(depth.dtype) + 0.5, (idx // w).to(depth.dtype) + 0.5], dim=-1)
+        return pixels, flat.gather(-1, idx), top.values >= 0
+
+    def _select_voxels(self, labels: Tensor, generator: torch.Generator | None) -> tuple[Tensor, Tensor, Tensor]:
+        """labels (B, X, Y, Z) int -> (batch (Q0,), flat voxel (Q0,), target (Q0,) float).
+
+        Per batch element up to bce_voxels // 2 occupied voxels (labels 1..254), drawn uniformly without
+        replacement, and empty voxels (label 0) filling the rest of bce_voxels; 255 (ignore) is never
+        drawn. Vectorised with random keys + top-k per class."""
+        b = labels.shape[0]
+        flat = labels.reshape(b, -1)
+        v = flat.shape[1]
+        occ = (flat >= 1) & (flat <= 254)
+        emp = flat == 0
+        k_occ, k_all = min(self.bce_voxels // 2, v), min(self.bce_voxels, v)
+        keys_o = torch.where(occ, _rand((b, v), generator, labels.device), torch.full((b, v), -1.0, device=labels.device))
+        keys_e = torch.where(emp, _rand((b, v), generator, labels.device), torch.full((b, v), -1.0, device=labels.device))
+        top_o = keys_o.topk(k_occ, dim=1)
+        top_e = keys_e.topk(k_all, dim=1)
+        sel_o = top_o.values >= 0
+        quota = self.bce_voxels - sel_o.sum(dim=1, keepdim=True)
+        sel_e = (top_e.values >= 0) & (torch.arange(k_all, device=labels.device) < quota)
+        batch = torch.arange(b, device=labels.device).unsqueeze(1)
+        vb = torch.cat([batch.expand(b, k_occ)[sel_o], batch.expand(b, k_all)[sel_e]])
+        vi = torch.cat([top_o.indices[sel_o], top_e.indices[sel_e]])
+        target = torch.cat([torch.ones(int(sel_o.sum())), torch.zeros(int(sel_e.sum()))]).to(labels.device)
+        return vb, vi, target
+
+    @staticmethod
+    def _to_camera(points: Tensor, lidar2cam: Tensor) -> Tensor:
+        """points (..., 3) grid frame, lidar2cam (..., 4, 4) broadcastable -> camera frame (..., 3)."""
+        return torch.einsum("...ij,...j->...i", lidar2cam[..., :3, :3], points) + lidar2cam[..., :3, 3]
+
+    def _validate(self, feats: Tensor, cam2img: Tensor, lidar2cam: Tensor, image_hw) -> tuple[int, int]:
+        if feats.ndim != 5 or feats.shape[2] != self.feat_channels:
+            raise ValueError(f"NerfBranch: feats must be (B, N, {self.feat_channels}, h, w), got {tuple(feats.shape)}")
+        b, n = feats.shape[:2]
+        _check_cams("cam2img", cam2img, b, n)
+        _check_cams("lidar2cam", lidar2cam, b, n)
+        if len(image_hw) != 2:
+            raise ValueError(f"NerfBranch: image_hw must be (H, W), got {image_hw}")
+        return b, n
+
+    # ------------------------------------------------------------------------------ training
+    def forward_level(
+        self,
+        level_idx: int,
+        feats: Tensor,
+        cam2img: Tensor,
+        lidar2cam: Tensor,
+        image_hw: tuple[int, int],
+        depth: Tensor,
+        guide: Tensor | None = None,
+        guide_grid: VoxelGrid | None = None,
+        grid: VoxelGrid | None = None,
+        bce_labels: Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> NerfLevelOutput:
+        """Render depth along LiDAR rays and evaluate BCE voxels at one level.
+
+        feats (B, N, C, h, w) X_l on the padded input; cam2img, lidar2cam (B, N, 4, 4); image_hw (H, W);
+        depth (B, N, H, W) sparse LiDAR z-depth (0 = none); guide (B, X', Y', Z') bool occupancy of the
+        coarser level on guide_grid (occupancy-aware sampler; None = no guide, a random subset of the
+        candidates); grid: this level's VoxelGrid (needed with bce_labels); bce_labels (B, X, Y, Z) int64
+        this level's labels (0 empty, 1..254 occupied, 255 ignore) or None (no BCE samples).
+        """
+        b, n = self._validate(feats, cam2img, lidar2cam, image_hw)
+        if depth.shape != (b, n, int(image_hw[0]), int(image_hw[1])):
+            raise ValueError(f"NerfBranch: depth must be ({b}, {n}, {image_hw[0]}, {image_hw[1]}), got {tuple(depth.shape)}")
+        field = self.field_for(level_idx)
+        dtype = feats.dtype if feats.dtype in (torch.float32, torch.float64) else torch.float32
+        sphere = SphericalFeatures.build(feats, cam2img, image_hw, self.margin_deg)
+        jitter = self.training
+
+        pixels, target, selected = self._select_rays(depth.to(dtype), generator)
+        rays_cam = pixel_rays(pixels, cam2img.to(dtype))
+        rays_grid = pixel_rays(pixels, (cam2img.to(torch.float64) @ lidar2cam.to(torch.float64)).to(dtype))
+        bn = torch.stack(torch.meshgrid(torch.arange(b, device=feats.device), torch.arange(n, device=feats.device), indexing="ij"), -1)
+        bn = bn.unsqueeze(2).expand(b, n, selected.shape[2], 2)[selected]  # (R, 2)
+        ray_batch, ray_camera = bn[:, 0], bn[:, 1]
+        camera = ray_batch * n + ray_camera
+        origins, dirs = rays_cam.origins[selected], rays_cam.directions[selected]  # (R, 3); origins are 0
+        target, pixels = target[selected], pixels[selected]
+        num_rays = int(target.shape[0])
+        cam_rays = Rays(origins, dirs)
+
+        means = stds = None
+        s = self.points_per_ray
+        if self.sampler_kind == "uniform":
+            t = uniform_depths(num_rays, s, self.near, self.far, jitter, generator, feats.device, dtype)
+            sigma = self._evaluate(field, sphere, camera.unsqueeze(1).expand(-1, s), cam_rays.at(t))
+        elif self.sampler_kind == "occupancy_aware":
+            grid_rays = Rays(rays_grid.origins[selected], rays_grid.directions[selected])
+            t = self.occupancy_sampler(grid_rays, self.near, self.far, guide, guide_grid, ray_batch, jitter, generator)
+            sigma = self._evaluate(field, sphere, camera.unsqueeze(1).expand(-1, s), cam_rays.at(t))
+        elif self.sampler_kind == "hierarchical":
+            hs = self.hierarchical_sampler
+            t_c = hs.coarse(num_rays, self.near, self.far, jitter, generator, feats.device).to(dtype)
+            sig_c = self._evaluate(field, sphere, camera.unsqueeze(1).expand(-1, hs.num_coarse), cam_rays.at(t_c))
+            _, w_c = render_depth(sig_c.detach(), t_c * dirs.norm(dim=-1, keepdim=True), z=t_c)
+            t_f = hs.sample_fine(t_c, w_c, jitter, generator)
+            sig_f = self._evaluate(field, sphere, camera.unsqueeze(1).expand(-1, hs.num_fine), cam_rays.at(t_f))
+            t, order = torch.cat([t_c, t_f], dim=1).sort(dim=1)
+            sigma = torch.cat([sig_c, sig_f], dim=1).gather(1, order)
+        else:
+            ps = self.probabilistic_sampler
+            init = ps.initial_means(num_rays, self.near, self.far, feats.device, dtype)
+            pts = cam_rays.at(init)  # (R, G, 3)
+            feat, _ = sphere.lookup_flat(camera.repeat_interleave(ps.num_gaussians), pts.reshape(-1, 3))
+            offsets = self._gaussian_head(level_idx)(feat.to(dtype), self.pe(pts.reshape(-1, 3)))
+            means, stds = ps.gaussians(init, offsets.reshape(num_rays, ps.num_gaussians, 2))
+            t = ps.sample(means, stds, self.near, self.far, jitter, generator)
+            sigma = self._evaluate(field, sphere, camera.unsqueeze(1).expand(-1, t.shape[1]), cam_rays.at(t))
+
+        dist = t * dirs.norm(dim=-1, keepdim=True)  # metres along the ray
+        depth_pred, weights = render_depth(sigma, dist, z=t)
+
+        bce = self._bce_samples(field, sphere, lidar2cam.to(dtype), grid, bce_labels, generator, b, n, dtype)
+        return NerfLevelOutput(
+            level=level_idx, depth_pred=depth_pred, depth_target=target, ray_batch=ray_batch, ray_camera=ray_camera,
+            ray_pixel=pixels, t=t, weights=weights, sigma=sigma, bce_sigma=bce[0], bce_target=bce[1],
+            bce_batch=bce[2], bce_camera=bce[3], bce_voxel=bce[4],
+            voxel_size=_voxel_size(grid) if grid is not None else 0.0, gaussian_means=means, gaussian_stds=stds,
+        )
+
+    def _bce_samples(self, field, sphere, lidar2cam, grid, labels, generator, b, n, dtype):
+        device = lidar2cam.device
+        empty_f = torch.zeros(0, dtype=dtype, device=device)
+        empty_l = torch.zeros(0, dtype=torch.long, device=device)
+        if labels is None or self.bce_voxels == 0:
+            return empty_f, empty_f, empty_l, empty_l, empty_l
+        if grid is None:
+            raise ValueError("NerfBranch: bce_labels need this level's grid")
+        if labels.shape != (b, *grid.shape) or labels.dtype in (torch.bool,) or labels.is_floating_point():
+            raise ValueError(f"NerfBranch: bce_labels must be ({b}, {grid.shape}) integer, got {labels.dtype} {tuple(labels.shape)}")
+        vb, vi, target = self._select_voxels(labels, generator)
+        centres = grid.index_to_point(grid.unflatten(vi), dtype)  # (Q0, 3)
+        p_cam = self._to_camera(centres.unsqueeze(1), lidar2cam[vb])  # (Q0, N, 3)
+        cams = torch.arange(n, device=device)
+        camera = (vb.unsqueeze(1) * n + cams).reshape(-1)
+        _, inside = sphere.to_unit_flat(camera, p_cam.reshape(-1, 3))
+        inside = inside.reshape(-1, n)
+        q, c = inside.nonzero(as_tuple=True)
+        sigma = self._evaluate(field, sphere, vb[q] * n + c, p_cam[q, c])
+        return sigma, target[q].to(dtype), vb[q], c, vi[q]
+
+    # ------------------------------------------------------------------------------ proposal
+    @torch.no_grad()
+    def propose(
+        self,
+        level_idx: int,
+        feats: Tensor,
+        cam2img: Tensor,
+        lidar2cam: Tensor,
+        image_hw: tuple[int, int],
+        grid: VoxelGrid,
+    ) -> Tensor:
+        """Occupancy of every voxel of ``grid``: (B, X, Y, Z) float in [0, 1].
+
+        Per camera occ = 1 - exp(-sigma * s_l) at the voxel centre (camera frame via lidar2cam), fused
+        over cameras by max; voxels outside every camera's extended field of view are 0. The caller
+        thresholds (theta = 0.5). Always without gradients: the proposal is thresholded, so no gradient
+        could pass it, and the BCE supervision goes through ``forward_level``. Evaluated in chunks of
+        ``proposal_chunk`` voxel centres and at most ``proposal_chunk`` field points per call.
+        """
+        b, n = self._validate(feats, cam2img, lidar2cam, image_hw)
+        field = self.field_for(level_idx)
+        dtype = feats.dtype if feats.dtype in (torch.float32, torch.float64) else torch.float32
+        sphere = SphericalFeatures.build(feats, cam2img, image_hw, self.margin_deg)
+        l2c = lidar2cam.to(dtype)
+        s = _voxel_size(grid)
+        num = grid.num_voxels
+        out = torch.zeros(b * num, dtype=dtype, device=feats.device)
+        chunk = self.proposal_chunk
+        for start in range(0, num, chunk):
+            flat = torch.arange(start, min(start + chunk, num), device=feats.device)
+            centres = grid.index_to_point(grid.unflatten(flat), dtype)  # (P, 3)
+            p_cam = self._to_camera(centres.view(1, 1, -1, 3), l2c.unsqueeze(2))  # (B, N, P, 3)
+            _, inside = sphere.to_unit(p_cam)
+            bi, ni, pi = inside.nonzero(as_tuple=True)
+            for s0 in range(0, int(bi.shape[0]), chunk):
+                sl = slice(s0, s0 + chunk)
+                sigma = self._evaluate(field, sphere, bi[sl] * n + ni[sl], p_cam[bi[sl], ni[sl], pi[sl]])
+                occ = density_to_occupancy(sigma, s).to(dtype)
+                out.scatter_reduce_(0, bi[sl] * num + flat[pi[sl]], occ, reduce="amax", include_self=True)
+        return out.reshape(b, *grid.shape)

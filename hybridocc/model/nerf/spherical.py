@@ -1,0 +1,192 @@
+"""Per-camera image features resampled onto a spherical (angular) grid (SceneRF §3.2, anchors §3.2).
+
+Each camera's feature map X_l (computed on the padded network input of size ``image_hw``) is resampled
+onto an angular grid that covers the camera's field of view extended by ``margin_deg`` (vertical,
+horizontal) on each side, so 3D points just outside the image still land on the map. The image
+extent used for the field of view is the PADDED size: the feature map covers the padded image, and the
+padding rows/columns are part of what the features describe (zeros in, whatever the backbone made of
+them out). The angular grid is built with ``hybridocc.geometry.SphericalMapping`` (one per camera and
+batch element: augmentation changes intrinsics); its size is (round(h * sv), round(w * sh)) with sv, sh
+the ratios of the extended to the image field of view (maximum over the cameras, so one tensor holds
+every map) — the angular resolution then roughly matches the feature map's.
+
+Cells whose direction does not hit the image get zero features (the "no feature" value); a validity
+channel (1 inside the image, 0 outside) is appended so the field can tell "no feature" from a feature
+that happens to be zero. There is no sphere-space decoder here (SceneRF's hallucinates features
+outside the image), so outside-image points are described by the validity channel and their PE only.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from hybridocc.geometry import SphericalMapping, direction_angles
+
+_OUTSIDE = -4.0  # normalised grid_sample coordinate far outside [-1, 1]: zero padding returns exactly 0
+
+
+@functools.lru_cache(maxsize=256)
+def _mapping(k: tuple[float, ...], image_hw: tuple[int, int], margin_deg: tuple[float, float]) -> SphericalMapping:
+    return SphericalMapping.from_intrinsics(np.asarray(k, dtype=np.float64).reshape(3, 3), image_hw, margin_deg)
+
+
+@functools.lru_cache(maxsize=256)
+def _directions(mapping: SphericalMapping, sphere_hw: tuple[int, int]) -> Tensor:
+    return mapping.grid_directions(sphere_hw, dtype=torch.float64)
+
+
+def check_pinhole(cam2img: Tensor, where: str) -> None:
+    """cam2img (..., 4, 4) must be [[K, 0], [0, 1]]: rays start at the camera-frame origin."""
+    if cam2img.ndim < 2 or cam2img.shape[-2:] != (4, 4):
+        raise ValueError(f"{where}: cam2img must be (..., 4, 4), got {tuple(cam2img.shape)}")
+    if cam2img.numel() == 0:
+        return
+    m = cam2img.detach()
+    trans = m[..., :3, 3].abs().max()
+    bottom = (m[..., 3, :] - m.new_tensor([0.0, 0.0, 0.0, 1.0])).abs().max()
+    third = (m[..., 2, :3] - m.new_tensor([0.0, 0.0, 1.0])).abs().max()
+    if float(trans) > 1e-3 or float(bottom) > 1e-6 or float(third) > 1e-6:
+        raise ValueError(
+            f"{where}: cam2img must be a pinhole intrinsic [[K, 0], [0, 1]] with K's last row (0, 0, 1) "
+            f"(max |translation| {float(trans):.3g}, bottom-row error {float(bottom):.3g}, third-row error {float(third):.3g})"
+        )
+
+
+@dataclass
+class SphericalFeatures:
+    """Sphere feature maps of B x N cameras and their angular ranges.
+
+    maps (B, N, C + 1, Hs, Ws): resampled features, last channel = validity (1 = inside the image);
+    h_range, v_range (B, N, 2): degrees covered by the map (SphericalMapping convention).
+    """
+
+    maps: Tensor
+    h_range: Tensor
+    v_range: Tensor
+
+    # --------------------------------------------------------------------------- building
+    @classmethod
+    def build(
+        cls,
+        feats: Tensor,
+        cam2img: Tensor,
+        image_hw: tuple[int, int],
+        margin_deg: tuple[float, float] = (8.0, 20.0),
+        sphere_hw: tuple[int, int] | None = None,
+    ) -> "SphericalFeatures":
+        """feats (B, N, C, h, w) on the padded input of size image_hw = (H, W); cam2img (B, N, 4, 4)."""
+        if feats.ndim != 5:
+            raise ValueError(f"SphericalFeatures: feats must be (B, N, C, h, w), got {tuple(feats.shape)}")
+        b, n, c, h, w = feats.shape
+        if cam2img.shape != (b, n, 4, 4):
+            raise ValueError(f"SphericalFeatures: cam2img must be ({b}, {n}, 4, 4), got {tuple(cam2img.shape)}")
+        check_pinhole(cam2img, "SphericalFeatures")
+        img_h, img_w = (int(v) for v in image_hw)
+        if img_h < 1 or img_w < 1:
+            raise ValueError(f"SphericalFeatures: bad image_hw {image_hw}")
+        margin = (float(margin_deg[0]), float(margin_deg[1]))
+        k_all = cam2img[..., :3, :3].detach().to("cpu", torch.float64).reshape(b * n, 9).numpy()
+        mappings = [_mapping(tuple(float(x) for x in row), (img_h, img_w), margin) for row in k_all]
+        if sphere_hw is None:
+            sv = max((m.v_range[1] - m.v_range[0]) / (m.v_range[1] - m.v_range[0] - 2 * margin[0]) for m in mappings)
+            sh = max((m.h_range[1] - m.h_range[0]) / (m.h_range[1] - m.h_range[0] - 2 * margin[1]) for m in mappings)
+            sphere_hw = (max(1, round(h * sv)), max(1, round(w * sh)))
+        hs, ws = (int(v) for v in sphere_hw)
+        device, dtype = feats.device, feats.dtype
+        dirs = torch.stack([_directions(m, (hs, ws)) for m in mappings]).to(device)  # (BN, Hs, Ws, 3) f64
+        k = cam2img[..., :3, :3].reshape(b * n, 3, 3).to(device, torch.float64)
+        pix = torch.einsum("cij,cyxj->cyxi", k, dirs)
+        depth = pix[..., 2]
+        ok = depth > 1e-9
+        uv = pix[..., :2] / torch.where(ok, depth, torch.ones_like(depth)).unsqueeze(-1)
+        u, v = uv[..., 0], uv[..., 1]
+        valid = ok & (u >= 0) & (u <= img_w) & (v >= 0) & (v <= img_h)
+        grid = torch.stack([2.0 * u / img_w - 1.0, 2.0 * v / img_h - 1.0], dim=-1)
+        grid = torch.where(ok.unsqueeze(-1), grid, torch.full_like(grid, _OUTSIDE)).to(dtype)
+        sampled = F.grid_sample(feats.reshape(b * n, c, h, w), grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        validity = valid.to(dtype).unsqueeze(1)  # (BN, 1, Hs, Ws)
+        maps = torch.cat([sampled * validity, validity], dim=1).reshape(b, n, c + 1, hs, ws)
+        h_range = torch.tensor([m.h_range for m in mappings], dtype=torch.float32, device=device).reshape(b, n, 2)
+        v_range = torch.tensor([m.v_range for m in mappings], dtype=torch.float32, device=device).reshape(b, n, 2)
+        return cls(maps=maps, h_range=h_range, v_range=v_range)
+
+    # ------------------------------------------------------------------------- properties
+    @functools.cached_property
+    def table(self) -> Tensor:
+        """Channels-last copy of the maps for gathers: (B * N * Hs * Ws, C + 1), built once."""
+        b, n, cc, hs, ws = self.maps.shape
+        return self.maps.permute(0, 1, 3, 4, 2).reshape(b * n * hs * ws, cc)
+
+    @property
+    def num_channels(self) -> int:
+        """C + 1 (features and the validity channel)."""
+        return int(self.maps.shape[2])
+
+    @property
+    def sphere_hw(self) -> tuple[int, int]:
+        return int(self.maps.shape[-2]), int(self.maps.shape[-1])
+
+    # ------------------------------------------------------------------------ angle -> unit
+    @staticmethod
+    def _unit(points: Tensor, h_range: Tensor, v_range: Tensor) -> tuple[Tensor, Tensor]:
+        """SphericalMapping.to_unit with per-point ranges: points (..., 3), ranges (..., 2)."""
+        h, v = direction_angles(points.float())
+        u = (h - h_range[..., 0]) / (h_range[..., 1] - h_range[..., 0])
+        w = (v - v_range[..., 0]) / (v_range[..., 1] - v_range[..., 0])
+        uv = torch.stack([u, w], dim=-1)
+        inside = (uv >= 0).all(-1) & (uv <= 1).all(-1) & (points[..., 2] > 0)
+        return torch.where(inside.unsqueeze(-1), uv, torch.zeros_like(uv)), inside
+
+    def to_unit(self, points: Tensor) -> tuple[Tensor, Tensor]:
+        """points (B, N, P, 3) camera frame -> uv (B, N, P, 2) in [0, 1] (0 where not inside), inside (B, N, P)."""
+        b, n = self.maps.shape[:2]
+        if points.ndim != 4 or points.shape[:2] != (b, n) or points.shape[-1] != 3:
+            raise ValueError(f"SphericalFeatures: points must be ({b}, {n}, P, 3), got {tuple(points.shape)}")
+        return self._unit(points, self.h_range.unsqueeze(2), self.v_range.unsqueeze(2))
+
+    def to_unit_flat(self, camera: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
+        """camera (M,) long flat index b * N + n, points (M, 3) -> uv (M, 2), inside (M,)."""
+        b, n = self.maps.shape[:2]
+        if points.ndim != 2 or points.shape[-1] != 3 or camera.shape != points.shape[:1]:
+            raise ValueError(f"SphericalFeatures: need camera (M,) and points (M, 3), got {tuple(camera.shape)}, {tuple(points.shape)}")
+        return self._unit(points, self.h_range.reshape(b * n, 2)[camera], self.v_range.reshape(b * n, 2)[camera])
+
+    # ----------------------------------------------------------------------------- lookup
+    def lookup(self, points: Tensor) -> tuple[Tensor, Tensor]:
+        """points (B, N, P, 3) in each camera's frame -> (features (B, N, P, C + 1), inside (B, N, P)).
+
+        Bilinear (grid_sample, align_corners=False) on each camera's own sphere map; points behind the
+        camera or outside the extended field of view get zeros and inside = False."""
+        uv, inside = self.to_unit(points)
+        b, n, cc, hs, ws = self.maps.shape
+        grid = (2.0 * uv - 1.0).to(self.maps.dtype).reshape(b * n, 1, -1, 2)
+        out = F.grid_sample(self.maps.reshape(b * n, cc, hs, ws), grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        out = out.reshape(b, n, cc, -1).permute(0, 1, 3, 2)
+        return out * inside.unsqueeze(-1).to(out.dtype), inside
+
+    def lookup_flat(self, camera: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
+        """Gather-based lookup of M (camera, point) pairs: camera (M,) long flat index b * N + n,
+        points (M, 3) in that camera's frame -> (features (M, C + 1), inside (M,)). Same values as
+        ``lookup`` (hand-written bilinear, align_corners=False, zeros outside the map)."""
+        uv, inside = self.to_unit_flat(camera, points)
+        b, n, cc, hs, ws = self.maps.shape
+        table = self.table
+        x = uv[:, 0] * ws - 0.5
+        y = uv[:, 1] * hs - 0.5
+        x0, y0 = torch.floor(x), torch.floor(y)
+        fx, fy = (x - x0).unsqueeze(1).to(table.dtype), (y - y0).unsqueeze(1).to(table.dtype)
+        x0, y0 = x0.long(), y0.long()
+        base = camera * (hs * ws)
+        out = torch.zeros(points.shape[0], cc, dtype=table.dtype, device=table.device)
+        for dx, dy, wgt in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
+            xi, yi = x0 + dx, y0 + dy
+            ok = ((xi >= 0) & (xi < ws) & (yi >= 0) & (yi < hs) & inside).unsqueeze(1).to(table.dtype)
+            idx = base + yi.clamp(0, hs - 1) * ws + xi.clamp(0, ws - 1)
+            out = out + table.index_select(0, idx) * (wgt * ok)
+        return out, inside
