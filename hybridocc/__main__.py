@@ -1,0 +1,5 @@
+import sys
+
+from hybridocc.cli import main
+
+sys.exit(main())

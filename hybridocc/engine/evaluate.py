@@ -1,0 +1,69 @@
+"""Evaluation (SC IoU / SSC mIoU or Occ3D camera-mask mIoU), sharded over ranks with merged confusion counts."""
+
+from __future__ import annotations
+
+import torch
+from torch.utils.data import DataLoader
+
+from hybridocc.config import Config
+from hybridocc.data.batch import collate
+from hybridocc.engine.distributed import DistInfo, ResumableSampler
+from hybridocc.metrics import Occ3DMetric, SSCMetric
+
+
+def make_metric(cfg: Config):
+    if cfg.eval.metric == "occ3d":
+        return Occ3DMetric()
+    return SSCMetric(cfg.data.num_classes)
+
+
+def to_metric_labels(cfg: Config, labels: torch.Tensor) -> torch.Tensor:
+    """Model labels -> the labels the metric expects (Occ3D: back to its own indices, 17 = free)."""
+    if cfg.eval.metric == "occ3d":
+        from hybridocc.data.formats.occ3d import model_to_occ3d
+
+        return torch.from_numpy(model_to_occ3d(labels.cpu().numpy().astype("uint8")).astype("int64"))
+    return labels
+
+
+@torch.no_grad()
+def evaluate_model(model, dataset, cfg: Config, info: DistInfo | None = None, progress: bool = True,
+                   max_samples: int | None = None, on_batch=None) -> dict:
+    """Run ``model`` over ``dataset`` (each sample exactly once over all ranks) -> metric dict.
+
+    on_batch(batch, output) is called per batch (e.g. to write predictions).
+    """
+    info = info or DistInfo()
+    was_training = model.training
+    model.eval()
+    limit = cfg.eval.max_samples if max_samples is None else max_samples
+    n = len(dataset) if not limit else min(limit, len(dataset))
+    sampler = ResumableSampler(n, info.rank, info.world_size, shuffle=False, pad=False)
+    loader = DataLoader(dataset, batch_size=1, sampler=sampler, num_workers=cfg.data.num_workers, collate_fn=collate)
+    metric = make_metric(cfg)
+    bar = None
+    if progress and info.is_main:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(sampler), desc="eval", dynamic_ncols=True)
+    for batch in loader:
+        batch = batch.to(info.device)
+        output = model(batch)
+        if batch.voxels is not None:
+            pred = to_metric_labels(cfg, output.labels())
+            target = to_metric_labels(cfg, batch.voxels)
+            if cfg.eval.metric == "occ3d":
+                metric.update(pred, target, batch.mask_camera)
+            else:
+                metric.update(pred, target)
+        if on_batch is not None:
+            on_batch(batch, output)
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    metric.all_reduce()
+    model.train(was_training)
+    result = metric.compute()
+    result["num_samples"] = n
+    return result

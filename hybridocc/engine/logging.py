@@ -1,0 +1,74 @@
+"""Run logging: JSON lines (always) + TensorBoard scalars (when available), rank 0 only."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+
+
+class RunLogger:
+    def __init__(self, run_dir: str | os.PathLike, enabled: bool = True, tensorboard: bool = True):
+        self.enabled = enabled
+        self.path = Path(run_dir) / "log.jsonl"
+        self.writer = None
+        if enabled:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            if tensorboard:
+                try:
+                    from torch.utils.tensorboard import SummaryWriter
+
+                    self.writer = SummaryWriter(str(Path(run_dir) / "tb"))
+                except Exception:  # tensorboard missing or broken: JSONL still works
+                    self.writer = None
+
+    def log(self, kind: str, step: int, **values) -> None:
+        if not self.enabled:
+            return
+        clean = {k: (float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else v) for k, v in values.items()}
+        record = {"kind": kind, "step": step, **{k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                                                  for k, v in clean.items()}}
+        with open(self.path, "a") as fh:
+            fh.write(json.dumps(record) + "\n")
+            fh.flush()
+        if self.writer is not None:
+            for k, v in clean.items():
+                if isinstance(v, float) and math.isfinite(v):
+                    self.writer.add_scalar(f"{kind}/{k}", v, step)
+
+    def truncate_after(self, step: int) -> None:
+        """On resume: drop records written after the checkpoint's step (they will be written again)."""
+        if not self.enabled or not self.path.is_file():
+            return
+        keep = []
+        with open(self.path) as fh:
+            for line in fh:
+                try:
+                    rec = json.loads(line)
+                except json.JSONDecodeError:
+                    continue  # a line cut by a kill
+                if rec.get("step", 0) <= step:
+                    keep.append(line if line.endswith("\n") else line + "\n")
+        tmp = self.path.with_suffix(".jsonl.tmp")
+        with open(tmp, "w") as fh:
+            fh.writelines(keep)
+        os.replace(tmp, self.path)
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+
+def read_log(path: str | os.PathLike) -> list[dict]:
+    out = []
+    p = Path(path)
+    if not p.is_file():
+        return out
+    with open(p) as fh:
+        for line in fh:
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+    return out

@@ -1,0 +1,331 @@
+"""Training: AdamW + warm-up/cosine, clipping, bf16, accumulation, DDP, exact resume, failure handling."""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+import torch.distributed as dist
+from torch.utils.data import DataLoader
+
+from hybridocc.config import Config, config_hash, load_resolved, save_config, to_dict
+from hybridocc.data.batch import OccBatch, collate
+from hybridocc.data.datasets import build_dataset
+from hybridocc.engine.checkpoint import (
+    checkpoint_path, latest_checkpoint, load_checkpoint, prune_checkpoints, rng_state, save_atomic, set_rng_state,
+)
+from hybridocc.engine.distributed import DistInfo, ResumableSampler, all_reduce_sum, barrier, init_distributed
+from hybridocc.engine.evaluate import evaluate_model
+from hybridocc.engine.logging import RunLogger
+from hybridocc.engine.schedule import lr_factor
+from hybridocc.model.build import build_criterion, build_model
+
+
+class RunFolderError(RuntimeError):
+    """The run folder holds a different (or any, without --resume) run."""
+
+
+class NonFiniteError(RuntimeError):
+    """Too many consecutive steps with a non-finite loss or gradient."""
+
+
+@dataclass
+class TrainOptions:
+    resume: bool = False
+    """Continue from the newest checkpoint in the run folder."""
+    force: bool = False
+    """Start over in a folder that holds another run (its checkpoints are deleted)."""
+    progress: bool = True
+    """Show a progress bar on rank 0."""
+    inject_nonfinite: set[int] = field(default_factory=set)
+    """Testing aid: optimizer steps (0-based) whose loss is replaced by NaN."""
+    stop_after_steps: int = 0
+    """Testing aid: behave as if SIGTERM arrived after this many steps of this invocation (0 = off)."""
+
+
+@dataclass
+class TrainResult:
+    status: str
+    """'finished' | 'interrupted'."""
+    step: int
+    epoch: int
+    skipped_steps: int
+    seconds: float
+    samples_per_second: float
+    last_checkpoint: str
+    val_metrics: dict
+
+
+def _prepare_run_dir(cfg: Config, run_dir: Path, opts: TrainOptions, info: DistInfo) -> bool:
+    """Guard the run folder; return True if training resumes from a checkpoint."""
+    cfg_path = run_dir / "config.yaml"
+    has_run = cfg_path.is_file() or latest_checkpoint(run_dir) is not None
+    if not has_run:
+        return False
+    same = cfg_path.is_file() and config_hash(load_resolved(cfg_path)) == config_hash(cfg)
+    if opts.force:
+        if info.is_main:
+            for p in (run_dir / "checkpoints").glob("*.pt"):
+                p.unlink()
+            for name in ("log.jsonl", "config.yaml"):
+                (run_dir / name).unlink(missing_ok=True)
+        barrier()
+        return False
+    if not same:
+        raise RunFolderError(f"{run_dir}: holds a run with a different config ({cfg_path}); "
+                             "use another --out, or --force to start over there")
+    if not opts.resume:
+        raise RunFolderError(f"{run_dir}: already holds this run; pass --resume to continue it or --force to restart")
+    return latest_checkpoint(run_dir) is not None
+
+
+def _param_groups(model, cfg: Config):
+    backbone_names = model.backbone_param_names()
+    bb, rest = [], []
+    for name, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
+        (bb if name in backbone_names else rest).append(p)
+    t = cfg.train
+    return [
+        {"params": bb, "lr": t.lr * t.backbone_lr_mult, "base_lr": t.lr * t.backbone_lr_mult, "name": "backbone"},
+        {"params": rest, "lr": t.lr, "base_lr": t.lr, "name": "rest"},
+    ]
+
+
+def _gather_rng(info: DistInfo) -> list[dict]:
+    state = rng_state()
+    if not info.distributed:
+        return [state]
+    out: list = [None] * info.world_size
+    dist.all_gather_object(out, state)
+    return out
+
+
+def _loader(dataset, sampler, cfg: Config, epoch: int) -> DataLoader:
+    from hybridocc.data.datasets import _seed_worker
+
+    g = torch.Generator().manual_seed(cfg.train.seed * 1000 + epoch)
+    return DataLoader(dataset, batch_size=cfg.train.batch_size, sampler=sampler, num_workers=cfg.data.num_workers,
+                      collate_fn=collate, worker_init_fn=_seed_worker, generator=g, drop_last=False,
+                      persistent_workers=False)
+
+
+def _unwrap(model):
+    return model.module if hasattr(model, "module") else model
+
+
+class _StopFlag:
+    def __init__(self):
+        self.requested = False
+        self._old = {}
+
+    def install(self):
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            try:
+                self._old[sig] = signal.signal(sig, self._handler)
+            except ValueError:  # not the main thread
+                pass
+
+    def _handler(self, signum, frame):
+        self.requested = True
+
+    def restore(self):
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+
+def train(cfg: Config, run_dir: str | os.PathLike, data_root: str | None = None,
+          opts: TrainOptions | None = None, info: DistInfo | None = None) -> TrainResult:
+    """Train ``cfg`` into ``run_dir`` (config.yaml, checkpoints/, log.jsonl, tb/, val metrics)."""
+    opts = opts or TrainOptions()
+    info = info or init_distributed()
+    run_dir = Path(run_dir)
+    t = cfg.train
+    if t.threads > 0:
+        torch.set_num_threads(t.threads)
+    if t.deterministic:
+        torch.use_deterministic_algorithms(True)
+    resuming = _prepare_run_dir(cfg, run_dir, opts, info)
+    if info.is_main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        save_config(cfg, run_dir / "config.yaml")
+    barrier()
+
+    torch.manual_seed(t.seed)  # identical init on every rank (DDP also broadcasts rank 0's)
+    model = build_model(cfg).to(info.device)
+    criterion = build_criterion(cfg)
+    optimizer = torch.optim.AdamW(_param_groups(model, cfg), lr=t.lr, weight_decay=t.weight_decay)
+    torch.manual_seed(t.seed + 7919 * info.rank)  # per-rank stream for ray sampling / dropout
+
+    train_set = build_dataset(cfg, "train", data_root)
+    val_set = build_dataset(cfg, "val", data_root)
+    sampler = ResumableSampler(len(train_set), info.rank, info.world_size, shuffle=True, seed=t.seed)
+    batches_per_epoch = math.ceil(sampler.per_epoch() / t.batch_size)
+    steps_per_epoch = max(1, batches_per_epoch // t.accumulate)
+    total_steps = t.max_steps if t.max_steps > 0 else t.epochs * steps_per_epoch
+
+    step, epoch, batch_in_epoch, consecutive_bad, skipped = 0, 0, 0, 0, 0
+    val_metrics: dict = {}
+    logger = RunLogger(run_dir, enabled=info.is_main)
+    if resuming:
+        ckpt = load_checkpoint(latest_checkpoint(run_dir), map_location=info.device)
+        model.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        step, epoch, batch_in_epoch = ckpt["step"], ckpt["epoch"], ckpt["batch_in_epoch"]
+        consecutive_bad, skipped = ckpt["consecutive_nonfinite"], ckpt["skipped_steps"]
+        val_metrics = dict(ckpt.get("val_metrics", {}))
+        rngs = ckpt["rng"]
+        set_rng_state(rngs[info.rank] if info.rank < len(rngs) else rngs[0])
+        logger.truncate_after(step)
+
+    ddp_model = model
+    if info.distributed:
+        ddp_model = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[info.device.index] if info.device.type == "cuda" else None,
+            find_unused_parameters=True)
+
+    stop = _StopFlag()
+    stop.install()
+    last_ckpt = str(latest_checkpoint(run_dir) or "")
+    bar = None
+    if opts.progress and info.is_main:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total_steps, initial=step, desc="train", dynamic_ncols=True, smoothing=0.1)
+
+    def save(at_epoch: int, at_batch: int) -> str:
+        nonlocal last_ckpt
+        rngs = _gather_rng(info)
+        if info.is_main:
+            path = checkpoint_path(run_dir, step)
+            save_atomic({
+                "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+                "scheduler": {"kind": "warmup_cosine", "step": step, "total_steps": total_steps},
+                "rng": rngs, "step": step, "epoch": at_epoch, "batch_in_epoch": at_batch,
+                "consecutive_nonfinite": consecutive_bad, "skipped_steps": skipped,
+                "config": to_dict(cfg), "val_metrics": val_metrics, "world_size": info.world_size,
+            }, path)
+            prune_checkpoints(run_dir, t.keep_last)
+            last_ckpt = str(path)
+        barrier()
+        return last_ckpt
+
+    def validate() -> dict:
+        nonlocal val_metrics
+        val_metrics = evaluate_model(model, val_set, cfg, info, progress=False)
+        logger.log("val", step, **{k: v for k, v in val_metrics.items() if isinstance(v, (int, float))})
+        model.train()
+        return val_metrics
+
+    t0, samples_seen, invocation_steps = time.time(), 0, 0
+    status = "finished"
+    model.train()
+    try:
+        while step < total_steps:
+            sampler.set_epoch(epoch)
+            if hasattr(train_set, "set_epoch"):
+                train_set.set_epoch(epoch)
+            sampler.set_start(batch_in_epoch * t.batch_size)
+            micro, accum_terms = 0, {}
+            optimizer.zero_grad(set_to_none=True)
+            for batch in _loader(train_set, sampler, cfg, epoch):
+                batch: OccBatch = batch.to(info.device)
+                batch_in_epoch += 1
+                micro += 1
+                sync = micro == t.accumulate
+                ctx = ddp_model.no_sync() if (info.distributed and not sync) else _null()
+                with ctx:
+                    with torch.autocast(info.device.type, dtype=torch.bfloat16, enabled=t.bf16):
+                        output = ddp_model(batch)
+                    terms = criterion(output, batch)
+                    loss = terms["total"].float()
+                    if step in opts.inject_nonfinite:
+                        loss = loss * float("nan")
+                    finite = torch.tensor([float(torch.isfinite(loss))], device=info.device)
+                    all_reduce_sum(finite)
+                    if finite.item() == info.world_size:
+                        (loss / t.accumulate).backward()
+                    else:
+                        accum_terms["nonfinite"] = 1.0
+                for k, v in terms.items():
+                    accum_terms[k] = accum_terms.get(k, 0.0) + float(v.detach()) / t.accumulate
+                samples_seen += batch.batch_size * info.world_size
+                if not sync:
+                    continue
+                # ------------------------------------------------------------ optimizer step
+                micro = 0
+                factor = lr_factor(step, total_steps, t.warmup_steps, t.warmup_ratio, t.min_lr_ratio)
+                for g in optimizer.param_groups:
+                    g["lr"] = g["base_lr"] * factor
+                params = [p for p in model.parameters() if p.grad is not None]
+                if "nonfinite" in accum_terms:
+                    gnorm = float("nan")
+                else:
+                    gnorm = float(torch.nn.utils.clip_grad_norm_(params, t.grad_clip if t.grad_clip > 0 else float("inf")))
+                if math.isfinite(gnorm):
+                    optimizer.step()
+                    consecutive_bad = 0
+                else:
+                    skipped += 1
+                    consecutive_bad += 1
+                optimizer.zero_grad(set_to_none=True)
+                step += 1
+                invocation_steps += 1
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{accum_terms.get('total', float('nan')):.3f}", ep=epoch, skip=skipped)
+                if step % t.log_every == 0 or step == 1 or not math.isfinite(gnorm):
+                    logger.log("train", step, epoch=epoch, lr=t.lr * factor, grad_norm=gnorm, skipped=skipped,
+                               samples_per_s=samples_seen / max(time.time() - t0, 1e-9), **accum_terms)
+                accum_terms = {}
+                if consecutive_bad >= t.max_nonfinite:
+                    raise NonFiniteError(
+                        f"stopping: {consecutive_bad} consecutive steps had a non-finite loss or gradient "
+                        f"(step {step}); the last good checkpoint is {last_ckpt or 'none'}")
+                if t.val_every and step % t.val_every == 0 and step < total_steps:
+                    validate()
+                want_stop = torch.tensor([float(stop.requested or (opts.stop_after_steps and invocation_steps >= opts.stop_after_steps))],
+                                         device=info.device)
+                all_reduce_sum(want_stop)
+                if (t.ckpt_every and step % t.ckpt_every == 0) or want_stop.item() > 0:
+                    save(epoch, batch_in_epoch)
+                if want_stop.item() > 0:
+                    status = "interrupted"
+                    return _result(status, step, epoch, skipped, t0, samples_seen, last_ckpt, val_metrics)
+                if step >= total_steps:
+                    break
+            # epoch done (or max_steps reached mid-epoch)
+            if batch_in_epoch >= batches_per_epoch:
+                epoch += 1
+                batch_in_epoch = 0
+                if not t.val_every and step < total_steps:
+                    validate()
+                if not t.ckpt_every:
+                    save(epoch, 0)
+        validate()
+        save(epoch, batch_in_epoch)
+        return _result(status, step, epoch, skipped, t0, samples_seen, last_ckpt, val_metrics)
+    finally:
+        stop.restore()
+        if bar is not None:
+            bar.close()
+        logger.close()
+
+
+def _result(status, step, epoch, skipped, t0, samples, ckpt, val) -> TrainResult:
+    secs = time.time() - t0
+    return TrainResult(status, step, epoch, skipped, secs, samples / max(secs, 1e-9), ckpt, dict(val))
+
+
+class _null:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
