@@ -1,0 +1,162 @@
+"""Transformer branch: SCA semantics, re-batching, sparse selection, shapes, gradients."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+from tiny import tiny_batch, tiny_config  # noqa: E402
+
+from hybridocc.geometry import NUSCENES_GRID, SEMANTICKITTI_GRID, VoxelGrid  # noqa: E402
+from hybridocc.model.build import build_criterion, build_model  # noqa: E402
+from hybridocc.model.transformer import QuerySet, SpatialCrossAttention, cap_mask, rebatch_visible, select_children  # noqa: E402
+from hybridocc.model.transformer.attention import project_queries  # noqa: E402
+
+
+def _identity_sca(dim: int) -> SpatialCrossAttention:
+    sca = SpatialCrossAttention(dim, num_heads=1, num_levels=1, num_points=2, dropout=0.0)
+    with torch.no_grad():
+        sca.deform.sampling_offsets.weight.zero_()
+        sca.deform.sampling_offsets.bias.zero_()  # every point samples at the reference point
+        sca.deform.value_proj.weight.copy_(torch.eye(dim))
+        sca.deform.value_proj.bias.zero_()
+        sca.output_proj.weight.copy_(torch.eye(dim))
+        sca.output_proj.bias.zero_()
+    return sca
+
+
+def test_sca_averages_over_the_cameras_that_see_the_voxel():
+    dim, h, w = 4, 5, 7
+    a, b = torch.tensor([1.0, 2.0, 3.0, 4.0]), torch.tensor([-1.0, 0.0, 5.0, 2.0])
+    # value (B=1, N=2, S, C): camera 0 is constant a, camera 1 constant b.
+    value = torch.stack([a.expand(h * w, dim), b.expand(h * w, dim)]).unsqueeze(0)
+    shapes = torch.tensor([[h, w]])
+    query = torch.zeros(3, dim)
+    batch = torch.zeros(3, dtype=torch.long)
+    ref = torch.full((3, 2, 2), 0.5)  # centre of both images
+    visible = torch.tensor([[True, False], [True, True], [False, False]])
+    out = _identity_sca(dim)(query, batch, ref, visible, value, shapes, batch_size=1)
+    torch.testing.assert_close(out[0], a)  # seen by camera 0 only: exactly its features
+    torch.testing.assert_close(out[1], (a + b) / 2)  # seen by both: their mean, not the sum, not /N
+    torch.testing.assert_close(out[2], torch.zeros(dim))  # seen by none: nothing added
+
+
+def test_sca_uses_each_batch_elements_own_visibility():
+    """SurroundOcc computes visibility from batch element 0 for all; here each element uses its own."""
+    dim, h, w = 2, 4, 4
+    value = torch.stack([torch.ones(h * w, dim), 3 * torch.ones(h * w, dim)]).unsqueeze(1)  # (B=2, N=1, S, C)
+    query = torch.zeros(2, dim)
+    qbatch = torch.tensor([0, 1])
+    ref = torch.full((2, 1, 2), 0.5)
+    visible = torch.tensor([[False], [True]])  # element 0 sees nothing, element 1 sees its camera
+    out = _identity_sca(dim)(query, qbatch, ref, visible, value, torch.tensor([[h, w]]), batch_size=2)
+    torch.testing.assert_close(out[0], torch.zeros(dim))
+    torch.testing.assert_close(out[1], 3 * torch.ones(dim))
+
+
+def test_project_queries_uses_per_sample_cameras():
+    batch = tiny_batch(batch_size=2)
+    batch.lidar2img[1] = batch.lidar2img[1][[1, 0]]  # sample 1 has its cameras swapped
+    centers = torch.tensor([[0.0, 8.0, 0.0], [0.0, 8.0, 0.0]])  # 8 m in front of the car
+    _, visible = project_queries(centers, torch.tensor([0, 1]), batch.lidar2img, batch.image_hw)
+    assert visible[0].tolist() == [True, False]
+    assert visible[1].tolist() == [False, True]
+
+
+def test_rebatch_groups_pairs_without_loops():
+    qbatch = torch.tensor([0, 0, 1, 1, 1])
+    visible = torch.tensor([[1, 0], [1, 1], [0, 1], [1, 1], [0, 0]], dtype=torch.bool)
+    q, cam, group, slot, padded, mask = rebatch_visible(qbatch, visible, 2, 2)
+    groups = {g: sorted(padded[g][mask[g]].tolist()) for g in range(4)}
+    assert groups == {0: [0, 1], 1: [1], 2: [3], 3: [2, 3]}
+    assert padded.shape == (4, 2) and int(mask.sum()) == 6
+    assert torch.equal(padded[group, slot], q)
+
+
+def test_sparse_selection_matches_hand_made_mask():
+    coarse = VoxelGrid((0, 0, 0), (4, 4, 2), (2, 2, 1))
+    fine = coarse.finer()
+    occupied = torch.zeros(1, 2, 2, 1, dtype=torch.bool)
+    occupied[0, 1, 0, 0] = True
+    children = select_children(occupied, fine)
+    expected = torch.zeros(1, 4, 4, 2, dtype=torch.bool)
+    expected[0, 2:4, 0:2, 0:2] = True
+    assert torch.equal(children, expected)
+    qs = QuerySet.from_mask(children, fine)
+    assert qs.size == 8 and set(map(tuple, qs.index.tolist())) == {(x, y, z) for x in (2, 3) for y in (0, 1) for z in (0, 1)}
+    # parents of those children are the one selected coarse voxel
+    coarse_qs = QuerySet.from_mask(occupied, coarse)
+    assert qs.parents_in(coarse_qs).tolist() == [0] * 8
+
+
+def test_cap_mask_keeps_most_confident():
+    mask = torch.ones(2, 2, 2, 2, dtype=torch.bool)
+    score = torch.arange(16, dtype=torch.float32).view(2, 2, 2, 2)
+    capped = cap_mask(mask, score, 3)
+    assert capped.reshape(2, -1).sum(1).tolist() == [3, 3]
+    assert capped.reshape(2, -1)[0, -3:].all() and capped.reshape(2, -1)[1, -3:].all()
+    assert torch.equal(cap_mask(mask, score, 0), mask)
+
+
+@pytest.mark.parametrize("grid,shapes", [
+    (NUSCENES_GRID, [(25, 25, 2), (50, 50, 4), (100, 100, 8), (200, 200, 16)]),
+    (SEMANTICKITTI_GRID, [(32, 32, 4), (64, 64, 8), (128, 128, 16), (256, 256, 32)]),
+])
+def test_level_grids(grid, shapes):
+    assert [g.shape for g in grid.pyramid(4)] == shapes
+    sizes = [g.voxel_size for g in grid.pyramid(4)]
+    assert sizes[-1] == pytest.approx(grid.voxel_size) and sizes[0] == pytest.approx(tuple(8 * s for s in grid.voxel_size))
+
+
+def test_transformer_branch_shapes_and_gradients():
+    torch.manual_seed(0)
+    cfg = tiny_config("model.nerf.enabled=false")
+    model, crit = build_model(cfg), build_criterion(cfg)
+    batch = tiny_batch()
+    out = model(batch)
+    grids = [lv.grid.shape for lv in out.levels]
+    assert grids == [(4, 4, 1), (8, 8, 2), (16, 16, 4), (32, 32, 8)]
+    assert out.levels[0].queries.size == 2 * 16  # V1 dense
+    for lv in out.levels:
+        assert lv.logits.shape == (lv.queries.size, 17)
+    assert out.labels().shape == (2, 32, 32, 8)
+    losses = crit(out, batch)
+    assert set(losses) >= {"ce_1", "ce_2", "ce_3", "ce_4", "loss_exp", "total"}
+    losses["total"].backward()
+    no_grad = [n for n, p in model.named_parameters() if p.requires_grad and (p.grad is None or not torch.isfinite(p.grad).all())]
+    assert no_grad == []
+
+
+def test_degenerate_no_query_selected_predicts_empty():
+    torch.manual_seed(0)
+    cfg = tiny_config("model.nerf.enabled=false", "model.transformer.threshold=1.0")
+    model = build_model(cfg)
+    head = model.levels[0].head.net[-1]
+    with torch.no_grad():  # V1 says "empty" everywhere -> no child proposals
+        head.weight.zero_()
+        head.bias.zero_()
+        head.bias[0] = 50.0
+    batch = tiny_batch()
+    out = model(batch)
+    assert [lv.queries.size for lv in out.levels[1:]] == [0, 0, 0]
+    assert int(out.labels().count_nonzero()) == 0
+    loss = build_criterion(cfg)(out, batch)["total"]
+    assert torch.isfinite(loss)
+    loss.backward()
+
+
+def test_degenerate_every_voxel_selected():
+    torch.manual_seed(0)
+    cfg = tiny_config("model.nerf.enabled=false", "model.transformer.threshold=0.0001")
+    model = build_model(cfg)
+    head = model.levels[0].head.net[-1]
+    with torch.no_grad():
+        head.weight.zero_()
+        head.bias.zero_()
+        head.bias[4] = 50.0  # "car" everywhere
+    out = model(tiny_batch(batch_size=1))
+    assert out.levels[-1].queries.size == 32 * 32 * 8
