@@ -55,12 +55,13 @@ class HybridOccCriterion:
                 if o is None:
                     continue
                 l = i + 1  # NeRF outputs are for V2..V4
-                depth = silog_loss(o.depth, o.target_depth, lam=self.silog_lambda)
-                bce = density_bce_loss(o.sigma, o.voxel_size, o.occ_target)
+                depth = silog_loss(o.depth_pred, o.depth_target, lam=self.silog_lambda)
+                bce = density_bce_loss(o.bce_sigma, o.voxel_size, o.bce_target)
                 terms[f"silog_{l + 1}"], terms[f"bce_{l + 1}"] = depth.detach(), bce.detach()
                 level = self.depth_weight * depth + self.bce_weight * bce
-                extra = getattr(o, "gaussian_loss", None)
-                if extra is not None:
+                dist = o.gaussian_distance()
+                if dist is not None:  # probabilistic sampler: pull the closest Gaussian to the LiDAR depth
+                    extra = 0.01 * dist.mean() if dist.numel() else dist.sum()
                     terms[f"gauss_{l + 1}"] = extra.detach()
                     level = level + extra
                 l_imp = l_imp + self.alpha[l] * level
