@@ -20,14 +20,18 @@ Backends:
   the result is deterministic). A custom autograd function keeps only features, weight and the
   rulebook for backward; no dense X*Y*Z*C tensor is ever made. The rulebook is cached on the
   :class:`SparseVoxels` and shared by :meth:`SparseVoxels.replace_features` and the conv output.
-- ``"spconv"``: ``spconv.pytorch`` (via :func:`hybridocc.compat.import_spconv`). spconv 2.3.8's CPU
-  build is only correct in float32 (float64 gives wrong sums) and reads indices ignoring strides
-  (a non-contiguous index tensor silently gives wrong neighbours); both are guarded here.
-- ``"auto"``: spconv when importable and usable for the input's device and dtype, else torch.
+- ``"spconv"``: ``spconv.pytorch`` (via :func:`hybridocc.compat.import_spconv`). Pitfalls of spconv
+  2.3.8 on CPU, measured here and guarded: wrong sums with more than one intra-op thread (a race in
+  its gather-mm-scatter; we run it single-threaded), wrong sums in float64 (refused), indices read
+  ignoring strides (``mask.nonzero().int()`` is column-major: we store contiguous int32), and a
+  wrong weight view for 1x1x1 kernels (we do those as a plain matmul in both backends).
+- ``"auto"``: spconv for CUDA tensors when the installed spconv is a CUDA build (float32/16),
+  otherwise torch. On CPU the torch backend is both correct and at least as fast (benchmarks/bench_ops.py).
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 from collections.abc import Sequence
@@ -210,20 +214,20 @@ def build_subm_rulebook(voxels: SparseVoxels, kernel_size: int | Sequence[int], 
 
     keys = voxels.flat_keys()
     coords = voxels.indices[:, 1:].long()
-    shape = torch.tensor(voxels.spatial_shape, device=device)
     rows = torch.arange(m, device=device)
     if lookup == "dense":
         table = torch.full((cells,), -1, dtype=torch.int32, device=device)
         table[keys] = rows.to(torch.int32)
     else:
         sorted_keys, perm = voxels.sorted_keys()
-    strides = torch.tensor([y_dim * z_dim, z_dim, 1], device=device)
+    # per axis and per shift: does coordinate + shift stay inside the grid? (M,) bool each
+    inside = [[(coords[:, a] + (t - ks[a] // 2) >= 0) & (coords[:, a] + (t - ks[a] // 2) < voxels.spatial_shape[a])
+               for t in range(ks[a])] for a in range(3)]
     for k in range(n_offsets // 2):  # offsets before the centre; the rest are their mirrors
         i, j, l = k // (ks[1] * ks[2]), (k // ks[2]) % ks[1], k % ks[2]
-        delta = torch.tensor([i - ks[0] // 2, j - ks[1] // 2, l - ks[2] // 2], device=device)
-        moved = coords + delta
-        valid = ((moved >= 0) & (moved < shape)).all(dim=1)
-        nkeys = torch.where(valid, keys + (delta * strides).sum(), keys)
+        dx, dy, dz = i - ks[0] // 2, j - ks[1] // 2, l - ks[2] // 2
+        valid = inside[0][i] & inside[1][j] & inside[2][l]
+        nkeys = torch.where(valid, keys + ((dx * y_dim + dy) * z_dim + dz), keys)
         if lookup == "dense":
             found_row = table[nkeys].long()
             hit = valid & (found_row >= 0)
@@ -251,7 +255,7 @@ class _SubMConvFunction(torch.autograd.Function):
         for k, (rin, rout) in enumerate(zip(rulebook.in_rows, rulebook.out_rows)):
             if k == c or rin.numel() == 0:
                 continue
-            out.index_add_(0, rout, features[rin] @ weight[:, k].t())
+            out.index_add_(0, rout, features.index_select(0, rin) @ weight[:, k].t())
         return out
 
     @staticmethod
@@ -269,11 +273,11 @@ class _SubMConvFunction(torch.autograd.Function):
         for k, (rin, rout) in enumerate(zip(rulebook.in_rows, rulebook.out_rows)):
             if k == c or rin.numel() == 0:
                 continue
-            g = grad_out[rout]
+            g = grad_out.index_select(0, rout)
             if need_f:
                 grad_f.index_add_(0, rin, g @ weight[:, k])
             if need_w:
-                grad_w[:, k] = g.t() @ features[rin]
+                grad_w[:, k] = g.t() @ features.index_select(0, rin)
         return grad_f, grad_w, None
 
 
@@ -294,13 +298,20 @@ def _spconv_module():
     return import_spconv()
 
 
-def _spconv_usable(device: torch.device, dtype: torch.dtype) -> tuple[bool, str]:
-    sp = _spconv_module()
-    if sp is None:
+def spconv_importable() -> bool:
+    """True when ``spconv.pytorch`` imports (through the compat shim)."""
+    return _spconv_module() is not None
+
+
+def _spconv_usable(device: torch.device, dtype: torch.dtype, explicit: bool) -> tuple[bool, str]:
+    """Can spconv run this input correctly? ``explicit``: the user asked for backend="spconv"."""
+    if _spconv_module() is None:
         return False, "spconv is not importable"
     if device.type == "cpu":
-        ok = dtype in _SPCONV_CPU_DTYPES
-        return ok, "" if ok else f"spconv on CPU supports {_SPCONV_CPU_DTYPES}, got {dtype}"
+        if dtype not in _SPCONV_CPU_DTYPES:
+            return False, f"spconv on CPU is only correct for {_SPCONV_CPU_DTYPES}, got {dtype}"
+        # CPU spconv is racy with several intra-op threads; it only runs on request, single-threaded
+        return explicit, "" if explicit else "auto prefers the torch backend on CPU"
     if device.type == "cuda":
         from spconv.cppconstants import CPU_ONLY_BUILD
 
@@ -316,38 +327,78 @@ def _spconv_engine(in_channels: int, out_channels: int, kernel_size: tuple[int, 
     """A spconv SubMConv3d used only for its conv routine (its own weight is never read)."""
     sp = _spconv_module()
     return sp.SubMConv3d(in_channels, out_channels, list(kernel_size), bias=False,
-                         indice_key=_spconv_key(kernel_size))
+                         indice_key="hybridocc_subm_{}x{}x{}".format(*kernel_size))
 
 
-def _spconv_key(kernel_size: tuple[int, int, int]) -> str:
-    return "hybridocc_subm_{}x{}x{}".format(*kernel_size)
+def _spconv_call(voxels: SparseVoxels, features: Tensor, weight: Tensor, training: bool) -> Tensor:
+    """spconv submanifold conv of ``features`` at ``voxels``' sites; reuses/stores spconv's rulebook."""
+    sp = _spconv_module()
+    engine = _spconv_engine(weight.shape[4], weight.shape[0], tuple(weight.shape[1:4]))
+    cache_key = ("spconv_indice_dict",)
+    cached = voxels._cache.get(cache_key)
+    tensor = sp.SparseConvTensor(features.contiguous(), voxels.indices, list(voxels.spatial_shape),
+                                 voxels.batch_size, indice_dict=dict(cached) if cached else None)
+    result = engine._conv_forward(training, tensor, weight.contiguous(), None)
+    voxels._cache[cache_key] = result.indice_dict
+    return result.features
+
+
+@contextlib.contextmanager
+def _single_thread():
+    """spconv 2.3.8's CPU gather-mm-scatter gives wrong sums with >1 intra-op thread (measured: ~half
+    of the forward calls on 2 threads); run it on one thread. Process-global while it lasts."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+class _SpconvCPUFunction(torch.autograd.Function):
+    """spconv on CPU, forward and backward each on a single thread (backward recomputes spconv's
+    forward under autograd, which reuses the cached rulebook)."""
+
+    @staticmethod
+    def forward(ctx, features: Tensor, weight: Tensor, voxels: SparseVoxels, training: bool) -> Tensor:
+        ctx.save_for_backward(features, weight)
+        ctx.voxels, ctx.training = voxels, training
+        with _single_thread(), torch.no_grad():
+            return _spconv_call(voxels, features, weight, training)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out: Tensor):
+        features, weight = ctx.saved_tensors
+        f = features.detach().requires_grad_(ctx.needs_input_grad[0])
+        w = weight.detach().requires_grad_(ctx.needs_input_grad[1])
+        inputs = [t for t in (f, w) if t.requires_grad]
+        with _single_thread(), torch.enable_grad():
+            out = _spconv_call(ctx.voxels, f, w, ctx.training)
+            grads = iter(torch.autograd.grad(out, inputs, grad_out))
+        grad_f = next(grads) if f.requires_grad else None
+        grad_w = next(grads) if w.requires_grad else None
+        return grad_f, grad_w, None, None
 
 
 def subm_conv3d_spconv(voxels: SparseVoxels, weight: Tensor, training: bool) -> Tensor:
     """spconv submanifold conv. weight (out, kx, ky, kz, in) -> features (M, out), no bias."""
-    sp = _spconv_module()
-    out_ch, ks, in_ch = weight.shape[0], tuple(weight.shape[1:4]), weight.shape[4]
-    engine = _spconv_engine(in_ch, out_ch, ks)
-    cache_key = ("spconv_indice_dict",)
-    indice_dict = voxels._cache.get(cache_key)
-    tensor = sp.SparseConvTensor(voxels.features.contiguous(), voxels.indices, list(voxels.spatial_shape),
-                                 voxels.batch_size, indice_dict=dict(indice_dict) if indice_dict else None)
-    result = engine._conv_forward(training, tensor, weight.contiguous(), None)
-    voxels._cache[cache_key] = result.indice_dict  # rulebook reused by later convs on the same sites
-    return result.features
+    if voxels.device.type == "cpu":
+        return _SpconvCPUFunction.apply(voxels.features, weight, voxels, training)
+    return _spconv_call(voxels, voxels.features, weight, training)
 
 
 # ----------------------------------------------------------------------------- backend selection
 def sparse_conv_backend_available(device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32) -> str:
     """Backend that ``backend="auto"`` uses for tensors of this device and dtype: "spconv" or "torch"."""
-    ok, _ = _spconv_usable(torch.device(device), dtype)
+    ok, _ = _spconv_usable(torch.device(device), dtype, explicit=False)
     return "spconv" if ok else "torch"
 
 
 def _resolve_backend(backend: str, device: torch.device, dtype: torch.dtype) -> str:
     if backend == "torch":
         return "torch"
-    ok, why = _spconv_usable(device, dtype)
+    ok, why = _spconv_usable(device, dtype, explicit=backend == "spconv")
     if backend == "spconv" and not ok:
         raise ValueError(f"SubMConv3d(backend='spconv'): {why}; use backend='torch' or 'auto'")
     return "spconv" if ok else "torch"
@@ -408,7 +459,7 @@ class SubMConv3d(nn.Module):
         dtype = self._compute_dtype(voxels)
         weight = self.weight.to(dtype)
         src = voxels if voxels.features.dtype == dtype else voxels.replace_features(voxels.features.to(dtype))
-        if voxels.num_active == 0:
+        if voxels.num_active == 0 or self.kernel_size == (1, 1, 1):  # no neighbours: a matmul
             out = src.features @ weight[:, self.kernel_size[0] // 2, self.kernel_size[1] // 2,
                                         self.kernel_size[2] // 2].t()
         elif _resolve_backend(self.backend, voxels.device, dtype) == "spconv":

@@ -1,0 +1,188 @@
+"""Timings of the ops kernels (a script, not a test). Prints times and ratios.
+
+    python benchmarks/bench_ops.py [--quick] [--device cpu|cuda]
+
+1. ms_deform_attn at a realistic SCA size (6 cameras x 20k queries, 8 heads x 32 ch, one 116x200
+   level, 4 points): forward and forward+backward; default chunking vs one chunk vs checkpointed.
+2. ms_deform_attn vs ms_deform_attn_reference on a small size (the speed-up of the fast path).
+3. SubMConv3d 64 -> 64, 3x3x3, on 20k active voxels of a 200x200x16 grid (two layouts: uniform random
+   sites, and surface-like clustered sites with many neighbours): torch backend vs spconv.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from hybridocc.ops import SparseVoxels, SubMConv3d, ms_deform_attn, ms_deform_attn_reference  # noqa: E402
+from hybridocc.ops.sparse_conv import build_subm_rulebook, spconv_importable  # noqa: E402
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def timeit(fn, device: torch.device, repeats: int = 3, warmup: int = 1) -> float:
+    """Median wall time of ``fn()`` in seconds."""
+    for _ in range(warmup):
+        fn()
+    _sync(device)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        _sync(device)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def _msda_inputs(bn, q, m, d, shapes, p, device, dtype=torch.float32, grad=False, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    s = sum(h * w for h, w in shapes)
+    lv = len(shapes)
+    value = torch.randn(bn, s, m, d, generator=g, dtype=dtype).to(device)
+    loc = (torch.rand(bn, q, m, lv, p, 2, generator=g, dtype=dtype) * 1.2 - 0.1).to(device)
+    w = torch.rand(bn, q, m, lv, p, generator=g, dtype=dtype).to(device).softmax(-1)
+    if grad:
+        for t in (value, loc, w):
+            t.requires_grad_(True)
+    return value, torch.tensor(shapes, device=device), loc, w
+
+
+def bench_msda(device: torch.device, quick: bool) -> None:
+    q = 5000 if quick else 20000
+    bn, m, d, shapes, p = 6, 8, 32, [(116, 200)], 4
+    print(f"\n[ms_deform_attn] B*N={bn}, Q={q}, heads={m}, ch/head={d}, levels={shapes}, points={p}, "
+          f"float32, {device}, threads={torch.get_num_threads()}")
+    inputs = _msda_inputs(bn, q, m, d, shapes, p, device)
+    grad_inputs = _msda_inputs(bn, q, m, d, shapes, p, device, grad=True)
+
+    def fwd(**kw):
+        with torch.no_grad():
+            ms_deform_attn(*inputs, **kw)
+
+    def fwd_bwd(**kw):
+        out = ms_deform_attn(*grad_inputs, **kw)
+        out.sum().backward()
+        for t in (grad_inputs[0], grad_inputs[2], grad_inputs[3]):
+            t.grad = None
+
+    rows = [
+        ("fwd, default chunks", lambda: fwd()),
+        ("fwd, one chunk", lambda: fwd(chunk_size=q)),
+        ("fwd+bwd, default chunks", lambda: fwd_bwd()),
+        ("fwd+bwd, one chunk", lambda: fwd_bwd(chunk_size=q)),
+        ("fwd+bwd, checkpointed chunks", lambda: fwd_bwd(checkpoint=True)),
+    ]
+    results = {}
+    for name, fn in rows:
+        results[name] = timeit(fn, device, repeats=1 if quick else 3)
+        print(f"  {name:32s} {results[name] * 1e3:9.1f} ms")
+    print(f"  ratio fwd+bwd / fwd (default)     {results['fwd+bwd, default chunks'] / results['fwd, default chunks']:9.2f}x")
+
+    # fast path vs explicit reference, small size
+    small = dict(bn=2, q=500, m=8, d=32, shapes=[(29, 50), (15, 25)], p=4)
+    s_in = _msda_inputs(device=device, **small)
+    s_grad = _msda_inputs(device=device, grad=True, **small)
+    ref_in = _msda_inputs(device=device, grad=True, **small)
+
+    def small_bwd(fn, args):
+        fn(*args).sum().backward()
+
+    t_fast = timeit(lambda: ms_deform_attn(*s_in), device, repeats=5)
+    t_ref = timeit(lambda: ms_deform_attn_reference(*s_in), device, repeats=5)
+    t_fast_b = timeit(lambda: small_bwd(ms_deform_attn, s_grad), device, repeats=5)
+    t_ref_b = timeit(lambda: small_bwd(ms_deform_attn_reference, ref_in), device, repeats=5)
+    print(f"  small {small}:")
+    print(f"    fwd     fast {t_fast * 1e3:8.2f} ms  reference {t_ref * 1e3:8.2f} ms  ratio ref/fast {t_ref / t_fast:6.1f}x")
+    print(f"    fwd+bwd fast {t_fast_b * 1e3:8.2f} ms  reference {t_ref_b * 1e3:8.2f} ms  "
+          f"ratio ref/fast {t_ref_b / t_fast_b:6.1f}x")
+
+
+def _sites(layout: str, n: int, shape, seed: int = 0) -> torch.Tensor:
+    """(n, 4) unique [0, x, y, z] sites; 'uniform' random, or 'surface': a ground layer plus boxes."""
+    g = torch.Generator().manual_seed(seed)
+    x_dim, y_dim, z_dim = shape
+    if layout == "uniform":
+        flat = torch.randperm(x_dim * y_dim * z_dim, generator=g)[:n]
+    else:
+        occ = torch.zeros(shape, dtype=torch.bool)
+        occ[:, :, :2] = torch.rand(x_dim, y_dim, 2, generator=g) < 0.2   # patchy ground
+        for _ in range(400):                                               # objects: filled boxes
+            cx, cy = torch.randint(0, x_dim - 8, (2,), generator=g).tolist()
+            sx, sy, sz = torch.randint(2, 8, (3,), generator=g).tolist()
+            occ[cx:cx + sx, cy:cy + sy, 2:2 + sz] = True
+        flat = occ.flatten().nonzero().squeeze(1)
+        flat = flat[torch.randperm(flat.numel(), generator=g)[:n]].sort().values
+    xyz = torch.stack([flat // (y_dim * z_dim), (flat // z_dim) % y_dim, flat % z_dim], dim=1)
+    return torch.cat([torch.zeros(len(flat), 1, dtype=torch.long), xyz], dim=1)
+
+
+def bench_subm(device: torch.device, quick: bool) -> None:
+    n, c, shape = 20000, 64, (200, 200, 16)
+    print(f"\n[SubMConv3d] {n} active voxels, {c}->{c}, 3x3x3, grid {shape}, float32, {device}, "
+          f"threads={torch.get_num_threads()}")
+    backends = ["torch"] + (["spconv"] if spconv_importable() else [])
+    for layout in ("uniform", "surface"):
+        idx = _sites(layout, n, shape).to(device)
+        feats = torch.randn(idx.shape[0], c, device=device)
+        pairs = build_subm_rulebook(SparseVoxels(feats, idx, shape, 1), 3).num_pairs
+        print(f"  layout={layout}: {idx.shape[0]} sites, {pairs / idx.shape[0] + 1:.1f} active taps per site")
+        res = {}
+        for backend in backends:
+            torch.manual_seed(0)
+            conv = SubMConv3d(c, c, 3, backend=backend).to(device)
+
+            def fresh():  # rulebook built every call
+                return SparseVoxels(feats, idx, shape, 1, check=False)
+
+            cached = fresh()
+            grad_feats = feats.clone().requires_grad_(True)
+
+            def fwd(v_fn):
+                with torch.no_grad():
+                    conv(v_fn())
+
+            def fwd_bwd():
+                conv(cached.replace_features(grad_feats)).features.sum().backward()
+
+            try:
+                t_fresh = timeit(lambda: fwd(fresh), device, repeats=3)
+                t_cached = timeit(lambda: fwd(lambda: cached), device, repeats=3)
+                t_fb = timeit(fwd_bwd, device, repeats=3)
+            except Exception as exc:  # report, keep benchmarking the other backend
+                print(f"    {backend:7s} failed: {type(exc).__name__}: {exc}")
+                continue
+            res[backend] = (t_fresh, t_cached, t_fb)
+            print(f"    {backend:7s} fwd (new rulebook) {t_fresh * 1e3:8.1f} ms   fwd (cached) {t_cached * 1e3:8.1f} ms"
+                  f"   fwd+bwd (cached) {t_fb * 1e3:8.1f} ms")
+        if len(res) == 2:
+            r = [res["spconv"][i] / res["torch"][i] for i in range(3)]
+            print(f"    ratio spconv/torch: fwd new {r[0]:.2f}x, fwd cached {r[1]:.2f}x, fwd+bwd {r[2]:.2f}x "
+                  f"(>1 = torch faster; spconv on CPU runs single-threaded for correctness)")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="smaller sizes, fewer repeats")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda")
+    parser.add_argument("--only", choices=["msda", "subm"], default=None)
+    args = parser.parse_args()
+    device = torch.device(args.device)
+    print(f"torch {torch.__version__}, device {device}, threads {torch.get_num_threads()}")
+    if args.only in (None, "msda"):
+        bench_msda(device, args.quick)
+    if args.only in (None, "subm"):
+        bench_subm(device, args.quick)
+
+
+if __name__ == "__main__":
+    main()
