@@ -126,7 +126,8 @@ def _dispatch(args) -> int:
         print(" ".join(presets()))
         return 0
     if args.verb == "synth":
-        from hybridocc.synth import generate_dataset, grid_by_name
+        from hybridocc.geometry import grid_by_name
+        from hybridocc.synth import generate_dataset
 
         summary = generate_dataset(args.out, args.num_train, args.num_val, args.seed, grid_by_name(args.grid),
                                    image_hw=tuple(args.image_hw), workers=args.workers)

@@ -14,10 +14,12 @@ from hybridocc.geometry.camera import (
     project_points,
     unproject_pixels,
 )
-from hybridocc.geometry.grid import NUSCENES_GRID, OCC3D_GRID, SEMANTICKITTI_GRID, VoxelGrid
+from hybridocc.geometry.grid import (
+    NAMED_GRIDS, NUSCENES_GRID, OCC3D_GRID, SEMANTICKITTI_GRID, SYNTHETIC_GRID, VoxelGrid, grid_by_name,
+)
 
 __all__ = [
     "DEPTH_EPS", "Rays", "SphericalMapping", "direction_angles", "image_transform_matrix", "intrinsic_4x4",
     "lidar2cam_from_sensor2lidar", "lidar2img_from_legacy", "lidar2img_from_v1", "pixel_rays",
-    "project_points", "unproject_pixels", "NUSCENES_GRID", "OCC3D_GRID", "SEMANTICKITTI_GRID", "VoxelGrid",
+    "project_points", "unproject_pixels", "NAMED_GRIDS", "SYNTHETIC_GRID", "grid_by_name", "NUSCENES_GRID", "OCC3D_GRID", "SEMANTICKITTI_GRID", "VoxelGrid",
 ]

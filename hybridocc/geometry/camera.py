@@ -95,11 +95,19 @@ def project_points(
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Project points into every camera.
 
-    points (B, P, 3); lidar2img (B, N, 4, 4); image_hw = (H, W) of the (padded) input.
+    points (B, P, 3); lidar2img (B, N, 4, 4) (a batch size of 1 on either side broadcasts);
+    image_hw = (H, W) of the (padded) input.
     Returns uv (B, N, P, 2) normalised (u / W, v / H), depth (B, N, P) camera z,
     visible (B, N, P) bool = depth > eps and 0 < u < 1 and 0 < v < 1 (strict, SurroundOcc rule).
     Computed in float32 at least (float64 inputs stay float64); TF32 never used.
     """
+    if points.ndim != 3 or points.shape[-1] != 3:
+        raise ValueError(f"project_points: points must be (B, P, 3), got {tuple(points.shape)}")
+    bp, bl = points.shape[0], lidar2img.shape[0] if lidar2img.ndim else 0
+    if lidar2img.ndim != 4 or lidar2img.shape[-2:] != (4, 4) or (bl != bp and 1 not in (bl, bp)):
+        raise ValueError(
+            f"project_points: lidar2img must be (B={bp} or 1, N, 4, 4), got {tuple(lidar2img.shape)}"
+        )
     dtype = torch.float64 if points.dtype == torch.float64 else torch.float32
     pts = points.to(dtype)
     mat = lidar2img.to(dtype)
@@ -117,6 +125,11 @@ def project_points(
 def unproject_pixels(pixels: Tensor, depth: Tensor, lidar2img: Tensor) -> Tensor:
     """Inverse projection. pixels (..., 2) in pixel units, depth (...) camera z, lidar2img (..., 4, 4)
     broadcastable -> points (..., 3) in the grid frame."""
+    if pixels.shape[-1:] != (2,) or lidar2img.shape[-2:] != (4, 4):
+        raise ValueError(
+            f"unproject_pixels: pixels must be (..., 2) and lidar2img (..., 4, 4), got "
+            f"{tuple(pixels.shape)} and {tuple(lidar2img.shape)}"
+        )
     dtype = torch.float64 if pixels.dtype == torch.float64 else torch.float32
     hom = torch.stack(
         [pixels[..., 0] * depth, pixels[..., 1] * depth, depth, torch.ones_like(depth)], dim=-1
@@ -143,6 +156,11 @@ class Rays:
 
 def pixel_rays(pixels: Tensor, lidar2img: Tensor) -> Rays:
     """pixels (B, N, R, 2) pixel units; lidar2img (B, N, 4, 4) -> Rays with (B, N, R, 3) tensors."""
+    if pixels.ndim != 4 or pixels.shape[-1] != 2 or lidar2img.shape != (*pixels.shape[:2], 4, 4):
+        raise ValueError(
+            f"pixel_rays: pixels must be (B, N, R, 2) and lidar2img (B, N, 4, 4), got "
+            f"{tuple(pixels.shape)} and {tuple(lidar2img.shape)}"
+        )
     inv = torch.linalg.inv(lidar2img.to(torch.float64)).to(pixels.dtype if pixels.is_floating_point() else torch.float32)
     origin = inv[..., :3, 3]  # camera centre: image of (0, 0, 0, 1) in camera coords
     # A pixel at depth 1 minus the centre: the ray direction with unit z-depth step.
@@ -154,8 +172,10 @@ def pixel_rays(pixels: Tensor, lidar2img: Tensor) -> Rays:
 def direction_angles(p_cam: Tensor) -> tuple[Tensor, Tensor]:
     """SceneRF angles (degrees) of camera-frame directions p (..., 3) (x right, y down, z forward).
 
-    vertical v = arccos(-y / |p|) (0 = up, 90 = horizon); horizontal h = 180 - atan2(z, x)
-    (straight ahead = 90, right edge < 90). Points behind the camera get h > 180.
+    vertical v = arccos(-y / |p|) (0 = up, 90 = horizon, 180 = down); horizontal h = 180 - atan2(z, x)
+    (straight ahead = 90; h grows from left to right: the image's left edge has h < 90, its right
+    edge h > 90, as in SceneRF's KITTI range [49.6, 131.1] with cx < W / 2). Points behind the camera
+    get h > 180 (right half) or h < 0 (left half, wrapped from > 270).
     """
     norm = p_cam.norm(dim=-1).clamp_min(1e-12)
     v = torch.rad2deg(torch.arccos((-p_cam[..., 1] / norm).clamp(-1.0, 1.0)))
@@ -193,9 +213,9 @@ class SphericalMapping:
     def to_unit(self, p_cam: Tensor) -> tuple[Tensor, Tensor]:
         """p_cam (..., 3) -> (uv (..., 2) in [0, 1] over the extended FOV, inside (...) bool).
 
-        u grows with h (i.e. from the image's right edge towards its left: SceneRF's orientation),
-        v grows with v (top to bottom). Points behind the camera or outside the extended FOV are
-        ``inside = False``.
+        u grows with h (i.e. from the image's left edge towards its right, like image u; SceneRF's
+        orientation), v grows with v (top to bottom, like image v). Points behind the camera or outside
+        the extended FOV are ``inside = False``.
         """
         h, v = direction_angles(p_cam)
         u = (h - self.h_range[0]) / (self.h_range[1] - self.h_range[0])

@@ -63,6 +63,7 @@ class VoxelGrid:
 
     def index_to_point(self, index: Tensor, dtype: torch.dtype = torch.float32) -> Tensor:
         """Voxel centres. index (..., 3) integer [x, y, z] -> points (..., 3) metres."""
+        _check_last_dim(index, "index")
         lo, size, _ = self._consts(torch.empty(0, dtype=dtype, device=index.device))
         return lo + (index.to(dtype) + 0.5) * size
 
@@ -70,15 +71,21 @@ class VoxelGrid:
         """points (..., 3) metres -> (index (..., 3) long, inside (...) bool).
 
         Out-of-range points get ``inside = False`` and an index clamped into the grid (never used
-        blindly: callers mask with ``inside``). The upper bound is exclusive.
+        blindly: callers mask with ``inside``). The upper bound is exclusive. Non-finite points (NaN,
+        inf) are outside; the range test is done in floating point, before any cast to integers,
+        because casting NaN/inf/huge floats to int64 is undefined (x86 CPUs give INT64_MIN, CUDA and
+        ARM give 0 for NaN, which would put a NaN point inside voxel 0).
         """
+        _check_last_dim(points, "points")
         lo, size, shape = self._consts(points)
-        idx = torch.floor((points - lo) / size).long()
-        inside = ((idx >= 0) & (idx < shape)).all(dim=-1)
-        return torch.minimum(idx.clamp_min(0), shape - 1), inside
+        rel = torch.floor((points - lo) / size)
+        inside = ((rel >= 0) & (rel < shape.to(rel.dtype))).all(dim=-1)  # NaN compares False
+        rel = torch.nan_to_num(rel, nan=0.0).clamp(torch.zeros_like(shape).to(rel.dtype), (shape - 1).to(rel.dtype))
+        return rel.long(), inside
 
     def flatten(self, index: Tensor) -> Tensor:
         """index (..., 3) -> flat C-order index (...)."""
+        _check_last_dim(index, "index")
         _, y, z = self.shape
         return (index[..., 0] * y + index[..., 1]) * z + index[..., 2]
 
@@ -102,11 +109,13 @@ class VoxelGrid:
 
     # ---------------------------------------------------------- coarse <-> fine
     def coarser(self, factor: int = 2) -> "VoxelGrid":
+        _check_factor(factor)
         if any(n % factor for n in self.shape):
             raise ValueError(f"grid shape {self.shape} is not divisible by {factor}")
         return VoxelGrid(self.lo, self.hi, tuple(n // factor for n in self.shape))
 
     def finer(self, factor: int = 2) -> "VoxelGrid":
+        _check_factor(factor)
         return VoxelGrid(self.lo, self.hi, tuple(n * factor for n in self.shape))
 
     def pyramid(self, num_levels: int = 4) -> list["VoxelGrid"]:
@@ -119,24 +128,54 @@ class VoxelGrid:
     @staticmethod
     def parent_index(index: Tensor, factor: int = 2) -> Tensor:
         """Fine voxel index (..., 3) -> index of its parent in the grid ``factor`` times coarser."""
+        _check_last_dim(index, "index")
+        _check_factor(factor)
         return torch.div(index, factor, rounding_mode="floor")
 
     @staticmethod
     def child_indices(index: Tensor, factor: int = 2) -> Tensor:
         """Coarse index (..., 3) -> the factor**3 children (..., factor**3, 3), in C order of the offset."""
+        _check_last_dim(index, "index")
+        _check_factor(factor)
         r = torch.arange(factor, device=index.device)
         off = torch.stack(torch.meshgrid(r, r, r, indexing="ij"), dim=-1).reshape(-1, 3)
         return index.unsqueeze(-2) * factor + off
 
     def upsample_mask(self, mask: Tensor, factor: int = 2) -> Tensor:
-        """Dense coarse mask (..., X, Y, Z) -> mask of the children (..., fX, fY, fZ)."""
+        """Dense coarse mask (..., X/f, Y/f, Z/f) -> mask of the children (..., X, Y, Z) of this (fine) grid."""
+        _check_factor(factor)
+        want = tuple(n // factor for n in self.shape)
+        if mask.ndim < 3 or tuple(mask.shape[-3:]) != want or any(n % factor for n in self.shape):
+            raise ValueError(
+                f"upsample_mask: mask must be (..., {want[0]}, {want[1]}, {want[2]}) (grid {self.shape} / {factor}), "
+                f"got {tuple(mask.shape)}"
+            )
         return mask.repeat_interleave(factor, -3).repeat_interleave(factor, -2).repeat_interleave(factor, -1)
 
     def to_dict(self) -> dict:
         return {"lo": list(self.lo), "hi": list(self.hi), "shape": list(self.shape)}
 
 
+def _check_last_dim(t: Tensor, name: str) -> None:
+    if t.ndim < 1 or t.shape[-1] != 3:
+        raise ValueError(f"VoxelGrid: {name} must be (..., 3) [x, y, z], got {tuple(t.shape)}")
+
+
+def _check_factor(factor: int) -> None:
+    if isinstance(factor, bool) or not isinstance(factor, int) or factor < 1:
+        raise ValueError(f"VoxelGrid: factor must be a positive integer, got {factor!r}")
+
+
 # The grids of the three real datasets (DESIGN.md §2).
 NUSCENES_GRID = VoxelGrid((-50.0, -50.0, -5.0), (50.0, 50.0, 3.0), (200, 200, 16))
 OCC3D_GRID = VoxelGrid((-40.0, -40.0, -1.0), (40.0, 40.0, 5.4), (200, 200, 16))
 SEMANTICKITTI_GRID = VoxelGrid((0.0, -25.6, -2.0), (51.2, 25.6, 4.4), (256, 256, 32))
+# The embedded synthetic benchmark's default (CPU demo) grid: LiDAR frame, 0.8 m voxels.
+SYNTHETIC_GRID = VoxelGrid((-25.6, -25.6, -2.4), (25.6, 25.6, 4.0), (64, 64, 8))
+NAMED_GRIDS = {"small": SYNTHETIC_GRID, "nuscenes": NUSCENES_GRID}
+
+
+def grid_by_name(name: str) -> VoxelGrid:
+    if name not in NAMED_GRIDS:
+        raise ValueError(f"unknown grid {name!r}: expected one of {sorted(NAMED_GRIDS)}")
+    return NAMED_GRIDS[name]

@@ -1,0 +1,279 @@
+"""``make demo``: synth -> train (preset synthetic) -> eval -> baselines -> report, resumable.
+
+Rerunning continues: the dataset is reused when its meta.json matches, training resumes from the newest
+checkpoint, and evaluation + report are recomputed from the final checkpoint (a few seconds).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+# Sized for a 2-core CPU: about 20 minutes from a fresh clone, set-up included (README has the measured figure).
+DEFAULTS = dict(num_train=240, num_val=40, steps=900, seed=0)
+
+
+def _write_text(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+    os.replace(tmp, path)
+
+
+def _stage(msg: str) -> None:
+    print(f"\n== demo: {msg}", flush=True)
+
+
+# --------------------------------------------------------------------------------------- stages
+def ensure_dataset(data_dir: Path, num_train: int, num_val: int, seed: int) -> dict:
+    from hybridocc.geometry import grid_by_name
+    from hybridocc.synth import generate_dataset
+
+    meta_path = data_dir / "meta.json"
+    if meta_path.is_file():
+        meta = json.loads(meta_path.read_text())
+        if meta.get("num_train") == num_train and meta.get("num_val") == num_val and meta.get("seed") == seed:
+            print(f"dataset {data_dir} already generated ({num_train}+{num_val} scenes, seed {seed}); reusing it")
+            return meta
+    t0 = time.time()
+    summary = generate_dataset(data_dir, num_train, num_val, seed, grid_by_name("small"), workers=2)
+    d = summary.to_dict() if hasattr(summary, "to_dict") else dict(vars(summary))
+    d["wall_seconds"] = time.time() - t0
+    return d
+
+
+def demo_config(data_dir: Path, steps: int, extra=()):
+    from hybridocc.config import load_config
+
+    return load_config("synthetic", overrides=[f"data.root={data_dir}", f"train.max_steps={steps}",
+                                                "train.ckpt_every=100", "train.val_every=300", *extra])
+
+
+def class_prior(dataset) -> np.ndarray:
+    """Per-voxel most frequent training label (X, Y, Z) uint8; ties -> the smaller label."""
+    from hybridocc.data.formats import read_surroundocc_npy
+
+    shape = tuple(dataset.grid_shape) if hasattr(dataset, "grid_shape") else None
+    counts = None
+    for rec in dataset.records:
+        vol = read_surroundocc_npy(rec.occ_path, shape)
+        if counts is None:
+            counts = np.zeros((*vol.shape, 256), dtype=np.int32)
+        x, y, z = np.indices(vol.shape)
+        np.add.at(counts, (x, y, z, vol), 1)
+    counts[..., 255] = 0  # never predict "ignore"
+    return counts.argmax(-1).astype(np.uint8)
+
+
+def _metric_dict(m: dict, names: list[str]) -> dict:
+    return {"iou": m["iou"], "miou": m["miou"], "per_class_iou": m["per_class_iou"],
+            "per_class": {n: v for n, v in zip(names[1:], m["per_class_iou"])},
+            "precision": m.get("precision"), "recall": m.get("recall")}
+
+
+def evaluate_all(run_dir: Path, data_dir: Path, report_dir: Path, num_panels: int = 4) -> dict:
+    from hybridocc.data.datasets import build_dataset
+    from hybridocc.engine.checkpoint import latest_checkpoint
+    from hybridocc.engine.evaluate import evaluate_model
+    from hybridocc.engine.inference import load_model
+    from hybridocc.metrics import SSCMetric
+    from hybridocc.viz.colors import palette
+
+    ckpt = latest_checkpoint(run_dir)
+    model, cfg, meta = load_model(ckpt)
+    names = list(palette("nuscenes")[0])
+    val = build_dataset(cfg, "val", str(data_dir))
+    train_set = build_dataset(cfg, "train", str(data_dir))
+    prior = torch.from_numpy(class_prior(train_set)).long()
+    empty_m, prior_m = SSCMetric(cfg.data.num_classes), SSCMetric(cfg.data.num_classes)
+    keep: list = []
+
+    def on_batch(batch, output):
+        gt = batch.voxels
+        empty_m.update(torch.zeros_like(gt), gt)
+        prior_m.update(prior.expand_as(gt), gt)
+        if len(keep) < num_panels:
+            keep.append(_panel_data(model, batch, output, cfg))
+
+    t0 = time.time()
+    hyb = evaluate_model(model, val, cfg, progress=True, on_batch=on_batch)
+    eval_s = time.time() - t0
+    results = {
+        "hybridocc": _metric_dict(hyb, names),
+        "prior": _metric_dict(prior_m.compute(), names),
+        "empty": _metric_dict(empty_m.compute(), names),
+        "num_val_samples": hyb["num_samples"], "checkpoint": str(ckpt), "step": int(meta.get("step", 0)),
+        "eval_seconds": eval_s,
+    }
+    return results, keep, cfg
+
+
+def denormalize_for_display(image: torch.Tensor, data_cfg) -> np.ndarray:
+    """(3, H, W) normalised network input -> (H, W, 3) uint8 RGB for pictures."""
+    mean = torch.tensor(data_cfg.mean).view(3, 1, 1)
+    std = torch.tensor(data_cfg.std).view(3, 1, 1)
+    img = image.float() * std + mean
+    if not data_cfg.to_rgb:
+        img = img.flip(0)  # BGR input -> RGB picture
+    return img.clamp(0, 255).byte().permute(1, 2, 0).numpy()
+
+
+@torch.no_grad()
+def _panel_data(model, batch, output, cfg) -> dict:
+    """What the report pictures need from one val sample (batch size 1)."""
+    images = [denormalize_for_display(img.cpu(), cfg.data) for img in batch.images[0]]
+    rec = {
+        "token": batch.meta[0].token, "images": images, "camera_names": list(batch.meta[0].camera_names),
+        "gt": batch.voxels[0].cpu().numpy().astype(np.uint8), "pred": output.labels()[0].cpu().numpy().astype(np.uint8),
+        "queries": [(lv.queries.index[lv.queries.batch == 0].cpu().numpy(), lv.grid.shape)
+                    for lv in output.levels if lv is not None],
+        "lidar": batch.depth[0, 0].cpu().numpy(),
+    }
+    rec["rendered"] = _render_camera_depth(model, batch, output, camera=0)
+    return rec
+
+
+def _render_camera_depth(model, batch, output, camera: int = 0, stride: int = 2):
+    """Rendered depth of the finest NeRF level for every ``stride``-th pixel of one camera (None without NeRF)."""
+    nerf = getattr(model, "nerf", None)
+    if nerf is None or not output.levels or output.levels[-2] is None:
+        return None
+    h, w = batch.image_hw
+    depth = torch.zeros_like(batch.depth)
+    depth[0, camera, stride // 2::stride, stride // 2::stride] = (nerf.near + nerf.far) / 2  # "every pixel is a ray"
+    old = nerf.rays_per_camera
+    nerf.rays_per_camera = int(depth[0, camera].count_nonzero())
+    try:
+        guide = output.levels[-2].occupancy_dense() >= model.threshold
+        feats = model.encoder(batch.images)
+        out = nerf.forward_level(nerf.levels - 1, feats[-1], batch.cam2img, batch.lidar2cam, batch.image_hw, depth,
+                                 guide=guide, guide_grid=model.grids[-2], grid=model.grids[-1], bce_labels=None)
+    finally:
+        nerf.rays_per_camera = old
+    img = np.zeros(((h + stride - 1) // stride, (w + stride - 1) // stride), dtype=np.float32)
+    sel = out.ray_camera == camera
+    px = out.ray_pixel[sel].cpu().numpy()
+    cols, rows = (px[:, 0] // stride).astype(int), (px[:, 1] // stride).astype(int)
+    img[rows, cols] = out.depth_pred[sel].cpu().numpy()
+    return img
+
+
+def write_report(report_dir: Path, results: dict, panels: list, cfg, run_dir: Path, timings: dict) -> None:
+    from hybridocc.config import dump_yaml
+    from hybridocc.engine.logging import read_log
+    from hybridocc.viz.colors import palette
+    from hybridocc.viz.panels import save_depth_comparison, save_learning_curve, save_scene_panel, save_sparse_queries
+    from hybridocc.viz.viewer import write_html_viewer
+
+    report_dir.mkdir(parents=True, exist_ok=True)
+    _write_text(report_dir / "metrics.json", json.dumps({**results, "timings": timings}, indent=2))
+    grid = cfg.data.grid
+    from hybridocc.geometry import VoxelGrid
+
+    vgrid = VoxelGrid(grid.lo, grid.hi, grid.shape)
+    pictures = []
+    for i, p in enumerate(panels):
+        f = f"scene_{i}_{p['token']}.png"
+        save_scene_panel(report_dir / f, p["images"], p["camera_names"], p["gt"], p["pred"], dataset="nuscenes",
+                         title=f"val scene {p['token']}: cameras, GT vs HybridOcc", grid=vgrid)
+        pictures.append(f)
+        f = f"queries_{i}.png"
+        save_sparse_queries(report_dir / f, p["queries"], dataset="nuscenes", title="selected queries per level")
+        pictures.append(f)
+        if p["rendered"] is not None:
+            f = f"depth_{i}.png"
+            save_depth_comparison(report_dir / f, p["images"][0], p["rendered"], p["lidar"], cfg.data.depth_max,
+                                  title=f"{p['camera_names'][0]}: NeRF rendered depth (V4) vs LiDAR")
+            pictures.append(f)
+    if panels:
+        write_html_viewer(report_dir / "viewer.html", {"GT": panels[0]["gt"], "HybridOcc": panels[0]["pred"]},
+                          vgrid.voxel_size, vgrid.lo, dataset="nuscenes", title=f"val scene {panels[0]['token']}")
+    records = [r for r in read_log(run_dir / "log.jsonl")]
+    curve = [{"step": r["step"], **{k: v for k, v in r.items() if k in ("total", "loss_exp", "loss_imp", "lr")}}
+             for r in records if r.get("kind") == "train"]
+    val_curve = [{"step": r["step"], "val_iou": r.get("iou"), "val_miou": r.get("miou")} for r in records if r.get("kind") == "val"]
+    if curve:
+        save_learning_curve(report_dir / "learning_curve.png", curve + val_curve, title="HybridOcc on the synthetic benchmark")
+    names = list(palette("nuscenes")[0])
+    rows = ["| method | SC IoU | SSC mIoU | " + " | ".join(names[1:]) + " |",
+            "|---|---|---|" + "---|" * (len(names) - 1)]
+    for key, label in (("hybridocc", "HybridOcc (trained)"), ("prior", "per-voxel class prior"), ("empty", "all empty")):
+        m = results[key]
+        cells = " | ".join("–" if v != v else f"{100 * v:.1f}" for v in m["per_class_iou"])
+        rows.append(f"| {label} | {100 * m['iou']:.2f} | {100 * m['miou']:.2f} | {cells} |")
+    h, p = results["hybridocc"], results["prior"]
+    verdict = (f"SC IoU {100 * h['iou']:.1f} vs prior {100 * p['iou']:.1f} (needs ≥ +10 points: "
+               f"{'yes' if h['iou'] >= p['iou'] + 0.10 else 'NO'}); SSC mIoU {100 * h['miou']:.1f} vs prior "
+               f"{100 * p['miou']:.1f} (needs ≥ 1.5×: {'yes' if h['miou'] >= 1.5 * p['miou'] else 'NO'})")
+    md = [
+        "# hybridocc demo report", "",
+        f"HybridOcc (preset `synthetic`) trained for {results['step']} steps on the embedded synthetic surround "
+        f"benchmark and evaluated on {results['num_val_samples']} held-out val scenes (never seen in training).", "",
+        "## Results (val split, %)", "", *rows, "", verdict, "",
+        "## Timing", "",
+        *[f"- {k}: {v:.1f} s" if isinstance(v, float) else f"- {k}: {v}" for k, v in timings.items()], "",
+        "## Pictures", "", *[f"![{f}]({f})" for f in pictures],
+        *(["", "![learning curve](learning_curve.png)"] if curve else []), "",
+        "3D viewer (offline, self-contained): [viewer.html](viewer.html)", "",
+        "## Config (resolved)", "", "```yaml", dump_yaml(cfg).rstrip(), "```", "",
+    ]
+    _write_text(report_dir / "report.md", "\n".join(md))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="hybridocc.demo", description=__doc__)
+    ap.add_argument("--out", default="runs/demo")
+    ap.add_argument("--num-train", type=int, default=DEFAULTS["num_train"])
+    ap.add_argument("--num-val", type=int, default=DEFAULTS["num_val"])
+    ap.add_argument("--steps", type=int, default=DEFAULTS["steps"])
+    ap.add_argument("--seed", type=int, default=DEFAULTS["seed"])
+    ap.add_argument("--set", dest="overrides", action="append", default=[])
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    data_dir, run_dir, report_dir = out / "data", out / "run", out / "report"
+    t_all = time.time()
+    timings: dict = {}
+
+    _stage(f"1/4 synthetic benchmark -> {data_dir}")
+    t0 = time.time()
+    meta = ensure_dataset(data_dir, args.num_train, args.num_val, args.seed)
+    timings["synth_seconds"] = time.time() - t0
+
+    _stage(f"2/4 train HybridOcc (preset synthetic, {args.steps} steps) -> {run_dir}")
+    from hybridocc.engine.checkpoint import latest_checkpoint
+    from hybridocc.engine.trainer import TrainOptions, train
+
+    cfg = demo_config(data_dir, args.steps, args.overrides)
+    t0 = time.time()
+    res = train(cfg, run_dir, str(data_dir), TrainOptions(resume=latest_checkpoint(run_dir) is not None))
+    timings["train_seconds"] = time.time() - t0
+    timings["train_samples_per_second"] = res.samples_per_second
+    if res.status != "finished":
+        print("training interrupted; rerun `make demo` to continue", file=sys.stderr)
+        return 3
+
+    _stage("3/4 evaluate HybridOcc and the baselines on the val split")
+    results, panels, cfg = evaluate_all(run_dir, data_dir, report_dir)
+    timings["eval_seconds"] = results.pop("eval_seconds")
+
+    _stage(f"4/4 report -> {report_dir}")
+    timings["total_seconds_this_run"] = time.time() - t_all
+    timings["dataset_scenes_per_second"] = meta.get("scenes_per_second", float("nan"))
+    write_report(report_dir, results, panels, cfg, run_dir, timings)
+    h, p, e = results["hybridocc"], results["prior"], results["empty"]
+    print(f"demo: HybridOcc SC IoU {100 * h['iou']:.1f} / SSC mIoU {100 * h['miou']:.1f} | prior {100 * p['iou']:.1f} / "
+          f"{100 * p['miou']:.1f} | empty {100 * e['iou']:.1f} / {100 * e['miou']:.1f} -> {report_dir / 'report.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
