@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch
+from matplotlib.ticker import MaxNLocator
 
 from hybridocc.geometry.grid import NUSCENES_GRID, OCC3D_GRID, SEMANTICKITTI_GRID, VoxelGrid
 from hybridocc.viz._io import save_figure
@@ -353,7 +354,7 @@ def save_sparse_queries(path: str | os.PathLike, levels: Sequence[tuple], datase
                      fontsize=9)
         ax.set_xticks([])
         ax.set_yticks([])
-        fig.colorbar(im, ax=ax, shrink=0.8, label="queries per column")
+        fig.colorbar(im, ax=ax, shrink=0.8, label="queries per column", ticks=MaxNLocator(integer=True))
     if title:
         fig.suptitle(title, fontsize=12)
     return save_figure(fig, path)

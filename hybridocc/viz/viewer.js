@@ -134,7 +134,7 @@
   // Ego marker: a flat arrow at the frame origin pointing forward (float positions in metres).
   var fwd = D.forward === "x" ? [1, 0] : [0, 1], side = [fwd[1], -fwd[0]];
   function xy(a, b) { return [a * fwd[0] + b * side[0], a * fwd[1] + b * side[1]]; }
-  var ego = [xy(2.6, 0), xy(-1.4, 1.5), xy(-1.4, -1.5)];
+  var ego = [xy(2.0, 0), xy(-1.0, 1.1), xy(-1.0, -1.1)];
   var egoData = new Float32Array(3 * 8);
   ego.forEach(function (p, j) { egoData.set([p[0], p[1], 0.05, 1.0, 1.0, 1.0, 0.5, 0.5], j * 8); });
   var egoBuf = gl.createBuffer();
@@ -285,6 +285,7 @@
     var n = parseInt(e.key, 10);
     if (n >= 1 && n <= views.length) setView(n - 1);
     if (e.key === "e") { state.edges = 1 - state.edges; requestDraw(); }
+    if (e.key === "h") { var p = document.getElementById("panel"); p.style.display = p.style.display === "none" ? "" : "none"; }
   });
   window.addEventListener("resize", requestDraw);
 
