@@ -109,8 +109,10 @@ class TransformerConfig:
     """Sparse conv implementation: spconv when importable (auto), or the pure-PyTorch reference."""
     threshold: float = F(0.5, gt=0.0, le=1.0)
     """θ: a voxel is occupied when 1 - p_empty >= θ; children of occupied voxels become queries."""
-    max_queries: tuple[int, ...] = F((0, 0, 0, 0), ge=0, length=4)
-    """Cap on sparse queries per sample and level (0 = no cap); the most confident are kept."""
+    max_queries: tuple[int, ...] = F((0, 0, 60000, 200000), ge=0, length=4)
+    """Cap on sparse queries per sample and level (0 = no cap); the most confident are kept. A guard for
+    the degenerate 'everything occupied' case (e.g. untrained weights): 200k is ~2x the children of the
+    occupied V3 voxels of a typical SurroundOcc-nuScenes frame."""
     query_chunk: int = F(32768, ge=256)
     """Queries per deformable-attention chunk (bounds memory)."""
     dropout: float = F(0.1, ge=0.0, le=1.0)
