@@ -17,32 +17,35 @@ import torch
 from torch import Tensor
 
 
-def _as_tensor(value, name: str) -> Tensor:
+def _as_array(value, name: str) -> np.ndarray:
     if isinstance(value, Tensor):
-        return value.detach().to("cpu", torch.float64)
+        value = value.detach().cpu().numpy()
     arr = np.asarray(value)
     if not np.issubdtype(arr.dtype, np.number):
         raise ValueError(f"{name}: expected a numeric array, got dtype {arr.dtype}")
-    return torch.from_numpy(np.ascontiguousarray(arr, dtype=np.float64))
+    return arr.astype(np.float64, copy=False)
 
 
-def project_to_pixels(points, lidar2img) -> tuple[Tensor, Tensor, Tensor]:
-    """Project points into every camera (float64).
-
-    points (P, F >= 3) (only x, y, z are used); lidar2img (N, 4, 4).
-    Returns col (N, P) = u, row (N, P) = v in input pixels, depth (N, P) camera z-depth.
-    """
-    pts = _as_tensor(points, "points")
-    mat = _as_tensor(lidar2img, "lidar2img")
+def _check_inputs(points, lidar2img) -> tuple[np.ndarray, np.ndarray]:
+    pts = _as_array(points, "points")
+    mat = _as_array(lidar2img, "lidar2img")
     if pts.ndim != 2 or pts.shape[1] < 3:
         raise ValueError(f"points: expected shape (P, 3) (or (P, F >= 3)), got {tuple(pts.shape)}")
     if mat.ndim != 3 or mat.shape[1:] != (4, 4):
         raise ValueError(f"lidar2img: expected shape (N, 4, 4), got {tuple(mat.shape)}")
-    hom = torch.cat([pts[:, :3], torch.ones_like(pts[:, :1])], dim=1)  # (P, 4)
-    cam = torch.matmul(mat, hom.T)  # (N, 4, P)
-    depth = cam[:, 2]
-    safe = torch.where(depth.abs() > 0, depth, torch.ones_like(depth))
-    return cam[:, 0] / safe, cam[:, 1] / safe, depth
+    return pts[:, :3], mat
+
+
+def project_to_pixels(points, lidar2img) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Project points into every camera (float64 numpy).
+
+    points (P, F >= 3) (only x, y, z are used); lidar2img (N, 4, 4), numpy or torch.
+    Returns u (N, P), v (N, P) in input pixels and depth (N, P) camera z-depth (u, v are inf/nan at d = 0).
+    """
+    pts, mat = _check_inputs(points, lidar2img)
+    cam = np.einsum("nij,pj->npi", mat[:, :3, :3], pts) + mat[:, None, :3, 3]  # (N, P, 3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return cam[..., 0] / cam[..., 2], cam[..., 1] / cam[..., 2], cam[..., 2]
 
 
 def lidar_depth_maps(
@@ -60,6 +63,7 @@ def lidar_depth_maps(
     valid_hw: (Hv, Wv) <= (H, W), the real image content of a zero-padded input: points landing in the
     padding (row >= Hv or col >= Wv) are dropped. None = the whole (H, W).
     Returns (N, H, W) float32, 0 where no point lands. Keeps points with min_depth <= d <= max_depth.
+    Computed in float64 (numpy; single-threaded, it runs inside DataLoader workers).
     """
     h, w = (int(image_hw[0]), int(image_hw[1]))
     if h < 1 or w < 1:
@@ -69,25 +73,23 @@ def lidar_depth_maps(
         raise ValueError(f"valid_hw: expected 0 < (Hv, Wv) <= image_hw {image_hw}, got {valid_hw}")
     if not 0 < min_depth < max_depth:
         raise ValueError(f"depth range: expected 0 < min_depth < max_depth, got {min_depth}, {max_depth}")
-    u, v, depth = project_to_pixels(points, lidar2img)
-    n = depth.shape[0]
-    col = torch.floor(u)
-    row = torch.floor(v)
-    keep = (depth >= min_depth) & (depth <= max_depth) & (col >= 0) & (col < wv) & (row >= 0) & (row < hv)
-    keep &= torch.isfinite(u) & torch.isfinite(v)
-    cam_idx = torch.arange(n).unsqueeze(1).expand_as(depth)
-    flat = (cam_idx[keep] * h + row[keep].long()) * w + col[keep].long()
-    d = depth[keep]
-    # nearest wins: order by depth, then (stably) by pixel; the first entry of each pixel run is its minimum
-    by_depth = torch.sort(d, stable=True).indices
-    by_pixel = torch.sort(flat[by_depth], stable=True).indices
-    order = by_depth[by_pixel]
-    flat, d = flat[order], d[order]
-    first = torch.ones_like(flat, dtype=torch.bool)
+    pts, mat = _check_inputs(points, lidar2img)
+    n = mat.shape[0]
+    cam = np.einsum("nij,pj->npi", mat[:, :3, :3], pts) + mat[:, None, :3, 3]  # (N, P, 3)
+    cam_idx, pt_idx = np.nonzero((cam[..., 2] >= min_depth) & (cam[..., 2] <= max_depth))
+    c = cam[cam_idx, pt_idx]  # (K, 3), depth > 0
+    col = np.floor(c[:, 0] / c[:, 2])
+    row = np.floor(c[:, 1] / c[:, 2])
+    inside = (col >= 0) & (col < wv) & (row >= 0) & (row < hv)
+    flat = (cam_idx[inside] * h + row[inside].astype(np.int64)) * w + col[inside].astype(np.int64)
+    depth = c[inside, 2]
+    order = np.lexsort((depth, flat))  # by pixel, then by depth: the first of each pixel run is the nearest
+    flat, depth = flat[order], depth[order]
+    first = np.ones(flat.shape, dtype=bool)
     first[1:] = flat[1:] != flat[:-1]
-    out = torch.zeros(n * h * w, dtype=torch.float32)
-    out[flat[first]] = d[first].to(torch.float32)
-    return out.view(n, h, w)
+    out = np.zeros(n * h * w, dtype=np.float32)
+    out[flat[first]] = depth[first]
+    return torch.from_numpy(out.reshape(n, h, w))
 
 
 def transform_points(points, matrix) -> np.ndarray:

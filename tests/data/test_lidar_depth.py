@@ -39,9 +39,8 @@ def reference_depth(points: np.ndarray, k: np.ndarray, lidar2cam: np.ndarray, hw
     h, w = hw
     out: dict[tuple[int, int], float] = {}
     cam = points[:, :3].astype(np.float64) @ lidar2cam[:3, :3].T + lidar2cam[:3, 3]
+    cam = cam[(cam[:, 2] >= min_depth) & (cam[:, 2] <= max_depth)]
     for x, y, z in cam:
-        if not (min_depth <= z <= max_depth):
-            continue
         u = (k[0, 0] * x + k[0, 1] * y) / z + k[0, 2]
         v = (k[1, 1] * y) / z + k[1, 2]
         col, row = int(np.floor(u)), int(np.floor(v))
@@ -83,12 +82,13 @@ def test_matches_independent_numpy_projection(keyframe, full_res) -> None:
 def test_half_resolution_pipeline_is_consistent(keyframe, full_res) -> None:
     """0.5x resize through prepare_image: each half-res pixel holds the minimum of its 2x2 full-res block."""
     img = np.zeros((900, 1600, 3), dtype=np.uint8)
-    l2i = []
-    for cam in CAMS:
-        out = prepare_image(img, keyframe["K"][cam], resize_hw=(450, 800))
-        np.testing.assert_allclose(out.cam2img[:3, :3], np.diag([0.5, 0.5, 1.0]) @ keyframe["K"][cam], atol=1e-12)
-        l2i.append(out.cam2img @ keyframe["lidar2cam"][cam])
-    half = lidar_depth_maps(keyframe["points"], np.stack(l2i), (450, 800), MAX_DEPTH)
+    k_front = keyframe["K"]["CAM_FRONT"]
+    out = prepare_image(img, k_front, resize_hw=(450, 800))
+    assert out.input_hw == (450, 800)
+    np.testing.assert_allclose(out.cam2img[:3, :3], np.diag([0.5, 0.5, 1.0]) @ k_front, atol=1e-12)
+    m = out.cam2img @ np.linalg.inv(np.block([[k_front, np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]]))
+    np.testing.assert_allclose(m, np.diag([0.5, 0.5, 1.0, 1.0]), atol=1e-12)  # same pixel map for every camera
+    half = lidar_depth_maps(keyframe["points"], m @ keyframe["lidar2img"], (450, 800), MAX_DEPTH)
     full = full_res.clone()
     full[full == 0] = float("inf")
     block_min = -torch.nn.functional.max_pool2d(-full, 2)  # (6, 450, 800)

@@ -1,0 +1,608 @@
+"""Datasets returning :class:`hybridocc.data.batch.Sample`, their builder and the DataLoader builder.
+
+- :class:`NuScenesOccDataset`: nuScenes infos (legacy or mmdet3d v1 pkl; the synthetic benchmark uses
+  the legacy layout) + SurroundOcc ``.npy`` GT. Grid frame = LiDAR (LIDAR_TOP).
+- :class:`Occ3DDataset`: the same infos + Occ3D ``labels.npz``. Grid frame = ego, so the Sample's
+  ``lidar2cam`` / ``lidar2img`` have ``ego2lidar`` composed in; LiDAR depth is computed with the LiDAR
+  points and the LiDAR-frame matrices (same cameras, so the depth maps are the same).
+- :class:`SemanticKittiDataset`: monocular cam2, velodyne frame, packed SSC voxels.
+
+Per-sample randomness (photometric jitter, flips) comes from a ``np.random.Generator`` seeded by
+``(seed, epoch, index)``; call ``set_epoch`` (or :func:`set_loader_epoch`) before each epoch. The
+result of ``dataset[i]`` therefore depends only on (seed, epoch, i): reproducible and resumable.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import re
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset, DistributedSampler, SequentialSampler
+
+from hybridocc.data.augment import prepare_image, sample_photometric
+from hybridocc.data.batch import Sample, SampleMeta, collate
+from hybridocc.data.formats import (
+    SampleRecord,
+    cam2_intrinsics,
+    ego2lidar_from_lidar2ego,
+    load_infos,
+    occ3d_to_model,
+    read_calib,
+    read_image_rgb,
+    read_label_volume,
+    read_lidar_bin,
+    read_occ3d_npz,
+    read_surroundocc_npy,
+    velo2cam2_matrix,
+)
+from hybridocc.data.lidar_depth import lidar_depth_maps
+
+IGNORE_LABEL = 255
+KITTI_TRAIN_SEQUENCES = ("00", "01", "02", "03", "04", "05", "06", "07", "09", "10")
+KITTI_VAL_SEQUENCES = ("08",)
+KITTI_CROP = (0, 0, 370, 1220)
+"""(top, left, height, width): MonoScene's top-left 370 x 1220 crop of image_2."""
+KITTI_CAMERA = "CAM2"
+
+
+def sample_rng(seed: int, epoch: int, index: int) -> np.random.Generator:
+    """The generator of one sample's augmentation, a pure function of (seed, epoch, index)."""
+    return np.random.Generator(np.random.PCG64(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, int(epoch), int(index)])))
+
+
+class _CameraDataset(Dataset):
+    """Shared image/depth pipeline. Subclasses implement ``__len__`` and ``__getitem__``."""
+
+    def __init__(
+        self,
+        *,
+        grid_shape: Sequence[int],
+        num_classes: int,
+        image_hw: tuple[int, int] | None,
+        crop: tuple[int, int, int, int] | None,
+        pad_divisor: int,
+        mean: Sequence[float],
+        std: Sequence[float],
+        to_rgb: bool,
+        photometric_aug: bool,
+        flip_prob: float,
+        depth_max: float,
+        depth_min: float,
+        train: bool,
+        seed: int,
+        load_gt: bool,
+        load_lidar: bool,
+    ) -> None:
+        if len(grid_shape) != 3 or any(int(s) < 1 for s in grid_shape):
+            raise ValueError(f"grid_shape: expected 3 positive ints (X, Y, Z), got {tuple(grid_shape)}")
+        if num_classes < 2:
+            raise ValueError(f"num_classes: expected >= 2, got {num_classes}")
+        if image_hw is not None and (len(image_hw) != 2 or min(int(v) for v in image_hw) < 1):
+            raise ValueError(f"image_hw: expected None or (H, W) positive, got {image_hw}")
+        if not 0.0 <= flip_prob <= 1.0:
+            raise ValueError(f"flip_prob: expected a probability in [0, 1], got {flip_prob}")
+        if not 0 < depth_min < depth_max:
+            raise ValueError(f"depth range: expected 0 < depth_min < depth_max, got {depth_min}, {depth_max}")
+        self.grid_shape = tuple(int(s) for s in grid_shape)
+        self.num_classes = int(num_classes)
+        self.image_hw = None if image_hw is None else (int(image_hw[0]), int(image_hw[1]))
+        self.crop = None if crop is None else tuple(int(c) for c in crop)
+        self.pad_divisor = int(pad_divisor)
+        self.mean = tuple(float(v) for v in mean)
+        self.std = tuple(float(v) for v in std)
+        self.to_rgb = bool(to_rgb)
+        self.photometric_aug = bool(photometric_aug) and bool(train)
+        self.flip_prob = float(flip_prob) if train else 0.0
+        self.depth_max = float(depth_max)
+        self.depth_min = float(depth_min)
+        self.train = bool(train)
+        self.seed = int(seed)
+        self.load_gt = bool(load_gt)
+        self.load_lidar = bool(load_lidar)
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        """Select the augmentation draws of this epoch (call before creating the epoch's iterator)."""
+        self.epoch = int(epoch)
+
+    def rng(self, index: int) -> np.random.Generator:
+        return sample_rng(self.seed, self.epoch, index)
+
+    # -------------------------------------------------------------------------------- pipeline
+    def _views(
+        self,
+        token: str,
+        cameras: list[tuple[str, str, np.ndarray]],
+        rng: np.random.Generator,
+    ) -> tuple[torch.Tensor, np.ndarray, tuple[int, int], tuple[int, int], tuple[int, int]]:
+        """cameras: (name, image path, 3x3 K) per camera -> images (N, 3, Hp, Wp), cam2img (N, 4, 4)
+        float64, input_hw, content_hw, original_hw (of the first camera)."""
+        images, mats, sizes, originals = [], [], set(), []
+        for name, path, k in cameras:
+            try:
+                rgb = read_image_rgb(path)
+            except FileNotFoundError as err:
+                raise FileNotFoundError(f"sample {token}, camera {name}: {err}") from None
+            flip = bool(rng.random() < self.flip_prob) if self.flip_prob > 0 else False
+            photo = sample_photometric(rng) if self.photometric_aug else None
+            out = prepare_image(
+                rgb, k, crop=self.crop, resize_hw=self.image_hw, flip=flip, photometric=photo,
+                mean=self.mean, std=self.std, to_rgb=self.to_rgb, pad_divisor=self.pad_divisor,
+                name=f"sample {token}, camera {name} ({path})",
+            )
+            images.append(out.image)
+            mats.append(out.cam2img)
+            sizes.add((out.input_hw, out.content_hw))
+            originals.append(rgb.shape[:2])
+        if len(sizes) != 1:
+            raise ValueError(
+                f"sample {token}: cameras give different input sizes {sorted(sizes)}; set image_hw so all "
+                "images are resized to one size"
+            )
+        input_hw, content_hw = sizes.pop()
+        return torch.stack(images), np.stack(mats), input_hw, content_hw, tuple(int(v) for v in originals[0])
+
+    def _depth(self, token: str, lidar_path: str, num_features: int, lidar2img: np.ndarray,
+               input_hw: tuple[int, int], content_hw: tuple[int, int]) -> torch.Tensor:
+        n = lidar2img.shape[0]
+        if not self.load_lidar:
+            return torch.zeros((n, *input_hw), dtype=torch.float32)
+        if not lidar_path:
+            raise FileNotFoundError(f"sample {token}: the infos give no lidar_path (pass load_lidar=False to skip depth)")
+        try:
+            points = read_lidar_bin(lidar_path, num_features)
+        except FileNotFoundError as err:
+            raise FileNotFoundError(f"sample {token}: {err}") from None
+        return lidar_depth_maps(points, lidar2img, input_hw, self.depth_max, self.depth_min, valid_hw=content_hw)
+
+    def _check_labels(self, labels: np.ndarray, token: str, path: str) -> torch.Tensor:
+        if tuple(labels.shape) != self.grid_shape:
+            raise ValueError(f"sample {token}: GT {path} has shape {tuple(labels.shape)}, expected {self.grid_shape}")
+        bad = (labels >= self.num_classes) & (labels != IGNORE_LABEL)
+        if bad.any():
+            raise ValueError(
+                f"sample {token}: GT {path} has label {int(labels[bad][0])} outside 0..{self.num_classes - 1} / 255"
+            )
+        return torch.from_numpy(labels.astype(np.int64))
+
+
+# ------------------------------------------------------------------------------------- nuScenes
+class NuScenesOccDataset(_CameraDataset):
+    """nuScenes cameras + LiDAR + SurroundOcc GT (LiDAR-frame grid, [x, y, z], 0 empty, 255 ignore).
+
+    info_path: legacy or mmdet3d-v1 infos pkl; data_root: base of the relative paths in it ('' = the
+    pkl's folder rules of ``load_infos``); cameras: names in the order wanted (each sample must have
+    them); image_hw: resize target (None = native); occ_root: folder of the GT files; when a record has
+    no occ_path, the GT is ``<occ_root>/<lidar file name>.npy`` (or ``<occ_root>/samples/...``, the
+    SurroundOcc release layout). load_gt=False: voxels None (inference on any infos).
+    """
+
+    grid_frame = "lidar"
+
+    def __init__(
+        self,
+        info_path: str | os.PathLike,
+        data_root: str | os.PathLike = "",
+        grid_shape: Sequence[int] = (200, 200, 16),
+        num_classes: int = 17,
+        cameras: Sequence[str] = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT"),
+        image_hw: tuple[int, int] | None = None,
+        pad_divisor: int = 32,
+        mean: Sequence[float] = (103.530, 116.280, 123.675),
+        std: Sequence[float] = (1.0, 1.0, 1.0),
+        to_rgb: bool = False,
+        photometric_aug: bool = False,
+        depth_max: float = 60.0,
+        train: bool = False,
+        occ_root: str | os.PathLike = "",
+        max_samples: int = 0,
+        seed: int = 0,
+        load_gt: bool = True,
+        *,
+        flip_prob: float = 0.0,
+        depth_min: float = 0.1,
+        load_lidar: bool = True,
+        lidar_features: int = 5,
+        fix_v1_lidar2cam: bool = False,
+    ) -> None:
+        super().__init__(
+            grid_shape=grid_shape, num_classes=num_classes, image_hw=image_hw, crop=None, pad_divisor=pad_divisor,
+            mean=mean, std=std, to_rgb=to_rgb, photometric_aug=photometric_aug, flip_prob=flip_prob,
+            depth_max=depth_max, depth_min=depth_min, train=train, seed=seed, load_gt=load_gt, load_lidar=load_lidar,
+        )
+        self.info_path = str(info_path)
+        self.occ_root = str(occ_root) if occ_root else ""
+        self.lidar_features = int(lidar_features)
+        records = load_infos(
+            info_path, str(data_root) if data_root else None, self.occ_root or None, fix_v1_lidar2cam=fix_v1_lidar2cam
+        )
+        if max_samples < 0:
+            raise ValueError(f"max_samples: expected >= 0, got {max_samples}")
+        if max_samples:
+            records = records[:max_samples]
+        if not records:
+            raise ValueError(f"{info_path}: the infos hold no samples")
+        self.cameras = tuple(str(c) for c in cameras)
+        if not self.cameras:
+            raise ValueError("cameras: expected at least one camera name")
+        for rec in records:
+            missing = [c for c in self.cameras if c not in rec.camera_names]
+            if missing:
+                raise ValueError(
+                    f"{info_path}: sample {rec.token} lacks camera(s) {missing}; it has {rec.camera_names}"
+                )
+        self.records: list[SampleRecord] = records
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+    def gt_path(self, rec: SampleRecord) -> str:
+        """The GT file of a record: its occ_path, else derived from occ_root and the LiDAR file name."""
+        if rec.occ_path:
+            return rec.occ_path
+        if self.occ_root and rec.lidar_path:
+            name = os.path.basename(rec.lidar_path) + ".npy"
+            cands = [Path(self.occ_root) / name, Path(self.occ_root) / "samples" / name]
+            return str(next((c for c in cands if c.exists()), cands[0]))
+        return ""
+
+    def _record_cameras(self, rec: SampleRecord):
+        by_name = {c.name: c for c in rec.cameras}
+        return [by_name[n] for n in self.cameras]
+
+    def _load_voxels(self, rec: SampleRecord) -> tuple[torch.Tensor | None, torch.Tensor | None, str]:
+        path = self.gt_path(rec)
+        if not self.load_gt:
+            return None, None, path
+        if not path:
+            raise FileNotFoundError(
+                f"{self.info_path}: sample {rec.token} has no ground-truth path (occ_path is empty and occ_root "
+                "is not set); set occ_root or pass load_gt=False for inference"
+            )
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"{self.info_path}: sample {rec.token}: ground-truth file not found: {path}")
+        dense = read_surroundocc_npy(path, self.grid_shape, self.num_classes)
+        return self._check_labels(dense, rec.token, path), None, path
+
+    def _grid_from_lidar(self, rec: SampleRecord) -> np.ndarray:
+        """(4, 4) grid frame -> LiDAR frame (identity: SurroundOcc grids are in the LiDAR frame)."""
+        return np.eye(4)
+
+    def __getitem__(self, index: int) -> Sample:
+        if not 0 <= index < len(self.records):
+            raise IndexError(f"index {index} out of range for {len(self.records)} samples")
+        rec = self.records[index]
+        voxels, mask_camera, occ_path = self._load_voxels(rec)  # first: a missing GT fails before decoding
+        rng = self.rng(index)
+        cams = self._record_cameras(rec)
+        images, cam2img, input_hw, content_hw, original_hw = self._views(
+            rec.token, [(c.name, c.image_path, c.cam_intrinsic) for c in cams], rng
+        )
+        lidar2cam = np.stack([c.lidar2cam for c in cams])  # LiDAR -> camera
+        lidar2img_lidar = cam2img @ lidar2cam
+        depth = self._depth(rec.token, rec.lidar_path, self.lidar_features, lidar2img_lidar, input_hw, content_hw)
+        grid2cam = lidar2cam @ self._grid_from_lidar(rec)
+        return Sample(
+            images=images,
+            lidar2img=torch.from_numpy(cam2img @ grid2cam).float(),
+            cam2img=torch.from_numpy(cam2img).float(),
+            lidar2cam=torch.from_numpy(grid2cam).float(),
+            depth=depth,
+            voxels=voxels,
+            mask_camera=mask_camera,
+            meta=SampleMeta(
+                token=rec.token,
+                image_paths=[c.image_path for c in cams],
+                lidar_path=rec.lidar_path,
+                occ_path=occ_path,
+                camera_names=list(self.cameras),
+                original_hw=original_hw,
+            ),
+        )
+
+
+class Occ3DDataset(NuScenesOccDataset):
+    """nuScenes cameras + LiDAR + Occ3D ``labels.npz`` (ego-frame grid).
+
+    Labels are mapped with ``occ3d_to_model`` (0 = free, 1..16 nuScenes classes, 17 = others);
+    ``mask_camera`` is returned. The Sample's lidar2cam / lidar2img map EGO points
+    (``lidar2cam @ ego2lidar``); the depth maps come from LiDAR-frame points and matrices.
+    The GT path is the record's occ_path (Occ3D infos: ``occ_gt_path``), resolved against occ_root.
+    """
+
+    grid_frame = "ego"
+
+    def __init__(
+        self,
+        info_path: str | os.PathLike,
+        data_root: str | os.PathLike = "",
+        grid_shape: Sequence[int] = (200, 200, 16),
+        num_classes: int = 18,
+        cameras: Sequence[str] = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT"),
+        image_hw: tuple[int, int] | None = (256, 704),
+        pad_divisor: int = 32,
+        mean: Sequence[float] = (123.675, 116.28, 103.53),
+        std: Sequence[float] = (58.395, 57.12, 57.375),
+        to_rgb: bool = True,
+        photometric_aug: bool = False,
+        depth_max: float = 50.0,
+        train: bool = False,
+        occ_root: str | os.PathLike = "",
+        max_samples: int = 0,
+        seed: int = 0,
+        load_gt: bool = True,
+        **kwargs,
+    ) -> None:
+        super().__init__(
+            info_path, data_root, grid_shape, num_classes, cameras, image_hw, pad_divisor, mean, std, to_rgb,
+            photometric_aug, depth_max, train, occ_root, max_samples, seed, load_gt, **kwargs,
+        )
+        for rec in self.records:
+            if rec.lidar2ego is None:
+                raise ValueError(
+                    f"{info_path}: sample {rec.token} has no lidar2ego (legacy: lidar2ego_translation/rotation, "
+                    "v1: lidar_points.lidar2ego), needed for the ego-frame Occ3D grid"
+                )
+
+    def gt_path(self, rec: SampleRecord) -> str:
+        return rec.occ_path
+
+    def _grid_from_lidar(self, rec: SampleRecord) -> np.ndarray:
+        """(4, 4) ego -> LiDAR."""
+        return ego2lidar_from_lidar2ego(rec.lidar2ego)
+
+    def _load_voxels(self, rec: SampleRecord) -> tuple[torch.Tensor | None, torch.Tensor | None, str]:
+        path = rec.occ_path
+        if not self.load_gt:
+            return None, None, path
+        if not path:
+            raise FileNotFoundError(
+                f"{self.info_path}: sample {rec.token} has no Occ3D ground-truth path (occ_gt_path); "
+                "pass load_gt=False for inference"
+            )
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"{self.info_path}: sample {rec.token}: Occ3D labels file not found: {path}")
+        labels = read_occ3d_npz(path, self.grid_shape)
+        voxels = self._check_labels(occ3d_to_model(labels.semantics), rec.token, path)
+        return voxels, torch.from_numpy(labels.mask_camera.astype(bool)), path
+
+
+# -------------------------------------------------------------------------------- SemanticKITTI
+def _frame_ids(folder: Path, suffixes: Sequence[str]) -> set[str]:
+    if not folder.is_dir():
+        return set()
+    out = set()
+    for p in folder.iterdir():
+        m = re.fullmatch(r"(\d{6})(\.\w+)", p.name)
+        if m and m.group(2) in suffixes:
+            out.add(m.group(1))
+    return out
+
+
+class SemanticKittiDataset(_CameraDataset):
+    """SemanticKITTI SSC with the left colour camera (image_2), velodyne frame, 256x256x32 at 0.2 m.
+
+    root: the folder holding ``sequences/`` (or the ``sequences`` folder itself); sequences: ids such
+    as "08"; frames: frame ids ("000000" or ints) to use in every sequence, None = every frame that has
+    voxel files (``voxels/NNNNNN.{label,invalid,bin}``), or every image_2 frame if there is no voxels
+    folder. calib_path: one calib.txt for all sequences, or a mapping sequence -> path; default
+    ``<seq>/calib.txt`` (needs a ``Tr`` line). GT: ``voxels/NNNNNN.label`` mapped to 20 classes, 255
+    where ``.invalid``; load_gt=False gives voxels None.
+    """
+
+    grid_frame = "velodyne"
+
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        sequences: Sequence[str | int],
+        grid_shape: Sequence[int] = (256, 256, 32),
+        frames: Sequence[str | int] | None = None,
+        *,
+        num_classes: int = 20,
+        image_hw: tuple[int, int] | None = None,
+        crop: tuple[int, int, int, int] | None = KITTI_CROP,
+        pad_divisor: int = 1,
+        mean: Sequence[float] = (123.675, 116.28, 103.53),
+        std: Sequence[float] = (58.395, 57.12, 57.375),
+        to_rgb: bool = True,
+        photometric_aug: bool = False,
+        flip_prob: float = 0.0,
+        depth_max: float = 51.2,
+        depth_min: float = 0.1,
+        train: bool = False,
+        max_samples: int = 0,
+        seed: int = 0,
+        load_gt: bool = True,
+        load_lidar: bool = True,
+        calib_path: str | os.PathLike | Mapping[str, str | os.PathLike] | None = None,
+    ) -> None:
+        super().__init__(
+            grid_shape=grid_shape, num_classes=num_classes, image_hw=image_hw, crop=crop, pad_divisor=pad_divisor,
+            mean=mean, std=std, to_rgb=to_rgb, photometric_aug=photometric_aug, flip_prob=flip_prob,
+            depth_max=depth_max, depth_min=depth_min, train=train, seed=seed, load_gt=load_gt, load_lidar=load_lidar,
+        )
+        base = Path(root)
+        seq_root = base / "sequences" if (base / "sequences").is_dir() else base
+        if not seq_root.is_dir():
+            raise FileNotFoundError(f"SemanticKITTI root not found: {base}")
+        self.root = seq_root
+        seqs = [f"{int(s):02d}" if isinstance(s, int) or str(s).isdigit() else str(s) for s in sequences]
+        if not seqs:
+            raise ValueError("sequences: expected at least one sequence id")
+        self.calib: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self.items: list[tuple[str, str]] = []
+        for seq in seqs:
+            folder = seq_root / seq
+            if not folder.is_dir():
+                raise FileNotFoundError(f"SemanticKITTI sequence folder not found: {folder}")
+            if isinstance(calib_path, Mapping):
+                if seq not in calib_path:
+                    raise ValueError(f"calib_path: no entry for sequence {seq} (has {sorted(calib_path)})")
+                cpath = Path(calib_path[seq])
+            else:
+                cpath = Path(calib_path) if calib_path else folder / "calib.txt"
+            calib = read_calib(cpath)
+            self.calib[seq] = (cam2_intrinsics(calib), velo2cam2_matrix(calib))  # raises naming the file without Tr
+            if frames is not None:
+                ids = [f"{int(f):06d}" for f in frames]
+            else:
+                found = _frame_ids(folder / "voxels", (".label", ".invalid", ".bin"))
+                ids = sorted(found or _frame_ids(folder / "image_2", (".png",)))
+            self.items.extend((seq, f) for f in ids)
+        if max_samples < 0:
+            raise ValueError(f"max_samples: expected >= 0, got {max_samples}")
+        if max_samples:
+            self.items = self.items[:max_samples]
+        if not self.items:
+            raise ValueError(f"{seq_root}: no frames found in sequences {seqs}")
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def _load_voxels(self, seq: str, frame: str) -> tuple[torch.Tensor | None, str]:
+        folder = self.root / seq / "voxels"
+        label = folder / f"{frame}.label"
+        if not self.load_gt:
+            return None, str(label) if label.is_file() else ""
+        token = f"{seq}/{frame}"
+        if not label.is_file():
+            raise FileNotFoundError(
+                f"sample {token}: SemanticKITTI label volume not found: {label} (pass load_gt=False for inference)"
+            )
+        invalid = folder / f"{frame}.invalid"
+        if not invalid.is_file():
+            raise FileNotFoundError(f"sample {token}: SemanticKITTI invalid mask not found: {invalid}")
+        labels = read_label_volume(label, invalid, self.grid_shape)
+        return self._check_labels(labels, token, str(label)), str(label)
+
+    def __getitem__(self, index: int) -> Sample:
+        if not 0 <= index < len(self.items):
+            raise IndexError(f"index {index} out of range for {len(self.items)} samples")
+        seq, frame = self.items[index]
+        token = f"{seq}/{frame}"
+        voxels, occ_path = self._load_voxels(seq, frame)
+        k, velo2cam = self.calib[seq]
+        image_path = str(self.root / seq / "image_2" / f"{frame}.png")
+        lidar_path = str(self.root / seq / "velodyne" / f"{frame}.bin")
+        images, cam2img, input_hw, content_hw, original_hw = self._views(
+            token, [(KITTI_CAMERA, image_path, k)], self.rng(index)
+        )
+        lidar2cam = velo2cam[None]
+        lidar2img = cam2img @ lidar2cam
+        depth = self._depth(token, lidar_path, 4, lidar2img, input_hw, content_hw)
+        return Sample(
+            images=images,
+            lidar2img=torch.from_numpy(lidar2img).float(),
+            cam2img=torch.from_numpy(cam2img).float(),
+            lidar2cam=torch.from_numpy(lidar2cam).float(),
+            depth=depth,
+            voxels=voxels,
+            mask_camera=None,
+            meta=SampleMeta(
+                token=token,
+                image_paths=[image_path],
+                lidar_path=lidar_path,
+                occ_path=occ_path,
+                camera_names=[KITTI_CAMERA],
+                original_hw=original_hw,
+            ),
+        )
+
+
+# ------------------------------------------------------------------------------------- builders
+def _under(root: str, path: str) -> str:
+    if not path:
+        return ""
+    return path if os.path.isabs(path) else os.path.join(root, path)
+
+
+def build_dataset(cfg, split: str, root: str | None = None, load_gt: bool = True) -> Dataset:
+    """DataConfig -> dataset. cfg: hybridocc.config.Config; split 'train' | 'val'; root overrides
+    cfg.data.root (the ``--data`` flag). Relative info / occ_root paths resolve against root.
+    surroundocc, synthetic -> NuScenesOccDataset; occ3d -> Occ3DDataset; semantickitti ->
+    SemanticKittiDataset (train sequences 00-07, 09, 10; val 08; MonoScene crop 370 x 1220)."""
+    if split not in ("train", "val"):
+        raise ValueError(f"split: expected 'train' or 'val', got {split!r}")
+    d = cfg.data
+    base = root if root else d.root
+    if not base:
+        raise ValueError("build_dataset: no dataset root (set data.root or pass root / --data)")
+    train = split == "train"
+    common = dict(
+        grid_shape=tuple(d.grid.shape), num_classes=d.num_classes, image_hw=d.image_hw, pad_divisor=d.pad_divisor,
+        mean=tuple(d.mean), std=tuple(d.std), to_rgb=d.to_rgb, photometric_aug=d.photometric_aug and train,
+        depth_max=d.depth_max, train=train, max_samples=d.max_samples, seed=cfg.train.seed, load_gt=load_gt,
+    )
+    if d.dataset == "semantickitti":
+        seqs = KITTI_TRAIN_SEQUENCES if train else KITTI_VAL_SEQUENCES
+        return SemanticKittiDataset(base, seqs, **common)
+    info = _under(base, d.train_info if train else d.val_info)
+    if not info:
+        raise ValueError(f"build_dataset: data.{split}_info is empty for dataset {d.dataset!r}")
+    cls = Occ3DDataset if d.dataset == "occ3d" else NuScenesOccDataset
+    if d.dataset not in ("surroundocc", "synthetic", "occ3d"):
+        raise ValueError(f"data.dataset: unknown dataset {d.dataset!r}")
+    return cls(info, base, cameras=tuple(d.cameras), occ_root=_under(base, d.occ_root), **common)
+
+
+def _seed_worker(worker_id: int) -> None:
+    """Seed python/numpy in a DataLoader worker from torch's per-worker seed."""
+    s = torch.initial_seed() % 2**32
+    np.random.seed(s)
+    random.seed(s)
+
+
+def build_loader(
+    dataset: Dataset,
+    batch_size: int,
+    shuffle: bool,
+    num_workers: int,
+    seed: int,
+    distributed: bool = False,
+    drop_last: bool = False,
+    pin_memory: bool = False,
+) -> DataLoader:
+    """DataLoader with :func:`collate`, seeded workers and an epoch-seeded order.
+
+    Shuffling uses a DistributedSampler (one replica unless distributed) so the order of epoch e is a
+    function of (seed, e) only; call :func:`set_loader_epoch` before each epoch. Workers are not
+    persistent, so the dataset's epoch reaches them.
+    """
+    if batch_size < 1:
+        raise ValueError(f"batch_size: expected >= 1, got {batch_size}")
+    if num_workers < 0:
+        raise ValueError(f"num_workers: expected >= 0, got {num_workers}")
+    if distributed:
+        sampler = DistributedSampler(dataset, shuffle=shuffle, seed=seed, drop_last=drop_last)
+    elif shuffle:
+        sampler = DistributedSampler(dataset, num_replicas=1, rank=0, shuffle=True, seed=seed, drop_last=drop_last)
+    else:
+        sampler = SequentialSampler(dataset)
+    gen = torch.Generator()
+    gen.manual_seed(int(seed))
+    return DataLoader(
+        dataset,
+        batch_size=batch_size,
+        sampler=sampler,
+        num_workers=num_workers,
+        collate_fn=collate,
+        worker_init_fn=_seed_worker,
+        generator=gen,
+        drop_last=drop_last,
+        pin_memory=pin_memory,
+        persistent_workers=False,
+    )
+
+
+def set_loader_epoch(loader: DataLoader, epoch: int) -> None:
+    """Set the epoch of the loader's sampler (order) and dataset (augmentation draws)."""
+    if hasattr(loader.sampler, "set_epoch"):
+        loader.sampler.set_epoch(epoch)
+    if hasattr(loader.dataset, "set_epoch"):
+        loader.dataset.set_epoch(epoch)
