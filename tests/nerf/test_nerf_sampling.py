@@ -186,3 +186,14 @@ def test_probabilistic_sampler():
 def test_closest_mean_distance():
     d = closest_mean_distance(torch.tensor([[1.0, 5.0, 9.0], [2.0, 3.0, 4.0]]), torch.tensor([6.0, 10.0]))
     torch.testing.assert_close(d, torch.tensor([1.0, 6.0]))
+
+
+def test_hierarchical_jittered_stays_in_range():
+    hs = HierarchicalSampler(num_coarse=8, num_fine=16)
+    g = torch.Generator().manual_seed(0)
+    t_c = hs.coarse(200, 0.5, 12.0, jitter=True, generator=g)
+    weights = torch.zeros(200, 8)
+    weights[:, 0] = 1.0  # all mass in the first bin
+    weights[:100, 0], weights[:100, -1] = 0.0, 1.0  # or in the last one
+    t = hs.fine(t_c, weights, jitter=True, generator=g, near=0.5, far=12.0)
+    assert (t >= 0.5).all() and (t <= 12.0).all() and (t[:, 1:] >= t[:, :-1]).all()

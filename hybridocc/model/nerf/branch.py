@@ -321,7 +321,7 @@ class NerfBranch(nn.Module):
             t_c = hs.coarse(num_rays, self.near, self.far, jitter, generator, feats.device).to(dtype)
             sig_c = self._evaluate(field, sphere, camera.unsqueeze(1).expand(-1, hs.num_coarse), cam_rays.at(t_c))
             _, w_c = render_depth(sig_c.detach(), t_c * dirs.norm(dim=-1, keepdim=True), z=t_c)
-            t_f = hs.sample_fine(t_c, w_c, jitter, generator)
+            t_f = hs.sample_fine(t_c, w_c, jitter, generator, self.near, self.far)
             sig_f = self._evaluate(field, sphere, camera.unsqueeze(1).expand(-1, hs.num_fine), cam_rays.at(t_f))
             t, order = torch.cat([t_c, t_f], dim=1).sort(dim=1)
             sigma = torch.cat([sig_c, sig_f], dim=1).gather(1, order)

@@ -182,12 +182,17 @@ class OccupancyAwareSampler:
 
 
 # ---------------------------------------------------------------------------------- hierarchical
-def _bin_edges(t: Tensor) -> Tensor:
+def _bin_edges(t: Tensor, near: float | None = None, far: float | None = None) -> Tensor:
     """Sorted sample positions (R, M) -> the edges (R, M + 1) of one bin per sample: midpoints inside,
-    the ends mirrored (for stratified-centre samples on [near, far] these are exactly near and far)."""
+    the ends mirrored (for stratified-centre samples on [near, far] these are exactly near and far),
+    then clamped into [near, far] when given (jittered samples would otherwise push them out)."""
     mids = 0.5 * (t[:, 1:] + t[:, :-1])
     first = t[:, :1] - (mids[:, :1] - t[:, :1])
     last = t[:, -1:] + (t[:, -1:] - mids[:, -1:])
+    if near is not None:
+        first = torch.minimum(first.clamp_min(float(near)), t[:, :1])
+    if far is not None:
+        last = torch.maximum(last.clamp_max(float(far)), t[:, -1:])
     return torch.cat([first, mids, last], dim=1)
 
 
@@ -242,16 +247,20 @@ class HierarchicalSampler:
         return uniform_depths(num_rays, self.num_coarse, near, far, jitter, generator, device)
 
     def sample_fine(self, t_coarse: Tensor, weights: Tensor, jitter: bool = False,
-                    generator: torch.Generator | None = None) -> Tensor:
-        """t_coarse, weights (R, num_coarse) -> fine samples (R, num_fine), sorted, detached."""
+                    generator: torch.Generator | None = None, near: float | None = None,
+                    far: float | None = None) -> Tensor:
+        """t_coarse, weights (R, num_coarse) -> fine samples (R, num_fine), sorted, detached. One bin per
+        coarse sample (edges at the midpoints); pass near/far to keep the outer bins inside the range."""
         if t_coarse.shape != weights.shape or t_coarse.ndim != 2:
             raise ValueError(f"HierarchicalSampler: t_coarse and weights must both be (R, M), got {tuple(t_coarse.shape)}, {tuple(weights.shape)}")
-        return sample_pdf(_bin_edges(t_coarse.detach()), weights, self.num_fine, jitter, generator).detach()
+        edges = _bin_edges(t_coarse.detach(), near, far)
+        return sample_pdf(edges, weights, self.num_fine, jitter, generator).detach()
 
     def fine(self, t_coarse: Tensor, weights: Tensor, jitter: bool = False,
-             generator: torch.Generator | None = None) -> Tensor:
+             generator: torch.Generator | None = None, near: float | None = None,
+             far: float | None = None) -> Tensor:
         """-> merged coarse + fine samples (R, num_coarse + num_fine), sorted."""
-        t_fine = self.sample_fine(t_coarse, weights, jitter, generator)
+        t_fine = self.sample_fine(t_coarse, weights, jitter, generator, near, far)
         return torch.cat([t_coarse.detach(), t_fine], dim=1).sort(dim=1).values
 
 
