@@ -294,3 +294,21 @@ def test_real_nuscenes_rig_coverage(fixtures_dir: Path):
     _, inside = sph.to_unit(p_cam)
     covered = inside[0].any(0).reshape(grid.shape)
     assert torch.equal(occ[0] > 0, covered)
+
+
+def test_shared_sphere_and_low_precision_features():
+    batch = toy_batch(3)
+    branch = small_branch("occupancy_aware").eval()
+    sphere = branch.build_sphere(batch["feats"], batch["cam2img"], IMAGE_HW)
+    a = branch.forward_level(0, **batch, generator=torch.Generator().manual_seed(0))
+    b = branch.forward_level(0, **batch, generator=torch.Generator().manual_seed(0), sphere=sphere)
+    assert torch.equal(a.depth_pred, b.depth_pred) and torch.equal(a.bce_sigma, b.bce_sigma)
+    occ = branch.propose(0, batch["feats"], batch["cam2img"], batch["lidar2cam"], IMAGE_HW, GRID, sphere=sphere)
+    assert torch.equal(occ, branch.propose(0, batch["feats"], batch["cam2img"], batch["lidar2cam"], IMAGE_HW, GRID))
+    low = branch.build_sphere(batch["feats"].bfloat16(), batch["cam2img"], IMAGE_HW)
+    assert low.maps.dtype == torch.float32
+    torch.testing.assert_close(low.maps, sphere.maps, atol=0.05, rtol=0.02)
+    with pytest.raises(ValueError, match="sphere"):
+        branch.forward_level(0, **dict(batch, feats=batch["feats"][:1], cam2img=batch["cam2img"][:1],
+                                       lidar2cam=batch["lidar2cam"][:1], depth=batch["depth"][:1], guide=batch["guide"][:1],
+                                       bce_labels=batch["bce_labels"][:1]), sphere=sphere)

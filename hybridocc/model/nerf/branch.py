@@ -91,6 +91,8 @@ class NerfLevelOutput:
     def bce_occupancy(self) -> Tensor:
         """(Q,) occupancy probability 1 - exp(-sigma * s_l). For a stable BCE use the density directly:
         -log p = -log(-expm1(-x)), -log(1 - p) = x with x = sigma * s_l."""
+        if self.bce_sigma.numel() == 0:
+            return torch.zeros_like(self.bce_sigma)
         return density_to_occupancy(self.bce_sigma, self.voxel_size)
 
     def gaussian_distance(self) -> Tensor | None:
@@ -195,6 +197,19 @@ class NerfBranch(nn.Module):
             self.gaussian_heads = nn.ModuleList(GaussianHead(feat_dim, in_dim) for _ in range(num_fields))
 
     # ------------------------------------------------------------------------------ helpers
+    def build_sphere(self, feats: Tensor, cam2img: Tensor, image_hw: tuple[int, int]) -> SphericalFeatures:
+        """Sphere maps of feats (B, N, C, h, w) with this branch's margin, to pass to ``forward_level``
+        and ``propose`` of the same level (built once instead of twice)."""
+        return SphericalFeatures.build(feats, cam2img, image_hw, self.margin_deg)
+
+    def _sphere(self, sphere, feats, cam2img, image_hw) -> SphericalFeatures:
+        if sphere is None:
+            return self.build_sphere(feats, cam2img, image_hw)
+        b, n = feats.shape[:2]
+        if tuple(sphere.maps.shape[:3]) != (b, n, self.feat_channels + 1):
+            raise ValueError(f"NerfBranch: sphere maps {tuple(sphere.maps.shape)} do not match feats {tuple(feats.shape)}")
+        return sphere
+
     def field_for(self, level_idx: int) -> nn.Module:
         if not 0 <= level_idx < self.levels:
             raise ValueError(f"NerfBranch: level_idx must be in [0, {self.levels}), got {level_idx}")
@@ -278,6 +293,7 @@ class NerfBranch(nn.Module):
         grid: VoxelGrid | None = None,
         bce_labels: Tensor | None = None,
         generator: torch.Generator | None = None,
+        sphere: SphericalFeatures | None = None,
     ) -> NerfLevelOutput:
         """Render depth along LiDAR rays and evaluate BCE voxels at one level.
 
@@ -285,14 +301,15 @@ class NerfBranch(nn.Module):
         depth (B, N, H, W) sparse LiDAR z-depth (0 = none); guide (B, X', Y', Z') bool occupancy of the
         coarser level on guide_grid (occupancy-aware sampler; None = no guide, a random subset of the
         candidates); grid: this level's VoxelGrid (needed with bce_labels); bce_labels (B, X, Y, Z) int64
-        this level's labels (0 empty, 1..254 occupied, 255 ignore) or None (no BCE samples).
+        this level's labels (0 empty, 1..254 occupied, 255 ignore) or None (no BCE samples); sphere: the
+        result of ``build_sphere`` on the same inputs, to share it with ``propose`` (built here if None).
         """
         b, n = self._validate(feats, cam2img, lidar2cam, image_hw)
         if depth.shape != (b, n, int(image_hw[0]), int(image_hw[1])):
             raise ValueError(f"NerfBranch: depth must be ({b}, {n}, {image_hw[0]}, {image_hw[1]}), got {tuple(depth.shape)}")
         field = self.field_for(level_idx)
         dtype = feats.dtype if feats.dtype in (torch.float32, torch.float64) else torch.float32
-        sphere = SphericalFeatures.build(feats, cam2img, image_hw, self.margin_deg)
+        sphere = self._sphere(sphere, feats, cam2img, image_hw)
         jitter = self.training
 
         pixels, target, selected = self._select_rays(depth.to(dtype), generator)
@@ -377,6 +394,7 @@ class NerfBranch(nn.Module):
         lidar2cam: Tensor,
         image_hw: tuple[int, int],
         grid: VoxelGrid,
+        sphere: SphericalFeatures | None = None,
     ) -> Tensor:
         """Occupancy of every voxel of ``grid``: (B, X, Y, Z) float in [0, 1].
 
@@ -389,7 +407,7 @@ class NerfBranch(nn.Module):
         b, n = self._validate(feats, cam2img, lidar2cam, image_hw)
         field = self.field_for(level_idx)
         dtype = feats.dtype if feats.dtype in (torch.float32, torch.float64) else torch.float32
-        sphere = SphericalFeatures.build(feats, cam2img, image_hw, self.margin_deg)
+        sphere = self._sphere(sphere, feats, cam2img, image_hw)
         l2c = lidar2cam.to(dtype)
         s = _voxel_size(grid)
         num = grid.num_voxels

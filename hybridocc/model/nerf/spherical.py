@@ -98,6 +98,9 @@ class SphericalFeatures:
             sh = max((m.h_range[1] - m.h_range[0]) / (m.h_range[1] - m.h_range[0] - 2 * margin[1]) for m in mappings)
             sphere_hw = (max(1, round(h * sv)), max(1, round(w * sh)))
         hs, ws = (int(v) for v in sphere_hw)
+        # Resample in float32 at least: a bf16/fp16 sampling grid would be off by a fraction of a pixel.
+        if feats.dtype in (torch.float16, torch.bfloat16):
+            feats = feats.float()
         device, dtype = feats.device, feats.dtype
         dirs = torch.stack([_directions(m, (hs, ws)) for m in mappings]).to(device)  # (BN, Hs, Ws, 3) f64
         k = cam2img[..., :3, :3].reshape(b * n, 3, 3).to(device, torch.float64)
