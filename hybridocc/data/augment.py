@@ -71,56 +71,69 @@ def sample_photometric(
     )
 
 
+def _hsv_planar(rgb: np.ndarray) -> np.ndarray:
+    """(3, ...) float R, G, B planes -> (3, ...) H (degrees, [0, 360)), S ([0, 1]), V (= max channel)."""
+    r, g, b = rgb[0], rgb[1], rgb[2]
+    v = np.maximum(np.maximum(r, g), b)
+    c = v - np.minimum(np.minimum(r, g), b)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.where(v > 0, c / v, 0)
+        h = np.where(v == r, (g - b) / c, np.where(v == g, (b - r) / c + 2, (r - g) / c + 4))
+    h = np.where(c > 0, np.mod(h * 60, 360), 0)
+    return np.stack([h, s, v]).astype(rgb.dtype, copy=False)
+
+
+def _rgb_planar(hsv: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`_hsv_planar`. Channel n of (R, G, B) is V - V S clip(min(k, 4 - k), 0, 1) with
+    k = (n0 + H / 60) mod 6, n0 = 5, 3, 1 (H wrapped)."""
+    h6 = np.mod(hsv[0], 360) / 60
+    vs = hsv[2] * hsv[1]
+    out = np.empty_like(hsv)
+    for ch, n0 in enumerate((5, 3, 1)):
+        k = np.mod(n0 + h6, 6)
+        out[ch] = hsv[2] - vs * np.clip(np.minimum(k, 4 - k), 0, 1)
+    return out
+
+
+def _float_planes(arr) -> np.ndarray:
+    a = np.asarray(arr)
+    return np.moveaxis(a if a.dtype.kind == "f" else a.astype(np.float64), -1, 0)
+
+
 def rgb_to_hsv(rgb: np.ndarray) -> np.ndarray:
     """(..., 3) float RGB -> (..., 3) HSV with H in degrees [0, 360), S in [0, 1], V = max channel."""
-    r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
-    v = rgb.max(axis=-1)
-    c = v - rgb.min(axis=-1)
-    s = np.where(v > 0, c / np.where(v > 0, v, 1), 0.0)
-    safe_c = np.where(c > 0, c, 1)
-    h = np.where(v == r, (g - b) / safe_c, np.where(v == g, 2.0 + (b - r) / safe_c, 4.0 + (r - g) / safe_c))
-    h = np.where(c > 0, (h * 60.0) % 360.0, 0.0)
-    return np.stack([h, s, v], axis=-1)
+    return np.moveaxis(_hsv_planar(_float_planes(rgb)), 0, -1)
 
 
 def hsv_to_rgb(hsv: np.ndarray) -> np.ndarray:
     """Inverse of :func:`rgb_to_hsv` (H in degrees, any value; wrapped)."""
-    h = (hsv[..., 0] % 360.0) / 60.0
-    s, v = hsv[..., 1], hsv[..., 2]
-    c = v * s
-    x = c * (1 - np.abs(h % 2 - 1))
-    m = v - c
-    sector = np.floor(h).astype(np.int64) % 6
-    zero = np.zeros_like(c)
-    table = [(c, x, zero), (x, c, zero), (zero, c, x), (zero, x, c), (x, zero, c), (c, zero, x)]
-    out = np.zeros(hsv.shape, dtype=np.float64)
-    for k, (rr, gg, bb) in enumerate(table):
-        sel = sector == k
-        out[..., 0] = np.where(sel, rr, out[..., 0])
-        out[..., 1] = np.where(sel, gg, out[..., 1])
-        out[..., 2] = np.where(sel, bb, out[..., 2])
-    return out + m[..., None]
+    return np.moveaxis(_rgb_planar(_float_planes(hsv)), 0, -1)
+
+
+def _photometric_planar(img: np.ndarray, params: PhotometricParams) -> np.ndarray:
+    """img (3, H, W) float32 RGB planes 0..255 -> distorted (3, H, W) float32 clipped to [0, 255]."""
+    if params.brightness is not None:
+        img = img + np.float32(params.brightness)
+    if params.contrast is not None and params.contrast_first:
+        img = img * np.float32(params.contrast)
+    if params.saturation is not None or params.hue is not None:
+        hsv = _hsv_planar(img)
+        if params.saturation is not None:
+            hsv[1] *= np.float32(params.saturation)
+        if params.hue is not None:
+            hsv[0] = np.mod(hsv[0] + np.float32(params.hue), 360)
+        img = _rgb_planar(hsv)
+    if params.contrast is not None and not params.contrast_first:
+        img = img * np.float32(params.contrast)
+    if params.channel_order is not None:
+        img = img[list(params.channel_order)]
+    return np.clip(img, 0, 255).astype(np.float32, copy=False)
 
 
 def apply_photometric(image: np.ndarray, params: PhotometricParams) -> np.ndarray:
-    """image (H, W, 3) float or uint8 (0..255) -> distorted float32 (H, W, 3), clipped to [0, 255]."""
-    img = np.asarray(image, dtype=np.float64)
-    if params.brightness is not None:
-        img = img + params.brightness
-    if params.contrast is not None and params.contrast_first:
-        img = img * params.contrast
-    if params.saturation is not None or params.hue is not None:
-        hsv = rgb_to_hsv(img)
-        if params.saturation is not None:
-            hsv[..., 1] = hsv[..., 1] * params.saturation
-        if params.hue is not None:
-            hsv[..., 0] = (hsv[..., 0] + params.hue) % 360.0
-        img = hsv_to_rgb(hsv)
-    if params.contrast is not None and not params.contrast_first:
-        img = img * params.contrast
-    if params.channel_order is not None:
-        img = img[..., list(params.channel_order)]
-    return np.clip(img, 0.0, 255.0).astype(np.float32)
+    """image (H, W, 3) float or uint8 RGB (0..255) -> distorted float32 (H, W, 3), clipped to [0, 255]."""
+    planes = np.ascontiguousarray(np.moveaxis(np.asarray(image, dtype=np.float32), -1, 0))
+    return np.ascontiguousarray(np.moveaxis(_photometric_planar(planes, params), 0, -1))
 
 
 # -------------------------------------------------------------------------------------- geometry
@@ -180,19 +193,30 @@ def pad_to_multiple(chw: Tensor, divisor: int) -> Tensor:
     return out
 
 
-def normalize(image: np.ndarray, mean, std, to_rgb: bool) -> np.ndarray:
-    """RGB (H, W, 3) 0..255 -> (H, W, 3) float32 ((x - mean) / std), channels RGB if to_rgb else BGR.
-    mean/std are given in the output channel order."""
+def _check_mean_std(mean, std) -> tuple[np.ndarray, np.ndarray]:
     mean_a = np.asarray(mean, dtype=np.float64).reshape(-1)
     std_a = np.asarray(std, dtype=np.float64).reshape(-1)
     if mean_a.shape != (3,) or std_a.shape != (3,):
         raise ValueError(f"normalize: mean and std need 3 values, got {mean_a.tolist()}, {std_a.tolist()}")
     if (std_a <= 0).any():
         raise ValueError(f"normalize: std must be > 0, got {std_a.tolist()}")
-    img = np.asarray(image, dtype=np.float64)
+    return mean_a, std_a
+
+
+def _normalize_planar(planes: np.ndarray, mean, std, to_rgb: bool) -> np.ndarray:
+    """(3, H, W) RGB 0..255 -> (3, H, W) float32 (x - mean) / std, RGB if to_rgb else BGR order."""
+    mean_a, std_a = _check_mean_std(mean, std)
     if not to_rgb:
-        img = img[..., ::-1]
-    return ((img - mean_a) / std_a).astype(np.float32)
+        planes = planes[::-1]
+    scale = (1.0 / std_a).astype(np.float32)[:, None, None]
+    return (planes.astype(np.float32, copy=False) - mean_a.astype(np.float32)[:, None, None]) * scale
+
+
+def normalize(image: np.ndarray, mean, std, to_rgb: bool) -> np.ndarray:
+    """RGB (H, W, 3) 0..255 -> (H, W, 3) float32 ((x - mean) / std), channels RGB if to_rgb else BGR.
+    mean/std are given in the output channel order."""
+    planes = np.moveaxis(np.asarray(image, dtype=np.float32), -1, 0)
+    return np.ascontiguousarray(np.moveaxis(_normalize_planar(planes, mean, std, to_rgb), 0, -1))
 
 
 class PreparedImage(NamedTuple):
@@ -251,7 +275,9 @@ def prepare_image(
     if flip:
         img = img[:, ::-1]
     m = pixel_transform_matrix(scale=(sx, sy), shift=(-sx * left, -sy * top), flip_width=float(w2) if flip else None)
-    pixels = apply_photometric(img, photometric) if photometric is not None else img
-    chw = torch.from_numpy(np.ascontiguousarray(normalize(pixels, mean, std, to_rgb).transpose(2, 0, 1)))
+    planes = np.ascontiguousarray(img.transpose(2, 0, 1), dtype=np.float32)  # (3, H, W) RGB
+    if photometric is not None:
+        planes = _photometric_planar(planes, photometric)
+    chw = torch.from_numpy(np.ascontiguousarray(_normalize_planar(planes, mean, std, to_rgb)))
     chw = pad_to_multiple(chw, pad_divisor)
     return PreparedImage(chw, m @ k, (int(chw.shape[1]), int(chw.shape[2])), (int(h2), int(w2)))
