@@ -57,23 +57,49 @@
              label: new Uint8Array(buf, 3 * n * cb, n), faces: new Uint8Array(buf, 3 * n * cb + n, n) };
   }
 
-  // Vertex layout, 16 bytes: uint16 x, y, z, pad (voxel-corner units) | uint8 r, g, b, a | uint8 u, v, 0, 0
+  var SHADE = FACE_NORMALS.map(function (nrm) { return 0.42 + 0.58 * Math.max(0, dot(nrm, LIGHT)); });
+  function shaded(label, f) {
+    var rgb = D.colors[label], s = SHADE[f];
+    return [Math.min(255, rgb[0] * s), Math.min(255, rgb[1] * s), Math.min(255, rgb[2] * s)];
+  }
+
+  // Instanced path (ANGLE_instanced_arrays): one instance per exposed face, grouped by face direction,
+  // 12 bytes each: uint16 x, y, z, pad (voxel index) | uint8 r, g, b, 255 (colour shaded for that face).
+  function buildInstances(vol) {
+    var v = decode(vol), n = vol.n, count = [0, 0, 0, 0, 0, 0], i, f;
+    for (i = 0; i < n; i++) for (f = 0; f < 6; f++) if (v.faces[i] & (1 << f)) count[f]++;
+    var start = [0], total = 0;
+    for (f = 0; f < 6; f++) { start[f] = total; total += count[f]; }
+    var buf = new ArrayBuffer(Math.max(1, total) * 12), u16 = new Uint16Array(buf), u8 = new Uint8Array(buf);
+    var k = start.slice();
+    for (i = 0; i < n; i++) {
+      for (f = 0; f < 6; f++) {
+        if (!(v.faces[i] & (1 << f))) continue;
+        var j = k[f]++, c = shaded(v.label[i], f);
+        u16[j * 6] = v.x[i]; u16[j * 6 + 1] = v.y[i]; u16[j * 6 + 2] = v.z[i];
+        u8[j * 12 + 8] = c[0]; u8[j * 12 + 9] = c[1]; u8[j * 12 + 10] = c[2]; u8[j * 12 + 11] = 255;
+      }
+    }
+    return { data: buf, count: count, start: start, voxels: n };
+  }
+
+  // Batched fallback: 6 vertices per exposed face, 20 bytes each: uint16 voxel x, y, z, pad |
+  // uint8 r, g, b, 255 | uint8 corner x, y, z, 0 | uint8 u, v (0 or 255), 0, 0.
   function buildMesh(vol) {
     var v = decode(vol), n = vol.n, nf = 0, i, f;
     for (i = 0; i < n; i++) for (f = 0; f < 6; f++) if (v.faces[i] & (1 << f)) nf++;
-    var buf = new ArrayBuffer(nf * 6 * 16), u16 = new Uint16Array(buf), u8 = new Uint8Array(buf);
-    var shade = FACE_NORMALS.map(function (nrm) { return 0.42 + 0.58 * Math.max(0, dot(nrm, LIGHT)); });
+    var buf = new ArrayBuffer(Math.max(1, nf) * 6 * 20), u16 = new Uint16Array(buf), u8 = new Uint8Array(buf);
     var k = 0;
     for (i = 0; i < n; i++) {
-      var rgb = D.colors[v.label[i]], px = v.x[i], py = v.y[i], pz = v.z[i];
       for (f = 0; f < 6; f++) {
         if (!(v.faces[i] & (1 << f))) continue;
-        var s = shade[f], r = Math.min(255, rgb[0] * s), g = Math.min(255, rgb[1] * s), b = Math.min(255, rgb[2] * s);
+        var c = shaded(v.label[i], f);
         for (var t = 0; t < 6; t++) {
-          var c = FACE_CORNERS[f][TRI[t]], uv = CORNER_UV[TRI[t]];
-          u16[k * 8] = px + c[0]; u16[k * 8 + 1] = py + c[1]; u16[k * 8 + 2] = pz + c[2];
-          var o = k * 16 + 8;
-          u8[o] = r; u8[o + 1] = g; u8[o + 2] = b; u8[o + 3] = 255; u8[o + 4] = uv[0]; u8[o + 5] = uv[1];
+          var cn = FACE_CORNERS[f][TRI[t]], uv = CORNER_UV[TRI[t]], o = k * 20;
+          u16[k * 10] = v.x[i]; u16[k * 10 + 1] = v.y[i]; u16[k * 10 + 2] = v.z[i];
+          u8[o + 8] = c[0]; u8[o + 9] = c[1]; u8[o + 10] = c[2]; u8[o + 11] = 255;
+          u8[o + 12] = cn[0]; u8[o + 13] = cn[1]; u8[o + 14] = cn[2];
+          u8[o + 16] = uv[0]; u8[o + 17] = uv[1];
           k++;
         }
       }
@@ -86,13 +112,15 @@
   var gl = canvas.getContext("webgl", { preserveDrawingBuffer: true, antialias: true }) ||
            canvas.getContext("experimental-webgl", { preserveDrawingBuffer: true });
   if (!gl) { fail("WebGL is not available in this browser"); return; }
+  var inst = /[?&#]batched\b/.test(window.location.href) ? null : gl.getExtension("ANGLE_instanced_arrays");
 
-  // Edges (darkened face borders) fade out where a voxel spans few pixels, to avoid moire far away.
-  var VS = "attribute vec3 a_pos; attribute vec3 a_col; attribute vec2 a_uv;" +
+  // Position = origin + (voxel + corner) * size + offset. Edges (darkened face borders) fade out where a
+  // voxel spans few pixels, to avoid moire far away.
+  var VS = "attribute vec3 a_corner; attribute vec2 a_uv; attribute vec3 a_voxel; attribute vec3 a_col;" +
     "uniform mat4 u_mvp; uniform vec3 u_origin; uniform vec3 u_size; uniform vec3 u_offset;" +
     "uniform float u_edge; uniform float u_pxPerUnit;" +
     "varying vec3 v_col; varying vec2 v_uv; varying float v_edge;" +
-    "void main() { vec3 p = u_origin + a_pos * u_size + u_offset; gl_Position = u_mvp * vec4(p, 1.0);" +
+    "void main() { vec3 p = u_origin + (a_voxel + a_corner) * u_size + u_offset; gl_Position = u_mvp * vec4(p, 1.0);" +
     "  v_col = a_col; v_uv = a_uv; v_edge = u_edge * smoothstep(5.0, 14.0, u_pxPerUnit / max(gl_Position.w, 1e-3)); }";
   var FS = "precision mediump float; varying vec3 v_col; varying vec2 v_uv; varying float v_edge;" +
     "void main() { vec2 e = min(v_uv, 1.0 - v_uv); float d = min(e.x, e.y);" +
@@ -107,21 +135,31 @@
   var prog = gl.createProgram();
   gl.attachShader(prog, shader(gl.VERTEX_SHADER, VS));
   gl.attachShader(prog, shader(gl.FRAGMENT_SHADER, FS));
+  var A = { corner: 0, uv: 1, voxel: 2, col: 3 };  // attribute 0 is never instanced
+  Object.keys(A).forEach(function (k) { gl.bindAttribLocation(prog, A[k], "a_" + k); });
   gl.linkProgram(prog);
   if (!gl.getProgramParameter(prog, gl.LINK_STATUS)) throw new Error("link: " + gl.getProgramInfoLog(prog));
   gl.useProgram(prog);
-  var A = { pos: gl.getAttribLocation(prog, "a_pos"), col: gl.getAttribLocation(prog, "a_col"),
-            uv: gl.getAttribLocation(prog, "a_uv") };
   var U = {};
   ["u_mvp", "u_origin", "u_size", "u_offset", "u_edge", "u_pxPerUnit"].forEach(function (n) { U[n] = gl.getUniformLocation(prog, n); });
-  [A.pos, A.col, A.uv].forEach(function (l) { gl.enableVertexAttribArray(l); });
+  [A.corner, A.uv, A.voxel, A.col].forEach(function (l) { gl.enableVertexAttribArray(l); });
   gl.enable(gl.DEPTH_TEST);
   gl.clearColor(0.114, 0.125, 0.149, 1);
+
+  // Face templates for the instanced path: per face direction 6 vertices of (corner xyz, uv) floats.
+  var tmpl = new Float32Array(6 * 6 * 5);
+  for (var tf = 0; tf < 6; tf++) for (var tt = 0; tt < 6; tt++) {
+    var tc = FACE_CORNERS[tf][TRI[tt]], tuv = CORNER_UV[TRI[tt]];
+    tmpl.set([tc[0], tc[1], tc[2], tuv[0] / 255, tuv[1] / 255], (tf * 6 + tt) * 5);
+  }
+  var tmplBuf = gl.createBuffer();
+  gl.bindBuffer(gl.ARRAY_BUFFER, tmplBuf);
+  gl.bufferData(gl.ARRAY_BUFFER, tmpl, gl.STATIC_DRAW);
 
   var meshes = D.volumes.map(function () { return null; });
   function mesh(i) {
     if (!meshes[i]) {
-      var m = buildMesh(D.volumes[i]);
+      var m = inst ? buildInstances(D.volumes[i]) : buildMesh(D.volumes[i]);
       m.buffer = gl.createBuffer();
       gl.bindBuffer(gl.ARRAY_BUFFER, m.buffer);
       gl.bufferData(gl.ARRAY_BUFFER, m.data, gl.STATIC_DRAW);
@@ -130,16 +168,50 @@
     }
     return meshes[i];
   }
+  function drawMesh(m) {
+    if (inst) {
+      for (var f = 0; f < 6; f++) {
+        if (!m.count[f]) continue;
+        gl.bindBuffer(gl.ARRAY_BUFFER, tmplBuf);
+        gl.vertexAttribPointer(A.corner, 3, gl.FLOAT, false, 20, f * 6 * 20);
+        gl.vertexAttribPointer(A.uv, 2, gl.FLOAT, false, 20, f * 6 * 20 + 12);
+        gl.bindBuffer(gl.ARRAY_BUFFER, m.buffer);
+        gl.vertexAttribPointer(A.voxel, 3, gl.UNSIGNED_SHORT, false, 12, m.start[f] * 12);
+        gl.vertexAttribPointer(A.col, 3, gl.UNSIGNED_BYTE, true, 12, m.start[f] * 12 + 8);
+        inst.vertexAttribDivisorANGLE(A.voxel, 1);
+        inst.vertexAttribDivisorANGLE(A.col, 1);
+        inst.drawArraysInstancedANGLE(gl.TRIANGLES, 0, 6, m.count[f]);
+      }
+      inst.vertexAttribDivisorANGLE(A.voxel, 0);
+      inst.vertexAttribDivisorANGLE(A.col, 0);
+    } else if (m.vertices > 0) {
+      gl.bindBuffer(gl.ARRAY_BUFFER, m.buffer);
+      gl.vertexAttribPointer(A.voxel, 3, gl.UNSIGNED_SHORT, false, 20, 0);
+      gl.vertexAttribPointer(A.col, 3, gl.UNSIGNED_BYTE, true, 20, 8);
+      gl.vertexAttribPointer(A.corner, 3, gl.UNSIGNED_BYTE, false, 20, 12);
+      gl.vertexAttribPointer(A.uv, 2, gl.UNSIGNED_BYTE, true, 20, 16);
+      gl.drawArrays(gl.TRIANGLES, 0, m.vertices);
+    }
+  }
 
-  // Ego marker: a flat arrow at the frame origin pointing forward (float positions in metres).
+  // Ego marker: a flat arrow at the frame origin pointing forward, 11 floats per vertex
+  // (corner xyz in metres, uv, voxel = 0, colour).
   var fwd = D.forward === "x" ? [1, 0] : [0, 1], side = [fwd[1], -fwd[0]];
   function xy(a, b) { return [a * fwd[0] + b * side[0], a * fwd[1] + b * side[1]]; }
   var ego = [xy(2.0, 0), xy(-1.0, 1.1), xy(-1.0, -1.1)];
-  var egoData = new Float32Array(3 * 8);
-  ego.forEach(function (p, j) { egoData.set([p[0], p[1], 0.05, 1.0, 1.0, 1.0, 0.5, 0.5], j * 8); });
+  var egoData = new Float32Array(3 * 11);
+  ego.forEach(function (p, j) { egoData.set([p[0], p[1], 0.05, 0.5, 0.5, 0, 0, 0, 1, 1, 1], j * 11); });
   var egoBuf = gl.createBuffer();
   gl.bindBuffer(gl.ARRAY_BUFFER, egoBuf);
   gl.bufferData(gl.ARRAY_BUFFER, egoData, gl.STATIC_DRAW);
+  function drawEgo() {
+    gl.bindBuffer(gl.ARRAY_BUFFER, egoBuf);
+    gl.vertexAttribPointer(A.corner, 3, gl.FLOAT, false, 44, 0);
+    gl.vertexAttribPointer(A.uv, 2, gl.FLOAT, false, 44, 12);
+    gl.vertexAttribPointer(A.voxel, 3, gl.FLOAT, false, 44, 20);
+    gl.vertexAttribPointer(A.col, 3, gl.FLOAT, false, 44, 32);
+    gl.drawArrays(gl.TRIANGLES, 0, 3);
+  }
   var lo = D.origin, ext = [0, 1, 2].map(function (a) { return D.shape[a] * D.voxelSize[a]; });
   var egoInside = lo[0] <= 0 && 0 <= lo[0] + ext[0] && lo[1] <= 0 && 0 <= lo[1] + ext[1];
 
@@ -181,22 +253,12 @@
       gl.uniform3fv(U.u_origin, D.origin);
       gl.uniform3fv(U.u_size, D.voxelSize);
       gl.uniform3fv(U.u_offset, off);
-      if (m.vertices > 0) {
-        gl.bindBuffer(gl.ARRAY_BUFFER, m.buffer);
-        gl.vertexAttribPointer(A.pos, 3, gl.UNSIGNED_SHORT, false, 16, 0);
-        gl.vertexAttribPointer(A.col, 3, gl.UNSIGNED_BYTE, true, 16, 8);
-        gl.vertexAttribPointer(A.uv, 2, gl.UNSIGNED_BYTE, true, 16, 12);
-        gl.drawArrays(gl.TRIANGLES, 0, m.vertices);
-      }
+      drawMesh(m);
       drawn += m.voxels;
       if (egoInside) {
         gl.uniform3fv(U.u_origin, [0, 0, lo[2] + ext[2] * 0.5]);
         gl.uniform3fv(U.u_size, [1, 1, 1]);
-        gl.bindBuffer(gl.ARRAY_BUFFER, egoBuf);
-        gl.vertexAttribPointer(A.pos, 3, gl.FLOAT, false, 32, 0);
-        gl.vertexAttribPointer(A.col, 3, gl.FLOAT, false, 32, 12);
-        gl.vertexAttribPointer(A.uv, 2, gl.FLOAT, false, 32, 24);
-        gl.drawArrays(gl.TRIANGLES, 0, 3);
+        drawEgo();
       }
     });
     return drawn;
@@ -299,5 +361,6 @@
   if (glErr !== gl.NO_ERROR) { fail("WebGL error " + glErr); return; }
   window.__voxelCount = count;
   window.__viewerReady = true;
+  window.__viewerMode = statusEl.dataset.mode = inst ? "instanced" : "batched";
   statusEl.textContent = "ok " + count + " voxels";
 })();

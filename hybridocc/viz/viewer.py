@@ -7,6 +7,9 @@ culling), classCounts, coordBytes (1 or 2) and data = base64 of the little-endia
 ``x[n], y[n], z[n]`` (uint8 or uint16), ``label[n]`` (uint8), ``faces[n]`` (uint8 bit f set = face f
 exposed; faces -x, +x, -y, +y, -z, +z). Only exposed faces are meshed; a voxel whose 6 neighbours are all
 drawn has no exposed face and is left out (hidden-voxel culling). Drawn = label neither 0 nor 255.
+The page (viewer.js) draws one instance per exposed face (ANGLE_instanced_arrays, 12 bytes a face) and
+falls back to a batched triangle buffer without the extension (or with ``#batched`` in the URL); ``#view=N``
+opens view N (1-based: the volumes, then "Side by side"). Keys: 1-9 views, e edges, h hide the panel.
 
 ``viz_main`` is what ``hybridocc viz`` calls.
 """

@@ -4,6 +4,7 @@ is not a flat background. Skipped, with the reason, where no Chromium is install
 
 from __future__ import annotations
 
+import json
 import re
 import shutil
 import subprocess
@@ -42,11 +43,14 @@ def run_browser(browser: str, gl_flags: list[str], profile: Path, action: list[s
     return done.stdout
 
 
-def page_status(browser: str, gl_flags: list[str], profile: Path, url: str) -> str:
+def page_status(browser: str, gl_flags: list[str], profile: Path, url: str, mode: str | None = None) -> str:
+    """Text of <pre id="status"> after the page ran; checks its data-mode (rendering path) when given."""
     dom = run_browser(browser, gl_flags, profile, ["--dump-dom"], url)
-    found = re.search(r'<pre id="status"[^>]*>(.*?)</pre>', dom, re.S)
+    found = re.search(r'<pre id="status"([^>]*)>(.*?)</pre>', dom, re.S)
     assert found, f"no status element in the dumped DOM: {dom[:500]!r}"
-    return found.group(1).strip()
+    if mode is not None and found.group(2).startswith("ok"):
+        assert f'data-mode="{mode}"' in found.group(1), found.group(0)
+    return found.group(2).strip()
 
 
 def scene() -> tuple[np.ndarray, np.ndarray]:
@@ -67,8 +71,6 @@ def test_viewer_renders_in_headless_chromium(tmp_path):
     gt, pred = scene()
     html = write_html_viewer(tmp_path / "viewer.html", {"GT": gt, "Prediction": pred}, (0.5, 0.5, 0.5),
                              (-15, -15, -3), title="browser test")
-    import json
-
     blob = re.search(r'id="viewer-data">(.*?)</script>', html.read_text(), re.S).group(1)
     counts = [v["n"] for v in json.loads(blob)["volumes"]]
     url = html.resolve().as_uri()
@@ -81,14 +83,21 @@ def test_viewer_renders_in_headless_chromium(tmp_path):
         if NO_WEBGL in status:
             pytest.skip(f"{browser} has no software WebGL (SwiftShader) here: {status}")
     assert status == f"ok {counts[0]} voxels", status
-    both = page_status(browser, gl_flags, tmp_path / "profile", url + "#view=3")  # side by side
+    both = page_status(browser, gl_flags, tmp_path / "profile", url + "#view=3", mode="instanced")  # side by side
     assert both == f"ok {sum(counts)} voxels", both
+    batched = page_status(browser, gl_flags, tmp_path / "profile", url + "#view=2&batched", mode="batched")
+    assert batched == f"ok {counts[1]} voxels", batched
 
-    shot = tmp_path / "shot.png"
-    run_browser(browser, gl_flags, tmp_path / "profile", [f"--screenshot={shot}"], url)
-    assert shot.is_file(), "chromium wrote no screenshot"
-    with Image.open(shot) as im:
-        rgb = np.asarray(im.convert("RGB"))
+    shot, shots = tmp_path / "shot.png", []
+    for suffix in ("", "#batched"):  # both rendering paths must draw the same picture
+        shot.unlink(missing_ok=True)
+        run_browser(browser, gl_flags, tmp_path / "profile", [f"--screenshot={shot}"], url + suffix)
+        assert shot.is_file(), "chromium wrote no screenshot"
+        with Image.open(shot) as im:
+            shots.append(np.asarray(im.convert("RGB")))
+    rgb = shots[0]
+    differs = (np.abs(shots[0].astype(int) - shots[1].astype(int)).sum(-1) > 30).mean()
+    assert differs < 0.01, f"instanced and batched renderings differ on {differs:.1%} of the pixels"
     assert rgb.shape[:2] == (600, 800)
     canvas = rgb[:, 320:]  # right of the overlay panel: only the WebGL canvas
     background = np.array([29, 32, 38])  # the page's clear colour
