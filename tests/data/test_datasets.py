@@ -409,3 +409,23 @@ def test_build_dataset_maps_config(tmp_path: Path, fixtures_dir: Path) -> None:
         build_dataset(kitti, "train", str(kroot))
     with pytest.raises(ValueError, match="split"):
         build_dataset(cfg, "test", str(tmp_path))
+
+
+# ------------------------------------------------------------------------------------- synthetic
+def test_synthetic_benchmark_through_loader(tmp_path: Path) -> None:
+    """hybridocc synth output is read by the nuScenes loader with no special case."""
+    synth = pytest.importorskip("hybridocc.synth")
+    synth.generate_dataset(tmp_path, num_train=2, num_val=0, seed=0, progress=False)
+    cfg = load_config("synthetic")
+    ds = build_dataset(cfg, "train", str(tmp_path))
+    assert type(ds) is NuScenesOccDataset and len(ds) == 2
+    (batch,) = list(build_loader(ds, batch_size=2, shuffle=False, num_workers=0, seed=0))
+    assert batch.images.shape == (2, 6, 3, 96, 160) and batch.image_hw == (96, 160)
+    assert batch.depth.shape == (2, 6, 96, 160) and batch.voxels.shape == (2, 64, 64, 8)
+    assert batch.voxels.dtype == torch.int64 and int(batch.voxels.max()) <= 16
+    assert torch.all(batch.depth[:, :, 90:] == 0)  # the padded rows
+    counts = (batch.depth > 0).flatten(2).sum(-1)
+    assert int(counts.min()) > 300, counts.tolist()  # every camera sees the simulated LiDAR
+    vals = batch.depth[batch.depth > 0]
+    assert float(vals.min()) >= 0.1 and float(vals.max()) <= cfg.data.depth_max
+    assert 0 < float((batch.voxels > 0).float().mean()) < 0.5
