@@ -316,7 +316,7 @@ def test_semantickitti_real_scan(fixtures_dir: Path) -> None:
     assert s.images.shape == (1, 3, 370, 1220) and s.depth.shape == (1, 370, 1220)
     assert s.voxels is None and s.meta.token == "08/000000" and s.meta.original_hw == (370, 1226)
     vals = s.depth[s.depth > 0]
-    # measured: 18,000+ pixels, depth 2.9 .. 51.2 m, median ~12 m
+    # measured: 18,662 pixels with depth, 5.1 .. 51.1 m, median 13.6 m
     assert vals.numel() > 10_000
     assert float(vals.min()) >= 0.1 and float(vals.max()) <= 51.2 and 4.0 < float(vals.median()) < 25.0
     # K = P2[:3, :3]; velo2cam2 shifts Tr by P2[0, 3] / fx along x
