@@ -58,7 +58,7 @@ def test_real_keyframe_depth_is_plausible(keyframe, full_res) -> None:
     assert keyframe["points"].shape == (34688, 5)
     assert full_res.shape == (6, 900, 1600) and full_res.dtype == torch.float32
     counts = [int((d > 0).sum()) for d in full_res]
-    # measured: 3057 3075 3704 4787 4097 3335 (22,055 of 34,688 points land in some camera)
+    # measured: 3057 3075 3704 4787 4097 3335 pixels (22,055 in all; 20,113 of the 34,688 points are seen by >= 1 camera)
     assert all(c > 1000 for c in counts), counts
     assert 15_000 < sum(counts) < 34_688
     for d in full_res:
