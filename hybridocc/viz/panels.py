@@ -163,7 +163,7 @@ def _add_legend(fig: Figure, handles: list[Patch], ncol: int = 6) -> None:
                    frameon=False)
 
 
-def _draw_bev_pair(fig: Figure, axes, gt, pred, dataset: str, grid: VoxelGrid | None) -> list[np.ndarray]:
+def _draw_bev_pair(axes, gt, pred, dataset: str, grid: VoxelGrid | None) -> list[np.ndarray]:
     """Draws pred (and GT to its left when given) into ``axes``; returns the volumes drawn."""
     pred_v = as_label_volume(pred, "pred")
     vols = [pred_v]
@@ -190,7 +190,7 @@ def save_bev_comparison(path: str | os.PathLike, gt, pred, dataset: str = "nusce
     n = 1 if gt is None else 2
     fig = Figure(figsize=(5.2 * n + 0.4, 6.4), dpi=_DPI, layout="constrained")
     axes = fig.subplots(1, n, squeeze=False)[0]
-    vols = _draw_bev_pair(fig, axes, gt, pred, dataset, grid)
+    vols = _draw_bev_pair(axes, gt, pred, dataset, grid)
     _add_legend(fig, _legend_handles(vols, dataset), ncol=4 * n)
     if title:
         fig.suptitle(title, fontsize=12)
@@ -429,7 +429,7 @@ def save_scene_panel(path: str | os.PathLike, images: Sequence, names: Sequence[
         axes = [fig.add_subplot(bottom[0, 0]), fig.add_subplot(bottom[0, 1])]
     else:
         axes = [fig.add_subplot(outer[1].subgridspec(1, 4)[0, 1:3])]
-    vols = _draw_bev_pair(fig, axes, gt, pred, dataset, grid)
+    vols = _draw_bev_pair(axes, gt, pred, dataset, grid)
     _add_legend(fig, _legend_handles(vols, dataset), ncol=8)
     if title:
         fig.suptitle(title, fontsize=13)

@@ -190,6 +190,7 @@ def test_scene_panel(tmp_path, fixtures_dir):
     pred = gt.copy()
     pred[60:70, 90:100, 3:5] = 4
     read_png(save_scene_panel(tmp_path / "scene.png", images, names, gt, pred, "nuscenes", title="demo"))
+    read_png(save_scene_panel(tmp_path / "pred.png", images[:3], names[:3], None, pred[::4, ::4], "nuscenes"))
     no_temp_files(tmp_path)
 
 
