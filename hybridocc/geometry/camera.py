@@ -81,10 +81,11 @@ def image_transform_matrix(
     x0, y0 = crop
     m = np.eye(4)
     m[0, 0], m[1, 1] = sx, sy
-    m[0, 3], m[1, 3] = -x0, -y0
+    # lidar2img rows give (u*d, v*d, d, 1): a pixel offset multiplies the depth row (column 2), not column 3.
+    m[0, 2], m[1, 2] = -x0, -y0
     if flip_width is not None:
         f = np.eye(4)
-        f[0, 0], f[0, 3] = -1.0, float(flip_width)
+        f[0, 0], f[0, 2] = -1.0, float(flip_width)
         m = f @ m
     return m
 
