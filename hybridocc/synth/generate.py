@@ -20,6 +20,7 @@ import hashlib
 import json
 import multiprocessing
 import os
+import pickle
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -306,7 +307,9 @@ def generate_dataset(
     freqs = {CLASS_NAMES[c]: float(counts[c]) / float(counts.sum()) for c in range(NUM_CLASSES)}
     total_bytes = sum(r.num_bytes for r in results)
     for split in SPLITS:
-        records = [r.record for r in results if r.split == split]
+        # A pickle round trip gives every record the same object-sharing structure whether it was built
+        # here or in a worker (pickle memoises shared objects, so sharing changes the pkl's bytes).
+        records = [pickle.loads(pickle.dumps(r.record, protocol=4)) for r in results if r.split == split]
         path = out / f"infos_{split}.pkl"
         write_legacy_infos(path, records, metadata={
             "version": f"hybridocc-synth-v{SYNTH_VERSION}", "split": split, "seed": int(seed),

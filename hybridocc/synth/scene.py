@@ -195,10 +195,28 @@ class Road:
 
 
 @dataclass(frozen=True)
+class Patch:
+    """A rectangle of one ground class (parking lot = driveable_surface, plaza = other_flat).
+    center (x, y), half extents (along yaw, across), yaw radians."""
+
+    center: tuple[float, float]
+    half: tuple[float, float]
+    yaw: float
+    cls: int
+
+    def contains(self, xy: np.ndarray) -> np.ndarray:
+        x, y = xy[..., 0] - self.center[0], xy[..., 1] - self.center[1]
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        return (np.abs(c * x + s * y) < self.half[0]) & (np.abs(-s * x + c * y) < self.half[1])
+
+
+@dataclass(frozen=True)
 class GroundLayout:
-    """The ground plane's class map: a union of roads; everything else is terrain."""
+    """The ground plane's class map, by increasing precedence: terrain everywhere, sidewalks along the
+    roads, patches, roads (with optional medians of other_flat)."""
 
     roads: tuple[Road, ...]
+    patches: tuple[Patch, ...] = ()
 
     def _road_terms(self, xy: np.ndarray):
         lats, ss, dists = [], [], []
@@ -220,6 +238,8 @@ class GroundLayout:
         any_road = np.logical_or.reduce(in_road)
         side = np.logical_or.reduce([d < r.sidewalk_width for d, r in zip(dists, self.roads)])
         out[side & ~any_road] = SIDEWALK
+        for patch in self.patches:
+            out[patch.contains(xy)] = patch.cls
         out[any_road] = DRIVEABLE_SURFACE
         for i, r in enumerate(self.roads):
             if r.median_width <= 0:
@@ -275,6 +295,8 @@ class _Style:
     building_gap: tuple[float, float]
     block_skip: float
     backfill: float           # extra (second-row) buildings per 1000 m^2 of extent
+    parking_p: float          # probability of a parking lot (per road side)
+    plaza_p: float            # probability of an other_flat plaza (per road side)
     street_tree_p: float
     tree_density: float       # trees per 100 m^2 of free terrain (attempts)
     bush_density: float
@@ -286,12 +308,12 @@ class _Style:
 
 
 STYLES = {
-    "urban": _Style((8, 22), (8, 18), (7, 22), (0.0, 2.0), (0.0, 3.0), 0.1, 1.2, 0.35, 0.08, 0.05,
-                    (3, 18), 0.55, 1 / 8, 0.15, 0.1),
-    "suburban": _Style((6, 12), (6, 12), (3.5, 8), (3.0, 9.0), (4.0, 12.0), 0.25, 0.6, 0.7, 0.3, 0.3,
-                       (6, 35), 0.4, 1 / 25, 0.35, 0.35),
-    "open": _Style((6, 16), (6, 16), (3.0, 6.5), (5.0, 18.0), (15.0, 40.0), 0.5, 0.25, 0.45, 0.6, 0.5,
-                   (12, 60), 0.1, 1 / 60, 0.15, 0.25),
+    "urban": _Style((8, 22), (8, 16), (7, 22), (0.5, 3.0), (0.0, 4.0), 0.15, 0.4, 0.15, 0.12, 0.35, 0.08,
+                    0.05, (3, 18), 0.55, 1 / 8, 0.15, 0.1),
+    "suburban": _Style((6, 12), (6, 11), (3.5, 8), (3.0, 9.0), (4.0, 12.0), 0.3, 0.2, 0.2, 0.08, 0.7, 0.3,
+                       0.3, (6, 35), 0.4, 1 / 25, 0.35, 0.35),
+    "open": _Style((6, 16), (6, 14), (3.0, 6.5), (5.0, 18.0), (15.0, 40.0), 0.5, 0.1, 0.3, 0.05, 0.45, 0.6,
+                   0.5, (12, 60), 0.1, 1 / 60, 0.15, 0.25),
 }
 STYLE_PROBS = {"urban": 0.4, "suburban": 0.4, "open": 0.2}
 
@@ -431,9 +453,9 @@ def _s_range(road: Road, extent, pad: float = 15.0) -> tuple[float, float] | Non
 # ------------------------------------------------------------------------------------------ layout
 def _sample_layout(rng: np.random.Generator, extent, style: str) -> GroundLayout:
     half = 0.5 * min(extent[2] - extent[0], extent[3] - extent[1])
-    lanes = int(rng.choice([2, 2, 3, 4, 4, 6] if style == "urban" else [2, 2, 2, 3, 4]))
+    lanes = int(rng.choice([2, 3, 4, 4, 6] if style == "urban" else [2, 2, 3, 4]))
     lane_w = float(rng.uniform(3.0, 3.6))
-    sidewalk = float(rng.uniform(2.0, 4.5) if style == "urban" else rng.uniform(1.5, 3.0))
+    sidewalk = float(rng.uniform(3.0, 6.0) if style == "urban" else rng.uniform(1.5, 3.0))
     hw = 0.5 * lanes * lane_w
     heading = math.pi / 2 + math.radians(float(rng.uniform(-20.0, 20.0)))
     ego_lat = float(rng.uniform(-hw + 1.4, hw - 1.4))
@@ -451,10 +473,9 @@ def _sample_layout(rng: np.random.Generator, extent, style: str) -> GroundLayout
         main = Road(origin, heading, curvature, lanes, lane_w, sidewalk, median, -limit, limit)
     roads = [main]
     n_cross = 0
-    u = rng.random()
-    if u < 0.55:
+    if rng.random() < 0.65:
         n_cross = 1
-    if half > 40 and rng.random() < 0.5:
+    if rng.random() < (0.5 if half > 40 else 0.2):
         n_cross += 1
     used_s: list[float] = []
     for _ in range(n_cross):
@@ -474,7 +495,27 @@ def _sample_layout(rng: np.random.Generator, extent, style: str) -> GroundLayout
             angle += math.pi
         roads.append(Road(start, angle, 0.0, c_lanes, c_w, float(rng.uniform(1.5, 4.0)), 0.0,
                           0.0 if t_junction else -math.inf, math.inf))
-    return GroundLayout(tuple(roads))
+    return GroundLayout(tuple(roads), _sample_patches(rng, roads, extent, STYLES[style]))
+
+
+def _sample_patches(rng: np.random.Generator, roads: list[Road], extent, st: "_Style") -> tuple[Patch, ...]:
+    """Parking lots (driveable) opening onto a road, plazas (other_flat) behind a sidewalk."""
+    out = []
+    for road in roads:
+        rs = _s_range(road, extent, pad=0.0)
+        if rs is None:
+            continue
+        for side in (-1.0, 1.0):
+            for cls, p in ((DRIVEABLE_SURFACE, st.parking_p), (OTHER_FLAT, st.plaza_p)):
+                if rng.random() >= p:
+                    continue
+                length = float(rng.uniform(14.0, 32.0))
+                depth = float(rng.uniform(12.0, 24.0) if cls == DRIVEABLE_SURFACE else rng.uniform(6.0, 16.0))
+                s0 = float(rng.uniform(rs[0], rs[1]))
+                inner = road.half_width if cls == DRIVEABLE_SURFACE else road.half_width + road.sidewalk_width
+                cx, cy = road.point(s0, side * (inner + 0.5 * depth))
+                out.append(Patch((float(cx), float(cy)), (0.5 * length, 0.5 * depth), float(road.heading_at(s0)), cls))
+    return tuple(out)
 
 
 # ------------------------------------------------------------------------------------------ objects
@@ -685,6 +726,29 @@ def _place_vehicles(b: _Builder, st: _Style) -> None:
                 s += length + gap
 
 
+def _place_lot_cars(b: _Builder) -> None:
+    """Rows of perpendicular-parked cars on the parking lots."""
+    rng = b.rng
+    for patch in b.layout.patches:
+        if patch.cls != DRIVEABLE_SURFACE:
+            continue
+        c, s = math.cos(patch.yaw), math.sin(patch.yaw)
+        fill = float(rng.uniform(0.3, 0.9))
+        for row in (-1.0, 1.0):
+            v = row * (patch.half[1] - 3.0)
+            u = -patch.half[0] + 1.5
+            while u < patch.half[0] - 1.5:
+                if rng.random() < fill:
+                    _, lr, wr, hr = _VEHICLES[CAR]
+                    length, width, height = _uniform(rng, lr), _uniform(rng, wr), _uniform(rng, hr)
+                    x = patch.center[0] + c * u - s * v
+                    y = patch.center[1] + s * u + c * v
+                    yaw = patch.yaw + math.pi / 2 + (0.0 if rng.random() < 0.5 else math.pi) + float(rng.normal(0, 0.05))
+                    if b.try_rect(x, y, 0.5 * length, 0.5 * width, yaw, (DRIVEABLE_SURFACE,), margin=0.2):
+                        _vehicle(b, CAR, x, y, yaw, length, width, height)
+                u += 2.7
+
+
 def _pedestrian(b: _Builder, x: float, y: float, allowed) -> bool:
     rng = b.rng
     r = float(rng.uniform(0.24, 0.34))
@@ -781,6 +845,7 @@ def generate_scene(
     _place_boundaries(b, st)
     _place_street_furniture(b, st)
     _place_vehicles(b, st)
+    _place_lot_cars(b)
     _place_pedestrians(b, st)
     _place_vegetation(b, st)
     return Scene(ground_z=ground_z, layout=layout, prims=b.finish(), style=style, extent=tuple(extent))
