@@ -86,7 +86,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gt", help="ground truth .npy")
     p.add_argument("--out", required=True, help="FILE.png or FILE.html")
     p.add_argument("--dataset", default="nuscenes")
-    p.add_argument("--grid-shape", type=int, nargs=3, default=None, metavar=("X", "Y", "Z"))
+    p.add_argument("--grid", choices=("small", "nuscenes", "occ3d", "semantickitti"), default=None,
+                   help="grid of the volumes (default: the dataset's; 'small' = the synthetic demo grid)")
     p.add_argument("--json")
 
     p = sub.add_parser("bench", help=VERBS["bench"])
@@ -182,10 +183,12 @@ def _dispatch(args) -> int:
         _write_json(args.json, result)
         return 0
     if args.verb == "viz":
+        from hybridocc.geometry import NAMED_GRIDS, OCC3D_GRID, SEMANTICKITTI_GRID
         from hybridocc.viz import viz_main
 
+        grids = {**NAMED_GRIDS, "occ3d": OCC3D_GRID, "semantickitti": SEMANTICKITTI_GRID}
         out = viz_main(args.pred, args.gt, args.out, dataset=args.dataset,
-                       grid=tuple(args.grid_shape) if args.grid_shape else None)
+                       grid=grids[args.grid] if args.grid else None)
         print(f"viz: wrote {out or args.out}")
         _write_json(args.json, {"out": str(out or args.out)})
         return 0
