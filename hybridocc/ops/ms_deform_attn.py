@@ -111,17 +111,21 @@ def _split_levels(value: Tensor, shapes: list[tuple[int, int]]) -> list[Tensor]:
 
 def _attend_chunk(locations: Tensor, weights: Tensor, *maps: Tensor) -> Tensor:
     """One query chunk. locations (B, q, M, L, P, 2), weights (B, q, M, L, P),
-    maps L x (B*M, D, H_l, W_l) -> (B, q, M*D)."""
+    maps L x (B*M, D, H_l, W_l) -> (B, q, M*D).
+
+    Points go before queries in the sampling grid, so the sampled tensor is (B*M, D, P, q) with q
+    innermost and the weighted sum over P is one fused ``vecdot`` along a middle axis (on CPU
+    ~1.5-2x faster than a product-then-sum over a trailing axis of length P)."""
     b, q, m, n_levels, p, _ = locations.shape
     d = maps[0].shape[1]
-    # (B, q, M, L, P, 2) -> (B, M, q, L, P, 2) -> (B*M, q, L, P, 2), grid in [-1, 1]
-    grid = (2.0 * locations - 1.0).permute(0, 2, 1, 3, 4, 5).reshape(b * m, q, n_levels, p, 2)
-    w = weights.permute(0, 2, 1, 3, 4).reshape(b * m, 1, q, n_levels, p)
+    # (B, q, M, L, P, 2) -> (B, M, L, P, q, 2) -> (B*M, L, P, q, 2), grid in [-1, 1]
+    grid = (2.0 * locations - 1.0).permute(0, 2, 3, 4, 1, 5).reshape(b * m, n_levels, p, q, 2)
+    w = weights.permute(0, 2, 3, 4, 1).reshape(b * m, n_levels, 1, p, q)
     out = None
     for lvl, fmap in enumerate(maps):
-        sampled = F.grid_sample(fmap, grid[:, :, lvl], mode="bilinear", padding_mode="zeros",
-                                align_corners=False)  # (B*M, D, q, P)
-        term = (sampled * w[:, :, :, lvl]).sum(dim=-1)  # (B*M, D, q)
+        sampled = F.grid_sample(fmap, grid[:, lvl], mode="bilinear", padding_mode="zeros",
+                                align_corners=False)  # (B*M, D, P, q)
+        term = torch.linalg.vecdot(sampled, w[:, lvl], dim=2)  # (B*M, D, q)
         out = term if out is None else out + term
     # (B*M, D, q) -> (B, M*D, q) -> (B, q, M*D)
     return out.view(b, m * d, q).transpose(1, 2)
