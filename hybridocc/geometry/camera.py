@@ -49,6 +49,8 @@ def lidar2cam_from_sensor2lidar(rotation, translation) -> np.ndarray:
     """Legacy infos: p_lidar = R p_cam + t  ->  lidar2cam (4, 4)."""
     r = _as_matrix(rotation, (3, 3), "sensor2lidar_rotation")
     t = _as_matrix(np.asarray(translation).reshape(-1), (3,), "sensor2lidar_translation")
+    if abs(np.linalg.det(r)) < 1e-6:
+        raise ValueError(f"sensor2lidar_rotation: singular matrix (det {np.linalg.det(r):.3g}), expected a rotation")
     r_inv = np.linalg.inv(r)
     e = np.eye(4)
     e[:3, :3] = r_inv
