@@ -7,7 +7,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
+import re
 import tempfile
 import types
 import typing
@@ -23,6 +25,21 @@ PRESET_DIR = Path(__file__).resolve().parent / "presets"
 
 class ConfigError(ValueError):
     """A config value or key is wrong; the message names the key and where it came from."""
+
+
+class _YamlLoader(yaml.SafeLoader):
+    """SafeLoader that also reads exponent floats without a dot (``1e-4``, ``5E3``) as numbers.
+
+    PyYAML implements YAML 1.1, whose float pattern needs a '.', so ``lr: 1e-4`` would be the string
+    '1e-4' and be rejected as "wrong type" (YAML 1.2 and every other tool read it as 0.0001).
+    """
+
+
+_YamlLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?[0-9][0-9_]*(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
+    list("-+0123456789"),
+)
 
 
 def presets() -> list[str]:
@@ -87,6 +104,8 @@ def _coerce(value: Any, tp, key: str, source: str):
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{source}: '{key}' = {value!r} has the wrong type: expected a number")
+        if not math.isfinite(value):  # NaN would slip through every range check (all comparisons False)
+            raise ConfigError(f"{source}: '{key}' = {value!r} is out of range: expected a finite number")
         return float(value)
     if tp is str:
         if not isinstance(value, str):
@@ -123,7 +142,7 @@ def _read_yaml(path: Path) -> dict:
         raise ConfigError(f"{path}: config file not found")
     try:
         with open(path) as fh:
-            data = yaml.safe_load(fh)
+            data = yaml.load(fh, Loader=_YamlLoader)
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
     if data is None:
@@ -142,7 +161,7 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     if not key or any(not part for part in key.split(".")):
         raise ConfigError(f"--set {text!r}: malformed key")
     try:
-        value = yaml.safe_load(raw) if raw.strip() else ""
+        value = yaml.load(raw, Loader=_YamlLoader) if raw.strip() else ""
     except yaml.YAMLError:
         value = raw
     # YAML reads 1e-4 as a string; accept numeric strings for numbers.
