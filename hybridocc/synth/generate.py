@@ -108,11 +108,13 @@ class SceneData:
 
 def camera_mask(setup: SensorSetup, labels: np.ndarray, renders: list[CameraRender]) -> np.ndarray:
     """Voxels seen from the cameras: along every pixel ray, up to and including the first occupied GT
-    voxel (or the visible surface / the grid border)."""
+    voxel. A ray ends at the latest one voxel size behind the visible surface (the surface may clip an
+    empty voxel's corner before the ray reaches the occupied voxel behind it) or at the grid border."""
     occupied = labels != 0
     mask = np.zeros(setup.grid.shape, dtype=bool)
+    slack = max(setup.grid.voxel_size)
     for rays, r in zip(setup.cameras, renders):
-        mask |= traverse(setup.grid, rays.origin, rays.dirs.reshape(-1, 3), r.depth.reshape(-1), stop_at=occupied)
+        mask |= traverse(setup.grid, rays.origin, rays.dirs.reshape(-1, 3), r.depth.reshape(-1) + slack, stop_at=occupied)
     return mask
 
 

@@ -66,8 +66,8 @@ def ray_cylinder(origin: np.ndarray, dirs: np.ndarray, center: np.ndarray, radiu
     for zc in (half_h, -half_h):
         with np.errstate(divide="ignore", invalid="ignore"):
             tc = (zc - oz) / dz
-        px, py = ox + tc * dx, oy + tc * dy
-        ok = (tc > NEAR) & (px * px + py * py <= radius * radius)
+            px, py = ox + tc * dx, oy + tc * dy
+            ok = (tc > NEAR) & (px * px + py * py <= radius * radius)
         t = np.where(ok & (tc < t), tc, t)
     return t
 

@@ -90,6 +90,11 @@ class Primitives:
         return cls(np.zeros(0, np.int8), np.zeros(0, np.uint8), np.zeros((0, 3)), np.zeros((0, 3)),
                    np.zeros(0), np.zeros(0), np.zeros(0, np.int8))
 
+    def take(self, index) -> "Primitives":
+        """The primitives at ``index`` (int array or bool mask), in that order."""
+        return Primitives(self.kind[index], self.cls[index], self.center[index], self.size[index], self.yaw[index],
+                          self.shade[index], self.texture[index])
+
     def half_extents(self) -> np.ndarray:
         """(P, 3) half extents of each primitive's world-axis-aligned bounding box."""
         c, s = np.abs(np.cos(self.yaw)), np.abs(np.sin(self.yaw))
