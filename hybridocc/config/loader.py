@@ -83,7 +83,10 @@ def _coerce(value: Any, tp, key: str, source: str):
                 return _coerce(value, arg, key, source)
             except ConfigError as exc:
                 errors.append(str(exc))
-        raise ConfigError(f"{source}: '{key}' = {value!r} has the wrong type: expected {_type_name(tp)}")
+        if len(errors) == 1:  # Optional[X]: X's own message says what was wrong (length, element type, ...)
+            raise ConfigError(errors[0] + (" (or null)" if type(None) in args else ""))
+        names = " or ".join("null" if a is type(None) else _type_name(a) for a in args)
+        raise ConfigError(f"{source}: '{key}' = {value!r} has the wrong type: expected {names}")
     if origin is tuple:
         args = typing.get_args(tp)
         if not isinstance(value, (list, tuple)):
