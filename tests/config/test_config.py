@@ -128,7 +128,8 @@ def test_preset_facts_from_the_design() -> None:
         ("model:\n  nerf:\n    sampler: importance\n", "model.nerf.sampler", "not one of"),
         ("data:\n  grid:\n    lo: [1.0, 2.0]\n", "data.grid.lo", "needs 3 values"),
         ("model:\n  transformer:\n    num_layers: [1, 2, 3]\n", "model.transformer.num_layers", "needs 4 values"),
-        ("data:\n  image_hw: [256, 704, 3]\n", "data.image_hw", "wrong type"),
+        ("data:\n  image_hw: [256, 704, 3]\n", "data.image_hw", "needs 2 values, got 3 (or null)"),
+        ("data:\n  image_hw: 256\n", "data.image_hw", "wrong type: expected a list (or null)"),
         ("train: 5\n", "train", "must be a mapping"),
     ],
 )
