@@ -312,3 +312,12 @@ def test_shared_sphere_and_low_precision_features():
         branch.forward_level(0, **dict(batch, feats=batch["feats"][:1], cam2img=batch["cam2img"][:1],
                                        lidar2cam=batch["lidar2cam"][:1], depth=batch["depth"][:1], guide=batch["guide"][:1],
                                        bce_labels=batch["bce_labels"][:1]), sphere=sphere)
+
+
+@pytest.mark.parametrize("sampler", SAMPLERS)
+def test_no_lidar_pixels_gives_empty_rays(sampler):
+    batch = toy_batch()
+    batch["depth"] = torch.zeros_like(batch["depth"])
+    out = small_branch(sampler).train().forward_level(0, **batch)
+    assert out.num_rays == 0 and out.t.shape == (0, 16) and out.bce_sigma.numel() > 0
+    ((out.depth_pred - out.depth_target).abs().sum() + out.bce_sigma.sum()).backward()

@@ -315,7 +315,8 @@ class NerfBranch(nn.Module):
         pixels, target, selected = self._select_rays(depth.to(dtype), generator)
         rays_cam = pixel_rays(pixels, cam2img.to(dtype))
         rays_grid = pixel_rays(pixels, (cam2img.to(torch.float64) @ lidar2cam.to(torch.float64)).to(dtype))
-        bn = torch.stack(torch.meshgrid(torch.arange(b, device=feats.device), torch.arange(n, device=feats.device), indexing="ij"), -1)
+        ar_b, ar_n = torch.arange(b, device=feats.device), torch.arange(n, device=feats.device)
+        bn = torch.stack(torch.meshgrid(ar_b, ar_n, indexing="ij"), -1)
         bn = bn.unsqueeze(2).expand(b, n, selected.shape[2], 2)[selected]  # (R, 2)
         ray_batch, ray_camera = bn[:, 0], bn[:, 1]
         camera = ray_batch * n + ray_camera
@@ -372,7 +373,9 @@ class NerfBranch(nn.Module):
         if grid is None:
             raise ValueError("NerfBranch: bce_labels need this level's grid")
         if labels.shape != (b, *grid.shape) or labels.dtype in (torch.bool,) or labels.is_floating_point():
-            raise ValueError(f"NerfBranch: bce_labels must be ({b}, {grid.shape}) integer, got {labels.dtype} {tuple(labels.shape)}")
+            raise ValueError(
+                f"NerfBranch: bce_labels must be ({b}, {grid.shape}) integer, got {labels.dtype} {tuple(labels.shape)}"
+            )
         vb, vi, target = self._select_voxels(labels, generator)
         centres = grid.index_to_point(grid.unflatten(vi), dtype)  # (Q0, 3)
         p_cam = self._to_camera(centres.unsqueeze(1), lidar2cam[vb])  # (Q0, N, 3)

@@ -22,7 +22,9 @@ class PositionalEncoding(nn.Module):
     def __init__(self, num_freqs: int = 6, include_input: bool = True, scale: float = 1.0, in_dim: int = 3) -> None:
         super().__init__()
         if num_freqs < 0 or scale <= 0 or in_dim < 1:
-            raise ValueError(f"PositionalEncoding: need num_freqs >= 0, scale > 0, in_dim >= 1, got {num_freqs}, {scale}, {in_dim}")
+            raise ValueError(
+                f"PositionalEncoding: need num_freqs >= 0, scale > 0, in_dim >= 1, got {num_freqs}, {scale}, {in_dim}"
+            )
         if num_freqs == 0 and not include_input:
             raise ValueError("PositionalEncoding: empty encoding (no frequencies and no raw input)")
         self.num_freqs = int(num_freqs)

@@ -213,7 +213,10 @@ def sample_pdf(
     cdf = torch.cat([torch.zeros_like(pdf[:, :1]), torch.cumsum(pdf, dim=1)], dim=1).clamp(max=1.0)  # (R, M+1)
     r, m = weights.shape
     j = torch.arange(num_samples, device=weights.device, dtype=weights.dtype)
-    off = _rand((r, num_samples), generator, weights.device, weights.dtype) if jitter else torch.full((r, num_samples), 0.5, device=weights.device, dtype=weights.dtype)
+    if jitter:
+        off = _rand((r, num_samples), generator, weights.device, weights.dtype)
+    else:
+        off = torch.full((r, num_samples), 0.5, device=weights.device, dtype=weights.dtype)
     u = ((j + off) / num_samples).contiguous()
     above = torch.searchsorted(cdf.contiguous(), u, right=True).clamp(1, m)
     below = above - 1
@@ -252,7 +255,10 @@ class HierarchicalSampler:
         """t_coarse, weights (R, num_coarse) -> fine samples (R, num_fine), sorted, detached. One bin per
         coarse sample (edges at the midpoints); pass near/far to keep the outer bins inside the range."""
         if t_coarse.shape != weights.shape or t_coarse.ndim != 2:
-            raise ValueError(f"HierarchicalSampler: t_coarse and weights must both be (R, M), got {tuple(t_coarse.shape)}, {tuple(weights.shape)}")
+            raise ValueError(
+                f"HierarchicalSampler: t_coarse and weights must both be (R, M), got "
+                f"{tuple(t_coarse.shape)}, {tuple(weights.shape)}"
+            )
         edges = _bin_edges(t_coarse.detach(), near, far)
         return sample_pdf(edges, weights, self.num_fine, jitter, generator).detach()
 
@@ -329,5 +335,7 @@ class ProbabilisticSampler:
 def closest_mean_distance(means: Tensor, target: Tensor) -> Tensor:
     """means (R, G), target depth (R,) -> |closest mean − target| (R,)."""
     if means.ndim != 2 or target.shape != means.shape[:1]:
-        raise ValueError(f"closest_mean_distance: need means (R, G) and target (R,), got {tuple(means.shape)}, {tuple(target.shape)}")
+        raise ValueError(
+            f"closest_mean_distance: need means (R, G) and target (R,), got {tuple(means.shape)}, {tuple(target.shape)}"
+        )
     return (means - target.unsqueeze(1)).abs().min(dim=1).values

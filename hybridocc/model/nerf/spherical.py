@@ -157,7 +157,9 @@ class SphericalFeatures:
         """camera (M,) long flat index b * N + n, points (M, 3) -> uv (M, 2), inside (M,)."""
         b, n = self.maps.shape[:2]
         if points.ndim != 2 or points.shape[-1] != 3 or camera.shape != points.shape[:1]:
-            raise ValueError(f"SphericalFeatures: need camera (M,) and points (M, 3), got {tuple(camera.shape)}, {tuple(points.shape)}")
+            raise ValueError(
+                f"SphericalFeatures: need camera (M,) and points (M, 3), got {tuple(camera.shape)}, {tuple(points.shape)}"
+            )
         return self._unit(points, self.h_range.reshape(b * n, 2)[camera], self.v_range.reshape(b * n, 2)[camera])
 
     # ----------------------------------------------------------------------------- lookup
@@ -169,7 +171,8 @@ class SphericalFeatures:
         uv, inside = self.to_unit(points)
         b, n, cc, hs, ws = self.maps.shape
         grid = (2.0 * uv - 1.0).to(self.maps.dtype).reshape(b * n, 1, -1, 2)
-        out = F.grid_sample(self.maps.reshape(b * n, cc, hs, ws), grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        maps = self.maps.reshape(b * n, cc, hs, ws)
+        out = F.grid_sample(maps, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
         out = out.reshape(b, n, cc, -1).permute(0, 1, 3, 2)
         return out * inside.unsqueeze(-1).to(out.dtype), inside
 
