@@ -11,13 +11,19 @@
 
 from __future__ import annotations
 
-import argparse
-import statistics
-import sys
-import time
-from pathlib import Path
+import os
 
-import torch
+# On the shared 2-vCPU development VMs, OpenMP's default spin-waiting makes 2-thread torch ops 10-30x
+# slower whenever the other vCPU is busy; passive waiting removes that. Must be set before torch loads.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import argparse  # noqa: E402
+import statistics  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -30,18 +36,31 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize()
 
 
-def timeit(fn, device: torch.device, repeats: int = 3, warmup: int = 1) -> float:
-    """Median wall time of ``fn()`` in seconds."""
+class Timing(float):
+    """Median wall seconds (the float value), with the median process CPU seconds in ``.cpu``."""
+
+    cpu: float
+
+    def __str__(self) -> str:
+        return f"{self * 1e3:9.1f} ms (cpu {self.cpu * 1e3:8.1f} ms)"
+
+
+def timeit(fn, device: torch.device, repeats: int = 3, warmup: int = 1) -> Timing:
+    """Median wall and process-CPU time of ``fn()``. On a shared CPU machine wall time includes
+    waiting for cores; CPU time (summed over threads) is the steadier figure there."""
     for _ in range(warmup):
         fn()
     _sync(device)
-    times = []
+    walls, cpus = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
         _sync(device)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+    out = Timing(statistics.median(walls))
+    out.cpu = statistics.median(cpus)
+    return out
 
 
 def _msda_inputs(bn, q, m, d, shapes, p, device, dtype=torch.float32, grad=False, seed=0):
@@ -85,8 +104,9 @@ def bench_msda(device: torch.device, quick: bool) -> None:
     results = {}
     for name, fn in rows:
         results[name] = timeit(fn, device, repeats=1 if quick else 3)
-        print(f"  {name:32s} {results[name] * 1e3:9.1f} ms")
-    print(f"  ratio fwd+bwd / fwd (default)     {results['fwd+bwd, default chunks'] / results['fwd, default chunks']:9.2f}x")
+        print(f"  {name:32s} {results[name]}")
+    fb, f = results["fwd+bwd, default chunks"], results["fwd, default chunks"]
+    print(f"  ratio fwd+bwd / fwd (default)    wall {fb / f:.2f}x, cpu {fb.cpu / f.cpu:.2f}x")
 
     # fast path vs explicit reference, small size
     small = dict(bn=2, q=500, m=8, d=32, shapes=[(29, 50), (15, 25)], p=4)
@@ -102,9 +122,10 @@ def bench_msda(device: torch.device, quick: bool) -> None:
     t_fast_b = timeit(lambda: small_bwd(ms_deform_attn, s_grad), device, repeats=5)
     t_ref_b = timeit(lambda: small_bwd(ms_deform_attn_reference, ref_in), device, repeats=5)
     print(f"  small {small}:")
-    print(f"    fwd     fast {t_fast * 1e3:8.2f} ms  reference {t_ref * 1e3:8.2f} ms  ratio ref/fast {t_ref / t_fast:6.1f}x")
-    print(f"    fwd+bwd fast {t_fast_b * 1e3:8.2f} ms  reference {t_ref_b * 1e3:8.2f} ms  "
-          f"ratio ref/fast {t_ref_b / t_fast_b:6.1f}x")
+    print(f"    fwd     fast {t_fast}  reference {t_ref}  ratio ref/fast wall {t_ref / t_fast:.1f}x, "
+          f"cpu {t_ref.cpu / t_fast.cpu:.1f}x")
+    print(f"    fwd+bwd fast {t_fast_b}  reference {t_ref_b}  ratio ref/fast wall {t_ref_b / t_fast_b:.1f}x, "
+          f"cpu {t_ref_b.cpu / t_fast_b.cpu:.1f}x")
 
 
 def _sites(layout: str, n: int, shape, seed: int = 0) -> torch.Tensor:
@@ -162,12 +183,13 @@ def bench_subm(device: torch.device, quick: bool) -> None:
                 print(f"    {backend:7s} failed: {type(exc).__name__}: {exc}")
                 continue
             res[backend] = (t_fresh, t_cached, t_fb)
-            print(f"    {backend:7s} fwd (new rulebook) {t_fresh * 1e3:8.1f} ms   fwd (cached) {t_cached * 1e3:8.1f} ms"
-                  f"   fwd+bwd (cached) {t_fb * 1e3:8.1f} ms")
+            print(f"    {backend:7s} fwd (new rulebook) {t_fresh} | fwd (cached) {t_cached} | fwd+bwd (cached) {t_fb}")
         if len(res) == 2:
-            r = [res["spconv"][i] / res["torch"][i] for i in range(3)]
-            print(f"    ratio spconv/torch: fwd new {r[0]:.2f}x, fwd cached {r[1]:.2f}x, fwd+bwd {r[2]:.2f}x "
-                  f"(>1 = torch faster; spconv on CPU runs single-threaded for correctness)")
+            r = [res["torch"][i] / res["spconv"][i] for i in range(3)]
+            rc = [res["torch"][i].cpu / res["spconv"][i].cpu for i in range(3)]
+            print(f"    ratio torch/spconv (wall | cpu): fwd new {r[0]:.2f}x | {rc[0]:.2f}x, fwd cached "
+                  f"{r[1]:.2f}x | {rc[1]:.2f}x, fwd+bwd {r[2]:.2f}x | {rc[2]:.2f}x "
+                  f"(<1 = torch faster; spconv on CPU runs single-threaded for correctness)")
 
 
 def main() -> None:
@@ -177,7 +199,8 @@ def main() -> None:
     parser.add_argument("--only", choices=["msda", "subm"], default=None)
     args = parser.parse_args()
     device = torch.device(args.device)
-    print(f"torch {torch.__version__}, device {device}, threads {torch.get_num_threads()}")
+    print(f"torch {torch.__version__}, device {device}, threads {torch.get_num_threads()}, "
+          f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}")
     if args.only in (None, "msda"):
         bench_msda(device, args.quick)
     if args.only in (None, "subm"):

@@ -98,14 +98,45 @@ def default_chunk_size(batch: int, heads: int, dim: int, levels: int, points: in
 
 
 # ----------------------------------------------------------------------------- fast path
+_TRANSPOSE_BLOCK = 64  # rows of S per block in the CPU transpose below
+
+
+def _blocked_transpose(x: Tensor) -> Tensor:
+    """x (B, S, C) -> contiguous (B, C, S). On CPU a plain transposing copy of a large tensor is
+    ~3x slower than copying it in blocks of a few dozen rows (cache-friendly)."""
+    if x.transpose(1, 2).is_contiguous():  # already stored as (B, C, S)
+        return x.transpose(1, 2)
+    if x.device.type != "cpu":
+        return x.transpose(1, 2).contiguous()
+    b, s, c = x.shape
+    out = x.new_empty(b, c, s)
+    with torch.no_grad():
+        for start in range(0, s, _TRANSPOSE_BLOCK):
+            out[:, :, start:start + _TRANSPOSE_BLOCK].copy_(x[:, start:start + _TRANSPOSE_BLOCK].transpose(1, 2))
+    return out
+
+
+class _Transpose12(torch.autograd.Function):
+    """(B, S, C) -> contiguous (B, C, S) with the blocked copy both ways."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor) -> Tensor:
+        return _blocked_transpose(x)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> Tensor:
+        return _blocked_transpose(grad)
+
+
 def _split_levels(value: Tensor, shapes: list[tuple[int, int]]) -> list[Tensor]:
-    """value (B, S, M, D) -> per level (B*M, D, H_l, W_l), contiguous."""
-    b, _, m, d = value.shape
+    """value (B, S, M, D) -> per level a (B*M, D, H_l, W_l) view of one (B, M*D, S) copy.
+
+    The copy is skipped when ``value`` already is a view of memory laid out as (B, M, D, S)."""
+    b, s, m, d = value.shape
+    heads_first = _Transpose12.apply(value.reshape(b, s, m * d))  # (B, M*D, S)
     maps = []
-    for lvl, chunk in enumerate(value.split([h * w for h, w in shapes], dim=1)):
-        h, w = shapes[lvl]
-        # (B, HW, M, D) -> (B, M, D, HW) -> (B*M, D, H, W)
-        maps.append(chunk.permute(0, 2, 3, 1).reshape(b * m, d, h, w))
+    for (h, w), chunk in zip(shapes, heads_first.split([h * w for h, w in shapes], dim=2)):
+        maps.append(chunk.reshape(b * m, d, h, w))  # (B, M*D, HW) -> (B*M, D, H, W)
     return maps
 
 
