@@ -26,7 +26,8 @@ Backends:
   ignoring strides (``mask.nonzero().int()`` is column-major: we store contiguous int32), and a
   wrong weight view for 1x1x1 kernels (we do those as a plain matmul in both backends).
 - ``"auto"``: spconv for CUDA tensors when the installed spconv is a CUDA build (float32/16),
-  otherwise torch. On CPU the torch backend is both correct and at least as fast (benchmarks/bench_ops.py).
+  otherwise torch. On CPU the torch backend is correct on any thread count and within ~1.6x of
+  single-threaded spconv (forward on par; see benchmarks/bench_ops.py).
 """
 
 from __future__ import annotations

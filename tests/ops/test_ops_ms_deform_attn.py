@@ -216,3 +216,21 @@ def test_deform_attn_init_rejects_wrong_layer_sizes():
         deform_attn_init_(nn.Linear(4, 10), nn.Linear(4, 8), 2, 2, 2)
     with pytest.raises(ValueError, match="attention_weights"):
         deform_attn_init_(nn.Linear(4, 16), nn.Linear(4, 7), 2, 2, 2)
+
+
+def test_many_tokens_and_heads_first_value_layout():
+    # S = 9*11 + 5*6 = 129 tokens spans several blocks of the CPU transpose; a value that is a view of
+    # (B, M, D, S) memory takes the no-copy path. Both must match the reference, gradients included.
+    shapes = torch.tensor([[9, 11], [5, 6]])
+    v, _, loc, w = _random_inputs(q=7, shapes=shapes, seed=8)
+    ref = ms_deform_attn_reference(v, shapes, loc, w)
+    torch.testing.assert_close(ms_deform_attn(v, shapes, loc, w), ref, rtol=0, atol=1e-10)
+    base = v.permute(0, 2, 3, 1).contiguous().requires_grad_(True)  # (B, M, D, S)
+    view = base.permute(0, 3, 1, 2)  # (B, S, M, D), not contiguous
+    out = ms_deform_attn(view, shapes, loc, w)
+    torch.testing.assert_close(out, ref, rtol=0, atol=1e-10)
+    dense_v = v.clone().requires_grad_(True)
+    g = torch.randn_like(out)
+    (out * g).sum().backward()
+    (ms_deform_attn(dense_v, shapes, loc, w) * g).sum().backward()
+    torch.testing.assert_close(base.grad.permute(0, 3, 1, 2), dense_v.grad, rtol=0, atol=1e-12)
