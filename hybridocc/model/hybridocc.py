@@ -86,20 +86,24 @@ class HybridOcc(nn.Module):
         """Names of the image-backbone parameters (they get the backbone lr multiplier)."""
         return {f"encoder.backbone.{n}" for n, _ in self.encoder.backbone.named_parameters()}
 
-    def _nerf_train(self, l: int, feats: Tensor, batch: OccBatch, guide: Tensor | None, gt: Tensor | None):
-        if self.nerf is None or not self.training:
-            return None
-        return self.nerf.forward_level(
-            l - 1, feats, batch.cam2img, batch.lidar2cam, batch.image_hw, batch.depth, guide=guide,
-            guide_grid=self.grids[l - 1] if guide is not None else None, grid=self.grids[l], bce_labels=gt,
-        )
+    def _nerf_level(self, l: int, feats: Tensor, batch: OccBatch, guide: Tensor | None, gt: Tensor | None):
+        """NeRF branch at V_l: (training output or None, fused implicit occupancy (B, X, Y, Z) or None).
 
-    def _nerf_propose(self, l: int, feats: Tensor, batch: OccBatch) -> Tensor | None:
+        The spherical feature maps are built once and shared by the training rays and the proposals.
+        """
         if self.nerf is None:
-            return None
+            return None, None
+        sphere = self.nerf.build_sphere(feats, batch.cam2img, batch.image_hw)
+        train_out = None
+        if self.training:
+            train_out = self.nerf.forward_level(
+                l - 1, feats, batch.cam2img, batch.lidar2cam, batch.image_hw, batch.depth, guide=guide,
+                guide_grid=self.grids[l - 1] if guide is not None else None, grid=self.grids[l], bce_labels=gt,
+                sphere=sphere)
         with torch.no_grad():
-            return self.nerf.propose(l - 1, feats.detach(), batch.cam2img, batch.lidar2cam, batch.image_hw,
-                                     self.grids[l]).float()
+            implicit = self.nerf.propose(l - 1, feats, batch.cam2img, batch.lidar2cam, batch.image_hw,
+                                         self.grids[l], sphere=sphere).float()
+        return train_out, implicit
 
     def _level_gt(self, batch: OccBatch, l: int) -> Tensor | None:
         if batch.voxels is None:
@@ -125,8 +129,7 @@ class HybridOcc(nn.Module):
                 occupied = coarse >= self.threshold
                 explicit = select_children(occupied, grid)
                 score = grid.upsample_mask(coarse)
-                nerf_out = self._nerf_train(l, feats[l], batch, occupied, self._level_gt(batch, l))
-                implicit_p = self._nerf_propose(l, feats[l], batch)
+                nerf_out, implicit_p = self._nerf_level(l, feats[l], batch, occupied, self._level_gt(batch, l))
                 implicit = implicit_p >= self.threshold if implicit_p is not None else torch.zeros_like(explicit)
                 if implicit_p is not None:
                     score = torch.maximum(score, implicit_p)
@@ -145,8 +148,7 @@ class HybridOcc(nn.Module):
         guide = None
         out.levels.append(None)
         for l in range(1, len(self.grids)):
-            nerf_out = self._nerf_train(l, feats[l], batch, guide, self._level_gt(batch, l))
-            p = self._nerf_propose(l, feats[l], batch)
+            nerf_out, p = self._nerf_level(l, feats[l], batch, guide, self._level_gt(batch, l))
             implicit = p >= self.threshold
             out.nerf.append(nerf_out)
             out.implicit.append(p)
