@@ -114,7 +114,8 @@ def camera_mask(setup: SensorSetup, labels: np.ndarray, renders: list[CameraRend
     mask = np.zeros(setup.grid.shape, dtype=bool)
     slack = max(setup.grid.voxel_size)
     for rays, r in zip(setup.cameras, renders):
-        mask |= traverse(setup.grid, rays.origin, rays.dirs.reshape(-1, 3), r.depth.reshape(-1) + slack, stop_at=occupied)
+        t_end = r.depth.reshape(-1) + slack
+        mask |= traverse(setup.grid, rays.origin, rays.dirs.reshape(-1, 3), t_end, stop_at=occupied)
     return mask
 
 
@@ -297,7 +298,8 @@ def generate_dataset(
             bar.update(1)
     else:
         ctx = multiprocessing.get_context("spawn")
-        with ctx.Pool(int(workers), initializer=_worker_init, initargs=(grid.to_dict(), hw, str(out), int(seed))) as pool:
+        init_args = (grid.to_dict(), hw, str(out), int(seed))
+        with ctx.Pool(int(workers), initializer=_worker_init, initargs=init_args) as pool:
             for res in pool.imap(_worker_task, tasks, chunksize=1):
                 results.append(res)
                 bar.update(1)

@@ -54,7 +54,9 @@ class LidarScan:
     cls: np.ndarray
 
 
-def simulate_lidar(scene: Scene, rays: SpinningRays, rng: np.random.Generator, spec: LidarSpec = LidarSpec()) -> LidarScan:
+def simulate_lidar(
+    scene: Scene, rays: SpinningRays, rng: np.random.Generator, spec: LidarSpec = LidarSpec()
+) -> LidarScan:
     """One sweep. ``rays`` = ``spec.rays(origin)`` (built once and reused across scenes)."""
     hits = cast(rays, scene, max_t=spec.max_range)
     # azimuth-major order: transpose (rings, azimuths) -> (azimuths, rings)

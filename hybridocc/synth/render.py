@@ -120,7 +120,9 @@ def _window_mask(scene: Scene, prim: np.ndarray, pts: np.ndarray, normals: np.nd
     return vertical & (mu > 0.9) & (mu < 2.1) & (mz > 1.0) & (mz < 2.2) & (zg > 0.8)
 
 
-def shade_hits(scene: Scene, rays_dirs: np.ndarray, hits: Hits, texture_seed: int, exposure: float) -> tuple[np.ndarray, np.ndarray]:
+def shade_hits(
+    scene: Scene, rays_dirs: np.ndarray, hits: Hits, texture_seed: int, exposure: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Colour (H, W, 3) float in 0..255 (before sensor noise) and class (H, W) uint8 of each ray."""
     h, w = hits.t.shape
     colour = np.zeros((h, w, 3))

@@ -16,7 +16,7 @@ zones with barriers and traffic cones. Three district styles (urban, suburban, o
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -249,7 +249,8 @@ class GroundLayout:
         for i, r in enumerate(self.roads):
             if r.median_width <= 0:
                 continue
-            others = np.logical_or.reduce([in_road[j] for j in range(len(self.roads)) if j != i] or [np.zeros_like(any_road)])
+            rest = [in_road[j] for j in range(len(self.roads)) if j != i]
+            others = np.logical_or.reduce(rest) if rest else np.zeros_like(any_road)
             out[in_road[i] & (np.abs(lats[i]) < 0.5 * r.median_width) & ~others] = OTHER_FLAT
         return out
 
@@ -313,12 +314,21 @@ class _Style:
 
 
 STYLES = {
-    "urban": _Style((8, 22), (8, 16), (7, 22), (0.5, 3.0), (0.0, 4.0), 0.15, 0.4, 0.15, 0.12, 0.35, 0.08,
-                    0.05, (3, 18), 0.55, 1 / 8, 0.15, 0.1),
-    "suburban": _Style((6, 12), (6, 11), (3.5, 8), (3.0, 9.0), (4.0, 12.0), 0.3, 0.2, 0.2, 0.08, 0.7, 0.3,
-                       0.3, (6, 35), 0.4, 1 / 25, 0.35, 0.35),
-    "open": _Style((6, 16), (6, 14), (3.0, 6.5), (5.0, 18.0), (15.0, 40.0), 0.5, 0.1, 0.3, 0.05, 0.45, 0.6,
-                   0.5, (12, 60), 0.1, 1 / 60, 0.15, 0.25),
+    "urban": _Style(
+        building_len=(8, 22), building_depth=(8, 16), building_height=(7, 22), setback=(0.5, 3.0),
+        building_gap=(0.0, 4.0), block_skip=0.15, backfill=0.4, parking_p=0.15, plaza_p=0.12, street_tree_p=0.55,
+        tree_density=0.12, bush_density=0.05, car_gap=(5, 25), parked_p=0.45, ped_per_m=1 / 8, wall_p=0.15,
+        hedge_p=0.15),
+    "suburban": _Style(
+        building_len=(6, 12), building_depth=(6, 11), building_height=(3.5, 8), setback=(3.0, 9.0),
+        building_gap=(4.0, 12.0), block_skip=0.3, backfill=0.2, parking_p=0.2, plaza_p=0.08, street_tree_p=0.7,
+        tree_density=0.35, bush_density=0.3, car_gap=(10, 45), parked_p=0.35, ped_per_m=1 / 25, wall_p=0.3,
+        hedge_p=0.45),
+    "open": _Style(
+        building_len=(6, 16), building_depth=(6, 14), building_height=(3.0, 6.5), setback=(5.0, 18.0),
+        building_gap=(15.0, 40.0), block_skip=0.5, backfill=0.1, parking_p=0.3, plaza_p=0.05, street_tree_p=0.45,
+        tree_density=0.6, bush_density=0.5, car_gap=(15, 70), parked_p=0.1, ped_per_m=1 / 60, wall_p=0.15,
+        hedge_p=0.3),
 }
 STYLE_PROBS = {"urban": 0.4, "suburban": 0.4, "open": 0.2}
 
@@ -738,7 +748,7 @@ def _place_lot_cars(b: _Builder) -> None:
         if patch.cls != DRIVEABLE_SURFACE:
             continue
         c, s = math.cos(patch.yaw), math.sin(patch.yaw)
-        fill = float(rng.uniform(0.3, 0.9))
+        fill = float(rng.uniform(0.2, 0.7))
         for row in (-1.0, 1.0):
             v = row * (patch.half[1] - 3.0)
             u = -patch.half[0] + 1.5

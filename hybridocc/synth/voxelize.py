@@ -132,10 +132,10 @@ def _grid_span(grid: VoxelGrid, origins: np.ndarray, dirs: np.ndarray) -> tuple[
             inv = 1.0 / dirs[:, a]
             ta = (lo[a] - origins[:, a]) * inv
             tb = (hi[a] - origins[:, a]) * inv
-            lo_t = np.where(dirs[:, a] == 0, np.where((origins[:, a] >= lo[a]) & (origins[:, a] < hi[a]), -np.inf, np.inf),
-                            np.minimum(ta, tb))
-            hi_t = np.where(dirs[:, a] == 0, np.where((origins[:, a] >= lo[a]) & (origins[:, a] < hi[a]), np.inf, -np.inf),
-                            np.maximum(ta, tb))
+            inside = (origins[:, a] >= lo[a]) & (origins[:, a] < hi[a])
+            flat = dirs[:, a] == 0  # parallel to the slab: always in it or never
+            lo_t = np.where(flat, np.where(inside, -np.inf, np.inf), np.minimum(ta, tb))
+            hi_t = np.where(flat, np.where(inside, np.inf, -np.inf), np.maximum(ta, tb))
             t0 = np.maximum(t0, lo_t)
             t1 = np.minimum(t1, hi_t)
     return t0, t1

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from hybridocc.synth.generate import SMALL_GRID, SensorSetup
+from hybridocc.synth.generate import SMALL_GRID, SensorSetup, scene_rng
 from hybridocc.synth.lidar import LidarSpec
 from hybridocc.synth.raycast import (
     HIT_GROUND, HIT_PRIM, PinholeRays, cast, cast_reference, primitive_normals, ray_box, ray_cylinder, ray_ground,
@@ -16,7 +16,6 @@ from hybridocc.synth.raycast import (
 )
 from hybridocc.synth.rig import nuscenes_rig
 from hybridocc.synth.scene import BOX, CYLINDER, SPHERE, Primitives, generate_scene
-from hybridocc.synth.generate import scene_rng
 
 
 def _prims(rows):
