@@ -204,6 +204,9 @@ def test_children_are_distinct_cover_the_parent_and_map_back(factor: int) -> Non
                 for a in range(factor) for b in range(factor) for d in range(factor)}
         assert set(map(tuple, kids)) == want and len(kids) == factor**3
     assert torch.equal(VoxelGrid.parent_index(ch, factor), coarse_idx.unsqueeze(1).expand_as(ch))
+    # documented order: child k has offset unravel_index(k, (f, f, f)) (C order, z fastest)
+    offsets = np.stack(np.unravel_index(np.arange(factor**3), (factor,) * 3), -1)
+    np.testing.assert_array_equal((ch - coarse_idx.unsqueeze(1) * factor).numpy(), np.broadcast_to(offsets, ch.shape))
     # metric: the children's centres average to the parent's centre
     fine = NUSCENES_GRID
     coarse = fine.coarser(factor)
