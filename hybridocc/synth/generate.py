@@ -32,7 +32,7 @@ from hybridocc.data.formats import (
     write_surroundocc_npy,
 )
 from hybridocc.data.formats.occ3d import OCC3D_FREE
-from hybridocc.geometry import NUSCENES_GRID, VoxelGrid
+from hybridocc.geometry import NAMED_GRIDS, SYNTHETIC_GRID, VoxelGrid, grid_by_name  # noqa: F401 (re-export)
 from hybridocc.synth.lidar import LidarSpec, simulate_lidar
 from hybridocc.synth.raycast import PinholeRays, SpinningRays
 from hybridocc.synth.render import CameraRender, encode_jpeg, render_cameras
@@ -41,20 +41,14 @@ from hybridocc.synth.scene import CLASS_NAMES, NUM_CLASSES, Scene, generate_scen
 from hybridocc.synth.voxelize import traverse, voxelize
 
 SYNTH_VERSION = "1"
-SMALL_GRID = VoxelGrid((-25.6, -25.6, -2.4), (25.6, 25.6, 4.0), (64, 64, 8))
-"""Default synthetic grid: 51.2 m x 51.2 m x 6.4 m in the LiDAR frame, 0.8 m voxels."""
-GRIDS = {"small": SMALL_GRID, "nuscenes": NUSCENES_GRID}
+SMALL_GRID = SYNTHETIC_GRID
+"""Default synthetic grid: 51.2 m x 51.2 m x 6.4 m in the LiDAR frame, 0.8 m voxels (64 x 64 x 8)."""
+GRIDS = NAMED_GRIDS
+"""'small' and 'nuscenes' (the SurroundOcc grid); ``grid_by_name`` (from hybridocc.geometry) picks one."""
 SPLITS = ("train", "val")
 SCENE_MARGIN = 10.0
 """Objects are placed up to this far (metres) outside the grid, so the images show what lies beyond it."""
 DEFAULT_IMAGE_HW = (90, 160)
-
-
-def grid_by_name(name: str) -> VoxelGrid:
-    """'small' or 'nuscenes' -> VoxelGrid."""
-    if name not in GRIDS:
-        raise ValueError(f"unknown synthetic grid {name!r}; expected one of {sorted(GRIDS)}")
-    return GRIDS[name]
 
 
 def scene_token(seed: int, split: str, index: int) -> str:

@@ -64,6 +64,7 @@ def voxelize(scene: Scene, grid: VoxelGrid, samples: int = 4) -> np.ndarray:
     prims = scene.prims
     aabb = prims.aabb()
     g = scene.ground_z
+    all_centres = grid.centers_numpy()
     for i in _priority_order(scene):
         bmin = aabb[i, 0].copy()
         bmin[2] = max(bmin[2], g)
@@ -71,8 +72,8 @@ def voxelize(scene: Scene, grid: VoxelGrid, samples: int = 4) -> np.ndarray:
         i1 = np.clip(np.floor((aabb[i, 1] - lo) / size).astype(np.int64) + 1, 0, shape)
         if np.any(i1 <= i0):
             continue
-        axes = [lo[a] + (np.arange(i0[a], i1[a]) + 0.5) * size[a] for a in range(3)]
-        centres = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+        sl = tuple(slice(int(a), int(b)) for a, b in zip(i0, i1))
+        centres = all_centres[sl]
         # exact SDF of (primitive minus what lies below the ground): decide whole voxels at once
         d = np.maximum(prims.sdf(i, centres), g - centres[..., 2])
         count = np.where(d <= -radius, full, 0).astype(np.int32)
@@ -81,7 +82,6 @@ def voxelize(scene: Scene, grid: VoxelGrid, samples: int = 4) -> np.ndarray:
             pts = centres[maybe][:, None, :] + offsets[None]
             inside = (prims.sdf(i, pts) < 0) & (pts[..., 2] >= g)
             count[maybe] = inside.sum(axis=1)
-        sl = tuple(slice(int(a), int(b)) for a, b in zip(i0, i1))
         region_best, region_lab = best[sl], labels[sl]
         win = count > region_best
         region_best[win] = count[win]

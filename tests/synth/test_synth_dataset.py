@@ -294,6 +294,6 @@ def test_bad_arguments(tmp_path):
         generate_dataset(tmp_path, num_train=1, num_val=0, seed=0, workers=0, progress=False)
     with pytest.raises(ValueError, match="image_hw"):
         generate_dataset(tmp_path, num_train=1, num_val=0, seed=0, image_hw=(4, 4), progress=False)
-    with pytest.raises(ValueError, match="unknown synthetic grid"):
+    with pytest.raises(ValueError, match="unknown grid"):
         grid_by_name("tiny")
     assert grid_by_name("nuscenes") == NUSCENES_GRID
