@@ -19,5 +19,5 @@ from hybridocc.ops.sparse_conv import (
 __all__ = [
     "default_chunk_size", "deform_attn_init_", "ms_deform_attn", "ms_deform_attn_reference",
     "SparseVoxels", "SubMConv3d", "SubMRulebook", "build_subm_rulebook", "sparse_conv_backend_available",
-    "spconv_importable",     "scatter_count", "scatter_mean", "scatter_sum",
+    "spconv_importable", "scatter_count", "scatter_mean", "scatter_sum",
 ]
