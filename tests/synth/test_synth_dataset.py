@@ -239,6 +239,26 @@ def test_lidar_points_lie_on_gt_voxels(records, dataset):
         assert mask_lidar[idx[:, 0], idx[:, 1], idx[:, 2]].mean() >= 0.99
 
 
+def test_lidar_and_cameras_see_the_same_surfaces():
+    """LiDAR points projected into each camera lie at the rendered depth of their pixel (same world)."""
+    setup = SensorSetup.create(SMALL_GRID, HW)
+    data = make_scene(setup, SEED, "train", 0)
+    pts = torch.from_numpy(data.lidar_points[:, :3].astype(np.float64))
+    l2i = torch.from_numpy(setup.rig.lidar2img(HW))
+    uv, depth, vis = project_points(pts[None], l2i[None], HW)
+    rel_err = []
+    for c, render in enumerate(data.renders):
+        m = vis[0, c].numpy()
+        px = np.floor(uv[0, c].numpy()[m] * np.array([HW[1], HW[0]])).astype(np.int64)
+        centre = setup.rig.camera_centres()[c]
+        dist = np.linalg.norm(data.lidar_points[m, :3] - centre, axis=1)
+        rel_err.append(np.abs(render.depth[px[:, 1], px[:, 0]] - dist) / dist)
+    rel_err = np.concatenate(rel_err)
+    assert len(rel_err) > 10000
+    print("median rel err", np.median(rel_err), "within 10%", (rel_err < 0.1).mean())
+    assert np.median(rel_err) < 0.02 and (rel_err < 0.1).mean() > 0.85
+
+
 def test_class_frequencies_are_plausible(dataset):
     _, summary = dataset
     f = summary.class_frequencies
