@@ -19,23 +19,31 @@ class CheckpointError(RuntimeError):
 
 
 def rng_state() -> dict:
-    """Python, numpy and torch RNG states in a form torch.load(weights_only=True) accepts."""
+    """Python, numpy, torch CPU and (when CUDA is in use) the current CUDA device's RNG states, in a form
+    torch.load(weights_only=True) accepts. Each DDP rank saves its own (one device per rank)."""
     py = random.getstate()
     np_state = np.random.get_state()
-    return {
+    state = {
         "python": [py[0], list(py[1]), py[2]],
         "numpy": [np_state[0], torch.from_numpy(np_state[1].astype(np.int64)), int(np_state[2]), int(np_state[3]),
                   float(np_state[4])],
         "torch": torch.get_rng_state(),
     }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state()
+    return state
 
 
 def set_rng_state(state: dict) -> None:
+    """Inverse of :func:`rng_state` (the CUDA state goes to the current device when CUDA is available)."""
     py = state["python"]
     random.setstate((py[0], tuple(py[1]), py[2]))
     n = state["numpy"]
-    np.random.set_state((n[0], n[1].numpy().astype(np.uint32), n[2], n[3], n[4]))
-    torch.set_rng_state(state["torch"])
+    np.random.set_state((n[0], n[1].cpu().numpy().astype(np.uint32), n[2], n[3], n[4]))
+    torch.set_rng_state(state["torch"].cpu())  # a checkpoint loaded with map_location=cuda moved it
+    cuda = state.get("cuda")
+    if cuda is not None and torch.cuda.is_available():
+        torch.cuda.set_rng_state(cuda.cpu())
 
 
 def save_atomic(obj: dict, path: str | os.PathLike) -> None:

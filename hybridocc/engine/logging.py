@@ -37,8 +37,9 @@ class RunLogger:
                 if isinstance(v, float) and math.isfinite(v):
                     self.writer.add_scalar(f"{kind}/{k}", v, step)
 
-    def truncate_after(self, step: int) -> None:
-        """On resume: drop records written after the checkpoint's step (they will be written again)."""
+    def truncate_after(self, step: int, drop_at_step: tuple[str, ...] = ()) -> None:
+        """On resume: drop records written after the checkpoint's step (they will be written again), and
+        records of the kinds ``drop_at_step`` at that step (work done after the checkpoint was written)."""
         if not self.enabled or not self.path.is_file():
             return
         keep = []
@@ -48,7 +49,8 @@ class RunLogger:
                     rec = json.loads(line)
                 except json.JSONDecodeError:
                     continue  # a line cut by a kill
-                if rec.get("step", 0) <= step:
+                at = rec.get("step", 0)
+                if at < step or (at == step and rec.get("kind") not in drop_at_step):
                     keep.append(line if line.endswith("\n") else line + "\n")
         tmp = self.path.with_suffix(".jsonl.tmp")
         with open(tmp, "w") as fh:

@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import math
 import os
+import random
 import signal
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader
@@ -17,7 +20,7 @@ from hybridocc.config import Config, config_hash, load_resolved, save_config, to
 from hybridocc.data.batch import OccBatch, collate
 from hybridocc.data.datasets import build_dataset
 from hybridocc.engine.checkpoint import (
-    checkpoint_path, latest_checkpoint, load_checkpoint, prune_checkpoints, rng_state, save_atomic, set_rng_state,
+    CheckpointError, checkpoint_path, latest_checkpoint, load_checkpoint, prune_checkpoints, rng_state, save_atomic, set_rng_state,
 )
 from hybridocc.engine.distributed import DistInfo, ResumableSampler, all_reduce_sum, barrier, init_distributed
 from hybridocc.engine.evaluate import evaluate_model
@@ -59,29 +62,53 @@ class TrainResult:
     samples_per_second: float
     last_checkpoint: str
     val_metrics: dict
+    start_step: int = 0
+    """The step this invocation started from (> 0 when it resumed a checkpoint)."""
+
+
+def _run_dir_decision(cfg: Config, run_dir: Path, opts: TrainOptions) -> tuple[str, str]:
+    """Read-only look at the run folder -> ("fresh" | "force" | "resume" | "error", error message)."""
+    cfg_path = run_dir / "config.yaml"
+    has_ckpt = latest_checkpoint(run_dir) is not None
+    if not (cfg_path.is_file() or has_ckpt):
+        return "fresh", ""
+    if opts.force:
+        return "force", ""
+    try:
+        same = cfg_path.is_file() and config_hash(load_resolved(cfg_path)) == config_hash(cfg)
+    except Exception as exc:  # an unreadable / outdated config.yaml is "a different config"
+        same = False
+        why = f" ({exc})"
+    else:
+        why = ""
+    if not same:
+        return "error", (f"{run_dir}: holds a run with a different config ({cfg_path}){why}; "
+                         "use another --out, or --force to start over there")
+    if not opts.resume:
+        return "error", f"{run_dir}: already holds this run; pass --resume to continue it or --force to restart"
+    return ("resume" if has_ckpt else "fresh"), ""
 
 
 def _prepare_run_dir(cfg: Config, run_dir: Path, opts: TrainOptions, info: DistInfo) -> bool:
-    """Guard the run folder; return True if training resumes from a checkpoint."""
-    cfg_path = run_dir / "config.yaml"
-    has_run = cfg_path.is_file() or latest_checkpoint(run_dir) is not None
-    if not has_run:
-        return False
-    same = cfg_path.is_file() and config_hash(load_resolved(cfg_path)) == config_hash(cfg)
-    if opts.force:
-        if info.is_main:
-            for p in (run_dir / "checkpoints").glob("*.pt"):
-                p.unlink()
-            for name in ("log.jsonl", "config.yaml"):
-                (run_dir / name).unlink(missing_ok=True)
-        barrier()
-        return False
-    if not same:
-        raise RunFolderError(f"{run_dir}: holds a run with a different config ({cfg_path}); "
-                             "use another --out, or --force to start over there")
-    if not opts.resume:
-        raise RunFolderError(f"{run_dir}: already holds this run; pass --resume to continue it or --force to restart")
-    return latest_checkpoint(run_dir) is not None
+    """Guard the run folder; return True if training resumes from a checkpoint.
+
+    Rank 0 decides (before anyone writes) and broadcasts, so every rank takes the same branch and a refusal
+    is raised on every rank (no rank is left waiting in a collective).
+    """
+    decision = list(_run_dir_decision(cfg, run_dir, opts)) if info.is_main else [None, None]
+    if info.distributed:
+        dist.broadcast_object_list(decision, src=0)
+    kind, message = decision
+    if kind == "error":
+        raise RunFolderError(message)
+    if kind == "force" and info.is_main:
+        for p in (run_dir / "checkpoints").glob("*.pt"):
+            p.unlink()
+        for p in (run_dir / "checkpoints").glob(".*.tmp"):
+            p.unlink()
+        for name in ("log.jsonl", "config.yaml"):
+            (run_dir / name).unlink(missing_ok=True)
+    return kind == "resume"
 
 
 def _param_groups(model, cfg: Config):
@@ -107,13 +134,27 @@ def _gather_rng(info: DistInfo) -> list[dict]:
     return out
 
 
-def _loader(dataset, sampler, cfg: Config, epoch: int) -> DataLoader:
+def _worker_init(worker_id: int) -> None:
+    """DataLoader worker: seed python/numpy, and ignore Ctrl-C (the terminal sends SIGINT to the whole
+    process group; the main process turns it into a clean stop, a dying worker would crash the loader)."""
     from hybridocc.data.datasets import _seed_worker
 
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _seed_worker(worker_id)
+
+
+def _loader(dataset, sampler, cfg: Config, epoch: int) -> DataLoader:
     g = torch.Generator().manual_seed(cfg.train.seed * 1000 + epoch)
     return DataLoader(dataset, batch_size=cfg.train.batch_size, sampler=sampler, num_workers=cfg.data.num_workers,
-                      collate_fn=collate, worker_init_fn=_seed_worker, generator=g, drop_last=False,
+                      collate_fn=collate, worker_init_fn=_worker_init, generator=g, drop_last=False,
                       persistent_workers=False)
+
+
+def _seed_all(seed: int) -> None:
+    """Seed python's, numpy's and torch's global RNGs (train.seed: "seed of every RNG")."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
 
 
 def _unwrap(model):
@@ -121,6 +162,9 @@ def _unwrap(model):
 
 
 class _StopFlag:
+    """SIGTERM / SIGINT -> stop after the current optimizer step (with a checkpoint); a second signal
+    restores the previous handler and re-delivers the signal (Ctrl-C twice stops at once)."""
+
     def __init__(self):
         self.requested = False
         self._old = {}
@@ -133,6 +177,10 @@ class _StopFlag:
                 pass
 
     def _handler(self, signum, frame):
+        if self.requested:
+            self.restore()
+            signal.raise_signal(signum)
+            return
         self.requested = True
 
     def restore(self):
@@ -157,11 +205,11 @@ def train(cfg: Config, run_dir: str | os.PathLike, data_root: str | None = None,
         save_config(cfg, run_dir / "config.yaml")
     barrier()
 
-    torch.manual_seed(t.seed)  # identical init on every rank (DDP also broadcasts rank 0's)
+    _seed_all(t.seed)  # identical init on every rank (DDP also broadcasts rank 0's)
     model = build_model(cfg).to(info.device)
     criterion = build_criterion(cfg)
     optimizer = torch.optim.AdamW(_param_groups(model, cfg), lr=t.lr, weight_decay=t.weight_decay)
-    torch.manual_seed(t.seed + 7919 * info.rank)  # per-rank stream for ray sampling / dropout
+    _seed_all(t.seed + 7919 * info.rank)  # per-rank streams for ray sampling / dropout
 
     train_set = build_dataset(cfg, "train", data_root)
     val_set = build_dataset(cfg, "val", data_root)
@@ -174,15 +222,28 @@ def train(cfg: Config, run_dir: str | os.PathLike, data_root: str | None = None,
     val_metrics: dict = {}
     logger = RunLogger(run_dir, enabled=info.is_main)
     if resuming:
-        ckpt = load_checkpoint(latest_checkpoint(run_dir), map_location=info.device)
-        model.load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        step, epoch, batch_in_epoch = ckpt["step"], ckpt["epoch"], ckpt["batch_in_epoch"]
-        consecutive_bad, skipped = ckpt["consecutive_nonfinite"], ckpt["skipped_steps"]
+        ckpt_file = latest_checkpoint(run_dir)
+        ckpt = load_checkpoint(ckpt_file, map_location=info.device)
+        try:
+            model.load_state_dict(ckpt["model"])
+            optimizer.load_state_dict(ckpt["optimizer"])
+            step, epoch, batch_in_epoch = int(ckpt["step"]), int(ckpt["epoch"]), int(ckpt["batch_in_epoch"])
+            consecutive_bad, skipped = int(ckpt["consecutive_nonfinite"]), int(ckpt["skipped_steps"])
+            rngs = ckpt["rng"]
+        except (KeyError, RuntimeError, ValueError) as exc:
+            raise CheckpointError(f"{ckpt_file}: cannot resume from it ({type(exc).__name__}: "
+                                  f"{str(exc).splitlines()[0][:200]})") from None
         val_metrics = dict(ckpt.get("val_metrics", {}))
-        rngs = ckpt["rng"]
+        saved_world = int(ckpt.get("world_size", info.world_size))
+        if saved_world != info.world_size and info.is_main:
+            print(f"warning: {ckpt_file} was written by {saved_world} processes, resuming with {info.world_size}: "
+                  "the data order of the current epoch is not continued exactly", file=sys.stderr)
         set_rng_state(rngs[info.rank] if info.rank < len(rngs) else rngs[0])
-        logger.truncate_after(step)
+        # An epoch-end checkpoint is written before that epoch's validation, which runs again on resume.
+        logger.truncate_after(step, drop_at_step=("val",) if batch_in_epoch >= batches_per_epoch else ())
+        logger.log("resume", step, epoch=epoch, batch_in_epoch=batch_in_epoch, checkpoint=str(ckpt_file),
+                   world_size=info.world_size)
+    start_step = step
 
     ddp_model = model
     if info.distributed:
@@ -202,8 +263,8 @@ def train(cfg: Config, run_dir: str | os.PathLike, data_root: str | None = None,
     def save(at_epoch: int, at_batch: int) -> str:
         nonlocal last_ckpt
         rngs = _gather_rng(info)
+        path = checkpoint_path(run_dir, step)
         if info.is_main:
-            path = checkpoint_path(run_dir, step)
             save_atomic({
                 "model": model.state_dict(), "optimizer": optimizer.state_dict(),
                 "scheduler": {"kind": "warmup_cosine", "step": step, "total_steps": total_steps},
@@ -212,7 +273,7 @@ def train(cfg: Config, run_dir: str | os.PathLike, data_root: str | None = None,
                 "config": to_dict(cfg), "val_metrics": val_metrics, "world_size": info.world_size,
             }, path)
             prune_checkpoints(run_dir, t.keep_last)
-            last_ckpt = str(path)
+        last_ckpt = str(path)  # on every rank (rank 0 wrote it; the barrier makes it visible)
         barrier()
         return last_ckpt
 
@@ -224,6 +285,10 @@ def train(cfg: Config, run_dir: str | os.PathLike, data_root: str | None = None,
         return val_metrics
 
     t0, samples_seen, invocation_steps = time.time(), 0, 0
+
+    def done(status: str) -> TrainResult:
+        return _result(status, step, epoch, skipped, t0, samples_seen, last_ckpt, val_metrics, start_step)
+
     status = "finished"
     model.train()
     try:
@@ -297,7 +362,7 @@ def train(cfg: Config, run_dir: str | os.PathLike, data_root: str | None = None,
                     save(epoch, batch_in_epoch)
                 if want_stop.item() > 0:
                     status = "interrupted"
-                    return _result(status, step, epoch, skipped, t0, samples_seen, last_ckpt, val_metrics)
+                    return done(status)
                 if step >= total_steps:
                     break
             # epoch done (or max_steps reached mid-epoch)
@@ -306,11 +371,11 @@ def train(cfg: Config, run_dir: str | os.PathLike, data_root: str | None = None,
                 batch_in_epoch = 0
                 if not t.val_every and step < total_steps:
                     validate()
-                if not t.ckpt_every:
+                if not t.ckpt_every and step < total_steps:  # the final save follows
                     save(epoch, 0)
         validate()
         save(epoch, batch_in_epoch)
-        return _result(status, step, epoch, skipped, t0, samples_seen, last_ckpt, val_metrics)
+        return done(status)
     finally:
         stop.restore()
         if bar is not None:
@@ -318,9 +383,9 @@ def train(cfg: Config, run_dir: str | os.PathLike, data_root: str | None = None,
         logger.close()
 
 
-def _result(status, step, epoch, skipped, t0, samples, ckpt, val) -> TrainResult:
+def _result(status, step, epoch, skipped, t0, samples, ckpt, val, start_step) -> TrainResult:
     secs = time.time() - t0
-    return TrainResult(status, step, epoch, skipped, secs, samples / max(secs, 1e-9), ckpt, dict(val))
+    return TrainResult(status, step, epoch, skipped, secs, samples / max(secs, 1e-9), ckpt, dict(val), start_step)
 
 
 class _null:
