@@ -2,6 +2,8 @@
 PY      ?= python3
 VENV    := .venv
 BIN     := $(VENV)/bin
+# Passive OpenMP waiting: spin-waiting threads make 2-core CPU runs many times slower under any load.
+export OMP_WAIT_POLICY ?= PASSIVE
 STAMP   := $(VENV)/.installed
 DEMO    ?= runs/demo
 

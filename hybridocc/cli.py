@@ -139,12 +139,13 @@ def _dispatch(args) -> int:
         return 0
     if args.verb == "train":
         from hybridocc.config import load_config
-        from hybridocc.engine.distributed import cleanup, init_distributed
-        from hybridocc.engine.trainer import TrainOptions, train
 
         if not args.preset and not args.config:
             raise ValueError("train needs --preset NAME or --config FILE")
-        cfg = load_config(args.preset, args.config, args.overrides)
+        cfg = load_config(args.preset, args.config, args.overrides)  # config errors surface before heavy imports
+        from hybridocc.engine.distributed import cleanup, init_distributed
+        from hybridocc.engine.trainer import TrainOptions, train
+
         info = init_distributed()
         try:
             res = train(cfg, args.out, args.data, TrainOptions(resume=args.resume, force=args.force,

@@ -170,9 +170,13 @@ class ModelConfig:
     arch: str = F("hybridocc", choices=("hybridocc", "surroundocc"))
     """hybridocc (this paper) or surroundocc (the dense baseline built from the same parts)."""
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    """Image backbone + FPN."""
     transformer: TransformerConfig = field(default_factory=TransformerConfig)
+    """Transformer branch (coarse-to-fine SCA over dense / sparse voxel queries)."""
     nerf: NerfConfig = field(default_factory=NerfConfig)
+    """NeRF branch (depth rendering, occupancy-aware sampling, implicit proposals)."""
     surroundocc: SurroundOccConfig = field(default_factory=SurroundOccConfig)
+    """Settings of the SurroundOcc baseline (used when arch = surroundocc)."""
 
 
 @dataclass(frozen=True)
@@ -248,7 +252,12 @@ class EvalConfig:
 @dataclass(frozen=True)
 class Config:
     data: DataConfig = field(default_factory=DataConfig)
+    """Dataset, image pipeline and occupancy grid."""
     model: ModelConfig = field(default_factory=ModelConfig)
+    """Architecture."""
     loss: LossConfig = field(default_factory=LossConfig)
+    """Training objective."""
     train: TrainConfig = field(default_factory=TrainConfig)
+    """Optimisation, schedule, checkpoints."""
     eval: EvalConfig = field(default_factory=EvalConfig)
+    """Evaluation protocol."""

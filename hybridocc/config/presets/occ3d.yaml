@@ -13,7 +13,6 @@ data:
   grid:
     lo: [-40.0, -40.0, -1.0]
     hi: [40.0, 40.0, 5.4]
-    shape: [200, 200, 16]
 model:
   backbone:
     name: resnet50

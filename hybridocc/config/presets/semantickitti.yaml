@@ -18,7 +18,6 @@ data:
 model:
   backbone:
     name: efficientnet_b7
-    out_indices: [2, 3, 4]
     frozen_stages: -1
   nerf:
     far: 51.2

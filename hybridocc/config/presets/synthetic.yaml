@@ -35,7 +35,6 @@ model:
     rays_per_camera: 96
     num_candidates: 64
     points_per_ray: 16
-    near: 0.5
     far: 40.0
     bce_voxels: 1024
     proposal_chunk: 32768
@@ -45,6 +44,5 @@ train:
   lr: 1.0e-3
   backbone_lr_mult: 1.0
   warmup_steps: 30
-  grad_clip: 35.0
   log_every: 5
   threads: 2
