@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from hybridocc.config import Config, from_dict, load_config, to_dict
-from hybridocc.engine.checkpoint import load_checkpoint
+from hybridocc.engine.checkpoint import CheckpointError, load_checkpoint
 from hybridocc.engine.distributed import DistInfo
 from hybridocc.engine.evaluate import evaluate_model
 from hybridocc.model.build import build_model
@@ -18,16 +18,20 @@ from hybridocc.model.build import build_model
 def load_model(checkpoint: str | os.PathLike, overrides=(), device="cpu") -> tuple[torch.nn.Module, Config, dict]:
     """Rebuild the model from the config stored in the checkpoint and load its weights."""
     ckpt = load_checkpoint(checkpoint, map_location=device)
-    cfg = from_dict(ckpt["config"], f"{checkpoint}:config")
+    try:
+        cfg = from_dict(ckpt["config"], f"{checkpoint}:config")
+    except KeyError:
+        raise CheckpointError(f"{checkpoint}: the checkpoint holds no config (not written by hybridocc train)") from None
     if overrides:
+        import tempfile
+
         import yaml
 
-        tmp = Path(checkpoint).with_suffix(".resolved.yaml.tmp")
-        tmp.write_text(yaml.safe_dump(to_dict(cfg)))
-        try:
-            cfg = load_config(None, tmp, overrides)
-        finally:
-            tmp.unlink(missing_ok=True)
+        # the checkpoint's folder may be read-only or shared: the resolved config goes to a private temp dir
+        with tempfile.TemporaryDirectory(prefix="hybridocc-cfg-") as tmp:
+            path = Path(tmp) / "config.yaml"
+            path.write_text(yaml.safe_dump(to_dict(cfg)))
+            cfg = load_config(None, path, overrides)
     model = build_model(cfg).to(device)
     missing, unexpected = model.load_state_dict(ckpt["model"], strict=False)
     if missing or unexpected:
@@ -51,15 +55,24 @@ def evaluate_checkpoint(checkpoint, data_root, split="val", info: DistInfo | Non
 
 
 def predict_infos(checkpoint, info_path, out_dir, data_root=None, png: bool = True) -> dict:
-    """Write ``<out>/<token>.npy`` (SurroundOcc rows [x, y, z, label]) and optionally a BEV PNG per sample."""
-    from hybridocc.data.datasets import NuScenesOccDataset
+    """Write ``<out>/<token>.npy`` (SurroundOcc rows [x, y, z, label], the model's labels on the config's grid)
+    and optionally a BEV PNG per sample of a nuScenes-style infos pkl (no GT or LiDAR files needed).
+
+    The grid frame follows the checkpoint's dataset: LiDAR for surroundocc / synthetic, ego for occ3d (the
+    infos must then carry lidar2ego).
+    """
+    from hybridocc.data.datasets import NuScenesOccDataset, Occ3DDataset
     from hybridocc.data.formats.surroundocc import write_surroundocc_npy
 
     model, cfg, _ = load_model(checkpoint)
     d = cfg.data
-    dataset = NuScenesOccDataset(info_path, data_root or "", tuple(d.grid.shape), d.num_classes, tuple(d.cameras),
-                                 d.image_hw, d.pad_divisor, tuple(d.mean), tuple(d.std), d.to_rgb, False,
-                                 d.depth_max, train=False, load_gt=False)
+    if d.dataset == "semantickitti":
+        raise ValueError(f"{checkpoint}: a SemanticKITTI model has no nuScenes infos to predict for; "
+                         "use hybridocc eval on the SemanticKITTI folder")
+    cls = Occ3DDataset if d.dataset == "occ3d" else NuScenesOccDataset
+    dataset = cls(info_path, data_root or "", tuple(d.grid.shape), d.num_classes, tuple(d.cameras), d.image_hw,
+                  d.pad_divisor, tuple(d.mean), tuple(d.std), d.to_rgb, False, d.depth_max, train=False,
+                  load_gt=False, load_lidar=False)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written = []

@@ -1,10 +1,12 @@
-"""Run logging: JSON lines (always) + TensorBoard scalars (when available), rank 0 only."""
+"""Run logging: JSON lines (always; each record has kind, step, wall-clock time) + TensorBoard scalars (when
+available), rank 0 only."""
 
 from __future__ import annotations
 
 import json
 import math
 import os
+import time
 from pathlib import Path
 
 
@@ -27,8 +29,8 @@ class RunLogger:
         if not self.enabled:
             return
         clean = {k: (float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else v) for k, v in values.items()}
-        record = {"kind": kind, "step": step, **{k: (None if isinstance(v, float) and not math.isfinite(v) else v)
-                                                  for k, v in clean.items()}}
+        record = {"kind": kind, "step": step, "time": round(time.time(), 3),
+                  **{k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in clean.items()}}
         with open(self.path, "a") as fh:
             fh.write(json.dumps(record) + "\n")
             fh.flush()

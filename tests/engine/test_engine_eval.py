@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -163,8 +164,12 @@ def test_eval_cli_writes_json(finished_run, engine_data, tmp_path, capsys):
 
 
 def test_predict_cli_writes_surroundocc_npy_per_sample(finished_run, engine_data, tmp_path, capsys):
+    """Inference on an infos pkl with only the images next to it (no GT, no LiDAR files)."""
     ckpt = checkpoint_path(finished_run, 4)
-    info = Path(engine_data) / "infos_val.pkl"
+    images_only = tmp_path / "images_only"
+    shutil.copytree(Path(engine_data) / "samples", images_only / "samples", ignore=shutil.ignore_patterns("LIDAR*"))
+    shutil.copy(Path(engine_data) / "infos_val.pkl", images_only / "infos_val.pkl")
+    info = images_only / "infos_val.pkl"
     out = tmp_path / "pred"
     rc = cli_main(["predict", "--checkpoint", str(ckpt), "--info", str(info), "--out", str(out),
                    "--json", str(tmp_path / "p.json")])

@@ -108,7 +108,7 @@ def assert_same_train_log(run: Path, ref: Path) -> None:
         recs = [r for r in read_log(p / "log.jsonl") if r["kind"] == "train"]
         steps = [r["step"] for r in recs]
         assert steps == sorted(set(steps)), f"{p}: train records not once per step: {steps}"
-        return {r["step"]: {k: v for k, v in r.items() if k != "samples_per_s"} for r in recs}
+        return {r["step"]: {k: v for k, v in r.items() if k not in ("samples_per_s", "time")} for r in recs}
 
     got, want = records(run), records(ref)
     assert got == want
