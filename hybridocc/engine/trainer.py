@@ -150,6 +150,18 @@ def _loader(dataset, sampler, cfg: Config, epoch: int) -> DataLoader:
                       persistent_workers=False)
 
 
+def _set_deterministic(enabled: bool, device: torch.device) -> tuple[bool, bool]:
+    """train.deterministic -> torch.use_deterministic_algorithms for this call of train(); returns the previous
+    (mode, warn_only) to restore. CPU: strict. CUDA: warn_only (some CUDA kernels, e.g. index_add_, have no
+    deterministic version) and cuBLAS' fixed workspace (CUBLAS_WORKSPACE_CONFIG) unless already set."""
+    prev = (torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled())
+    if enabled:
+        if device.type == "cuda":
+            os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+        torch.use_deterministic_algorithms(True, warn_only=device.type == "cuda")
+    return prev
+
+
 def _seed_all(seed: int) -> None:
     """Seed python's, numpy's and torch's global RNGs (train.seed: "seed of every RNG")."""
     random.seed(seed)
@@ -197,8 +209,6 @@ def train(cfg: Config, run_dir: str | os.PathLike, data_root: str | None = None,
     t = cfg.train
     if t.threads > 0:
         torch.set_num_threads(t.threads)
-    if t.deterministic:
-        torch.use_deterministic_algorithms(True)
     resuming = _prepare_run_dir(cfg, run_dir, opts, info)
     if info.is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -221,77 +231,78 @@ def train(cfg: Config, run_dir: str | os.PathLike, data_root: str | None = None,
     step, epoch, batch_in_epoch, consecutive_bad, skipped = 0, 0, 0, 0, 0
     val_metrics: dict = {}
     logger = RunLogger(run_dir, enabled=info.is_main)
-    if resuming:
-        ckpt_file = latest_checkpoint(run_dir)
-        ckpt = load_checkpoint(ckpt_file, map_location=info.device)
-        try:
-            model.load_state_dict(ckpt["model"])
-            optimizer.load_state_dict(ckpt["optimizer"])
-            step, epoch, batch_in_epoch = int(ckpt["step"]), int(ckpt["epoch"]), int(ckpt["batch_in_epoch"])
-            consecutive_bad, skipped = int(ckpt["consecutive_nonfinite"]), int(ckpt["skipped_steps"])
-            rngs = ckpt["rng"]
-        except (KeyError, RuntimeError, ValueError) as exc:
-            raise CheckpointError(f"{ckpt_file}: cannot resume from it ({type(exc).__name__}: "
-                                  f"{str(exc).splitlines()[0][:200]})") from None
-        val_metrics = dict(ckpt.get("val_metrics", {}))
-        saved_world = int(ckpt.get("world_size", info.world_size))
-        if saved_world != info.world_size and info.is_main:
-            print(f"warning: {ckpt_file} was written by {saved_world} processes, resuming with {info.world_size}: "
-                  "the data order of the current epoch is not continued exactly", file=sys.stderr)
-        set_rng_state(rngs[info.rank] if info.rank < len(rngs) else rngs[0])
-        # An epoch-end checkpoint is written before that epoch's validation, which runs again on resume.
-        logger.truncate_after(step, drop_at_step=("val",) if batch_in_epoch >= batches_per_epoch else ())
-        logger.log("resume", step, epoch=epoch, batch_in_epoch=batch_in_epoch, checkpoint=str(ckpt_file),
-                   world_size=info.world_size)
-    start_step = step
-
-    ddp_model = model
-    if info.distributed:
-        ddp_model = torch.nn.parallel.DistributedDataParallel(
-            model, device_ids=[info.device.index] if info.device.type == "cuda" else None,
-            find_unused_parameters=True)
-
     stop = _StopFlag()
-    stop.install()
-    last_ckpt = str(latest_checkpoint(run_dir) or "")
     bar = None
-    if opts.progress and info.is_main:
-        from tqdm import tqdm
-
-        bar = tqdm(total=total_steps, initial=step, desc="train", dynamic_ncols=True, smoothing=0.1)
-
-    def save(at_epoch: int, at_batch: int) -> str:
-        nonlocal last_ckpt
-        rngs = _gather_rng(info)
-        path = checkpoint_path(run_dir, step)
-        if info.is_main:
-            save_atomic({
-                "model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                "scheduler": {"kind": "warmup_cosine", "step": step, "total_steps": total_steps},
-                "rng": rngs, "step": step, "epoch": at_epoch, "batch_in_epoch": at_batch,
-                "consecutive_nonfinite": consecutive_bad, "skipped_steps": skipped,
-                "config": to_dict(cfg), "val_metrics": val_metrics, "world_size": info.world_size,
-            }, path)
-            prune_checkpoints(run_dir, t.keep_last)
-        last_ckpt = str(path)  # on every rank (rank 0 wrote it; the barrier makes it visible)
-        barrier()
-        return last_ckpt
-
-    def validate() -> dict:
-        nonlocal val_metrics
-        val_metrics = evaluate_model(model, val_set, cfg, info, progress=False)
-        logger.log("val", step, **{k: v for k, v in val_metrics.items() if isinstance(v, (int, float))})
-        model.train()
-        return val_metrics
-
-    t0, samples_seen, invocation_steps = time.time(), 0, 0
-
-    def done(status: str) -> TrainResult:
-        return _result(status, step, epoch, skipped, t0, samples_seen, last_ckpt, val_metrics, start_step)
-
-    status = "finished"
-    model.train()
+    prev_deterministic = _set_deterministic(t.deterministic, info.device)
     try:
+        if resuming:
+            ckpt_file = latest_checkpoint(run_dir)
+            ckpt = load_checkpoint(ckpt_file, map_location=info.device)
+            try:
+                model.load_state_dict(ckpt["model"])
+                optimizer.load_state_dict(ckpt["optimizer"])
+                step, epoch, batch_in_epoch = int(ckpt["step"]), int(ckpt["epoch"]), int(ckpt["batch_in_epoch"])
+                consecutive_bad, skipped = int(ckpt["consecutive_nonfinite"]), int(ckpt["skipped_steps"])
+                rngs = ckpt["rng"]
+            except (KeyError, RuntimeError, ValueError) as exc:
+                raise CheckpointError(f"{ckpt_file}: cannot resume from it ({type(exc).__name__}: "
+                                      f"{str(exc).splitlines()[0][:200]})") from None
+            val_metrics = dict(ckpt.get("val_metrics", {}))
+            saved_world = int(ckpt.get("world_size", info.world_size))
+            if saved_world != info.world_size and info.is_main:
+                print(f"warning: {ckpt_file} was written by {saved_world} processes, resuming with {info.world_size}: "
+                      "the data order of the current epoch is not continued exactly", file=sys.stderr)
+            set_rng_state(rngs[info.rank] if info.rank < len(rngs) else rngs[0])
+            # An epoch-end checkpoint is written before that epoch's validation, which runs again on resume.
+            logger.truncate_after(step, drop_at_step=("val",) if batch_in_epoch >= batches_per_epoch else ())
+            logger.log("resume", step, epoch=epoch, batch_in_epoch=batch_in_epoch, checkpoint=str(ckpt_file),
+                       world_size=info.world_size)
+        start_step = step
+
+        ddp_model = model
+        if info.distributed:
+            ddp_model = torch.nn.parallel.DistributedDataParallel(
+                model, device_ids=[info.device.index] if info.device.type == "cuda" else None,
+                find_unused_parameters=True)
+
+        stop.install()
+        last_ckpt = str(latest_checkpoint(run_dir) or "")
+        if opts.progress and info.is_main:
+            from tqdm import tqdm
+
+            bar = tqdm(total=total_steps, initial=step, desc="train", dynamic_ncols=True, smoothing=0.1)
+
+        def save(at_epoch: int, at_batch: int) -> str:
+            nonlocal last_ckpt
+            rngs = _gather_rng(info)
+            path = checkpoint_path(run_dir, step)
+            if info.is_main:
+                save_atomic({
+                    "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+                    "scheduler": {"kind": "warmup_cosine", "step": step, "total_steps": total_steps},
+                    "rng": rngs, "step": step, "epoch": at_epoch, "batch_in_epoch": at_batch,
+                    "consecutive_nonfinite": consecutive_bad, "skipped_steps": skipped,
+                    "config": to_dict(cfg), "val_metrics": val_metrics, "world_size": info.world_size,
+                }, path)
+                prune_checkpoints(run_dir, t.keep_last)
+            last_ckpt = str(path)  # on every rank (rank 0 wrote it; the barrier makes it visible)
+            barrier()
+            return last_ckpt
+
+        def validate() -> dict:
+            nonlocal val_metrics
+            val_metrics = evaluate_model(model, val_set, cfg, info, progress=False)
+            logger.log("val", step, **{k: v for k, v in val_metrics.items() if isinstance(v, (int, float))})
+            model.train()
+            return val_metrics
+
+        t0, samples_seen, invocation_steps = time.time(), 0, 0
+
+        def done(status: str) -> TrainResult:
+            return _result(status, step, epoch, skipped, t0, samples_seen, last_ckpt, val_metrics, start_step)
+
+        status = "finished"
+        model.train()
         while step < total_steps:
             sampler.set_epoch(epoch)
             if hasattr(train_set, "set_epoch"):
@@ -381,6 +392,7 @@ def train(cfg: Config, run_dir: str | os.PathLike, data_root: str | None = None,
         if bar is not None:
             bar.close()
         logger.close()
+        torch.use_deterministic_algorithms(prev_deterministic[0], warn_only=prev_deterministic[1])
 
 
 def _result(status, step, epoch, skipped, t0, samples, ckpt, val, start_step) -> TrainResult:
