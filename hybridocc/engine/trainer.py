@@ -207,8 +207,6 @@ def train(cfg: Config, run_dir: str | os.PathLike, data_root: str | None = None,
     info = info or init_distributed()
     run_dir = Path(run_dir)
     t = cfg.train
-    if t.threads > 0:
-        torch.set_num_threads(t.threads)
     resuming = _prepare_run_dir(cfg, run_dir, opts, info)
     if info.is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -234,6 +232,9 @@ def train(cfg: Config, run_dir: str | os.PathLike, data_root: str | None = None,
     stop = _StopFlag()
     bar = None
     prev_deterministic = _set_deterministic(t.deterministic, info.device)
+    prev_threads = torch.get_num_threads()
+    if t.threads > 0:
+        torch.set_num_threads(t.threads)
     try:
         if resuming:
             ckpt_file = latest_checkpoint(run_dir)
@@ -393,6 +394,7 @@ def train(cfg: Config, run_dir: str | os.PathLike, data_root: str | None = None,
             bar.close()
         logger.close()
         torch.use_deterministic_algorithms(prev_deterministic[0], warn_only=prev_deterministic[1])
+        torch.set_num_threads(prev_threads)
 
 
 def _result(status, step, epoch, skipped, t0, samples, ckpt, val, start_step) -> TrainResult:

@@ -11,6 +11,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from engine_data import GRID_HI, GRID_LO, GRID_SHAPE, IMAGE_HW, engine_config, make_dataset  # noqa: E402
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Engine tests run torch single-threaded in this process as in their children (train.threads=1, which
+    train() restores on return): 2 OpenMP threads on a busy 2-core machine spin and crawl. Restored after."""
+    import torch
+
+    prev = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(prev)
+
+
 @pytest.fixture(scope="session")
 def engine_data(tmp_path_factory) -> Path:
     """6 train + 3 val samples on the 32 x 32 x 8 grid, 64 x 96 images: the embedded synthetic benchmark
@@ -28,7 +40,7 @@ def engine_data(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def finished_run(engine_data, tmp_path_factory) -> Path:
-    """A finished 4-step run (checkpoints at steps 2 and 4) of the tiny engine config."""
+    """A finished 4-step run of the tiny engine config (checkpoint every 2 steps, the newest, step 4, kept)."""
     from hybridocc.engine.trainer import TrainOptions, train
 
     run = tmp_path_factory.mktemp("finished") / "run"

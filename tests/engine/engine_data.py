@@ -112,10 +112,11 @@ ENGINE_OVERRIDES = [
     "train.batch_size=1", "train.max_steps=4", "train.warmup_steps=2", "train.lr=1e-3",
     "train.deterministic=true", "model.backbone.norm_eval=true", "model.transformer.dropout=0.0",
     "model.nerf.enabled=false", "data.train_info=infos_train.pkl", "data.val_info=infos_val.pkl",
-    "model.backbone.name=resnet10t", "eval.max_samples=1",
+    "model.backbone.name=resnet10t", "eval.max_samples=1", "train.keep_last=1",
 ]
 """Tiny model (ResNet-10t: 5 M parameters, 60 MB checkpoints, ~0.3 s per step on one core) + tiny data, single
-thread, deterministic, NeRF off (tests switch it on where they need it), validation on 1 sample."""
+thread, deterministic, NeRF off (tests switch it on where they need it), validation on 1 sample, only the
+newest checkpoint kept (the test session's temp folders stay small)."""
 
 
 def engine_overrides(*extra: str) -> list[str]:

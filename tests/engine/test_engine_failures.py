@@ -73,7 +73,7 @@ def test_nonfinite_steps_are_skipped_counted_and_training_continues(engine_data,
 
 
 def test_consecutive_nonfinite_steps_stop_with_clear_error_and_intact_checkpoint(engine_data, tmp_path):
-    cfg = engine_config("train.max_steps=6", "train.ckpt_every=1", "train.max_nonfinite=3")
+    cfg = engine_config("train.max_steps=6", "train.ckpt_every=1", "train.max_nonfinite=3", "train.keep_last=5")
     run = tmp_path / "run"
     with pytest.raises(NonFiniteError) as info:
         train(cfg, run, str(engine_data), TrainOptions(progress=False, inject_nonfinite={1, 2, 3}))
