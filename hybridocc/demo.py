@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 # Sized for a 2-core CPU: about 20 minutes from a fresh clone, set-up included (README has the measured figure).
-DEFAULTS = dict(num_train=240, num_val=40, steps=900, seed=0)
+DEFAULTS = dict(num_train=240, num_val=40, steps=360, seed=0)
 
 
 def _write_text(path: Path, text: str) -> None:
@@ -55,7 +55,7 @@ def demo_config(data_dir: Path, steps: int, extra=()):
     from hybridocc.config import load_config
 
     return load_config("synthetic", overrides=[f"data.root={data_dir}", f"train.max_steps={steps}",
-                                                "train.ckpt_every=100", "train.val_every=300", *extra])
+                                                "train.ckpt_every=60", "train.val_every=180", *extra])
 
 
 def class_prior(dataset) -> np.ndarray:
