@@ -1,4 +1,22 @@
-"""Training: AdamW + warm-up/cosine, clipping, bf16, accumulation, DDP, exact resume, failure handling."""
+"""Training: AdamW + warm-up/cosine, clipping, bf16, accumulation, DDP, exact resume, failure handling.
+
+Run folder: config.yaml (resolved config; a folder holding another config is refused without --force),
+checkpoints/step_NNNNNNNN.pt (model, AdamW, RNG states of every rank, step/epoch/position in the epoch,
+counters; written atomically, the newest ``train.keep_last`` kept), log.jsonl (kind = train | val | resume),
+tb/ (TensorBoard).
+
+Exact resume: the data order is a function of (seed, epoch) and a checkpoint stores the position in the
+epoch, the per-sample augmentation is a function of (seed, epoch, index), and the python / numpy / torch
+(+ CUDA) RNG states are restored, so a run stopped at any checkpoint and resumed (same world size,
+train.deterministic, same threads) ends bit-identical to an uninterrupted one (tests/engine).
+
+Failures: a step whose loss or gradient norm is not finite (on any rank) is skipped (no optimizer update,
+counted in ``skipped_steps``); ``train.max_nonfinite`` consecutive ones raise :class:`NonFiniteError`.
+SIGTERM / SIGINT stop after the current step with a checkpoint (status "interrupted"); a second signal
+stops at once. ``hybridocc train`` exit codes: 0 finished, 3 interrupted (resume with --resume), 1 error
+(NonFiniteError, RunFolderError, CheckpointError, bad data), 2 config error, 130 a second Ctrl-C (a second
+SIGTERM ends the process by the signal).
+"""
 
 from __future__ import annotations
 

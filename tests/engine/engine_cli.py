@@ -39,9 +39,10 @@ def run_cli(args: list[str], timeout: float = 120) -> subprocess.CompletedProces
 
 
 def start_cli(args: list[str], log: Path) -> subprocess.Popen:
-    fh = open(log, "w")
-    return subprocess.Popen([sys.executable, "-m", "hybridocc", *args], cwd=REPO, env=cli_env(), stdout=fh,
-                            stderr=subprocess.STDOUT, text=True)
+    """Start ``python -m hybridocc ARGS`` with stdout + stderr going to the file ``log``."""
+    with open(log, "w") as fh:  # the child keeps its own copy of the descriptor
+        return subprocess.Popen([sys.executable, "-m", "hybridocc", *args], cwd=REPO, env=cli_env(), stdout=fh,
+                                stderr=subprocess.STDOUT, text=True)
 
 
 def wait_for(predicate, proc: subprocess.Popen | None = None, timeout: float = 120, what: str = "") -> None:

@@ -73,13 +73,19 @@ def interrupted(engine_data, tmp_path_factory):
     for th in threads:
         th.start()
     refs = {}
-    for nerf in ("false", "true"):
-        res = train(engine_config(*BASE, f"model.nerf.enabled={nerf}"), base / f"ref_nerf_{nerf}", str(engine_data),
-                    TrainOptions(progress=False))
-        assert res.status == "finished" and res.step == 8 and res.start_step == 0
-        refs[nerf] = base / f"ref_nerf_{nerf}"
-    for th in threads:
-        th.join(TIMEOUT)
+    try:
+        for nerf in ("false", "true"):
+            res = train(engine_config(*BASE, f"model.nerf.enabled={nerf}"), base / f"ref_nerf_{nerf}",
+                        str(engine_data), TrainOptions(progress=False))
+            assert res.status == "finished" and res.step == 8 and res.start_step == 0
+            refs[nerf] = base / f"ref_nerf_{nerf}"
+        for th in threads:
+            th.join(TIMEOUT)
+    finally:
+        for proc in children.values():
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
     for name in RUNS:
         outcome[name].update(rc=children[name].returncode, output=(base / f"{name}.out").read_text(), run=base / name)
     return {"refs": refs, "runs": outcome, "data": engine_data}
