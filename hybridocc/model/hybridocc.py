@@ -55,7 +55,7 @@ class ProjectedFeatureHead(nn.Module):
                 grid = uv.new_zeros(padded.shape + (2,))
                 grid[group, slot] = uv[q_idx, cam]
                 sampled = F.grid_sample(x, grid.unsqueeze(2) * 2 - 1, align_corners=False)  # (G, D, L, 1)
-                out.index_add_(0, q_idx, sampled[..., 0].permute(0, 2, 1)[group, slot])
+                out.index_add_(0, q_idx, sampled[..., 0].permute(0, 2, 1)[group, slot].to(out.dtype))
                 out = out / visible.sum(1, keepdim=True).clamp_min(1)
         return self.head(out + self.pos(qs.normalized()))
 

@@ -53,9 +53,6 @@ def test_logged_lr_and_param_groups_follow_the_config(engine_data, tmp_path):
     assert [r["kind"] for r in read_log(tmp_path / "run" / "log.jsonl")][-1] == "val"
 
 
-@pytest.mark.xfail(raises=RuntimeError, strict=False,
-                   reason="model/transformer/attention.py: index_add_ of bf16 attention output into a float32 "
-                          "buffer under autocast (reported; not an engine file)")
 def test_bf16_autocast_trains(engine_data, tmp_path):
     cfg = engine_config("train.max_steps=1", "train.bf16=true")
     res = train(cfg, tmp_path / "run", str(engine_data), TrainOptions(progress=False))

@@ -97,7 +97,7 @@ class SpatialCrossAttention(nn.Module):
             ref = ref_uv.new_zeros(padded.shape + (2,))
             ref[group, slot] = ref_uv[q_idx, cam]
             attn = self.deform(q_in, ref, value.reshape(batch_size * n, *value.shape[2:]), spatial_shapes)
-            out.index_add_(0, q_idx, attn[group, slot])
+            out.index_add_(0, q_idx, attn[group, slot].to(out.dtype))
             count = visible.sum(1, keepdim=True).clamp_min(1).to(out.dtype)
             out = out / count
         return self.dropout(self.output_proj(out)) + query
