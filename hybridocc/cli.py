@@ -42,7 +42,9 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hybridocc", description="HybridOcc multi-camera 3D occupancy, in plain PyTorch.",
                                      formatter_class=argparse.RawDescriptionHelpFormatter,
-                                     epilog="verbs:\n" + "\n".join(f"  {k:<8} {v}" for k, v in VERBS.items()))
+                                     epilog="verbs:\n" + "\n".join(f"  {k:<8} {v}" for k, v in VERBS.items())
+                                     + "\n\nexit codes: 0 done, 1 error, 2 config error, 3 training interrupted "
+                                       "(continue with --resume), 130 second Ctrl-C")
     sub = parser.add_subparsers(dest="verb", metavar="VERB")
 
     p = sub.add_parser("synth", help=VERBS["synth"])
