@@ -167,6 +167,14 @@ def _render_camera_depth(model, batch, output, camera: int = 0, stride: int = 2)
     return img
 
 
+def _timing_line(key: str, value) -> str:
+    if isinstance(value, float) and key.endswith("_seconds"):
+        return f"- {key.replace('_', ' ')}: {value:.1f} s"
+    if isinstance(value, float):
+        return f"- {key.replace('_', ' ')}: {value:.2f}"
+    return f"- {key.replace('_', ' ')}: {value}"
+
+
 def write_report(report_dir: Path, results: dict, panels: list, cfg, run_dir: Path, timings: dict) -> None:
     from hybridocc.config import dump_yaml
     from hybridocc.engine.logging import read_log
@@ -198,7 +206,8 @@ def write_report(report_dir: Path, results: dict, panels: list, cfg, run_dir: Pa
         write_html_viewer(report_dir / "viewer.html", {"GT": panels[0]["gt"], "HybridOcc": panels[0]["pred"]},
                           vgrid.voxel_size, vgrid.lo, dataset="nuscenes", title=f"val scene {panels[0]['token']}")
     records = [r for r in read_log(run_dir / "log.jsonl")]
-    curve = [{"step": r["step"], **{k: v for k, v in r.items() if k in ("total", "loss_exp", "loss_imp", "lr")}}
+    curve = [{"step": r["step"], "loss_total": r.get("total"),
+              **{k: v for k, v in r.items() if k in ("loss_exp", "loss_imp", "lr")}}
              for r in records if r.get("kind") == "train"]
     val_curve = [{"step": r["step"], "val_iou": r.get("iou"), "val_miou": r.get("miou")} for r in records if r.get("kind") == "val"]
     if curve:
@@ -220,7 +229,7 @@ def write_report(report_dir: Path, results: dict, panels: list, cfg, run_dir: Pa
         f"benchmark and evaluated on {results['num_val_samples']} held-out val scenes (never seen in training).", "",
         "## Results (val split, %)", "", *rows, "", verdict, "",
         "## Timing", "",
-        *[f"- {k}: {v:.1f} s" if isinstance(v, float) else f"- {k}: {v}" for k, v in timings.items()], "",
+        *[_timing_line(k, v) for k, v in timings.items()], "",
         "## Pictures", "", *[f"![{f}]({f})" for f in pictures],
         *(["", "![learning curve](learning_curve.png)"] if curve else []), "",
         "3D viewer (offline, self-contained): [viewer.html](viewer.html)", "",
