@@ -95,7 +95,9 @@ def child(name: str, quick: bool, threads: int) -> dict:
     with torch.no_grad():
         out = model(batch)
     total = time.perf_counter() - t0
-    res = {"name": name, "params_M": params / 1e6, "total_s": total, "peak_rss_GiB": _vm("VmHWM"),
+    # each component resets the high-water mark, so the run's peak is the largest of theirs and the tail's
+    peak = max([_vm("VmHWM"), *peaks.values()])
+    res = {"name": name, "params_M": params / 1e6, "total_s": total, "peak_rss_GiB": peak,
            "component_s": timings, "component_peak_GiB": peaks, "input": list(batch.images.shape),
            "queries": [None if lv is None else lv.queries.size for lv in out.levels]}
     if getattr(out, "proposals", None):
