@@ -60,6 +60,9 @@ def test_bf16_autocast_trains(engine_data, tmp_path):
 
 
 def test_first_signal_requests_a_stop_second_one_stops_at_once():
+    # A process started in the background by a non-interactive shell (CI) inherits SIGINT = SIG_IGN;
+    # give the test Python's default Ctrl-C handler so the "second signal" path is exercised everywhere.
+    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
     old = signal.getsignal(signal.SIGINT)
     flag = _StopFlag()
     flag.install()
@@ -70,4 +73,6 @@ def test_first_signal_requests_a_stop_second_one_stops_at_once():
             signal.raise_signal(signal.SIGINT)
     finally:
         flag.restore()
-    assert signal.getsignal(signal.SIGINT) is old
+        restored = signal.getsignal(signal.SIGINT)
+        signal.signal(signal.SIGINT, inherited)
+    assert restored is old
