@@ -124,3 +124,24 @@ def test_field_switch():
     tiny = build_model(tiny_config("model.nerf.field=tiny", "model.nerf.width=16"))
     resnet = build_model(tiny_config("model.nerf.field=resnet", "model.nerf.width=16"))
     assert type(tiny.nerf.fields[0]).__name__ == "TinyField" and type(resnet.nerf.fields[0]).__name__ == "ResnetField"
+
+
+def test_batch_loss_is_the_mean_of_single_sample_losses():
+    """Per-sample averaging: what DDP computes over ranks equals a 1-process batch (same eval-mode outputs)."""
+    torch.manual_seed(0)
+    cfg = tiny_config("model.nerf.enabled=false", "model.transformer.dropout=0.0", "model.backbone.norm_eval=true",
+                      "loss.scal=true")
+    model, crit = build_model(cfg).eval(), build_criterion(cfg)
+    batch = tiny_batch(batch_size=2, seed=3)
+    batch.voxels[1, :, :, 3:5] = 16  # make the samples differ (and their sparse query counts)
+    both = crit(model(batch), batch)
+    singles = []
+    for b in range(2):
+        one = tiny_batch(batch_size=2, seed=3)
+        one.voxels[1, :, :, 3:5] = 16
+        keep = slice(b, b + 1)
+        one = type(one)(images=one.images[keep], lidar2img=one.lidar2img[keep], cam2img=one.cam2img[keep],
+                        lidar2cam=one.lidar2cam[keep], image_hw=one.image_hw, depth=one.depth[keep],
+                        voxels=one.voxels[keep], mask_camera=None, meta=one.meta[keep])
+        singles.append(crit(model(one), one)["total"])
+    torch.testing.assert_close(both["total"], torch.stack(singles).mean(), rtol=1e-5, atol=1e-6)
