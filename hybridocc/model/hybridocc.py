@@ -129,7 +129,8 @@ class HybridOcc(nn.Module):
                 occupied = coarse >= self.threshold
                 explicit = select_children(occupied, grid)
                 score = grid.upsample_mask(coarse)
-                nerf_out, implicit_p = self._nerf_level(l, feats[l], batch, occupied, self._level_gt(batch, l) if self.training else None)
+                gt = self._level_gt(batch, l) if self.training else None
+                nerf_out, implicit_p = self._nerf_level(l, feats[l], batch, occupied, gt)
                 implicit = implicit_p >= self.threshold if implicit_p is not None else torch.zeros_like(explicit)
                 if implicit_p is not None:
                     score = torch.maximum(score, implicit_p)
@@ -148,7 +149,8 @@ class HybridOcc(nn.Module):
         guide = None
         out.levels.append(None)
         for l in range(1, len(self.grids)):
-            nerf_out, p = self._nerf_level(l, feats[l], batch, guide, self._level_gt(batch, l) if self.training else None)
+            gt = self._level_gt(batch, l) if self.training else None
+            nerf_out, p = self._nerf_level(l, feats[l], batch, guide, gt)
             implicit = p >= self.threshold
             out.nerf.append(nerf_out)
             out.implicit.append(p)
