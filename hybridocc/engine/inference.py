@@ -86,8 +86,12 @@ def predict_infos(checkpoint, info_path, out_dir, data_root=None, png: bool = Tr
             if png:
                 from hybridocc.viz.panels import save_bev_comparison
 
-                save_bev_comparison(out / f"{meta.token}.png", vol, vol, dataset="nuscenes",
-                                    title=f"{meta.token} (prediction)")
+                from hybridocc.geometry import VoxelGrid
+
+                palette = {"occ3d": "occ3d", "semantickitti": "semantickitti"}.get(cfg.data.dataset, "nuscenes")
+                g = cfg.data.grid
+                save_bev_comparison(out / f"{meta.token}.png", None, vol, dataset=palette,
+                                    title=f"{meta.token} (prediction)", grid=VoxelGrid(g.lo, g.hi, g.shape))
 
     evaluate_model(model, dataset, cfg, DistInfo(), progress=True, max_samples=0, on_batch=on_batch)
     return {"num_samples": len(written), "files": written}
