@@ -29,6 +29,7 @@ from hybridocc.model.outputs import HybridOccOutput, LevelPrediction, ProposalSt
 from hybridocc.model.transformer import QuerySet, TransformerLevel, cap_mask, project_queries, rebatch_visible
 from hybridocc.model.transformer.level import OccupancyHead
 from hybridocc.model.transformer.queries import select_children
+from hybridocc.ops import scatter_mean
 
 
 class ProjectedFeatureHead(nn.Module):
@@ -55,8 +56,7 @@ class ProjectedFeatureHead(nn.Module):
                 grid = uv.new_zeros(padded.shape + (2,))
                 grid[group, slot] = uv[q_idx, cam]
                 sampled = F.grid_sample(x, grid.unsqueeze(2) * 2 - 1, align_corners=False)  # (G, D, L, 1)
-                out.index_add_(0, q_idx, sampled[..., 0].permute(0, 2, 1)[group, slot].to(out.dtype))
-                out = out / visible.sum(1, keepdim=True).clamp_min(1)
+                out = scatter_mean(sampled[..., 0].permute(0, 2, 1)[group, slot].to(out.dtype), q_idx, qs.size)
         return self.head(out + self.pos(qs.normalized()))
 
 

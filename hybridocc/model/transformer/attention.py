@@ -13,7 +13,7 @@ import torch
 from torch import Tensor, nn
 
 from hybridocc.geometry import project_points
-from hybridocc.ops import deform_attn_init_, ms_deform_attn
+from hybridocc.ops import deform_attn_init_, ms_deform_attn, scatter_mean
 
 
 class MSDeformableAttention3D(nn.Module):
@@ -97,9 +97,8 @@ class SpatialCrossAttention(nn.Module):
             ref = ref_uv.new_zeros(padded.shape + (2,))
             ref[group, slot] = ref_uv[q_idx, cam]
             attn = self.deform(q_in, ref, value.reshape(batch_size * n, *value.shape[2:]), spatial_shapes)
-            out.index_add_(0, q_idx, attn[group, slot].to(out.dtype))
-            count = visible.sum(1, keepdim=True).clamp_min(1).to(out.dtype)
-            out = out / count
+            # mean over the cameras that see each query (its visible pairs); unseen queries stay 0
+            out = scatter_mean(attn[group, slot].to(out.dtype), q_idx, m)
         return self.dropout(self.output_proj(out)) + query
 
 
