@@ -2,6 +2,7 @@
 
 from hybridocc.config.loader import (
     ConfigError,
+    apply_overrides,
     config_hash,
     dump_yaml,
     from_dict,
@@ -14,6 +15,6 @@ from hybridocc.config.loader import (
 from hybridocc.config.schema import Config
 
 __all__ = [
-    "Config", "ConfigError", "config_hash", "dump_yaml", "from_dict", "load_config", "load_resolved",
+    "Config", "ConfigError", "apply_overrides", "config_hash", "dump_yaml", "from_dict", "load_config", "load_resolved",
     "presets", "save_config", "to_dict",
 ]

@@ -196,6 +196,11 @@ def load_config(
     if config_file is not None:
         path = Path(config_file)
         cfg = _merge(cfg, _read_yaml(path), "", str(path))
+    return apply_overrides(cfg, overrides)
+
+
+def apply_overrides(cfg: Config, overrides: list[str] | tuple = ()) -> Config:
+    """``--set KEY=VALUE`` overrides on top of an existing config, checked strictly."""
     for text in overrides:
         parts, value = parse_override(text)
         cfg = _merge(cfg, _nest(parts, value), "", f"--set {text}")

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from hybridocc.config import Config, from_dict, load_config, to_dict
+from hybridocc.config import Config, apply_overrides, from_dict
 from hybridocc.engine.checkpoint import CheckpointError, load_checkpoint
 from hybridocc.engine.distributed import DistInfo
 from hybridocc.engine.evaluate import evaluate_model
@@ -22,16 +22,7 @@ def load_model(checkpoint: str | os.PathLike, overrides=(), device="cpu") -> tup
         cfg = from_dict(ckpt["config"], f"{checkpoint}:config")
     except KeyError:
         raise CheckpointError(f"{checkpoint}: the checkpoint holds no config (not written by hybridocc train)") from None
-    if overrides:
-        import tempfile
-
-        import yaml
-
-        # the checkpoint's folder may be read-only or shared: the resolved config goes to a private temp dir
-        with tempfile.TemporaryDirectory(prefix="hybridocc-cfg-") as tmp:
-            path = Path(tmp) / "config.yaml"
-            path.write_text(yaml.safe_dump(to_dict(cfg)))
-            cfg = load_config(None, path, overrides)
+    cfg = apply_overrides(cfg, overrides)
     model = build_model(cfg).to(device)
     missing, unexpected = model.load_state_dict(ckpt["model"], strict=False)
     if missing or unexpected:
