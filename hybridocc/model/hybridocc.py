@@ -32,6 +32,11 @@ from hybridocc.model.transformer.queries import select_children
 from hybridocc.ops import scatter_mean
 
 
+def backbone_param_names(encoder: nn.Module, prefix: str = "encoder") -> set[str]:
+    """Names (as seen from the model) of the image-backbone parameters; they get the backbone lr multiplier."""
+    return {f"{prefix}.backbone.{n}" for n, _ in encoder.backbone.named_parameters()}
+
+
 class ProjectedFeatureHead(nn.Module):
     """Semantic head of the NeRF-only ablation: image features at the projected voxel centre.
 
@@ -83,8 +88,7 @@ class HybridOcc(nn.Module):
 
     # ------------------------------------------------------------------------------------ helpers
     def backbone_param_names(self) -> set[str]:
-        """Names of the image-backbone parameters (they get the backbone lr multiplier)."""
-        return {f"encoder.backbone.{n}" for n, _ in self.encoder.backbone.named_parameters()}
+        return backbone_param_names(self.encoder)
 
     def _nerf_level(self, l: int, feats: Tensor, batch: OccBatch, guide: Tensor | None, gt: Tensor | None):
         """NeRF branch at V_l: (training output or None, fused implicit occupancy (B, X, Y, Z) or None).
@@ -176,7 +180,7 @@ class SurroundOccModel(nn.Module):
         self.nerf = None
 
     def backbone_param_names(self) -> set[str]:
-        return {f"encoder.backbone.{n}" for n, _ in self.encoder.backbone.named_parameters()}
+        return backbone_param_names(self.encoder)
 
     def forward(self, batch: OccBatch) -> HybridOccOutput:
         feats = self.encoder(batch.images)
