@@ -8,25 +8,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from hybridocc.fileio import write_text as _write_text
+
 # Sized for a 2-core CPU: about 20 minutes from a fresh clone, set-up included (README has the measured figure).
 DEFAULTS = dict(num_train=240, num_val=40, steps=360, seed=0)
-
-
-def _write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        fh.write(text)
-    os.replace(tmp, path)
 
 
 def _stage(msg: str) -> None:

@@ -10,7 +10,6 @@ import json
 import math
 import os
 import re
-import tempfile
 import types
 import typing
 from pathlib import Path
@@ -19,6 +18,7 @@ from typing import Any, Union
 import yaml
 
 from hybridocc.config.schema import Config
+from hybridocc.fileio import write_text
 
 PRESET_DIR = Path(__file__).resolve().parent / "presets"
 
@@ -230,12 +230,7 @@ def dump_yaml(cfg: Config) -> str:
 
 def save_config(cfg: Config, path: str | os.PathLike) -> None:
     """Write the resolved config as YAML, atomically."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        fh.write(dump_yaml(cfg))
-    os.replace(tmp, path)
+    write_text(path, dump_yaml(cfg))
 
 
 def load_resolved(path: str | os.PathLike) -> Config:

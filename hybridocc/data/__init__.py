@@ -16,9 +16,7 @@ from hybridocc.data.datasets import (
     Occ3DDataset,
     SemanticKittiDataset,
     build_dataset,
-    build_loader,
     sample_rng,
-    set_loader_epoch,
 )
 from hybridocc.data.lidar_depth import lidar_depth_maps, project_to_pixels, transform_points
 
@@ -26,6 +24,6 @@ __all__ = [
     "PhotometricParams", "PreparedImage", "apply_photometric", "prepare_image", "sample_photometric",
     "CAMERA_ORDER", "OccBatch", "Sample", "SampleMeta", "collate",
     "KITTI_CROP", "KITTI_TRAIN_SEQUENCES", "KITTI_VAL_SEQUENCES", "NuScenesOccDataset", "Occ3DDataset",
-    "SemanticKittiDataset", "build_dataset", "build_loader", "sample_rng", "set_loader_epoch",
+    "SemanticKittiDataset", "build_dataset", "sample_rng",
     "lidar_depth_maps", "project_to_pixels", "transform_points",
 ]

@@ -1,4 +1,5 @@
-"""Datasets returning :class:`hybridocc.data.batch.Sample`, their builder and the DataLoader builder.
+"""Datasets returning :class:`hybridocc.data.batch.Sample` and their builder (the DataLoaders are in
+:mod:`hybridocc.engine.loader`).
 
 - :class:`NuScenesOccDataset`: nuScenes infos (legacy or mmdet3d v1 pkl; the synthetic benchmark uses
   the legacy layout) + SurroundOcc ``.npy`` GT. Grid frame = LiDAR (LIDAR_TOP).
@@ -8,24 +9,23 @@
 - :class:`SemanticKittiDataset`: monocular cam2, velodyne frame, packed SSC voxels.
 
 Per-sample randomness (photometric jitter, flips) comes from a ``np.random.Generator`` seeded by
-``(seed, epoch, index)``; call ``set_epoch`` (or :func:`set_loader_epoch`) before each epoch. The
+``(seed, epoch, index)``; call ``set_epoch`` before each epoch. The
 result of ``dataset[i]`` therefore depends only on (seed, epoch, i): reproducible and resumable.
 """
 
 from __future__ import annotations
 
 import os
-import random
 import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset, DistributedSampler, SequentialSampler
+from torch.utils.data import Dataset
 
 from hybridocc.data.augment import prepare_image, sample_photometric
-from hybridocc.data.batch import Sample, SampleMeta, collate
+from hybridocc.data.batch import Sample, SampleMeta
 from hybridocc.data.formats import (
     SampleRecord,
     cam2_intrinsics,
@@ -549,60 +549,3 @@ def build_dataset(cfg, split: str, root: str | None = None, load_gt: bool = True
     if d.dataset not in ("surroundocc", "synthetic", "occ3d"):
         raise ValueError(f"data.dataset: unknown dataset {d.dataset!r}")
     return cls(info, base, cameras=tuple(d.cameras), occ_root=_under(base, d.occ_root), **common)
-
-
-def _seed_worker(worker_id: int) -> None:
-    """Seed python/numpy in a DataLoader worker from torch's per-worker seed."""
-    s = torch.initial_seed() % 2**32
-    np.random.seed(s)
-    random.seed(s)
-
-
-def build_loader(
-    dataset: Dataset,
-    batch_size: int,
-    shuffle: bool,
-    num_workers: int,
-    seed: int,
-    distributed: bool = False,
-    drop_last: bool = False,
-    pin_memory: bool = False,
-) -> DataLoader:
-    """DataLoader with :func:`collate`, seeded workers and an epoch-seeded order.
-
-    Shuffling uses a DistributedSampler (one replica unless distributed) so the order of epoch e is a
-    function of (seed, e) only; call :func:`set_loader_epoch` before each epoch. Workers are not
-    persistent, so the dataset's epoch reaches them.
-    """
-    if batch_size < 1:
-        raise ValueError(f"batch_size: expected >= 1, got {batch_size}")
-    if num_workers < 0:
-        raise ValueError(f"num_workers: expected >= 0, got {num_workers}")
-    if distributed:
-        sampler = DistributedSampler(dataset, shuffle=shuffle, seed=seed, drop_last=drop_last)
-    elif shuffle:
-        sampler = DistributedSampler(dataset, num_replicas=1, rank=0, shuffle=True, seed=seed, drop_last=drop_last)
-    else:
-        sampler = SequentialSampler(dataset)
-    gen = torch.Generator()
-    gen.manual_seed(int(seed))
-    return DataLoader(
-        dataset,
-        batch_size=batch_size,
-        sampler=sampler,
-        num_workers=num_workers,
-        collate_fn=collate,
-        worker_init_fn=_seed_worker,
-        generator=gen,
-        drop_last=drop_last,
-        pin_memory=pin_memory,
-        persistent_workers=False,
-    )
-
-
-def set_loader_epoch(loader: DataLoader, epoch: int) -> None:
-    """Set the epoch of the loader's sampler (order) and dataset (augmentation draws)."""
-    if hasattr(loader.sampler, "set_epoch"):
-        loader.sampler.set_epoch(epoch)
-    if hasattr(loader.dataset, "set_epoch"):
-        loader.dataset.set_epoch(epoch)

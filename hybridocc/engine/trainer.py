@@ -42,6 +42,7 @@ from hybridocc.engine.checkpoint import (
 )
 from hybridocc.engine.distributed import DistInfo, ResumableSampler, all_reduce_sum, barrier, init_distributed
 from hybridocc.engine.evaluate import evaluate_model
+from hybridocc.engine.loader import make_loader
 from hybridocc.engine.logging import RunLogger
 from hybridocc.engine.schedule import lr_factor
 from hybridocc.model.build import build_criterion, build_model
@@ -150,22 +151,6 @@ def _gather_rng(info: DistInfo) -> list[dict]:
     out: list = [None] * info.world_size
     dist.all_gather_object(out, state)
     return out
-
-
-def _worker_init(worker_id: int) -> None:
-    """DataLoader worker: seed python/numpy, and ignore Ctrl-C (the terminal sends SIGINT to the whole
-    process group; the main process turns it into a clean stop, a dying worker would crash the loader)."""
-    from hybridocc.data.datasets import _seed_worker
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    _seed_worker(worker_id)
-
-
-def _loader(dataset, sampler, cfg: Config, epoch: int) -> DataLoader:
-    g = torch.Generator().manual_seed(cfg.train.seed * 1000 + epoch)
-    return DataLoader(dataset, batch_size=cfg.train.batch_size, sampler=sampler, num_workers=cfg.data.num_workers,
-                      collate_fn=collate, worker_init_fn=_worker_init, generator=g, drop_last=False,
-                      persistent_workers=False)
 
 
 def _set_deterministic(enabled: bool, device: torch.device) -> tuple[bool, bool]:
@@ -329,7 +314,7 @@ def train(cfg: Config, run_dir: str | os.PathLike, data_root: str | None = None,
             sampler.set_start(batch_in_epoch * t.batch_size)
             micro, accum_terms = 0, {}
             optimizer.zero_grad(set_to_none=True)
-            for batch in _loader(train_set, sampler, cfg, epoch):
+            for batch in make_loader(train_set, sampler, t.batch_size, cfg.data.num_workers, t.seed * 1000 + epoch):
                 batch: OccBatch = batch.to(info.device)
                 batch_in_epoch += 1
                 micro += 1

@@ -1,34 +1,16 @@
-"""Atomic writers: every file of hybridocc.viz is written to a temp file in the target folder, then renamed."""
+"""Atomic writers of hybridocc.viz (temp file in the target folder, then renamed: :mod:`hybridocc.fileio`)."""
 
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 from matplotlib.figure import Figure
 
+from hybridocc.fileio import atomic_open, write_bytes
 
-def _temp_beside(path: Path) -> str:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    os.chmod(tmp, 0o644)  # mkstemp creates 0600; outputs are ordinary readable files
-    return tmp
-
-
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically (creating the parent folder). Returns the path."""
-    path = Path(path)
-    tmp = _temp_beside(path)
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+atomic_write_bytes = write_bytes
+"""Write ``data`` to ``path`` atomically (creating the parent folder). Returns the path."""
 
 
 def save_figure(fig: Figure, path: str | os.PathLike) -> Path:
@@ -38,11 +20,6 @@ def save_figure(fig: Figure, path: str | os.PathLike) -> Path:
     supported = fig.canvas.get_supported_filetypes()
     if fmt not in supported:
         raise ValueError(f"{path}: cannot write a figure as {fmt or 'no extension'!r}; use one of {sorted(supported)}")
-    tmp = _temp_beside(path)
-    try:
-        fig.savefig(tmp, format=fmt, dpi=fig.dpi)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_open(path, "wb") as fh:
+        fig.savefig(fh, format=fmt, dpi=fig.dpi)
     return path

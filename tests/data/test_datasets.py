@@ -19,9 +19,7 @@ from hybridocc.data import (
     Occ3DDataset,
     SemanticKittiDataset,
     build_dataset,
-    build_loader,
     collate,
-    set_loader_epoch,
     transform_points,
 )
 from hybridocc.data.formats import (
@@ -33,6 +31,8 @@ from hybridocc.data.formats import (
     write_packed_bits,
     write_surroundocc_npy,
 )
+from hybridocc.engine.distributed import ResumableSampler
+from hybridocc.engine.loader import make_loader
 
 DEMO = "mmdetection3d/demo/data/nuscenes"
 DEMO_PKL = f"{DEMO}/n015-2018-07-24-11-22-45+0800.pkl"
@@ -189,7 +189,7 @@ def _tiny_dataset(info: Path, **kw) -> NuScenesOccDataset:
 def test_tiny_dataset_through_two_worker_loader(tmp_path: Path) -> None:
     info, vols = _write_tiny(tmp_path)
     ds = _tiny_dataset(info)
-    loader = build_loader(ds, batch_size=2, shuffle=False, num_workers=2, seed=0)
+    loader = make_loader(ds, ResumableSampler(len(ds), shuffle=False), batch_size=2, num_workers=2)
     (batch,) = list(loader)
     assert isinstance(batch, OccBatch) and batch.batch_size == 2 and batch.num_cameras == 2
     assert batch.images.shape == (2, 2, 3, 64, 96) and batch.images.dtype == torch.float32
@@ -231,8 +231,10 @@ def test_augmentation_is_deterministic_per_seed_epoch_index(tmp_path: Path) -> N
     runs = []
     for _ in range(2):
         ds = _tiny_dataset(info, train=True, photometric_aug=True, seed=5)
-        loader = build_loader(ds, batch_size=1, shuffle=True, num_workers=2, seed=11)
-        set_loader_epoch(loader, 3)
+        sampler = ResumableSampler(len(ds), shuffle=True, seed=11)
+        sampler.set_epoch(3)
+        ds.set_epoch(3)
+        loader = make_loader(ds, sampler, batch_size=1, num_workers=2, seed=11)
         runs.append([(bt.meta[0].token, bt.images.clone()) for bt in loader])
     assert [t for t, _ in runs[0]] == [t for t, _ in runs[1]]
     assert all(torch.equal(x, y) for (_, x), (_, y) in zip(*runs))
@@ -419,7 +421,7 @@ def test_synthetic_benchmark_through_loader(tmp_path: Path) -> None:
     cfg = load_config("synthetic")
     ds = build_dataset(cfg, "train", str(tmp_path))
     assert type(ds) is NuScenesOccDataset and len(ds) == 2
-    (batch,) = list(build_loader(ds, batch_size=2, shuffle=False, num_workers=0, seed=0))
+    (batch,) = list(make_loader(ds, ResumableSampler(len(ds), shuffle=False), batch_size=2, num_workers=0))
     assert batch.images.shape == (2, 6, 3, 96, 160) and batch.image_hw == (96, 160)
     assert batch.depth.shape == (2, 6, 96, 160) and batch.voxels.shape == (2, 64, 64, 8)
     assert batch.voxels.dtype == torch.int64 and int(batch.voxels.max()) <= 16

@@ -1,12 +1,14 @@
-"""Small file helpers shared by the format modules: atomic writes and uniform error messages."""
+"""Small file helpers shared by the format modules: uniform error messages; atomic writes come from
+:mod:`hybridocc.fileio` (re-exported here for the format writers)."""
 
 from __future__ import annotations
 
 import os
-import tempfile
-from collections.abc import Callable
 from pathlib import Path
-from typing import IO
+
+from hybridocc.fileio import atomic_write
+
+__all__ = ["FormatError", "as_path", "atomic_write", "require_file"]
 
 
 class FormatError(ValueError):
@@ -23,27 +25,3 @@ def require_file(path: str | os.PathLike, what: str) -> Path:
     if not p.is_file():
         raise FileNotFoundError(f"{what} not found: {p}")
     return p
-
-
-def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], None]) -> Path:
-    """Write a file atomically: ``write(fh)`` fills a temp file in the same folder, then os.replace.
-
-    The parent folder is created if needed. On any error the temp file is removed and the target is
-    left untouched.
-    """
-    target = as_path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, target)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    return target
