@@ -5,6 +5,7 @@ SurroundOcc GT .npy, Occ3D labels.npz, SemanticKITTI packed voxels / labels / ca
 """
 
 from hybridocc.data.formats._io import FormatError, atomic_write
+from hybridocc.data.formats.calib import check_intrinsics, check_rigid, check_rotation
 from hybridocc.data.formats.images import read_image_rgb
 from hybridocc.data.formats.lidar import read_lidar_bin, write_lidar_bin
 from hybridocc.data.formats.nuscenes_infos import (
@@ -12,6 +13,7 @@ from hybridocc.data.formats.nuscenes_infos import (
     SampleRecord,
     ego2lidar_from_lidar2ego,
     load_infos,
+    load_infos_with_metadata,
     order_cameras,
     pose_matrix,
     quaternion_to_rotation,
@@ -55,9 +57,9 @@ from hybridocc.data.formats.surroundocc import (
 )
 
 __all__ = [
-    "FormatError", "atomic_write",
+    "FormatError", "atomic_write", "check_intrinsics", "check_rigid", "check_rotation",
     "read_image_rgb", "read_lidar_bin", "write_lidar_bin",
-    "CameraRecord", "SampleRecord", "ego2lidar_from_lidar2ego", "load_infos", "order_cameras", "pose_matrix",
+    "CameraRecord", "SampleRecord", "ego2lidar_from_lidar2ego", "load_infos", "load_infos_with_metadata", "order_cameras", "pose_matrix",
     "quaternion_to_rotation", "rotation_to_quaternion", "write_legacy_infos",
     "OCC3D_FREE", "OCC3D_GRID_SHAPE", "OCC3D_NUM_CLASSES", "OCC3D_NUM_MODEL_CLASSES", "Occ3DLabels",
     "model_to_occ3d", "occ3d_to_model", "read_occ3d_npz", "write_occ3d_npz",

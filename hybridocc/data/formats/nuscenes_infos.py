@@ -40,6 +40,7 @@ import numpy as np
 
 from hybridocc.data.batch import CAMERA_ORDER
 from hybridocc.data.formats._io import FormatError, atomic_write, as_path
+from hybridocc.data.formats.calib import check_intrinsics, check_rigid, check_rotation
 from hybridocc.data.formats.safe_pickle import safe_load_pickle
 from hybridocc.geometry import intrinsic_4x4, lidar2cam_from_sensor2lidar, lidar2img_from_v1
 
@@ -139,7 +140,8 @@ class CameraRecord:
 
 @dataclass
 class SampleRecord:
-    """One key-frame. lidar2ego (4, 4) float64 or None; timestamp in seconds; '' for absent paths."""
+    """One key-frame. lidar2ego (4, 4) float64 or None; timestamp in seconds; '' for absent paths;
+    lidar_dims: float32 features per LiDAR point as the infos state it (v1 ``num_pts_feats``), 0 = not stated."""
 
     token: str
     lidar_path: str
@@ -147,6 +149,7 @@ class SampleRecord:
     cameras: list[CameraRecord] = field(default_factory=list)
     lidar2ego: np.ndarray | None = None
     timestamp: float = 0.0
+    lidar_dims: int = 0
 
     def __post_init__(self) -> None:
         if self.lidar2ego is not None:
@@ -225,15 +228,15 @@ def _get(d: Any, key: str, where: str) -> Any:
 
 
 def _legacy_camera(cam: dict, name: str, where: str, res: _Resolver) -> CameraRecord:
-    k = _matrix(_get(cam, "cam_intrinsic", where), (3, 3), f"{where}.cam_intrinsic")
+    k = check_intrinsics(_matrix(_get(cam, "cam_intrinsic", where), (3, 3), f"{where}.cam_intrinsic"),
+                         f"{where}.cam_intrinsic")
     if "lidar2cam" in cam:
-        l2c = _matrix(cam["lidar2cam"], (4, 4), f"{where}.lidar2cam")
+        l2c = check_rigid(_matrix(cam["lidar2cam"], (4, 4), f"{where}.lidar2cam"), f"{where}.lidar2cam")
     else:
         rot = _matrix(_get(cam, "sensor2lidar_rotation", where), (3, 3), f"{where}.sensor2lidar_rotation")
         trans = _matrix(np.asarray(_get(cam, "sensor2lidar_translation", where), dtype=object).reshape(-1).tolist(),
                         (3,), f"{where}.sensor2lidar_translation")
-        if abs(np.linalg.det(rot)) < 1e-6:
-            raise FormatError(f"{where}.sensor2lidar_rotation: singular matrix")
+        check_rotation(rot, f"{where}.sensor2lidar_rotation")
         l2c = lidar2cam_from_sensor2lidar(rot, trans)
     path = res.legacy(_get(cam, "data_path", where), f"{where}.data_path")
     return CameraRecord(name=name, image_path=path, cam_intrinsic=k, lidar2cam=l2c)
@@ -270,7 +273,7 @@ def _v1_camera(img: dict, name: str, where: str, res: _Resolver, l2c: np.ndarray
     if k_raw.shape not in ((3, 3), (3, 4), (4, 4)):
         raise FormatError(f"{where}.cam2img: expected shape (3, 3), (3, 4) or (4, 4), got {k_raw.shape}")
     k4 = intrinsic_4x4(_matrix(k_raw, k_raw.shape, f"{where}.cam2img"))
-    k3, offset = k4[:3, :3], k4[:3, 3]
+    k3, offset = check_intrinsics(k4[:3, :3], f"{where}.cam2img"), k4[:3, 3]
     if np.any(offset != 0):  # fold a projection offset (e.g. KITTI P2 baseline) into lidar2cam, losslessly
         shift = np.eye(4)
         shift[:3, 3] = np.linalg.solve(k3, offset)
@@ -307,18 +310,22 @@ def _v1_sample(
     names = [n for n in order_cameras(list(images)) if isinstance(images[n], dict) and images[n].get("img_path")]
     lidar = entry.get("lidar_points") or {}
     l2e = lidar.get("lidar2ego")
-    l2e = None if l2e is None else _matrix(l2e, (4, 4), f"{where}.lidar_points.lidar2ego")
-    l2cs = [_matrix(_get(images[n], "lidar2cam", f"{where}.images[{n}]"), (4, 4), f"{where}.images[{n}].lidar2cam")
+    if l2e is not None:
+        l2e = check_rigid(_matrix(l2e, (4, 4), f"{where}.lidar_points.lidar2ego"), f"{where}.lidar_points.lidar2ego")
+    l2cs = [check_rigid(_matrix(_get(images[n], "lidar2cam", f"{where}.images[{n}]"), (4, 4),
+                                f"{where}.images[{n}].lidar2cam"), f"{where}.images[{n}].lidar2cam")
             for n in names]
     c2es = [images[n].get("cam2ego") for n in names]
     if l2e is not None and names and all(c is not None for c in c2es):
-        c2es = [_matrix(c, (4, 4), f"{where}.images[{n}].cam2ego") for c, n in zip(c2es, names)]
+        c2es = [check_rigid(_matrix(c, (4, 4), f"{where}.images[{n}].cam2ego"), f"{where}.images[{n}].cam2ego")
+                for c, n in zip(c2es, names)]
         if _has_pre_2110_lidar2cam(l2cs, c2es, l2e):
             if not fix_v1_lidar2cam:
                 raise FormatError(
                     f"{where}.images[*].lidar2cam: translations disagree with cam2ego/lidar2ego by ~1 m and match "
                     "the known mmdet3d update_infos_to_v2 bug (translation stored as -t instead of -R^-1 t, fixed "
-                    "in mmdet3d PR #2110): re-convert the infos or pass fix_v1_lidar2cam=True"
+                    "in mmdet3d PR #2110): re-convert the infos, or set the config key data.fix_v1_lidar2cam=true "
+                    "(--set data.fix_v1_lidar2cam=true) to correct them on load"
                 )
             l2cs = [_fixed_lidar2cam(m) for m in l2cs]
     cameras = [_v1_camera(images[n], n, f"{where}.images[{n}]", res, m) for n, m in zip(names, l2cs)]
@@ -330,7 +337,17 @@ def _v1_sample(
         cameras=cameras,
         lidar2ego=l2e,
         timestamp=float(entry.get("timestamp", 0.0)),
+        lidar_dims=_lidar_dims(lidar.get("num_pts_feats"), f"{where}.lidar_points.num_pts_feats"),
     )
+
+
+def _lidar_dims(value: Any, name: str) -> int:
+    """The infos' float32 features per LiDAR point (0 = not stated)."""
+    if value is None:
+        return 0
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not 3 <= int(value) <= 64:
+        raise FormatError(f"{name}: expected an integer number of float32 features per point (3..64), got {value!r}")
+    return int(value)
 
 
 def load_infos(
@@ -342,10 +359,27 @@ def load_infos(
     """Read a legacy or mmdet3d-v1 nuScenes info pkl -> SampleRecords (paths resolved, see module doc).
 
     v1 pkls converted by mmdet3d before PR #2110 (Dec 2022) store a wrong lidar2cam translation; when
-    ``cam2ego`` and ``lidar2ego`` are present this is detected and raises, unless ``fix_v1_lidar2cam``.
+    ``cam2ego`` and ``lidar2ego`` are present this is detected and raises, unless ``fix_v1_lidar2cam``
+    (config key ``data.fix_v1_lidar2cam``). Calibration is checked on load: intrinsics (fx, fy > 0, last
+    row 0 0 1) and rotations (|R^T R - I| < 1e-3, det +1); a bad one raises FormatError naming the pkl.
+    """
+    return load_infos_with_metadata(path, data_root, occ_root, fix_v1_lidar2cam)[0]
+
+
+def load_infos_with_metadata(
+    path: str | os.PathLike,
+    data_root: str | os.PathLike | None = None,
+    occ_root: str | os.PathLike | None = None,
+    fix_v1_lidar2cam: bool = False,
+) -> tuple[list[SampleRecord], dict]:
+    """:func:`load_infos` plus the pkl's metadata dict (legacy ``metadata``, v1 ``metainfo``; {} if none).
+
+    The synthetic benchmark's metadata carries ``grid`` = {lo, hi, shape}: the grid its GT is written on.
     """
     p = as_path(path)
     data = safe_load_pickle(p)
+    meta = data.get("metadata", data.get("metainfo")) if isinstance(data, dict) else None
+    meta = dict(meta) if isinstance(meta, dict) else {}
     root = None if data_root is None else as_path(data_root)
     oroot = None if occ_root is None else as_path(occ_root)
     if isinstance(data, dict) and "data_list" in data:
@@ -373,7 +407,7 @@ def load_infos(
             records.append(build(entry, f"{prefix}[{i}]", res, occ_res, fix_v1_lidar2cam))
         except FormatError as err:
             raise FormatError(f"{p}: {err}") from None
-    return records
+    return records, meta
 
 
 # ----------------------------------------------------------------------------------- writing

@@ -11,10 +11,12 @@ from __future__ import annotations
 import io
 import os
 import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import numpy.lib.format as npy_format
 
 from hybridocc.data.formats._io import FormatError, atomic_write, require_file
 
@@ -50,21 +52,53 @@ def _check_array(arr: np.ndarray, key: str, shape: tuple[int, ...], max_value: i
     return arr
 
 
+def _member_header(npz: np.lib.npyio.NpzFile, key: str, source: str) -> tuple[tuple[int, ...], np.dtype]:
+    """(shape, dtype) of one npz member from its .npy header, read before any data is decompressed."""
+    with npz.zip.open(f"{key}.npy") as fh:
+        version = npy_format.read_magic(fh)
+        if version == (1, 0):
+            shape, _, dtype = npy_format.read_array_header_1_0(fh)
+        elif version == (2, 0):
+            shape, _, dtype = npy_format.read_array_header_2_0(fh)
+        else:
+            raise FormatError(f"{source}: '{key}' has an unsupported .npy version {version}")
+    return tuple(int(s) for s in shape), dtype
+
+
 def read_occ3d_npz(path: str | os.PathLike, shape: tuple[int, int, int] = OCC3D_GRID_SHAPE) -> Occ3DLabels:
-    """Read an Occ3D ``labels.npz`` -> Occ3DLabels (semantics uint8 0..17, masks bool)."""
+    """Read an Occ3D ``labels.npz`` -> Occ3DLabels (semantics uint8 0..17, masks bool).
+
+    Shapes and dtypes are checked from the members' headers before anything is decompressed, so a
+    malformed (or hostile) archive never allocates more than the expected grid.
+    """
     p = require_file(path, "Occ3D labels file")
     try:
-        with np.load(p, allow_pickle=False) as npz:
-            if not hasattr(npz, "files"):
-                raise FormatError(f"{p}: expected an .npz archive with keys {list(OCC3D_KEYS)}, got a single array")
+        archive = np.load(p, allow_pickle=False)
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as err:
+        why = "unrecognised content; pickles are refused" if "pickle" in str(err) else str(err)
+        raise FormatError(f"{p}: not a readable .npz archive ({why})") from err
+    if not isinstance(archive, np.lib.npyio.NpzFile):
+        got = f"a single array of shape {tuple(archive.shape)}" if isinstance(archive, np.ndarray) else "no archive"
+        raise FormatError(
+            f"{p}: expected an .npz archive with keys {list(OCC3D_KEYS)} (np.savez), got {got} "
+            "(a .npy file saved under the name labels.npz?)"
+        )
+    try:
+        with archive as npz:
             missing = [k for k in OCC3D_KEYS if k not in npz.files]
             if missing:
                 raise FormatError(f"{p}: missing key(s) {missing}; found {sorted(npz.files)}")
+            for key in OCC3D_KEYS:
+                got_shape, dtype = _member_header(npz, key, str(p))
+                if got_shape != tuple(shape):
+                    raise FormatError(f"{p}: '{key}' has shape {got_shape}, expected {tuple(shape)}")
+                if not (dtype == bool or np.issubdtype(dtype, np.integer)) or dtype.itemsize > 8:
+                    raise FormatError(f"{p}: '{key}' has dtype {dtype}, expected an integer dtype (uint8)")
             arrays = {k: npz[k] for k in OCC3D_KEYS}
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as err:
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile, KeyError, zlib.error) as err:
         if isinstance(err, FormatError):
             raise
-        raise FormatError(f"{p}: not a readable .npz archive ({err})") from err
+        raise FormatError(f"{p}: not a readable .npz archive ({type(err).__name__}: {err})") from err
     sem = _check_array(arrays["semantics"], "semantics", shape, OCC3D_FREE, str(p)).astype(np.uint8)
     ml = _check_array(arrays["mask_lidar"], "mask_lidar", shape, 1, str(p)).astype(bool)
     mc = _check_array(arrays["mask_camera"], "mask_camera", shape, 1, str(p)).astype(bool)

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from hybridocc.data.formats._io import FormatError, atomic_write, require_file
+from hybridocc.data.formats.calib import check_intrinsics, check_rotation
 
 SEMANTICKITTI_GRID_SHAPE = (256, 256, 32)
 SEMANTICKITTI_NUM_CLASSES = 20
@@ -177,8 +178,9 @@ def _calib_matrix(calib: dict, key: str) -> np.ndarray:
 
 
 def cam2_intrinsics(calib: dict) -> np.ndarray:
-    """Left colour camera intrinsics K = P2[:3, :3] (3, 3)."""
-    return _calib_matrix(calib, "P2")[:, :3].copy()
+    """Left colour camera intrinsics K = P2[:3, :3] (3, 3) (fx, fy > 0, last row 0 0 1, else FormatError)."""
+    src = getattr(calib, "source", "calib")
+    return check_intrinsics(_calib_matrix(calib, "P2")[:, :3].copy(), f"{src}: 'P2' intrinsics")
 
 
 def velo2cam2_matrix(calib: dict) -> np.ndarray:
@@ -189,6 +191,7 @@ def velo2cam2_matrix(calib: dict) -> np.ndarray:
     """
     tr = np.eye(4)
     tr[:3, :] = _calib_matrix(calib, "Tr")
+    check_rotation(tr[:3, :3], f"{getattr(calib, 'source', 'calib')}: 'Tr' rotation")
     p2 = _calib_matrix(calib, "P2")
     if p2[0, 0] == 0:
         raise FormatError(f"{getattr(calib, 'source', 'calib')}: P2[0, 0] (fx) is zero")

@@ -79,7 +79,11 @@ def read_surroundocc_npy(
     try:
         rows = np.load(p, allow_pickle=False)
     except (ValueError, OSError, EOFError) as err:
-        raise FormatError(f"{p}: not a readable .npy array ({err})") from err
+        why = "unrecognised content; pickles are refused" if "pickle" in str(err) else str(err)
+        raise FormatError(f"{p}: not a readable .npy array ({why})") from err
+    if not isinstance(rows, np.ndarray):  # an .npz archive saved under a .npy name
+        rows.close()
+        raise FormatError(f"{p}: expected a .npy array of rows [x, y, z, label], got an .npz archive")
     return rows_to_dense(rows, grid_shape, num_classes, source=str(p))
 
 
