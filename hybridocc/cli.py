@@ -3,10 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
-import tempfile
 from pathlib import Path
 
 VERBS = {
@@ -17,18 +15,95 @@ VERBS = {
     "viz": "render a prediction (and GT) as a BEV PNG or a self-contained HTML 3D viewer",
     "bench": "benchmarks that print ratios (HybridOcc vs SurroundOcc, ops)",
     "presets": "list the config presets",
+    "check-data": "check a dataset's files (images vs K, calibration, LiDAR layout, GT grid) before training",
 }
 
 
 def _write_json(path: str | None, payload: dict) -> None:
+    """Strict JSON (null for NaN / inf), written atomically."""
     if not path:
         return
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        json.dump(payload, fh, indent=2, default=str)
-    os.replace(tmp, p)
+    from hybridocc.fileio import write_json
+
+    write_json(path, payload)
+
+
+def _nonneg_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0 (0 = all), got {value}")
+    return value
+
+
+# ------------------------------------------------------------------------------------ output checks
+def _first_existing(path: Path) -> Path:
+    p = path
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    return p
+
+
+def _check_writable(path: Path, flag: str, want_dir: bool) -> None:
+    """Refuse (one line) an output path that cannot be written, before any work: a file where a folder is
+    wanted (or the reverse), a parent that is a file, a read-only folder."""
+    if path.exists():
+        if want_dir and not path.is_dir():
+            raise ValueError(f"{flag} {path}: exists and is not a folder")
+        if not want_dir and path.is_dir():
+            raise ValueError(f"{flag} {path}: is a folder; give a file name")
+    base = _first_existing(path if want_dir else path.parent)
+    if not base.is_dir():
+        raise ValueError(f"{flag} {path}: {base} is a file, not a folder")
+    if not os.access(base, os.W_OK | os.X_OK):
+        raise ValueError(f"{flag} {path}: {base} is not writable (read-only file system or no permission)")
+
+
+def _check_outputs(args) -> None:
+    json_path = getattr(args, "json", None)
+    if json_path:
+        _check_writable(Path(json_path), "--json", want_dir=False)
+    out = getattr(args, "out", None)
+    if out and args.verb in ("synth", "train", "predict"):
+        _check_writable(Path(out), "--out", want_dir=True)
+    elif out and args.verb == "viz":
+        _check_writable(Path(out), "--out", want_dir=False)
+
+
+# ------------------------------------------------------------------------------------ error messages
+def _worker_error(text: str) -> str | None:
+    """A DataLoader worker's re-raised exception ("Caught X in DataLoader worker process N. Original
+    Traceback ...") -> its own last line, without the type prefix."""
+    if not text.startswith("Caught ") or "Original Traceback" not in text:
+        return None
+    lines = [ln for ln in text.strip().splitlines() if ln.strip()]
+    last = lines[-1].strip() if lines else text
+    head, sep, rest = last.partition(": ")
+    if sep and head.replace(".", "").replace("_", "").isalnum() and head[:1].isupper() or "." in head:
+        return rest.strip() or last
+    return last
+
+
+def error_line(exc: BaseException) -> str:
+    """One line for ``exc``: the message of our errors, the file and reason of an OSError, the original
+    message of an exception re-raised from a DataLoader worker, else "Type: first line"."""
+    text = str(exc)
+    unwrapped = _worker_error(text)
+    if unwrapped is not None:
+        return unwrapped
+    if isinstance(exc, OSError) and not text.startswith(str(getattr(exc, "filename", None) or "\0")):
+        if exc.filename and exc.strerror:
+            return f"{exc.filename}: {exc.strerror}"
+    if isinstance(exc, KeyError):
+        text = f"missing key {text}"
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    if not lines:
+        return type(exc).__name__
+    if isinstance(exc, (ValueError, RuntimeError, OSError)):
+        return lines[0]
+    return f"{type(exc).__name__}: {lines[0]}"
 
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
@@ -42,9 +117,10 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hybridocc", description="HybridOcc multi-camera 3D occupancy, in plain PyTorch.",
                                      formatter_class=argparse.RawDescriptionHelpFormatter,
-                                     epilog="verbs:\n" + "\n".join(f"  {k:<8} {v}" for k, v in VERBS.items())
-                                     + "\n\nexit codes: 0 done, 1 error, 2 config error, 3 training interrupted "
-                                       "(continue with --resume), 130 second Ctrl-C")
+                                     epilog="verbs:\n" + "\n".join(f"  {k:<10} {v}" for k, v in VERBS.items())
+                                     + "\n\nexit codes: 0 done, 1 error, 2 config error, 3 interrupted (train: continue with "
+                                       "--resume), 130 second Ctrl-C"
+                                       "\nHYBRIDOCC_TRACEBACK=1 shows the traceback of an error")
     sub = parser.add_subparsers(dest="verb", metavar="VERB")
 
     p = sub.add_parser("synth", help=VERBS["synth"])
@@ -70,7 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--data", required=True)
     p.add_argument("--split", choices=("train", "val"), default="val")
-    p.add_argument("--max-samples", type=int, default=0)
+    p.add_argument("--max-samples", type=_nonneg_int, default=0, help="evaluate the first N samples (0 = all)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--json")
@@ -98,6 +174,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("args", nargs=argparse.REMAINDER)
 
     sub.add_parser("presets", help=VERBS["presets"])
+
+    p = sub.add_parser("check-data", help=VERBS["check-data"])
+    _add_config_args(p)
+    p.add_argument("--data", help="dataset root (overrides data.root)")
+    p.add_argument("--split", choices=("train", "val"), default="train")
+    p.add_argument("--max-samples", type=int, default=0, help="check only the first N samples (0 = all)")
+    p.add_argument("--quick", action="store_true", help="image headers only, no LiDAR projection statistics")
+    p.add_argument("--no-gt", action="store_true", help="skip the ground truth (inference-only data)")
+    p.add_argument("--json")
     return parser
 
 
@@ -108,18 +193,25 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 0
     from hybridocc.config import ConfigError
+    from hybridocc.engine.signals import Interrupted
 
     try:
+        _check_outputs(args)
         return int(_dispatch(args) or 0)
     except ConfigError as exc:
         print(f"hybridocc {args.verb}: config error: {exc}", file=sys.stderr)
         return 2
-    except (FileNotFoundError, ValueError, RuntimeError) as exc:
-        print(f"hybridocc {args.verb}: error: {exc}", file=sys.stderr)
-        return 1
+    except Interrupted as exc:
+        print(f"hybridocc {args.verb}: {exc}", file=sys.stderr)
+        return 3
     except KeyboardInterrupt:
         print(f"hybridocc {args.verb}: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # every other failure: one line (HYBRIDOCC_TRACEBACK=1 shows the traceback)
+        if os.environ.get("HYBRIDOCC_TRACEBACK"):
+            raise
+        print(f"hybridocc {args.verb}: error: {error_line(exc)}", file=sys.stderr)
+        return 1
 
 
 def _dispatch(args) -> int:
@@ -165,10 +257,13 @@ def _dispatch(args) -> int:
         from hybridocc.engine.distributed import cleanup, init_distributed
         from hybridocc.engine.inference import evaluate_checkpoint
 
+        from hybridocc.engine.signals import interrupt_on_signals
+
         info = init_distributed()
         try:
-            result = evaluate_checkpoint(args.checkpoint, args.data, args.split, info, args.max_samples,
-                                         args.overrides, progress=not args.no_progress)
+            with interrupt_on_signals():
+                result = evaluate_checkpoint(args.checkpoint, args.data, args.split, info, args.max_samples,
+                                             args.overrides, progress=not args.no_progress)
         finally:
             cleanup()
         if info.is_main:
@@ -181,7 +276,10 @@ def _dispatch(args) -> int:
     if args.verb == "predict":
         from hybridocc.engine.inference import predict_infos
 
-        result = predict_infos(args.checkpoint, args.info, args.out, args.data or None, png=not args.no_png)
+        from hybridocc.engine.signals import interrupt_on_signals
+
+        with interrupt_on_signals():
+            result = predict_infos(args.checkpoint, args.info, args.out, args.data or None, png=not args.no_png)
         print(f"predict: wrote {result['num_samples']} predictions to {args.out}")
         _write_json(args.json, result)
         return 0
@@ -195,6 +293,19 @@ def _dispatch(args) -> int:
         print(f"viz: wrote {out or args.out}")
         _write_json(args.json, {"out": str(out or args.out)})
         return 0
+    if args.verb == "check-data":
+        from hybridocc.config import load_config
+        from hybridocc.data.check import check_dataset
+
+        if not args.preset and not args.config:
+            raise ValueError("check-data needs --preset NAME or --config FILE")
+        if args.max_samples < 0:
+            raise ValueError(f"--max-samples: expected >= 0, got {args.max_samples}")
+        cfg = load_config(args.preset, args.config, args.overrides)
+        report = check_dataset(cfg, args.data, args.split, args.max_samples, quick=args.quick, load_gt=not args.no_gt)
+        print(report.format())
+        _write_json(args.json, report.to_dict())
+        return 0 if report.ok else 1
     if args.verb == "bench":
         import runpy
 

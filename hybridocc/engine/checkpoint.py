@@ -5,11 +5,12 @@ from __future__ import annotations
 import os
 import random
 import re
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
+
+from hybridocc.fileio import atomic_open, write_failure
 
 CKPT_RE = re.compile(r"^step_(\d{8})\.pt$")
 
@@ -46,37 +47,52 @@ def set_rng_state(state: dict) -> None:
         torch.cuda.set_rng_state(cuda.cpu())
 
 
+def first_line(exc: BaseException, limit: int = 200) -> str:
+    """The first non-empty line of ``str(exc)`` (or the exception's type name), at most ``limit`` characters."""
+    for line in str(exc).splitlines():
+        if line.strip():
+            return line.strip()[:limit]
+    return type(exc).__name__
+
+
 def save_atomic(obj: dict, path: str | os.PathLike) -> None:
-    """torch.save to a temp file in the same folder, fsync, then rename over ``path``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    """torch.save to a temp file in the same folder, fsync, then rename over ``path`` (:mod:`hybridocc.fileio`).
+
+    A failed write (disk full: torch says only ``[enforce fail at inline_container.cc]``) raises
+    :class:`CheckpointError` naming ``path``; no temp file is left and an older ``path`` is untouched.
+    """
     try:
-        with os.fdopen(fd, "wb") as fh:
+        with atomic_open(path, "wb") as fh:
             torch.save(obj, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-        dir_fd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    except (OSError, RuntimeError) as exc:
+        raise CheckpointError(write_failure(path, exc).replace("cannot write the file", "cannot write the checkpoint")) from None
+
+
+_GLOBAL_RE = re.compile(r"GLOBAL ([\w.]+)")
+
+
+def _unreadable(path: Path, exc: Exception) -> str:
+    """Why torch.load refused ``path``, in one line."""
+    text = str(exc)
+    refused = _GLOBAL_RE.search(text)
+    if refused:
+        return (f"{path}: refused to load the checkpoint: it asks to run the Python global '{refused.group(1)}' "
+                "(a hybridocc checkpoint holds only tensors and plain values; the file may be malicious)")
+    return (f"{path}: cannot read checkpoint ({type(exc).__name__}: {first_line(exc)}); "
+            "the file is truncated or not a hybridocc checkpoint")
 
 
 def load_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict:
+    """torch.load(weights_only=True) -> the checkpoint dict; any problem is a one-line CheckpointError."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: checkpoint not found")
+    if path.stat().st_size == 0:
+        raise CheckpointError(f"{path}: the checkpoint is an empty file (0 bytes): a write that was cut off?")
     try:
         obj = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # truncated zip, wrong format, disallowed globals
-        raise CheckpointError(f"{path}: cannot read checkpoint ({type(exc).__name__}: {str(exc).splitlines()[0][:200]}); "
-                              "the file is truncated or not a hybridocc checkpoint") from None
+        raise CheckpointError(_unreadable(path, exc)) from None
     if not isinstance(obj, dict) or "model" not in obj:
         raise CheckpointError(f"{path}: not a hybridocc checkpoint (no 'model' entry)")
     return obj

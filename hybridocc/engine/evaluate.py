@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import torch
-from torch.utils.data import DataLoader
 
 from hybridocc.config import Config
-from hybridocc.data.batch import collate
 from hybridocc.engine.distributed import DistInfo, ResumableSampler
+from hybridocc.engine.loader import make_loader
 from hybridocc.metrics import Occ3DMetric, SSCMetric
 
 
@@ -39,7 +38,7 @@ def evaluate_model(model, dataset, cfg: Config, info: DistInfo | None = None, pr
     limit = cfg.eval.max_samples if max_samples is None else max_samples
     n = len(dataset) if not limit else min(limit, len(dataset))
     sampler = ResumableSampler(n, info.rank, info.world_size, shuffle=False, pad=False)
-    loader = DataLoader(dataset, batch_size=1, sampler=sampler, num_workers=cfg.data.num_workers, collate_fn=collate)
+    loader = make_loader(dataset, sampler, 1, cfg.data.num_workers)
     metric = make_metric(cfg)
     bar = None
     if progress and info.is_main:

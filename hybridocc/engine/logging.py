@@ -9,6 +9,8 @@ import os
 import time
 from pathlib import Path
 
+from hybridocc.fileio import write_text
+
 
 class RunLogger:
     def __init__(self, run_dir: str | os.PathLike, enabled: bool = True, tensorboard: bool = True):
@@ -54,10 +56,7 @@ class RunLogger:
                 at = rec.get("step", 0)
                 if at < step or (at == step and rec.get("kind") not in drop_at_step):
                     keep.append(line if line.endswith("\n") else line + "\n")
-        tmp = self.path.with_suffix(".jsonl.tmp")
-        with open(tmp, "w") as fh:
-            fh.writelines(keep)
-        os.replace(tmp, self.path)
+        write_text(self.path, "".join(keep))
 
     def close(self) -> None:
         if self.writer is not None:

@@ -23,7 +23,6 @@ from __future__ import annotations
 import math
 import os
 import random
-import signal
 import sys
 import time
 from dataclasses import dataclass, field
@@ -32,10 +31,9 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.distributed as dist
-from torch.utils.data import DataLoader
 
 from hybridocc.config import Config, config_hash, load_resolved, save_config, to_dict
-from hybridocc.data.batch import OccBatch, collate
+from hybridocc.data.batch import OccBatch
 from hybridocc.data.datasets import build_dataset
 from hybridocc.engine.checkpoint import (
     CheckpointError, checkpoint_path, latest_checkpoint, load_checkpoint, prune_checkpoints, rng_state, save_atomic, set_rng_state,
@@ -45,6 +43,7 @@ from hybridocc.engine.evaluate import evaluate_model
 from hybridocc.engine.loader import make_loader
 from hybridocc.engine.logging import RunLogger
 from hybridocc.engine.schedule import lr_factor
+from hybridocc.engine.signals import StopFlag
 from hybridocc.model.build import build_criterion, build_model
 
 
@@ -85,6 +84,25 @@ class TrainResult:
     """The step this invocation started from (> 0 when it resumed a checkpoint)."""
 
 
+@dataclass
+class TrainState:
+    """The counters a checkpoint stores and a resume restores."""
+
+    step: int = 0
+    """Optimizer steps done (skipped ones included)."""
+    epoch: int = 0
+    """Current epoch (0-based)."""
+    batch_in_epoch: int = 0
+    """Micro-batches of the current epoch already consumed (this rank)."""
+    consecutive_nonfinite: int = 0
+    """Non-finite steps in a row (reset by a good step)."""
+    skipped_steps: int = 0
+    """Steps skipped for a non-finite loss / gradient, in total."""
+    val_metrics: dict = field(default_factory=dict)
+    """The newest validation metrics."""
+
+
+# ------------------------------------------------------------------------------------------ run folder
 def _run_dir_decision(cfg: Config, run_dir: Path, opts: TrainOptions) -> tuple[str, str]:
     """Read-only look at the run folder -> ("fresh" | "force" | "resume" | "error", error message)."""
     cfg_path = run_dir / "config.yaml"
@@ -130,6 +148,7 @@ def _prepare_run_dir(cfg: Config, run_dir: Path, opts: TrainOptions, info: DistI
     return kind == "resume"
 
 
+# --------------------------------------------------------------------------------------------- helpers
 def _param_groups(model, cfg: Config):
     backbone_names = model.backbone_param_names()
     bb, rest = [], []
@@ -172,35 +191,249 @@ def _seed_all(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def _unwrap(model):
-    return model.module if hasattr(model, "module") else model
+class _null:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
 
 
-class _StopFlag:
-    """SIGTERM / SIGINT -> stop after the current optimizer step (with a checkpoint); a second signal
-    restores the previous handler and re-delivers the signal (Ctrl-C twice stops at once)."""
+# --------------------------------------------------------------------------------------------- trainer
+class Trainer:
+    """One invocation of training: built once (run folder guarded, model, AdamW, datasets, sampler), then
+    :meth:`fit` runs the loop made of :meth:`resume`, :meth:`train_step`, :meth:`save_checkpoint` and
+    :meth:`validate`. ``state`` holds the counters a checkpoint stores."""
 
-    def __init__(self):
-        self.requested = False
-        self._old = {}
+    def __init__(self, cfg: Config, run_dir: str | os.PathLike, data_root: str | None, opts: TrainOptions,
+                 info: DistInfo):
+        self.cfg, self.opts, self.info, self.run_dir = cfg, opts, info, Path(run_dir)
+        t = cfg.train
+        self.resuming = _prepare_run_dir(cfg, self.run_dir, opts, info)
+        if info.is_main:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            save_config(cfg, self.run_dir / "config.yaml")
+        barrier()
 
-    def install(self):
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            try:
-                self._old[sig] = signal.signal(sig, self._handler)
-            except ValueError:  # not the main thread
-                pass
+        _seed_all(t.seed)  # identical init on every rank (DDP also broadcasts rank 0's)
+        self.model = build_model(cfg).to(info.device)
+        self.criterion = build_criterion(cfg)
+        self.optimizer = torch.optim.AdamW(_param_groups(self.model, cfg), lr=t.lr, weight_decay=t.weight_decay)
+        _seed_all(t.seed + 7919 * info.rank)  # per-rank streams for ray sampling / dropout
 
-    def _handler(self, signum, frame):
-        if self.requested:
-            self.restore()
-            signal.raise_signal(signum)
-            return
-        self.requested = True
+        self.train_set = build_dataset(cfg, "train", data_root)
+        self.val_set = build_dataset(cfg, "val", data_root)
+        self.sampler = ResumableSampler(len(self.train_set), info.rank, info.world_size, shuffle=True, seed=t.seed)
+        self.batches_per_epoch = math.ceil(self.sampler.per_epoch() / t.batch_size)
+        steps_per_epoch = max(1, self.batches_per_epoch // t.accumulate)
+        self.total_steps = t.max_steps if t.max_steps > 0 else t.epochs * steps_per_epoch
 
-    def restore(self):
-        for sig, old in self._old.items():
-            signal.signal(sig, old)
+        self.state = TrainState()
+        self.start_step = 0
+        self.last_ckpt = ""
+        self.ddp_model = self.model
+        self.logger: RunLogger | None = None
+        self.stop = StopFlag()
+        self.bar = None
+        self.t0, self.samples_seen, self.invocation_steps = time.time(), 0, 0
+        self._accum: dict = {}
+
+    # ------------------------------------------------------------------------------------- pieces
+    def resume(self) -> None:
+        """Load the newest checkpoint: weights, AdamW, counters, this rank's RNG states; cut the log back."""
+        info, run_dir, st = self.info, self.run_dir, self.state
+        ckpt_file = latest_checkpoint(run_dir)
+        ckpt = load_checkpoint(ckpt_file, map_location=info.device)
+        try:
+            self.model.load_state_dict(ckpt["model"])
+            self.optimizer.load_state_dict(ckpt["optimizer"])
+            st.step, st.epoch, st.batch_in_epoch = int(ckpt["step"]), int(ckpt["epoch"]), int(ckpt["batch_in_epoch"])
+            st.consecutive_nonfinite, st.skipped_steps = int(ckpt["consecutive_nonfinite"]), int(ckpt["skipped_steps"])
+            rngs = ckpt["rng"]
+        except (KeyError, RuntimeError, ValueError) as exc:
+            raise CheckpointError(f"{ckpt_file}: cannot resume from it ({type(exc).__name__}: "
+                                  f"{str(exc).splitlines()[0][:200]})") from None
+        st.val_metrics = dict(ckpt.get("val_metrics", {}))
+        saved_world = int(ckpt.get("world_size", info.world_size))
+        if saved_world != info.world_size and info.is_main:
+            print(f"warning: {ckpt_file} was written by {saved_world} processes, resuming with {info.world_size}: "
+                  "the data order of the current epoch is not continued exactly", file=sys.stderr)
+        set_rng_state(rngs[info.rank] if info.rank < len(rngs) else rngs[0])
+        # An epoch-end checkpoint is written before that epoch's validation, which runs again on resume.
+        self.logger.truncate_after(st.step, drop_at_step=("val",) if st.batch_in_epoch >= self.batches_per_epoch else ())
+        self.logger.log("resume", st.step, epoch=st.epoch, batch_in_epoch=st.batch_in_epoch, checkpoint=str(ckpt_file),
+                        world_size=info.world_size)
+
+    def _forward_backward(self, batch: OccBatch, sync: bool) -> None:
+        """One micro-batch: forward (bf16 autocast if asked), loss, backward of loss / accumulate unless the
+        loss is non-finite on some rank; the loss terms are accumulated for the step's log record."""
+        info, t = self.info, self.cfg.train
+        ctx = self.ddp_model.no_sync() if (info.distributed and not sync) else _null()
+        with ctx:
+            with torch.autocast(info.device.type, dtype=torch.bfloat16, enabled=t.bf16):
+                output = self.ddp_model(batch)
+            terms = self.criterion(output, batch)
+            loss = terms["total"].float()
+            if self.state.step in self.opts.inject_nonfinite:
+                loss = loss * float("nan")
+            finite = torch.tensor([float(torch.isfinite(loss))], device=info.device)
+            all_reduce_sum(finite)
+            if finite.item() == info.world_size:
+                (loss / t.accumulate).backward()
+            else:
+                self._accum["nonfinite"] = 1.0
+        for k, v in terms.items():
+            self._accum[k] = self._accum.get(k, 0.0) + float(v.detach()) / t.accumulate
+        self.samples_seen += batch.batch_size * info.world_size
+
+    def train_step(self) -> float:
+        """The optimizer step after ``train.accumulate`` micro-batches: scheduled lr, clipping, AdamW unless
+        the loss / gradient norm is non-finite (then skipped and counted); logs it. Returns the grad norm."""
+        t, st = self.cfg.train, self.state
+        factor = lr_factor(st.step, self.total_steps, t.warmup_steps, t.warmup_ratio, t.min_lr_ratio)
+        for g in self.optimizer.param_groups:
+            g["lr"] = g["base_lr"] * factor
+        params = [p for p in self.model.parameters() if p.grad is not None]
+        if "nonfinite" in self._accum:
+            gnorm = float("nan")
+        else:
+            gnorm = float(torch.nn.utils.clip_grad_norm_(params, t.grad_clip if t.grad_clip > 0 else float("inf")))
+        if math.isfinite(gnorm):
+            self.optimizer.step()
+            st.consecutive_nonfinite = 0
+        else:
+            st.skipped_steps += 1
+            st.consecutive_nonfinite += 1
+        self.optimizer.zero_grad(set_to_none=True)
+        st.step += 1
+        self.invocation_steps += 1
+        if self.bar is not None:
+            self.bar.update(1)
+            self.bar.set_postfix(loss=f"{self._accum.get('total', float('nan')):.3f}", ep=st.epoch, skip=st.skipped_steps)
+        if st.step % t.log_every == 0 or st.step == 1 or not math.isfinite(gnorm):
+            self.logger.log("train", st.step, epoch=st.epoch, lr=t.lr * factor, grad_norm=gnorm, skipped=st.skipped_steps,
+                            samples_per_s=self.samples_seen / max(time.time() - self.t0, 1e-9), **self._accum)
+        self._accum = {}
+        if st.consecutive_nonfinite >= t.max_nonfinite:
+            raise NonFiniteError(
+                f"stopping: {st.consecutive_nonfinite} consecutive steps had a non-finite loss or gradient "
+                f"(step {st.step}); the last good checkpoint is {self.last_ckpt or 'none'}")
+        return gnorm
+
+    def save_checkpoint(self) -> str:
+        """Checkpoint of the current state (rank 0 writes, every rank's RNG states in it); keep_last pruning."""
+        info, st = self.info, self.state
+        rngs = _gather_rng(info)
+        path = checkpoint_path(self.run_dir, st.step)
+        if info.is_main:
+            save_atomic({
+                "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+                "scheduler": {"kind": "warmup_cosine", "step": st.step, "total_steps": self.total_steps},
+                "rng": rngs, "step": st.step, "epoch": st.epoch, "batch_in_epoch": st.batch_in_epoch,
+                "consecutive_nonfinite": st.consecutive_nonfinite, "skipped_steps": st.skipped_steps,
+                "config": to_dict(self.cfg), "val_metrics": st.val_metrics, "world_size": info.world_size,
+            }, path)
+            prune_checkpoints(self.run_dir, self.cfg.train.keep_last)
+        self.last_ckpt = str(path)  # on every rank (rank 0 wrote it; the barrier makes it visible)
+        barrier()
+        return self.last_ckpt
+
+    def validate(self) -> dict:
+        """Evaluate on the val split (sharded over ranks), log it, back to train mode."""
+        st = self.state
+        st.val_metrics = evaluate_model(self.model, self.val_set, self.cfg, self.info, progress=False)
+        self.logger.log("val", st.step, **{k: v for k, v in st.val_metrics.items() if isinstance(v, (int, float))})
+        self.model.train()
+        return st.val_metrics
+
+    def _stop_requested(self) -> bool:
+        """SIGTERM / SIGINT (or the stop_after_steps testing aid) on any rank -> every rank stops."""
+        opts = self.opts
+        local = self.stop.requested or (opts.stop_after_steps and self.invocation_steps >= opts.stop_after_steps)
+        want = torch.tensor([float(local)], device=self.info.device)
+        all_reduce_sum(want)
+        return want.item() > 0
+
+    def result(self, status: str) -> TrainResult:
+        st, secs = self.state, time.time() - self.t0
+        return TrainResult(status, st.step, st.epoch, st.skipped_steps, secs, self.samples_seen / max(secs, 1e-9),
+                           self.last_ckpt, dict(st.val_metrics), self.start_step)
+
+    # ---------------------------------------------------------------------------------------- loop
+    def _run_epoch(self) -> bool:
+        """The rest of the current epoch (or up to max_steps); True if a stop was requested (checkpointed)."""
+        t, st = self.cfg.train, self.state
+        self.sampler.set_epoch(st.epoch)
+        if hasattr(self.train_set, "set_epoch"):
+            self.train_set.set_epoch(st.epoch)
+        self.sampler.set_start(st.batch_in_epoch * t.batch_size)
+        micro, self._accum = 0, {}
+        self.optimizer.zero_grad(set_to_none=True)
+        for batch in make_loader(self.train_set, self.sampler, t.batch_size, self.cfg.data.num_workers,
+                                 t.seed * 1000 + st.epoch):
+            st.batch_in_epoch += 1
+            micro += 1
+            sync = micro == t.accumulate
+            self._forward_backward(batch.to(self.info.device), sync)
+            if not sync:
+                continue
+            micro = 0
+            self.train_step()
+            if t.val_every and st.step % t.val_every == 0 and st.step < self.total_steps:
+                self.validate()
+            stop = self._stop_requested()
+            if (t.ckpt_every and st.step % t.ckpt_every == 0) or stop:
+                self.save_checkpoint()
+            if stop:
+                return True
+            if st.step >= self.total_steps:
+                break
+        return False
+
+    def fit(self) -> TrainResult:
+        """Resume if asked, train to the end (or a stop request), validate and checkpoint."""
+        t, info, st = self.cfg.train, self.info, self.state
+        self.logger = RunLogger(self.run_dir, enabled=info.is_main)
+        prev_deterministic = _set_deterministic(t.deterministic, info.device)
+        prev_threads = torch.get_num_threads()
+        if t.threads > 0:
+            torch.set_num_threads(t.threads)
+        try:
+            if self.resuming:
+                self.resume()
+            self.start_step = st.step
+            if info.distributed:
+                self.ddp_model = torch.nn.parallel.DistributedDataParallel(
+                    self.model, device_ids=[info.device.index] if info.device.type == "cuda" else None,
+                    find_unused_parameters=True)
+            self.stop.install()
+            self.last_ckpt = str(latest_checkpoint(self.run_dir) or "")
+            if self.opts.progress and info.is_main:
+                from tqdm import tqdm
+
+                self.bar = tqdm(total=self.total_steps, initial=st.step, desc="train", dynamic_ncols=True, smoothing=0.1)
+            self.t0, self.samples_seen, self.invocation_steps = time.time(), 0, 0
+            self.model.train()
+            while st.step < self.total_steps:
+                if self._run_epoch():
+                    return self.result("interrupted")
+                if st.batch_in_epoch >= self.batches_per_epoch:  # epoch done (not max_steps reached mid-epoch)
+                    st.epoch += 1
+                    st.batch_in_epoch = 0
+                    if not t.val_every and st.step < self.total_steps:
+                        self.validate()
+                    if not t.ckpt_every and st.step < self.total_steps:  # the final save follows
+                        self.save_checkpoint()
+            self.validate()
+            self.save_checkpoint()
+            return self.result("finished")
+        finally:
+            self.stop.restore()
+            if self.bar is not None:
+                self.bar.close()
+            self.logger.close()
+            torch.use_deterministic_algorithms(prev_deterministic[0], warn_only=prev_deterministic[1])
+            torch.set_num_threads(prev_threads)
 
 
 def train(cfg: Config, run_dir: str | os.PathLike, data_root: str | None = None,
@@ -208,206 +441,4 @@ def train(cfg: Config, run_dir: str | os.PathLike, data_root: str | None = None,
     """Train ``cfg`` into ``run_dir`` (config.yaml, checkpoints/, log.jsonl, tb/, val metrics)."""
     opts = opts or TrainOptions()
     info = info or init_distributed()
-    run_dir = Path(run_dir)
-    t = cfg.train
-    resuming = _prepare_run_dir(cfg, run_dir, opts, info)
-    if info.is_main:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        save_config(cfg, run_dir / "config.yaml")
-    barrier()
-
-    _seed_all(t.seed)  # identical init on every rank (DDP also broadcasts rank 0's)
-    model = build_model(cfg).to(info.device)
-    criterion = build_criterion(cfg)
-    optimizer = torch.optim.AdamW(_param_groups(model, cfg), lr=t.lr, weight_decay=t.weight_decay)
-    _seed_all(t.seed + 7919 * info.rank)  # per-rank streams for ray sampling / dropout
-
-    train_set = build_dataset(cfg, "train", data_root)
-    val_set = build_dataset(cfg, "val", data_root)
-    sampler = ResumableSampler(len(train_set), info.rank, info.world_size, shuffle=True, seed=t.seed)
-    batches_per_epoch = math.ceil(sampler.per_epoch() / t.batch_size)
-    steps_per_epoch = max(1, batches_per_epoch // t.accumulate)
-    total_steps = t.max_steps if t.max_steps > 0 else t.epochs * steps_per_epoch
-
-    step, epoch, batch_in_epoch, consecutive_bad, skipped = 0, 0, 0, 0, 0
-    val_metrics: dict = {}
-    logger = RunLogger(run_dir, enabled=info.is_main)
-    stop = _StopFlag()
-    bar = None
-    prev_deterministic = _set_deterministic(t.deterministic, info.device)
-    prev_threads = torch.get_num_threads()
-    if t.threads > 0:
-        torch.set_num_threads(t.threads)
-    try:
-        if resuming:
-            ckpt_file = latest_checkpoint(run_dir)
-            ckpt = load_checkpoint(ckpt_file, map_location=info.device)
-            try:
-                model.load_state_dict(ckpt["model"])
-                optimizer.load_state_dict(ckpt["optimizer"])
-                step, epoch, batch_in_epoch = int(ckpt["step"]), int(ckpt["epoch"]), int(ckpt["batch_in_epoch"])
-                consecutive_bad, skipped = int(ckpt["consecutive_nonfinite"]), int(ckpt["skipped_steps"])
-                rngs = ckpt["rng"]
-            except (KeyError, RuntimeError, ValueError) as exc:
-                raise CheckpointError(f"{ckpt_file}: cannot resume from it ({type(exc).__name__}: "
-                                      f"{str(exc).splitlines()[0][:200]})") from None
-            val_metrics = dict(ckpt.get("val_metrics", {}))
-            saved_world = int(ckpt.get("world_size", info.world_size))
-            if saved_world != info.world_size and info.is_main:
-                print(f"warning: {ckpt_file} was written by {saved_world} processes, resuming with {info.world_size}: "
-                      "the data order of the current epoch is not continued exactly", file=sys.stderr)
-            set_rng_state(rngs[info.rank] if info.rank < len(rngs) else rngs[0])
-            # An epoch-end checkpoint is written before that epoch's validation, which runs again on resume.
-            logger.truncate_after(step, drop_at_step=("val",) if batch_in_epoch >= batches_per_epoch else ())
-            logger.log("resume", step, epoch=epoch, batch_in_epoch=batch_in_epoch, checkpoint=str(ckpt_file),
-                       world_size=info.world_size)
-        start_step = step
-
-        ddp_model = model
-        if info.distributed:
-            ddp_model = torch.nn.parallel.DistributedDataParallel(
-                model, device_ids=[info.device.index] if info.device.type == "cuda" else None,
-                find_unused_parameters=True)
-
-        stop.install()
-        last_ckpt = str(latest_checkpoint(run_dir) or "")
-        if opts.progress and info.is_main:
-            from tqdm import tqdm
-
-            bar = tqdm(total=total_steps, initial=step, desc="train", dynamic_ncols=True, smoothing=0.1)
-
-        def save(at_epoch: int, at_batch: int) -> str:
-            nonlocal last_ckpt
-            rngs = _gather_rng(info)
-            path = checkpoint_path(run_dir, step)
-            if info.is_main:
-                save_atomic({
-                    "model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                    "scheduler": {"kind": "warmup_cosine", "step": step, "total_steps": total_steps},
-                    "rng": rngs, "step": step, "epoch": at_epoch, "batch_in_epoch": at_batch,
-                    "consecutive_nonfinite": consecutive_bad, "skipped_steps": skipped,
-                    "config": to_dict(cfg), "val_metrics": val_metrics, "world_size": info.world_size,
-                }, path)
-                prune_checkpoints(run_dir, t.keep_last)
-            last_ckpt = str(path)  # on every rank (rank 0 wrote it; the barrier makes it visible)
-            barrier()
-            return last_ckpt
-
-        def validate() -> dict:
-            nonlocal val_metrics
-            val_metrics = evaluate_model(model, val_set, cfg, info, progress=False)
-            logger.log("val", step, **{k: v for k, v in val_metrics.items() if isinstance(v, (int, float))})
-            model.train()
-            return val_metrics
-
-        t0, samples_seen, invocation_steps = time.time(), 0, 0
-
-        def done(status: str) -> TrainResult:
-            return _result(status, step, epoch, skipped, t0, samples_seen, last_ckpt, val_metrics, start_step)
-
-        status = "finished"
-        model.train()
-        while step < total_steps:
-            sampler.set_epoch(epoch)
-            if hasattr(train_set, "set_epoch"):
-                train_set.set_epoch(epoch)
-            sampler.set_start(batch_in_epoch * t.batch_size)
-            micro, accum_terms = 0, {}
-            optimizer.zero_grad(set_to_none=True)
-            for batch in make_loader(train_set, sampler, t.batch_size, cfg.data.num_workers, t.seed * 1000 + epoch):
-                batch: OccBatch = batch.to(info.device)
-                batch_in_epoch += 1
-                micro += 1
-                sync = micro == t.accumulate
-                ctx = ddp_model.no_sync() if (info.distributed and not sync) else _null()
-                with ctx:
-                    with torch.autocast(info.device.type, dtype=torch.bfloat16, enabled=t.bf16):
-                        output = ddp_model(batch)
-                    terms = criterion(output, batch)
-                    loss = terms["total"].float()
-                    if step in opts.inject_nonfinite:
-                        loss = loss * float("nan")
-                    finite = torch.tensor([float(torch.isfinite(loss))], device=info.device)
-                    all_reduce_sum(finite)
-                    if finite.item() == info.world_size:
-                        (loss / t.accumulate).backward()
-                    else:
-                        accum_terms["nonfinite"] = 1.0
-                for k, v in terms.items():
-                    accum_terms[k] = accum_terms.get(k, 0.0) + float(v.detach()) / t.accumulate
-                samples_seen += batch.batch_size * info.world_size
-                if not sync:
-                    continue
-                # ------------------------------------------------------------ optimizer step
-                micro = 0
-                factor = lr_factor(step, total_steps, t.warmup_steps, t.warmup_ratio, t.min_lr_ratio)
-                for g in optimizer.param_groups:
-                    g["lr"] = g["base_lr"] * factor
-                params = [p for p in model.parameters() if p.grad is not None]
-                if "nonfinite" in accum_terms:
-                    gnorm = float("nan")
-                else:
-                    gnorm = float(torch.nn.utils.clip_grad_norm_(params, t.grad_clip if t.grad_clip > 0 else float("inf")))
-                if math.isfinite(gnorm):
-                    optimizer.step()
-                    consecutive_bad = 0
-                else:
-                    skipped += 1
-                    consecutive_bad += 1
-                optimizer.zero_grad(set_to_none=True)
-                step += 1
-                invocation_steps += 1
-                if bar is not None:
-                    bar.update(1)
-                    bar.set_postfix(loss=f"{accum_terms.get('total', float('nan')):.3f}", ep=epoch, skip=skipped)
-                if step % t.log_every == 0 or step == 1 or not math.isfinite(gnorm):
-                    logger.log("train", step, epoch=epoch, lr=t.lr * factor, grad_norm=gnorm, skipped=skipped,
-                               samples_per_s=samples_seen / max(time.time() - t0, 1e-9), **accum_terms)
-                accum_terms = {}
-                if consecutive_bad >= t.max_nonfinite:
-                    raise NonFiniteError(
-                        f"stopping: {consecutive_bad} consecutive steps had a non-finite loss or gradient "
-                        f"(step {step}); the last good checkpoint is {last_ckpt or 'none'}")
-                if t.val_every and step % t.val_every == 0 and step < total_steps:
-                    validate()
-                want_stop = torch.tensor([float(stop.requested or (opts.stop_after_steps and invocation_steps >= opts.stop_after_steps))],
-                                         device=info.device)
-                all_reduce_sum(want_stop)
-                if (t.ckpt_every and step % t.ckpt_every == 0) or want_stop.item() > 0:
-                    save(epoch, batch_in_epoch)
-                if want_stop.item() > 0:
-                    status = "interrupted"
-                    return done(status)
-                if step >= total_steps:
-                    break
-            # epoch done (or max_steps reached mid-epoch)
-            if batch_in_epoch >= batches_per_epoch:
-                epoch += 1
-                batch_in_epoch = 0
-                if not t.val_every and step < total_steps:
-                    validate()
-                if not t.ckpt_every and step < total_steps:  # the final save follows
-                    save(epoch, 0)
-        validate()
-        save(epoch, batch_in_epoch)
-        return done(status)
-    finally:
-        stop.restore()
-        if bar is not None:
-            bar.close()
-        logger.close()
-        torch.use_deterministic_algorithms(prev_deterministic[0], warn_only=prev_deterministic[1])
-        torch.set_num_threads(prev_threads)
-
-
-def _result(status, step, epoch, skipped, t0, samples, ckpt, val, start_step) -> TrainResult:
-    secs = time.time() - t0
-    return TrainResult(status, step, epoch, skipped, secs, samples / max(secs, 1e-9), ckpt, dict(val), start_step)
-
-
-class _null:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
+    return Trainer(cfg, run_dir, data_root, opts, info).fit()

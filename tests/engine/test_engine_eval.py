@@ -158,7 +158,7 @@ def test_eval_cli_writes_json(finished_run, engine_data, tmp_path, capsys):
     res = json.loads(out.read_text())
     assert res["num_samples"] == 3 and res["step"] == 4 and res["split"] == "val" and res["checkpoint"] == str(ckpt)
     assert 0.0 <= res["iou"] <= 1.0 and len(res["per_class_iou"]) == 16
-    finite = [v for v in res["per_class_iou"] if not math.isnan(v)]
+    finite = [v for v in res["per_class_iou"] if v is not None]  # strict JSON: null for an undefined class
     assert res["miou"] == pytest.approx(sum(finite) / len(finite))
     assert f"{res['iou']:.4f}" in line and f"{res['miou']:.4f}" in line
 

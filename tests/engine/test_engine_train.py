@@ -13,7 +13,8 @@ from hybridocc.config import load_resolved
 from hybridocc.engine.checkpoint import load_checkpoint
 from hybridocc.engine.logging import read_log
 from hybridocc.engine.schedule import lr_factor
-from hybridocc.engine.trainer import TrainOptions, _StopFlag, train
+from hybridocc.engine.signals import StopFlag
+from hybridocc.engine.trainer import TrainOptions, train
 from hybridocc.model.build import build_model
 
 
@@ -64,7 +65,7 @@ def test_first_signal_requests_a_stop_second_one_stops_at_once():
     # give the test Python's default Ctrl-C handler so the "second signal" path is exercised everywhere.
     inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
     old = signal.getsignal(signal.SIGINT)
-    flag = _StopFlag()
+    flag = StopFlag()
     flag.install()
     try:
         signal.raise_signal(signal.SIGINT)
