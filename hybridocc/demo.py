@@ -10,6 +10,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -126,36 +127,33 @@ def _panel_data(model, batch, output, cfg) -> dict:
     rec = {
         "token": batch.meta[0].token, "images": images, "camera_names": list(batch.meta[0].camera_names),
         "gt": batch.voxels[0].cpu().numpy().astype(np.uint8), "pred": output.labels()[0].cpu().numpy().astype(np.uint8),
-        "queries": [(lv.queries.index[lv.queries.batch == 0].cpu().numpy(), lv.grid.shape)
-                    for lv in output.levels if lv is not None],
+        "queries": [(lv.queries.index[lv.queries.batch == 0].cpu().numpy(), lv.prediction.grid.shape)
+                    for lv in output.levels if lv.prediction is not None],
         "lidar": batch.depth[0, 0].cpu().numpy(),
     }
-    rec["rendered"] = _render_camera_depth(model, batch, output, camera=0)
+    rec["rendered"] = _render_camera_depth(model, batch, cfg, camera=0)
     return rec
 
 
-def _render_camera_depth(model, batch, output, camera: int = 0, stride: int = 2):
-    """Rendered depth of the finest NeRF level for every ``stride``-th pixel of one camera (None without NeRF)."""
-    nerf = getattr(model, "nerf", None)
-    if nerf is None or not output.levels or output.levels[-2] is None:
+def _render_camera_depth(model, batch, cfg, camera: int = 0, stride: int = 2):
+    """Rendered depth of the finest implicit level for every ``stride``-th pixel of one camera, from the
+    model's diagnostics (None when the model has no ray-rendering branch)."""
+    if getattr(model, "branch", None) is None:
         return None
     h, w = batch.image_hw
+    n = cfg.model.nerf
     depth = torch.zeros_like(batch.depth)
-    depth[0, camera, stride // 2::stride, stride // 2::stride] = (nerf.near + nerf.far) / 2  # "every pixel is a ray"
-    old = nerf.rays_per_camera
-    nerf.rays_per_camera = int(depth[0, camera].count_nonzero())
-    try:
-        guide = output.levels[-2].occupancy_dense() >= model.threshold
-        feats = model.encoder(batch.images)
-        out = nerf.forward_level(nerf.levels - 1, feats[-1], batch.cam2img, batch.lidar2cam, batch.image_hw, depth,
-                                 guide=guide, guide_grid=model.grids[-2], grid=model.grids[-1], bce_labels=None)
-    finally:
-        nerf.rays_per_camera = old
+    depth[0, camera, stride // 2::stride, stride // 2::stride] = (n.near + n.far) / 2  # "every pixel is a ray"
+    probe = replace(batch, depth=depth, voxels=None, labels=None)
+    out = model(probe, diagnostics=True, ray_budget=int(depth[0, camera].count_nonzero()))
+    diag = out.levels[-1].diagnostics
+    if diag is None or not hasattr(diag, "ray_pixel"):
+        return None
     img = np.zeros(((h + stride - 1) // stride, (w + stride - 1) // stride), dtype=np.float32)
-    sel = out.ray_camera == camera
-    px = out.ray_pixel[sel].cpu().numpy()
+    sel = (diag.ray_camera == camera) & (diag.ray_batch == 0)
+    px = diag.ray_pixel[sel].cpu().numpy()
     cols, rows = (px[:, 0] // stride).astype(int), (px[:, 1] // stride).astype(int)
-    img[rows, cols] = out.depth_pred[sel].cpu().numpy()
+    img[rows, cols] = diag.depth_pred[sel].cpu().numpy()
     return img
 
 

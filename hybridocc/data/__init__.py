@@ -18,12 +18,12 @@ from hybridocc.data.datasets import (
     build_dataset,
     sample_rng,
 )
-from hybridocc.data.lidar_depth import lidar_depth_maps, project_to_pixels, transform_points
+from hybridocc.data.lidar_depth import lidar_depth_maps, transform_point_cloud
 
 __all__ = [
     "PhotometricParams", "PreparedImage", "apply_photometric", "prepare_image", "sample_photometric",
     "CAMERA_ORDER", "OccBatch", "Sample", "SampleMeta", "collate",
     "KITTI_CROP", "KITTI_TRAIN_SEQUENCES", "KITTI_VAL_SEQUENCES", "NuScenesOccDataset", "Occ3DDataset",
     "SemanticKittiDataset", "build_dataset", "sample_rng",
-    "lidar_depth_maps", "project_to_pixels", "transform_points",
+    "lidar_depth_maps", "transform_point_cloud",
 ]

@@ -4,7 +4,7 @@
 - :class:`NuScenesOccDataset`: nuScenes infos (legacy or mmdet3d v1 pkl; the synthetic benchmark uses
   the legacy layout) + SurroundOcc ``.npy`` GT. Grid frame = LiDAR (LIDAR_TOP).
 - :class:`Occ3DDataset`: the same infos + Occ3D ``labels.npz``. Grid frame = ego, so the Sample's
-  ``lidar2cam`` / ``lidar2img`` have ``ego2lidar`` composed in; LiDAR depth is computed with the LiDAR
+  ``grid2cam`` / ``grid2img`` have ``ego2lidar`` composed in; LiDAR depth is computed with the LiDAR
   points and the LiDAR-frame matrices (same cameras, so the depth maps are the same).
 - :class:`SemanticKittiDataset`: monocular cam2, velodyne frame, packed SSC voxels.
 
@@ -289,9 +289,9 @@ class NuScenesOccDataset(_CameraDataset):
         grid2cam = lidar2cam @ self._grid_from_lidar(rec)
         return Sample(
             images=images,
-            lidar2img=torch.from_numpy(cam2img @ grid2cam).float(),
+            grid2img=torch.from_numpy(cam2img @ grid2cam).float(),
             cam2img=torch.from_numpy(cam2img).float(),
-            lidar2cam=torch.from_numpy(grid2cam).float(),
+            grid2cam=torch.from_numpy(grid2cam).float(),
             depth=depth,
             voxels=voxels,
             mask_camera=mask_camera,
@@ -310,7 +310,7 @@ class Occ3DDataset(NuScenesOccDataset):
     """nuScenes cameras + LiDAR + Occ3D ``labels.npz`` (ego-frame grid).
 
     Labels are mapped with ``occ3d_to_model`` (0 = free, 1..16 nuScenes classes, 17 = others);
-    ``mask_camera`` is returned. The Sample's lidar2cam / lidar2img map EGO points
+    ``mask_camera`` is returned. The Sample's grid2cam / grid2img map EGO points
     (``lidar2cam @ ego2lidar``); the depth maps come from LiDAR-frame points and matrices.
     The GT path is the record's occ_path (Occ3D infos: ``occ_gt_path``), resolved against occ_root.
     """
@@ -498,9 +498,9 @@ class SemanticKittiDataset(_CameraDataset):
         depth = self._depth(token, lidar_path, 4, lidar2img, input_hw, content_hw)
         return Sample(
             images=images,
-            lidar2img=torch.from_numpy(lidar2img).float(),
+            grid2img=torch.from_numpy(lidar2img).float(),
             cam2img=torch.from_numpy(cam2img).float(),
-            lidar2cam=torch.from_numpy(lidar2cam).float(),
+            grid2cam=torch.from_numpy(lidar2cam).float(),
             depth=depth,
             voxels=voxels,
             mask_camera=None,

@@ -1,6 +1,7 @@
 """LiDAR points -> sparse per-camera depth maps at network-input pixels (depth supervision, SILog).
 
-A point p (grid/LiDAR frame) projects with ``lidar2img`` to ``(u*d, v*d, d)``; it lands in pixel
+A point p (grid/LiDAR frame) projects with ``lidar2img`` to ``(u*d, v*d, d)`` (``geometry.transform_points``,
+the project's one frame change, in float64); it lands in pixel
 ``(row, col) = (floor(v), floor(u))`` when ``0 <= u < W`` and ``0 <= v < H`` (the continuous pixel
 convention of :mod:`hybridocc.geometry.camera`) and ``min_depth <= d <= max_depth``. Several points in
 one pixel: the nearest (smallest camera z-depth) wins. Pixels without a point hold 0.
@@ -15,6 +16,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 from torch import Tensor
+
+from hybridocc.geometry import transform_points
 
 
 def _as_array(value, name: str) -> np.ndarray:
@@ -34,18 +37,6 @@ def _check_inputs(points, lidar2img) -> tuple[np.ndarray, np.ndarray]:
     if mat.ndim != 3 or mat.shape[1:] != (4, 4):
         raise ValueError(f"lidar2img: expected shape (N, 4, 4), got {tuple(mat.shape)}")
     return pts[:, :3], mat
-
-
-def project_to_pixels(points, lidar2img) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Project points into every camera (float64 numpy).
-
-    points (P, F >= 3) (only x, y, z are used); lidar2img (N, 4, 4), numpy or torch.
-    Returns u (N, P), v (N, P) in input pixels and depth (N, P) camera z-depth (u, v are inf/nan at d = 0).
-    """
-    pts, mat = _check_inputs(points, lidar2img)
-    cam = np.einsum("nij,pj->npi", mat[:, :3, :3], pts) + mat[:, None, :3, 3]  # (N, P, 3)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return cam[..., 0] / cam[..., 2], cam[..., 1] / cam[..., 2], cam[..., 2]
 
 
 def lidar_depth_maps(
@@ -75,7 +66,8 @@ def lidar_depth_maps(
         raise ValueError(f"depth range: expected 0 < min_depth < max_depth, got {min_depth}, {max_depth}")
     pts, mat = _check_inputs(points, lidar2img)
     n = mat.shape[0]
-    cam = np.einsum("nij,pj->npi", mat[:, :3, :3], pts) + mat[:, None, :3, 3]  # (N, P, 3)
+    # (1, P, 3) x (N, 1, 4, 4) -> (N, P, 3) = (u*d, v*d, d)
+    cam = transform_points(torch.tensor(pts)[None], torch.tensor(mat)[:, None]).numpy()
     cam_idx, pt_idx = np.nonzero((cam[..., 2] >= min_depth) & (cam[..., 2] <= max_depth))
     c = cam[cam_idx, pt_idx]  # (K, 3), depth > 0
     col = np.floor(c[:, 0] / c[:, 2])
@@ -92,10 +84,9 @@ def lidar_depth_maps(
     return torch.from_numpy(out.reshape(n, h, w))
 
 
-def transform_points(points, matrix) -> np.ndarray:
-    """Apply a 4x4 rigid/affine transform to points (P, F >= 3); extra columns pass through.
-
-    Returns float64 (P, F) ndarray (e.g. LiDAR -> ego with ``lidar2ego``).
+def transform_point_cloud(points, matrix) -> np.ndarray:
+    """A point cloud (P, F >= 3) through a 4x4 transform (``geometry.transform_points``, in float64);
+    extra feature columns pass through. Returns float64 (P, F) ndarray (e.g. LiDAR -> ego with ``lidar2ego``).
     """
     pts = np.asarray(points, dtype=np.float64)
     m = np.asarray(matrix, dtype=np.float64)
@@ -104,5 +95,5 @@ def transform_points(points, matrix) -> np.ndarray:
     if m.shape != (4, 4):
         raise ValueError(f"transform: expected a 4x4 matrix, got shape {m.shape}")
     out = pts.copy()
-    out[:, :3] = pts[:, :3] @ m[:3, :3].T + m[:3, 3]
+    out[:, :3] = transform_points(torch.tensor(pts[:, :3]), torch.tensor(m)).numpy()
     return out

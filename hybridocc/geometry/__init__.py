@@ -2,6 +2,7 @@
 
 from hybridocc.geometry.camera import (
     DEPTH_EPS,
+    CameraViews,
     Rays,
     SphericalMapping,
     direction_angles,
@@ -12,6 +13,7 @@ from hybridocc.geometry.camera import (
     lidar2img_from_v1,
     pixel_rays,
     project_points,
+    transform_points,
     unproject_pixels,
 )
 from hybridocc.geometry.grid import (
@@ -19,7 +21,7 @@ from hybridocc.geometry.grid import (
 )
 
 __all__ = [
-    "DEPTH_EPS", "Rays", "SphericalMapping", "direction_angles", "image_transform_matrix", "intrinsic_4x4",
+    "DEPTH_EPS", "CameraViews", "Rays", "SphericalMapping", "direction_angles", "image_transform_matrix", "intrinsic_4x4",
     "lidar2cam_from_sensor2lidar", "lidar2img_from_legacy", "lidar2img_from_v1", "pixel_rays",
-    "project_points", "unproject_pixels", "NAMED_GRIDS", "SYNTHETIC_GRID", "grid_by_name", "NUSCENES_GRID", "OCC3D_GRID", "SEMANTICKITTI_GRID", "VoxelGrid",
+    "project_points", "transform_points", "unproject_pixels", "NAMED_GRIDS", "SYNTHETIC_GRID", "grid_by_name", "NUSCENES_GRID", "OCC3D_GRID", "SEMANTICKITTI_GRID", "VoxelGrid",
 ]

@@ -1,9 +1,14 @@
-"""Camera geometry: lidar2img construction, projection, back-projection, rays, spherical mapping.
+"""Camera geometry: projection matrices, the batch's ``CameraViews``, projection, back-projection, rays,
+spherical mapping.
 
 Conventions
-- ``lidar2img`` (4, 4) maps homogeneous points of the occupancy grid's frame (LiDAR for SurroundOcc /
-  SemanticKITTI velodyne, ego for Occ3D once the dataset composes ego->lidar) to ``(u*d, v*d, d, 1)``,
-  with u, v pixels of the network input image (after resize/crop/flip) and d the camera z-depth.
+- The *grid frame* is the frame of the occupancy grid: LiDAR for SurroundOcc / SemanticKITTI velodyne,
+  ego for Occ3D. ``grid2img`` (4, 4) maps its homogeneous points to ``(u*d, v*d, d, 1)``, with u, v
+  pixels of the network input image (after resize/crop/flip) and d the camera z-depth; ``grid2cam``
+  maps them to the camera frame. The dataset file formats store ``lidar2img`` / ``lidar2cam`` (LiDAR
+  frame); the datasets compose ego->lidar into them where the grid is ego (Occ3D).
+- Every frame change of points goes through ``transform_points`` and every projection to pixels
+  through ``project_points`` (which uses it).
 - Pixel coordinates follow the continuous convention: pixel (i, j) covers [j, j+1) x [i, i+1), its
   centre is (j + 0.5, i + 0.5). Normalised uv = (u / W, v / H) with (H, W) the padded input size.
 - Camera frame (OpenCV): x right, y down, z forward.
@@ -93,12 +98,26 @@ def image_transform_matrix(
 
 
 # ------------------------------------------------------------------------------------- projection
+def transform_points(points: Tensor, matrix: Tensor) -> Tensor:
+    """points (..., 3), matrix (..., 4, 4) (leading dims broadcast) -> R p + t (..., 3).
+
+    The one rigid/affine frame change of the project (grid -> camera with ``grid2cam``, or the first
+    three rows of a projection with ``grid2img``: (u*d, v*d, d)). Same dtype as the inputs.
+    """
+    if points.shape[-1:] != (3,) or matrix.shape[-2:] != (4, 4):
+        raise ValueError(
+            f"transform_points: points must be (..., 3) and matrix (..., 4, 4), got "
+            f"{tuple(points.shape)} and {tuple(matrix.shape)}"
+        )
+    return torch.einsum("...ij,...j->...i", matrix[..., :3, :3], points) + matrix[..., :3, 3]
+
+
 def project_points(
-    points: Tensor, lidar2img: Tensor, image_hw: tuple[int, int], eps: float = DEPTH_EPS
+    points: Tensor, grid2img: Tensor, image_hw: tuple[int, int], eps: float = DEPTH_EPS
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Project points into every camera.
 
-    points (B, P, 3); lidar2img (B, N, 4, 4) (a batch size of 1 on either side broadcasts);
+    points (B, P, 3) in the grid frame; grid2img (B, N, 4, 4) (a batch size of 1 on either side broadcasts);
     image_hw = (H, W) of the (padded) input.
     Returns uv (B, N, P, 2) normalised (u / W, v / H), depth (B, N, P) camera z,
     visible (B, N, P) bool = depth > eps and 0 < u < 1 and 0 < v < 1 (strict, SurroundOcc rule).
@@ -106,16 +125,15 @@ def project_points(
     """
     if points.ndim != 3 or points.shape[-1] != 3:
         raise ValueError(f"project_points: points must be (B, P, 3), got {tuple(points.shape)}")
-    bp, bl = points.shape[0], lidar2img.shape[0] if lidar2img.ndim else 0
-    if lidar2img.ndim != 4 or lidar2img.shape[-2:] != (4, 4) or (bl != bp and 1 not in (bl, bp)):
+    bp, bl = points.shape[0], grid2img.shape[0] if grid2img.ndim else 0
+    if grid2img.ndim != 4 or grid2img.shape[-2:] != (4, 4) or (bl != bp and 1 not in (bl, bp)):
         raise ValueError(
-            f"project_points: lidar2img must be (B={bp} or 1, N, 4, 4), got {tuple(lidar2img.shape)}"
+            f"project_points: grid2img must be (B={bp} or 1, N, 4, 4), got {tuple(grid2img.shape)}"
         )
     dtype = torch.float64 if points.dtype == torch.float64 else torch.float32
     pts = points.to(dtype)
-    mat = lidar2img.to(dtype)
-    hom = torch.cat([pts, torch.ones_like(pts[..., :1])], dim=-1)  # (B, P, 4)
-    cam = torch.einsum("bnij,bpj->bnpi", mat, hom)  # (B, N, P, 4)
+    mat = grid2img.to(dtype)
+    cam = transform_points(pts.unsqueeze(1), mat.unsqueeze(2))  # (B, 1, P, 3) x (B, N, 1, 4, 4) -> (B, N, P, 3)
     depth = cam[..., 2]
     uv = cam[..., :2] / depth.clamp_min(eps).unsqueeze(-1)
     h, w = image_hw
@@ -123,6 +141,55 @@ def project_points(
     visible = (depth > eps) & (uv[..., 0] > 0) & (uv[..., 0] < 1) & (uv[..., 1] > 0) & (uv[..., 1] < 1)
     visible = visible & torch.isfinite(uv).all(dim=-1)
     return uv, depth, visible
+
+
+@dataclass
+class CameraViews:
+    """The cameras of a batch: B samples x N cameras, all in one grid frame (see the module docstring).
+
+    ``project`` (pixels) and ``transform_points`` with ``grid2cam`` (camera frame) are how the model
+    maps grid points into the cameras.
+    """
+
+    grid2img: Tensor
+    """(B, N, 4, 4) float32: grid frame -> input pixels (u*d, v*d, d, 1)."""
+    grid2cam: Tensor
+    """(B, N, 4, 4) float32: grid frame -> camera frame (OpenCV: x right, y down, z forward)."""
+    cam2img: Tensor
+    """(B, N, 4, 4) float32: camera frame -> input pixels (intrinsics after augmentation)."""
+    image_hw: tuple[int, int]
+    """Padded network input size (H, W); normalised uv are (u / W, v / H)."""
+
+    def __post_init__(self) -> None:
+        shape = tuple(self.grid2img.shape)
+        if len(shape) != 4 or shape[-2:] != (4, 4):
+            raise ValueError(f"CameraViews: grid2img must be (B, N, 4, 4), got {shape}")
+        for name in ("grid2cam", "cam2img"):
+            if tuple(getattr(self, name).shape) != shape:
+                raise ValueError(f"CameraViews: {name} must be {shape} like grid2img, got {tuple(getattr(self, name).shape)}")
+        if len(self.image_hw) != 2:
+            raise ValueError(f"CameraViews: image_hw must be (H, W), got {self.image_hw}")
+        self.image_hw = (int(self.image_hw[0]), int(self.image_hw[1]))
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.grid2img.shape[0])
+
+    @property
+    def num_cameras(self) -> int:
+        return int(self.grid2img.shape[1])
+
+    def to(self, device, non_blocking: bool = False) -> "CameraViews":
+        move = lambda m: m.to(device, non_blocking=non_blocking)  # noqa: E731
+        return CameraViews(move(self.grid2img), move(self.grid2cam), move(self.cam2img), self.image_hw)
+
+    def select(self, index) -> "CameraViews":
+        """The views of ``index`` (an index into B, e.g. a slice, a list or a bool mask), keeping N."""
+        return CameraViews(self.grid2img[index], self.grid2cam[index], self.cam2img[index], self.image_hw)
+
+    def project(self, points: Tensor, eps: float = DEPTH_EPS) -> tuple[Tensor, Tensor, Tensor]:
+        """points (B, P, 3) grid frame -> ``project_points`` (uv (B, N, P, 2), depth (B, N, P), visible (B, N, P))."""
+        return project_points(points, self.grid2img, self.image_hw, eps)
 
 
 def unproject_pixels(pixels: Tensor, depth: Tensor, lidar2img: Tensor) -> Tensor:
@@ -240,10 +307,3 @@ class SphericalMapping:
         s = torch.sin(vv)
         d = torch.stack([s * torch.cos(hh), y, s * torch.sin(hh)], dim=-1)
         return d.to(dtype)
-
-
-def spherical_fov_deg(mapping: SphericalMapping) -> tuple[float, float]:
-    """(horizontal, vertical) extent in degrees."""
-    return (mapping.h_range[1] - mapping.h_range[0], mapping.v_range[1] - mapping.v_range[0])
-
-

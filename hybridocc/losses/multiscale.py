@@ -56,3 +56,16 @@ def level_weights(num_levels: int = 4, decay: float = 0.5) -> list[float]:
         raise ValueError(f"level_weights: num_levels must be >= 1, got {num_levels}")
     n = int(num_levels)
     return [float(decay) ** (n - l) for l in range(1, n + 1)]
+
+
+def label_pyramid(voxels: Tensor, num_levels: int = 4) -> list[Tensor]:
+    """The labels of every level, coarse -> fine: [multiscale_labels(voxels, 2^(L-1-l)) for l < L].
+
+    voxels (B, X, Y, Z) int on the finest grid -> L tensors (B, X / 2^(L-1-l), ...) int64; the last one
+    is ``voxels`` itself (as int64). Computed once per batch (``hybridocc.data.batch.collate``); the model
+    (branch BCE targets) and the criterion (CE targets) read it.
+    """
+    if int(num_levels) < 1:
+        raise ValueError(f"label_pyramid: num_levels must be >= 1, got {num_levels}")
+    n = int(num_levels)
+    return [multiscale_labels(voxels, 2 ** (n - 1 - l)) if l < n - 1 else voxels.long() for l in range(n)]

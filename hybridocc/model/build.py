@@ -5,6 +5,7 @@ from __future__ import annotations
 from torch import nn
 
 from hybridocc.config import Config
+from hybridocc.data.batch import NUM_LEVELS
 from hybridocc.geometry import VoxelGrid
 from hybridocc.model.backbone import FPN, BackboneFPN, ImageBackbone
 from hybridocc.model.criterion import HybridOccCriterion
@@ -35,7 +36,7 @@ def _check_levels(cfg: Config, encoder: BackboneFPN, needed: int) -> None:
 def build_model(cfg: Config) -> nn.Module:
     """Config -> HybridOcc or SurroundOccModel (random init unless backbone.pretrained is set)."""
     grid = build_grid(cfg)
-    grids = grid.pyramid(4)
+    grids = grid.pyramid(NUM_LEVELS)
     encoder = build_encoder(cfg)
     num_cams = len(cfg.data.cameras)
     c_in = encoder.out_channels
@@ -46,29 +47,30 @@ def build_model(cfg: Config) -> nn.Module:
                                    t.num_heads, t.ffn_ratio, t.dropout, cfg.data.num_classes, num_cams, t.query_chunk)
         return SurroundOccModel(encoder, volume, grids, cfg.data.num_classes)
 
-    _check_levels(cfg, encoder, 4)
+    _check_levels(cfg, encoder, NUM_LEVELS)
     t, n = cfg.model.transformer, cfg.model.nerf
-    levels = None
+    transformer = None
     if t.enabled:
-        levels = nn.ModuleList(
+        transformer = nn.ModuleList(
             TransformerLevel(grids[l], c_in, t.embed_dims[l], None if l == 0 else t.embed_dims[l - 1],
                              t.num_layers[l], t.num_heads, t.num_points[l], t.ffn_ratio, t.dropout,
                              cfg.data.num_classes, num_cams, t.sparse_conv, t.conv_backend, t.query_chunk)
-            for l in range(4)
+            for l in range(NUM_LEVELS)
         )
-    nerf = None
+    branch = None
     if n.enabled:
-        from hybridocc.model.nerf import NerfBranch
+        from hybridocc.model.nerf import NerfBranch, NerfLoss
 
-        nerf = NerfBranch(
-            feat_channels=c_in, levels=3, field=n.field, width=n.width, num_blocks=n.num_blocks,
+        l = cfg.loss
+        branch = NerfBranch(
+            feat_channels=c_in, levels=NUM_LEVELS - 1, level_ids=tuple(range(1, NUM_LEVELS)), field=n.field, width=n.width, num_blocks=n.num_blocks,
             pe_freqs=n.pe_freqs, pe_scale=n.far, sampler=n.sampler, points_per_ray=n.points_per_ray,
             num_candidates=n.num_candidates, rays_per_camera=n.rays_per_camera, near=n.near, far=n.far,
             margin_deg=n.margin_deg, proposal_chunk=n.proposal_chunk, bce_voxels=n.bce_voxels,
-            shared_field=n.shared_field,
+            shared_field=n.shared_field, loss=NerfLoss(l.silog_lambda, l.depth_weight, l.bce_weight),
         )
     head = None if t.enabled else ProjectedFeatureHead(c_in, t.embed_dims[-1], cfg.data.num_classes)
-    return HybridOcc(encoder, grids, levels, nerf, cfg.data.num_classes, t.threshold, t.max_queries, head)
+    return HybridOcc(encoder, grids, transformer, branch, cfg.data.num_classes, t.threshold, t.max_queries, head)
 
 
 def build_criterion(cfg: Config) -> HybridOccCriterion:
@@ -79,5 +81,4 @@ def build_criterion(cfg: Config) -> HybridOccCriterion:
     if l.empty_weight != 1.0:
         weights = torch.ones(cfg.data.num_classes)
         weights[0] = l.empty_weight
-    return HybridOccCriterion(4, l.level_decay, l.beta_imp, l.scal, l.silog_lambda, l.depth_weight,
-                              l.bce_weight, weights)
+    return HybridOccCriterion(NUM_LEVELS, l.level_decay, l.beta_imp, l.scal, weights)

@@ -1,14 +1,19 @@
-"""Typed model outputs."""
+"""Typed model outputs and the implicit-branch protocol.
+
+One ``LevelOutput`` per volume level V1..V4 (coarse -> fine), same index everywhere: level l holds its
+prediction (query set + logits), its explicit / implicit proposals and their counts, the implicit
+branch's loss terms and diagnostics. Fields a level does not have are None (V1 has no proposals; the
+no-Transformer ablation predicts V4 only).
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
-import torch
 from torch import Tensor
 
-from hybridocc.geometry import VoxelGrid
+from hybridocc.geometry import CameraViews, VoxelGrid
 from hybridocc.model.transformer.queries import QuerySet
 
 
@@ -44,45 +49,121 @@ class ProposalStats:
     explicit: int
     """|O_exp|: children of coarse voxels with occupancy >= θ."""
     implicit: int
-    """|O_imp|: NeRF occupancy fused over cameras >= θ."""
+    """|O_imp|: implicit-branch occupancy >= θ."""
     selected: int
     """|Q_l,s| after the union (and the optional cap)."""
     total: int
     """Voxels of the level over the batch."""
 
 
+# ------------------------------------------------------------------------------ implicit branch
+@dataclass
+class OccupancyGuide:
+    """Occupancy of the coarser level that guides an implicit branch (e.g. the occupancy-aware sampler)."""
+
+    occupied: Tensor
+    """(B, X', Y', Z') bool on ``grid``."""
+    grid: VoxelGrid
+
+
+@dataclass
+class LevelTargets:
+    """Supervision of one level for an implicit branch (training only)."""
+
+    labels: Tensor | None
+    """(B, X, Y, Z) int64 labels of this level (the batch's label pyramid), None without ground truth."""
+    depth: Tensor
+    """(B, N, H, W) sparse LiDAR z-depth at input pixels, 0 where none."""
+    ray_budget: int | None = None
+    """Rays per camera a ray-based branch draws from ``depth`` (None: its own setting)."""
+
+
+@dataclass
+class BranchLoss:
+    """An implicit branch's loss at one level."""
+
+    value: Tensor
+    """Scalar with gradients: the level's weighted sum of its terms (the criterion applies α_l and β)."""
+    terms: dict[str, Tensor]
+    """Named detached parts for the logs (e.g. silog, bce); the criterion logs them as ``<name>_<l+1>``."""
+
+
+@dataclass
+class BranchOutput:
+    """What an implicit branch returns for one level."""
+
+    occupancy: Tensor
+    """(B, X, Y, Z) float in [0, 1], detached: the proposal score; voxels with >= θ join O_imp."""
+    loss: BranchLoss | None = None
+    """Training loss at this level, None at inference (or without targets)."""
+    diagnostics: Any = None
+    """Branch-specific record for pictures and tests (e.g. ``NerfLevelOutput``), None if none."""
+
+
+class ImplicitBranch(Protocol):
+    """An implicit branch (paper §III-C; the NeRF branch is one): per level l, image features and the
+    cameras -> an occupancy proposal on the level's grid, its own loss terms and diagnostics.
+
+    ``branch(level, features, views, grid, guide, targets) -> BranchOutput`` with level the model level
+    index (0 = V1), features (B, N, C, h_l, w_l) the FPN map X_l, ``views`` the batch's CameraViews,
+    grid the level's VoxelGrid, guide the coarser level's OccupancyGuide (None at the first implicit
+    level or when there is none), targets the level's LevelTargets when training (or when the caller
+    asks for diagnostics), else None. Loss terms only in training mode.
+    ``level_ids``: the model levels it serves.
+    """
+
+    level_ids: tuple[int, ...]
+
+    def __call__(self, level: int, features: Tensor, views: CameraViews, grid: VoxelGrid,
+                 guide: OccupancyGuide | None, targets: LevelTargets | None) -> BranchOutput: ...
+
+
+# ------------------------------------------------------------------------------------ per level
+@dataclass
+class LevelOutput:
+    """Everything the model computed at one volume level."""
+
+    prediction: LevelPrediction | None = None
+    """Query set + logits; None where the configuration predicts nothing at this level."""
+    explicit: Tensor | None = None
+    """(B, X, Y, Z) bool O_exp (children of occupied coarse voxels), None at V1 / without Transformer."""
+    implicit: Tensor | None = None
+    """(B, X, Y, Z) float implicit-branch occupancy (detached), None where no branch ran."""
+    stats: ProposalStats | None = None
+    """Proposal counts, None at V1."""
+    branch_loss: BranchLoss | None = None
+    """The implicit branch's loss terms at this level (training), None otherwise."""
+    diagnostics: Any = None
+    """The implicit branch's diagnostics at this level (e.g. ``NerfLevelOutput``), None otherwise."""
+
+    @property
+    def queries(self) -> QuerySet | None:
+        return None if self.prediction is None else self.prediction.queries
+
+
 @dataclass
 class HybridOccOutput:
-    levels: list[LevelPrediction | None]
-    """V1..V4 (coarse -> fine); None for a level the configuration does not predict."""
-    nerf: list[Any | None] = field(default_factory=list)
-    """NeRF branch outputs for V2..V4 (training only; None where not run)."""
-    proposals: list[ProposalStats | None] = field(default_factory=list)
-    """Proposal statistics for V2..V4."""
-    implicit: list[Tensor | None] = field(default_factory=list)
-    """(B, X, Y, Z) fused NeRF occupancy for V2..V4 (detached), None where not computed."""
+    levels: list[LevelOutput] = field(default_factory=list)
+    """V1..V4 (coarse -> fine), one entry per level."""
+
+    @property
+    def predictions(self) -> list[LevelPrediction | None]:
+        """The per-level predictions (None where a level predicts nothing)."""
+        return [lv.prediction for lv in self.levels]
 
     def final(self) -> LevelPrediction:
         for level in reversed(self.levels):
-            if level is not None:
-                return level
+            if level.prediction is not None:
+                return level.prediction
         raise ValueError("HybridOccOutput has no predicted level")
 
     def labels(self) -> Tensor:
         """(B, X, Y, Z) int64 prediction on the finest grid."""
         return self.final().labels_dense()
 
-    def summary(self) -> dict:
-        return {
-            "queries": [None if lv is None else lv.queries.size for lv in self.levels],
-            "proposals": [None if p is None else vars(p) for p in self.proposals],
-        }
-
 
 def dense_prediction(logits: Tensor, grid: VoxelGrid) -> LevelPrediction:
     """Wrap dense logits (B, C, X, Y, Z) as a LevelPrediction over every voxel."""
     b, c = logits.shape[:2]
     qs = QuerySet.dense(grid, b, logits.device)
-    return LevelPrediction(qs, logits.permute(0, 2, 3, 4, 1).reshape(-1, c))
-
-
+    return LevelPrediction(qs, logits.permute(0, 2, 3, 4, 1).reshape(-1, c))  # (B, X, Y, Z, C) -> (B·X·Y·Z, C)

@@ -20,7 +20,7 @@ from hybridocc.data import (
     SemanticKittiDataset,
     build_dataset,
     collate,
-    transform_points,
+    transform_point_cloud,
 )
 from hybridocc.data.formats import (
     CameraRecord,
@@ -94,7 +94,7 @@ def test_real_keyframe_native_size(fixtures_dir: Path, demo_raw) -> None:
     for n, cam in enumerate(CAMS):
         k4 = np.eye(4)
         k4[:3, :3] = entry["images"][cam]["cam2img"]
-        np.testing.assert_allclose(s.lidar2img[n].numpy(), k4 @ np.array(entry["images"][cam]["lidar2cam"]), rtol=1e-6, atol=1e-4)
+        np.testing.assert_allclose(s.grid2img[n].numpy(), k4 @ np.array(entry["images"][cam]["lidar2cam"]), rtol=1e-6, atol=1e-4)
 
 
 def test_real_keyframe_resized_depth_matches_manual_projection(fixtures_dir: Path, demo_raw) -> None:
@@ -195,7 +195,9 @@ def test_tiny_dataset_through_two_worker_loader(tmp_path: Path) -> None:
     assert batch.images.shape == (2, 2, 3, 64, 96) and batch.images.dtype == torch.float32
     assert batch.image_hw == (64, 96)
     assert batch.depth.shape == (2, 2, 64, 96) and batch.depth.dtype == torch.float32
-    assert batch.lidar2img.shape == batch.cam2img.shape == batch.lidar2cam.shape == (2, 2, 4, 4)
+    v = batch.views
+    assert v.grid2img.shape == v.cam2img.shape == v.grid2cam.shape == (2, 2, 4, 4)
+    assert batch.labels is None  # an (8, 8, 4) grid has no 4-level pyramid
     assert batch.voxels.shape == (2, *GRID) and batch.voxels.dtype == torch.int64
     assert batch.mask_camera is None
     assert [m.token for m in batch.meta] == ["tok0", "tok1"]
@@ -275,8 +277,8 @@ def test_occ3d_ego_frame_labels_and_depth(occ3d_info: Path, demo_raw) -> None:
     # matrices: grid frame = ego -> lidar2cam_grid = lidar2cam @ inv(lidar2ego)
     lidar = NuScenesOccDataset(occ3d_info, cameras=cams, image_hw=(256, 704), depth_max=50.0, load_gt=False)[0]
     l2e = np.array(demo_raw["entry"]["lidar_points"]["lidar2ego"], dtype=np.float64)
-    np.testing.assert_allclose(s.lidar2cam.double().numpy(), lidar.lidar2cam.double().numpy() @ np.linalg.inv(l2e), atol=1e-5)
-    np.testing.assert_allclose(s.lidar2img.double().numpy(), lidar.lidar2img.double().numpy() @ np.linalg.inv(l2e),
+    np.testing.assert_allclose(s.grid2cam.double().numpy(), lidar.grid2cam.double().numpy() @ np.linalg.inv(l2e), atol=1e-5)
+    np.testing.assert_allclose(s.grid2img.double().numpy(), lidar.grid2img.double().numpy() @ np.linalg.inv(l2e),
                                rtol=1e-5, atol=1e-2)
     assert torch.equal(s.cam2img, lidar.cam2img)
     # depth is the same either way: LiDAR points + LiDAR matrices (what the dataset did) ...
@@ -284,7 +286,7 @@ def test_occ3d_ego_frame_labels_and_depth(occ3d_info: Path, demo_raw) -> None:
     # ... and ego points + the Sample's ego matrices (up to float32 rounding of the stored matrices)
     from hybridocc.data import lidar_depth_maps
 
-    ego = lidar_depth_maps(transform_points(demo_raw["points"], l2e), s.lidar2img.double(), (256, 704), 50.0)
+    ego = lidar_depth_maps(transform_point_cloud(demo_raw["points"], l2e), s.grid2img.double(), (256, 704), 50.0)
     same = ((ego > 0) == (s.depth > 0)).float().mean()
     assert float(same) > 0.9999
     both = (ego > 0) & (s.depth > 0)
@@ -329,7 +331,7 @@ def test_semantickitti_real_scan(fixtures_dir: Path) -> None:
     tr = np.vstack([calib["Tr"].reshape(3, 4), [0, 0, 0, 1]])
     want = tr.copy()
     want[0, 3] += p2[0, 3] / p2[0, 0]
-    np.testing.assert_allclose(s.lidar2cam[0].numpy(), want, atol=1e-6)
+    np.testing.assert_allclose(s.grid2cam[0].numpy(), want, atol=1e-6)
     with pytest.raises(FileNotFoundError, match=r"08/000000.*voxels/000000\.label"):
         SemanticKittiDataset(root, ["08"], load_gt=True, calib_path=fixtures_dir / KITTI_CALIB_TR)[0]
 

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from hybridocc.data.augment import prepare_image
-from hybridocc.data.lidar_depth import lidar_depth_maps, transform_points
+from hybridocc.data.lidar_depth import lidar_depth_maps, transform_point_cloud
 
 DEMO = "mmdetection3d/demo/data/nuscenes"
 DEMO_PKL = f"{DEMO}/n015-2018-07-24-11-22-45+0800.pkl"
@@ -100,7 +100,7 @@ def test_half_resolution_pipeline_is_consistent(keyframe, full_res) -> None:
 def test_ego_points_with_ego_matrices_equal_lidar_frame(keyframe, full_res) -> None:
     """Occ3D rule: ego-frame points + (lidar2img @ ego2lidar) give the same maps as LiDAR points + lidar2img."""
     l2e = keyframe["lidar2ego"]
-    ego_pts = transform_points(keyframe["points"], l2e)
+    ego_pts = transform_point_cloud(keyframe["points"], l2e)
     assert not np.allclose(ego_pts[:, :3], keyframe["points"][:, :3], atol=0.5)  # the frames really differ
     ego2img = keyframe["lidar2img"] @ np.linalg.inv(l2e)
     assert torch.equal(lidar_depth_maps(ego_pts, ego2img, (900, 1600), MAX_DEPTH), full_res)

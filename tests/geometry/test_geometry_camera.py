@@ -11,6 +11,7 @@ import torch
 
 from hybridocc.geometry import (
     DEPTH_EPS,
+    CameraViews,
     SphericalMapping,
     direction_angles,
     image_transform_matrix,
@@ -20,6 +21,7 @@ from hybridocc.geometry import (
     lidar2img_from_v1,
     pixel_rays,
     project_points,
+    transform_points,
     unproject_pixels,
 )
 
@@ -254,14 +256,48 @@ def test_builders_reject_bad_input_naming_the_field(call, match) -> None:
 def test_projection_functions_reject_bad_shapes() -> None:
     with pytest.raises(ValueError, match="points must be"):
         project_points(torch.zeros(5, 3), torch.eye(4)[None, None], (8, 8))
-    with pytest.raises(ValueError, match="lidar2img must be"):
+    with pytest.raises(ValueError, match="grid2img must be"):
         project_points(torch.zeros(2, 5, 3), torch.eye(4)[None].expand(3, 1, 4, 4), (8, 8))
-    with pytest.raises(ValueError, match="lidar2img must be"):
+    with pytest.raises(ValueError, match="grid2img must be"):
         project_points(torch.zeros(1, 5, 3), torch.eye(3)[None, None], (8, 8))
     with pytest.raises(ValueError, match="pixel_rays"):
         pixel_rays(torch.zeros(1, 2, 3, 2), torch.eye(4)[None, None])
     with pytest.raises(ValueError, match="unproject_pixels"):
         unproject_pixels(torch.zeros(3, 3), torch.ones(3), torch.eye(4))
+    with pytest.raises(ValueError, match="transform_points"):
+        transform_points(torch.zeros(4, 2), torch.eye(4))
+
+
+def test_transform_points_is_the_homogeneous_product_and_broadcasts() -> None:
+    g = torch.Generator().manual_seed(3)
+    pts = torch.randn(1, 7, 3, generator=g, dtype=torch.float64)
+    mats = torch.randn(4, 1, 4, 4, generator=g, dtype=torch.float64)
+    out = transform_points(pts, mats)  # (4, 7, 3)
+    hom = torch.cat([pts, torch.ones(1, 7, 1, dtype=torch.float64)], -1)
+    slow = torch.stack([torch.stack([mats[n, 0] @ hom[0, p] for p in range(7)]) for n in range(4)])[..., :3]
+    assert out.shape == (4, 7, 3)
+    torch.testing.assert_close(out, slow, rtol=1e-12, atol=1e-12)
+
+
+def test_camera_views_check_shapes_project_and_select() -> None:
+    k = torch.eye(4)
+    k[0, 0] = k[1, 1] = 10.0
+    k[0, 2], k[1, 2] = 8.0, 4.0
+    g2c = torch.eye(4).expand(2, 3, 4, 4).clone()
+    g2c[1, :, 2, 3] = 1.0  # sample 1: cameras 1 m behind
+    c2i = k.expand(2, 3, 4, 4).clone()
+    views = CameraViews(c2i @ g2c, g2c, c2i, (8, 16))
+    assert (views.batch_size, views.num_cameras, views.image_hw) == (2, 3, (8, 16))
+    pts = torch.tensor([[[0.0, 0.0, 2.0]], [[0.0, 0.0, 2.0]]])
+    uv, depth, vis = views.project(pts)
+    assert depth[:, 0, 0].tolist() == [2.0, 3.0] and vis.all()
+    torch.testing.assert_close(uv, project_points(pts, views.grid2img, (8, 16))[0])
+    one = views.select([1])
+    assert one.batch_size == 1 and torch.equal(one.grid2cam[0], g2c[1])
+    with pytest.raises(ValueError, match="CameraViews: grid2cam must be"):
+        CameraViews(c2i @ g2c, g2c[:1], c2i, (8, 16))
+    with pytest.raises(ValueError, match="CameraViews: grid2img must be"):
+        CameraViews(torch.eye(4), g2c, c2i, (8, 16))
 
 
 # ----------------------------------------------------------------------------- spherical mapping

@@ -1,4 +1,4 @@
-"""silog_loss, occupancy_bce_loss, density_bce_loss, binary_occupancy."""
+"""silog_loss, density_bce_loss."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from hybridocc.losses import binary_occupancy, density_bce_loss, occupancy_bce_loss, silog_loss
+from hybridocc.losses import density_bce_loss, silog_loss
 
 
 def test_silog_hand_value_and_invalid_pixels():
@@ -42,23 +42,6 @@ def test_silog_no_valid_pixel_is_zero_with_grad():
         silog_loss(torch.ones(3), torch.ones(4))
 
 
-def test_occupancy_bce_from_logits_and_probs():
-    x = torch.tensor([-3.0, 0.0, 2.0, 5.0])
-    y = torch.tensor([0.0, 1.0, 1.0, 0.0])
-    p = torch.sigmoid(x.double())
-    naive = -(y * p.log() + (1 - y) * (1 - p).log())
-    assert occupancy_bce_loss(x, y).item() == pytest.approx(naive.mean().item(), rel=1e-6)
-    assert occupancy_bce_loss(p.float(), y, from_logits=False).item() == pytest.approx(naive.mean().item(), rel=1e-4)
-    valid = torch.tensor([True, False, True, True])
-    w = torch.tensor([1.0, 1.0, 2.0, 0.5])
-    assert occupancy_bce_loss(x, y, weight=w, valid=valid).item() == pytest.approx(
-        (naive * w)[valid].sum().item() / 3, rel=1e-6)
-    big = torch.tensor([-1e4, 1e4], requires_grad=True)
-    loss = occupancy_bce_loss(big, torch.tensor([1.0, 0.0]))
-    (grad,) = torch.autograd.grad(loss, big)
-    assert loss.item() == pytest.approx(1e4) and torch.isfinite(grad).all()
-
-
 def test_density_bce_matches_naive_formula_for_moderate_sigma():
     s = 0.5
     sigma = torch.tensor([0.2, 1.0, 3.0, 0.7, 6.0], dtype=torch.float64)
@@ -80,9 +63,3 @@ def test_density_bce_is_finite_at_extremes():
     assert abs(grad[2].item()) < 1e-12  # p = 1 already
     # per-voxel losses: σ=0,y=1 -> -log(eps) ≈ 13.8; σ=0,y=0 -> 0; σ=1e4,y=1 -> 0; σ=1e4,y=0 -> 5000
     assert loss.item() == pytest.approx((-math.log(1e-6) + 0 + 0 + 5000) / 4, rel=1e-4)
-
-
-def test_binary_occupancy():
-    target, valid = binary_occupancy(torch.tensor([[0, 3, 255, 1]]))
-    assert target.dtype == torch.float32 and target.tolist() == [[0.0, 1.0, 0.0, 1.0]]
-    assert valid.tolist() == [[True, True, False, True]]

@@ -68,3 +68,17 @@ def test_bad_inputs_raise():
 def test_level_weights():
     assert level_weights() == [0.125, 0.25, 0.5, 1.0]
     assert level_weights(3, decay=0.1) == pytest.approx([0.01, 0.1, 1.0])
+
+
+def test_label_pyramid_is_multiscale_labels_per_level():
+    from hybridocc.losses import label_pyramid
+
+    g = torch.Generator().manual_seed(0)
+    vox = torch.randint(0, 5, (2, 16, 8, 8), generator=g)
+    vox[0, :2, :2, :2] = 255
+    pyr = label_pyramid(vox, 4)
+    assert [tuple(t.shape) for t in pyr] == [(2, 2, 1, 1), (2, 4, 2, 2), (2, 8, 4, 4), (2, 16, 8, 8)]
+    for l, t in enumerate(pyr):
+        assert torch.equal(t, multiscale_labels(vox, 2 ** (3 - l)))
+    with pytest.raises(ValueError, match="num_levels"):
+        label_pyramid(vox, 0)

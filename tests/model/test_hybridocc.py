@@ -12,8 +12,10 @@ sys.path.insert(0, str(Path(__file__).parent))
 from tiny import tiny_batch, tiny_config  # noqa: E402
 
 from hybridocc.config import load_config, presets  # noqa: E402
+from hybridocc.losses import label_pyramid  # noqa: E402
 from hybridocc.model.build import build_criterion, build_model  # noqa: E402
 from hybridocc.model.hybridocc import HybridOcc, SurroundOccModel  # noqa: E402
+from hybridocc.model.outputs import BranchLoss, BranchOutput  # noqa: E402
 
 
 def _nparams(m, prefix: str) -> int:
@@ -31,9 +33,9 @@ def test_every_preset_builds(preset):
         assert [g.shape for g in model.grids][-1] == tuple(cfg.data.grid.shape)
     else:
         assert isinstance(model, HybridOcc)
-        assert len(model.levels) == 4 and model.nerf is not None
-        assert [len(lv.layers) for lv in model.levels] == list(cfg.model.transformer.num_layers)
-        assert [lv.layers[0].cross_attn.deform.num_points for lv in model.levels] == list(cfg.model.transformer.num_points)
+        assert len(model.transformer) == 4 and model.branch is not None and model.branch.level_ids == (1, 2, 3)
+        assert [len(lv.layers) for lv in model.transformer] == list(cfg.model.transformer.num_layers)
+        assert [lv.layers[0].cross_attn.deform.num_points for lv in model.transformer] == list(cfg.model.transformer.num_points)
 
 
 def test_paper_preset_numbers():
@@ -51,12 +53,13 @@ def test_no_nerf_has_no_nerf_parameters_and_no_imp_loss():
     torch.manual_seed(0)
     cfg = tiny_config("model.nerf.enabled=false")
     model = build_model(cfg)
-    assert model.nerf is None and _nparams(model, "nerf") == 0
+    assert model.branch is None and _nparams(model, "branch") == 0
     batch = tiny_batch()
     out = model(batch)
     terms = build_criterion(cfg)(out, batch)
     assert "loss_imp" not in terms and not any(k.startswith(("silog", "bce")) for k in terms)
-    assert all(p.implicit == 0 for p in out.proposals)
+    assert len(out.levels) == 4 and out.levels[0].stats is None
+    assert all(lv.stats.implicit == 0 and lv.implicit is None for lv in out.levels[1:])
 
 
 def test_full_model_gradients_reach_every_parameter():
@@ -71,8 +74,9 @@ def test_full_model_gradients_reach_every_parameter():
     terms["total"].backward()
     missing = [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None]
     assert missing == []
-    assert len(out.nerf) == 3 and all(o is not None for o in out.nerf)
-    assert all(imp is not None and imp.shape[1:] == lv.grid.shape for imp, lv in zip(out.implicit, out.levels[1:]))
+    assert len(out.levels) == 4 and out.levels[0].diagnostics is None and out.levels[0].branch_loss is None
+    assert all(lv.diagnostics is not None and lv.branch_loss is not None for lv in out.levels[1:])
+    assert all(lv.implicit.shape[1:] == lv.prediction.grid.shape for lv in out.levels[1:])
 
 
 def test_hybrid_queries_are_the_union_of_both_proposals():
@@ -81,29 +85,31 @@ def test_hybrid_queries_are_the_union_of_both_proposals():
     model = build_model(cfg).eval()
     batch = tiny_batch(batch_size=1)
     out = model(batch)
-    for i, lv in enumerate(out.levels[1:]):
-        coarse = out.levels[i].occupancy_dense() >= 0.5
-        explicit = lv.grid.upsample_mask(coarse)
-        implicit = out.implicit[i] >= 0.5
-        assert torch.equal(lv.queries.to_mask(), explicit | implicit)
+    for coarse_level, lv in zip(out.levels[:-1], out.levels[1:]):
+        coarse = coarse_level.prediction.occupancy_dense() >= 0.5
+        explicit = lv.prediction.grid.upsample_mask(coarse)
+        assert torch.equal(lv.explicit, explicit)
+        assert torch.equal(lv.queries.to_mask(), explicit | (lv.implicit >= 0.5))
+        assert lv.stats.selected == lv.queries.size and lv.diagnostics is None  # eval: no rays
 
 
 def test_no_sparse_conv_switch():
     with_conv = build_model(tiny_config("model.nerf.enabled=false"))
     without = build_model(tiny_config("model.nerf.enabled=false", "model.transformer.sparse_conv=false"))
-    assert _nparams(with_conv, "levels.1") > _nparams(without, "levels.1")
-    assert all(layer.conv is None for lv in without.levels[1:] for layer in lv.layers)
-    assert all(layer.conv is not None for lv in without.levels[:1] for layer in lv.layers)  # V1 keeps its dense conv
+    assert _nparams(with_conv, "transformer.1") > _nparams(without, "transformer.1")
+    assert all(layer.conv is None for lv in without.transformer[1:] for layer in lv.layers)
+    assert all(layer.conv is not None for lv in without.transformer[:1] for layer in lv.layers)  # V1 keeps its dense conv
 
 
 def test_no_transformer_switch_builds_a_nerf_only_volume():
     torch.manual_seed(0)
     cfg = tiny_config("model.transformer.enabled=false", "model.nerf.sampler=probabilistic")
     model = build_model(cfg)
-    assert model.levels is None and _nparams(model, "levels") == 0
+    assert model.transformer is None and _nparams(model, "transformer") == 0
     batch = tiny_batch()
     out = model(batch)
-    assert out.levels[:3] == [None, None, None] and out.levels[3] is not None
+    assert [lv.prediction is None for lv in out.levels] == [True, True, True, False]
+    assert out.levels[0].branch_loss is None and all(lv.branch_loss is not None for lv in out.levels[1:])
     terms = build_criterion(cfg)(out, batch)
     assert "ce_4" in terms and "ce_1" not in terms and "loss_imp" in terms
     terms["total"].backward()
@@ -115,7 +121,7 @@ def test_sampler_and_points_switches(sampler, points):
     cfg = tiny_config(f"model.nerf.sampler={sampler}", f"model.nerf.points_per_ray={points}")
     model = build_model(cfg)
     out = model(tiny_batch(batch_size=1))
-    o = out.nerf[-1]
+    o = out.levels[-1].diagnostics
     assert o.t.shape[1] == points
     assert (o.gaussian_means is not None) == (sampler == "probabilistic")
 
@@ -123,7 +129,7 @@ def test_sampler_and_points_switches(sampler, points):
 def test_field_switch():
     tiny = build_model(tiny_config("model.nerf.field=tiny", "model.nerf.width=16"))
     resnet = build_model(tiny_config("model.nerf.field=resnet", "model.nerf.width=16"))
-    assert type(tiny.nerf.fields[0]).__name__ == "TinyField" and type(resnet.nerf.fields[0]).__name__ == "ResnetField"
+    assert type(tiny.branch.fields[0]).__name__ == "TinyField" and type(resnet.branch.fields[0]).__name__ == "ResnetField"
 
 
 def test_batch_loss_is_the_mean_of_single_sample_losses():
@@ -134,14 +140,89 @@ def test_batch_loss_is_the_mean_of_single_sample_losses():
     model, crit = build_model(cfg).eval(), build_criterion(cfg)
     batch = tiny_batch(batch_size=2, seed=3)
     batch.voxels[1, :, :, 3:5] = 16  # make the samples differ (and their sparse query counts)
+    batch.labels = label_pyramid(batch.voxels)
     both = crit(model(batch), batch)
     singles = []
     for b in range(2):
         one = tiny_batch(batch_size=2, seed=3)
         one.voxels[1, :, :, 3:5] = 16
         keep = slice(b, b + 1)
-        one = type(one)(images=one.images[keep], lidar2img=one.lidar2img[keep], cam2img=one.cam2img[keep],
-                        lidar2cam=one.lidar2cam[keep], image_hw=one.image_hw, depth=one.depth[keep],
-                        voxels=one.voxels[keep], mask_camera=None, meta=one.meta[keep])
+        one = type(one)(images=one.images[keep], views=one.views.select(keep), depth=one.depth[keep],
+                        voxels=one.voxels[keep], labels=label_pyramid(one.voxels[keep]), mask_camera=None,
+                        meta=one.meta[keep])
         singles.append(crit(model(one), one)["total"])
     torch.testing.assert_close(both["total"], torch.stack(singles).mean(), rtol=1e-5, atol=1e-6)
+
+
+class ConstantBranch(torch.nn.Module):
+    """A toy ImplicitBranch: every voxel of V2..V4 has occupancy ``p``; one learnable loss term per level."""
+
+    level_ids = (1, 2, 3)
+
+    def __init__(self, p: float):
+        super().__init__()
+        self.p = p
+        self.scale = torch.nn.Parameter(torch.ones(()))
+
+    def forward(self, level, features, views, grid, guide, targets):
+        b = features.shape[0]
+        assert features.shape[:2] == (b, views.num_cameras) and (guide is None or guide.occupied.dtype == torch.bool)
+        occupancy = torch.full((b, *grid.shape), self.p)
+        loss = None
+        if self.training:
+            assert targets.labels.shape == (b, *grid.shape)  # this level's labels from the batch's pyramid
+            term = (self.scale - targets.labels.float().mean()) ** 2
+            loss = BranchLoss(term, {"toy": term.detach()})
+        return BranchOutput(occupancy, loss, {"level": level})
+
+
+def test_a_toy_implicit_branch_trains_without_touching_model_or_criterion():
+    torch.manual_seed(0)
+    cfg = tiny_config()
+    base = build_model(cfg)
+    toy = ConstantBranch(1.0)
+    model = HybridOcc(base.encoder, base.grids, base.transformer, toy, cfg.data.num_classes, 0.5,
+                      cfg.model.transformer.max_queries)
+    crit = build_criterion(cfg)
+    batch = tiny_batch(batch_size=1)
+    out = model(batch)
+    terms = crit(out, batch)
+    assert {"toy_2", "toy_3", "toy_4", "loss_imp"} <= set(terms) and not any(k.startswith("silog") for k in terms)
+    assert [lv.diagnostics for lv in out.levels] == [None, {"level": 1}, {"level": 2}, {"level": 3}]
+    # occupancy 1 everywhere: every voxel of V2..V4 is proposed
+    assert all(lv.stats.implicit == lv.stats.total == lv.queries.size for lv in out.levels[1:])
+    alpha = crit.alpha
+    expect = sum(alpha[l] * terms[f"toy_{l + 1}"] for l in (1, 2, 3))
+    torch.testing.assert_close(terms["loss_imp"], expect)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-2)
+    before = toy.scale.detach().clone()
+    terms["total"].backward()
+    opt.step()
+    assert toy.scale.grad is not None and not torch.equal(toy.scale.detach(), before)
+
+
+def test_diagnostics_render_rays_in_eval_mode():
+    torch.manual_seed(0)
+    model = build_model(tiny_config()).eval()
+    batch = tiny_batch(batch_size=1)
+    with torch.no_grad():
+        plain = model(batch)
+        probed = model(batch, diagnostics=True, ray_budget=5)
+    assert all(lv.diagnostics is None and lv.branch_loss is None for lv in plain.levels)
+    d = probed.levels[-1].diagnostics
+    assert probed.levels[0].diagnostics is None and d.num_rays == 2 * 5 and probed.levels[-1].branch_loss is None
+    assert torch.equal(plain.labels(), probed.labels())
+
+
+def test_criterion_reads_the_batch_label_pyramid():
+    torch.manual_seed(0)
+    cfg = tiny_config("model.nerf.enabled=false")
+    model, crit = build_model(cfg), build_criterion(cfg)
+    batch = tiny_batch(batch_size=1)
+    out = model(batch)
+    a = crit(out, batch)["ce_1"]
+    batch.labels[0] = torch.zeros_like(batch.labels[0])  # V1 labels all empty: ce_1 changes, ce_4 does not
+    b = crit(out, batch)
+    assert not torch.equal(a, b["ce_1"])
+    with pytest.raises(ValueError, match="label pyramid"):
+        crit(out, type(batch)(images=batch.images, views=batch.views, depth=batch.depth, voxels=batch.voxels))

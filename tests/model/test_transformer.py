@@ -60,9 +60,9 @@ def test_sca_uses_each_batch_elements_own_visibility():
 
 def test_project_queries_uses_per_sample_cameras():
     batch = tiny_batch(batch_size=2)
-    batch.lidar2img[1] = batch.lidar2img[1][[1, 0]]  # sample 1 has its cameras swapped
+    batch.views.grid2img[1] = batch.views.grid2img[1][[1, 0]]  # sample 1 has its cameras swapped
     centers = torch.tensor([[0.0, 8.0, 0.0], [0.0, 8.0, 0.0]])  # 8 m in front of the car
-    _, visible = project_queries(centers, torch.tensor([0, 1]), batch.lidar2img, batch.image_hw)
+    _, visible = project_queries(centers, torch.tensor([0, 1]), batch.views)
     assert visible[0].tolist() == [True, False]
     assert visible[1].tolist() == [False, True]
 
@@ -118,11 +118,11 @@ def test_transformer_branch_shapes_and_gradients():
     model, crit = build_model(cfg), build_criterion(cfg)
     batch = tiny_batch()
     out = model(batch)
-    grids = [lv.grid.shape for lv in out.levels]
+    grids = [lv.prediction.grid.shape for lv in out.levels]
     assert grids == [(4, 4, 1), (8, 8, 2), (16, 16, 4), (32, 32, 8)]
     assert out.levels[0].queries.size == 2 * 16  # V1 dense
     for lv in out.levels:
-        assert lv.logits.shape == (lv.queries.size, 17)
+        assert lv.prediction.logits.shape == (lv.queries.size, 17)
     assert out.labels().shape == (2, 32, 32, 8)
     losses = crit(out, batch)
     assert set(losses) >= {"ce_1", "ce_2", "ce_3", "ce_4", "loss_exp", "total"}
@@ -135,7 +135,7 @@ def test_degenerate_no_query_selected_predicts_empty():
     torch.manual_seed(0)
     cfg = tiny_config("model.nerf.enabled=false", "model.transformer.threshold=1.0")
     model = build_model(cfg)
-    head = model.levels[0].head.net[-1]
+    head = model.transformer[0].head.net[-1]
     with torch.no_grad():  # V1 says "empty" everywhere -> no child proposals
         head.weight.zero_()
         head.bias.zero_()
@@ -153,7 +153,7 @@ def test_degenerate_every_voxel_selected():
     torch.manual_seed(0)
     cfg = tiny_config("model.nerf.enabled=false", "model.transformer.threshold=0.0001")
     model = build_model(cfg)
-    head = model.levels[0].head.net[-1]
+    head = model.transformer[0].head.net[-1]
     with torch.no_grad():
         head.weight.zero_()
         head.bias.zero_()

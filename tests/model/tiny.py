@@ -7,6 +7,8 @@ import torch
 
 from hybridocc.config import load_config
 from hybridocc.data.batch import OccBatch, SampleMeta
+from hybridocc.geometry import CameraViews
+from hybridocc.losses import label_pyramid
 
 # LiDAR frame x right, y forward, z up -> camera x right, y down, z forward.
 FRONT = np.array([[1, 0, 0, 0], [0, 0, -1, 0], [0, 1, 0, 0], [0, 0, 0, 1]], dtype=np.float64)
@@ -47,11 +49,11 @@ def tiny_batch(batch_size: int = 2, hw=(64, 96), grid_shape=(32, 32, 8), num_cla
     voxels[:, :, :, 0] = 11  # a road layer
     voxels[:, 10:14, 20:24, 1:3] = 4  # a car
     voxels[:, 0, 0, :] = 255
+    views = CameraViews(grid2img=l2i.expand(batch_size, -1, -1, -1).clone(),
+                        grid2cam=l2c.expand(batch_size, -1, -1, -1).clone(),
+                        cam2img=c2i.expand(batch_size, -1, -1, -1).clone(), image_hw=(h, w))
     return OccBatch(
-        images=torch.randn(batch_size, 2, 3, h, w, generator=g),
-        lidar2img=l2i.expand(batch_size, -1, -1, -1).clone(),
-        cam2img=c2i.expand(batch_size, -1, -1, -1).clone(),
-        lidar2cam=l2c.expand(batch_size, -1, -1, -1).clone(),
-        image_hw=(h, w), depth=depth, voxels=voxels, mask_camera=None,
+        images=torch.randn(batch_size, 2, 3, h, w, generator=g), views=views,
+        depth=depth, voxels=voxels, labels=label_pyramid(voxels), mask_camera=None,
         meta=[SampleMeta(token=f"tiny{b}") for b in range(batch_size)],
     )

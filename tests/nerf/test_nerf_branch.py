@@ -11,7 +11,7 @@ import torch
 
 from hybridocc.geometry import VoxelGrid, project_points
 from hybridocc.model.nerf import NerfBranch, NerfLevelOutput, density_to_occupancy
-from hybridocc.model.nerf.branch import SAMPLERS
+from hybridocc.model.nerf.ray_samplers import SAMPLERS
 
 
 
@@ -38,7 +38,7 @@ def intrinsics(fx: float, cx: float, cy: float) -> torch.Tensor:
 
 
 def looking_along(yaw_deg: float, origin=(0.0, 0.0, 0.0)) -> torch.Tensor:
-    """lidar2cam of a camera at ``origin`` (grid frame, z up) looking horizontally at azimuth yaw."""
+    """grid2cam of a camera at ``origin`` (grid frame, z up) looking horizontally at azimuth yaw."""
     a = math.radians(yaw_deg)
     fwd = torch.tensor([math.cos(a), math.sin(a), 0.0])
     right = torch.tensor([math.sin(a), -math.cos(a), 0.0])
@@ -54,7 +54,7 @@ def toy_batch(seed: int = 0):
     g = torch.Generator().manual_seed(seed)
     b, n = 2, 2
     cam2img = torch.stack([intrinsics(80.0, 48.0, 32.0), intrinsics(70.0, 47.0, 33.0)]).expand(b, n, 4, 4).clone()
-    lidar2cam = torch.stack([looking_along(0.0), looking_along(180.0)]).expand(b, n, 4, 4).clone()
+    grid2cam = torch.stack([looking_along(0.0), looking_along(180.0)]).expand(b, n, 4, 4).clone()
     feats = torch.randn(b, n, 8, *FEAT_HW, generator=g)
     depth = torch.rand(b, n, *IMAGE_HW, generator=g) * 7 + 1
     depth = depth * (torch.rand(b, n, *IMAGE_HW, generator=g) < 0.1)
@@ -63,7 +63,7 @@ def toy_batch(seed: int = 0):
     labels = torch.randint(0, 6, (b, *GRID.shape), generator=g)
     labels[torch.rand(b, *GRID.shape, generator=g) < 0.5] = 0
     labels[torch.rand(b, *GRID.shape, generator=g) < 0.1] = 255
-    return dict(feats=feats, cam2img=cam2img, lidar2cam=lidar2cam, image_hw=IMAGE_HW, depth=depth,
+    return dict(feats=feats, cam2img=cam2img, grid2cam=grid2cam, image_hw=IMAGE_HW, depth=depth,
                 guide=guide, guide_grid=guide_grid, grid=GRID, bce_labels=labels)
 
 
@@ -113,7 +113,7 @@ def test_forward_level_shapes(sampler):
         assert out.gaussian_distance().shape == (r,)
     else:
         assert out.gaussian_means is None and out.gaussian_distance() is None
-    occ = branch.propose(1, batch["feats"], batch["cam2img"], batch["lidar2cam"], IMAGE_HW, GRID)
+    occ = branch.propose(1, batch["feats"], batch["cam2img"], batch["grid2cam"], IMAGE_HW, GRID)
     assert occ.shape == (2, *GRID.shape) and ((occ >= 0) & (occ <= 1)).all()
     if sampler == "occupancy_aware":  # no guide: a random subset of the candidates, still valid
         out2 = branch.forward_level(1, **dict(batch, guide=None, guide_grid=None, bce_labels=None))
@@ -153,8 +153,8 @@ def test_gradients_reach_every_field_parameter(sampler, field):
         loss = loss + out.gaussian_distance().mean()
     loss.backward()
     used = list(branch.fields[0].named_parameters())
-    if branch.gaussian_heads is not None:
-        used += list(branch.gaussian_heads[0].named_parameters())
+    if hasattr(branch.sampler, "heads"):
+        used += list(branch.sampler.heads[0].named_parameters())
     for name, p in used:
         assert p.grad is not None and p.grad.abs().sum() > 0, name
     assert all(p.grad is None for p in branch.fields[1].parameters())  # level 1's field untouched
@@ -173,12 +173,12 @@ def test_toy_wall_overfit():
     depth[..., ::3, ::3] = 10.0
     feats = torch.ones(1, 1, 8, *FEAT_HW)
     cam2img = intrinsics(80.0, 48.0, 32.0).view(1, 1, 4, 4)
-    lidar2cam = looking_along(0.0).view(1, 1, 4, 4)
+    grid2cam = looking_along(0.0).view(1, 1, 4, 4)
     branch = NerfBranch(8, levels=1, field="resnet", width=32, num_blocks=2, sampler="occupancy_aware",
                         points_per_ray=32, num_candidates=128, rays_per_camera=32, near=1.0, far=20.0)
     opt = torch.optim.Adam(branch.parameters(), lr=3e-3)
     g = torch.Generator().manual_seed(0)
-    args = (feats, cam2img, lidar2cam, IMAGE_HW, depth, guide, grid)
+    args = (feats, cam2img, grid2cam, IMAGE_HW, depth, guide, grid)
 
     def error() -> float:
         branch.eval()
@@ -199,7 +199,7 @@ def test_toy_wall_overfit():
     assert final < 0.3 * initial, (initial, final)
 
 
-def reference_propose(branch: NerfBranch, level, feats, cam2img, lidar2cam, grid) -> torch.Tensor:
+def reference_propose(branch: NerfBranch, level, feats, cam2img, grid2cam, grid) -> torch.Tensor:
     """Slow: every voxel in every camera with the dense grid_sample lookup, max over cameras."""
     from hybridocc.model.nerf.spherical import SphericalFeatures
 
@@ -209,7 +209,7 @@ def reference_propose(branch: NerfBranch, level, feats, cam2img, lidar2cam, grid
     out = torch.zeros(b, grid.num_voxels)
     for bi in range(b):
         for ni in range(n):
-            m = lidar2cam[bi, ni]
+            m = grid2cam[bi, ni]
             p = centres @ m[:3, :3].T + m[:3, 3]
             pts = torch.zeros(b, n, p.shape[0], 3)
             pts[bi, ni] = p
@@ -224,18 +224,18 @@ def test_propose_matches_reference_and_zero_behind():
     torch.manual_seed(0)
     b, n = 1, 2
     cam2img = torch.stack([intrinsics(80.0, 48.0, 32.0), intrinsics(70.0, 47.0, 33.0)]).unsqueeze(0)
-    lidar2cam = torch.stack([looking_along(0.0), looking_along(25.0, (0.5, 0.0, 0.0))]).unsqueeze(0)
+    grid2cam = torch.stack([looking_along(0.0), looking_along(25.0, (0.5, 0.0, 0.0))]).unsqueeze(0)
     feats = torch.randn(b, n, 8, *FEAT_HW)
     branch = small_branch("uniform", field="resnet", proposal_chunk=97).train()
-    occ = branch.propose(0, feats, cam2img, lidar2cam, IMAGE_HW, GRID)
+    occ = branch.propose(0, feats, cam2img, grid2cam, IMAGE_HW, GRID)
     assert not occ.requires_grad
-    ref = reference_propose(branch, 0, feats, cam2img, lidar2cam, GRID)
+    ref = reference_propose(branch, 0, feats, cam2img, grid2cam, GRID)
     torch.testing.assert_close(occ, ref, atol=1e-5, rtol=1e-5)
     centres = GRID.centers_numpy()
     behind = torch.from_numpy(centres[..., 0] < 0)  # both cameras look towards +x from x <= 0.5
     assert torch.equal(occ[0][behind], torch.zeros(int(behind.sum())))
     # everything inside camera 0's image gets a positive occupancy (softplus > 0)
-    l2i = (cam2img @ lidar2cam)
+    l2i = (cam2img @ grid2cam)
     _, _, visible = project_points(torch.from_numpy(centres).float().reshape(1, -1, 3), l2i, IMAGE_HW)
     seen = visible[0].any(0).reshape(GRID.shape)
     assert seen.any() and (occ[0][seen] > 0).all()
@@ -257,7 +257,7 @@ def test_errors():
     with pytest.raises(ValueError, match="grid"):
         branch.forward_level(0, **bad)
     with pytest.raises(ValueError, match="feats"):
-        branch.propose(0, batch["feats"][:, :, :4], batch["cam2img"], batch["lidar2cam"], IMAGE_HW, GRID)
+        branch.propose(0, batch["feats"][:, :, :4], batch["cam2img"], batch["grid2cam"], IMAGE_HW, GRID)
 
 
 def test_real_nuscenes_rig_coverage(fixtures_dir: Path):
@@ -276,21 +276,21 @@ def test_real_nuscenes_rig_coverage(fixtures_dir: Path):
         m[:2] *= scale
         k.append(m)
     cam2img = torch.stack(k).float().unsqueeze(0)
-    lidar2cam = torch.from_numpy(__import__("numpy").stack([c.lidar2cam for c in rec.cameras])).float().unsqueeze(0)
+    grid2cam = torch.from_numpy(__import__("numpy").stack([c.lidar2cam for c in rec.cameras])).float().unsqueeze(0)
     image_hw = (90, 160)
     grid = NUSCENES_GRID.coarser(8)  # 25 x 25 x 2
     branch = NerfBranch(8, levels=1, field="tiny", width=16, far=60.0, sampler="uniform")
     feats = torch.randn(1, 6, 8, 12, 20)
-    occ = branch.propose(0, feats, cam2img, lidar2cam, image_hw, grid)
+    occ = branch.propose(0, feats, cam2img, grid2cam, image_hw, grid)
     centres = grid.all_centers().unsqueeze(0)
-    _, _, visible = project_points(centres, cam2img @ lidar2cam, image_hw)
+    _, _, visible = project_points(centres, cam2img @ grid2cam, image_hw)
     seen = visible[0].any(0).reshape(grid.shape)
     assert seen.float().mean() > 0.9  # the rig covers 360 degrees
     assert (occ[0][seen] > 0).all()
     from hybridocc.model.nerf.spherical import SphericalFeatures
 
     sph = SphericalFeatures.build(feats, cam2img, image_hw)
-    p_cam = torch.einsum("bnij,pj->bnpi", lidar2cam[..., :3, :3], centres[0]) + lidar2cam[..., None, :3, 3]
+    p_cam = torch.einsum("bnij,pj->bnpi", grid2cam[..., :3, :3], centres[0]) + grid2cam[..., None, :3, 3]
     _, inside = sph.to_unit(p_cam)
     covered = inside[0].any(0).reshape(grid.shape)
     assert torch.equal(occ[0] > 0, covered)
@@ -303,14 +303,14 @@ def test_shared_sphere_and_low_precision_features():
     a = branch.forward_level(0, **batch, generator=torch.Generator().manual_seed(0))
     b = branch.forward_level(0, **batch, generator=torch.Generator().manual_seed(0), sphere=sphere)
     assert torch.equal(a.depth_pred, b.depth_pred) and torch.equal(a.bce_sigma, b.bce_sigma)
-    occ = branch.propose(0, batch["feats"], batch["cam2img"], batch["lidar2cam"], IMAGE_HW, GRID, sphere=sphere)
-    assert torch.equal(occ, branch.propose(0, batch["feats"], batch["cam2img"], batch["lidar2cam"], IMAGE_HW, GRID))
+    occ = branch.propose(0, batch["feats"], batch["cam2img"], batch["grid2cam"], IMAGE_HW, GRID, sphere=sphere)
+    assert torch.equal(occ, branch.propose(0, batch["feats"], batch["cam2img"], batch["grid2cam"], IMAGE_HW, GRID))
     low = branch.build_sphere(batch["feats"].bfloat16(), batch["cam2img"], IMAGE_HW)
     assert low.maps.dtype == torch.float32
     torch.testing.assert_close(low.maps, sphere.maps, atol=0.05, rtol=0.02)
     with pytest.raises(ValueError, match="sphere"):
         branch.forward_level(0, **dict(batch, feats=batch["feats"][:1], cam2img=batch["cam2img"][:1],
-                                       lidar2cam=batch["lidar2cam"][:1], depth=batch["depth"][:1], guide=batch["guide"][:1],
+                                       grid2cam=batch["grid2cam"][:1], depth=batch["depth"][:1], guide=batch["guide"][:1],
                                        bce_labels=batch["bce_labels"][:1]), sphere=sphere)
 
 

@@ -2,6 +2,8 @@
 depth rendering and multi-camera occupancy proposals."""
 
 from hybridocc.model.nerf.branch import NerfBranch, NerfLevelOutput
+from hybridocc.model.nerf.loss import NerfLoss
+from hybridocc.model.nerf.ray_samplers import SAMPLERS, RayBatch, RaySamples
 from hybridocc.model.nerf.encoding import PositionalEncoding
 from hybridocc.model.nerf.fields import GaussianHead, ResnetField, ResnetMLP, TinyField, TinyMLP
 from hybridocc.model.nerf.render import density_to_occupancy, render_depth
@@ -19,7 +21,7 @@ from hybridocc.model.nerf.sampling import (
 from hybridocc.model.nerf.spherical import SphericalFeatures
 
 __all__ = [
-    "NerfBranch", "NerfLevelOutput", "PositionalEncoding", "GaussianHead", "ResnetField", "ResnetMLP", "TinyField",
+    "NerfBranch", "NerfLevelOutput", "NerfLoss", "SAMPLERS", "RayBatch", "RaySamples", "PositionalEncoding", "GaussianHead", "ResnetField", "ResnetMLP", "TinyField",
     "TinyMLP", "density_to_occupancy", "render_depth", "HierarchicalSampler", "OccupancyAwareSampler",
     "ProbabilisticSampler", "UniformSampler", "closest_mean_distance", "lookup_occupancy", "occupancy_aware_indices",
     "sample_pdf", "uniform_depths", "SphericalFeatures",

@@ -1,18 +1,21 @@
-"""The NeRF branch (paper §III-C, DESIGN.md §3): per level l (V2..V4) and per camera, a density field
-on [spherical image feature, PE(camera-frame point)] that is
+"""The NeRF branch (paper §III-C, DESIGN.md §3), an ``ImplicitBranch``: per level l (V2..V4) and per
+camera, a density field on [spherical image feature, PE(camera-frame point)] that is
 
 - trained by rendering depth along rays through LiDAR pixels (``forward_level`` returns rendered and
   target depths) and by BCE on occupancy at sampled voxel centres (it returns the densities there and
-  their 0/1 targets; the losses live in ``hybridocc.losses``), and
+  their 0/1 targets); ``NerfLoss`` turns them into the level's loss terms, and
 - queried at every voxel centre of the level, fused over cameras by max, to propose occupied voxels
   (``propose``).
+
+``forward(level, features, views, grid, guide, targets)`` does both and returns a ``BranchOutput``
+(occupancy proposal, loss, ``NerfLevelOutput`` diagnostics).
 
 Geometry. Rays live in the camera frame: origin 0, direction K^-1 [u, v, 1] (``pixel_rays`` on
 cam2img), so a sample's t is its camera z-depth, and the rendered value is z = t. The densities are
 per metre along the ray: rendering uses the distances t * |direction| for the alphas (SceneRF does
 the same, anchors §3.7), which keeps sigma consistent with the voxel occupancy 1 - exp(-sigma * s_l).
-The same rays in the grid frame (``pixel_rays`` on cam2img @ lidar2cam) look up the guide volume.
-Grid-frame voxel centres go to each camera's frame with lidar2cam.
+The same rays in the grid frame (``pixel_rays`` on cam2img @ grid2cam) look up the guide volume.
+Grid-frame voxel centres go to each camera's frame with grid2cam (``geometry.transform_points``).
 
 Voxel size s_l in 1 - exp(-sigma * s_l): the mean of the three edge lengths (all three datasets have
 cubic voxels, where it is simply the edge).
@@ -25,22 +28,18 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from hybridocc.geometry import Rays, VoxelGrid, pixel_rays
+from hybridocc.geometry import CameraViews, Rays, VoxelGrid, pixel_rays, transform_points
+from hybridocc.model.nerf import rng
 from hybridocc.model.nerf.encoding import PositionalEncoding
-from hybridocc.model.nerf.fields import GaussianHead, ResnetField, TinyField
+from hybridocc.model.nerf.fields import ResnetField, TinyField
+from hybridocc.model.nerf.loss import NerfLoss
+from hybridocc.model.nerf.ray_samplers import SAMPLERS, RayBatch, SamplerSpec
 from hybridocc.model.nerf.render import density_to_occupancy, render_depth
-from hybridocc.model.nerf.sampling import (
-    HierarchicalSampler,
-    OccupancyAwareSampler,
-    ProbabilisticSampler,
-    _rand,
-    closest_mean_distance,
-    uniform_depths,
-)
+from hybridocc.model.nerf.sampling import closest_mean_distance
 from hybridocc.model.nerf.spherical import SphericalFeatures
+from hybridocc.model.outputs import BranchOutput, LevelTargets, OccupancyGuide
 
 FIELDS = ("resnet", "tiny")
-SAMPLERS = ("occupancy_aware", "probabilistic", "hierarchical", "uniform")
 
 
 @dataclass
@@ -115,6 +114,7 @@ class NerfBranch(nn.Module):
     """Per-level NeRF branch; one density field per level (one shared if ``shared_field``).
 
     feat_channels: C of the image feature maps X_l; levels: number of NeRF levels (3 for V2..V4);
+    level_ids: the model levels they serve, in field order (default 1..levels: V2..V4 of V1..V4);
     field: 'resnet' (SceneRF ResnetFC, width default 512, num_blocks default 3) or 'tiny' (width
     default 64, num_blocks = hidden layers default 2); pe_freqs / pe_scale: positional encoding of
     camera-frame points divided by pe_scale (default: far); sampler: 'occupancy_aware' (num_candidates
@@ -122,7 +122,8 @@ class NerfBranch(nn.Module):
     Gaussians sharing the other half), 'hierarchical' (points_per_ray / 2 coarse + the rest fine) or
     'uniform'; rays_per_camera: LiDAR pixels per camera per step; near, far: sampling range (metres of
     z-depth, LiDAR targets outside it are dropped); margin_deg: (vertical, horizontal) sphere margin;
-    proposal_chunk: points per field call in ``propose``; bce_voxels: voxels per sample for BCE.
+    proposal_chunk: points per field call in ``propose``; bce_voxels: voxels per sample for BCE;
+    loss: the level loss (``NerfLoss``, default weights if None).
     """
 
     def __init__(
@@ -147,12 +148,14 @@ class NerfBranch(nn.Module):
         num_gaussians: int = 4,
         gaussian_base_std: float = 2.0,
         gaussian_eps: float = 1.5,
+        level_ids: tuple[int, ...] | None = None,
+        loss: NerfLoss | None = None,
     ) -> None:
         super().__init__()
         if field not in FIELDS:
             raise ValueError(f"NerfBranch: field must be one of {FIELDS}, got {field!r}")
         if sampler not in SAMPLERS:
-            raise ValueError(f"NerfBranch: sampler must be one of {SAMPLERS}, got {sampler!r}")
+            raise ValueError(f"NerfBranch: sampler must be one of {tuple(SAMPLERS)}, got {sampler!r}")
         if feat_channels < 1 or levels < 1 or points_per_ray < 2 or rays_per_camera < 1:
             raise ValueError(
                 f"NerfBranch: need feat_channels, levels, rays_per_camera >= 1 and points_per_ray >= 2, got "
@@ -162,39 +165,30 @@ class NerfBranch(nn.Module):
             raise ValueError(f"NerfBranch: need 0 <= near < far, got near={near}, far={far}")
         if proposal_chunk < 1 or bce_voxels < 0:
             raise ValueError(f"NerfBranch: need proposal_chunk >= 1 and bce_voxels >= 0, got {proposal_chunk}, {bce_voxels}")
-        self.feat_channels, self.levels = int(feat_channels), int(levels)
+        self.feat_channels, self.num_levels = int(feat_channels), int(levels)
         self.field_kind, self.sampler_kind = field, sampler
         self.points_per_ray, self.rays_per_camera = int(points_per_ray), int(rays_per_camera)
         self.near, self.far = float(near), float(far)
         self.margin_deg = (float(margin_deg[0]), float(margin_deg[1]))
         self.proposal_chunk, self.bce_voxels = int(proposal_chunk), int(bce_voxels)
         self.shared_field = bool(shared_field)
+        self.level_ids = tuple(range(1, self.num_levels + 1)) if level_ids is None else tuple(int(i) for i in level_ids)
+        if len(self.level_ids) != self.num_levels or len(set(self.level_ids)) != self.num_levels:
+            raise ValueError(f"NerfBranch: level_ids must be {self.num_levels} distinct model levels, got {level_ids}")
+        self.loss = NerfLoss() if loss is None else loss
 
         self.pe = PositionalEncoding(pe_freqs, include_input=True, scale=float(pe_scale) if pe_scale else self.far)
         feat_dim, in_dim = self.feat_channels + 1, self.pe.out_dim  # +1: the sphere validity channel
-        num_fields = 1 if shared_field else self.levels
+        num_fields = 1 if shared_field else self.num_levels
         if field == "resnet":
             make = lambda: ResnetField(feat_dim, in_dim, width or 512, num_blocks or 3)  # noqa: E731
         else:
             make = lambda: TinyField(feat_dim, in_dim, width or 64, num_blocks or 2)  # noqa: E731
         self.fields = nn.ModuleList(make() for _ in range(num_fields))
 
-        self.occupancy_sampler = self.hierarchical_sampler = self.probabilistic_sampler = None
-        self.gaussian_heads = None
-        if sampler == "occupancy_aware":
-            self.occupancy_sampler = OccupancyAwareSampler(num_candidates, points_per_ray)
-        elif sampler == "hierarchical":
-            coarse = points_per_ray // 2
-            self.hierarchical_sampler = HierarchicalSampler(coarse, points_per_ray - coarse)
-        elif sampler == "probabilistic":
-            uni = points_per_ray // 2
-            per = (points_per_ray - uni) // num_gaussians
-            if per < 1:
-                raise ValueError(f"NerfBranch: points_per_ray={points_per_ray} too small for {num_gaussians} Gaussians")
-            self.probabilistic_sampler = ProbabilisticSampler(
-                points_per_ray - num_gaussians * per, num_gaussians, per, gaussian_base_std, gaussian_eps, gaussian_eps
-            )
-            self.gaussian_heads = nn.ModuleList(GaussianHead(feat_dim, in_dim) for _ in range(num_fields))
+        spec = SamplerSpec(self.points_per_ray, int(num_candidates), int(num_gaussians), float(gaussian_base_std),
+                           float(gaussian_eps), feat_dim, in_dim, num_fields)
+        self.sampler = SAMPLERS[sampler](spec)
 
     # ------------------------------------------------------------------------------ helpers
     def build_sphere(self, feats: Tensor, cam2img: Tensor, image_hw: tuple[int, int]) -> SphericalFeatures:
@@ -211,12 +205,13 @@ class NerfBranch(nn.Module):
         return sphere
 
     def field_for(self, level_idx: int) -> nn.Module:
-        if not 0 <= level_idx < self.levels:
-            raise ValueError(f"NerfBranch: level_idx must be in [0, {self.levels}), got {level_idx}")
-        return self.fields[0 if self.shared_field else level_idx]
+        """The density field of this branch's level ``level_idx`` (0 = its first level)."""
+        return self.fields[self._field_index(level_idx)]
 
-    def _gaussian_head(self, level_idx: int) -> nn.Module:
-        return self.gaussian_heads[0 if self.shared_field else level_idx]
+    def _field_index(self, level_idx: int) -> int:
+        if not 0 <= level_idx < self.num_levels:
+            raise ValueError(f"NerfBranch: level_idx must be in [0, {self.num_levels}), got {level_idx}")
+        return 0 if self.shared_field else level_idx
 
     def _evaluate(self, field: nn.Module, sphere: SphericalFeatures, camera: Tensor, points: Tensor) -> Tensor:
         """Field at camera-frame points (..., 3), each in camera ``camera`` (...) flat b * N + n -> sigma (...)."""
@@ -224,16 +219,16 @@ class NerfBranch(nn.Module):
         sigma = field(feat.to(points.dtype), self.pe(points.reshape(-1, 3)))
         return sigma.reshape(points.shape[:-1])
 
-    def _select_rays(self, depth: Tensor, generator: torch.Generator | None) -> tuple[Tensor, Tensor, Tensor]:
+    def _select_rays(self, depth: Tensor, generator: torch.Generator | None, budget: int) -> tuple[Tensor, Tensor, Tensor]:
         """depth (B, N, H, W) -> pixels (B, N, k, 2) centres, target (B, N, k), selected (B, N, k) bool.
 
-        Up to rays_per_camera pixels per camera, uniformly without replacement among the pixels with
+        Up to ``budget`` pixels per camera, uniformly without replacement among the pixels with
         near <= depth <= far (random keys, invalid pixels keyed -1, top-k)."""
         b, n, h, w = depth.shape
         flat = depth.reshape(b, n, h * w)
         valid = (flat > 0) & (flat >= self.near) & (flat <= self.far) & torch.isfinite(flat)
-        k = min(self.rays_per_camera, h * w)
-        keys = torch.where(valid, _rand(tuple(flat.shape), generator, depth.device), torch.full_like(flat, -1.0))
+        k = min(int(budget), h * w)
+        keys = torch.where(valid, rng.uniform(tuple(flat.shape), generator, depth.device), torch.full_like(flat, -1.0))
         top = keys.topk(k, dim=-1)
         idx = top.indices
         pixels = torch.stack([(idx % w).to(depth.dtype) + 0.5, (idx // w).to(depth.dtype) + 0.5], dim=-1)
@@ -251,8 +246,8 @@ class NerfBranch(nn.Module):
         occ = (flat >= 1) & (flat <= 254)
         emp = flat == 0
         k_occ, k_all = min(self.bce_voxels // 2, v), min(self.bce_voxels, v)
-        keys_o = torch.where(occ, _rand((b, v), generator, labels.device), torch.full((b, v), -1.0, device=labels.device))
-        keys_e = torch.where(emp, _rand((b, v), generator, labels.device), torch.full((b, v), -1.0, device=labels.device))
+        keys_o = torch.where(occ, rng.uniform((b, v), generator, labels.device), torch.full((b, v), -1.0, device=labels.device))
+        keys_e = torch.where(emp, rng.uniform((b, v), generator, labels.device), torch.full((b, v), -1.0, device=labels.device))
         top_o = keys_o.topk(k_occ, dim=1)
         top_e = keys_e.topk(k_all, dim=1)
         sel_o = top_o.values >= 0
@@ -264,17 +259,12 @@ class NerfBranch(nn.Module):
         target = torch.cat([torch.ones(int(sel_o.sum())), torch.zeros(int(sel_e.sum()))]).to(labels.device)
         return vb, vi, target
 
-    @staticmethod
-    def _to_camera(points: Tensor, lidar2cam: Tensor) -> Tensor:
-        """points (..., 3) grid frame, lidar2cam (..., 4, 4) broadcastable -> camera frame (..., 3)."""
-        return torch.einsum("...ij,...j->...i", lidar2cam[..., :3, :3], points) + lidar2cam[..., :3, 3]
-
-    def _validate(self, feats: Tensor, cam2img: Tensor, lidar2cam: Tensor, image_hw) -> tuple[int, int]:
+    def _validate(self, feats: Tensor, cam2img: Tensor, grid2cam: Tensor, image_hw) -> tuple[int, int]:
         if feats.ndim != 5 or feats.shape[2] != self.feat_channels:
             raise ValueError(f"NerfBranch: feats must be (B, N, {self.feat_channels}, h, w), got {tuple(feats.shape)}")
         b, n = feats.shape[:2]
         _check_cams("cam2img", cam2img, b, n)
-        _check_cams("lidar2cam", lidar2cam, b, n)
+        _check_cams("grid2cam", grid2cam, b, n)
         if len(image_hw) != 2:
             raise ValueError(f"NerfBranch: image_hw must be (H, W), got {image_hw}")
         return b, n
@@ -285,7 +275,7 @@ class NerfBranch(nn.Module):
         level_idx: int,
         feats: Tensor,
         cam2img: Tensor,
-        lidar2cam: Tensor,
+        grid2cam: Tensor,
         image_hw: tuple[int, int],
         depth: Tensor,
         guide: Tensor | None = None,
@@ -294,17 +284,20 @@ class NerfBranch(nn.Module):
         bce_labels: Tensor | None = None,
         generator: torch.Generator | None = None,
         sphere: SphericalFeatures | None = None,
+        rays_per_camera: int | None = None,
     ) -> NerfLevelOutput:
         """Render depth along LiDAR rays and evaluate BCE voxels at one level.
 
-        feats (B, N, C, h, w) X_l on the padded input; cam2img, lidar2cam (B, N, 4, 4); image_hw (H, W);
+        level_idx: index into this branch's fields (0 = its first level); feats (B, N, C, h, w) X_l on the
+        padded input; cam2img, grid2cam (B, N, 4, 4); image_hw (H, W);
         depth (B, N, H, W) sparse LiDAR z-depth (0 = none); guide (B, X', Y', Z') bool occupancy of the
         coarser level on guide_grid (occupancy-aware sampler; None = no guide, a random subset of the
         candidates); grid: this level's VoxelGrid (needed with bce_labels); bce_labels (B, X, Y, Z) int64
         this level's labels (0 empty, 1..254 occupied, 255 ignore) or None (no BCE samples); sphere: the
-        result of ``build_sphere`` on the same inputs, to share it with ``propose`` (built here if None).
+        result of ``build_sphere`` on the same inputs, to share it with ``propose`` (built here if None);
+        rays_per_camera: this call's ray budget (default: the branch's).
         """
-        b, n = self._validate(feats, cam2img, lidar2cam, image_hw)
+        b, n = self._validate(feats, cam2img, grid2cam, image_hw)
         if depth.shape != (b, n, int(image_hw[0]), int(image_hw[1])):
             raise ValueError(f"NerfBranch: depth must be ({b}, {n}, {image_hw[0]}, {image_hw[1]}), got {tuple(depth.shape)}")
         field = self.field_for(level_idx)
@@ -312,9 +305,9 @@ class NerfBranch(nn.Module):
         sphere = self._sphere(sphere, feats, cam2img, image_hw)
         jitter = self.training
 
-        pixels, target, selected = self._select_rays(depth.to(dtype), generator)
+        pixels, target, selected = self._select_rays(depth.to(dtype), generator, rays_per_camera or self.rays_per_camera)
         rays_cam = pixel_rays(pixels, cam2img.to(dtype))
-        rays_grid = pixel_rays(pixels, (cam2img.to(torch.float64) @ lidar2cam.to(torch.float64)).to(dtype))
+        rays_grid = pixel_rays(pixels, (cam2img.to(torch.float64) @ grid2cam.to(torch.float64)).to(dtype))
         ar_b, ar_n = torch.arange(b, device=feats.device), torch.arange(n, device=feats.device)
         bn = torch.stack(torch.meshgrid(ar_b, ar_n, indexing="ij"), -1)
         bn = bn.unsqueeze(2).expand(b, n, selected.shape[2], 2)[selected]  # (R, 2)
@@ -322,50 +315,36 @@ class NerfBranch(nn.Module):
         camera = ray_batch * n + ray_camera
         origins, dirs = rays_cam.origins[selected], rays_cam.directions[selected]  # (R, 3); origins are 0
         target, pixels = target[selected], pixels[selected]
-        num_rays = int(target.shape[0])
         cam_rays = Rays(origins, dirs)
+        grid_rays = Rays(rays_grid.origins[selected], rays_grid.directions[selected])  # (R, 3)
 
-        means = stds = None
-        s = self.points_per_ray
-        if self.sampler_kind == "uniform":
-            t = uniform_depths(num_rays, s, self.near, self.far, jitter, generator, feats.device, dtype)
-            sigma = self._evaluate(field, sphere, camera.unsqueeze(1).expand(-1, s), cam_rays.at(t))
-        elif self.sampler_kind == "occupancy_aware":
-            grid_rays = Rays(rays_grid.origins[selected], rays_grid.directions[selected])
-            t = self.occupancy_sampler(grid_rays, self.near, self.far, guide, guide_grid, ray_batch, jitter, generator)
-            sigma = self._evaluate(field, sphere, camera.unsqueeze(1).expand(-1, s), cam_rays.at(t))
-        elif self.sampler_kind == "hierarchical":
-            hs = self.hierarchical_sampler
-            t_c = hs.coarse(num_rays, self.near, self.far, jitter, generator, feats.device).to(dtype)
-            sig_c = self._evaluate(field, sphere, camera.unsqueeze(1).expand(-1, hs.num_coarse), cam_rays.at(t_c))
-            _, w_c = render_depth(sig_c.detach(), t_c * dirs.norm(dim=-1, keepdim=True), z=t_c)
-            t_f = hs.sample_fine(t_c, w_c, jitter, generator, self.near, self.far)
-            sig_f = self._evaluate(field, sphere, camera.unsqueeze(1).expand(-1, hs.num_fine), cam_rays.at(t_f))
-            t, order = torch.cat([t_c, t_f], dim=1).sort(dim=1)
-            sigma = torch.cat([sig_c, sig_f], dim=1).gather(1, order)
-        else:
-            ps = self.probabilistic_sampler
-            init = ps.initial_means(num_rays, self.near, self.far, feats.device, dtype)
-            pts = cam_rays.at(init)  # (R, G, 3)
-            feat, _ = sphere.lookup_flat(camera.repeat_interleave(ps.num_gaussians), pts.reshape(-1, 3))
-            offsets = self._gaussian_head(level_idx)(feat.to(dtype), self.pe(pts.reshape(-1, 3)))
-            means, stds = ps.gaussians(init, offsets.reshape(num_rays, ps.num_gaussians, 2))
-            t = ps.sample(means, stds, self.near, self.far, jitter, generator)
-            sigma = self._evaluate(field, sphere, camera.unsqueeze(1).expand(-1, t.shape[1]), cam_rays.at(t))
+        def density(t: Tensor) -> Tensor:  # t (R, S) -> sigma (R, S)
+            return self._evaluate(field, sphere, camera.unsqueeze(1).expand(-1, t.shape[1]), cam_rays.at(t))
+
+        def inputs(t: Tensor) -> tuple[Tensor, Tensor]:  # t (R, S) -> (feat (R·S, F), PE (R·S, P))
+            pts = cam_rays.at(t).reshape(-1, 3)  # (R, S, 3) -> (R·S, 3)
+            feat, _ = sphere.lookup_flat(camera.repeat_interleave(t.shape[1]), pts)
+            return feat.to(dtype), self.pe(pts)
+
+        rays = RayBatch(cam_rays, grid_rays, ray_batch, self.near, self.far, jitter, generator, guide, guide_grid,
+                        self._field_index(level_idx), density, inputs)
+        samples = self.sampler(rays)
+        t, sigma = samples.t, samples.sigma
 
         dist = t * dirs.norm(dim=-1, keepdim=True)  # metres along the ray
         depth_pred, weights = render_depth(sigma, dist, z=t)
 
-        bce = self._bce_samples(field, sphere, lidar2cam.to(dtype), grid, bce_labels, generator, b, n, dtype)
+        bce = self._bce_samples(field, sphere, grid2cam.to(dtype), grid, bce_labels, generator, b, n, dtype)
         return NerfLevelOutput(
             level=level_idx, depth_pred=depth_pred, depth_target=target, ray_batch=ray_batch, ray_camera=ray_camera,
             ray_pixel=pixels, t=t, weights=weights, sigma=sigma, bce_sigma=bce[0], bce_target=bce[1],
             bce_batch=bce[2], bce_camera=bce[3], bce_voxel=bce[4],
-            voxel_size=_voxel_size(grid) if grid is not None else 0.0, gaussian_means=means, gaussian_stds=stds,
+            voxel_size=_voxel_size(grid) if grid is not None else 0.0, gaussian_means=samples.gaussian_means,
+            gaussian_stds=samples.gaussian_stds,
         )
 
-    def _bce_samples(self, field, sphere, lidar2cam, grid, labels, generator, b, n, dtype):
-        device = lidar2cam.device
+    def _bce_samples(self, field, sphere, grid2cam, grid, labels, generator, b, n, dtype):
+        device = grid2cam.device
         empty_f = torch.zeros(0, dtype=dtype, device=device)
         empty_l = torch.zeros(0, dtype=torch.long, device=device)
         if labels is None or self.bce_voxels == 0:
@@ -378,7 +357,7 @@ class NerfBranch(nn.Module):
             )
         vb, vi, target = self._select_voxels(labels, generator)
         centres = grid.index_to_point(grid.unflatten(vi), dtype)  # (Q0, 3)
-        p_cam = self._to_camera(centres.unsqueeze(1), lidar2cam[vb])  # (Q0, N, 3)
+        p_cam = transform_points(centres.unsqueeze(1), grid2cam[vb])  # (Q0, 1, 3) x (Q0, N, 4, 4) -> (Q0, N, 3)
         cams = torch.arange(n, device=device)
         camera = (vb.unsqueeze(1) * n + cams).reshape(-1)
         _, inside = sphere.to_unit_flat(camera, p_cam.reshape(-1, 3))
@@ -394,24 +373,24 @@ class NerfBranch(nn.Module):
         level_idx: int,
         feats: Tensor,
         cam2img: Tensor,
-        lidar2cam: Tensor,
+        grid2cam: Tensor,
         image_hw: tuple[int, int],
         grid: VoxelGrid,
         sphere: SphericalFeatures | None = None,
     ) -> Tensor:
         """Occupancy of every voxel of ``grid``: (B, X, Y, Z) float in [0, 1].
 
-        Per camera occ = 1 - exp(-sigma * s_l) at the voxel centre (camera frame via lidar2cam), fused
+        Per camera occ = 1 - exp(-sigma * s_l) at the voxel centre (camera frame via grid2cam), fused
         over cameras by max; voxels outside every camera's extended field of view are 0. The caller
         thresholds (theta = 0.5). Always without gradients: the proposal is thresholded, so no gradient
         could pass it, and the BCE supervision goes through ``forward_level``. Evaluated in chunks of
         ``proposal_chunk`` voxel centres and at most ``proposal_chunk`` field points per call.
         """
-        b, n = self._validate(feats, cam2img, lidar2cam, image_hw)
+        b, n = self._validate(feats, cam2img, grid2cam, image_hw)
         field = self.field_for(level_idx)
         dtype = feats.dtype if feats.dtype in (torch.float32, torch.float64) else torch.float32
         sphere = self._sphere(sphere, feats, cam2img, image_hw)
-        l2c = lidar2cam.to(dtype)
+        g2c = grid2cam.to(dtype)
         s = _voxel_size(grid)
         num = grid.num_voxels
         out = torch.zeros(b * num, dtype=dtype, device=feats.device)
@@ -419,7 +398,7 @@ class NerfBranch(nn.Module):
         for start in range(0, num, chunk):
             flat = torch.arange(start, min(start + chunk, num), device=feats.device)
             centres = grid.index_to_point(grid.unflatten(flat), dtype)  # (P, 3)
-            p_cam = self._to_camera(centres.view(1, 1, -1, 3), l2c.unsqueeze(2))  # (B, N, P, 3)
+            p_cam = transform_points(centres.view(1, 1, -1, 3), g2c.unsqueeze(2))  # (1, 1, P, 3) x (B, N, 1, 4, 4) -> (B, N, P, 3)
             _, inside = sphere.to_unit(p_cam)
             bi, ni, pi = inside.nonzero(as_tuple=True)
             for s0 in range(0, int(bi.shape[0]), chunk):
@@ -428,3 +407,26 @@ class NerfBranch(nn.Module):
                 occ = density_to_occupancy(sigma, s).to(dtype)
                 out.scatter_reduce_(0, bi[sl] * num + flat[pi[sl]], occ, reduce="amax", include_self=True)
         return out.reshape(b, *grid.shape)
+
+    # ------------------------------------------------------------------------------ ImplicitBranch
+    def forward(self, level: int, features: Tensor, views: CameraViews, grid: VoxelGrid,
+                guide: OccupancyGuide | None, targets: LevelTargets | None) -> BranchOutput:
+        """The ``ImplicitBranch`` call at model level ``level`` (one of ``level_ids``): rays through the
+        targets' LiDAR pixels when targets are given (their loss in training mode), then the occupancy
+        proposal on ``grid`` (no gradients). The sphere feature maps are built once and shared by both."""
+        if level not in self.level_ids:
+            raise ValueError(f"NerfBranch: serves model levels {self.level_ids}, got level {level}")
+        idx = self.level_ids.index(level)
+        sphere = self.build_sphere(features, views.cam2img, views.image_hw)
+        diagnostics = loss = None
+        if targets is not None:
+            diagnostics = self.forward_level(
+                idx, features, views.cam2img, views.grid2cam, views.image_hw, targets.depth,
+                guide=None if guide is None else guide.occupied, guide_grid=None if guide is None else guide.grid,
+                grid=grid, bce_labels=targets.labels, sphere=sphere, rays_per_camera=targets.ray_budget)
+            if self.training:
+                loss = self.loss(diagnostics, features.shape[0])
+        with torch.no_grad():
+            occupancy = self.propose(idx, features, views.cam2img, views.grid2cam, views.image_hw, grid,
+                                     sphere=sphere).float()
+        return BranchOutput(occupancy, loss, diagnostics)

@@ -20,23 +20,10 @@ import torch
 from torch import Tensor
 
 from hybridocc.geometry import Rays, VoxelGrid
+from hybridocc.model.nerf import rng
 
 GuideLookup = Callable[[Tensor, Tensor], Tensor]
 """(points (R, K, 3) in the guide's frame, ray_batch (R,) long) -> occupied (R, K) bool."""
-
-
-# ------------------------------------------------------------------------------------ randomness
-def _rand(shape: tuple[int, ...], generator: torch.Generator | None, device, dtype=torch.float32) -> Tensor:
-    """U[0, 1) on ``device``, drawn from ``generator`` (on its own device) when given."""
-    if generator is None:
-        return torch.rand(shape, device=device, dtype=dtype)
-    return torch.rand(shape, generator=generator, device=generator.device, dtype=dtype).to(device)
-
-
-def _randn(shape: tuple[int, ...], generator: torch.Generator | None, device, dtype=torch.float32) -> Tensor:
-    if generator is None:
-        return torch.randn(shape, device=device, dtype=dtype)
-    return torch.randn(shape, generator=generator, device=generator.device, dtype=dtype).to(device)
 
 
 def _check_range(near: float, far: float, where: str) -> None:
@@ -62,7 +49,7 @@ def occupancy_aware_indices(occupied: Tensor, num_samples: int, generator: torch
     k = occupied.shape[1]
     if not 1 <= num_samples <= k:
         raise ValueError(f"occupancy_aware_indices: num_samples must be in [1, K={k}], got {num_samples}")
-    keys = _rand(tuple(occupied.shape), generator, occupied.device) + 2.0 * occupied.float()
+    keys = rng.uniform(tuple(occupied.shape), generator, occupied.device) + 2.0 * occupied.float()
     chosen = keys.topk(num_samples, dim=1, sorted=False).indices
     return chosen.sort(dim=1).values
 
@@ -86,7 +73,7 @@ def uniform_depths(
     width = (float(far) - float(near)) / num_points
     lower = float(near) + width * torch.arange(num_points, device=device, dtype=dtype)
     if jitter:
-        offset = _rand((num_rays, num_points), generator, device, dtype)
+        offset = rng.uniform((num_rays, num_points), generator, device, dtype)
     else:
         offset = torch.full((num_rays, num_points), 0.5, device=device, dtype=dtype)
     return lower + width * offset
@@ -214,7 +201,7 @@ def sample_pdf(
     r, m = weights.shape
     j = torch.arange(num_samples, device=weights.device, dtype=weights.dtype)
     if jitter:
-        off = _rand((r, num_samples), generator, weights.device, weights.dtype)
+        off = rng.uniform((r, num_samples), generator, weights.device, weights.dtype)
     else:
         off = torch.full((r, num_samples), 0.5, device=weights.device, dtype=weights.dtype)
     u = ((j + off) / num_samples).contiguous()
@@ -322,7 +309,7 @@ class ProbabilisticSampler:
         r, g = means.shape
         p = self.points_per_gaussian
         if jitter:
-            z = _randn((r, g, p), generator, means.device, means.dtype)
+            z = rng.normal((r, g, p), generator, means.device, means.dtype)
         else:
             q = (torch.arange(p, device=means.device, dtype=means.dtype) + 0.5) / p
             z = torch.special.ndtri(q).expand(r, g, p)

@@ -12,7 +12,7 @@ import torch
 
 from torch import Tensor, nn
 
-from hybridocc.geometry import project_points
+from hybridocc.geometry import CameraViews, project_points
 from hybridocc.ops import deform_attn_init_, ms_deform_attn, scatter_mean
 
 
@@ -102,13 +102,14 @@ class SpatialCrossAttention(nn.Module):
         return self.dropout(self.output_proj(out)) + query
 
 
-def project_queries(centers: Tensor, query_batch: Tensor, lidar2img: Tensor, image_hw: tuple[int, int]):
-    """centers (M, 3) metres, query_batch (M,), lidar2img (B, N, 4, 4) -> (uv (M, N, 2), visible (M, N)).
+def project_queries(centers: Tensor, query_batch: Tensor, views: CameraViews):
+    """centers (M, 3) grid-frame metres, query_batch (M,), views (B cameras sets of N) -> (uv (M, N, 2),
+    visible (M, N)).
 
     Each query is projected with ITS OWN batch element's cameras (SurroundOcc used element 0 for all).
     """
-    mats = lidar2img[query_batch]  # (M, N, 4, 4)
-    uv, _, visible = project_points(centers.unsqueeze(1), mats, image_hw)  # (M, N, 1, ·)
+    mats = views.grid2img[query_batch]  # (M, N, 4, 4)
+    uv, _, visible = project_points(centers.unsqueeze(1), mats, views.image_hw)  # (M, 1, 3) -> (M, N, 1, ·)
     return uv[:, :, 0].to(centers.dtype), visible[:, :, 0]
 
 

@@ -10,7 +10,8 @@ from hybridocc.model.transformer.queries import QuerySet
 from hybridocc.ops.sparse_conv import SparseVoxels, SubMConv3d
 
 
-def _groups(channels: int, preferred: int = 16) -> int:
+def group_norm_groups(channels: int, preferred: int = 16) -> int:
+    """GroupNorm group count for ``channels``: the largest g <= ``preferred`` that divides it."""
     g = min(preferred, channels)
     while channels % g:
         g -= 1
@@ -26,8 +27,8 @@ class DenseConvBlock(nn.Module):
     def __init__(self, dim: int):
         super().__init__()
         self.net = nn.Sequential(
-            nn.Conv3d(dim, dim, 3, padding=1, bias=False), nn.GroupNorm(_groups(dim), dim), nn.ReLU(inplace=True),
-            nn.Conv3d(dim, dim, 3, padding=1, bias=False), nn.GroupNorm(_groups(dim), dim), nn.ReLU(inplace=True),
+            nn.Conv3d(dim, dim, 3, padding=1, bias=False), nn.GroupNorm(group_norm_groups(dim), dim), nn.ReLU(inplace=True),
+            nn.Conv3d(dim, dim, 3, padding=1, bias=False), nn.GroupNorm(group_norm_groups(dim), dim), nn.ReLU(inplace=True),
         )
 
     def forward(self, x: Tensor, qs: QuerySet) -> Tensor:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from hybridocc.geometry import VoxelGrid
+from hybridocc.geometry import CameraViews, VoxelGrid
 from hybridocc.model.transformer.attention import flatten_levels, project_queries
 from hybridocc.model.transformer.layers import VoxelEncoderLayer
 from hybridocc.model.transformer.queries import QuerySet
@@ -60,10 +60,10 @@ class TransformerLevel(nn.Module):
         value, shapes = flatten_levels([x])
         return value + self.cams_embed[:n, None, :], shapes
 
-    def forward(self, feats: Tensor, qs: QuerySet, lidar2img: Tensor, image_hw: tuple[int, int],
+    def forward(self, feats: Tensor, qs: QuerySet, views: CameraViews,
                 prev: tuple[Tensor, QuerySet] | None = None) -> tuple[Tensor, Tensor]:
-        """feats (B, N, C_in, h, w); qs: this level's queries -> (features (M, dim), logits (M, classes) or
-        None when built with num_classes=0)."""
+        """feats (B, N, C_in, h, w); qs: this level's queries; views: the batch's cameras -> (features
+        (M, dim), logits (M, classes) or None when built with num_classes=0)."""
         if self.dense:
             if qs.size != qs.batch_size * self.grid.num_voxels:
                 raise ValueError("dense level expects QuerySet.dense(...) queries")
@@ -82,7 +82,7 @@ class TransformerLevel(nn.Module):
             empty = feats.new_zeros(0, self.dim)
             return empty, (self.head(empty) if self.head is not None else None)
         value, shapes = self.value(feats)
-        ref_uv, visible = project_queries(qs.centers(), qs.batch, lidar2img, image_hw)
+        ref_uv, visible = project_queries(qs.centers(), qs.batch, views)
         for layer in self.layers:
             query = layer(query, qs, ref_uv, visible, value, shapes)
         if self.head is None:

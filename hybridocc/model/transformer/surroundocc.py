@@ -9,15 +9,15 @@ from __future__ import annotations
 
 from torch import Tensor, nn
 
-from hybridocc.geometry import VoxelGrid
-from hybridocc.model.transformer.layers import _groups
+from hybridocc.geometry import CameraViews, VoxelGrid
+from hybridocc.model.transformer.layers import group_norm_groups
 from hybridocc.model.transformer.level import TransformerLevel
 from hybridocc.model.transformer.queries import QuerySet
 
 
 def _block(cin: int, cout: int, up: bool) -> nn.Sequential:
     conv = nn.ConvTranspose3d(cin, cout, 2, stride=2, bias=False) if up else nn.Conv3d(cin, cout, 3, padding=1, bias=False)
-    return nn.Sequential(conv, nn.GroupNorm(_groups(cout), cout), nn.ReLU(inplace=True))
+    return nn.Sequential(conv, nn.GroupNorm(group_norm_groups(cout), cout), nn.ReLU(inplace=True))
 
 
 class SurroundOccVolume(nn.Module):
@@ -43,13 +43,13 @@ class SurroundOccVolume(nn.Module):
         ])
         self.heads = nn.ModuleList(nn.Conv3d(c, num_classes, 1, bias=False) for c in (d0, d1, d2, d3))
 
-    def forward(self, feats: list[Tensor], lidar2img: Tensor, image_hw: tuple[int, int]) -> list[Tensor]:
+    def forward(self, feats: list[Tensor], views: CameraViews) -> list[Tensor]:
         """feats: FPN maps coarse -> fine, each (B, N, C, h, w) -> 4 logit volumes (B, classes, X, Y, Z)."""
         b = feats[0].shape[0]
         volumes = []
         for i, enc in enumerate(self.encoders):
             qs = QuerySet.dense(self.grids[i], b, feats[i].device)
-            q, _ = enc(feats[i], qs, lidar2img, image_hw)
+            q, _ = enc(feats[i], qs, views)
             x, y, z = self.grids[i].shape
             volumes.append(q.view(b, x, y, z, -1).permute(0, 4, 1, 2, 3))
         outs = []
