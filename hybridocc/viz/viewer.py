@@ -164,7 +164,8 @@ def _load_labels(path: str | os.PathLike, shape: Sequence[int] | None) -> np.nda
         raise ValueError(f"{path}: expected rows (N, 4) [x, y, z, label] or a dense (X, Y, Z) volume, "
                          f"got shape {arr.shape}")
     if shape is None:
-        raise ValueError(f"{path}: SurroundOcc rows need the grid shape; pass grid=VoxelGrid(...)")
+        raise ValueError(f"{path}: SurroundOcc rows [x, y, z, label] need the grid shape they were written on: pass --grid "
+                         "(small = the synthetic demo grid, nuscenes, occ3d, semantickitti) or grid=VoxelGrid(...)")
     if arr.dtype.kind == "f" and (not np.all(np.isfinite(arr)) or np.any(arr != np.round(arr))):
         raise ValueError(f"{path}: rows must hold integers")
     if arr.dtype.kind not in "iuf":
@@ -173,7 +174,8 @@ def _load_labels(path: str | os.PathLike, shape: Sequence[int] | None) -> np.nda
     shape = tuple(int(s) for s in shape)
     idx, lab = rows[:, :3], rows[:, 3]
     if len(rows) and ((idx < 0).any() or (idx >= np.array(shape)).any()):
-        raise ValueError(f"{path}: voxel indices fall outside the grid shape {shape}")
+        raise ValueError(f"{path}: voxel indices up to {idx.max(axis=0).tolist()} fall outside the grid shape {shape}: "
+                         "pass --grid for the grid the rows were written on")
     if len(rows) and (lab.min() < 0 or lab.max() > 255):
         raise ValueError(f"{path}: labels must lie in 0..255, got [{lab.min()}, {lab.max()}]")
     vol = np.zeros(shape, dtype=np.uint8)
@@ -181,26 +183,72 @@ def _load_labels(path: str | os.PathLike, shape: Sequence[int] | None) -> np.nda
     return vol
 
 
+def _peek_shape(path: str | os.PathLike | None) -> tuple[int, ...] | None:
+    """Shape of a plain .npy array from its header (None if unreadable: _load_labels reports the error)."""
+    if path is None:
+        return None
+    try:
+        arr = np.load(path, mmap_mode="r", allow_pickle=False)
+        return tuple(int(s) for s in arr.shape) if isinstance(arr, np.ndarray) else None
+    except (OSError, ValueError, TypeError, EOFError):
+        return None
+
+
+def _grid_for_shape(shape: tuple[int, ...], dataset: str) -> VoxelGrid | None:
+    """The dataset's grid if it has this shape, else a known grid of this shape (None = voxel units)."""
+    from hybridocc.geometry.grid import SYNTHETIC_GRID
+
+    default = None if str(dataset).lower() == "synthetic" else _DEFAULT_GRIDS.get(canonical_dataset(dataset))
+    for g in (default, SYNTHETIC_GRID, NUSCENES_GRID, SEMANTICKITTI_GRID):
+        if g is not None and tuple(g.shape) == tuple(shape):
+            return g
+    return None
+
+
 def viz_main(pred_path: str | os.PathLike, gt_path: str | os.PathLike | None, out_path: str | os.PathLike,
              dataset: str = "nuscenes", grid: VoxelGrid | None = None) -> Path:
     """Prediction (and optional GT) .npy -> ``out_path``: a BEV comparison .png or a 3-D viewer .html.
 
-    ``grid`` defaults to the dataset's grid (nuscenes / surroundocc, occ3d, semantickitti; the synthetic
-    set has none, pass it). Without a grid dense arrays are drawn in voxel units. Returns the path written.
+    The grid: ``grid`` when given (``--grid``); else the shape of a dense (X, Y, Z) volume among the inputs
+    (with the metric extent of a known grid of that shape, else voxel units); else, for SurroundOcc rows,
+    the dataset's grid (nuscenes / surroundocc, occ3d, semantickitti; the synthetic set has none: pass it),
+    refused when the rows fill less than half of it in x and y (a prediction made on a smaller grid would
+    be drawn into a corner). Returns the path written.
     """
     out = Path(out_path)
     ext = out.suffix.lower()
     if ext not in (".png", ".html", ".htm"):
         raise ValueError(f"{out}: unknown output extension {ext or '(none)'!r}; use .png (BEV comparison) "
                          f"or .html (3-D viewer)")
-    if grid is None:
-        synthetic = str(dataset).lower() == "synthetic"
-        grid = None if synthetic else _DEFAULT_GRIDS.get(canonical_dataset(dataset))
-    shape = None if grid is None else grid.shape
+    explicit = grid is not None
+    dense_shape = None
+    if not explicit:
+        for path in (pred_path, gt_path):
+            peek = _peek_shape(path)
+            if peek is not None and len(peek) == 3:
+                dense_shape = peek
+                break
+        if dense_shape is not None:
+            grid = _grid_for_shape(dense_shape, dataset)
+        else:
+            synthetic = str(dataset).lower() == "synthetic"
+            grid = None if synthetic else _DEFAULT_GRIDS.get(canonical_dataset(dataset))
+    shape = dense_shape if grid is None else grid.shape
     pred = _load_labels(pred_path, shape)
     gt = None if gt_path is None else _load_labels(gt_path, shape)
     if gt is not None and gt.shape != pred.shape:
         raise ValueError(f"{gt_path}: shape {gt.shape} differs from the prediction's {pred.shape}")
+    if not explicit and dense_shape is None and grid is not None:
+        occ = [np.argwhere(drawn_mask(v)) for v in (pred, gt) if v is not None]
+        occ = [o for o in occ if len(o)]
+        if occ:
+            top = np.max([o.max(axis=0) for o in occ], axis=0)
+            if np.all(top[:2] + 1 <= 0.5 * np.asarray(grid.shape[:2])):
+                raise ValueError(
+                    f"{pred_path}: the rows reach only voxel indices {top.tolist()} of the default "
+                    f"{canonical_dataset(dataset)} grid {tuple(grid.shape)}: they were probably written on a smaller "
+                    "grid; pass --grid (small = the synthetic demo grid 64x64x8, nuscenes, occ3d, semantickitti)"
+                )
     title = Path(pred_path).stem
     if ext == ".png":
         return save_bev_comparison(out, gt, pred, dataset=dataset, title=title, grid=grid)

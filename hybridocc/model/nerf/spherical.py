@@ -28,6 +28,8 @@ from torch import Tensor
 
 from hybridocc.geometry import SphericalMapping, direction_angles
 
+MAX_SPHERE_SCALE = 32.0
+"""Bound on (sphere cells) / (feature-map cells) per camera; nuScenes / KITTI cameras need about 2-3."""
 _OUTSIDE = -4.0  # normalised grid_sample coordinate far outside [-1, 1]: zero padding returns exactly 0
 
 
@@ -96,6 +98,16 @@ class SphericalFeatures:
         if sphere_hw is None:
             sv = max((m.v_range[1] - m.v_range[0]) / (m.v_range[1] - m.v_range[0] - 2 * margin[0]) for m in mappings)
             sh = max((m.h_range[1] - m.h_range[0]) / (m.h_range[1] - m.h_range[0] - 2 * margin[1]) for m in mappings)
+            if sv * sh > MAX_SPHERE_SCALE:  # a K that does not fit the image would allocate without bound
+                fov = [(m.h_range[1] - m.h_range[0] - 2 * margin[1], m.v_range[1] - m.v_range[0] - 2 * margin[0])
+                       for m in mappings]
+                i = min(range(len(fov)), key=lambda j: fov[j][0] * fov[j][1])
+                raise ValueError(
+                    f"SphericalFeatures: camera {i % n} of sample {i // n} sees only {fov[i][0]:.3g} x {fov[i][1]:.3g} "
+                    f"degrees (fx = {k_all[i][0]:.4g}, fy = {k_all[i][4]:.4g} for a {img_w}x{img_h} input): the "
+                    f"spherical grid would be {sv * sh:.0f} x the feature map (at most {MAX_SPHERE_SCALE}); "
+                    "K is in the wrong units or does not belong to the image"
+                )
             sphere_hw = (max(1, round(h * sv)), max(1, round(w * sh)))
         hs, ws = (int(v) for v in sphere_hw)
         # Resample in float32 at least: a bf16/fp16 sampling grid would be off by a fraction of a pixel.
