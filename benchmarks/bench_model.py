@@ -83,11 +83,11 @@ def child(name: str, quick: bool, threads: int) -> dict:
         setattr(obj, attr, timed)
 
     wrap(model.encoder, "forward", "backbone+fpn")
-    if getattr(model, "levels", None) is not None:
-        for i, lv in enumerate(model.levels):
+    if getattr(model, "transformer", None) is not None:
+        for i, lv in enumerate(model.transformer):
             wrap(lv, "forward", f"transformer_V{i + 1}")
-    if getattr(model, "nerf", None) is not None:
-        wrap(model.nerf, "propose", "nerf_propose")
+    if getattr(model, "branch", None) is not None:
+        wrap(model.branch, "propose", "nerf_propose")
     if hasattr(model, "volume"):
         wrap(model.volume, "forward", "surroundocc_volume")
     _reset_peak()
@@ -99,9 +99,9 @@ def child(name: str, quick: bool, threads: int) -> dict:
     peak = max([_vm("VmHWM"), *peaks.values()])
     res = {"name": name, "params_M": params / 1e6, "total_s": total, "peak_rss_GiB": peak,
            "component_s": timings, "component_peak_GiB": peaks, "input": list(batch.images.shape),
-           "queries": [None if lv is None else lv.queries.size for lv in out.levels]}
-    if getattr(out, "proposals", None):
-        res["proposals"] = [vars(p) for p in out.proposals if p is not None]
+           "queries": [None if lv.queries is None else lv.queries.size for lv in out.levels]}
+    if any(lv.stats is not None for lv in out.levels):
+        res["proposals"] = [vars(lv.stats) for lv in out.levels if lv.stats is not None]
     return res
 
 
