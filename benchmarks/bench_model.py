@@ -50,7 +50,7 @@ def child(name: str, quick: bool, threads: int) -> dict:
     from hybridocc.config import load_config
     from hybridocc.data.batch import collate
     from hybridocc.data.datasets import NuScenesOccDataset
-    from hybridocc.model.build import build_model
+    from hybridocc.model.build import build_model, input_pad_divisor
 
     torch.set_num_threads(threads)
     preset, extra = CONFIGS[name]
@@ -61,7 +61,8 @@ def child(name: str, quick: bool, threads: int) -> dict:
     pkl = next(KEYFRAME.glob("*.pkl"))
     d = cfg.data
     ds = NuScenesOccDataset(pkl, str(KEYFRAME), tuple(d.grid.shape), d.num_classes, tuple(d.cameras), d.image_hw,
-                            d.pad_divisor, tuple(d.mean), tuple(d.std), d.to_rgb, False, d.depth_max, load_gt=False)
+                            input_pad_divisor(cfg), tuple(d.mean), tuple(d.std), d.to_rgb, False, d.depth_max,
+                            load_gt=False)
     batch = collate([ds[0]])
     torch.manual_seed(0)
     model = build_model(cfg).eval()

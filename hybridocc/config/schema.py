@@ -47,8 +47,14 @@ class DataConfig:
     """Folder that holds the GT files when the infos carry no occ_path ('' = use occ_path as given)."""
     image_hw: Optional[tuple[int, int]] = F(None, ge=1, length=2)
     """Resize every image to (H, W) before padding; None keeps the native size (SurroundOcc: 900x1600)."""
-    pad_divisor: int = F(32, ge=1)
-    """Pad bottom/right with zeros to a multiple of this."""
+    image_resize: str = F("stretch", choices=("stretch", "width_crop"))
+    """How images reach image_hw: stretch = resize to exactly (H, W) (aspect may change); width_crop =
+    FB-Occ/BEVDet: scale by W / W_src keeping the aspect ratio, then keep the bottom H rows (centred
+    horizontally), e.g. 900x1600 -> 396x704 -> 256x704 (Occ3D)."""
+    pad_divisor: int = F(0, ge=0)
+    """Pad bottom/right with zeros to a multiple of this. 0 = the encoder's largest output stride
+    (FPN levels included, e.g. 64 for C3..C5 + one extra level), so every feature level covers
+    exactly the padded input; a positive value must be a multiple of that stride."""
     mean: tuple[float, float, float] = F((103.530, 116.280, 123.675), length=3)
     """Per-channel mean subtracted from 0..255 pixel values (caffe BGR order when to_rgb is False)."""
     std: tuple[float, float, float] = F((1.0, 1.0, 1.0), gt=0.0, length=3)
@@ -57,6 +63,15 @@ class DataConfig:
     """Feed RGB (True) or BGR (False, the caffe / FCOS3D convention)."""
     photometric_aug: bool = True
     """Brightness/contrast/saturation/hue/channel-swap jitter on training images (SurroundOcc's)."""
+    grid_mask: bool = True
+    """GridMask on the training image batch inside the model, as SurroundOcc/BEVFormer (use_h, use_w,
+    ratio 0.5, mode 1, no rotation, no offset); off at evaluation."""
+    grid_mask_prob: float = F(0.7, ge=0.0, le=1.0)
+    """Probability that a training batch is grid-masked (SurroundOcc: 0.7)."""
+    train_mask_camera: bool = True
+    """Occ3D: voxels outside ``mask_camera`` become the ignore label (255) in TRAINING targets, so no loss
+    is taken there (FB-Occ's ignore_nonvisible=True); evaluation always scores inside the mask only.
+    No effect on datasets without a camera mask."""
     cameras: tuple[str, ...] = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
     """Camera names, in this order."""
     grid: GridConfig = field(default_factory=GridConfig)
@@ -82,7 +97,20 @@ class BackboneConfig:
     norm_eval: bool = True
     """Keep every BatchNorm frozen in eval mode (SurroundOcc does)."""
     pretrained: str = ""
-    """Local checkpoint (.pth/.safetensors; timm or mmdet key layout, e.g. FCOS3D R101); '' = random init."""
+    """Initialisation weights: a local checkpoint (.pth/.safetensors; timm or mmdet key layout, e.g. FCOS3D's
+    r101_dcn_fcos3d_pretrain.pth, loaded into backbone + FPN), 'timm' = timm's own pretrained weights
+    (downloaded by timm), '' = random init."""
+    strict_load: bool = True
+    """Refuse to build when the pretrained file leaves backbone tensors missing or shape-mismatched
+    (neck and detector-head keys never count); false = load what fits and report the rest."""
+    style: str = F("caffe", choices=("pytorch", "caffe"))
+    """ResNet bottleneck stride placement: caffe = on the first 1x1 conv (mmdet/FCOS3D R101-DCN),
+    pytorch = on the 3x3 conv (timm / torchvision ImageNet weights)."""
+    dcn_stages: tuple[bool, ...] = F((False, False, True, True), length=4)
+    """DCNv2 (modulated deformable conv, mmcv semantics) in the 3x3 convs of ResNet stages 1..4
+    (SurroundOcc/FCOS3D stage_with_dcn = F, F, T, T); all false for non-ResNet backbones."""
+    channels_last: bool = False
+    """Run the backbone in channels_last memory format (faster convolutions under bf16 autocast on GPUs)."""
     fpn_channels: int = F(256, ge=8)
     """FPN width (256 in the paper)."""
     num_levels: int = F(4, ge=1, le=4)

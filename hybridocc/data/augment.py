@@ -11,6 +11,16 @@ brightness +-32, contrast x[0.5, 1.5] (before or after the HSV part), saturation
 hue +-18 degrees, random channel permutation; each with probability 0.5, drawn from a
 ``np.random.Generator`` so a sample's augmentation is reproducible. Values are clipped to [0, 255]
 once at the end (the source image was uint8).
+
+GridMask (Chen et al. 2020) as SurroundOcc/BEVFormer apply it (``GridMask(use_h=True, use_w=True,
+rotate=1, offset=False, ratio=0.5, mode=1, prob=0.7)``): on the normalised, padded (B*N, C, H, W) image
+batch inside the model, in training only, one mask for the whole batch. Period d ~ U{2, ..., H-1}, stripe
+width l = min(max(int(0.5 d + 0.5), 1), d - 1), phases st_h, st_w ~ U{0, ..., d-1}; rows
+[d i + st_h, d i + st_h + l) and the same columns (i < floor(1.5 H / d), resp. 1.5 W) are stripes of a
+1.5x canvas that is centre-cropped to H x W. ``rotate=1`` draws an angle from range(1), i.e. none;
+``mode=1`` KEEPS the stripes and zeroes the (d - l) x (d - l) cells between them (about 1/4 of the
+pixels); ``offset=False`` writes zeros. Draws come from torch's default CPU generator (saved with every
+checkpoint, so resumed runs draw the same masks).
 """
 
 from __future__ import annotations
@@ -21,7 +31,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 from PIL import Image
-from torch import Tensor
+from torch import Tensor, nn
 
 from hybridocc.geometry import intrinsic_4x4
 
@@ -219,6 +229,25 @@ def normalize(image: np.ndarray, mean, std, to_rgb: bool) -> np.ndarray:
     return np.ascontiguousarray(np.moveaxis(_normalize_planar(planes, mean, std, to_rgb), 0, -1))
 
 
+RESIZE_MODES = ("stretch", "width_crop")
+
+
+def width_crop_geometry(src_hw: tuple[int, int], out_hw: tuple[int, int], name: str = "image"):
+    """FB-Occ / BEVDet test-time resize + crop: scale s = W' / W (aspect kept), scaled size
+    (floor(H W' / W), W'), then a crop of out_hw = (H', W') keeping the BOTTOM rows (BEVDet
+    crop_h = (1 - 0) * H_s - H') and centred columns. 900x1600 -> 396x704 -> rows 140..395.
+    Returns ((H_s, W_s), (top, left)) of the crop inside the scaled image."""
+    h, w = int(src_hw[0]), int(src_hw[1])
+    oh, ow = int(out_hw[0]), int(out_hw[1])
+    sh = (h * ow) // w
+    if sh < oh:
+        raise ValueError(
+            f"{name}: resize_mode width_crop scales {h}x{w} to {sh}x{ow}, lower than the requested height {oh}; "
+            "use resize_mode stretch or a lower image_hw height"
+        )
+    return (sh, ow), (sh - oh, 0)
+
+
 class PreparedImage(NamedTuple):
     """Output of :func:`prepare_image`."""
 
@@ -245,6 +274,7 @@ def prepare_image(
     to_rgb: bool = True,
     pad_divisor: int = 1,
     name: str = "image",
+    resize_mode: str = "stretch",
 ) -> PreparedImage:
     """Run the full pipeline on one camera image: crop -> resize -> flip -> photometric -> normalise -> pad.
 
@@ -254,7 +284,12 @@ def prepare_image(
     horizontally; photometric: a draw of :func:`sample_photometric` (None = none); mean/std in the
     output channel order (RGB if to_rgb else BGR). ``name`` labels errors (e.g. the file path).
     The pixel transform is u' = sx (u - left) (then W' - u' if flipped), v' = sy (v - top).
+    resize_mode: "stretch" resizes to exactly resize_hw; "width_crop" (FB-Occ / BEVDet test transform,
+    :func:`width_crop_geometry`) scales to width W' keeping the aspect ratio, then keeps the bottom H'
+    rows (centred horizontally); the shift of that crop is folded into the matrix as well.
     """
+    if resize_mode not in RESIZE_MODES:
+        raise ValueError(f"{name}: resize_mode must be one of {RESIZE_MODES}, got {resize_mode!r}")
     img = _check_image(image, name)
     k = intrinsic_4x4(cam2img)
     top = left = 0
@@ -268,16 +303,105 @@ def prepare_image(
             )
         img = img[top : top + ch, left : left + cw]
     h1, w1 = img.shape[:2]
-    if resize_hw is not None:
+    post_top = post_left = 0
+    if resize_hw is not None and resize_mode == "width_crop":
+        scaled_hw, (post_top, post_left) = width_crop_geometry((h1, w1), resize_hw, name)
+        img = resize_image(img, scaled_hw)
+        sx, sy = scaled_hw[1] / w1, scaled_hw[0] / h1
+        img = img[post_top : post_top + int(resize_hw[0]), post_left : post_left + int(resize_hw[1])]
+    elif resize_hw is not None:
         img = resize_image(img, resize_hw)
+        sx, sy = img.shape[1] / w1, img.shape[0] / h1
+    else:
+        sx = sy = 1.0
     h2, w2 = img.shape[:2]
-    sx, sy = w2 / w1, h2 / h1
     if flip:
         img = img[:, ::-1]
-    m = pixel_transform_matrix(scale=(sx, sy), shift=(-sx * left, -sy * top), flip_width=float(w2) if flip else None)
+    m = pixel_transform_matrix(scale=(sx, sy), shift=(-sx * left - post_left, -sy * top - post_top),
+                               flip_width=float(w2) if flip else None)
     planes = np.ascontiguousarray(img.transpose(2, 0, 1), dtype=np.float32)  # (3, H, W) RGB
     if photometric is not None:
         planes = _photometric_planar(planes, photometric)
     chw = torch.from_numpy(np.ascontiguousarray(_normalize_planar(planes, mean, std, to_rgb)))
     chw = pad_to_multiple(chw, pad_divisor)
     return PreparedImage(chw, m @ k, (int(chw.shape[1]), int(chw.shape[2])), (int(h2), int(w2)))
+
+
+
+# --------------------------------------------------------------------------------------- GridMask
+@dataclass(frozen=True)
+class GridMaskParams:
+    """One GridMask draw (module docstring): period, stripe width, row / column phase, in pixels."""
+
+    d: int
+    """Period."""
+    l: int
+    """Stripe width."""
+    st_h: int
+    """Row phase (first horizontal stripe starts here on the 1.5x canvas)."""
+    st_w: int
+    """Column phase."""
+
+
+def sample_grid_mask(height: int, ratio: float = 0.5, generator: torch.Generator | None = None) -> GridMaskParams:
+    """Draw d ~ U{2..height-1}, l = min(max(int(d ratio + 0.5), 1), d - 1), st_h, st_w ~ U{0..d-1}."""
+    if height < 3:
+        raise ValueError(f"GridMask: image height must be >= 3, got {height}")
+    d = int(torch.randint(2, int(height), (), generator=generator))
+    l = min(max(int(d * ratio + 0.5), 1), d - 1)
+    st = torch.randint(0, d, (2,), generator=generator)
+    return GridMaskParams(d, l, int(st[0]), int(st[1]))
+
+
+def _stripes(n: int, params_d: int, l: int, start: int) -> Tensor:
+    """(n,) bool: index r of a canvas of n lies in a stripe [d i + start, d i + start + l), i < n // d."""
+    k = torch.arange(n) - start
+    return (k >= 0) & (k % params_d < l) & (k // params_d < n // params_d)
+
+
+def grid_mask(height: int, width: int, params: GridMaskParams, use_h: bool = True, use_w: bool = True,
+              mode: int = 1) -> Tensor:
+    """(H, W) float32 multiplier in {0, 1}: the centre H x W crop of the 1.5x canvas; stripes (rows if
+    use_h, columns if use_w) are 0 and the rest 1 for mode 0, inverted for mode 1 (SurroundOcc's)."""
+    if mode not in (0, 1):
+        raise ValueError(f"GridMask: mode must be 0 or 1, got {mode}")
+    hh, ww = int(1.5 * height), int(1.5 * width)
+    stripe = torch.zeros(hh, ww, dtype=torch.bool)
+    if use_h:
+        stripe |= _stripes(hh, params.d, params.l, params.st_h)[:, None]
+    if use_w:
+        stripe |= _stripes(ww, params.d, params.l, params.st_w)[None, :]
+    top, left = (hh - height) // 2, (ww - width) // 2
+    keep = ~stripe if mode == 0 else stripe
+    return keep[top : top + height, left : left + width].float()
+
+
+class GridMask(nn.Module):
+    """Training-time GridMask of an image batch (module docstring); identity in eval mode.
+
+    prob: chance that a batch is masked (SurroundOcc 0.7). forward(images (..., H, W)) -> same shape and
+    dtype; one mask for every image and channel of the call.
+    """
+
+    def __init__(self, prob: float = 0.7, ratio: float = 0.5, use_h: bool = True, use_w: bool = True,
+                 mode: int = 1) -> None:
+        super().__init__()
+        if not 0.0 <= prob <= 1.0 or not 0.0 < ratio < 1.0 or mode not in (0, 1):
+            raise ValueError(f"GridMask: expected prob in [0, 1], ratio in (0, 1), mode 0/1; got {prob}, {ratio}, {mode}")
+        self.prob, self.ratio, self.use_h, self.use_w, self.mode = float(prob), float(ratio), bool(use_h), bool(use_w), int(mode)
+        self.last_params: GridMaskParams | None = None
+        """The draw of the latest masked call (None when it was not masked)."""
+
+    def forward(self, images: Tensor) -> Tensor:
+        self.last_params = None
+        if not self.training or self.prob == 0.0:
+            return images
+        if float(torch.rand(())) >= self.prob:
+            return images
+        h, w = images.shape[-2:]
+        self.last_params = sample_grid_mask(int(h), self.ratio)
+        mask = grid_mask(int(h), int(w), self.last_params, self.use_h, self.use_w, self.mode)
+        return images * mask.to(device=images.device, dtype=images.dtype)
+
+    def extra_repr(self) -> str:
+        return f"prob={self.prob}, ratio={self.ratio}, use_h={self.use_h}, use_w={self.use_w}, mode={self.mode}"

@@ -58,6 +58,9 @@ def sample_rng(seed: int, epoch: int, index: int) -> np.random.Generator:
 class _CameraDataset(Dataset):
     """Shared image/depth pipeline. Subclasses implement ``__len__`` and ``__getitem__``."""
 
+    resize_mode = "stretch"
+    """How images reach image_hw (:func:`hybridocc.data.augment.prepare_image`): stretch | width_crop."""
+
     def __init__(
         self,
         *,
@@ -133,7 +136,7 @@ class _CameraDataset(Dataset):
             out = prepare_image(
                 rgb, k, crop=self.crop, resize_hw=self.image_hw, flip=flip, photometric=photo,
                 mean=self.mean, std=self.std, to_rgb=self.to_rgb, pad_divisor=self.pad_divisor,
-                name=f"sample {token}, camera {name} ({path})",
+                name=f"sample {token}, camera {name} ({path})", resize_mode=self.resize_mode,
             )
             images.append(out.image)
             mats.append(out.cam2img)
@@ -209,12 +212,16 @@ class NuScenesOccDataset(_CameraDataset):
         load_lidar: bool = True,
         lidar_features: int = 5,
         fix_v1_lidar2cam: bool = False,
+        resize_mode: str = "stretch",
     ) -> None:
         super().__init__(
             grid_shape=grid_shape, num_classes=num_classes, image_hw=image_hw, crop=None, pad_divisor=pad_divisor,
             mean=mean, std=std, to_rgb=to_rgb, photometric_aug=photometric_aug, flip_prob=flip_prob,
             depth_max=depth_max, depth_min=depth_min, train=train, seed=seed, load_gt=load_gt, load_lidar=load_lidar,
         )
+        if resize_mode not in ("stretch", "width_crop"):
+            raise ValueError(f"resize_mode: expected 'stretch' or 'width_crop', got {resize_mode!r}")
+        self.resize_mode = resize_mode
         self.info_path = str(info_path)
         self.occ_root = str(occ_root) if occ_root else ""
         self.lidar_features = int(lidar_features)
@@ -313,6 +320,9 @@ class Occ3DDataset(NuScenesOccDataset):
     ``mask_camera`` is returned. The Sample's grid2cam / grid2img map EGO points
     (``lidar2cam @ ego2lidar``); the depth maps come from LiDAR-frame points and matrices.
     The GT path is the record's occ_path (Occ3D infos: ``occ_gt_path``), resolved against occ_root.
+    train_mask_camera (training only): voxels outside ``mask_camera`` get the ignore label 255 in
+    ``voxels``, so no loss is taken there (FB-Occ ``LoadOccupancy(ignore_nonvisible=True)``); evaluation
+    targets keep every label and the metric applies the mask.
     """
 
     grid_frame = "ego"
@@ -336,12 +346,14 @@ class Occ3DDataset(NuScenesOccDataset):
         max_samples: int = 0,
         seed: int = 0,
         load_gt: bool = True,
+        train_mask_camera: bool = True,
         **kwargs,
     ) -> None:
         super().__init__(
             info_path, data_root, grid_shape, num_classes, cameras, image_hw, pad_divisor, mean, std, to_rgb,
             photometric_aug, depth_max, train, occ_root, max_samples, seed, load_gt, **kwargs,
         )
+        self.train_mask_camera = bool(train_mask_camera)
         for rec in self.records:
             if rec.lidar2ego is None:
                 raise ValueError(
@@ -369,7 +381,10 @@ class Occ3DDataset(NuScenesOccDataset):
             raise FileNotFoundError(f"{self.info_path}: sample {rec.token}: Occ3D labels file not found: {path}")
         labels = read_occ3d_npz(path, self.grid_shape)
         voxels = self._check_labels(occ3d_to_model(labels.semantics), rec.token, path)
-        return voxels, torch.from_numpy(labels.mask_camera.astype(bool)), path
+        mask_camera = torch.from_numpy(labels.mask_camera.astype(bool))
+        if self.train and self.train_mask_camera:
+            voxels = voxels.masked_fill(~mask_camera, IGNORE_LABEL)
+        return voxels, mask_camera, path
 
 
 # -------------------------------------------------------------------------------- SemanticKITTI
@@ -522,6 +537,13 @@ def _under(root: str, path: str) -> str:
     return path if os.path.isabs(path) else os.path.join(root, path)
 
 
+def _pad_divisor(cfg) -> int:
+    """data.pad_divisor, or (0) the encoder's largest output stride (hybridocc.model.build.input_pad_divisor)."""
+    from hybridocc.model.build import input_pad_divisor
+
+    return input_pad_divisor(cfg)
+
+
 def build_dataset(cfg, split: str, root: str | None = None, load_gt: bool = True) -> Dataset:
     """DataConfig -> dataset. cfg: hybridocc.config.Config; split 'train' | 'val'; root overrides
     cfg.data.root (the ``--data`` flag). Relative info / occ_root paths resolve against root.
@@ -535,7 +557,7 @@ def build_dataset(cfg, split: str, root: str | None = None, load_gt: bool = True
         raise ValueError("build_dataset: no dataset root (set data.root or pass root / --data)")
     train = split == "train"
     common = dict(
-        grid_shape=tuple(d.grid.shape), num_classes=d.num_classes, image_hw=d.image_hw, pad_divisor=d.pad_divisor,
+        grid_shape=tuple(d.grid.shape), num_classes=d.num_classes, image_hw=d.image_hw, pad_divisor=_pad_divisor(cfg),
         mean=tuple(d.mean), std=tuple(d.std), to_rgb=d.to_rgb, photometric_aug=d.photometric_aug and train,
         depth_max=d.depth_max, train=train, max_samples=d.max_samples, seed=cfg.train.seed, load_gt=load_gt,
     )
@@ -548,4 +570,7 @@ def build_dataset(cfg, split: str, root: str | None = None, load_gt: bool = True
     cls = Occ3DDataset if d.dataset == "occ3d" else NuScenesOccDataset
     if d.dataset not in ("surroundocc", "synthetic", "occ3d"):
         raise ValueError(f"data.dataset: unknown dataset {d.dataset!r}")
+    if d.dataset == "occ3d":
+        common["train_mask_camera"] = bool(d.train_mask_camera)
+    common["resize_mode"] = d.image_resize
     return cls(info, base, cameras=tuple(d.cameras), occ_root=_under(base, d.occ_root), **common)

@@ -12,7 +12,7 @@ from hybridocc.config import Config, apply_overrides, from_dict
 from hybridocc.engine.checkpoint import CheckpointError, load_checkpoint
 from hybridocc.engine.distributed import DistInfo
 from hybridocc.engine.evaluate import evaluate_model
-from hybridocc.model.build import build_model
+from hybridocc.model.build import build_model, input_pad_divisor
 
 
 def load_model(checkpoint: str | os.PathLike, overrides=(), device="cpu") -> tuple[torch.nn.Module, Config, dict]:
@@ -23,7 +23,8 @@ def load_model(checkpoint: str | os.PathLike, overrides=(), device="cpu") -> tup
     except KeyError:
         raise CheckpointError(f"{checkpoint}: the checkpoint holds no config (not written by hybridocc train)") from None
     cfg = apply_overrides(cfg, overrides)
-    model = build_model(cfg).to(device)
+    # the checkpoint holds every weight: never re-read the initialisation file (it may not exist here)
+    model = build_model(apply_overrides(cfg, ["model.backbone.pretrained="])).to(device)
     missing, unexpected = model.load_state_dict(ckpt["model"], strict=False)
     if missing or unexpected:
         raise ValueError(f"{checkpoint}: weights do not fit the model built from its config "
@@ -62,8 +63,8 @@ def predict_infos(checkpoint, info_path, out_dir, data_root=None, png: bool = Tr
                          "use hybridocc eval on the SemanticKITTI folder")
     cls = Occ3DDataset if d.dataset == "occ3d" else NuScenesOccDataset
     dataset = cls(info_path, data_root or "", tuple(d.grid.shape), d.num_classes, tuple(d.cameras), d.image_hw,
-                  d.pad_divisor, tuple(d.mean), tuple(d.std), d.to_rgb, False, d.depth_max, train=False,
-                  load_gt=False, load_lidar=False)
+                  input_pad_divisor(cfg), tuple(d.mean), tuple(d.std), d.to_rgb, False, d.depth_max, train=False,
+                  load_gt=False, load_lidar=False, resize_mode=d.image_resize)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written = []

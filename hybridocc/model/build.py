@@ -7,7 +7,14 @@ from torch import nn
 from hybridocc.config import Config
 from hybridocc.data.batch import NUM_LEVELS
 from hybridocc.geometry import VoxelGrid
-from hybridocc.model.backbone import FPN, BackboneFPN, ImageBackbone
+from hybridocc.model.backbone import (
+    FPN,
+    TIMM_PRETRAINED,
+    BackboneFPN,
+    ImageBackbone,
+    encoder_max_stride,
+    load_encoder_pretrained,
+)
 from hybridocc.model.criterion import HybridOccCriterion
 from hybridocc.model.hybridocc import HybridOcc, ProjectedFeatureHead, SurroundOccModel
 from hybridocc.model.transformer import TransformerLevel
@@ -20,10 +27,49 @@ def build_grid(cfg: Config) -> VoxelGrid:
 
 
 def build_encoder(cfg: Config) -> BackboneFPN:
-    b = cfg.model.backbone
-    backbone = ImageBackbone(b.name, b.out_indices, b.frozen_stages, b.norm_eval, b.pretrained or None)
+    """Backbone (style, DCN stages, channels_last) + FPN + training GridMask. ``model.backbone.pretrained``:
+    a file is loaded into backbone + FPN (mmdet/timm/native layouts), refusing missing or mismatched
+    BACKBONE tensors unless ``strict_load=false``; its LoadReport summary is printed (rank 0) and kept in
+    ``encoder.load_report``. 'timm' = timm's own weights."""
+    from hybridocc.data.augment import GridMask
+
+    b, d = cfg.model.backbone, cfg.data
+    from_timm = b.pretrained == TIMM_PRETRAINED
+    backbone = ImageBackbone(b.name, b.out_indices, b.frozen_stages, b.norm_eval, TIMM_PRETRAINED if from_timm else None,
+                             style=b.style, dcn_stages=b.dcn_stages, channels_last=b.channels_last)
     fpn = FPN(backbone.channels, backbone.strides, b.fpn_channels, max(b.num_levels, len(backbone.channels)))
-    return BackboneFPN(backbone, fpn)
+    grid_mask = GridMask(prob=d.grid_mask_prob) if d.grid_mask else None
+    encoder = BackboneFPN(backbone, fpn, grid_mask)
+    if b.pretrained and not from_timm:
+        encoder.load_report = load_encoder_pretrained(encoder, b.pretrained, strict=b.strict_load)
+        _print_main(f"model.backbone.pretrained: {encoder.load_report.summary()}")
+    elif from_timm:
+        _print_main(f"model.backbone.pretrained: timm's pretrained weights for {b.name} "
+                    f"({len(backbone.dcn_convs)} DCN conv_offset layers zero-initialised)")
+    return encoder
+
+
+def _print_main(line: str) -> None:
+    import torch.distributed as dist
+
+    if not (dist.is_available() and dist.is_initialized()) or dist.get_rank() == 0:
+        print(line, flush=True)
+
+
+def input_pad_divisor(cfg: Config) -> int:
+    """What images are padded to a multiple of: ``data.pad_divisor``, or (0) the encoder's largest output
+    stride (``encoder_max_stride``: the FPN's extra levels included), so that every feature level covers
+    exactly the padded input and a projected point falls on the same relative spot of each level's map."""
+    b = cfg.model.backbone
+    need = encoder_max_stride(b.name, tuple(b.out_indices), b.num_levels)
+    given = int(cfg.data.pad_divisor)
+    if given == 0:
+        return need
+    if given % need:
+        raise ValueError(f"data.pad_divisor={given} is not a multiple of the encoder's largest stride {need} "
+                         f"({b.name}, out_indices {list(b.out_indices)}, num_levels {b.num_levels}): the coarsest "
+                         "feature maps would not register with the image; use 0 (automatic)")
+    return given
 
 
 def _check_levels(cfg: Config, encoder: BackboneFPN, needed: int) -> None:

@@ -342,3 +342,355 @@ def test_checkpoint_errors(tmp_path):
     torch.save({"something.else": torch.zeros(3)}, tmp_path / "unrelated.pth")
     with pytest.raises(ValueError, match="no tensor matched"):
         ImageBackbone("resnet18", (4,), pretrained_path=str(tmp_path / "unrelated.pth"))
+
+
+# ----------------------------------------------------------------------------- DCNv2 (mmcv semantics)
+from hybridocc.model.backbone.dcn import (  # noqa: E402
+    ModulatedDeformConv2d,
+    _torchvision_deform_conv2d,
+    deform_conv2d_torch,
+    modulated_deform_conv2d,
+)
+
+
+def _bilinear_zero(img: torch.Tensor, y: float, x: float) -> torch.Tensor:
+    """img (C, H, W) at continuous (y, x), pixel centres at integers; mmcv's rule: nothing beyond one pixel
+    outside the map, and each of the 4 corners contributes only when it lies inside."""
+    _, h, w = img.shape
+    out = torch.zeros(img.shape[0], dtype=img.dtype)
+    if y <= -1 or y >= h or x <= -1 or x >= w:
+        return out
+    y0, x0 = math.floor(y), math.floor(x)
+    for yy, wy in ((y0, 1 - (y - y0)), (y0 + 1, y - y0)):
+        for xx, wx in ((x0, 1 - (x - x0)), (x0 + 1, x - x0)):
+            if 0 <= yy < h and 0 <= xx < w:
+                out = out + wy * wx * img[:, yy, xx]
+    return out
+
+
+def _naive_modulated_dcn(x, conv_out, weight, stride, pad, dil):
+    """Reference written from mmcv's ModulatedDeformConv2dPack.forward + its CUDA im2col, pixel by pixel:
+    conv_out (B, 27, Ho, Wo) = [o1 | o2 | m]; offset = cat(o1, o2); kernel location k = i*3 + j reads its row
+    offset dy from offset channel 2k and its column offset dx from 2k + 1; mask = sigmoid(m[:, k])."""
+    b, _, _, _ = x.shape
+    o, _, kh, kw = weight.shape
+    k = kh * kw
+    offset, mask = conv_out[:, : 2 * k], torch.sigmoid(conv_out[:, 2 * k:])
+    ho, wo = conv_out.shape[-2:]
+    out = torch.zeros(b, o, ho, wo, dtype=x.dtype)
+    for bi in range(b):
+        for oy in range(ho):
+            for ox in range(wo):
+                acc = torch.zeros(o, dtype=x.dtype)
+                for i in range(kh):
+                    for j in range(kw):
+                        kk = i * kw + j
+                        y = oy * stride - pad + i * dil + float(offset[bi, 2 * kk, oy, ox])
+                        xx = ox * stride - pad + j * dil + float(offset[bi, 2 * kk + 1, oy, ox])
+                        v = _bilinear_zero(x[bi], y, xx) * mask[bi, kk, oy, ox]
+                        acc = acc + weight[:, :, i, j] @ v
+                out[bi, :, oy, ox] = acc
+    return out
+
+
+def test_dcn_zero_init_is_half_the_plain_conv():
+    torch.manual_seed(0)
+    conv = nn.Conv2d(6, 5, 3, stride=2, padding=1, bias=False)
+    dcn = ModulatedDeformConv2d.from_conv(conv)
+    assert dcn.conv_offset.out_channels == 27 and dcn.conv_offset.kernel_size == (3, 3)
+    assert dcn.conv_offset.stride == (2, 2) and dcn.bias is None
+    assert torch.count_nonzero(dcn.conv_offset.weight) == 0 and torch.count_nonzero(dcn.conv_offset.bias) == 0
+    assert sorted(dcn.state_dict()) == ["conv_offset.bias", "conv_offset.weight", "weight"]  # mmcv's names
+    x = torch.randn(2, 6, 9, 11)
+    with torch.no_grad():
+        torch.testing.assert_close(dcn(x), 0.5 * conv(x), rtol=1e-5, atol=1e-5)
+    fresh = ModulatedDeformConv2d(6, 5, 3, 1, 1)
+    assert torch.count_nonzero(fresh.conv_offset.weight) == 0 and fresh.weight.abs().max() <= 1 / math.sqrt(54)
+
+
+@pytest.mark.parametrize("stride, pad, dil", [(1, 1, 1), (2, 1, 1), (1, 2, 2)])
+def test_dcn_matches_naive_reference_float64(stride, pad, dil):
+    """Random offsets (several pixels, some far outside the map) and mask logits: the module equals the
+    pixel-by-pixel reference to < 1e-8 in float64. This pins the offset channel order ((dy, dx) per kernel
+    location, row-major) that FCOS3D's learned conv_offset weights assume."""
+    g = torch.Generator().manual_seed(stride * 10 + dil)
+    dcn = ModulatedDeformConv2d(3, 4, 3, stride, pad, dil).double()
+    with torch.no_grad():
+        dcn.weight.copy_(torch.randn(dcn.weight.shape, generator=g, dtype=torch.float64))
+        dcn.conv_offset.weight.copy_(torch.randn(dcn.conv_offset.weight.shape, generator=g, dtype=torch.float64) * 0.6)
+        dcn.conv_offset.bias.copy_(torch.randn(27, generator=g, dtype=torch.float64) * 2)
+    x = torch.randn(2, 3, 6, 7, generator=g, dtype=torch.float64)
+    with torch.no_grad():
+        y = dcn(x)
+        conv_out = dcn.conv_offset(x)
+        ref = _naive_modulated_dcn(x, conv_out, dcn.weight, stride, pad, dil)
+    assert conv_out[:, :18].abs().max() > 3  # offsets reach well beyond neighbouring pixels
+    assert y.shape == ref.shape
+    assert float((y - ref).abs().max()) < 1e-8
+    # the test can fail: reading (dx, dy) instead of (dy, dx) gives another result
+    swapped = conv_out.clone()
+    swapped[:, 0:18:2], swapped[:, 1:18:2] = conv_out[:, 1:18:2], conv_out[:, 0:18:2]
+    with torch.no_grad():
+        wrong = _naive_modulated_dcn(x, swapped, dcn.weight, stride, pad, dil)
+    assert float((y - wrong).abs().max()) > 1e-3
+
+
+def test_dcn_torchvision_kernel_agrees_with_torch_path():
+    fn = _torchvision_deform_conv2d()
+    if fn is None:
+        pytest.skip("torchvision's compiled deform_conv2d is not loadable here (the pure-PyTorch path is used)")
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(2, 4, 7, 8, generator=g, dtype=torch.float64)
+    w = torch.randn(5, 4, 3, 3, generator=g, dtype=torch.float64)
+    off = torch.randn(2, 18, 4, 4, generator=g, dtype=torch.float64) * 2
+    m = torch.rand(2, 9, 4, 4, generator=g, dtype=torch.float64)
+    ours = deform_conv2d_torch(x, off, w, None, 2, 1, 1, m)
+    theirs = fn(x, off, w, None, (2, 2), (1, 1), (1, 1), m)
+    assert float((ours - theirs).abs().max()) < 1e-10
+
+
+def test_dcn_gradients_and_autocast():
+    torch.manual_seed(0)
+    dcn = ModulatedDeformConv2d(4, 4, 3, 1, 1)
+    nn.init.normal_(dcn.conv_offset.weight, std=0.1)
+    x = torch.randn(1, 4, 6, 6, requires_grad=True)
+    dcn(x).square().sum().backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in dcn.parameters())
+    assert x.grad is not None and x.grad.abs().sum() > 0
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        y = dcn(x.bfloat16())
+    assert y.dtype == torch.float32  # the deformable sampling runs in float32, as torchvision's autocast rule
+    torch.testing.assert_close(y, dcn(x).detach(), rtol=0.05, atol=0.05)
+    with pytest.raises(ValueError, match="deform_conv2d"):
+        modulated_deform_conv2d(torch.randn(1, 4, 5, 5), torch.zeros(1, 17, 5, 5), torch.zeros(1, 9, 5, 5),
+                                dcn.weight, None, 1, 1, 1)
+
+
+def test_dcn_stages_replace_conv2_and_errors():
+    bb = ImageBackbone("resnet26", (2, 3, 4), style="caffe", dcn_stages=(False, False, True, True))
+    assert isinstance(bb.body.layer3[0].conv2, ModulatedDeformConv2d)
+    assert isinstance(bb.body.layer4[1].conv2, ModulatedDeformConv2d)
+    assert isinstance(bb.body.layer2[0].conv2, nn.Conv2d)
+    assert bb.dcn_convs == ["layer3.0.conv2", "layer3.1.conv2", "layer4.0.conv2", "layer4.1.conv2"]
+    assert bb.body.layer3[0].conv1.stride == (2, 2) and bb.body.layer3[0].conv2.stride == (1, 1)
+    pyt = ImageBackbone("resnet26", (2, 3, 4), style="pytorch", dcn_stages=(False, False, True, False))
+    assert pyt.body.layer3[0].conv2.stride == (2, 2) and isinstance(pyt.body.layer3[0].conv2, ModulatedDeformConv2d)
+    with pytest.raises(ValueError, match="ResNet"):
+        ImageBackbone("efficientnet_b0", (2,), dcn_stages=(False, False, True, True))
+    with pytest.raises(ValueError, match="layer4 is not built"):
+        ImageBackbone("resnet18", (2, 3), dcn_stages=(False, False, False, True))
+    with pytest.raises(ValueError, match="4 flags"):
+        ImageBackbone("resnet18", (2, 3), dcn_stages=(True,))
+
+
+# ------------------------------------------------------------- the nuScenes preset's backbone vs FCOS3D weights
+R101_BLOCKS = (3, 4, 23, 3)
+
+
+def _bn(prefix: str, c: int) -> dict[str, tuple[int, ...]]:
+    shapes = {f"{prefix}.{p}": (c,) for p in ("weight", "bias", "running_mean", "running_var")}
+    shapes[f"{prefix}.num_batches_tracked"] = ()
+    return shapes
+
+
+def fcos3d_r101_dcn_shapes() -> dict[str, tuple[int, ...]]:
+    """Names and shapes of FCOS3D's r101_dcn_fcos3d_pretrain.pth, written from mmdet's ResNet-101 (caffe,
+    DCNv2 in stages 3-4: ModulatedDeformConv2dPack conv2 with a 27-channel conv_offset), its FPN (inputs
+    256/512/1024/2048, start_level 1, 256 wide, 5 outputs) and a detector head; independent of timm."""
+    shapes: dict[str, tuple[int, ...]] = {"backbone.conv1.weight": (64, 3, 7, 7), **_bn("backbone.bn1", 64)}
+    inplanes = 64
+    for stage, blocks in enumerate(R101_BLOCKS, start=1):
+        planes = 64 * 2 ** (stage - 1)
+        for j in range(blocks):
+            p = f"backbone.layer{stage}.{j}"
+            cin = inplanes if j == 0 else planes * 4
+            shapes[f"{p}.conv1.weight"] = (planes, cin, 1, 1)
+            shapes.update(_bn(f"{p}.bn1", planes))
+            shapes[f"{p}.conv2.weight"] = (planes, planes, 3, 3)
+            if stage >= 3:
+                shapes[f"{p}.conv2.conv_offset.weight"] = (27, planes, 3, 3)
+                shapes[f"{p}.conv2.conv_offset.bias"] = (27,)
+            shapes.update(_bn(f"{p}.bn2", planes))
+            shapes[f"{p}.conv3.weight"] = (planes * 4, planes, 1, 1)
+            shapes.update(_bn(f"{p}.bn3", planes * 4))
+            if j == 0:
+                shapes[f"{p}.downsample.0.weight"] = (planes * 4, cin, 1, 1)
+                shapes.update(_bn(f"{p}.downsample.1", planes * 4))
+        inplanes = planes * 4
+    for i, c in enumerate((512, 1024, 2048)):
+        shapes[f"neck.lateral_convs.{i}.conv.weight"] = (256, c, 1, 1)
+        shapes[f"neck.lateral_convs.{i}.conv.bias"] = (256,)
+    for i in range(5):
+        shapes[f"neck.fpn_convs.{i}.conv.weight"] = (256, 256, 3, 3)
+        shapes[f"neck.fpn_convs.{i}.conv.bias"] = (256,)
+    shapes.update({"bbox_head.cls_convs.0.conv.weight": (256, 256, 3, 3), "bbox_head.conv_cls.weight": (10, 256, 1, 1),
+                   "bbox_head.conv_cls.bias": (10,), "bbox_head.conv_reg.weight": (7, 256, 1, 1)})
+    return shapes
+
+
+def _fake_state(shapes: dict[str, tuple[int, ...]], seed: int = 0) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return {k: (torch.tensor(7) if k.endswith("num_batches_tracked") else torch.randn(s, generator=g) * 0.01)
+            for k, s in shapes.items()}
+
+
+def test_nuscenes_backbone_loads_fcos3d_layout_with_nothing_missing(tmp_path, capsys):
+    from hybridocc.config import load_config
+    from hybridocc.model.build import build_encoder
+
+    ckpt = _fake_state(fcos3d_r101_dcn_shapes())
+    path = tmp_path / "r101_dcn_fcos3d_pretrain.pth"
+    torch.save({"meta": {"epoch": 12}, "state_dict": ckpt}, path)
+    cfg = load_config("nuscenes", overrides=[f"model.backbone.pretrained={path}"])
+    enc = build_encoder(cfg)
+    rep = enc.load_report
+    assert rep is not None and rep.key_map == "mmdet"
+    assert [k for k in rep.missing if k.startswith("backbone.")] == []
+    assert [k for k in rep.unexpected if k.startswith("backbone.")] == []
+    assert rep.mismatched == [] and rep.missing == []  # the neck fits too (FCOS3D's P3..P6 = our X4..X1)
+    assert sorted(rep.unexpected) == sorted([k for k in ckpt if k.startswith("bbox_head.")]
+                                            + ["neck.fpn_convs.4.conv.bias", "neck.fpn_convs.4.conv.weight"])
+    body = enc.backbone.body
+    for stage, blocks in ((3, 23), (4, 3)):
+        for j in (0, blocks - 1):
+            conv2 = body.get_submodule(f"layer{stage}.{j}.conv2")
+            assert isinstance(conv2, ModulatedDeformConv2d)
+            assert torch.equal(conv2.conv_offset.weight, ckpt[f"backbone.layer{stage}.{j}.conv2.conv_offset.weight"])
+            assert torch.equal(conv2.conv_offset.bias, ckpt[f"backbone.layer{stage}.{j}.conv2.conv_offset.bias"])
+            assert torch.equal(conv2.weight, ckpt[f"backbone.layer{stage}.{j}.conv2.weight"])
+    assert torch.equal(body.layer2[1].bn2.running_var, ckpt["backbone.layer2.1.bn2.running_var"])
+    assert torch.equal(enc.fpn.extra_convs[0].weight, ckpt["neck.fpn_convs.3.conv.weight"])
+    # caffe style: the stride of each stage's first bottleneck sits on its 1x1 conv1
+    assert body.layer1[0].conv1.stride == (1, 1) and body.layer1[0].conv2.stride == (1, 1)
+    for stage in (2, 3, 4):
+        first = body.get_submodule(f"layer{stage}.0")
+        assert first.conv1.stride == (2, 2) and first.conv2.stride == (1, 1), stage
+    assert "0 missing" in capsys.readouterr().out
+    enc.eval()
+    with torch.no_grad():
+        out = enc(torch.randn(1, 1, 3, 64, 64))
+    assert [tuple(o.shape[-2:]) for o in out] == [(1, 1), (2, 2), (4, 4), (8, 8)]
+
+
+def _native_to_mmdet(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    return {"backbone." + k[len("backbone.body."):]: v for k, v in state.items() if k.startswith("backbone.body.")}
+
+
+def test_build_refuses_missing_or_mismatched_backbone_keys(tmp_path, capsys):
+    from hybridocc.config import load_config
+    from hybridocc.model.build import build_encoder
+
+    base = ["model.backbone.name=resnet26", "model.backbone.fpn_channels=16"]
+    cfg = load_config("nuscenes", overrides=base)
+    good = _native_to_mmdet(build_encoder(cfg).state_dict())
+    assert "backbone.layer3.0.conv2.conv_offset.weight" in good
+    holes = dict(good)
+    del holes["backbone.layer4.1.conv2.conv_offset.weight"]
+    holes["backbone.layer2.0.conv1.weight"] = torch.zeros(1, 1, 1, 1)
+    torch.save(holes, tmp_path / "holes.pth")
+    over = [*base, f"model.backbone.pretrained={tmp_path / 'holes.pth'}"]
+    with pytest.raises(CheckpointError, match=r"1 backbone tensors missing and 1 shape-mismatched.*strict_load=false"):
+        build_encoder(load_config("nuscenes", overrides=over))
+    enc = build_encoder(load_config("nuscenes", overrides=[*over, "model.backbone.strict_load=false"]))
+    printed = capsys.readouterr().out
+    assert "missing backbone 1, fpn" in printed and "1 shape-mismatched" in printed and "holes.pth" in printed
+    assert [k for k in enc.load_report.missing if k.startswith("backbone.")] == [
+        "backbone.body.layer4.1.conv2.conv_offset.weight"]
+    # a pytorch-style, DCN-less file into the DCN backbone: the offsets are missing -> refused
+    plain = {k: v for k, v in good.items() if "conv_offset" not in k}
+    torch.save(plain, tmp_path / "plain.pth")
+    with pytest.raises(CheckpointError, match="dcn_stages"):
+        build_encoder(load_config("nuscenes", overrides=[*base, f"model.backbone.pretrained={tmp_path / 'plain.pth'}"]))
+
+
+def test_legacy_conv2_offset_keys_load(tmp_path):
+    bb = ImageBackbone("resnet26", (2, 3, 4), dcn_stages=(False, False, True, False))
+    state = {"backbone." + k[len("body."):]: v for k, v in bb.state_dict().items()}
+    w = torch.randn(27, 256, 3, 3)
+    del state["backbone.layer3.0.conv2.conv_offset.weight"]
+    state["backbone.layer3.0.conv2_offset.weight"] = w  # mmcv < 1.x name (ModulatedDeformConvPack v1)
+    torch.save(state, tmp_path / "old.pth")
+    report = load_pretrained(bb, tmp_path / "old.pth")
+    assert report.missing == [] and report.unexpected == []
+    assert torch.equal(bb.body.layer3[0].conv2.conv_offset.weight, w)
+
+
+def test_pretrained_timm_asks_timm_for_its_weights(monkeypatch, capsys):
+    timm = import_timm()
+    calls = []
+    real = timm.create_model
+
+    def fake(name, pretrained=False, **kw):
+        calls.append((name, pretrained))
+        return real(name, pretrained=False, **kw)  # never download in tests
+
+    monkeypatch.setattr(timm, "create_model", fake)
+    from hybridocc.config import load_config
+    from hybridocc.model.build import build_encoder
+
+    enc = build_encoder(load_config("occ3d", overrides=["model.backbone.name=resnet18", "model.backbone.pretrained=timm",
+                                                         "model.backbone.fpn_channels=16"]))
+    assert calls == [("resnet18", True)] and enc.load_report is None
+    assert "timm's pretrained weights for resnet18" in capsys.readouterr().out
+
+
+def test_channels_last_under_bf16_matches_fp32():
+    torch.manual_seed(0)
+    ref = ImageBackbone("resnet18", (2, 3, 4), dcn_stages=(False, False, True, True)).eval()
+    fast = ImageBackbone("resnet18", (2, 3, 4), dcn_stages=(False, False, True, True), channels_last=True).eval()
+    fast.load_state_dict(ref.state_dict())
+    assert fast.body.conv1.weight.is_contiguous(memory_format=torch.channels_last)
+    x = torch.randn(2, 3, 64, 96)
+    with torch.no_grad():
+        want = ref(x)
+        same = fast(x)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            low = fast(x)
+    for a, b, c in zip(want, same, low):
+        torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-4)
+        assert b.is_contiguous()
+        rel = float((c.float() - a).norm() / a.norm())
+        assert rel < 0.05, rel
+
+
+# ------------------------------------------------------------------ feature / projection registration
+def test_input_padding_registers_every_fpn_level():
+    """A 3D point lands on the same relative spot of every FPN level's map once the input is padded to the
+    encoder's largest stride (64 with an extra level); with the old 32 the stride-64 map is misregistered."""
+    import numpy as np
+
+    from hybridocc.config import load_config
+    from hybridocc.data.augment import prepare_image
+    from hybridocc.geometry import project_points
+    from hybridocc.model.build import build_encoder, input_pad_divisor
+
+    cfg = load_config("nuscenes", overrides=["model.backbone.name=resnet18", "model.backbone.fpn_channels=8",
+                                              "data.grid_mask=false"])
+    assert input_pad_divisor(cfg) == 64
+    assert input_pad_divisor(load_config("nuscenes")) == 64 and input_pad_divisor(load_config("surroundocc")) == 32
+    with pytest.raises(ValueError, match="data.pad_divisor=32 is not a multiple"):
+        input_pad_divisor(load_config("nuscenes", overrides=["data.pad_divisor=32"]))
+    enc = build_encoder(cfg).eval()
+    k = np.array([[60.0, 0, 80.0], [0, 60.0, 45.0], [0, 0, 1]])
+    img = np.zeros((90, 160, 3), dtype=np.uint8)
+    point = torch.tensor([[[1.5, -0.7, 6.0]]], dtype=torch.float64)  # camera frame, in front
+
+    def misregistration(divisor: int) -> float:
+        prep = prepare_image(img, k, pad_divisor=divisor)
+        with torch.no_grad():
+            feats = enc(prep.image[None, None])
+        cam2img = torch.from_numpy(prep.cam2img)[None, None]
+        uv, _, visible = project_points(point, cam2img, prep.input_hw)
+        assert bool(visible.all())
+        u_px = float(uv[0, 0, 0, 0]) * prep.input_hw[1]
+        worst = 0.0
+        for f, s in zip(feats, enc.out_strides):
+            w_l = f.shape[-1]
+            # where grid_sample (align_corners=False) reads uv on this map vs where the point really is
+            worst = max(worst, abs(float(uv[0, 0, 0, 0]) * w_l - u_px / s))
+            h_l = f.shape[-2]
+            worst = max(worst, abs(float(uv[0, 0, 0, 1]) * h_l - float(uv[0, 0, 0, 1]) * prep.input_hw[0] / s))
+        return worst
+
+    assert misregistration(input_pad_divisor(cfg)) < 1e-9
+    assert misregistration(32) > 0.1  # 96 rows -> a 2-row stride-64 map covering 128 rows

@@ -1,10 +1,15 @@
 # HybridOcc on Occ3D-nuScenes (paper Table III): R50, 256x704 input, probabilistic ray sampling,
-# camera-mask mIoU. Model classes: 0 free, 1..16 as nuScenes, 17 "others" (mapped at the dataset boundary).
+# camera-mask mIoU; images as FB-Occ: scaled to width 704 keeping the aspect (900x1600 -> 396x704), bottom
+# 256 rows kept; training loss only inside mask_camera (FB-Occ ignore_nonvisible, data.train_mask_camera);
+# ImageNet-style R50 (pytorch style, no DCN, no GridMask, as FB-Occ).
+# Model classes: 0 free, 1..16 as nuScenes, 17 "others" (mapped at the dataset boundary).
 data:
   dataset: occ3d
   train_info: occ3d_infos_train.pkl
   val_info: occ3d_infos_val.pkl
   image_hw: [256, 704]
+  image_resize: width_crop
+  grid_mask: false
   mean: [123.675, 116.28, 103.53]
   std: [58.395, 57.12, 57.375]
   to_rgb: true
@@ -16,6 +21,8 @@ data:
 model:
   backbone:
     name: resnet50
+    style: pytorch
+    dcn_stages: [false, false, false, false]
   nerf:
     sampler: probabilistic
     far: 50.0

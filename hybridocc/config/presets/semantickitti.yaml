@@ -9,6 +9,7 @@ data:
   std: [58.395, 57.12, 57.375]
   to_rgb: true
   photometric_aug: false
+  grid_mask: false
   num_classes: 20
   depth_max: 51.2
   grid:
@@ -19,6 +20,8 @@ model:
   backbone:
     name: efficientnet_b7
     frozen_stages: -1
+    style: pytorch
+    dcn_stages: [false, false, false, false]
   nerf:
     far: 51.2
 train:

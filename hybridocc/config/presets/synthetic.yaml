@@ -9,6 +9,7 @@ data:
   std: [58.395, 57.12, 57.375]
   to_rgb: true
   photometric_aug: false
+  grid_mask: false
   num_workers: 1
   depth_max: 40.0
   grid:
@@ -21,6 +22,8 @@ model:
     out_indices: [1, 2, 3, 4]
     frozen_stages: -1
     norm_eval: false
+    style: pytorch
+    dcn_stages: [false, false, false, false]
     fpn_channels: 64
   transformer:
     embed_dims: [64, 64, 48, 32]

@@ -11,21 +11,27 @@ The family is recognised from the module names the timm feature model has, not f
 A frozen module has ``requires_grad=False`` on all its parameters and stays in eval mode (BN statistics
 and dropout fixed) whatever ``train()`` is called with, as mmdet does.
 
-Known deviations from SurroundOcc's R101 (anchors.md §1.2): the DCNv2 convolutions of stages 3-4 are
-plain 3x3 convolutions here (DCN is not reproduced: the ``conv_offset`` weights of such checkpoints are
-reported as unexpected by :func:`~hybridocc.model.backbone.checkpoint.load_pretrained`). Caffe-style
-ResNets (stride on the first 1x1 conv of a bottleneck, as in FCOS3D's ``r101_dcn_fcos3d_pretrain.pth``)
-are supported by ``style="caffe"``; with the default ``style="pytorch"`` (timm, stride on the 3x3) such
-weights still load (identical names and shapes) but the stride sits on a different conv. Caffe-style
-weights also expect BGR input normalised with mean (103.53, 116.28, 123.675) and std 1 (the data
-pipeline's job, not this module's).
+DCNv2 (``dcn_stages``, mmdet's ``stage_with_dcn``): the 3x3 ``conv2`` of every block of the chosen
+stages becomes a :class:`~hybridocc.model.backbone.dcn.ModulatedDeformConv2d` (mmcv ``DCNv2`` semantics,
+deform_groups 1, zero-initialised ``conv_offset``), with the same geometry and the weights it replaces, so
+the ``layer{3,4}.*.conv2.{weight,conv_offset.weight,conv_offset.bias}`` tensors of an mmdet checkpoint
+(FCOS3D's ``r101_dcn_fcos3d_pretrain.pth``, SurroundOcc/BEVFormer ``stage_with_dcn=(F, F, T, T)``) load
+under the same names. Basic blocks (resnet18/34) get it too (mmdet refuses DCN there).
+Caffe-style ResNets (stride on the first 1x1 conv of a bottleneck, as in FCOS3D's R101) are
+``style="caffe"``; with ``style="pytorch"`` (timm, stride on the 3x3) such weights still load (identical
+names and shapes) but the stride sits on a different conv. Caffe-style weights also expect BGR input
+normalised with mean (103.53, 116.28, 123.675) and std 1 (the data pipeline's job, not this module's).
 """
 
 from __future__ import annotations
 
+import functools
+
+import torch
 from torch import Tensor, nn
 
 from hybridocc.compat import import_timm
+from hybridocc.model.backbone.dcn import ModulatedDeformConv2d
 
 _FAMILIES: dict[str, tuple[tuple[str, ...], str]] = {
     # family: (stem module names, how the stages are found)
@@ -33,6 +39,8 @@ _FAMILIES: dict[str, tuple[tuple[str, ...], str]] = {
     "efficientnet": (("conv_stem", "bn1"), "blocks"),
 }
 _STYLES = ("pytorch", "caffe")
+TIMM_PRETRAINED = "timm"
+"""``pretrained_path`` value that asks timm for its own (ImageNet) weights instead of a local file."""
 
 
 def detect_family(body: nn.Module) -> str | None:
@@ -102,6 +110,61 @@ def to_caffe_style(body: nn.Module) -> int:
     return changed
 
 
+def apply_dcn(body: nn.Module, dcn_stages) -> list[str]:
+    """Replace the 3x3 ``conv2`` of every block of the ResNet stages with ``dcn_stages[k - 1]`` true by a
+    :class:`ModulatedDeformConv2d` (same geometry and weights, zero offsets), in place. Returns the
+    names of the replaced convs. Call it after :func:`to_caffe_style` (it copies the stride it finds)."""
+    flags = tuple(bool(f) for f in dcn_stages)
+    if len(flags) != 4:
+        raise ValueError(f"dcn_stages must give 4 flags (ResNet stages 1..4), got {list(dcn_stages)}")
+    if not any(flags):
+        return []
+    if detect_family(body) != "resnet":
+        raise ValueError(f"dcn_stages={list(flags)}: DCN applies to ResNet stages only (use all false for this model)")
+    children = dict(body.named_children())
+    replaced = []
+    for k, on in enumerate(flags, start=1):
+        if not on:
+            continue
+        stage = children.get(f"layer{k}")
+        if stage is None:
+            raise ValueError(
+                f"dcn_stages={list(flags)} asks for DCN in stage {k}, but layer{k} is not built "
+                "(features_only drops stages after the last out_index)"
+            )
+        for idx, block in enumerate(stage):
+            conv = getattr(block, "conv2", None)
+            if not isinstance(conv, nn.Conv2d) or conv.kernel_size != (3, 3):
+                raise ValueError(f"dcn_stages: block layer{k}.{idx} has no 3x3 conv2 to make deformable ({conv})")
+            block.conv2 = ModulatedDeformConv2d.from_conv(conv)
+            replaced.append(f"layer{k}.{idx}.conv2")
+    return replaced
+
+
+@functools.lru_cache(maxsize=32)
+def feature_strides(name: str, out_indices: tuple[int, ...]) -> tuple[int, ...]:
+    """Strides of a timm feature model's outputs (fine -> coarse), read without allocating weights."""
+    timm = import_timm()
+    try:
+        with torch.device("meta"):
+            body = timm.create_model(name, pretrained=False, features_only=True, out_indices=tuple(out_indices))
+    except RuntimeError as err:
+        raise ValueError(f"timm cannot build backbone {name!r}: {err}") from err
+    except (IndexError, AssertionError) as err:
+        raise ValueError(f"out_indices {tuple(out_indices)} are invalid for timm model {name!r}: {err}") from err
+    return tuple(int(s) for s in body.feature_info.reduction())
+
+
+def encoder_max_stride(name: str, out_indices: tuple[int, ...], num_levels: int) -> int:
+    """Largest output stride of the backbone + FPN that :func:`hybridocc.model.build.build_encoder` makes:
+    the backbone's coarsest stride times 2 per extra FPN level (``max(num_levels, len(out_indices))``
+    outputs). Padding the input to a multiple of it makes every level's map cover exactly the input
+    (H_l * stride_l == H for all l), so a normalised image coordinate lands on the same spot of every map."""
+    strides = feature_strides(name, tuple(int(i) for i in out_indices))
+    extra = max(int(num_levels), len(strides)) - len(strides)
+    return int(strides[-1]) * 2**extra
+
+
 def _batchnorms(module: nn.Module) -> list[nn.Module]:
     return [m for m in module.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
 
@@ -116,7 +179,12 @@ class ImageBackbone(nn.Module):
         ``requires_grad=False`` (SurroundOcc freezes all BN: ``requires_grad=False`` + ``norm_eval=True``).
     pretrained_path: local .pth/.pt/.safetensors loaded with ``load_pretrained(..., key_map="auto")``;
         the report is kept in ``self.load_report``. A file from which no tensor maps is an error.
+        ``"timm"``: timm's own pretrained weights (``timm.create_model(pretrained=True)``; needs timm's
+        hub to be reachable or cached); DCN ``conv_offset`` layers stay zero-initialised.
     style: "pytorch" (timm) or "caffe" (stride on the bottleneck's first 1x1 conv; ResNet family only).
+    dcn_stages: 4 flags, DCNv2 in the 3x3 convs of ResNet stages 1..4 (module docstring).
+    channels_last: run the backbone in ``torch.channels_last`` memory format (faster convolutions under
+        bf16 autocast on recent hardware); outputs are returned contiguous.
 
     ``channels`` / ``strides``: per output, read from timm's ``feature_info``, fine -> coarse.
     forward(images (B*N, 3, H, W)) -> list of (B*N, channels[i], ~H/strides[i], ~W/strides[i]).
@@ -130,6 +198,8 @@ class ImageBackbone(nn.Module):
         norm_eval: bool = False,
         pretrained_path: str | None = None,
         style: str = "pytorch",
+        dcn_stages=(False, False, False, False),
+        channels_last: bool = False,
     ) -> None:
         super().__init__()
         if style not in _STYLES:
@@ -138,12 +208,20 @@ class ImageBackbone(nn.Module):
         if not out_indices:
             raise ValueError("out_indices must name at least one feature level")
         timm = import_timm()
+        from_timm = pretrained_path == TIMM_PRETRAINED
         try:
-            body = timm.create_model(name, pretrained=False, features_only=True, out_indices=out_indices)
+            body = timm.create_model(name, pretrained=from_timm, features_only=True, out_indices=out_indices)
         except RuntimeError as err:  # timm: "Unknown model (...)"
             raise ValueError(f"timm cannot build backbone {name!r}: {err}") from err
         except (IndexError, AssertionError) as err:
             raise ValueError(f"out_indices {out_indices} are invalid for timm model {name!r}: {err}") from err
+        except Exception as err:  # pretrained=True: hub unreachable, no weights for this name, ...
+            if not from_timm:
+                raise
+            raise RuntimeError(
+                f"pretrained='timm': timm could not provide pretrained weights for {name!r} "
+                f"({type(err).__name__}: {err}); pass a local weights file instead"
+            ) from err
         self.name = name
         self.body = body
         self.channels: list[int] = [int(c) for c in body.feature_info.channels()]
@@ -154,6 +232,11 @@ class ImageBackbone(nn.Module):
             if self.family != "resnet":
                 raise ValueError(f"style='caffe' applies to ResNet bottlenecks only, not to {name!r}")
             to_caffe_style(body)
+        self.dcn_stages = tuple(bool(f) for f in dcn_stages)
+        self.dcn_convs = apply_dcn(body, self.dcn_stages)
+        self.channels_last = bool(channels_last)
+        if self.channels_last:
+            body.to(memory_format=torch.channels_last)
         self.frozen_stages = int(frozen_stages)
         self.norm_eval = bool(norm_eval)
         self._frozen_names = frozen_module_names(body, name, self.frozen_stages)
@@ -165,7 +248,8 @@ class ImageBackbone(nn.Module):
                 for p in bn.parameters():
                     p.requires_grad_(False)
         self.load_report = None
-        if pretrained_path is not None:
+        self.pretrained_source = "timm" if from_timm else (pretrained_path or "")
+        if pretrained_path is not None and not from_timm:
             from hybridocc.model.backbone.checkpoint import load_pretrained
 
             self.load_report = load_pretrained(self, pretrained_path, key_map="auto")
@@ -195,6 +279,9 @@ class ImageBackbone(nn.Module):
         """images (B*N, 3, H, W) -> feature maps fine -> coarse, (B*N, channels[i], H_i, W_i)."""
         if images.dim() != 4 or images.shape[1] != 3:
             raise ValueError(f"ImageBackbone expects images (B*N, 3, H, W), got shape {tuple(images.shape)}")
+        if self.channels_last:
+            feats = self.body(images.contiguous(memory_format=torch.channels_last))
+            return [f.contiguous() for f in feats]
         return list(self.body(images))
 
 
@@ -203,9 +290,11 @@ class BackboneFPN(nn.Module):
 
     forward(images (B, N, 3, H, W)) -> list of L tensors (B, N, C, H_l, W_l), COARSEST FIRST
     (``out_strides`` in the same order). Reshapes are views: no image or feature copies.
+    grid_mask: an augmentation applied to the (B*N, 3, H, W) batch before the backbone in training
+    (SurroundOcc's ``extract_img_feat``); a module, so ``eval()`` turns it off.
     """
 
-    def __init__(self, backbone: ImageBackbone, fpn: nn.Module) -> None:
+    def __init__(self, backbone: ImageBackbone, fpn: nn.Module, grid_mask: nn.Module | None = None) -> None:
         super().__init__()
         in_channels = list(getattr(fpn, "in_channels", []))
         in_strides = list(getattr(fpn, "in_strides", []))
@@ -216,6 +305,9 @@ class BackboneFPN(nn.Module):
             )
         self.backbone = backbone
         self.fpn = fpn
+        self.grid_mask = grid_mask
+        self.load_report = None
+        """The :class:`~hybridocc.model.backbone.checkpoint.LoadReport` of the initialisation weights, if any."""
 
     @property
     def out_channels(self) -> int:
@@ -230,7 +322,10 @@ class BackboneFPN(nn.Module):
         if images.dim() != 5 or images.shape[2] != 3:
             raise ValueError(f"BackboneFPN expects images (B, N, 3, H, W), got shape {tuple(images.shape)}")
         b, n = images.shape[:2]
-        feats = self.backbone(images.flatten(0, 1))
+        flat = images.flatten(0, 1)
+        if self.grid_mask is not None:
+            flat = self.grid_mask(flat)
+        feats = self.backbone(flat)
         outs = self.fpn(feats)
         del feats
         return [o.unflatten(0, (b, n)) for o in outs]
@@ -244,8 +339,12 @@ def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
 __all__ = [
     "BackboneFPN",
     "ImageBackbone",
+    "TIMM_PRETRAINED",
+    "apply_dcn",
     "count_parameters",
     "detect_family",
+    "encoder_max_stride",
+    "feature_strides",
     "frozen_module_names",
     "stage_module_names",
     "to_caffe_style",

@@ -17,10 +17,12 @@ Key maps (``key_map``):
   ``img_neck.fpn_convs.i.conv.<p>`` -> ``<fpn>.output_convs.i.<p>`` for i < number of FPN inputs, else
   ``<fpn>.extra_convs.{i - inputs}.<p>``. mmdet's lateral/fpn index i counts from its ``start_level``,
   as ours counts from the first input, so the indices carry over.
-  DCN is not reproduced: ``...conv2.conv_offset.*`` (DCNv2 offsets/masks) have no counterpart and are
-  reported as unexpected, while the DCN kernel ``...conv2.weight`` loads into the plain 3x3 conv.
+  DCNv2 layers: ``...conv2.weight`` and ``...conv2.conv_offset.{weight,bias}`` (27 output channels) load
+  into the backbone's :class:`~hybridocc.model.backbone.dcn.ModulatedDeformConv2d` when it is built with
+  ``dcn_stages`` (FCOS3D: stages 3-4); the pre-mmcv-1.x spelling ``...conv2_offset.*`` is mapped to
+  ``conv2.conv_offset.*``. Without DCN in that stage the offsets have no counterpart and are unexpected.
   FCOS3D's R101 is caffe-style: build the backbone with ``style="caffe"`` to put the strides where those
-  weights expect them (with the default ``"pytorch"`` style they load but the stride placement differs).
+  weights expect them (with ``"pytorch"`` style they load but the stride placement differs).
   Other detector parts (``bbox_head.``, ``pts_bbox_head.`` ...) are unexpected.
 - ``"auto"``: ``native`` when at least half the keys exist in the module, else ``mmdet`` when any key
   has an mmdet prefix, else ``timm``.
@@ -45,6 +47,7 @@ KEY_MAPS = ("auto", "native", "timm", "mmdet")
 MMDET_BACKBONE_PREFIXES = ("img_backbone.", "backbone.")
 MMDET_NECK_PREFIXES = ("img_neck.", "neck.")
 _NECK_KEY = re.compile(r"^(lateral_convs|fpn_convs)\.(\d+)\.conv\.(weight|bias)$")
+_LEGACY_DCN_OFFSET = re.compile(r"^(.*\.conv2)_offset\.(weight|bias)$")
 
 
 class CheckpointError(ValueError):
@@ -68,6 +71,7 @@ class LoadReport:
     missing: module state_dict keys that received nothing (BN ``num_batches_tracked`` counters and the
         targets of ``mismatched`` are not listed). unexpected: checkpoint keys with no counterpart.
     mapped: number of tensors loaded. mismatched: mapped keys whose shapes differ (not loaded).
+    loaded: module state_dict keys that were loaded.
     """
 
     missing: list[str] = field(default_factory=list)
@@ -76,13 +80,31 @@ class LoadReport:
     mismatched: list[ShapeMismatch] = field(default_factory=list)
     key_map: str = ""
     path: str = ""
+    loaded: list[str] = field(default_factory=list)
 
     def summary(self) -> str:
-        return (
+        """One line: counts, then the loaded / missing / unexpected tensors per top-level name."""
+        line = (
             f"loaded {self.mapped} tensors from {Path(self.path).name or '?'} (key_map={self.key_map}): "
             f"{len(self.missing)} missing, {len(self.unexpected)} unexpected, "
             f"{len(self.mismatched)} shape-mismatched"
         )
+        parts = []
+        for label, keys in (("loaded", self.loaded), ("missing", self.missing), ("unexpected", self.unexpected),
+                            ("mismatched", [m.target for m in self.mismatched])):
+            groups = count_by_prefix(keys)
+            if groups:
+                parts.append(f"{label} " + ", ".join(f"{k} {n}" for k, n in groups.items()))
+        return line + (f" [{'; '.join(parts)}]" if parts else "")
+
+
+def count_by_prefix(keys: list[str]) -> dict[str, int]:
+    """Number of keys per first dotted component (``backbone``, ``fpn``, ``bbox_head`` ...), in first-seen order."""
+    out: dict[str, int] = {}
+    for k in keys:
+        head = k.split(".", 1)[0]
+        out[head] = out.get(head, 0) + 1
+    return out
 
 
 def read_state_dict(path: str | Path, allow_pickle: bool = False) -> dict[str, Tensor]:
@@ -172,7 +194,11 @@ def map_key(key: str, key_map: str, backbone_prefix: str | None, fpn_prefix: str
         raise ValueError(f"key_map must be one of {KEY_MAPS}, got {key_map!r}")
     for prefix in MMDET_BACKBONE_PREFIXES:
         if key.startswith(prefix):
-            return None if backbone_prefix is None else f"{backbone_prefix}body.{key[len(prefix):]}"
+            rest = key[len(prefix):]
+            legacy = _LEGACY_DCN_OFFSET.match(rest)
+            if legacy is not None:
+                rest = f"{legacy.group(1)}.conv_offset.{legacy.group(2)}"
+            return None if backbone_prefix is None else f"{backbone_prefix}body.{rest}"
     for prefix in MMDET_NECK_PREFIXES:
         if key.startswith(prefix):
             return None if fpn_prefix is None else _map_mmdet_neck(key[len(prefix):], fpn_prefix, fpn_inputs)
@@ -225,9 +251,44 @@ def load_pretrained(
     if result.unexpected_keys:  # cannot happen: every name was checked against state_dict()
         raise CheckpointError(f"internal mapping error, unexpected keys {result.unexpected_keys[:5]}")
     report.mapped = len(to_load)
+    report.loaded = list(to_load)
     report.missing = [
         k for k in target if k not in to_load and k not in mismatched_targets and not k.endswith("num_batches_tracked")
     ]
+    return report
+
+
+def backbone_problems(module: nn.Module, report: LoadReport) -> tuple[list[str], list[ShapeMismatch]]:
+    """(missing, shape-mismatched) entries of ``report`` that belong to the ImageBackbone inside ``module``."""
+    prefix = _find_unique(module, ImageBackbone)
+    if prefix is None:
+        return [], []
+    missing = [k for k in report.missing if k.startswith(prefix)]
+    mismatched = [m for m in report.mismatched if m.target.startswith(prefix)]
+    return missing, mismatched
+
+
+def load_encoder_pretrained(module: nn.Module, path: str | Path, strict: bool = True) -> LoadReport:
+    """Load an initialisation checkpoint into an encoder (BackboneFPN, or a module holding one ImageBackbone)
+    with :func:`load_pretrained` (``key_map="auto"``), then check the BACKBONE part.
+
+    strict: raise :class:`CheckpointError` when any backbone tensor is missing or shape-mismatched (the
+    weights do not fit the backbone as configured: wrong depth, style, ``dcn_stages`` ...). Neck and other
+    keys never make it fail: a checkpoint's neck may legitimately differ (SurroundOcc's 512-wide FPN) and
+    its detector head is never used. A file from which nothing loads always fails.
+    """
+    report = load_pretrained(module, path)
+    if report.mapped == 0:
+        raise CheckpointError(f"pretrained weights {str(path)!r}: no tensor matched the encoder ({report.summary()})")
+    missing, mismatched = backbone_problems(module, report)
+    if strict and (missing or mismatched):
+        shown = ", ".join(missing[:4] + [f"{m.target} {m.checkpoint_shape} vs {m.model_shape}" for m in mismatched[:4]])
+        raise CheckpointError(
+            f"model.backbone.pretrained={str(path)!r}: {len(missing)} backbone tensors missing and "
+            f"{len(mismatched)} shape-mismatched (e.g. {shown}); the file does not fit the configured backbone "
+            "(check model.backbone.name / style / dcn_stages), or set model.backbone.strict_load=false to "
+            "train with those tensors randomly initialised"
+        )
     return report
 
 
@@ -236,6 +297,9 @@ __all__ = [
     "KEY_MAPS",
     "LoadReport",
     "ShapeMismatch",
+    "backbone_problems",
+    "count_by_prefix",
+    "load_encoder_pretrained",
     "load_pretrained",
     "map_key",
     "read_state_dict",
