@@ -172,12 +172,9 @@ class CameraViews:
         self.image_hw = (int(self.image_hw[0]), int(self.image_hw[1]))
 
     @property
-    def batch_size(self) -> int:
-        return int(self.grid2img.shape[0])
-
-    @property
-    def num_cameras(self) -> int:
-        return int(self.grid2img.shape[1])
+    def shape(self) -> tuple[int, int]:
+        """(B, N): samples and cameras per sample."""
+        return int(self.grid2img.shape[0]), int(self.grid2img.shape[1])
 
     def to(self, device, non_blocking: bool = False) -> "CameraViews":
         move = lambda m: m.to(device, non_blocking=non_blocking)  # noqa: E731

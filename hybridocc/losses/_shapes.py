@@ -20,8 +20,8 @@ def flatten_logits(logits: Tensor, target: Tensor, fn: str) -> tuple[Tensor, Ten
     if target.is_floating_point():
         raise ValueError(f"{fn}: target must hold integer class ids, got dtype {target.dtype}")
     c = logits.shape[1]
-    flat = logits.movedim(1, -1).reshape(-1, c).float()
-    return flat, target.reshape(-1).long()
+    flat = logits.movedim(1, -1).reshape(-1, c).float()  # (B, C, *S) -> (B, *S, C) -> (B·S, C)
+    return flat, target.reshape(-1).long()  # (B, *S) -> (B·S,)
 
 
 def masked_mean(values: Tensor, valid: Tensor | None, weight: Tensor | None, fn: str) -> Tensor:

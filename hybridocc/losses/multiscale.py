@@ -47,7 +47,7 @@ def multiscale_labels(voxels: Tensor, factor: int, num_classes: int | None = Non
     majority = semantic.argmax(dim=1) + 1          # argmax returns the first maximum: smallest id on ties
     fallback = torch.where(counts[:, 0] > 0, torch.zeros_like(majority), torch.full_like(majority, ignore_index))
     out = torch.where(semantic.sum(dim=1) > 0, majority, fallback)
-    return out.reshape(b, x // f, y // f, z // f)
+    return out.reshape(b, x // f, y // f, z // f)  # (B·X'·Y'·Z',) -> (B, X', Y', Z')
 
 
 def level_weights(num_levels: int = 4, decay: float = 0.5) -> list[float]:

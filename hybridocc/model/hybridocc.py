@@ -75,7 +75,7 @@ class ProjectedFeatureHead(nn.Module):
                 grid[group, slot] = uv[q_idx, cam]
                 sampled = F.grid_sample(x, grid.unsqueeze(2) * 2 - 1, align_corners=False)  # (G, L, 1, 2) -> (G, D, L, 1)
                 # (G, D, L) -> (G, L, D) -> one row per visible (query, camera) pair -> mean over cameras (M, D)
-                out = scatter_mean(sampled[..., 0].permute(0, 2, 1)[group, slot].to(out.dtype), q_idx, qs.size)
+                out = scatter_mean(sampled[..., 0].permute(0, 2, 1)[group, slot].to(out.dtype), q_idx, qs.size)  # (M, D)
         return self.head(out + self.pos(qs.normalized()))
 
 

@@ -287,13 +287,13 @@ def test_camera_views_check_shapes_project_and_select() -> None:
     g2c[1, :, 2, 3] = 1.0  # sample 1: cameras 1 m behind
     c2i = k.expand(2, 3, 4, 4).clone()
     views = CameraViews(c2i @ g2c, g2c, c2i, (8, 16))
-    assert (views.batch_size, views.num_cameras, views.image_hw) == (2, 3, (8, 16))
+    assert (views.shape, views.image_hw) == ((2, 3), (8, 16))
     pts = torch.tensor([[[0.0, 0.0, 2.0]], [[0.0, 0.0, 2.0]]])
     uv, depth, vis = views.project(pts)
     assert depth[:, 0, 0].tolist() == [2.0, 3.0] and vis.all()
     torch.testing.assert_close(uv, project_points(pts, views.grid2img, (8, 16))[0])
     one = views.select([1])
-    assert one.batch_size == 1 and torch.equal(one.grid2cam[0], g2c[1])
+    assert one.shape == (1, 3) and torch.equal(one.grid2cam[0], g2c[1])
     with pytest.raises(ValueError, match="CameraViews: grid2cam must be"):
         CameraViews(c2i @ g2c, g2c[:1], c2i, (8, 16))
     with pytest.raises(ValueError, match="CameraViews: grid2img must be"):

@@ -166,7 +166,7 @@ class ConstantBranch(torch.nn.Module):
 
     def forward(self, level, features, views, grid, guide, targets):
         b = features.shape[0]
-        assert features.shape[:2] == (b, views.num_cameras) and (guide is None or guide.occupied.dtype == torch.bool)
+        assert features.shape[:2] == views.shape and (guide is None or guide.occupied.dtype == torch.bool)
         occupancy = torch.full((b, *grid.shape), self.p)
         loss = None
         if self.training:

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from hybridocc.geometry import VoxelGrid, project_points
+from hybridocc.geometry import CameraViews, VoxelGrid, project_points
 from hybridocc.model.nerf import NerfBranch, NerfLevelOutput, density_to_occupancy
 from hybridocc.model.nerf.ray_samplers import SAMPLERS
 
@@ -63,8 +63,12 @@ def toy_batch(seed: int = 0):
     labels = torch.randint(0, 6, (b, *GRID.shape), generator=g)
     labels[torch.rand(b, *GRID.shape, generator=g) < 0.5] = 0
     labels[torch.rand(b, *GRID.shape, generator=g) < 0.1] = 255
-    return dict(feats=feats, cam2img=cam2img, grid2cam=grid2cam, image_hw=IMAGE_HW, depth=depth,
+    return dict(feats=feats, views=views_of(cam2img, grid2cam), depth=depth,
                 guide=guide, guide_grid=guide_grid, grid=GRID, bce_labels=labels)
+
+
+def views_of(cam2img, grid2cam, image_hw=IMAGE_HW) -> CameraViews:
+    return CameraViews(cam2img @ grid2cam, grid2cam, cam2img, image_hw)
 
 
 def small_branch(sampler: str, field: str = "tiny", **kw) -> NerfBranch:
@@ -113,7 +117,7 @@ def test_forward_level_shapes(sampler):
         assert out.gaussian_distance().shape == (r,)
     else:
         assert out.gaussian_means is None and out.gaussian_distance() is None
-    occ = branch.propose(1, batch["feats"], batch["cam2img"], batch["grid2cam"], IMAGE_HW, GRID)
+    occ = branch.propose(1, batch["feats"], batch["views"], GRID)
     assert occ.shape == (2, *GRID.shape) and ((occ >= 0) & (occ <= 1)).all()
     if sampler == "occupancy_aware":  # no guide: a random subset of the candidates, still valid
         out2 = branch.forward_level(1, **dict(batch, guide=None, guide_grid=None, bce_labels=None))
@@ -178,7 +182,7 @@ def test_toy_wall_overfit():
                         points_per_ray=32, num_candidates=128, rays_per_camera=32, near=1.0, far=20.0)
     opt = torch.optim.Adam(branch.parameters(), lr=3e-3)
     g = torch.Generator().manual_seed(0)
-    args = (feats, cam2img, grid2cam, IMAGE_HW, depth, guide, grid)
+    args = (feats, views_of(cam2img, grid2cam), depth, guide, grid)
 
     def error() -> float:
         branch.eval()
@@ -227,7 +231,7 @@ def test_propose_matches_reference_and_zero_behind():
     grid2cam = torch.stack([looking_along(0.0), looking_along(25.0, (0.5, 0.0, 0.0))]).unsqueeze(0)
     feats = torch.randn(b, n, 8, *FEAT_HW)
     branch = small_branch("uniform", field="resnet", proposal_chunk=97).train()
-    occ = branch.propose(0, feats, cam2img, grid2cam, IMAGE_HW, GRID)
+    occ = branch.propose(0, feats, views_of(cam2img, grid2cam), GRID)
     assert not occ.requires_grad
     ref = reference_propose(branch, 0, feats, cam2img, grid2cam, GRID)
     torch.testing.assert_close(occ, ref, atol=1e-5, rtol=1e-5)
@@ -257,7 +261,9 @@ def test_errors():
     with pytest.raises(ValueError, match="grid"):
         branch.forward_level(0, **bad)
     with pytest.raises(ValueError, match="feats"):
-        branch.propose(0, batch["feats"][:, :, :4], batch["cam2img"], batch["grid2cam"], IMAGE_HW, GRID)
+        branch.propose(0, batch["feats"][:, :, :4], batch["views"], GRID)
+    with pytest.raises(ValueError, match="views must hold"):
+        branch.propose(0, batch["feats"][:1], batch["views"], GRID)
 
 
 def test_real_nuscenes_rig_coverage(fixtures_dir: Path):
@@ -281,7 +287,7 @@ def test_real_nuscenes_rig_coverage(fixtures_dir: Path):
     grid = NUSCENES_GRID.coarser(8)  # 25 x 25 x 2
     branch = NerfBranch(8, levels=1, field="tiny", width=16, far=60.0, sampler="uniform")
     feats = torch.randn(1, 6, 8, 12, 20)
-    occ = branch.propose(0, feats, cam2img, grid2cam, image_hw, grid)
+    occ = branch.propose(0, feats, views_of(cam2img, grid2cam, image_hw), grid)
     centres = grid.all_centers().unsqueeze(0)
     _, _, visible = project_points(centres, cam2img @ grid2cam, image_hw)
     seen = visible[0].any(0).reshape(grid.shape)
@@ -299,18 +305,18 @@ def test_real_nuscenes_rig_coverage(fixtures_dir: Path):
 def test_shared_sphere_and_low_precision_features():
     batch = toy_batch(3)
     branch = small_branch("occupancy_aware").eval()
-    sphere = branch.build_sphere(batch["feats"], batch["cam2img"], IMAGE_HW)
+    sphere = branch.build_sphere(batch["feats"], batch["views"])
     a = branch.forward_level(0, **batch, generator=torch.Generator().manual_seed(0))
     b = branch.forward_level(0, **batch, generator=torch.Generator().manual_seed(0), sphere=sphere)
     assert torch.equal(a.depth_pred, b.depth_pred) and torch.equal(a.bce_sigma, b.bce_sigma)
-    occ = branch.propose(0, batch["feats"], batch["cam2img"], batch["grid2cam"], IMAGE_HW, GRID, sphere=sphere)
-    assert torch.equal(occ, branch.propose(0, batch["feats"], batch["cam2img"], batch["grid2cam"], IMAGE_HW, GRID))
-    low = branch.build_sphere(batch["feats"].bfloat16(), batch["cam2img"], IMAGE_HW)
+    occ = branch.propose(0, batch["feats"], batch["views"], GRID, sphere=sphere)
+    assert torch.equal(occ, branch.propose(0, batch["feats"], batch["views"], GRID))
+    low = branch.build_sphere(batch["feats"].bfloat16(), batch["views"])
     assert low.maps.dtype == torch.float32
     torch.testing.assert_close(low.maps, sphere.maps, atol=0.05, rtol=0.02)
     with pytest.raises(ValueError, match="sphere"):
-        branch.forward_level(0, **dict(batch, feats=batch["feats"][:1], cam2img=batch["cam2img"][:1],
-                                       grid2cam=batch["grid2cam"][:1], depth=batch["depth"][:1], guide=batch["guide"][:1],
+        branch.forward_level(0, **dict(batch, feats=batch["feats"][:1], views=batch["views"].select(slice(0, 1)),
+                                       depth=batch["depth"][:1], guide=batch["guide"][:1],
                                        bce_labels=batch["bce_labels"][:1]), sphere=sphere)
 
 

@@ -101,11 +101,6 @@ class NerfLevelOutput:
         return closest_mean_distance(self.gaussian_means, self.depth_target)
 
 
-def _check_cams(name: str, m: Tensor, b: int, n: int) -> None:
-    if m.shape != (b, n, 4, 4):
-        raise ValueError(f"NerfBranch: {name} must be ({b}, {n}, 4, 4), got {tuple(m.shape)}")
-
-
 def _voxel_size(grid: VoxelGrid) -> float:
     return float(sum(grid.voxel_size) / 3.0)
 
@@ -191,14 +186,14 @@ class NerfBranch(nn.Module):
         self.sampler = SAMPLERS[sampler](spec)
 
     # ------------------------------------------------------------------------------ helpers
-    def build_sphere(self, feats: Tensor, cam2img: Tensor, image_hw: tuple[int, int]) -> SphericalFeatures:
+    def build_sphere(self, feats: Tensor, views: CameraViews) -> SphericalFeatures:
         """Sphere maps of feats (B, N, C, h, w) with this branch's margin, to pass to ``forward_level``
         and ``propose`` of the same level (built once instead of twice)."""
-        return SphericalFeatures.build(feats, cam2img, image_hw, self.margin_deg)
+        return SphericalFeatures.build(feats, views.cam2img, views.image_hw, self.margin_deg)
 
-    def _sphere(self, sphere, feats, cam2img, image_hw) -> SphericalFeatures:
+    def _sphere(self, sphere, feats, views) -> SphericalFeatures:
         if sphere is None:
-            return self.build_sphere(feats, cam2img, image_hw)
+            return self.build_sphere(feats, views)
         b, n = feats.shape[:2]
         if tuple(sphere.maps.shape[:3]) != (b, n, self.feat_channels + 1):
             raise ValueError(f"NerfBranch: sphere maps {tuple(sphere.maps.shape)} do not match feats {tuple(feats.shape)}")
@@ -215,9 +210,9 @@ class NerfBranch(nn.Module):
 
     def _evaluate(self, field: nn.Module, sphere: SphericalFeatures, camera: Tensor, points: Tensor) -> Tensor:
         """Field at camera-frame points (..., 3), each in camera ``camera`` (...) flat b * N + n -> sigma (...)."""
-        feat, _ = sphere.lookup_flat(camera.reshape(-1), points.reshape(-1, 3))
-        sigma = field(feat.to(points.dtype), self.pe(points.reshape(-1, 3)))
-        return sigma.reshape(points.shape[:-1])
+        feat, _ = sphere.lookup_flat(camera.reshape(-1), points.reshape(-1, 3))  # (...) -> (P,), (..., 3) -> (P, 3)
+        sigma = field(feat.to(points.dtype), self.pe(points.reshape(-1, 3)))  # (P, F), (P, E) -> (P,)
+        return sigma.reshape(points.shape[:-1])  # (P,) -> (...)
 
     def _select_rays(self, depth: Tensor, generator: torch.Generator | None, budget: int) -> tuple[Tensor, Tensor, Tensor]:
         """depth (B, N, H, W) -> pixels (B, N, k, 2) centres, target (B, N, k), selected (B, N, k) bool.
@@ -225,7 +220,7 @@ class NerfBranch(nn.Module):
         Up to ``budget`` pixels per camera, uniformly without replacement among the pixels with
         near <= depth <= far (random keys, invalid pixels keyed -1, top-k)."""
         b, n, h, w = depth.shape
-        flat = depth.reshape(b, n, h * w)
+        flat = depth.reshape(b, n, h * w)  # (B, N, H, W) -> (B, N, H·W)
         valid = (flat > 0) & (flat >= self.near) & (flat <= self.far) & torch.isfinite(flat)
         k = min(int(budget), h * w)
         keys = torch.where(valid, rng.uniform(tuple(flat.shape), generator, depth.device), torch.full_like(flat, -1.0))
@@ -241,7 +236,7 @@ class NerfBranch(nn.Module):
         replacement, and empty voxels (label 0) filling the rest of bce_voxels; 255 (ignore) is never
         drawn. Vectorised with random keys + top-k per class."""
         b = labels.shape[0]
-        flat = labels.reshape(b, -1)
+        flat = labels.reshape(b, -1)  # (B, X, Y, Z) -> (B, V)
         v = flat.shape[1]
         occ = (flat >= 1) & (flat <= 254)
         emp = flat == 0
@@ -259,14 +254,12 @@ class NerfBranch(nn.Module):
         target = torch.cat([torch.ones(int(sel_o.sum())), torch.zeros(int(sel_e.sum()))]).to(labels.device)
         return vb, vi, target
 
-    def _validate(self, feats: Tensor, cam2img: Tensor, grid2cam: Tensor, image_hw) -> tuple[int, int]:
+    def _validate(self, feats: Tensor, views: CameraViews) -> tuple[int, int]:
         if feats.ndim != 5 or feats.shape[2] != self.feat_channels:
             raise ValueError(f"NerfBranch: feats must be (B, N, {self.feat_channels}, h, w), got {tuple(feats.shape)}")
         b, n = feats.shape[:2]
-        _check_cams("cam2img", cam2img, b, n)
-        _check_cams("grid2cam", grid2cam, b, n)
-        if len(image_hw) != 2:
-            raise ValueError(f"NerfBranch: image_hw must be (H, W), got {image_hw}")
+        if tuple(views.grid2cam.shape[:2]) != (b, n):
+            raise ValueError(f"NerfBranch: views must hold ({b}, {n}) cameras like feats, got {tuple(views.grid2cam.shape)}")
         return b, n
 
     # ------------------------------------------------------------------------------ training
@@ -274,9 +267,7 @@ class NerfBranch(nn.Module):
         self,
         level_idx: int,
         feats: Tensor,
-        cam2img: Tensor,
-        grid2cam: Tensor,
-        image_hw: tuple[int, int],
+        views: CameraViews,
         depth: Tensor,
         guide: Tensor | None = None,
         guide_grid: VoxelGrid | None = None,
@@ -289,7 +280,7 @@ class NerfBranch(nn.Module):
         """Render depth along LiDAR rays and evaluate BCE voxels at one level.
 
         level_idx: index into this branch's fields (0 = its first level); feats (B, N, C, h, w) X_l on the
-        padded input; cam2img, grid2cam (B, N, 4, 4); image_hw (H, W);
+        padded input; views: the batch's cameras (cam2img, grid2cam (B, N, 4, 4), image_hw (H, W));
         depth (B, N, H, W) sparse LiDAR z-depth (0 = none); guide (B, X', Y', Z') bool occupancy of the
         coarser level on guide_grid (occupancy-aware sampler; None = no guide, a random subset of the
         candidates); grid: this level's VoxelGrid (needed with bce_labels); bce_labels (B, X, Y, Z) int64
@@ -297,12 +288,13 @@ class NerfBranch(nn.Module):
         result of ``build_sphere`` on the same inputs, to share it with ``propose`` (built here if None);
         rays_per_camera: this call's ray budget (default: the branch's).
         """
-        b, n = self._validate(feats, cam2img, grid2cam, image_hw)
+        b, n = self._validate(feats, views)
+        cam2img, grid2cam, image_hw = views.cam2img, views.grid2cam, views.image_hw
         if depth.shape != (b, n, int(image_hw[0]), int(image_hw[1])):
             raise ValueError(f"NerfBranch: depth must be ({b}, {n}, {image_hw[0]}, {image_hw[1]}), got {tuple(depth.shape)}")
         field = self.field_for(level_idx)
         dtype = feats.dtype if feats.dtype in (torch.float32, torch.float64) else torch.float32
-        sphere = self._sphere(sphere, feats, cam2img, image_hw)
+        sphere = self._sphere(sphere, feats, views)
         jitter = self.training
 
         pixels, target, selected = self._select_rays(depth.to(dtype), generator, rays_per_camera or self.rays_per_camera)
@@ -359,9 +351,9 @@ class NerfBranch(nn.Module):
         centres = grid.index_to_point(grid.unflatten(vi), dtype)  # (Q0, 3)
         p_cam = transform_points(centres.unsqueeze(1), grid2cam[vb])  # (Q0, 1, 3) x (Q0, N, 4, 4) -> (Q0, N, 3)
         cams = torch.arange(n, device=device)
-        camera = (vb.unsqueeze(1) * n + cams).reshape(-1)
-        _, inside = sphere.to_unit_flat(camera, p_cam.reshape(-1, 3))
-        inside = inside.reshape(-1, n)
+        camera = (vb.unsqueeze(1) * n + cams).reshape(-1)  # (Q0, N) -> (Q0·N,) flat b·N + n
+        _, inside = sphere.to_unit_flat(camera, p_cam.reshape(-1, 3))  # (Q0, N, 3) -> (Q0·N, 3)
+        inside = inside.reshape(-1, n)  # (Q0·N,) -> (Q0, N)
         q, c = inside.nonzero(as_tuple=True)
         sigma = self._evaluate(field, sphere, vb[q] * n + c, p_cam[q, c])
         return sigma, target[q].to(dtype), vb[q], c, vi[q]
@@ -372,9 +364,7 @@ class NerfBranch(nn.Module):
         self,
         level_idx: int,
         feats: Tensor,
-        cam2img: Tensor,
-        grid2cam: Tensor,
-        image_hw: tuple[int, int],
+        views: CameraViews,
         grid: VoxelGrid,
         sphere: SphericalFeatures | None = None,
     ) -> Tensor:
@@ -386,11 +376,11 @@ class NerfBranch(nn.Module):
         could pass it, and the BCE supervision goes through ``forward_level``. Evaluated in chunks of
         ``proposal_chunk`` voxel centres and at most ``proposal_chunk`` field points per call.
         """
-        b, n = self._validate(feats, cam2img, grid2cam, image_hw)
+        b, n = self._validate(feats, views)
         field = self.field_for(level_idx)
         dtype = feats.dtype if feats.dtype in (torch.float32, torch.float64) else torch.float32
-        sphere = self._sphere(sphere, feats, cam2img, image_hw)
-        g2c = grid2cam.to(dtype)
+        sphere = self._sphere(sphere, feats, views)
+        g2c = views.grid2cam.to(dtype)
         s = _voxel_size(grid)
         num = grid.num_voxels
         out = torch.zeros(b * num, dtype=dtype, device=feats.device)
@@ -406,7 +396,7 @@ class NerfBranch(nn.Module):
                 sigma = self._evaluate(field, sphere, bi[sl] * n + ni[sl], p_cam[bi[sl], ni[sl], pi[sl]])
                 occ = density_to_occupancy(sigma, s).to(dtype)
                 out.scatter_reduce_(0, bi[sl] * num + flat[pi[sl]], occ, reduce="amax", include_self=True)
-        return out.reshape(b, *grid.shape)
+        return out.reshape(b, *grid.shape)  # (B·V,) -> (B, X, Y, Z)
 
     # ------------------------------------------------------------------------------ ImplicitBranch
     def forward(self, level: int, features: Tensor, views: CameraViews, grid: VoxelGrid,
@@ -417,16 +407,15 @@ class NerfBranch(nn.Module):
         if level not in self.level_ids:
             raise ValueError(f"NerfBranch: serves model levels {self.level_ids}, got level {level}")
         idx = self.level_ids.index(level)
-        sphere = self.build_sphere(features, views.cam2img, views.image_hw)
+        sphere = self.build_sphere(features, views)
         diagnostics = loss = None
         if targets is not None:
             diagnostics = self.forward_level(
-                idx, features, views.cam2img, views.grid2cam, views.image_hw, targets.depth,
+                idx, features, views, targets.depth,
                 guide=None if guide is None else guide.occupied, guide_grid=None if guide is None else guide.grid,
                 grid=grid, bce_labels=targets.labels, sphere=sphere, rays_per_camera=targets.ray_budget)
             if self.training:
                 loss = self.loss(diagnostics, features.shape[0])
         with torch.no_grad():
-            occupancy = self.propose(idx, features, views.cam2img, views.grid2cam, views.image_hw, grid,
-                                     sphere=sphere).float()
+            occupancy = self.propose(idx, features, views, grid, sphere=sphere).float()
         return BranchOutput(occupancy, loss, diagnostics)

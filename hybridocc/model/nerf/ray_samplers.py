@@ -151,7 +151,7 @@ class ProbabilisticRaySampler(nn.Module):
         init = ps.initial_means(rays.num_rays, rays.near, rays.far, dirs.device, dirs.dtype)  # (R, G)
         feat, pe = rays.inputs(init)  # (R·G, F), (R·G, P)
         offsets = self.heads[rays.field_index](feat, pe)  # (R·G, 2)
-        means, stds = ps.gaussians(init, offsets.reshape(rays.num_rays, ps.num_gaussians, 2))
+        means, stds = ps.gaussians(init, offsets.reshape(rays.num_rays, ps.num_gaussians, 2))  # (R·G, 2) -> (R, G, 2)
         t = ps.sample(means, stds, rays.near, rays.far, rays.jitter, rays.generator)
         return RaySamples(t, rays.density(t), means, stds)
 

@@ -112,7 +112,7 @@ def lookup_occupancy(points: Tensor, guide: Tensor, grid: VoxelGrid, ray_batch: 
         raise ValueError(f"lookup_occupancy: ray_batch must be ({points.shape[0]},), got {tuple(ray_batch.shape)}")
     index, inside = grid.point_to_index(points)
     flat = grid.flatten(index)  # (R, K)
-    occ = guide.reshape(guide.shape[0], -1)[ray_batch.unsqueeze(1).expand_as(flat), flat]
+    occ = guide.reshape(guide.shape[0], -1)[ray_batch.unsqueeze(1).expand_as(flat), flat]  # (B, V)[(R, K), (R, K)]
     return occ & inside
 
 
@@ -313,7 +313,7 @@ class ProbabilisticSampler:
         else:
             q = (torch.arange(p, device=means.device, dtype=means.dtype) + 0.5) / p
             z = torch.special.ndtri(q).expand(r, g, p)
-        gauss = (means.detach().unsqueeze(-1) + stds.detach().unsqueeze(-1) * z).reshape(r, g * p)
+        gauss = (means.detach().unsqueeze(-1) + stds.detach().unsqueeze(-1) * z).reshape(r, g * p)  # (R, G, P) -> (R, G·P)
         uni = uniform_depths(r, self.num_uniform, near, far, jitter, generator, means.device, means.dtype)
         t = torch.cat([uni, gauss.clamp(float(near), float(far))], dim=1)
         return t.sort(dim=1).values.detach()

@@ -35,7 +35,7 @@ _OUTSIDE = -4.0  # normalised grid_sample coordinate far outside [-1, 1]: zero p
 
 @functools.lru_cache(maxsize=256)
 def _mapping(k: tuple[float, ...], image_hw: tuple[int, int], margin_deg: tuple[float, float]) -> SphericalMapping:
-    return SphericalMapping.from_intrinsics(np.asarray(k, dtype=np.float64).reshape(3, 3), image_hw, margin_deg)
+    return SphericalMapping.from_intrinsics(np.asarray(k, dtype=np.float64).reshape(3, 3), image_hw, margin_deg)  # 9 -> (3, 3)
 
 
 @functools.lru_cache(maxsize=256)
@@ -93,7 +93,7 @@ class SphericalFeatures:
         if img_h < 1 or img_w < 1:
             raise ValueError(f"SphericalFeatures: bad image_hw {image_hw}")
         margin = (float(margin_deg[0]), float(margin_deg[1]))
-        k_all = cam2img[..., :3, :3].detach().to("cpu", torch.float64).reshape(b * n, 9).numpy()
+        k_all = cam2img[..., :3, :3].detach().to("cpu", torch.float64).reshape(b * n, 9).numpy()  # (B, N, 3, 3) -> (B·N, 9)
         mappings = [_mapping(tuple(float(x) for x in row), (img_h, img_w), margin) for row in k_all]
         if sphere_hw is None:
             sv = max((m.v_range[1] - m.v_range[0]) / (m.v_range[1] - m.v_range[0] - 2 * margin[0]) for m in mappings)
@@ -115,7 +115,7 @@ class SphericalFeatures:
             feats = feats.float()
         device, dtype = feats.device, feats.dtype
         dirs = torch.stack([_directions(m, (hs, ws)) for m in mappings]).to(device)  # (BN, Hs, Ws, 3) f64
-        k = cam2img[..., :3, :3].reshape(b * n, 3, 3).to(device, torch.float64)
+        k = cam2img[..., :3, :3].reshape(b * n, 3, 3).to(device, torch.float64)  # (B, N, 3, 3) -> (B·N, 3, 3)
         pix = torch.einsum("cij,cyxj->cyxi", k, dirs)
         depth = pix[..., 2]
         ok = depth > 1e-9
@@ -124,11 +124,12 @@ class SphericalFeatures:
         valid = ok & (u >= 0) & (u <= img_w) & (v >= 0) & (v <= img_h)
         grid = torch.stack([2.0 * u / img_w - 1.0, 2.0 * v / img_h - 1.0], dim=-1)
         grid = torch.where(ok.unsqueeze(-1), grid, torch.full_like(grid, _OUTSIDE)).to(dtype)
+        # (B, N, C, h, w) -> (B·N, C, h, w), sampled at (B·N, Hs, Ws, 2) -> (B·N, C, Hs, Ws)
         sampled = F.grid_sample(feats.reshape(b * n, c, h, w), grid, mode="bilinear", padding_mode="zeros", align_corners=False)
         validity = valid.to(dtype).unsqueeze(1)  # (BN, 1, Hs, Ws)
-        maps = torch.cat([sampled * validity, validity], dim=1).reshape(b, n, c + 1, hs, ws)
-        h_range = torch.tensor([m.h_range for m in mappings], dtype=torch.float32, device=device).reshape(b, n, 2)
-        v_range = torch.tensor([m.v_range for m in mappings], dtype=torch.float32, device=device).reshape(b, n, 2)
+        maps = torch.cat([sampled * validity, validity], dim=1).reshape(b, n, c + 1, hs, ws)  # (B·N, C+1, Hs, Ws) -> (B, N, C+1, Hs, Ws)
+        h_range = torch.tensor([m.h_range for m in mappings], dtype=torch.float32, device=device).reshape(b, n, 2)  # (B·N, 2) -> (B, N, 2)
+        v_range = torch.tensor([m.v_range for m in mappings], dtype=torch.float32, device=device).reshape(b, n, 2)  # (B·N, 2) -> (B, N, 2)
         return cls(maps=maps, h_range=h_range, v_range=v_range)
 
     # ------------------------------------------------------------------------- properties
@@ -136,7 +137,7 @@ class SphericalFeatures:
     def table(self) -> Tensor:
         """Channels-last copy of the maps for gathers: (B * N * Hs * Ws, C + 1), built once."""
         b, n, cc, hs, ws = self.maps.shape
-        return self.maps.permute(0, 1, 3, 4, 2).reshape(b * n * hs * ws, cc)
+        return self.maps.permute(0, 1, 3, 4, 2).reshape(b * n * hs * ws, cc)  # (B, N, C', Hs, Ws) -> (B·N·Hs·Ws, C')
 
     @property
     def num_channels(self) -> int:
@@ -172,7 +173,7 @@ class SphericalFeatures:
             raise ValueError(
                 f"SphericalFeatures: need camera (M,) and points (M, 3), got {tuple(camera.shape)}, {tuple(points.shape)}"
             )
-        return self._unit(points, self.h_range.reshape(b * n, 2)[camera], self.v_range.reshape(b * n, 2)[camera])
+        return self._unit(points, self.h_range.reshape(b * n, 2)[camera], self.v_range.reshape(b * n, 2)[camera])  # (B, N, 2) -> (B·N, 2) -> (P, 2)
 
     # ----------------------------------------------------------------------------- lookup
     def lookup(self, points: Tensor) -> tuple[Tensor, Tensor]:
@@ -182,10 +183,10 @@ class SphericalFeatures:
         camera or outside the extended field of view get zeros and inside = False."""
         uv, inside = self.to_unit(points)
         b, n, cc, hs, ws = self.maps.shape
-        grid = (2.0 * uv - 1.0).to(self.maps.dtype).reshape(b * n, 1, -1, 2)
-        maps = self.maps.reshape(b * n, cc, hs, ws)
+        grid = (2.0 * uv - 1.0).to(self.maps.dtype).reshape(b * n, 1, -1, 2)  # (B, N, P, 2) -> (B·N, 1, P, 2)
+        maps = self.maps.reshape(b * n, cc, hs, ws)  # (B, N, C', Hs, Ws) -> (B·N, C', Hs, Ws)
         out = F.grid_sample(maps, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-        out = out.reshape(b, n, cc, -1).permute(0, 1, 3, 2)
+        out = out.reshape(b, n, cc, -1).permute(0, 1, 3, 2)  # (B·N, C', 1, P) -> (B, N, C', P) -> (B, N, P, C')
         return out * inside.unsqueeze(-1).to(out.dtype), inside
 
     def lookup_flat(self, camera: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:

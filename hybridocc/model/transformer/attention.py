@@ -40,8 +40,9 @@ class MSDeformableAttention3D(nn.Module):
         spatial_shapes (num_levels, 2) -> (G, L, C)."""
         g, lq, _ = query.shape
         m, nl, p = self.num_heads, self.num_levels, self.num_points
-        v = self.value_proj(value).view(g, value.shape[1], m, self.dim // m)
-        offsets = self.sampling_offsets(query).view(g, lq, m, nl, p, 2)
+        v = self.value_proj(value).view(g, value.shape[1], m, self.dim // m)  # (G, S, D) -> (G, S, M, D/M)
+        offsets = self.sampling_offsets(query).view(g, lq, m, nl, p, 2)  # (G, Lq, M·L·P·2) -> (G, Lq, M, L, P, 2)
+        # (G, Lq, M·L·P) -> (G, Lq, M, L·P), softmax over levels x points -> (G, Lq, M, L, P)
         weights = self.attention_weights(query).view(g, lq, m, nl * p).softmax(-1).view(g, lq, m, nl, p)
         normaliser = torch.stack([spatial_shapes[:, 1], spatial_shapes[:, 0]], -1).to(offsets.dtype)
         locations = reference[:, :, None, None, None, :] + offsets / normaliser[None, None, None, :, None, :]
@@ -96,7 +97,7 @@ class SpatialCrossAttention(nn.Module):
             q_in = query[padded] * pad_mask.unsqueeze(-1)  # (G, L, C)
             ref = ref_uv.new_zeros(padded.shape + (2,))
             ref[group, slot] = ref_uv[q_idx, cam]
-            attn = self.deform(q_in, ref, value.reshape(batch_size * n, *value.shape[2:]), spatial_shapes)
+            attn = self.deform(q_in, ref, value.reshape(batch_size * n, *value.shape[2:]), spatial_shapes)  # (B, N, S, C) -> (B·N, S, C)
             # mean over the cameras that see each query (its visible pairs); unseen queries stay 0
             out = scatter_mean(attn[group, slot].to(out.dtype), q_idx, m)
         return self.dropout(self.output_proj(out)) + query
@@ -116,7 +117,7 @@ def project_queries(centers: Tensor, query_batch: Tensor, views: CameraViews):
 def flatten_levels(feats: list[Tensor]) -> tuple[Tensor, Tensor]:
     """feats: list of (B, N, C, H_l, W_l) -> (value (B, N, S, C), spatial_shapes (L, 2) long)."""
     shapes = torch.tensor([f.shape[-2:] for f in feats], dtype=torch.long, device=feats[0].device)
-    value = torch.cat([f.flatten(3).transpose(2, 3) for f in feats], dim=2)
+    value = torch.cat([f.flatten(3).transpose(2, 3) for f in feats], dim=2)  # (B, N, C, H_l·W_l) -> (B, N, H_l·W_l, C) -> (B, N, S, C)
     return value, shapes
 
 

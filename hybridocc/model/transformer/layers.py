@@ -34,8 +34,8 @@ class DenseConvBlock(nn.Module):
     def forward(self, x: Tensor, qs: QuerySet) -> Tensor:
         """x (B*X*Y*Z, C) in dense order -> same shape."""
         b, (gx, gy, gz), c = qs.batch_size, qs.grid.shape, x.shape[1]
-        vol = x.view(b, gx, gy, gz, c).permute(0, 4, 1, 2, 3)
-        out = self.net(vol).permute(0, 2, 3, 4, 1).reshape(-1, c)
+        vol = x.view(b, gx, gy, gz, c).permute(0, 4, 1, 2, 3)  # (B·X·Y·Z, C) -> (B, X, Y, Z, C) -> (B, C, X, Y, Z)
+        out = self.net(vol).permute(0, 2, 3, 4, 1).reshape(-1, c)  # (B, C, X, Y, Z) -> (B, X, Y, Z, C) -> (B·X·Y·Z, C)
         return x + out
 
 

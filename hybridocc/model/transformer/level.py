@@ -56,7 +56,7 @@ class TransformerLevel(nn.Module):
     def value(self, feats: Tensor) -> tuple[Tensor, Tensor]:
         """feats (B, N, C_in, h, w) -> value (B, N, h*w, dim) with camera embeddings, spatial_shapes (1, 2)."""
         b, n = feats.shape[:2]
-        x = self.transfer(feats.flatten(0, 1)).unflatten(0, (b, n))
+        x = self.transfer(feats.flatten(0, 1)).unflatten(0, (b, n))  # (B, N, C, h, w) -> (B·N, ...) -> (B, N, D, h, w)
         value, shapes = flatten_levels([x])
         return value + self.cams_embed[:n, None, :], shapes
 

@@ -42,7 +42,7 @@ class QuerySet:
 
     def flat(self) -> Tensor:
         """(M,) flat voxel index within the level grid."""
-        return self.grid.flatten(self.index)
+        return self.grid.flatten(self.index)  # (M, 3) voxel index -> (M,) flat index
 
     def centers(self) -> Tensor:
         """(M, 3) voxel centres in metres."""
@@ -101,12 +101,12 @@ def cap_mask(mask: Tensor, score: Tensor, max_count: int) -> Tensor:
     if max_count <= 0:
         return mask
     b = mask.shape[0]
-    flat = mask.reshape(b, -1)
+    flat = mask.reshape(b, -1)  # (B, X, Y, Z) -> (B, V)
     counts = flat.sum(1)
     if int(counts.max()) <= max_count:
         return mask
-    s = torch.where(flat, score.reshape(b, -1).float(), torch.full_like(score.reshape(b, -1).float(), -1.0))
+    s = torch.where(flat, score.reshape(b, -1).float(), torch.full_like(score.reshape(b, -1).float(), -1.0))  # (B, V)
     top = s.topk(max_count, dim=1).indices
     keep = torch.zeros_like(flat)
     keep.scatter_(1, top, True)
-    return (keep & flat).reshape(mask.shape)
+    return (keep & flat).reshape(mask.shape)  # (B, V) -> (B, X, Y, Z)

@@ -51,7 +51,7 @@ class SurroundOccVolume(nn.Module):
             qs = QuerySet.dense(self.grids[i], b, feats[i].device)
             q, _ = enc(feats[i], qs, views)
             x, y, z = self.grids[i].shape
-            volumes.append(q.view(b, x, y, z, -1).permute(0, 4, 1, 2, 3))
+            volumes.append(q.view(b, x, y, z, -1).permute(0, 4, 1, 2, 3))  # (B·X·Y·Z, D) -> (B, X, Y, Z, D) -> (B, D, X, Y, Z)
         outs = []
         h = self.decoder[0](volumes[0])
         outs.append(self.heads[0](h))
