@@ -153,3 +153,122 @@ def test_pixel_transform_is_depth_independent() -> None:
         q = m @ np.array([10.0 * d, 100.0 * d, d, 1.0])
         assert (q[0] / q[2], q[1] / q[2]) == pytest.approx((40.0 - (0.5 * 10.0 - 3.0), 0.25 * 100.0 - 7.0))
         assert q[2] == pytest.approx(d) and q[3] == 1.0
+
+
+# ------------------------------------------------------------------------- FB-Occ resize + crop
+from hybridocc.data.augment import (  # noqa: E402
+    GridMask,
+    GridMaskParams,
+    grid_mask,
+    resize_image,
+    sample_grid_mask,
+    width_crop_geometry,
+)
+
+
+@pytest.mark.parametrize("flip", [False, True])
+def test_width_crop_keeps_aspect_and_moves_the_point_with_the_content(flip: bool) -> None:
+    """900x1600 -> 396x704 (x 0.44 on both axes) -> bottom 256 rows; a point keeps its content."""
+    assert width_crop_geometry((900, 1600), (256, 704)) == ((396, 704), (140, 0))
+    kk = np.array([[1266.4, 0.0, 816.3], [0.0, 1266.4, 491.5], [0.0, 0.0, 1.0]])
+    p_cam = np.array([2.0, 1.5, 12.0])
+    k4 = np.eye(4)
+    k4[:3, :3] = kk
+    u0, v0 = _project(k4, p_cam)
+    img = _white_square_image(u0, v0, half=14, hw=(900, 1600))
+    out = prepare_image(img, kk, resize_hw=(256, 704), resize_mode="width_crop", flip=flip)
+    assert out.input_hw == (256, 704) and out.content_hw == (256, 704)
+    m = out.cam2img @ np.linalg.inv(k4)  # the pixel transform
+    assert abs(m[0, 0]) == pytest.approx(0.44) and m[1, 1] == pytest.approx(0.44)  # aspect kept
+    u1, v1 = _project(out.cam2img, p_cam)
+    u_exp = 0.44 * u0
+    assert (u1, v1) == pytest.approx((704 - u_exp if flip else u_exp, 0.44 * v0 - 140), abs=1e-9)
+    cu, cv = _centroid(out.image)
+    assert (cu, cv) == pytest.approx((u1, v1), abs=0.5)
+    # the pixels are the bottom rows of the aspect-preserving resize
+    ref = resize_image(img, (396, 704))[140:]
+    if flip:
+        ref = ref[:, ::-1]
+    assert torch.equal(out.image, torch.from_numpy(np.ascontiguousarray(ref.transpose(2, 0, 1))).float())
+    stretched = prepare_image(img, kk, resize_hw=(256, 704))
+    ms = stretched.cam2img @ np.linalg.inv(k4)
+    assert ms[1, 1] == pytest.approx(256 / 900) and ms[0, 0] == pytest.approx(0.44)  # the old squash
+    with pytest.raises(ValueError, match="width_crop"):
+        prepare_image(img, kk, resize_hw=(500, 704), resize_mode="width_crop")
+    with pytest.raises(ValueError, match="resize_mode"):
+        prepare_image(img, kk, resize_hw=(256, 704), resize_mode="squash")
+
+
+# ----------------------------------------------------------------------------------- GridMask
+def _grid_mask_reference(h: int, w: int, p: GridMaskParams, use_h=True, use_w=True, mode=1) -> np.ndarray:
+    """Written from SurroundOcc's GridMask.forward, loop by loop (rotate=1: no rotation; offset=False)."""
+    hh, ww = int(1.5 * h), int(1.5 * w)
+    mask = np.ones((hh, ww), np.float32)
+    if use_h:
+        for i in range(hh // p.d):
+            s = p.d * i + p.st_h
+            mask[s : min(s + p.l, hh), :] = 0
+    if use_w:
+        for i in range(ww // p.d):
+            s = p.d * i + p.st_w
+            mask[:, s : min(s + p.l, ww)] = 0
+    mask = mask[(hh - h) // 2 : (hh - h) // 2 + h, (ww - w) // 2 : (ww - w) // 2 + w]
+    return 1 - mask if mode == 1 else mask
+
+
+def test_grid_mask_matches_surroundocc_reference() -> None:
+    g = torch.Generator().manual_seed(0)
+    for h, w in ((96, 160), (31, 57), (928, 1600)):
+        for _ in range(6 if h < 900 else 2):
+            p = sample_grid_mask(h, generator=g)
+            assert 2 <= p.d < h and p.l == min(max(int(p.d * 0.5 + 0.5), 1), p.d - 1) and 0 <= p.st_h < p.d
+            for use_h, use_w, mode in ((True, True, 1), (True, False, 0), (False, True, 1)):
+                ours = grid_mask(h, w, p, use_h, use_w, mode).numpy()
+                assert ours.shape == (h, w)
+                np.testing.assert_array_equal(ours, _grid_mask_reference(h, w, p, use_h, use_w, mode))
+    # mode 1 keeps the stripes and zeroes the (d - l)^2 cells: about a quarter of the pixels
+    zeros = [1 - float(grid_mask(928, 1600, sample_grid_mask(928, generator=g)).mean()) for _ in range(40)]
+    assert 0.15 < float(np.mean(zeros)) < 0.35
+
+
+def test_grid_mask_module_train_only_and_probability() -> None:
+    torch.manual_seed(0)
+    x = torch.randn(4, 3, 40, 64) + 5
+    gm = GridMask(prob=1.0)
+    y = gm(x)
+    assert gm.last_params is not None
+    mask = grid_mask(40, 64, gm.last_params)
+    assert torch.equal(y, x * mask)  # one mask for every image and channel of the batch
+    assert 0 < int((y == 0).sum()) < y.numel()
+    gm.eval()
+    assert gm(x) is x and gm.last_params is None
+    half = GridMask(prob=0.7).train()
+    hits = 0
+    for _ in range(300):
+        half(x)
+        hits += half.last_params is not None
+    assert 0.6 < hits / 300 < 0.8
+    assert GridMask(prob=0.0)(x) is x
+    with pytest.raises(ValueError, match="GridMask"):
+        GridMask(prob=1.5)
+
+
+def test_encoder_applies_grid_mask_in_training_only() -> None:
+    from hybridocc.config import load_config
+    from hybridocc.model.build import build_encoder
+
+    cfg = load_config("nuscenes", overrides=["model.backbone.name=resnet18", "model.backbone.fpn_channels=8",
+                                              "data.grid_mask_prob=1.0"])
+    enc = build_encoder(cfg)
+    assert isinstance(enc.grid_mask, GridMask) and enc.grid_mask.prob == 1.0
+    x = torch.randn(1, 2, 3, 64, 64)
+    enc.train()
+    enc(x)
+    assert enc.grid_mask.last_params is not None
+    enc.eval()
+    with torch.no_grad():
+        enc(x)
+    assert enc.grid_mask.last_params is None
+    assert build_encoder(load_config("synthetic")).grid_mask is None  # the CPU demo keeps it off
+    assert load_config("nuscenes").data.grid_mask and load_config("surroundocc").data.grid_mask
+    assert not load_config("occ3d").data.grid_mask  # FB-Occ has none
