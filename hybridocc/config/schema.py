@@ -84,6 +84,14 @@ class DataConfig:
     """DataLoader worker processes."""
     max_samples: int = F(0, ge=0)
     """Use only the first N samples of each split (0 = all); for quick experiments."""
+    lidar_dims: int = F(0, ge=0, le=64)
+    """float32 features per point in the LiDAR .bin files (nuScenes .pcd.bin 5: x, y, z, intensity, ring;
+    KITTI velodyne 4: x, y, z, remission). 0 = the infos' ``num_pts_feats`` when they carry it, else the
+    dataset's own layout (5 nuScenes / synthetic, 4 SemanticKITTI). Never guessed from the file size: a
+    file whose size is not a multiple of 4 x lidar_dims bytes is an error naming it."""
+    fix_v1_lidar2cam: bool = False
+    """mmdet3d-v1 infos converted before mmdet3d PR #2110 store lidar2cam translations as -t instead of
+    -R^-1 t; such infos are refused on load unless this is true, which corrects them."""
 
 
 @dataclass(frozen=True)

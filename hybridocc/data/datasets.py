@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import os
 import re
+import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -27,15 +28,18 @@ from torch.utils.data import Dataset
 from hybridocc.data.augment import prepare_image, sample_photometric
 from hybridocc.data.batch import Sample, SampleMeta
 from hybridocc.data.formats import (
+    FormatError,
     SampleRecord,
     cam2_intrinsics,
+    check_intrinsics,
     ego2lidar_from_lidar2ego,
-    load_infos,
+    load_infos_with_metadata,
     occ3d_to_model,
     read_calib,
     read_image_rgb,
     read_label_volume,
     read_lidar_bin,
+    read_occ3d_annotations,
     read_occ3d_npz,
     read_surroundocc_npy,
     velo2cam2_matrix,
@@ -48,6 +52,25 @@ KITTI_VAL_SEQUENCES = ("08",)
 KITTI_CROP = (0, 0, 370, 1220)
 """(top, left, height, width): MonoScene's top-left 370 x 1220 crop of image_2."""
 KITTI_CAMERA = "CAM2"
+NUSCENES_LIDAR_DIMS = 5
+"""float32 features per point of a nuScenes ``.pcd.bin``: x, y, z, intensity, ring."""
+KITTI_LIDAR_DIMS = 4
+"""float32 features per point of a KITTI ``velodyne/*.bin``: x, y, z, remission."""
+
+_EMPTY_LIDAR_WARNED = False
+
+
+def _warn_empty_lidar(message: str) -> None:
+    """Warn about an empty LiDAR sweep once per process (the count travels in SampleMeta.num_lidar_points)."""
+    global _EMPTY_LIDAR_WARNED
+    if not _EMPTY_LIDAR_WARNED:
+        _EMPTY_LIDAR_WARNED = True
+        warnings.warn(f"{message} (warned once; count samples with SampleMeta.num_lidar_points == 0)", stacklevel=3)
+
+
+def count_empty_lidar(metas) -> int:
+    """Samples of a batch (``batch.meta``: list of SampleMeta) whose LiDAR sweep had no point."""
+    return sum(1 for m in metas if getattr(m, "num_lidar_points", -1) == 0)
 
 
 def sample_rng(seed: int, epoch: int, index: int) -> np.random.Generator:
@@ -131,6 +154,7 @@ class _CameraDataset(Dataset):
                 rgb = read_image_rgb(path)
             except FileNotFoundError as err:
                 raise FileNotFoundError(f"sample {token}, camera {name}: {err}") from None
+            check_intrinsics(k, f"{path}: sample {token}, camera {name}: the infos' K for this image", rgb.shape[:2])
             flip = bool(rng.random() < self.flip_prob) if self.flip_prob > 0 else False
             photo = sample_photometric(rng) if self.photometric_aug else None
             out = prepare_image(
@@ -151,17 +175,21 @@ class _CameraDataset(Dataset):
         return torch.stack(images), np.stack(mats), input_hw, content_hw, tuple(int(v) for v in originals[0])
 
     def _depth(self, token: str, lidar_path: str, num_features: int, lidar2img: np.ndarray,
-               input_hw: tuple[int, int], content_hw: tuple[int, int]) -> torch.Tensor:
+               input_hw: tuple[int, int], content_hw: tuple[int, int]) -> tuple[torch.Tensor, int]:
+        """-> depth maps (N, H, W), number of LiDAR points read (-1 when LiDAR is not loaded)."""
         n = lidar2img.shape[0]
         if not self.load_lidar:
-            return torch.zeros((n, *input_hw), dtype=torch.float32)
+            return torch.zeros((n, *input_hw), dtype=torch.float32), -1
         if not lidar_path:
             raise FileNotFoundError(f"sample {token}: the infos give no lidar_path (pass load_lidar=False to skip depth)")
         try:
             points = read_lidar_bin(lidar_path, num_features)
         except FileNotFoundError as err:
             raise FileNotFoundError(f"sample {token}: {err}") from None
-        return lidar_depth_maps(points, lidar2img, input_hw, self.depth_max, self.depth_min, valid_hw=content_hw)
+        if len(points) == 0 and self.train:
+            _warn_empty_lidar(f"{lidar_path}: sample {token} has an empty LiDAR sweep: no depth supervision for it")
+        depth = lidar_depth_maps(points, lidar2img, input_hw, self.depth_max, self.depth_min, valid_hw=content_hw)
+        return depth, int(len(points))
 
     def _check_labels(self, labels: np.ndarray, token: str, path: str) -> torch.Tensor:
         if tuple(labels.shape) != self.grid_shape:
@@ -210,8 +238,9 @@ class NuScenesOccDataset(_CameraDataset):
         flip_prob: float = 0.0,
         depth_min: float = 0.1,
         load_lidar: bool = True,
-        lidar_features: int = 5,
+        lidar_dims: int = 0,
         fix_v1_lidar2cam: bool = False,
+        grid_range: tuple[Sequence[float], Sequence[float]] | None = None,
         resize_mode: str = "stretch",
     ) -> None:
         super().__init__(
@@ -224,10 +253,17 @@ class NuScenesOccDataset(_CameraDataset):
         self.resize_mode = resize_mode
         self.info_path = str(info_path)
         self.occ_root = str(occ_root) if occ_root else ""
-        self.lidar_features = int(lidar_features)
-        records = load_infos(
-            info_path, str(data_root) if data_root else None, self.occ_root or None, fix_v1_lidar2cam=fix_v1_lidar2cam
-        )
+        if int(lidar_dims) < 0 or 0 < int(lidar_dims) < 3:
+            raise ValueError(f"lidar_dims: expected 0 (the infos' num_pts_feats, else 5) or >= 3, got {lidar_dims}")
+        self.lidar_dims = int(lidar_dims)
+        records, self.metadata = self._read_index(info_path, data_root, fix_v1_lidar2cam)
+        self._check_metadata_grid(grid_range)
+        for rec in records:
+            if self.lidar_dims and rec.lidar_dims and rec.lidar_dims != self.lidar_dims:
+                raise FormatError(
+                    f"{info_path}: sample {rec.token}: lidar_points.num_pts_feats = {rec.lidar_dims} but the config "
+                    f"has data.lidar_dims = {self.lidar_dims} float32 features per LiDAR point"
+                )
         if max_samples < 0:
             raise ValueError(f"max_samples: expected >= 0, got {max_samples}")
         if max_samples:
@@ -247,6 +283,41 @@ class NuScenesOccDataset(_CameraDataset):
 
     def __len__(self) -> int:
         return len(self.records)
+
+    def lidar_dims_of(self, rec: SampleRecord) -> int:
+        """float32 features per point of a record's LiDAR file: the config's, else the infos', else 5 (nuScenes)."""
+        return self.lidar_dims or rec.lidar_dims or NUSCENES_LIDAR_DIMS
+
+    def _check_metadata_grid(self, grid_range) -> None:
+        """Refuse a config grid that differs from the grid the infos' metadata says the GT was written on."""
+        meta = self.metadata.get("grid")
+        if not isinstance(meta, dict) or "shape" not in meta:
+            return
+        try:
+            shape = tuple(int(v) for v in meta["shape"])
+            lo = tuple(float(v) for v in meta.get("lo", ()))
+            hi = tuple(float(v) for v in meta.get("hi", ()))
+        except (TypeError, ValueError):
+            raise FormatError(f"{self.info_path}: metadata 'grid' must hold numeric lo, hi, shape, got {meta!r}") from None
+        wrong = shape != self.grid_shape
+        if grid_range is not None and len(lo) == 3 and len(hi) == 3:
+            cfg_lo, cfg_hi = (tuple(float(v) for v in x) for x in grid_range)
+            wrong = wrong or not (np.allclose(lo, cfg_lo, atol=1e-4) and np.allclose(hi, cfg_hi, atol=1e-4))
+        else:
+            cfg_lo = cfg_hi = None
+        if wrong:
+            got = f"shape {list(self.grid_shape)}" + ("" if cfg_lo is None else f", lo {list(cfg_lo)}, hi {list(cfg_hi)}")
+            raise FormatError(
+                f"{self.info_path}: the infos' metadata says the GT grid is shape {list(shape)}, lo {list(lo)}, "
+                f"hi {list(hi)}, but the config grid is {got}: set data.grid to the dataset's grid "
+                f"(e.g. --set data.grid.shape={list(shape)})"
+            )
+
+    def _read_index(self, info_path, data_root, fix_v1_lidar2cam: bool) -> tuple[list[SampleRecord], dict]:
+        """The sample index -> (records, metadata): an infos pkl (legacy or mmdet3d v1)."""
+        return load_infos_with_metadata(
+            info_path, str(data_root) if data_root else None, self.occ_root or None, fix_v1_lidar2cam=fix_v1_lidar2cam
+        )
 
     def gt_path(self, rec: SampleRecord) -> str:
         """The GT file of a record: its occ_path, else derived from occ_root and the LiDAR file name."""
@@ -292,7 +363,8 @@ class NuScenesOccDataset(_CameraDataset):
         )
         lidar2cam = np.stack([c.lidar2cam for c in cams])  # LiDAR -> camera
         lidar2img_lidar = cam2img @ lidar2cam
-        depth = self._depth(rec.token, rec.lidar_path, self.lidar_features, lidar2img_lidar, input_hw, content_hw)
+        depth, num_points = self._depth(rec.token, rec.lidar_path, self.lidar_dims_of(rec), lidar2img_lidar,
+                                        input_hw, content_hw)
         grid2cam = lidar2cam @ self._grid_from_lidar(rec)
         return Sample(
             images=images,
@@ -309,6 +381,7 @@ class NuScenesOccDataset(_CameraDataset):
                 occ_path=occ_path,
                 camera_names=list(self.cameras),
                 original_hw=original_hw,
+                num_lidar_points=num_points,
             ),
         )
 
@@ -320,6 +393,9 @@ class Occ3DDataset(NuScenesOccDataset):
     ``mask_camera`` is returned. The Sample's grid2cam / grid2img map EGO points
     (``lidar2cam @ ego2lidar``); the depth maps come from LiDAR-frame points and matrices.
     The GT path is the record's occ_path (Occ3D infos: ``occ_gt_path``), resolved against occ_root.
+    info_path may also be the Occ3D release's own ``annotations.json`` (scenes of ``split``; GT
+    ``gts/<scene>/<token>/labels.npz``; :func:`~hybridocc.data.formats.occ3d.read_occ3d_annotations`). It has
+    no LiDAR, so it needs ``load_lidar=False`` (no depth supervision: NeRF branch off) or an infos pkl.
     train_mask_camera (training only): voxels outside ``mask_camera`` get the ignore label 255 in
     ``voxels``, so no loss is taken there (FB-Occ ``LoadOccupancy(ignore_nonvisible=True)``); evaluation
     targets keep every label and the metric applies the mask.
@@ -347,19 +423,33 @@ class Occ3DDataset(NuScenesOccDataset):
         seed: int = 0,
         load_gt: bool = True,
         train_mask_camera: bool = True,
+        split: str = "",
         **kwargs,
     ) -> None:
+        self.split = split or ("train" if train else "val")
         super().__init__(
             info_path, data_root, grid_shape, num_classes, cameras, image_hw, pad_divisor, mean, std, to_rgb,
             photometric_aug, depth_max, train, occ_root, max_samples, seed, load_gt, **kwargs,
         )
         self.train_mask_camera = bool(train_mask_camera)
+        if self.load_lidar and any(not rec.lidar_path for rec in self.records):
+            raise ValueError(
+                f"{info_path}: the Occ3D annotations.json index has no LiDAR sweeps, which depth supervision needs; "
+                "use a BEVDet-style infos pkl (lidar_path + lidar2ego) or train without the NeRF branch "
+                "(--set model.nerf.enabled=false)"
+            )
         for rec in self.records:
             if rec.lidar2ego is None:
                 raise ValueError(
                     f"{info_path}: sample {rec.token} has no lidar2ego (legacy: lidar2ego_translation/rotation, "
                     "v1: lidar_points.lidar2ego), needed for the ego-frame Occ3D grid"
                 )
+
+    def _read_index(self, info_path, data_root, fix_v1_lidar2cam: bool) -> tuple[list[SampleRecord], dict]:
+        """An infos pkl, or the Occ3D release's annotations.json (``.json``: the scenes of ``self.split``)."""
+        if str(info_path).endswith(".json"):
+            return read_occ3d_annotations(info_path, self.split, data_root or None), {}
+        return super()._read_index(info_path, data_root, fix_v1_lidar2cam)
 
     def gt_path(self, rec: SampleRecord) -> str:
         return rec.occ_path
@@ -436,12 +526,16 @@ class SemanticKittiDataset(_CameraDataset):
         load_gt: bool = True,
         load_lidar: bool = True,
         calib_path: str | os.PathLike | Mapping[str, str | os.PathLike] | None = None,
+        lidar_dims: int = 0,
     ) -> None:
         super().__init__(
             grid_shape=grid_shape, num_classes=num_classes, image_hw=image_hw, crop=crop, pad_divisor=pad_divisor,
             mean=mean, std=std, to_rgb=to_rgb, photometric_aug=photometric_aug, flip_prob=flip_prob,
             depth_max=depth_max, depth_min=depth_min, train=train, seed=seed, load_gt=load_gt, load_lidar=load_lidar,
         )
+        if int(lidar_dims) < 0 or 0 < int(lidar_dims) < 3:
+            raise ValueError(f"lidar_dims: expected 0 (KITTI's 4) or >= 3, got {lidar_dims}")
+        self.lidar_dims = int(lidar_dims) or KITTI_LIDAR_DIMS
         base = Path(root)
         seq_root = base / "sequences" if (base / "sequences").is_dir() else base
         if not seq_root.is_dir():
@@ -510,7 +604,7 @@ class SemanticKittiDataset(_CameraDataset):
         )
         lidar2cam = velo2cam[None]
         lidar2img = cam2img @ lidar2cam
-        depth = self._depth(token, lidar_path, 4, lidar2img, input_hw, content_hw)
+        depth, num_points = self._depth(token, lidar_path, self.lidar_dims, lidar2img, input_hw, content_hw)
         return Sample(
             images=images,
             grid2img=torch.from_numpy(lidar2img).float(),
@@ -526,6 +620,7 @@ class SemanticKittiDataset(_CameraDataset):
                 occ_path=occ_path,
                 camera_names=[KITTI_CAMERA],
                 original_hw=original_hw,
+                num_lidar_points=num_points,
             ),
         )
 
@@ -552,6 +647,7 @@ def build_dataset(cfg, split: str, root: str | None = None, load_gt: bool = True
     if split not in ("train", "val"):
         raise ValueError(f"split: expected 'train' or 'val', got {split!r}")
     d = cfg.data
+    lidar_dims = int(getattr(d, "lidar_dims", 0))
     base = root if root else d.root
     if not base:
         raise ValueError("build_dataset: no dataset root (set data.root or pass root / --data)")
@@ -563,7 +659,7 @@ def build_dataset(cfg, split: str, root: str | None = None, load_gt: bool = True
     )
     if d.dataset == "semantickitti":
         seqs = KITTI_TRAIN_SEQUENCES if train else KITTI_VAL_SEQUENCES
-        return SemanticKittiDataset(base, seqs, **common)
+        return SemanticKittiDataset(base, seqs, lidar_dims=lidar_dims, **common)
     info = _under(base, d.train_info if train else d.val_info)
     if not info:
         raise ValueError(f"build_dataset: data.{split}_info is empty for dataset {d.dataset!r}")
@@ -572,5 +668,10 @@ def build_dataset(cfg, split: str, root: str | None = None, load_gt: bool = True
         raise ValueError(f"data.dataset: unknown dataset {d.dataset!r}")
     if d.dataset == "occ3d":
         common["train_mask_camera"] = bool(d.train_mask_camera)
+        common["split"] = split
+        if info.endswith(".json"):  # the Occ3D release index has no LiDAR: depth only feeds the NeRF branch
+            common["load_lidar"] = bool(cfg.model.nerf.enabled)
     common["resize_mode"] = d.image_resize
-    return cls(info, base, cameras=tuple(d.cameras), occ_root=_under(base, d.occ_root), **common)
+    return cls(info, base, cameras=tuple(d.cameras), occ_root=_under(base, d.occ_root), lidar_dims=lidar_dims,
+               fix_v1_lidar2cam=bool(getattr(d, "fix_v1_lidar2cam", False)),
+               grid_range=(tuple(d.grid.lo), tuple(d.grid.hi)), **common)

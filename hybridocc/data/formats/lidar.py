@@ -11,16 +11,24 @@ import numpy as np
 from hybridocc.data.formats._io import FormatError, atomic_write, require_file
 
 
+MAX_LIDAR_BYTES = 1 << 30
+"""Refuse LiDAR files above 1 GiB (a nuScenes sweep is ~0.7 MB, a KITTI scan ~2 MB): not a point file."""
+
+
 def read_lidar_bin(path: str | os.PathLike, num_features: int = 5) -> np.ndarray:
     """Read a raw float32 point file -> points (N, num_features) float32.
 
-    Raises FileNotFoundError if the file is absent, FormatError if its size is not a multiple of
-    4 * num_features bytes (wrong feature count or a truncated file).
+    The layout (``num_features``) is a fact of the dataset (config ``data.lidar_dims`` / the infos'
+    ``num_pts_feats``), never guessed from the size. Raises FileNotFoundError if the file is absent,
+    FormatError if its size is not a multiple of 4 * num_features bytes (wrong feature count or a
+    truncated file) or above :data:`MAX_LIDAR_BYTES`.
     """
     if num_features < 1:
         raise ValueError(f"num_features must be >= 1, got {num_features}")
     p = require_file(path, "LiDAR file")
     size = p.stat().st_size
+    if size > MAX_LIDAR_BYTES:
+        raise FormatError(f"{p}: LiDAR file of {size} B is larger than {MAX_LIDAR_BYTES} B: not a single sweep")
     row = 4 * num_features
     if size % row != 0:
         raise FormatError(

@@ -99,5 +99,7 @@ def _load(fh: io.BufferedIOBase, source: str) -> Any:
 def safe_load_pickle(path: str | os.PathLike) -> Any:
     """Load a pickle file allowing only builtins and numpy arrays/scalars (FileNotFoundError if absent)."""
     p = require_file(path, "pickle file")
+    if p.stat().st_size == 0:
+        raise FormatError(f"{p}: empty file (0 bytes), expected a pickle")
     with open(p, "rb") as fh:
         return _load(fh, str(p))

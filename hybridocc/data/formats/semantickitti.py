@@ -144,7 +144,11 @@ def read_calib(path: str | os.PathLike) -> KittiCalib:
     """
     p = require_file(path, "calibration file")
     entries: dict[str, np.ndarray] = {}
-    for lineno, line in enumerate(p.read_text().splitlines(), 1):
+    try:
+        text = p.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise FormatError(f"{p}: not a text calibration file (byte {err.start} is not UTF-8)") from None
+    for lineno, line in enumerate(text.splitlines(), 1):
         if not line.strip():
             continue
         key, sep, rest = line.partition(":")
