@@ -104,19 +104,19 @@ class HybridOcc(nn.Module):
         return backbone_param_names(self.encoder)
 
     def _run_branch(self, l: int, feats: Tensor, batch: OccBatch, guide: OccupancyGuide | None,
-                    diagnostics: bool, ray_budget: int | None):
+                    diagnose: tuple[int, ...], ray_budget: int | None):
         """The implicit branch at level l, or None where there is none."""
         if self.branch is None or l not in self.branch.level_ids:
             return None
         targets = None
-        if self.training or diagnostics:
+        if self.training or l in diagnose:
             targets = LevelTargets(None if batch.labels is None else batch.labels[l], batch.depth, ray_budget)
         return self.branch(l, feats, batch.views, self.grids[l], guide, targets)
 
-    def forward(self, batch: OccBatch, diagnostics: bool = False, ray_budget: int | None = None) -> HybridOccOutput:
-        """batch -> 4 LevelOutput. ``diagnostics``: also in eval mode, give the implicit branch the batch's
-        depth so it renders rays through its valid pixels (``ray_budget`` per camera; e.g. the demo's
-        depth panel reads ``levels[l].diagnostics``)."""
+    def forward(self, batch: OccBatch, diagnose: tuple[int, ...] = (), ray_budget: int | None = None) -> HybridOccOutput:
+        """batch -> 4 LevelOutput. ``diagnose``: levels at which, also in eval mode, the implicit branch gets
+        the batch's depth and renders rays through its valid pixels (``ray_budget`` per camera); e.g. the
+        demo's depth panel reads ``levels[-1].diagnostics``."""
         feats = self.encoder(batch.images)
         if len(feats) < len(self.grids):
             raise ValueError(f"encoder gave {len(feats)} feature levels, the model needs {len(self.grids)}")
@@ -137,7 +137,7 @@ class HybridOcc(nn.Module):
                 explicit = select_children(occupied, grid)
                 score = grid.upsample_mask(coarse)
                 branch = self._run_branch(l, feats[l], batch, OccupancyGuide(occupied, self.grids[l - 1]),
-                                          diagnostics, ray_budget)
+                                          diagnose, ray_budget)
                 implicit = torch.zeros_like(explicit) if branch is None else branch.occupancy >= self.threshold
                 if branch is not None:
                     score = torch.maximum(score, branch.occupancy)
@@ -147,7 +147,7 @@ class HybridOcc(nn.Module):
                                                                            qs.size, b * grid.num_voxels))
                 self._add_branch(level, branch)
             else:  # no-Transformer ablation: the branch alone, queries at V4 only
-                branch = self._run_branch(l, feats[l], batch, guide, diagnostics, ray_budget)
+                branch = self._run_branch(l, feats[l], batch, guide, diagnose, ray_budget)
                 level = LevelOutput()
                 out.levels.append(level)
                 if branch is None:

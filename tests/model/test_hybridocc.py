@@ -207,10 +207,11 @@ def test_diagnostics_render_rays_in_eval_mode():
     batch = tiny_batch(batch_size=1)
     with torch.no_grad():
         plain = model(batch)
-        probed = model(batch, diagnostics=True, ray_budget=5)
+        probed = model(batch, diagnose=(3,), ray_budget=5)
     assert all(lv.diagnostics is None and lv.branch_loss is None for lv in plain.levels)
     d = probed.levels[-1].diagnostics
-    assert probed.levels[0].diagnostics is None and d.num_rays == 2 * 5 and probed.levels[-1].branch_loss is None
+    assert [lv.diagnostics is None for lv in probed.levels[:3]] == [True, True, True]
+    assert d.num_rays == 2 * 5 and probed.levels[-1].branch_loss is None
     assert torch.equal(plain.labels(), probed.labels())
 
 
