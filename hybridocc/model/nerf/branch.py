@@ -39,7 +39,8 @@ from hybridocc.model.nerf.sampling import closest_mean_distance
 from hybridocc.model.nerf.spherical import SphericalFeatures
 from hybridocc.model.outputs import BranchOutput, LevelTargets, OccupancyGuide
 
-FIELDS = ("resnet", "tiny")
+FIELDS: dict[str, tuple[type[nn.Module], int, int]] = {"resnet": (ResnetField, 512, 3), "tiny": (TinyField, 64, 2)}
+"""Field name (``model.nerf.field``) -> (class, default width, default blocks)."""
 
 
 @dataclass
@@ -148,7 +149,7 @@ class NerfBranch(nn.Module):
     ) -> None:
         super().__init__()
         if field not in FIELDS:
-            raise ValueError(f"NerfBranch: field must be one of {FIELDS}, got {field!r}")
+            raise ValueError(f"NerfBranch: field must be one of {tuple(FIELDS)}, got {field!r}")
         if sampler not in SAMPLERS:
             raise ValueError(f"NerfBranch: sampler must be one of {tuple(SAMPLERS)}, got {sampler!r}")
         if feat_channels < 1 or levels < 1 or points_per_ray < 2 or rays_per_camera < 1:
@@ -175,11 +176,9 @@ class NerfBranch(nn.Module):
         self.pe = PositionalEncoding(pe_freqs, include_input=True, scale=float(pe_scale) if pe_scale else self.far)
         feat_dim, in_dim = self.feat_channels + 1, self.pe.out_dim  # +1: the sphere validity channel
         num_fields = 1 if shared_field else self.num_levels
-        if field == "resnet":
-            make = lambda: ResnetField(feat_dim, in_dim, width or 512, num_blocks or 3)  # noqa: E731
-        else:
-            make = lambda: TinyField(feat_dim, in_dim, width or 64, num_blocks or 2)  # noqa: E731
-        self.fields = nn.ModuleList(make() for _ in range(num_fields))
+        cls, default_width, default_blocks = FIELDS[field]
+        self.fields = nn.ModuleList(cls(feat_dim, in_dim, width or default_width, num_blocks or default_blocks)
+                                    for _ in range(num_fields))
 
         spec = SamplerSpec(self.points_per_ray, int(num_candidates), int(num_gaussians), float(gaussian_base_std),
                            float(gaussian_eps), feat_dim, in_dim, num_fields)
