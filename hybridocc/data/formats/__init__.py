@@ -28,6 +28,7 @@ from hybridocc.data.formats.occ3d import (
     Occ3DLabels,
     model_to_occ3d,
     occ3d_to_model,
+    read_occ3d_annotations,
     read_occ3d_npz,
     write_occ3d_npz,
 )
@@ -62,7 +63,7 @@ __all__ = [
     "CameraRecord", "SampleRecord", "ego2lidar_from_lidar2ego", "load_infos", "load_infos_with_metadata", "order_cameras", "pose_matrix",
     "quaternion_to_rotation", "rotation_to_quaternion", "write_legacy_infos",
     "OCC3D_FREE", "OCC3D_GRID_SHAPE", "OCC3D_NUM_CLASSES", "OCC3D_NUM_MODEL_CLASSES", "Occ3DLabels",
-    "model_to_occ3d", "occ3d_to_model", "read_occ3d_npz", "write_occ3d_npz",
+    "model_to_occ3d", "occ3d_to_model", "read_occ3d_annotations", "read_occ3d_npz", "write_occ3d_npz",
     "SafeUnpickler", "UnsafePickleError", "safe_load_pickle", "safe_loads",
     "LEARNING_MAP", "SEMANTICKITTI_GRID_SHAPE", "SEMANTICKITTI_NUM_CLASSES", "KittiCalib", "MissingCalibrationError",
     "cam2_intrinsics", "map_raw_labels", "read_calib", "read_label_volume", "read_packed_bits", "read_poses",

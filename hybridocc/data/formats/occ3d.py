@@ -164,3 +164,95 @@ def occ3d_to_model(semantics: np.ndarray) -> np.ndarray:
 def model_to_occ3d(labels: np.ndarray) -> np.ndarray:
     """Inverse of ``occ3d_to_model``: 0 -> 17 (free), 17 -> 0 (others), 1..16 kept, 255 kept."""
     return _apply(_TO_OCC3D, labels, "model_to_occ3d")
+
+
+# ------------------------------------------------------------------------ the release's own index
+OCC3D_SPLITS = ("train", "val", "test", "mini_train", "mini_val")
+
+
+def _ann_path(value, base_dirs: list[Path], where: str) -> str:
+    if not isinstance(value, str) or not value:
+        raise FormatError(f"{where}: expected a non-empty path string, got {value!r}")
+    p = Path(value)
+    if p.is_absolute():
+        return str(p)
+    for base in base_dirs:
+        if (base / p).exists():
+            return str(base / p)
+    return str(base_dirs[0] / p)
+
+
+def _has_pose(pose) -> bool:
+    return isinstance(pose, dict) and "translation" in pose and "rotation" in pose
+
+
+def read_occ3d_annotations(path: str | os.PathLike, split: str, data_root: str | os.PathLike | None = None):
+    """Occ3D-nuScenes release index ``annotations.json`` -> list of SampleRecord (frames in scene order).
+
+    Layout: ``{"train_split": [scene, ...], "val_split": [...], "scene_infos": {scene: {token: frame}}}``
+    with frame = ``{"timestamp", "ego_pose", "gt_path", "prev", "next", "camera_sensor": {CAM_*:
+    {"img_path", "intrinsic" (3x3), "extrinsic": {"translation", "rotation" (w, x, y, z)}, "ego_pose"}}}``;
+    camera extrinsics are camera -> ego (at the camera's time). Relative ``img_path`` / ``gt_path`` resolve
+    against the json's folder, then ``data_root``. The index has no LiDAR: records carry lidar_path '' and
+    lidar2ego = I, so their "lidar" frame IS the key-frame ego frame, the Occ3D grid frame:
+    lidar2cam = inv(cam2ego) inv(ego_cam2global) ego_key2global when the frame's and the camera's
+    ``ego_pose`` are both given (the ego moves between the key frame and each camera's exposure, as
+    BEVDet's sensor -> key-ego transform accounts for), else inv(cam2ego).
+    Frames of a scene follow the prev -> next chain when it is complete, else the file's order.
+    """
+    import json
+
+    from hybridocc.data.formats.nuscenes_infos import CameraRecord, SampleRecord, pose_matrix
+
+    p = require_file(path, "Occ3D annotations.json")
+    try:
+        with open(p, encoding="utf-8") as fh:
+            data = json.load(fh)
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise FormatError(f"{p}: not a readable JSON file ({err})") from err
+    if not isinstance(data, dict) or not isinstance(data.get("scene_infos"), dict):
+        raise FormatError(f"{p}: expected a JSON object with 'scene_infos' (the Occ3D annotations.json layout)")
+    key = f"{split}_split"
+    if split not in OCC3D_SPLITS or not isinstance(data.get(key), list):
+        have = sorted(k for k in data if k.endswith("_split"))
+        raise FormatError(f"{p}: no scene list {key!r} (split must be one of {OCC3D_SPLITS}; the file has {have})")
+    bases = [p.parent] + ([Path(data_root)] if data_root else [])
+    records = []
+    for scene in data[key]:
+        frames = data["scene_infos"].get(scene)
+        if not isinstance(frames, dict):
+            raise FormatError(f"{p}: scene {scene!r} of {key} has no entry in scene_infos")
+        order = list(frames)
+        first = [t for t, f in frames.items() if isinstance(f, dict) and not f.get("prev")]
+        if len(first) == 1:
+            chain, tok = [], first[0]
+            while tok in frames and tok not in chain:
+                chain.append(tok)
+                tok = frames[tok].get("next") or ""
+            if len(chain) == len(frames):
+                order = chain
+        for token in order:
+            frame = frames[token]
+            where = f"{p}: scene {scene}, frame {token}"
+            if not isinstance(frame, dict) or not isinstance(frame.get("camera_sensor"), dict):
+                raise FormatError(f"{where}: expected a frame object with 'camera_sensor'")
+            cams = []
+            for name, cam in frame["camera_sensor"].items():
+                cw = f"{where}, camera {name}"
+                try:
+                    ext = cam["extrinsic"]
+                    cam2ego = pose_matrix(ext["translation"], ext["rotation"], f"{cw} extrinsic")
+                    k = np.asarray(cam["intrinsic"], dtype=np.float64)
+                except (KeyError, TypeError, ValueError) as err:
+                    raise FormatError(f"{cw}: needs 'intrinsic' (3x3) and 'extrinsic' {{translation, rotation}} ({err})") from None
+                ego2cam = np.linalg.inv(cam2ego)
+                key_pose, cam_pose = frame.get("ego_pose"), cam.get("ego_pose")
+                if _has_pose(key_pose) and _has_pose(cam_pose):
+                    key2global = pose_matrix(key_pose["translation"], key_pose["rotation"], f"{where} ego_pose")
+                    cam_ego2global = pose_matrix(cam_pose["translation"], cam_pose["rotation"], f"{cw} ego_pose")
+                    ego2cam = ego2cam @ np.linalg.inv(cam_ego2global) @ key2global
+                cams.append(CameraRecord(name, _ann_path(cam.get("img_path"), bases, f"{cw} img_path"), k, ego2cam))
+            gt = _ann_path(frame.get("gt_path") or f"gts/{scene}/{token}/labels.npz", bases, f"{where} gt_path")
+            records.append(SampleRecord(token=str(token), lidar_path="", occ_path=gt, cameras=cams,
+                                        lidar2ego=np.eye(4), timestamp=float(frame.get("timestamp", 0)) / 1e6))
+    return records
