@@ -632,6 +632,8 @@ def test_pretrained_timm_asks_timm_for_its_weights(monkeypatch, capsys):
                                                          "model.backbone.fpn_channels=16"]))
     assert calls == [("resnet18", True)] and enc.load_report is None
     assert "timm's pretrained weights for resnet18" in capsys.readouterr().out
+    with pytest.raises(ValueError, match="style=pytorch"):  # the nuscenes preset is caffe-style
+        build_encoder(load_config("nuscenes", overrides=["model.backbone.pretrained=timm"]))
 
 
 def test_channels_last_under_bf16_matches_fp32():
