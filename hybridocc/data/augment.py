@@ -387,8 +387,11 @@ class GridMask(nn.Module):
                  mode: int = 1) -> None:
         super().__init__()
         if not 0.0 <= prob <= 1.0 or not 0.0 < ratio < 1.0 or mode not in (0, 1):
-            raise ValueError(f"GridMask: expected prob in [0, 1], ratio in (0, 1), mode 0/1; got {prob}, {ratio}, {mode}")
-        self.prob, self.ratio, self.use_h, self.use_w, self.mode = float(prob), float(ratio), bool(use_h), bool(use_w), int(mode)
+            raise ValueError(
+                f"GridMask: expected prob in [0, 1], ratio in (0, 1), mode 0/1; got {prob}, {ratio}, {mode}"
+            )
+        self.prob, self.ratio, self.mode = float(prob), float(ratio), int(mode)
+        self.use_h, self.use_w = bool(use_h), bool(use_w)
         self.last_params: GridMaskParams | None = None
         """The draw of the latest masked call (None when it was not masked)."""
 

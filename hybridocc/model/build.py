@@ -39,8 +39,9 @@ def build_encoder(cfg: Config) -> BackboneFPN:
         raise ValueError("model.backbone.pretrained=timm gives pytorch-style ImageNet weights (RGB, ImageNet mean/std) "
                          "but model.backbone.style is caffe: set model.backbone.style=pytorch and data.mean/std/to_rgb "
                          "to ImageNet's (as the occ3d preset does), or pass a caffe-style file such as FCOS3D's")
-    backbone = ImageBackbone(b.name, b.out_indices, b.frozen_stages, b.norm_eval, TIMM_PRETRAINED if from_timm else None,
-                             style=b.style, dcn_stages=b.dcn_stages, channels_last=b.channels_last)
+    backbone = ImageBackbone(b.name, b.out_indices, b.frozen_stages, b.norm_eval,
+                             TIMM_PRETRAINED if from_timm else None, style=b.style, dcn_stages=b.dcn_stages,
+                             channels_last=b.channels_last)
     fpn = FPN(backbone.channels, backbone.strides, b.fpn_channels, max(b.num_levels, len(backbone.channels)))
     grid_mask = GridMask(prob=d.grid_mask_prob) if d.grid_mask else None
     encoder = BackboneFPN(backbone, fpn, grid_mask)

@@ -59,7 +59,8 @@ def test_crop_keeps_aspect_and_matrices_follow(occ3d_info: Path) -> None:
     q0, q1 = native.grid2img[0].double() @ p, crop.grid2img[0].double() @ p
     u0, v0 = q0[0] / q0[2], q0[1] / q0[2]
     u1, v1 = q1[0] / q1[2], q1[1] / q1[2]
-    assert float(u1) == pytest.approx(0.44 * float(u0), abs=1e-2) and float(v1) == pytest.approx(0.44 * float(v0) - 140, abs=1e-2)
+    assert float(u1) == pytest.approx(0.44 * float(u0), abs=1e-2)
+    assert float(v1) == pytest.approx(0.44 * float(v0) - 140, abs=1e-2)
     # the preset wires it
     cfg = load_config("occ3d", overrides=[f"data.train_info={occ3d_info}", f"data.cameras=[{', '.join(CAMS)}]"])
     ds = build_dataset(cfg, "train", str(occ3d_info.parent))
@@ -102,6 +103,10 @@ def _cam2ego(cam: dict) -> np.ndarray:
     return np.asarray(cam["cam2ego"], dtype=np.float64)
 
 
+def _pose(m: np.ndarray) -> dict:
+    return {"translation": m[:3, 3].tolist(), "rotation": rotation_to_quaternion(m[:3, :3]).tolist()}
+
+
 def _write_annotations(root: Path, fixtures_dir: Path) -> tuple[Path, str, dict]:
     """A small annotations.json in the Occ3D release layout, built from the real key-frame: one train
     scene with two frames (listed next-first, so the prev/next chain decides the order), one val scene."""
@@ -121,9 +126,9 @@ def _write_annotations(root: Path, fixtures_dir: Path) -> tuple[Path, str, dict]
             "img_path": str(fixtures_dir / DEMO / c["img_path"]),
             "intrinsic": c["cam2img"],
             "extrinsic": {"translation": m[:3, 3].tolist(), "rotation": rotation_to_quaternion(m[:3, :3]).tolist()},
-            "ego_pose": {"translation": e_cam[:3, 3].tolist(), "rotation": rotation_to_quaternion(e_cam[:3, :3]).tolist()},
+            "ego_pose": _pose(e_cam),
         }
-    key_pose = {"translation": key2global[:3, 3].tolist(), "rotation": rotation_to_quaternion(key2global[:3, :3]).tolist()}
+    key_pose = _pose(key2global)
     second = "f" * 32
     frames = {
         second: {"timestamp": 1532402928147951, "camera_sensor": cams, "ego_pose": key_pose, "prev": token, "next": "",

@@ -628,7 +628,8 @@ def test_pretrained_timm_asks_timm_for_its_weights(monkeypatch, capsys):
     from hybridocc.config import load_config
     from hybridocc.model.build import build_encoder
 
-    enc = build_encoder(load_config("occ3d", overrides=["model.backbone.name=resnet18", "model.backbone.pretrained=timm",
+    enc = build_encoder(load_config("occ3d", overrides=["model.backbone.name=resnet18",
+                                                         "model.backbone.pretrained=timm",
                                                          "model.backbone.fpn_channels=16"]))
     assert calls == [("resnet18", True)] and enc.load_report is None
     assert "timm's pretrained weights for resnet18" in capsys.readouterr().out

@@ -244,7 +244,9 @@ def read_occ3d_annotations(path: str | os.PathLike, split: str, data_root: str |
                     cam2ego = pose_matrix(ext["translation"], ext["rotation"], f"{cw} extrinsic")
                     k = np.asarray(cam["intrinsic"], dtype=np.float64)
                 except (KeyError, TypeError, ValueError) as err:
-                    raise FormatError(f"{cw}: needs 'intrinsic' (3x3) and 'extrinsic' {{translation, rotation}} ({err})") from None
+                    raise FormatError(
+                        f"{cw}: needs 'intrinsic' (3x3) and 'extrinsic' {{translation, rotation}} ({err})"
+                    ) from None
                 ego2cam = np.linalg.inv(cam2ego)
                 key_pose, cam_pose = frame.get("ego_pose"), cam.get("ego_pose")
                 if _has_pose(key_pose) and _has_pose(cam_pose):
