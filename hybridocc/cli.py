@@ -90,6 +90,8 @@ def error_line(exc: BaseException) -> str:
     """One line for ``exc``: the message of our errors, the file and reason of an OSError, the original
     message of an exception re-raised from a DataLoader worker, else "Type: first line"."""
     text = str(exc)
+    if getattr(exc, "multiline", False):  # a report: one line per problem
+        return text
     unwrapped = _worker_error(text)
     if unwrapped is not None:
         return unwrapped
@@ -118,8 +120,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hybridocc", description="HybridOcc multi-camera 3D occupancy, in plain PyTorch.",
                                      formatter_class=argparse.RawDescriptionHelpFormatter,
                                      epilog="verbs:\n" + "\n".join(f"  {k:<10} {v}" for k, v in VERBS.items())
-                                     + "\n\nexit codes: 0 done, 1 error, 2 config error, 3 interrupted (train: continue with "
-                                       "--resume), 130 second Ctrl-C"
+                                     + "\n\nexit codes: 0 done, 1 error, 2 config error, 3 interrupted "
+                                       "(train: continue with --resume), 130 second Ctrl-C"
                                        "\nHYBRIDOCC_TRACEBACK=1 shows the traceback of an error")
     sub = parser.add_subparsers(dest="verb", metavar="VERB")
 
@@ -192,12 +194,16 @@ def main(argv: list[str] | None = None) -> int:
     if args.verb is None:
         parser.print_help()
         return 0
+    from contextlib import nullcontext
+
     from hybridocc.config import ConfigError
-    from hybridocc.engine.signals import Interrupted
+    from hybridocc.engine.signals import Interrupted, interrupt_on_signals
 
     try:
         _check_outputs(args)
-        return int(_dispatch(args) or 0)
+        # eval / predict stop at once on SIGTERM / SIGINT (start-up included), removing any temp file
+        with interrupt_on_signals() if args.verb in ("eval", "predict") else nullcontext():
+            return int(_dispatch(args) or 0)
     except ConfigError as exc:
         print(f"hybridocc {args.verb}: config error: {exc}", file=sys.stderr)
         return 2
@@ -257,13 +263,10 @@ def _dispatch(args) -> int:
         from hybridocc.engine.distributed import cleanup, init_distributed
         from hybridocc.engine.inference import evaluate_checkpoint
 
-        from hybridocc.engine.signals import interrupt_on_signals
-
         info = init_distributed()
         try:
-            with interrupt_on_signals():
-                result = evaluate_checkpoint(args.checkpoint, args.data, args.split, info, args.max_samples,
-                                             args.overrides, progress=not args.no_progress)
+            result = evaluate_checkpoint(args.checkpoint, args.data, args.split, info, args.max_samples,
+                                         args.overrides, progress=not args.no_progress)
         finally:
             cleanup()
         if info.is_main:
@@ -276,10 +279,7 @@ def _dispatch(args) -> int:
     if args.verb == "predict":
         from hybridocc.engine.inference import predict_infos
 
-        from hybridocc.engine.signals import interrupt_on_signals
-
-        with interrupt_on_signals():
-            result = predict_infos(args.checkpoint, args.info, args.out, args.data or None, png=not args.no_png)
+        result = predict_infos(args.checkpoint, args.info, args.out, args.data or None, png=not args.no_png)
         print(f"predict: wrote {result['num_samples']} predictions to {args.out}")
         _write_json(args.json, result)
         return 0

@@ -189,9 +189,12 @@ def load_config(
     """Defaults <- preset YAML <- config file YAML <- ``--set`` overrides, each checked strictly."""
     cfg = Config()
     if preset is not None:
+        if preset not in presets():  # a name, never a path: files go through --config
+            if re.fullmatch(r"[A-Za-z0-9_-]+", preset):
+                raise ConfigError(f"unknown preset '{preset}' (available: {', '.join(presets())})")
+            raise ConfigError(f"--preset {preset!r} is not a preset name (available: {', '.join(presets())}); "
+                              "give a YAML file with --config FILE")
         path = PRESET_DIR / f"{preset}.yaml"
-        if not path.is_file():
-            raise ConfigError(f"unknown preset '{preset}' (available: {', '.join(presets())})")
         cfg = _merge(cfg, _read_yaml(path), "", str(path))
     if config_file is not None:
         path = Path(config_file)

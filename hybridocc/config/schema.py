@@ -275,6 +275,9 @@ class TrainConfig:
     """torch.use_deterministic_algorithms (CPU exact-resume tests use it)."""
     threads: int = F(0, ge=0)
     """torch intra-op threads per process (0 = torch default)."""
+    check_samples: int = F(4, ge=0)
+    """Run the quick checks of ``hybridocc check-data`` on the first N training samples before training
+    starts and refuse to start on an error (0 = off)."""
 
 
 @dataclass(frozen=True)

@@ -65,7 +65,8 @@ def save_atomic(obj: dict, path: str | os.PathLike) -> None:
         with atomic_open(path, "wb") as fh:
             torch.save(obj, fh)
     except (OSError, RuntimeError) as exc:
-        raise CheckpointError(write_failure(path, exc).replace("cannot write the file", "cannot write the checkpoint")) from None
+        why = write_failure(path, exc).replace("cannot write the file", "cannot write the checkpoint")
+        raise CheckpointError(why) from None
 
 
 _GLOBAL_RE = re.compile(r"GLOBAL ([\w.]+)")

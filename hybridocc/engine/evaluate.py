@@ -45,24 +45,26 @@ def evaluate_model(model, dataset, cfg: Config, info: DistInfo | None = None, pr
         from tqdm import tqdm
 
         bar = tqdm(total=len(sampler), desc="eval", dynamic_ncols=True)
-    for batch in loader:
-        batch = batch.to(info.device)
-        output = model(batch)
-        if batch.voxels is not None:
-            pred = to_metric_labels(cfg, output.labels())
-            target = to_metric_labels(cfg, batch.voxels)
-            if cfg.eval.metric == "occ3d":
-                metric.update(pred, target, batch.mask_camera)
-            else:
-                metric.update(pred, target)
-        if on_batch is not None:
-            on_batch(batch, output)
+    try:
+        for batch in loader:
+            batch = batch.to(info.device)
+            output = model(batch)
+            if batch.voxels is not None:
+                pred = to_metric_labels(cfg, output.labels())
+                target = to_metric_labels(cfg, batch.voxels)
+                if cfg.eval.metric == "occ3d":
+                    metric.update(pred, target, batch.mask_camera)
+                else:
+                    metric.update(pred, target)
+            if on_batch is not None:
+                on_batch(batch, output)
+            if bar is not None:
+                bar.update(1)
+    finally:  # an error or an interrupt ends the bar's line: the message that follows gets its own
         if bar is not None:
-            bar.update(1)
-    if bar is not None:
-        bar.close()
+            bar.close()
+        model.train(was_training)
     metric.all_reduce()
-    model.train(was_training)
     result = metric.compute()
     result["num_samples"] = n
     return result

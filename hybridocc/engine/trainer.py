@@ -1,9 +1,16 @@
 """Training: AdamW + warm-up/cosine, clipping, bf16, accumulation, DDP, exact resume, failure handling.
 
-Run folder: config.yaml (resolved config; a folder holding another config is refused without --force),
-checkpoints/step_NNNNNNNN.pt (model, AdamW, RNG states of every rank, step/epoch/position in the epoch,
-counters; written atomically, the newest ``train.keep_last`` kept), log.jsonl (kind = train | val | resume),
-tb/ (TensorBoard).
+Run folder: .lock (an exclusive fcntl.flock held by rank 0 while a train runs: a second train there, with
+--resume or --force, is refused), config.yaml (resolved config, written once the run really starts: after
+the model, the datasets and the start-up data check are ready; a folder holding another config is refused
+without --force), checkpoints/step_NNNNNNNN.pt (model, AdamW, RNG states of every rank,
+step/epoch/position in the epoch, counters; written atomically, the newest ``train.keep_last`` kept),
+log.jsonl (kind = train | val | resume), tb/ (TensorBoard). A start that fails leaves a folder it created
+removed. ``--resume`` takes the newest checkpoint that reads and fits; a corrupt newer one is reported on
+stderr, renamed ``*.corrupt`` and skipped.
+
+Start-up data check: the quick subset of ``hybridocc check-data`` (:func:`hybridocc.data.check.check_dataset`)
+on the first ``train.check_samples`` training samples; errors refuse the start with one line each.
 
 Exact resume: the data order is a function of (seed, epoch) and a checkpoint stores the position in the
 epoch, the per-sample augmentation is a function of (seed, epoch, index), and the python / numpy / torch
@@ -14,8 +21,8 @@ Failures: a step whose loss or gradient norm is not finite (on any rank) is skip
 counted in ``skipped_steps``); ``train.max_nonfinite`` consecutive ones raise :class:`NonFiniteError`.
 SIGTERM / SIGINT stop after the current step with a checkpoint (status "interrupted"); a second signal
 stops at once. ``hybridocc train`` exit codes: 0 finished, 3 interrupted (resume with --resume), 1 error
-(NonFiniteError, RunFolderError, CheckpointError, bad data), 2 config error, 130 a second Ctrl-C (a second
-SIGTERM ends the process by the signal).
+(NonFiniteError, RunFolderError, CheckpointError, DataCheckError, bad data), 2 config error, 130 a second
+Ctrl-C (a second SIGTERM ends the process by the signal).
 """
 
 from __future__ import annotations
@@ -36,7 +43,8 @@ from hybridocc.config import Config, config_hash, load_resolved, save_config, to
 from hybridocc.data.batch import OccBatch
 from hybridocc.data.datasets import build_dataset
 from hybridocc.engine.checkpoint import (
-    CheckpointError, checkpoint_path, latest_checkpoint, load_checkpoint, prune_checkpoints, rng_state, save_atomic, set_rng_state,
+    CheckpointError, checkpoint_path, first_line, latest_checkpoint, list_checkpoints, load_checkpoint, prune_checkpoints,
+    rng_state, save_atomic, set_rng_state,
 )
 from hybridocc.engine.distributed import DistInfo, ResumableSampler, all_reduce_sum, barrier, init_distributed
 from hybridocc.engine.evaluate import evaluate_model
@@ -53,6 +61,13 @@ class RunFolderError(RuntimeError):
 
 class NonFiniteError(RuntimeError):
     """Too many consecutive steps with a non-finite loss or gradient."""
+
+
+class DataCheckError(RuntimeError):
+    """The data check at the start of training found errors (one line each)."""
+
+    multiline = True
+    """The CLI prints every line of the message (one per problem)."""
 
 
 @dataclass
@@ -126,13 +141,74 @@ def _run_dir_decision(cfg: Config, run_dir: Path, opts: TrainOptions) -> tuple[s
     return ("resume" if has_ckpt else "fresh"), ""
 
 
-def _prepare_run_dir(cfg: Config, run_dir: Path, opts: TrainOptions, info: DistInfo) -> bool:
-    """Guard the run folder; return True if training resumes from a checkpoint.
+class RunLock:
+    """An exclusive ``fcntl.flock`` on ``<run>/.lock`` held by rank 0 for the whole of train(): a second
+    train (``--resume`` or ``--force`` included) on a live run folder is refused before it touches anything.
+    The lock file holds the holder's pid. The kernel drops the lock when the holder dies; DataLoader workers
+    forked by a SIGKILLed holder keep it for a few more seconds, so a lock whose recorded holder is gone is
+    waited for (up to ``wait_dead_s``)."""
+
+    def __init__(self, run_dir: Path, wait_dead_s: float = 30.0):
+        self.path = run_dir / ".lock"
+        self.wait_dead_s = wait_dead_s
+        self.fd: int | None = None
+
+    def _holder(self) -> int:
+        try:
+            return int(self.path.read_text().split()[0])
+        except (OSError, ValueError, IndexError):
+            return 0
+
+    def acquire(self) -> str:
+        """Take the lock -> '' or the refusal message."""
+        import fcntl
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o666)
+        deadline = time.time() + self.wait_dead_s
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                pid = self._holder()
+                if pid and not _alive(pid) and time.time() < deadline:
+                    time.sleep(0.1)  # the holder is dead; its orphaned loader workers are exiting
+                    continue
+                os.close(fd)
+                return (f"{self.path.parent}: another hybridocc train is running in this folder "
+                        f"(pid {pid or '?'}, lock {self.path}); wait for it to end or use another --out")
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        self.fd = fd
+        return ""
+
+    def release(self) -> None:
+        if self.fd is not None:
+            os.close(self.fd)  # closing the only descriptor of this process drops the flock
+            self.fd = None
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _prepare_run_dir(cfg: Config, run_dir: Path, opts: TrainOptions, info: DistInfo, lock: RunLock | None) -> bool:
+    """Lock (rank 0) and guard the run folder; return True if training resumes from a checkpoint.
 
     Rank 0 decides (before anyone writes) and broadcasts, so every rank takes the same branch and a refusal
     is raised on every rank (no rank is left waiting in a collective).
     """
-    decision = list(_run_dir_decision(cfg, run_dir, opts)) if info.is_main else [None, None]
+    decision: list = [None, None]
+    if info.is_main:
+        refused = lock.acquire() if lock is not None else ""
+        decision = ["error", refused] if refused else list(_run_dir_decision(cfg, run_dir, opts))
     if info.distributed:
         dist.broadcast_object_list(decision, src=0)
     kind, message = decision
@@ -208,11 +284,29 @@ class Trainer:
     def __init__(self, cfg: Config, run_dir: str | os.PathLike, data_root: str | None, opts: TrainOptions,
                  info: DistInfo):
         self.cfg, self.opts, self.info, self.run_dir = cfg, opts, info, Path(run_dir)
-        t = cfg.train
-        self.resuming = _prepare_run_dir(cfg, self.run_dir, opts, info)
-        if info.is_main:
-            self.run_dir.mkdir(parents=True, exist_ok=True)
-            save_config(cfg, self.run_dir / "config.yaml")
+        self.lock = RunLock(self.run_dir) if info.is_main else None
+        created = info.is_main and not self.run_dir.exists()
+        try:
+            self._build(data_root)
+        except BaseException:
+            self._abandon(created)
+            raise
+
+    def _abandon(self, created: bool) -> None:
+        """A start that failed: release the lock; remove the run folder if this call created it (it then
+        holds only the lock file), so the corrected command starts as if nothing happened."""
+        if self.lock is not None and self.lock.fd is not None:
+            self.lock.release()
+            if created:
+                self.lock.path.unlink(missing_ok=True)
+                try:
+                    self.run_dir.rmdir()
+                except OSError:
+                    pass
+
+    def _build(self, data_root: str | None) -> None:
+        cfg, opts, info, t = self.cfg, self.opts, self.info, self.cfg.train
+        self.resuming = _prepare_run_dir(cfg, self.run_dir, opts, info, self.lock)
         barrier()
 
         _seed_all(t.seed)  # identical init on every rank (DDP also broadcasts rank 0's)
@@ -223,6 +317,7 @@ class Trainer:
 
         self.train_set = build_dataset(cfg, "train", data_root)
         self.val_set = build_dataset(cfg, "val", data_root)
+        self._check_data(data_root)
         self.sampler = ResumableSampler(len(self.train_set), info.rank, info.world_size, shuffle=True, seed=t.seed)
         self.batches_per_epoch = math.ceil(self.sampler.per_epoch() / t.batch_size)
         steps_per_epoch = max(1, self.batches_per_epoch // t.accumulate)
@@ -238,31 +333,74 @@ class Trainer:
         self.t0, self.samples_seen, self.invocation_steps = time.time(), 0, 0
         self._accum: dict = {}
 
+    def _check_data(self, data_root: str | None) -> None:
+        """The cheap subset of ``hybridocc check-data`` on the first ``train.check_samples`` training samples
+        (rank 0, broadcast): errors refuse the start with the report's lines, warnings are printed."""
+        n = self.cfg.train.check_samples
+        try:
+            from hybridocc.data.check import check_dataset
+        except ImportError:
+            return
+        result: list = [None]
+        if self.info.is_main and n > 0:
+            report = check_dataset(self.cfg, data_root, "train", max_samples=n, quick=True, dataset=self.train_set)
+            for w in report.warnings:
+                print(f"warning: {w}", file=sys.stderr)
+            result = [list(report.errors)]
+        if self.info.distributed:
+            dist.broadcast_object_list(result, src=0)
+        if result[0]:
+            errors = result[0]
+            raise DataCheckError(f"the data check of the first {n} training samples found {len(errors)} problem(s) "
+                                 "(hybridocc check-data checks every sample):\n" + "\n".join(f"  {e}" for e in errors))
+
     # ------------------------------------------------------------------------------------- pieces
-    def resume(self) -> None:
-        """Load the newest checkpoint: weights, AdamW, counters, this rank's RNG states; cut the log back."""
-        info, run_dir, st = self.info, self.run_dir, self.state
-        ckpt_file = latest_checkpoint(run_dir)
+    def _restore(self, ckpt_file: Path) -> None:
+        """Weights, AdamW, counters and this rank's RNG states from ``ckpt_file`` (CheckpointError if it
+        cannot be read or does not fit)."""
+        info, st = self.info, self.state
         ckpt = load_checkpoint(ckpt_file, map_location=info.device)
         try:
             self.model.load_state_dict(ckpt["model"])
             self.optimizer.load_state_dict(ckpt["optimizer"])
-            st.step, st.epoch, st.batch_in_epoch = int(ckpt["step"]), int(ckpt["epoch"]), int(ckpt["batch_in_epoch"])
-            st.consecutive_nonfinite, st.skipped_steps = int(ckpt["consecutive_nonfinite"]), int(ckpt["skipped_steps"])
+            counters = (int(ckpt["step"]), int(ckpt["epoch"]), int(ckpt["batch_in_epoch"]),
+                        int(ckpt["consecutive_nonfinite"]), int(ckpt["skipped_steps"]))
             rngs = ckpt["rng"]
-        except (KeyError, RuntimeError, ValueError) as exc:
+            rng = rngs[info.rank] if info.rank < len(rngs) else rngs[0]
+        except (KeyError, IndexError, TypeError, RuntimeError, ValueError) as exc:
             raise CheckpointError(f"{ckpt_file}: cannot resume from it ({type(exc).__name__}: "
-                                  f"{str(exc).splitlines()[0][:200]})") from None
+                                  f"{first_line(exc)})") from None
+        st.step, st.epoch, st.batch_in_epoch, st.consecutive_nonfinite, st.skipped_steps = counters
         st.val_metrics = dict(ckpt.get("val_metrics", {}))
         saved_world = int(ckpt.get("world_size", info.world_size))
         if saved_world != info.world_size and info.is_main:
             print(f"warning: {ckpt_file} was written by {saved_world} processes, resuming with {info.world_size}: "
                   "the data order of the current epoch is not continued exactly", file=sys.stderr)
-        set_rng_state(rngs[info.rank] if info.rank < len(rngs) else rngs[0])
+        set_rng_state(rng)
+
+    def resume(self) -> None:
+        """Load the newest checkpoint that reads and fits (a corrupt newer one is reported, renamed to
+        ``*.corrupt`` and skipped); cut the log back to its step."""
+        info, run_dir, st = self.info, self.run_dir, self.state
+        bad: list[tuple[Path, CheckpointError]] = []
+        for ckpt_file in reversed(list_checkpoints(run_dir)):
+            try:
+                self._restore(ckpt_file)
+                break
+            except CheckpointError as exc:
+                bad.append((ckpt_file, exc))
+        else:
+            raise bad[0][1] if bad else CheckpointError(f"{run_dir}: no checkpoint to resume from")
+        barrier()  # every rank has read its checkpoint before rank 0 renames the bad ones
+        if bad and info.is_main:
+            for path, exc in bad:
+                print(f"warning: {exc}; resuming from the previous checkpoint {ckpt_file} instead "
+                      f"({path.name} renamed to {path.name}.corrupt)", file=sys.stderr)
+                os.replace(path, path.with_name(path.name + ".corrupt"))
         # An epoch-end checkpoint is written before that epoch's validation, which runs again on resume.
         self.logger.truncate_after(st.step, drop_at_step=("val",) if st.batch_in_epoch >= self.batches_per_epoch else ())
         self.logger.log("resume", st.step, epoch=st.epoch, batch_in_epoch=st.batch_in_epoch, checkpoint=str(ckpt_file),
-                        world_size=info.world_size)
+                        world_size=info.world_size, **({"skipped_corrupt": [str(p) for p, _ in bad]} if bad else {}))
 
     def _forward_backward(self, batch: OccBatch, sync: bool) -> None:
         """One micro-batch: forward (bf16 autocast if asked), loss, backward of loss / accumulate unless the
@@ -401,6 +539,8 @@ class Trainer:
         try:
             if self.resuming:
                 self.resume()
+            if info.is_main:  # the run really starts: only now the folder is marked as holding it
+                save_config(self.cfg, self.run_dir / "config.yaml")
             self.start_step = st.step
             if info.distributed:
                 self.ddp_model = torch.nn.parallel.DistributedDataParallel(
@@ -434,6 +574,8 @@ class Trainer:
             self.logger.close()
             torch.use_deterministic_algorithms(prev_deterministic[0], warn_only=prev_deterministic[1])
             torch.set_num_threads(prev_threads)
+            if self.lock is not None:
+                self.lock.release()
 
 
 def train(cfg: Config, run_dir: str | os.PathLike, data_root: str | None = None,

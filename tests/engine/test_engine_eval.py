@@ -24,7 +24,7 @@ from hybridocc.engine.evaluate import evaluate_model
 from hybridocc.engine.inference import load_model
 from hybridocc.geometry import VoxelGrid
 from hybridocc.model.build import build_grid
-from hybridocc.model.outputs import HybridOccOutput, dense_prediction
+from hybridocc.model.outputs import HybridOccOutput, LevelOutput, dense_prediction
 
 WRONG = 7  # a class the stubs write where the answer does not count (ignore / outside the camera mask)
 
@@ -40,7 +40,8 @@ class AnswerModel(nn.Module):
     def forward(self, batch) -> HybridOccOutput:
         labels = self.answer(batch)
         logits = torch.nn.functional.one_hot(labels, self.num_classes).permute(0, 4, 1, 2, 3).float()
-        return HybridOccOutput(levels=[None, None, None, dense_prediction(logits, self.grid)])
+        return HybridOccOutput(levels=[LevelOutput(), LevelOutput(), LevelOutput(),
+                                       LevelOutput(prediction=dense_prediction(logits, self.grid))])
 
 
 def oracle(batch) -> torch.Tensor:
