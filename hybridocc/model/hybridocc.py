@@ -122,52 +122,64 @@ class HybridOcc(nn.Module):
             raise ValueError(f"encoder gave {len(feats)} feature levels, the model needs {len(self.grids)}")
         if self.training and batch.voxels is not None and batch.labels is None:
             raise ValueError("OccBatch.labels (the label pyramid) is missing: build batches with data.batch.collate")
+
+        def run_branch(l: int, guide: OccupancyGuide | None):
+            return self._run_branch(l, feats[l], batch, guide, diagnose, ray_budget)
+
+        if self.transformer is None:
+            return HybridOccOutput(self._branch_only_levels(feats, batch, run_branch))
+        return HybridOccOutput(self._hybrid_levels(feats, batch, run_branch))
+
+    def _hybrid_levels(self, feats: list[Tensor], batch: OccBatch, run_branch) -> list[LevelOutput]:
+        """Paper Fig. 2: V1 dense; V_l (l >= 2) over the union of the explicit proposals (children of the
+        occupied V_{l-1} voxels) and the implicit branch's proposals."""
         b = batch.batch_size
-        out = HybridOccOutput()
+        levels: list[LevelOutput] = []
         prev: tuple[Tensor, QuerySet] | None = None
-        guide: OccupancyGuide | None = None
         for l, grid in enumerate(self.grids):
-            last = l == len(self.grids) - 1
-            if self.transformer is not None and l == 0:
+            level = LevelOutput()
+            if l == 0:
                 qs = QuerySet.dense(grid, b, feats[0].device)
-                level = LevelOutput()
-            elif self.transformer is not None:
-                coarse = out.levels[-1].prediction.occupancy_dense()  # (B, X', Y', Z'), detached
+            else:
+                coarse = levels[-1].prediction.occupancy_dense()  # (B, X', Y', Z'), detached
                 occupied = coarse >= self.threshold
-                explicit = select_children(occupied, grid)
-                score = grid.upsample_mask(coarse)
-                branch = self._run_branch(l, feats[l], batch, OccupancyGuide(occupied, self.grids[l - 1]),
-                                          diagnose, ray_budget)
-                implicit = torch.zeros_like(explicit) if branch is None else branch.occupancy >= self.threshold
+                level.explicit = select_children(occupied, grid)
+                score = grid.upsample_mask(coarse)  # (B, X, Y, Z)
+                branch = run_branch(l, OccupancyGuide(occupied, self.grids[l - 1]))
+                implicit = torch.zeros_like(level.explicit)
                 if branch is not None:
+                    implicit = branch.occupancy >= self.threshold
                     score = torch.maximum(score, branch.occupancy)
-                mask = cap_mask(explicit | implicit, score, self.max_queries[l])
-                qs = QuerySet.from_mask(mask, grid)
-                level = LevelOutput(explicit=explicit, stats=ProposalStats(int(explicit.sum()), int(implicit.sum()),
-                                                                           qs.size, b * grid.num_voxels))
-                self._add_branch(level, branch)
-            else:  # no-Transformer ablation: the branch alone, queries at V4 only
-                branch = self._run_branch(l, feats[l], batch, guide, diagnose, ray_budget)
-                level = LevelOutput()
-                out.levels.append(level)
-                if branch is None:
-                    continue
-                self._add_branch(level, branch)
-                implicit = branch.occupancy >= self.threshold
-                guide = OccupancyGuide(implicit, grid)
-                if not last:
-                    level.stats = ProposalStats(0, int(implicit.sum()), 0, implicit.numel())
-                    continue
-                mask = cap_mask(implicit, branch.occupancy, self.max_queries[l])
-                qs = QuerySet.from_mask(mask, grid)
-                level.stats = ProposalStats(0, int(implicit.sum()), qs.size, implicit.numel())
-                level.prediction = LevelPrediction(qs, self.nerf_only_head(feats[l], qs, batch.views))
-                continue
+                    self._add_branch(level, branch)
+                qs = QuerySet.from_mask(cap_mask(level.explicit | implicit, score, self.max_queries[l]), grid)
+                level.stats = ProposalStats(int(level.explicit.sum()), int(implicit.sum()), qs.size, b * grid.num_voxels)
             feat, logits = self.transformer[l](feats[l], qs, batch.views, prev)
             level.prediction = LevelPrediction(qs, logits)
-            out.levels.append(level)
+            levels.append(level)
             prev = (feat, qs)
-        return out
+        return levels
+
+    def _branch_only_levels(self, feats: list[Tensor], batch: OccBatch, run_branch) -> list[LevelOutput]:
+        """No-Transformer ablation: the implicit branch alone, each level guided by its own coarser
+        proposal; queries (and the projected-feature head) at the finest level only."""
+        levels: list[LevelOutput] = []
+        guide: OccupancyGuide | None = None
+        for l, grid in enumerate(self.grids):
+            level = LevelOutput()
+            levels.append(level)
+            branch = run_branch(l, guide)
+            if branch is None:
+                continue
+            self._add_branch(level, branch)
+            implicit = branch.occupancy >= self.threshold
+            guide = OccupancyGuide(implicit, grid)
+            selected = 0
+            if l == len(self.grids) - 1:
+                qs = QuerySet.from_mask(cap_mask(implicit, branch.occupancy, self.max_queries[l]), grid)
+                level.prediction = LevelPrediction(qs, self.nerf_only_head(feats[l], qs, batch.views))
+                selected = qs.size
+            level.stats = ProposalStats(0, int(implicit.sum()), selected, implicit.numel())
+        return levels
 
     @staticmethod
     def _add_branch(level: LevelOutput, branch) -> None:
