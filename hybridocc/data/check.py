@@ -109,8 +109,9 @@ class CheckReport:
     def format(self) -> str:
         """Problem lines, then a summary table."""
         lines = [f"error: {e}" for e in self.errors] + [f"warning: {w}" for w in self.warnings]
-        lines.append(f"check-data: {self.dataset} {self.split} split, {self.checked} of {self.num_samples} samples "
-                     f"checked under {self.root} ({self.seconds:.1f} s)")
+        head = (f"{self.checked} of {self.num_samples} samples checked" if self.num_samples or not self.errors
+                else "the split could not be read")
+        lines.append(f"check-data: {self.dataset} {self.split} split under {self.root}: {head} ({self.seconds:.1f} s)")
         rows = []
         if self.images:
             sizes = ", ".join(f"{w}x{h}" for h, w in self.image_sizes)
