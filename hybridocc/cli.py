@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -73,17 +74,17 @@ def _check_outputs(args) -> None:
 
 
 # ------------------------------------------------------------------------------------ error messages
+_EXC_LINE = re.compile(r"^[A-Za-z_][\w.]*: (.+)$")
+
+
 def _worker_error(text: str) -> str | None:
     """A DataLoader worker's re-raised exception ("Caught X in DataLoader worker process N. Original
-    Traceback ...") -> its own last line, without the type prefix."""
+    Traceback ...") -> the original message: the traceback's last line without its ``module.Type: ``."""
     if not text.startswith("Caught ") or "Original Traceback" not in text:
         return None
-    lines = [ln for ln in text.strip().splitlines() if ln.strip()]
-    last = lines[-1].strip() if lines else text
-    head, sep, rest = last.partition(": ")
-    if sep and head.replace(".", "").replace("_", "").isalnum() and head[:1].isupper() or "." in head:
-        return rest.strip() or last
-    return last
+    last = [ln for ln in text.strip().splitlines() if ln.strip()][-1].strip()
+    match = _EXC_LINE.match(last)
+    return match.group(1).strip() if match else last
 
 
 def error_line(exc: BaseException) -> str:
@@ -95,9 +96,8 @@ def error_line(exc: BaseException) -> str:
     unwrapped = _worker_error(text)
     if unwrapped is not None:
         return unwrapped
-    if isinstance(exc, OSError) and not text.startswith(str(getattr(exc, "filename", None) or "\0")):
-        if exc.filename and exc.strerror:
-            return f"{exc.filename}: {exc.strerror}"
+    if isinstance(exc, OSError) and exc.filename and exc.strerror:
+        return f"{exc.filename}: {exc.strerror}"
     if isinstance(exc, KeyError):
         text = f"missing key {text}"
     lines = [ln.strip() for ln in text.splitlines() if ln.strip()]

@@ -41,7 +41,7 @@ import torch.distributed as dist
 
 from hybridocc.config import Config, config_hash, load_resolved, save_config, to_dict
 from hybridocc.data.batch import OccBatch
-from hybridocc.data.datasets import build_dataset
+from hybridocc.data.datasets import build_dataset, count_empty_lidar
 from hybridocc.engine.checkpoint import (
     CheckpointError, checkpoint_path, first_line, latest_checkpoint, list_checkpoints, load_checkpoint, prune_checkpoints,
     rng_state, save_atomic, set_rng_state,
@@ -113,6 +113,9 @@ class TrainState:
     """Non-finite steps in a row (reset by a good step)."""
     skipped_steps: int = 0
     """Steps skipped for a non-finite loss / gradient, in total."""
+    empty_lidar_samples: int = 0
+    """Training samples (all ranks) whose LiDAR sweep had no point: no depth supervision (logged as
+    ``empty_lidar``)."""
     val_metrics: dict = field(default_factory=dict)
     """The newest validation metrics."""
 
@@ -372,6 +375,7 @@ class Trainer:
                                   f"{first_line(exc)})") from None
         st.step, st.epoch, st.batch_in_epoch, st.consecutive_nonfinite, st.skipped_steps = counters
         st.val_metrics = dict(ckpt.get("val_metrics", {}))
+        st.empty_lidar_samples = int(ckpt.get("empty_lidar_samples", 0))
         saved_world = int(ckpt.get("world_size", info.world_size))
         if saved_world != info.world_size and info.is_main:
             print(f"warning: {ckpt_file} was written by {saved_world} processes, resuming with {info.world_size}: "
@@ -414,9 +418,11 @@ class Trainer:
             loss = terms["total"].float()
             if self.state.step in self.opts.inject_nonfinite:
                 loss = loss * float("nan")
-            finite = torch.tensor([float(torch.isfinite(loss))], device=info.device)
-            all_reduce_sum(finite)
-            if finite.item() == info.world_size:
+            # [finite on this rank, empty LiDAR sweeps in this batch], summed over the ranks
+            flags = torch.tensor([float(torch.isfinite(loss)), float(count_empty_lidar(batch.meta))], device=info.device)
+            all_reduce_sum(flags)
+            self.state.empty_lidar_samples += int(flags[1].item())
+            if flags[0].item() == info.world_size:
                 (loss / t.accumulate).backward()
             else:
                 self._accum["nonfinite"] = 1.0
@@ -450,6 +456,7 @@ class Trainer:
             self.bar.set_postfix(loss=f"{self._accum.get('total', float('nan')):.3f}", ep=st.epoch, skip=st.skipped_steps)
         if st.step % t.log_every == 0 or st.step == 1 or not math.isfinite(gnorm):
             self.logger.log("train", st.step, epoch=st.epoch, lr=t.lr * factor, grad_norm=gnorm, skipped=st.skipped_steps,
+                            empty_lidar=st.empty_lidar_samples,
                             samples_per_s=self.samples_seen / max(time.time() - self.t0, 1e-9), **self._accum)
         self._accum = {}
         if st.consecutive_nonfinite >= t.max_nonfinite:
@@ -469,6 +476,7 @@ class Trainer:
                 "scheduler": {"kind": "warmup_cosine", "step": st.step, "total_steps": self.total_steps},
                 "rng": rngs, "step": st.step, "epoch": st.epoch, "batch_in_epoch": st.batch_in_epoch,
                 "consecutive_nonfinite": st.consecutive_nonfinite, "skipped_steps": st.skipped_steps,
+                "empty_lidar_samples": st.empty_lidar_samples,
                 "config": to_dict(self.cfg), "val_metrics": st.val_metrics, "world_size": info.world_size,
             }, path)
             prune_checkpoints(self.run_dir, self.cfg.train.keep_last)
@@ -566,6 +574,9 @@ class Trainer:
                         self.save_checkpoint()
             self.validate()
             self.save_checkpoint()
+            if st.empty_lidar_samples and info.is_main:
+                print(f"warning: {st.empty_lidar_samples} training sample(s) had an empty LiDAR sweep (no depth "
+                      "supervision for them; counted as empty_lidar in log.jsonl)", file=sys.stderr)
             return self.result("finished")
         finally:
             self.stop.restore()

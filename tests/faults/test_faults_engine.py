@@ -127,6 +127,18 @@ def test_train_refuses_bad_data_at_start_with_the_report_lines(data_copy, tmp_pa
     assert any(img.name in ln for ln in lines[1:]) and not run.exists()
 
 
+def test_empty_lidar_is_warned_and_counted_in_the_log(data_copy, tmp_path, capsys):
+    rec = load_infos(data_copy / "infos_train.pkl")[2]
+    Path(rec.lidar_path).write_bytes(b"")  # an empty sweep: usable, but no depth supervision
+    run = tmp_path / "run"
+    rc, stdout, err = _train(capsys, data_copy, run, "train.max_steps=6")  # 1 epoch: every sample once
+    assert rc == 0 and stdout.startswith("train: finished at step 6") and "Traceback" not in err
+    assert "1 training sample(s) had an empty LiDAR sweep" in err
+    counts = [r["empty_lidar"] for r in read_log(run / "log.jsonl") if r["kind"] == "train"]
+    assert counts[-1] == 1 and counts == sorted(counts) and counts[0] <= 1
+    assert load_checkpoint(list_checkpoints(run)[-1])["empty_lidar_samples"] == 1
+
+
 # -------------------------------------------------------------------------------------------- #7 umask
 def test_outputs_follow_the_umask(tmp_path):
     import matplotlib
