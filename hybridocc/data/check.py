@@ -131,8 +131,8 @@ class CheckReport:
                                f"max occupied index {self.gt_max_index}"))
             total = sum(self.class_histogram) + self.ignore_voxels
             if total:
-                hist = ", ".join(f"{name} {100.0 * c / total:.2f} %" for name, c in zip(self.class_names, self.class_histogram)
-                                 if c)
+                pairs = zip(self.class_names, self.class_histogram)
+                hist = ", ".join(f"{name} {100.0 * c / total:.2f} %" for name, c in pairs if c)
                 rows.append(("classes", hist + (f", ignore {100.0 * self.ignore_voxels / total:.2f} %"
                                                   if self.ignore_voxels else "")))
         rows.append(("result", f"{len(self.errors)} error(s), {len(self.warnings)} warning(s): "
@@ -370,7 +370,8 @@ def _check_lidar(view: _SampleView, sizes, report: CheckReport, quick: bool) -> 
                                "x, y, z (they are ignored by the depth maps)")
     problem = _lidar_layout_problem(points, view.lidar_dims)
     if problem:
-        report.warnings.append(f"{view.lidar_path}: read as {view.lidar_dims} float32 features per point, but {problem}")
+        report.warnings.append(f"{view.lidar_path}: read as {view.lidar_dims} float32 features per point, "
+                               f"but {problem}")
     if quick:
         return
     masks = _project_counts(points[finite], view.cameras, sizes)

@@ -298,7 +298,9 @@ class NuScenesOccDataset(_CameraDataset):
             lo = tuple(float(v) for v in meta.get("lo", ()))
             hi = tuple(float(v) for v in meta.get("hi", ()))
         except (TypeError, ValueError):
-            raise FormatError(f"{self.info_path}: metadata 'grid' must hold numeric lo, hi, shape, got {meta!r}") from None
+            raise FormatError(
+                f"{self.info_path}: metadata 'grid' must hold numeric lo, hi, shape, got {meta!r}"
+            ) from None
         wrong = shape != self.grid_shape
         if grid_range is not None and len(lo) == 3 and len(hi) == 3:
             cfg_lo, cfg_hi = (tuple(float(v) for v in x) for x in grid_range)
@@ -306,7 +308,9 @@ class NuScenesOccDataset(_CameraDataset):
         else:
             cfg_lo = cfg_hi = None
         if wrong:
-            got = f"shape {list(self.grid_shape)}" + ("" if cfg_lo is None else f", lo {list(cfg_lo)}, hi {list(cfg_hi)}")
+            got = f"shape {list(self.grid_shape)}"
+            if cfg_lo is not None:
+                got += f", lo {list(cfg_lo)}, hi {list(cfg_hi)}"
             raise FormatError(
                 f"{self.info_path}: the infos' metadata says the GT grid is shape {list(shape)}, lo {list(lo)}, "
                 f"hi {list(hi)}, but the config grid is {got}: set data.grid to the dataset's grid "

@@ -164,8 +164,9 @@ def _load_labels(path: str | os.PathLike, shape: Sequence[int] | None) -> np.nda
         raise ValueError(f"{path}: expected rows (N, 4) [x, y, z, label] or a dense (X, Y, Z) volume, "
                          f"got shape {arr.shape}")
     if shape is None:
-        raise ValueError(f"{path}: SurroundOcc rows [x, y, z, label] need the grid shape they were written on: pass --grid "
-                         "(small = the synthetic demo grid, nuscenes, occ3d, semantickitti) or grid=VoxelGrid(...)")
+        raise ValueError(f"{path}: SurroundOcc rows [x, y, z, label] need the grid shape they were written on: "
+                         "pass --grid (small = the synthetic demo grid, nuscenes, occ3d, semantickitti) "
+                         "or grid=VoxelGrid(...)")
     if arr.dtype.kind == "f" and (not np.all(np.isfinite(arr)) or np.any(arr != np.round(arr))):
         raise ValueError(f"{path}: rows must hold integers")
     if arr.dtype.kind not in "iuf":

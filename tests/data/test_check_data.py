@@ -194,7 +194,8 @@ def test_grid_mismatch_with_synthetic_metadata_is_refused(synth_copy: Path, caps
         build_dataset(cfg, "train", str(synth_copy))
     with pytest.raises(FormatError, match="lo"):
         build_dataset(_cfg("synthetic", "data.grid.lo=[-51.2,-51.2,-2.4]"), "train", str(synth_copy))
-    rc, out = _run_cli(capsys, "--preset", "synthetic", "--data", str(synth_copy), "--set", "data.grid.shape=[128,128,16]")
+    rc, out = _run_cli(capsys, "--preset", "synthetic", "--data", str(synth_copy),
+                       "--set", "data.grid.shape=[128,128,16]")
     (line,) = _error_lines(out)
     assert rc == 1 and "infos_train.pkl" in line and "[64, 64, 8]" in line
 
@@ -244,7 +245,7 @@ def test_occ3d_labels_npz_that_is_a_npy(tmp_path: Path) -> None:
     path = tmp_path / "labels.npz"
     with open(path, "wb") as fh:
         np.save(fh, np.zeros((200, 200, 16), np.uint8))
-    with pytest.raises(FormatError, match=r"labels.npz: expected an .npz archive .*single array of shape \(200, 200, 16\)"):
+    with pytest.raises(FormatError, match=r"labels.npz: expected an .npz .*single array of shape \(200, 200, 16\)"):
         read_occ3d_npz(path)
 
 

@@ -60,7 +60,8 @@ from hybridocc.data.formats.surroundocc import (
 __all__ = [
     "FormatError", "atomic_write", "check_intrinsics", "check_rigid", "check_rotation",
     "read_image_rgb", "read_lidar_bin", "write_lidar_bin",
-    "CameraRecord", "SampleRecord", "ego2lidar_from_lidar2ego", "load_infos", "load_infos_with_metadata", "order_cameras", "pose_matrix",
+    "CameraRecord", "SampleRecord", "ego2lidar_from_lidar2ego", "load_infos", "load_infos_with_metadata",
+    "order_cameras", "pose_matrix",
     "quaternion_to_rotation", "rotation_to_quaternion", "write_legacy_infos",
     "OCC3D_FREE", "OCC3D_GRID_SHAPE", "OCC3D_NUM_CLASSES", "OCC3D_NUM_MODEL_CLASSES", "Occ3DLabels",
     "model_to_occ3d", "occ3d_to_model", "read_occ3d_annotations", "read_occ3d_npz", "write_occ3d_npz",
