@@ -159,6 +159,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", default="", help="root for relative paths in the pkl (default: its folder rules)")
     p.add_argument("--out", required=True)
     p.add_argument("--no-png", action="store_true")
+    p.add_argument("--no-progress", action="store_true")
     p.add_argument("--json")
 
     p = sub.add_parser("viz", help=VERBS["viz"])
@@ -279,7 +280,8 @@ def _dispatch(args) -> int:
     if args.verb == "predict":
         from hybridocc.engine.inference import predict_infos
 
-        result = predict_infos(args.checkpoint, args.info, args.out, args.data or None, png=not args.no_png)
+        result = predict_infos(args.checkpoint, args.info, args.out, args.data or None, png=not args.no_png,
+                               progress=not args.no_progress)
         print(f"predict: wrote {result['num_samples']} predictions to {args.out}")
         _write_json(args.json, result)
         return 0

@@ -108,7 +108,7 @@ def evaluate_checkpoint(checkpoint, data_root, split="val", info: DistInfo | Non
     return result
 
 
-def predict_infos(checkpoint, info_path, out_dir, data_root=None, png: bool = True) -> dict:
+def predict_infos(checkpoint, info_path, out_dir, data_root=None, png: bool = True, progress: bool = True) -> dict:
     """Write ``<out>/<token>.npy`` (SurroundOcc rows [x, y, z, label], the model's labels on the config's grid)
     and optionally a BEV PNG per sample of a nuScenes-style infos pkl (no GT or LiDAR files needed).
 
@@ -150,7 +150,7 @@ def predict_infos(checkpoint, info_path, out_dir, data_root=None, png: bool = Tr
                                     title=f"{meta.token} (prediction)", grid=VoxelGrid(g.lo, g.hi, g.shape))
 
     try:
-        evaluate_model(model, dataset, cfg, DistInfo(), progress=True, max_samples=0, on_batch=on_batch)
+        evaluate_model(model, dataset, cfg, DistInfo(), progress=progress, max_samples=0, on_batch=on_batch)
     except Interrupted as exc:
         raise Interrupted(exc.signum, f"{exc} after writing {len(written)} of {len(dataset)} predictions to {out} "
                                       "(each file complete, no partial file left)") from None

@@ -39,7 +39,8 @@ def _infos_with_tokens(engine_data: Path, dst: Path, tokens: list[str]) -> Path:
 
 
 def _predict(ckpt: Path, info: Path, out: Path, *extra: str) -> list[str]:
-    return ["predict", "--checkpoint", str(ckpt), "--info", str(info), "--out", str(out), "--no-png", *extra]
+    return ["predict", "--checkpoint", str(ckpt), "--info", str(info), "--out", str(out), "--no-progress", "--no-png",
+            *extra]
 
 
 def _eval(ckpt: Path, data: Path, *extra: str) -> list[str]:
@@ -115,6 +116,20 @@ def test_read_only_disk_is_one_line_before_the_work(faults_ckpt, engine_data, ti
     assert not any(ro.iterdir())
 
 
+def test_disk_full_during_predict_names_the_file(faults_ckpt, engine_data, tiny_tmpfs, tmp_path, capsys):
+    disk = tiny_tmpfs(64)  # room for a PNG or two
+    out = disk / "pred"
+    rc, stdout, err = _cli(capsys, ["predict", "--checkpoint", str(faults_ckpt), "--info",
+                                    str(engine_data / "infos_val.pkl"), "--out", str(out), "--no-progress"])
+    line = one_line(err)
+    assert rc == 1 and f"{out}/" in line and "no space left on the device" in line and "wrote" not in stdout
+    assert temp_files(disk) == []
+    for f in out.glob("*.npy"):  # what was written is complete
+        assert np.load(f, allow_pickle=False).shape[1] == 4
+    rc, stdout, _ = _cli(capsys, _predict(faults_ckpt, engine_data / "infos_val.pkl", tmp_path / "ok"))
+    assert rc == 0 and "wrote 3 predictions" in stdout
+
+
 def test_dataloader_worker_error_is_the_one_line_message(faults_ckpt, data_copy, tmp_path, capsys):
     img = Path(load_infos(data_copy / "infos_val.pkl")[0].cameras[0].image_path)
     img.write_bytes(b"not an image at all")
@@ -187,7 +202,7 @@ def test_sigterm_during_predict_and_eval_ends_cleanly(faults_ckpt, data_copy, tm
     tokens = [f"s{i:03d}" for i in range(60)]
     info = _infos_with_tokens(data_copy, data_copy / "infos_val.pkl", tokens)  # 60 val samples
     pred, eval_json = tmp_path / "pred", tmp_path / "e.json"
-    args = {"predict": _predict(faults_ckpt, info, pred)[:-1],  # with the PNGs
+    args = {"predict": _predict(faults_ckpt, info, pred)[:-1],  # with the PNGs, no progress bar
             "eval": ["eval", "--checkpoint", str(faults_ckpt), "--data", str(data_copy), "--json", str(eval_json)]}
     logs = {k: tmp_path / f"{k}.err" for k in args}
     procs = {}
