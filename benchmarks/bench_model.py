@@ -1,38 +1,74 @@
-"""Model benchmark: HybridOcc vs the SurroundOcc baseline, per component, on the REAL nuScenes keyframe.
+"""Model benchmark: HybridOcc vs the SurroundOcc baseline, per component, on the REAL nuScenes keyframe,
+with the query counts of a trained model (not the saturated caps of random weights).
 
-Each configuration runs in its own subprocess (so peak RSS is its own). Timing is wall-clock of one
-inference forward (random weights, no_grad) on 6 x 928 x 1600 input; components are timed by wrapping
-the encoder (backbone + FPN), the Transformer levels and the NeRF branch. Peak memory per component uses
-Linux's VmHWM, reset before each component (/proc/self/clear_refs = 5). Prints ratios, never asserts.
+One subprocess per configuration (so peak RSS is its own). Inside it: one warm-up forward (which also
+calibrates the NeRF field, below), then ``--repeats`` timed forwards in the same process; every reported
+number is the median over those repeats. Components are timed by wrapping the encoder (backbone + FPN),
+each Transformer level and each call of the implicit (NeRF) branch; "other" is the rest of the forward.
+Peak RSS is Linux's VmHWM, reset before each forward (/proc/self/clear_refs = 5): it includes the
+weights and the process itself. Prints ratios side by side, never asserts.
 
-    python benchmarks/bench_model.py                 # nuscenes (resnet field), nuscenes (tiny field), surroundocc
-    python benchmarks/bench_model.py --quick         # a small input (2 cams, 256x704) for a fast look
+Calibration (``--calibrate gt``, the default), so that the sparse levels see the queries of a trained
+model on a nuScenes frame:
+
+- Explicit proposals: the empty logit of every level head is offset by -/+30 where the real Occ3D
+  fixture frame (``labels.npz``, 6.1 % of its 200x200x16 voxels occupied) is occupied / free at that
+  level (any-child occupancy pyramid). The heads then act as a perfect trained head on that frame, and
+  the explicit proposals are the children of its occupied voxels: 5,632 / 23,760 / 88,784 at V2 / V3 /
+  V4. The occupancy pattern is the Occ3D frame's, laid on the keyframe's grid (both are 200x200x16;
+  the keyframe itself has no occupancy ground truth).
+- Implicit proposals: the density shift of each level's NeRF field (sigma = softplus(raw - shift)) is
+  set from the warm-up forward so that as many voxels as the frame has occupied at that level (2,970 /
+  11,098 / 39,092 at V2 / V3 / V4) reach occupancy >= θ: a field trained by the voxel BCE proposes about
+  as many voxels as are occupied. Its random weights put them anywhere, so the implicit-only count
+  (proposals outside the explicit set) is an upper bound of a trained field's.
+
+``--calibrate none``: the random weights as they are (the saturated counts of an untrained model).
+
+    python benchmarks/bench_model.py --json out.json                     # 4 configs, fp32, nuScenes scale
+    python benchmarks/bench_model.py --precision bf16 --json out_bf16.json   # bf16 autocast + channels_last
+    python benchmarks/bench_model.py --train --repeats 1                  # one training step per config
+    python benchmarks/bench_model.py --quick --repeats 1 --only no-nerf   # a small input (6 x 256 x 704)
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
+import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-KEYFRAME = ROOT / ".." / "shared" / "fixtures" / "mmdetection3d" / "demo" / "data" / "nuscenes"
+FIXTURES = ROOT / ".." / "shared" / "fixtures"
+KEYFRAME = FIXTURES / "mmdetection3d" / "demo" / "data" / "nuscenes"
+OCC3D_LABELS = FIXTURES / "occ3d_cvpr2023" / "data" / "29796060110c4163b07f06eff4af0753" / "labels.npz"
 
-CONFIGS = {
+CONFIGS: dict[str, tuple[str, list[str]]] = {
     "hybridocc-resnet": ("nuscenes", []),
     "hybridocc-tiny": ("nuscenes", ["model.nerf.field=tiny", "model.nerf.width=64", "model.nerf.num_blocks=2"]),
+    "no-nerf": ("nuscenes", ["model.nerf.enabled=false"]),
     "surroundocc": ("surroundocc", []),
 }
+"""Benchmark name -> (preset, --set overrides)."""
+
+PRECISIONS = ("fp32", "bf16")
+QUICK_HW = (256, 704)
+HEAD_OFFSET = 30.0
+"""Empty-logit offset of the GT-driven heads: p_empty ~ 1 - 1e-12 (free) or ~ 1e-12 (occupied)."""
 
 
+# ----------------------------------------------------------------------------------------- memory
 def _vm(key: str) -> float:
+    """A /proc/self/status entry (VmHWM, VmRSS) in GiB."""
     for line in open("/proc/self/status"):
         if line.startswith(key):
-            return int(line.split()[1]) / 1024 / 1024  # GiB
+            return int(line.split()[1]) / 1024 / 1024
     return float("nan")
 
 
@@ -44,7 +80,112 @@ def _reset_peak() -> None:
         pass
 
 
-def child(name: str, quick: bool, threads: int) -> dict:
+# ------------------------------------------------------------------------------------ calibration
+def occupancy_pyramid(labels_npz: str | os.PathLike, shape: tuple[int, int, int], num_levels: int = 4):
+    """The real Occ3D frame's occupancy (semantics != free) as a pyramid V1..V4 of (1, X, Y, Z) bool:
+    a coarse voxel is occupied when any of its children is. ``shape``: the finest grid (must equal the
+    file's 200x200x16)."""
+    import numpy as np
+    import torch
+
+    from hybridocc.data.formats.occ3d import OCC3D_FREE, read_occ3d_npz
+
+    occ = read_occ3d_npz(labels_npz).semantics != OCC3D_FREE
+    if tuple(occ.shape) != tuple(shape):
+        raise ValueError(f"{labels_npz}: the occupancy is {occ.shape}, the benchmark grid is {tuple(shape)}")
+    fine = torch.from_numpy(np.ascontiguousarray(occ))[None]  # (1, X, Y, Z)
+    out = []
+    for l in range(num_levels):
+        f = 2 ** (num_levels - 1 - l)
+        x, y, z = (s // f for s in shape)
+        out.append(fine.reshape(1, x, f, y, f, z, f).any(6).any(4).any(2))  # (1, X/f, Y/f, Z/f)
+    return out
+
+
+def explicit_targets(pyramid) -> list[int]:
+    """Explicit proposals a perfect head gives at V1..V4: 0 at V1, 8 x occupied coarse voxels after."""
+    return [0] + [8 * int(p.sum()) for p in pyramid[:-1]]
+
+
+def gt_head(level_module, occupied):
+    """Wrap a TransformerLevel so its empty logit follows ``occupied`` (1, X, Y, Z) bool (module docstring)."""
+    import torch
+
+    orig = level_module.forward
+
+    def forward(feats, qs, views, prev=None):
+        feat, logits = orig(feats, qs, views, prev)
+        if logits is None or qs.size == 0:
+            return feat, logits
+        occ = qs.gather_dense(occupied.to(logits.device).expand(qs.batch_size, *occupied.shape[1:]))  # (M,)
+        offset = torch.where(occ, -HEAD_OFFSET, HEAD_OFFSET).to(logits.dtype)
+        return feat, torch.cat([logits[:, :1] + offset[:, None], logits[:, 1:]], dim=1)
+
+    level_module.forward = forward
+
+
+def _softplus_inv(y):
+    """softplus^-1 for y > 0: log(expm1(y)), stable for small and large y (tensor or float)."""
+    import torch
+
+    y = torch.as_tensor(y, dtype=torch.float64)
+    return torch.where(y > 20, y, torch.log(torch.expm1(y.clamp_min(1e-300))))
+
+
+class FieldCalibration:
+    """Set each NeRF field's density shift so that level l proposes ``targets[l]`` voxels (module docstring).
+
+    While ``recording`` (the warm-up forward), every field returns sigma' = scale * softplus(raw): monotone
+    in raw and far from saturating 1 - exp(-sigma * s), so the proposal volume of each level gives back
+    raw_max(v) = max over cameras of raw at voxel v exactly. Then shift_l is chosen so that
+    softplus(raw_max - shift_l) * s_l >= -log(1 - θ) holds for the ``targets[l]`` largest raw_max.
+    """
+
+    SCALE = 1e-4
+
+    def __init__(self, branch, grids, threshold: float, targets: dict[int, int]):
+        self.branch, self.grids, self.threshold, self.targets = branch, grids, float(threshold), dict(targets)
+        self.shifts: dict[int, float] = {}
+        for f in branch.fields:
+            if not (hasattr(f, "raw") and hasattr(f, "density_shift")):
+                raise ValueError(f"--calibrate gt: the NeRF field {type(f).__name__} has no raw()/density_shift")
+
+    def record(self) -> None:
+        import torch.nn.functional as F
+
+        for f in self.branch.fields:
+            f.forward = (lambda fld: (lambda feat, enc: F.softplus(fld.raw(feat, enc).float()) * self.SCALE))(f)
+
+    def apply(self, levels) -> dict:
+        """levels: the warm-up forward's LevelOutputs (their ``implicit`` volumes) -> the chosen shifts."""
+        import torch
+
+        for f in self.branch.fields:
+            del f.forward  # back to the class's forward
+        chosen: dict[int, float] = {}
+        for level_id in self.branch.level_ids:
+            occ = levels[level_id].implicit
+            if occ is None:
+                continue
+            s = float(sum(self.grids[level_id].voxel_size) / 3.0)
+            y = -torch.log1p(-occ.double().clamp(max=1 - 1e-12)) / (self.SCALE * s)  # softplus(raw_max)
+            raw = torch.where(y > 0, _softplus_inv(y), torch.full_like(y, -math.inf)).flatten()
+            k = min(max(1, self.targets[level_id]), int(torch.isfinite(raw).sum()))
+            kth = float(raw.topk(k).values[-1])
+            need = float(_softplus_inv(-math.log1p(-self.threshold) / s))  # raw - shift at occupancy θ
+            # just below the k-th value: the k largest pass (bf16 rounding may move a few across)
+            chosen[level_id] = kth - need - 1e-6
+        for idx, f in enumerate(self.branch.fields):
+            ids = [lid for i, lid in enumerate(self.branch.level_ids) if (0 if self.branch.shared_field else i) == idx]
+            vals = [chosen[l] for l in ids if l in chosen]
+            if vals:
+                f.density_shift = vals[-1]  # a shared field takes the finest level's shift
+        self.shifts = {f"V{l + 1}": v for l, v in chosen.items()}
+        return self.shifts
+
+
+# -------------------------------------------------------------------------------------- the child
+def _build(name: str, precision: str, quick: bool, extra: list[str], train: bool):
     import torch
 
     from hybridocc.config import load_config
@@ -52,94 +193,276 @@ def child(name: str, quick: bool, threads: int) -> dict:
     from hybridocc.data.datasets import NuScenesOccDataset
     from hybridocc.model.build import build_model, input_pad_divisor
 
-    torch.set_num_threads(threads)
-    preset, extra = CONFIGS[name]
-    overrides = list(extra)
+    preset, overrides = CONFIGS[name]
+    overrides = list(overrides)
     if quick:
-        overrides += ["data.image_hw=[256, 704]"]
+        overrides.append(f"data.image_hw=[{QUICK_HW[0]}, {QUICK_HW[1]}]")
+    if precision == "bf16":
+        overrides.append("model.backbone.channels_last=true")
+    overrides += extra
     cfg = load_config(preset, overrides=overrides)
     pkl = next(KEYFRAME.glob("*.pkl"))
     d = cfg.data
     ds = NuScenesOccDataset(pkl, str(KEYFRAME), tuple(d.grid.shape), d.num_classes, tuple(d.cameras), d.image_hw,
                             input_pad_divisor(cfg), tuple(d.mean), tuple(d.std), d.to_rgb, False, d.depth_max,
-                            load_gt=False)
-    batch = collate([ds[0]])
-    torch.manual_seed(0)
-    model = build_model(cfg).eval()
-    params = sum(p.numel() for p in model.parameters())
-    timings: dict[str, float] = {}
-    peaks: dict[str, float] = {}
+                            load_gt=False, load_lidar=train)
+    sample = ds[0]
+    if train:  # the Occ3D frame's labels as the keyframe's ground truth (17 classes: 'others' ignored)
+        import dataclasses
 
-    def wrap(obj, attr, key):
-        fn = getattr(obj, attr)
+        import numpy as np
+
+        from hybridocc.data.formats.occ3d import read_occ3d_npz
+
+        sem = read_occ3d_npz(OCC3D_LABELS).semantics.astype(np.int64)
+        lab = np.where(sem == 17, 0, np.where(sem == 0, 255, sem))
+        sample = dataclasses.replace(sample, voxels=torch.from_numpy(lab))
+    batch = collate([sample])
+    torch.manual_seed(0)
+    model = build_model(cfg)
+    return cfg, model, batch
+
+
+def _wrap_timers(model, timings: dict[str, float]) -> None:
+    def wrap(obj, key_of):
+        fn = obj.forward
 
         def timed(*a, **k):
-            _reset_peak()
             t0 = time.perf_counter()
             out = fn(*a, **k)
+            key = key_of(*a)
             timings[key] = timings.get(key, 0.0) + time.perf_counter() - t0
-            peaks[key] = max(peaks.get(key, 0.0), _vm("VmHWM"))
             return out
 
-        setattr(obj, attr, timed)
+        obj.forward = timed
 
-    wrap(model.encoder, "forward", "backbone+fpn")
+    wrap(model.encoder, lambda *a: "backbone+fpn")
     if getattr(model, "transformer", None) is not None:
         for i, lv in enumerate(model.transformer):
-            wrap(lv, "forward", f"transformer_V{i + 1}")
+            wrap(lv, (lambda i: lambda *a: f"transformer_V{i + 1}")(i))
     if getattr(model, "branch", None) is not None:
-        wrap(model.branch, "propose", "nerf_propose")
+        wrap(model.branch, lambda level, *a: f"nerf_V{level + 1}")
     if hasattr(model, "volume"):
-        wrap(model.volume, "forward", "surroundocc_volume")
-    _reset_peak()
-    t0 = time.perf_counter()
-    with torch.no_grad():
+        wrap(model.volume, lambda *a: "surroundocc_volume")
+
+
+def _proposals(out) -> dict:
+    """Proposal counts per level V1..V4 (0 where a level has none) and the selected query counts."""
+    ex = [0 if lv.stats is None else lv.stats.explicit for lv in out.levels]
+    im = [0 if lv.stats is None else lv.stats.implicit for lv in out.levels]
+    sel = [None if lv.queries is None else lv.queries.size for lv in out.levels]
+    imp_only = [0 if lv.explicit is None or lv.implicit is None
+                else int(((lv.implicit >= _THRESHOLD[0]) & ~lv.explicit).sum()) for lv in out.levels]
+    return {"explicit": ex, "implicit": im, "implicit_only": imp_only, "selected": sel}
+
+
+_THRESHOLD = [0.5]
+
+
+def child(name: str, precision: str, quick: bool, repeats: int, threads: int, extra: list[str],
+          calibrate: str, train: bool) -> dict:
+    import torch
+
+    import hybridocc  # noqa: F401  (compat shim before timm / torchvision)
+
+    torch.set_num_threads(threads)
+    cfg, model, batch = _build(name, precision, quick, extra, train)
+    params = sum(p.numel() for p in model.parameters())
+    grids = model.grids
+    _THRESHOLD[0] = float(getattr(model, "threshold", 0.5))
+    pyramid = occupancy_pyramid(OCC3D_LABELS, tuple(grids[-1].shape), len(grids))
+    calib: dict = {"mode": calibrate}
+    field_cal = None
+    if calibrate == "gt" and getattr(model, "transformer", None) is not None:
+        for l, lv in enumerate(model.transformer):
+            gt_head(lv, pyramid[l])
+        calib["explicit_target"] = explicit_targets(pyramid)
+        if getattr(model, "branch", None) is not None:
+            targets = {l: int(pyramid[l].sum()) for l in model.branch.level_ids}
+            field_cal = FieldCalibration(model.branch, grids, _THRESHOLD[0], targets)
+            calib["implicit_target"] = [targets.get(l, 0) for l in range(len(grids))]
+    timings: dict[str, float] = {}
+    _wrap_timers(model, timings)
+    autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
+
+    # warm-up (and field calibration) in eval mode, without gradients
+    model.eval()
+    if field_cal is not None:
+        field_cal.record()
+    with torch.no_grad(), autocast:
         out = model(batch)
-    total = time.perf_counter() - t0
-    # each component resets the high-water mark, so the run's peak is the largest of theirs and the tail's
-    peak = max([_vm("VmHWM"), *peaks.values()])
-    res = {"name": name, "params_M": params / 1e6, "total_s": total, "peak_rss_GiB": peak,
-           "component_s": timings, "component_peak_GiB": peaks, "input": list(batch.images.shape),
-           "queries": [None if lv.queries is None else lv.queries.size for lv in out.levels]}
-    if any(lv.stats is not None for lv in out.levels):
-        res["proposals"] = [vars(lv.stats) for lv in out.levels if lv.stats is not None]
+    if field_cal is not None:
+        calib["density_shift"] = field_cal.apply(out.levels)
+
+    runs = []
+    if train:
+        from hybridocc.model.build import build_criterion
+
+        criterion = build_criterion(cfg)
+        model.train()
+        opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-5)
+        for i in range(repeats + 1):  # step 0: warm-up
+            timings.clear()
+            opt.zero_grad(set_to_none=True)
+            _reset_peak()
+            t0 = time.perf_counter()
+            with autocast:
+                out = model(batch)
+            t1 = time.perf_counter()
+            loss = criterion(out, batch)["total"].float()
+            loss.backward()
+            t2 = time.perf_counter()
+            opt.step()
+            t3 = time.perf_counter()
+            comps = dict(timings, loss_backward=t2 - t1, optimizer=t3 - t2)
+            if i:
+                runs.append({"step_s": t3 - t0, "forward_s": t1 - t0, "peak": _vm("VmHWM"), "comps": comps,
+                             "out": _proposals(out)})
+    else:
+        for _ in range(repeats):
+            timings.clear()
+            _reset_peak()
+            t0 = time.perf_counter()
+            with torch.no_grad(), autocast:
+                out = model(batch)
+            total = time.perf_counter() - t0
+            runs.append({"forward_s": total, "peak": _vm("VmHWM"), "comps": dict(timings), "out": _proposals(out)})
+
+    med = statistics.median
+    keys = sorted({k for r in runs for k in r["comps"]})
+    comps = {k: med([r["comps"].get(k, 0.0) for r in runs]) for k in keys}
+    fwd = med([r["forward_s"] for r in runs])
+    fwd_parts = [k for k in keys if k not in ("loss_backward", "optimizer")]
+    comps["other"] = max(0.0, fwd - sum(comps[k] for k in fwd_parts))
+    res = {
+        "forward_s": fwd,
+        "nerf_s": sum(v for k, v in comps.items() if k.startswith("nerf_")),
+        "peak_rss_gib": med([r["peak"] for r in runs]),
+        "params": int(params),
+        "queries": runs[-1]["out"]["selected"],
+        "components": comps,
+        "proposals": runs[-1]["out"],
+        "calibration": calib,
+        "repeats": len(runs),
+        "input": list(batch.images.shape),
+    }
+    if train:
+        res["step_s"] = med([r["step_s"] for r in runs])
     return res
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--only", nargs="*", default=list(CONFIGS))
-    ap.add_argument("--json")
-    ap.add_argument("--child")
-    args = ap.parse_args()
-    if args.child:
-        print("RESULT " + json.dumps(child(args.child, args.quick, args.threads)))
-        return
-    results = []
-    for name in args.only:
-        cmd = [sys.executable, __file__, "--child", name, "--threads", str(args.threads)] + (["--quick"] if args.quick else [])
-        proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": str(args.threads)})
-        line = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
-        if not line:
-            print(f"{name}: failed\n{proc.stderr[-2000:]}")
+# ---------------------------------------------------------------------------------------- the parent
+def run_configs(names, precision: str, quick: bool, repeats: int, threads: int, extra: list[str], calibrate: str,
+                train: bool, echo=print) -> dict:
+    """Each config in its own subprocess -> {"precision", "configs": {name: result}} (+ "failed")."""
+    results: dict[str, dict] = {}
+    failed: dict[str, str] = {}
+    for name in names:
+        with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as tmp:
+            res_path = tmp.name
+        cmd = [sys.executable, str(Path(__file__).resolve()), "--child", name, "--child-out", res_path,
+               "--precision", precision, "--repeats", str(repeats), "--threads", str(threads),
+               "--calibrate", calibrate] + (["--quick"] if quick else []) + (["--train"] if train else [])
+        for o in extra:
+            cmd += ["--set", o]
+        env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
+        proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+        try:
+            results[name] = json.loads(Path(res_path).read_text())
+        except (OSError, ValueError):
+            tail = (proc.stderr or proc.stdout).strip().splitlines()[-5:]
+            failed[name] = " | ".join(tail) or f"exit code {proc.returncode}"
+            echo(f"{name}: failed: {failed[name]}")
             continue
-        r = json.loads(line[0][7:])
-        results.append(r)
-        comps = ", ".join(f"{k} {v:.1f}s/{r['component_peak_GiB'].get(k, 0):.1f}GiB" for k, v in r["component_s"].items())
-        print(f"{name:18s} params {r['params_M']:.1f}M  forward {r['total_s']:.1f}s  peak RSS {r['peak_rss_GiB']:.2f} GiB  "
-              f"queries {r['queries']}\n    {comps}")
-    base = next((r for r in results if r["name"] == "surroundocc"), None)
-    if base:
-        for r in results:
-            if r is base:
-                continue
-            print(f"ratio {r['name']}/surroundocc: time {r['total_s'] / base['total_s']:.2f}x, "
-                  f"peak RSS {r['peak_rss_GiB'] / base['peak_rss_GiB']:.2f}x, params {r['params_M'] / base['params_M']:.2f}x")
+        finally:
+            Path(res_path).unlink(missing_ok=True)
+        echo(_row(name, results[name], train))
+    out = {"precision": precision, "configs": results}
+    if train:
+        out["mode"] = "train"
+    if failed:
+        out["failed"] = failed
+    return out
+
+
+def _row(name: str, r: dict, train: bool) -> str:
+    comps = ", ".join(f"{k} {v:.2f}s" for k, v in r["components"].items())
+    p = r["proposals"]
+    head = f"step {r['step_s']:.2f}s (forward {r['forward_s']:.2f}s)" if train else f"forward {r['forward_s']:.2f}s"
+    return (f"{name:17s} {head}  NeRF {r['nerf_s']:.2f}s  peak RSS {r['peak_rss_gib']:.2f} GiB  "
+            f"params {r['params'] / 1e6:.1f}M\n    queries {r['queries']} (explicit {p['explicit']}, "
+            f"implicit {p['implicit']}, implicit-only {p['implicit_only']})\n    {comps}")
+
+
+def ratios(result: dict, base: str = "surroundocc") -> list[str]:
+    """Lines 'name / base: time, NeRF share, peak RSS, params' from one run."""
+    cfgs = result["configs"]
+    if base not in cfgs:
+        return []
+    b = cfgs[base]
+    key = "step_s" if result.get("mode") == "train" else "forward_s"
+    lines = []
+    for name, r in cfgs.items():
+        if name == base:
+            continue
+        share = r["nerf_s"] / r["forward_s"] if r["forward_s"] else 0.0
+        lines.append(f"{name:17s} / {base}: time {r[key] / b[key]:.2f}x, peak RSS "
+                     f"{r['peak_rss_gib'] / b['peak_rss_gib']:.2f}x, params {r['params'] / b['params']:.2f}x, "
+                     f"NeRF {100 * share:.0f} % of its forward")
+    return lines
+
+
+def _atomic_write_json(path: str, payload: dict) -> None:
+    from hybridocc.fileio import write_json
+
+    write_json(path, payload)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--json", help="write {precision, configs: {name: {forward_s, nerf_s, peak_rss_gib, params, "
+                                   "queries, components, ...}}} here (medians over the repeats)")
+    ap.add_argument("--precision", choices=PRECISIONS, default="fp32",
+                    help="bf16 = bfloat16 autocast + channels_last backbone")
+    ap.add_argument("--only", nargs="+", choices=list(CONFIGS), default=list(CONFIGS), metavar="CONFIG",
+                    help=f"configs to run (default all: {' '.join(CONFIGS)})")
+    ap.add_argument("--repeats", type=int, default=3, help="timed forwards (or steps) after one warm-up (default 3)")
+    ap.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default 2)")
+    ap.add_argument("--quick", action="store_true", help=f"small input: {QUICK_HW[0]}x{QUICK_HW[1]} images")
+    ap.add_argument("--train", action="store_true", help="time training steps (forward + loss + backward + AdamW)")
+    ap.add_argument("--calibrate", choices=("gt", "none"), default="gt",
+                    help="gt: query counts of a trained model on the Occ3D frame (default); none: random weights")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="extra config override for every config (e.g. model.backbone.checkpoint=true)")
+    ap.add_argument("--child", choices=list(CONFIGS), help=argparse.SUPPRESS)
+    ap.add_argument("--child-out", help=argparse.SUPPRESS)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.repeats < 1:
+        raise SystemExit(f"--repeats: expected >= 1, got {args.repeats}")
+    if args.child:
+        res = child(args.child, args.precision, args.quick, args.repeats, args.threads, args.overrides,
+                    args.calibrate, args.train)
+        Path(args.child_out).write_text(json.dumps(res))
+        return 0
+    for path, what in ((KEYFRAME, "the nuScenes keyframe"), (OCC3D_LABELS, "the Occ3D labels.npz")):
+        if not path.exists():
+            raise SystemExit(f"{path}: {what} fixture is missing (expected ../shared/fixtures next to the repo)")
+    mode = "training step" if args.train else "inference forward"
+    print(f"bench model: {mode}, {args.precision}, {'quick ' + 'x'.join(map(str, QUICK_HW)) if args.quick else 'nuScenes scale'}, "
+          f"{args.repeats} repeat(s) after 1 warm-up (median), {args.threads} threads, calibrate={args.calibrate}")
+    result = run_configs(args.only, args.precision, args.quick, args.repeats, args.threads, args.overrides,
+                         args.calibrate, args.train)
+    for line in ratios(result):
+        print(line)
     if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=2))
+        _atomic_write_json(args.json, result)
+    return 1 if result.get("failed") else 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -1,0 +1,110 @@
+"""benchmarks/bench_model.py: the JSON it writes, and the calibration that gives the query counts of a
+trained model (explicit: the Occ3D fixture's occupancy pyramid; implicit: the fields' density shift)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+import hybridocc  # noqa: F401  (compat shim)
+from hybridocc.geometry import VoxelGrid
+from hybridocc.model.nerf.fields import TinyField
+from hybridocc.model.nerf.render import density_to_occupancy
+
+REPO = Path(__file__).resolve().parents[1]
+SCRIPT = REPO / "benchmarks" / "bench_model.py"
+REQUIRED = {"forward_s", "nerf_s", "peak_rss_gib", "params", "queries", "components"}
+# a small model: the sparse levels still see the real 200x200x16 grid and its calibrated proposals
+SMALL = ["model.backbone.name=resnet18", "model.backbone.dcn_stages=[false,false,false,false]",
+         "model.backbone.fpn_channels=32", "model.transformer.num_layers=[1,1,1,1]",
+         "model.transformer.embed_dims=[32,32,16,16]", "data.cameras=[CAM_FRONT,CAM_BACK]"]
+
+
+def _bench():
+    spec = importlib.util.spec_from_file_location("bench_model", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _targets_from_fixture(path: Path) -> list[int]:
+    """Explicit queries at V2..V4 = 8 x occupied voxels of V1..V3, any-child occupancy (written here
+    independently of the harness)."""
+    with np.load(path) as npz:
+        occ = npz["semantics"] != 17
+    out = []
+    for f in (8, 4, 2):
+        x, y, z = 200 // f, 200 // f, 16 // f
+        out.append(8 * int(occ.reshape(x, f, y, f, z, f).any(axis=(1, 3, 5)).sum()))
+    return out
+
+
+@pytest.mark.slow
+def test_quick_bench_writes_the_json_with_calibrated_queries(fixtures_dir, tmp_path):
+    labels = fixtures_dir / "occ3d_cvpr2023" / "data" / "29796060110c4163b07f06eff4af0753" / "labels.npz"
+    targets = _targets_from_fixture(labels)
+    assert targets == [5632, 23760, 88784]  # the numbers issue 13 quotes
+    out = tmp_path / "bench.json"
+    cmd = [sys.executable, str(SCRIPT), "--quick", "--repeats", "1", "--threads", "1", "--only", "no-nerf",
+           "--json", str(out)] + [a for o in SMALL for a in ("--set", o)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"},
+                          timeout=600)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    payload = json.loads(out.read_text())
+    assert payload["precision"] == "fp32"
+    assert set(payload["configs"]) == {"no-nerf"}
+    r = payload["configs"]["no-nerf"]
+    assert REQUIRED <= set(r)
+    assert r["forward_s"] > 0 and r["peak_rss_gib"] > 0 and r["params"] > 0 and r["nerf_s"] == 0
+    assert "backbone+fpn" in r["components"] and "transformer_V4" in r["components"]
+    assert len(r["queries"]) == 4 and r["queries"][0] == 25 * 25 * 2
+    for got, want in zip(r["proposals"]["explicit"][1:], targets):
+        assert abs(got - want) <= 0.02 * want, (r["proposals"], targets)
+    assert r["queries"][1:] == r["proposals"]["explicit"][1:]  # no implicit branch: queries = explicit
+    assert "no-nerf" in proc.stdout
+
+
+def test_field_calibration_gives_the_target_count_per_level():
+    """The warm-up's recorded proposal volume -> density shifts; re-evaluating with them, exactly the
+    target number of voxels reach occupancy >= θ at each level."""
+    bench = _bench()
+    torch.manual_seed(0)
+    grids = VoxelGrid((-8.0, -8.0, -2.0), (8.0, 8.0, 2.0), (32, 32, 8)).pyramid(4)
+    fields = torch.nn.ModuleList(TinyField(5, 3, 16, 2) for _ in range(3))
+    branch = SimpleNamespace(fields=fields, level_ids=(1, 2, 3), shared_field=False)
+    targets = {1: 30, 2: 100, 3: 700}
+    cal = bench.FieldCalibration(branch, grids, 0.5, targets)
+    inputs = {l: (torch.randn(3, grids[l].num_voxels, 5), torch.randn(3, grids[l].num_voxels, 3)) for l in (1, 2, 3)}
+
+    def propose(l):  # max over 3 "cameras" of the voxel occupancy, as NerfBranch.propose fuses them
+        s = sum(grids[l].voxel_size) / 3
+        with torch.no_grad():
+            sigma = fields[l - 1](*inputs[l])  # (3, V)
+        return density_to_occupancy(sigma, s).amax(0).reshape(1, *grids[l].shape)
+
+    before = {l: int((propose(l) >= 0.5).sum()) for l in (1, 2, 3)}
+    cal.record()
+    levels = [SimpleNamespace(implicit=None)] + [SimpleNamespace(implicit=propose(l)) for l in (1, 2, 3)]
+    shifts = cal.apply(levels)
+    assert set(shifts) == {"V2", "V3", "V4"}
+    after = {l: int((propose(l) >= 0.5).sum()) for l in (1, 2, 3)}
+    assert after == targets, (before, after)
+    assert all("forward" not in vars(f) for f in fields)  # the recording forward is gone
+
+
+def test_ratios_compare_every_config_with_surroundocc():
+    bench = _bench()
+    cfg = lambda t, rss, n: {"forward_s": t, "nerf_s": n, "peak_rss_gib": rss, "params": 10}  # noqa: E731
+    lines = bench.ratios({"precision": "fp32", "configs": {"surroundocc": cfg(2.0, 4.0, 0.0),
+                                                            "hybridocc-tiny": cfg(1.0, 2.0, 0.25)}})
+    assert len(lines) == 1 and "time 0.50x" in lines[0] and "peak RSS 0.50x" in lines[0] and "NeRF 25 %" in lines[0]
+    assert bench.ratios({"precision": "fp32", "configs": {"no-nerf": cfg(1.0, 1.0, 0.0)}}) == []
