@@ -149,6 +149,9 @@ class TransformerConfig:
     """Cap on sparse queries per sample and level (0 = no cap); the most confident are kept. A guard for
     the degenerate 'everything occupied' case (e.g. untrained weights): 200k is ~2x the children of the
     occupied V3 voxels of a typical SurroundOcc-nuScenes frame."""
+    cap_explicit_first: bool = True
+    """When a max_queries cap binds: keep the explicit proposals first, then implicit-only voxels by score
+    (False: one ranking by max(coarse occupancy, NeRF occupancy), so NeRF voxels can push explicit ones out)."""
     query_chunk: int = F(32768, ge=256)
     """Queries per deformable-attention chunk (bounds memory)."""
     dropout: float = F(0.1, ge=0.0, le=1.0)
@@ -177,8 +180,9 @@ class NerfConfig:
     """Training rays per camera, drawn among pixels with LiDAR depth."""
     near: float = F(0.5, gt=0.0)
     """Ray start (camera z-depth, metres)."""
-    far: float = F(60.0, gt=0.0)
-    """Ray end (camera z-depth, metres)."""
+    far: float = F(72.0, gt=0.0)
+    """Ray end (camera z-depth, metres). Must reach the grid's farthest corner from the grid-frame origin
+    (70.9 m for the 100x100x8 m nuScenes grid; checked at build); voxels beyond far are never proposed."""
     margin_deg: tuple[float, float] = F((8.0, 20.0), ge=0.0, length=2)
     """Spherical-grid FOV extension (vertical, horizontal) in degrees on each side (SceneRF)."""
     bce_voxels: int = F(4096, ge=2)
@@ -187,6 +191,17 @@ class NerfConfig:
     """Points per chunk when evaluating implicit proposals at voxel centres."""
     shared_field: bool = False
     """One field for all levels instead of one per level."""
+    intervals: str = F("previous", choices=("previous", "next"))
+    """Rendering δ_i: previous = t_i - t_{i-1}, δ_1 from the ray origin (the paper, SceneRF); next = NeRF's
+    forward difference with a 1e10 last interval."""
+    pe_space: str = F("metric", choices=("metric", "far"))
+    """Positional encoding on camera-frame metres (SceneRF: periods 2 m .. 6.25 cm) or on metres / far."""
+    calibrate: bool = True
+    """Shift the proposal occupancy's log-odds from the BCE's ~50/50 occupied/empty sample to the level's
+    true occupied fraction (EMAs over training) before θ, so that O_imp is not biased to 'occupied'."""
+    sphere_unet: bool = True
+    """SceneRF-style small U-Net over each level's sphere maps (fills the margins beyond the image); False
+    = zero features and a validity channel there."""
 
 
 @dataclass(frozen=True)
@@ -231,6 +246,9 @@ class LossConfig:
     """Weight of the occupancy BCE inside L_imp."""
     empty_weight: float = F(1.0, gt=0.0)
     """CE weight of class 0 (empty); others 1. 1.0 = unweighted CE as in SurroundOcc."""
+    class_weights: str = F("none", choices=("none", "semantickitti"))
+    """CE class weights: none (SurroundOcc), or semantickitti = 1 / ln(f_c + 0.001) from MonoScene's
+    SemanticKITTI class frequencies (MonoScene / VoxFormer / OccFormer); multiplied by empty_weight."""
 
 
 @dataclass(frozen=True)

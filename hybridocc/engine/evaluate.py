@@ -8,6 +8,7 @@ from hybridocc.config import Config
 from hybridocc.engine.distributed import DistInfo, ResumableSampler
 from hybridocc.engine.loader import make_loader
 from hybridocc.metrics import Occ3DMetric, SSCMetric
+from hybridocc.metrics.proposals import ProposalRecall
 
 
 def make_metric(cfg: Config):
@@ -40,6 +41,7 @@ def evaluate_model(model, dataset, cfg: Config, info: DistInfo | None = None, pr
     sampler = ResumableSampler(n, info.rank, info.world_size, shuffle=False, pad=False)
     loader = make_loader(dataset, sampler, 1, cfg.data.num_workers)
     metric = make_metric(cfg)
+    proposals = ProposalRecall(len(getattr(model, "grids", ())) or 4)  # per-level query-set recall (issue 11)
     bar = None
     if progress and info.is_main:
         from tqdm import tqdm
@@ -56,6 +58,8 @@ def evaluate_model(model, dataset, cfg: Config, info: DistInfo | None = None, pr
                     metric.update(pred, target, batch.mask_camera)
                 else:
                     metric.update(pred, target)
+            if batch.labels is not None and len(output.levels) == proposals.num_levels:
+                proposals.update(output.levels, batch.labels)
             if on_batch is not None:
                 on_batch(batch, output)
             if bar is not None:
@@ -67,4 +71,7 @@ def evaluate_model(model, dataset, cfg: Config, info: DistInfo | None = None, pr
     metric.all_reduce()
     result = metric.compute()
     result["num_samples"] = n
+    rows = proposals.all_reduce().compute()
+    if rows:  # models with sparse proposal levels (not the SurroundOcc baseline)
+        result["proposals"] = rows
     return result

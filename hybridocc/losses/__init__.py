@@ -5,6 +5,7 @@ All are plain functions; shapes are in each docstring. Semantic losses accept de
 sparse (M, C) logits.
 """
 
+from hybridocc.losses.class_weights import class_weights, frequency_weights
 from hybridocc.losses.depth import silog_loss
 from hybridocc.losses.multiscale import label_pyramid, level_weights, multiscale_labels
 from hybridocc.losses.reduce import per_sample_mean
@@ -12,4 +13,4 @@ from hybridocc.losses.occupancy import density_bce_loss
 from hybridocc.losses.semantic import ce_loss, geo_scal_loss, sem_scal_loss
 
 __all__ = ["ce_loss", "geo_scal_loss", "sem_scal_loss", "silog_loss", "density_bce_loss", "multiscale_labels",
-           "label_pyramid", "level_weights", "per_sample_mean"]
+           "label_pyramid", "level_weights", "per_sample_mean", "class_weights", "frequency_weights"]

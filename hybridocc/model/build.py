@@ -113,23 +113,43 @@ def build_model(cfg: Config) -> nn.Module:
         from hybridocc.model.nerf import NerfBranch, NerfLoss
 
         l = cfg.loss
+        check_far_covers_grid(n.far, grid)
         branch = NerfBranch(
             feat_channels=c_in, levels=NUM_LEVELS - 1, level_ids=tuple(range(1, NUM_LEVELS)), field=n.field, width=n.width, num_blocks=n.num_blocks,
-            pe_freqs=n.pe_freqs, pe_scale=n.far, sampler=n.sampler, points_per_ray=n.points_per_ray,
+            pe_freqs=n.pe_freqs, pe_scale=1.0 if n.pe_space == "metric" else n.far, sampler=n.sampler,
+            points_per_ray=n.points_per_ray,
             num_candidates=n.num_candidates, rays_per_camera=n.rays_per_camera, near=n.near, far=n.far,
             margin_deg=n.margin_deg, proposal_chunk=n.proposal_chunk, bce_voxels=n.bce_voxels,
             shared_field=n.shared_field, loss=NerfLoss(l.silog_lambda, l.depth_weight, l.bce_weight),
+            intervals=n.intervals, calibrate=n.calibrate, sphere_unet=n.sphere_unet,
         )
     head = None if t.enabled else ProjectedFeatureHead(c_in, t.embed_dims[-1], cfg.data.num_classes)
-    return HybridOcc(encoder, grids, transformer, branch, cfg.data.num_classes, t.threshold, t.max_queries, head)
+    return HybridOcc(encoder, grids, transformer, branch, cfg.data.num_classes, t.threshold, t.max_queries, head,
+                     cap_explicit_first=t.cap_explicit_first)
+
+
+def check_far_covers_grid(far: float, grid: VoxelGrid) -> None:
+    """``model.nerf.far`` must reach the grid's farthest corner from the grid-frame origin (where the rig
+    is): beyond far the field is never trained, so the branch would propose from encodings it never saw.
+    Refused with the value to use rather than raised silently: far also sets the training rays' range."""
+    import itertools
+    import math
+
+    corner = max(math.sqrt(sum(c * c for c in p)) for p in itertools.product(*zip(grid.lo, grid.hi)))
+    if far < corner:
+        raise ValueError(f"model.nerf.far={far:g} does not reach the grid's farthest corner ({corner:.1f} m from the "
+                         f"grid-frame origin, grid lo {list(grid.lo)} hi {list(grid.hi)}): set model.nerf.far >= "
+                         f"{math.ceil(corner)}")
 
 
 def build_criterion(cfg: Config) -> HybridOccCriterion:
     import torch
 
+    from hybridocc.losses import class_weights
+
     l = cfg.loss
-    weights = None
+    weights = class_weights(l.class_weights, cfg.data.num_classes)  # None for "none"
     if l.empty_weight != 1.0:
-        weights = torch.ones(cfg.data.num_classes)
-        weights[0] = l.empty_weight
+        weights = torch.ones(cfg.data.num_classes) if weights is None else weights.clone()
+        weights[0] = weights[0] * l.empty_weight
     return HybridOccCriterion(NUM_LEVELS, l.level_decay, l.beta_imp, l.scal, weights)

@@ -11,7 +11,7 @@ Data flow for one batch (levels l = 0..3 are V1..V4, coarse -> fine; level l att
             (NeRF: training rays through LiDAR pixels, samples from the branch's sampler, SILog + BCE;
              occupancy = max over cameras of the field's occupancy at V_l voxel centres)
         O_imp,l = occupancy >= θ
-        Q_l,s   = Q[O_imp,l] ∪ Q[O_exp,l]  (optional cap: the most confident first)
+        Q_l,s   = Q[O_imp,l] ∪ Q[O_exp,l]  (optional cap: explicit voxels first, then implicit-only by score)
         SCA + sparse 3D conv over Q_l,s; O_l = h(Q_l,s + up(Q_{l-1,s}))
     -> HybridOccOutput.levels: 4 LevelOutput (prediction, proposals, stats, branch loss, diagnostics)
     criterion: L = Σ_l α_l CE_l + β Σ_l α_l branch_loss_l
@@ -50,6 +50,16 @@ def backbone_param_names(encoder: nn.Module, prefix: str = "encoder") -> set[str
     return {f"{prefix}.backbone.{n}" for n, _ in encoder.backbone.named_parameters()}
 
 
+def union_proposals(explicit: Tensor, implicit: Tensor, score: Tensor, cap: int, explicit_first: bool = True) -> Tensor:
+    """Q_l,s mask = O_exp ∪ O_imp (B, X, Y, Z) bool, at most ``cap`` per sample (0 = no cap). A binding cap
+    keeps the highest ``score`` first (score (B, X, Y, Z) in [0, 1]: max of the coarse and the implicit
+    occupancy); with ``explicit_first`` every explicit voxel ranks above every implicit-only one, so NeRF
+    voxels never push explicit ones out."""
+    if explicit_first:
+        score = score + 2.0 * explicit.to(score.dtype)
+    return cap_mask(explicit | implicit, score, cap)
+
+
 class ProjectedFeatureHead(nn.Module):
     """Semantic head of the NeRF-only ablation: image features at the projected voxel centre.
 
@@ -85,12 +95,13 @@ class HybridOcc(nn.Module):
     encoder: images (B, N, 3, H, W) -> list of L maps (B, N, C, h_l, w_l), coarsest first.
     transformer: 4 TransformerLevel modules (V1 dense) or None (no-Transformer ablation).
     branch: an ``ImplicitBranch`` (a NerfBranch) for the levels in its ``level_ids``, or None (no-NeRF).
-    grids: the 4 level grids, coarse -> fine.
+    grids: the 4 level grids, coarse -> fine. cap_explicit_first: see ``union_proposals``.
     """
 
     def __init__(self, encoder: nn.Module, grids: list[VoxelGrid], transformer: nn.ModuleList | None,
                  branch: ImplicitBranch | None, num_classes: int, threshold: float = 0.5,
-                 max_queries: tuple[int, ...] = (0, 0, 0, 0), nerf_only_head: nn.Module | None = None):
+                 max_queries: tuple[int, ...] = (0, 0, 0, 0), nerf_only_head: nn.Module | None = None,
+                 cap_explicit_first: bool = True):
         super().__init__()
         if transformer is None and branch is None:
             raise ValueError("HybridOcc needs the Transformer branch, an implicit branch, or both")
@@ -99,6 +110,7 @@ class HybridOcc(nn.Module):
         self.encoder, self.transformer, self.branch, self.nerf_only_head = encoder, transformer, branch, nerf_only_head
         self.grids, self.num_classes, self.threshold = list(grids), num_classes, threshold
         self.max_queries = tuple(max_queries)
+        self.cap_explicit_first = bool(cap_explicit_first)
 
     def backbone_param_names(self) -> set[str]:
         return backbone_param_names(self.encoder)
@@ -151,7 +163,9 @@ class HybridOcc(nn.Module):
                     implicit = branch.occupancy >= self.threshold
                     score = torch.maximum(score, branch.occupancy)
                     self._add_branch(level, branch)
-                qs = QuerySet.from_mask(cap_mask(level.explicit | implicit, score, self.max_queries[l]), grid)
+                    level.implicit_mask = implicit
+                selected = union_proposals(level.explicit, implicit, score, self.max_queries[l], self.cap_explicit_first)
+                qs = QuerySet.from_mask(selected, grid)
                 level.stats = ProposalStats(int(level.explicit.sum()), int(implicit.sum()), qs.size, b * grid.num_voxels)
             feat, logits = self.transformer[l](feats[l], qs, batch.views, prev)
             level.prediction = LevelPrediction(qs, logits)
@@ -172,6 +186,7 @@ class HybridOcc(nn.Module):
                 continue
             self._add_branch(level, branch)
             implicit = branch.occupancy >= self.threshold
+            level.implicit_mask = implicit
             guide = OccupancyGuide(implicit, grid)
             selected = 0
             if l == len(self.grids) - 1:

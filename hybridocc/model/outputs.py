@@ -129,6 +129,8 @@ class LevelOutput:
     """(B, X, Y, Z) bool O_exp (children of occupied coarse voxels), None at V1 / without Transformer."""
     implicit: Tensor | None = None
     """(B, X, Y, Z) float implicit-branch occupancy (detached), None where no branch ran."""
+    implicit_mask: Tensor | None = None
+    """(B, X, Y, Z) bool O_imp (implicit occupancy >= θ), None where no branch ran."""
     stats: ProposalStats | None = None
     """Proposal counts, None at V1."""
     branch_loss: BranchLoss | None = None

@@ -227,3 +227,25 @@ def test_criterion_reads_the_batch_label_pyramid():
     assert not torch.equal(a, b["ce_1"])
     with pytest.raises(ValueError, match="label pyramid"):
         crit(out, type(batch)(images=batch.images, views=batch.views, depth=batch.depth, voxels=batch.voxels))
+
+
+def test_proposal_recall_from_the_model_outputs():
+    from hybridocc.metrics.proposals import ProposalRecall
+
+    torch.manual_seed(0)
+    model = build_model(tiny_config()).eval()
+    batch = tiny_batch(batch_size=1)
+    with torch.no_grad():
+        out = model(batch)
+    meter = ProposalRecall(len(out.levels))
+    meter.update(out.levels, batch.labels)
+    rows = meter.compute()
+    assert [r["level"] for r in rows] == [2, 3, 4]
+    for r, lv, lab in zip(rows, out.levels[1:], batch.labels[1:]):
+        selected = lv.queries.to_mask()
+        occupied = (lab >= 1) & (lab <= 254)
+        assert lv.implicit_mask is not None and torch.equal(lv.implicit_mask, lv.implicit >= model.threshold)
+        assert r["recall"] == pytest.approx(float((selected & occupied).sum()) / float(occupied.sum()))
+        only = selected & lv.implicit_mask & ~lv.explicit
+        assert r["implicit_only_share"] == pytest.approx(float(only.sum()) / lv.queries.size)
+        assert r["queries_per_sample"] == lv.queries.size

@@ -25,6 +25,6 @@ model:
     dcn_stages: [false, false, false, false]
   nerf:
     sampler: probabilistic
-    far: 50.0
+    far: 58.0  # reaches the grid's farthest corner, 56.8 m (checked at build)
 eval:
   metric: occ3d

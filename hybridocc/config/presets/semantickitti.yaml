@@ -23,6 +23,8 @@ model:
     style: pytorch
     dcn_stages: [false, false, false, false]
   nerf:
-    far: 51.2
+    far: 58.0  # reaches the grid's farthest corner, 57.4 m (checked at build)
+loss:
+  class_weights: semantickitti  # 1/ln(f + 0.001), MonoScene's frequencies (anchors §5.4)
 train:
   epochs: 30

@@ -19,10 +19,18 @@ Grid-frame voxel centres go to each camera's frame with grid2cam (``geometry.tra
 
 Voxel size s_l in 1 - exp(-sigma * s_l): the mean of the three edge lengths (all three datasets have
 cubic voxels, where it is simply the edge).
+
+Switches (issue 11, DESIGN_NOTES "NeRF branch"): ``intervals`` (render_depth's delta convention, the
+paper's "previous" by default); ``pe_scale`` (1 = SceneRF's PE on metric camera-frame coordinates,
+None = divided by far); ``calibrate`` (log-odds prior shift of the proposal occupancy from the 50/50
+BCE sample to the level's true occupied fraction, tracked as persistent buffers); ``sphere_unet`` (a
+small U-Net over each level's sphere maps that fills the margins beyond the image). Voxels beyond
+``far`` (camera z-depth) are never proposed by a camera: the field was never trained there.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -34,8 +42,9 @@ from hybridocc.model.nerf.encoding import PositionalEncoding
 from hybridocc.model.nerf.fields import ResnetField, TinyField
 from hybridocc.model.nerf.loss import NerfLoss
 from hybridocc.model.nerf.ray_samplers import SAMPLERS, RayBatch, SamplerSpec
-from hybridocc.model.nerf.render import density_to_occupancy, render_depth
+from hybridocc.model.nerf.render import INTERVALS, density_to_occupancy, render_depth
 from hybridocc.model.nerf.sampling import closest_mean_distance
+from hybridocc.model.nerf.sphere_unet import SphereUNet
 from hybridocc.model.nerf.spherical import SphericalFeatures
 from hybridocc.model.outputs import BranchOutput, LevelTargets, OccupancyGuide
 
@@ -106,6 +115,24 @@ def _voxel_size(grid: VoxelGrid) -> float:
     return float(sum(grid.voxel_size) / 3.0)
 
 
+PRIOR_MOMENTUM = 0.01
+"""EMA rate of the occupied fractions behind the proposal calibration (about the last 100 steps)."""
+
+
+def occupancy_logit(density: Tensor, voxel_size: float) -> Tensor:
+    """log-odds of occupancy 1 - exp(-sigma * s): log(expm1(sigma * s)), exact for large sigma * s too."""
+    x = density * voxel_size
+    return torch.where(x > 20.0, x, torch.log(torch.expm1(x.clamp(max=20.0)).clamp_min(1e-30)))
+
+
+def calibrated_occupancy(density: Tensor, voxel_size: float, shift: float) -> Tensor:
+    """sigmoid(logit(1 - exp(-sigma * s)) + shift): the occupancy with its prior moved by ``shift`` log-odds
+    (shift 0 = density_to_occupancy)."""
+    if shift == 0.0:
+        return density_to_occupancy(density, voxel_size)
+    return torch.sigmoid(occupancy_logit(density, voxel_size) + shift)
+
+
 class NerfBranch(nn.Module):
     """Per-level NeRF branch; one density field per level (one shared if ``shared_field``).
 
@@ -113,13 +140,17 @@ class NerfBranch(nn.Module):
     level_ids: the model levels they serve, in field order (default 1..levels: V2..V4 of V1..V4);
     field: 'resnet' (SceneRF ResnetFC, width default 512, num_blocks default 3) or 'tiny' (width
     default 64, num_blocks = hidden layers default 2); pe_freqs / pe_scale: positional encoding of
-    camera-frame points divided by pe_scale (default: far); sampler: 'occupancy_aware' (num_candidates
+    camera-frame points divided by pe_scale (1.0: metric coordinates as SceneRF; None: far); sampler: 'occupancy_aware' (num_candidates
     uniform candidates -> points_per_ray), 'probabilistic' (points_per_ray / 2 uniform + num_gaussians
     Gaussians sharing the other half), 'hierarchical' (points_per_ray / 2 coarse + the rest fine) or
     'uniform'; rays_per_camera: LiDAR pixels per camera per step; near, far: sampling range (metres of
     z-depth, LiDAR targets outside it are dropped); margin_deg: (vertical, horizontal) sphere margin;
     proposal_chunk: points per field call in ``propose``; bce_voxels: voxels per sample for BCE;
-    loss: the level loss (``NerfLoss``, default weights if None).
+    loss: the level loss (``NerfLoss``, default weights if None); intervals: render_depth's delta
+    convention ("previous": the paper's, "next": forward differences with a 1e10 last interval);
+    calibrate: shift the proposal occupancy's log-odds by logit(true occupied fraction) - logit(BCE
+    sample's occupied fraction) (both EMAs over training, buffers ``occ_fraction``); sphere_unet: a
+    ``SphereUNet`` per field over the sphere maps (fills the margins beyond the image).
     """
 
     def __init__(
@@ -146,6 +177,9 @@ class NerfBranch(nn.Module):
         gaussian_eps: float = 1.5,
         level_ids: tuple[int, ...] | None = None,
         loss: NerfLoss | None = None,
+        intervals: str = "previous",
+        calibrate: bool = True,
+        sphere_unet: bool = False,
     ) -> None:
         super().__init__()
         if field not in FIELDS:
@@ -159,6 +193,8 @@ class NerfBranch(nn.Module):
             )
         if not far > near >= 0:
             raise ValueError(f"NerfBranch: need 0 <= near < far, got near={near}, far={far}")
+        if intervals not in INTERVALS:
+            raise ValueError(f"NerfBranch: intervals must be one of {INTERVALS}, got {intervals!r}")
         if proposal_chunk < 1 or bce_voxels < 0:
             raise ValueError(f"NerfBranch: need proposal_chunk >= 1 and bce_voxels >= 0, got {proposal_chunk}, {bce_voxels}")
         self.feat_channels, self.num_levels = int(feat_channels), int(levels)
@@ -172,6 +208,10 @@ class NerfBranch(nn.Module):
         if len(self.level_ids) != self.num_levels or len(set(self.level_ids)) != self.num_levels:
             raise ValueError(f"NerfBranch: level_ids must be {self.num_levels} distinct model levels, got {level_ids}")
         self.loss = NerfLoss() if loss is None else loss
+        self.intervals, self.calibrate = intervals, bool(calibrate)
+        # (levels, 2): EMA of [true occupied fraction of the level, occupied fraction of the BCE sample];
+        # NaN until the first training step (then no shift). Persistent: evaluation reads them back.
+        self.register_buffer("occ_fraction", torch.full((self.num_levels, 2), float("nan")))
 
         self.pe = PositionalEncoding(pe_freqs, include_input=True, scale=float(pe_scale) if pe_scale else self.far)
         feat_dim, in_dim = self.feat_channels + 1, self.pe.out_dim  # +1: the sphere validity channel
@@ -179,20 +219,66 @@ class NerfBranch(nn.Module):
         cls, default_width, default_blocks = FIELDS[field]
         self.fields = nn.ModuleList(cls(feat_dim, in_dim, width or default_width, num_blocks or default_blocks)
                                     for _ in range(num_fields))
+        self.sphere_nets = (nn.ModuleList(SphereUNet(self.feat_channels) for _ in range(num_fields))
+                            if sphere_unet else None)
 
         spec = SamplerSpec(self.points_per_ray, int(num_candidates), int(num_gaussians), float(gaussian_base_std),
                            float(gaussian_eps), feat_dim, in_dim, num_fields)
         self.sampler = SAMPLERS[sampler](spec)
 
     # ------------------------------------------------------------------------------ helpers
-    def build_sphere(self, feats: Tensor, views: CameraViews) -> SphericalFeatures:
-        """Sphere maps of feats (B, N, C, h, w) with this branch's margin, to pass to ``forward_level``
-        and ``propose`` of the same level (built once instead of twice)."""
-        return SphericalFeatures.build(feats, views.cam2img, views.image_hw, self.margin_deg)
+    def build_sphere(self, feats: Tensor, views: CameraViews, level_idx: int = 0) -> SphericalFeatures:
+        """Sphere maps of feats (B, N, C, h, w) with this branch's margin (through the level's sphere U-Net
+        when ``sphere_unet``), to pass to ``forward_level`` and ``propose`` of the same level (built once
+        instead of twice)."""
+        sphere = SphericalFeatures.build(feats, views.cam2img, views.image_hw, self.margin_deg)
+        if self.sphere_nets is None:
+            return sphere
+        b, n, cc, hs, ws = sphere.maps.shape
+        net = self.sphere_nets[self._field_index(level_idx)]
+        maps = net(sphere.maps.reshape(b * n, cc, hs, ws)).reshape(b, n, cc, hs, ws)  # (B, N, C', Hs, Ws) <-> (B·N, C', Hs, Ws)
+        return SphericalFeatures(maps=maps, h_range=sphere.h_range, v_range=sphere.v_range)
 
-    def _sphere(self, sphere, feats, views) -> SphericalFeatures:
+    def prior_shift(self, level_idx: int) -> float:
+        """Log-odds added to this level's proposal occupancy: logit(true fraction) - logit(sampled fraction)
+        when ``calibrate`` and the fractions are known, else 0."""
+        if not self.calibrate:
+            return 0.0
+        true_f, sampled_f = (float(v) for v in self.occ_fraction[self._check_level(level_idx)])
+        if not (math.isfinite(true_f) and math.isfinite(sampled_f)):
+            return 0.0
+        eps = 1e-4
+        true_f, sampled_f = min(max(true_f, eps), 1 - eps), min(max(sampled_f, eps), 1 - eps)
+        return math.log(true_f / (1 - true_f)) - math.log(sampled_f / (1 - sampled_f))
+
+    def _check_level(self, level_idx: int) -> int:
+        if not 0 <= level_idx < self.num_levels:
+            raise ValueError(f"NerfBranch: level_idx must be in [0, {self.num_levels}), got {level_idx}")
+        return level_idx
+
+    @torch.no_grad()
+    def _track_fractions(self, level_idx: int, labels: Tensor, bce_target: Tensor) -> None:
+        """EMA update of the level's [true, sampled] occupied fractions (training, with BCE samples)."""
+        occ = ((labels >= 1) & (labels <= 254)).sum()
+        known = occ + (labels == 0).sum()
+        if int(known) == 0 or bce_target.numel() == 0:
+            return
+        new = torch.stack([occ.float() / known.float(), bce_target.float().mean()]).to(self.occ_fraction)
+        old = self.occ_fraction[level_idx]
+        self.occ_fraction[level_idx] = torch.where(torch.isfinite(old), old + PRIOR_MOMENTUM * (new - old), new)
+
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
+                              error_msgs):
+        # Checkpoints from before the calibration buffers load as "no shift known yet" (NaN).
+        key = prefix + "occ_fraction"
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
+                                      error_msgs)
+        if key in missing_keys:
+            missing_keys.remove(key)
+
+    def _sphere(self, sphere, feats, views, level_idx: int = 0) -> SphericalFeatures:
         if sphere is None:
-            return self.build_sphere(feats, views)
+            return self.build_sphere(feats, views, level_idx)
         b, n = feats.shape[:2]
         if tuple(sphere.maps.shape[:3]) != (b, n, self.feat_channels + 1):
             raise ValueError(f"NerfBranch: sphere maps {tuple(sphere.maps.shape)} do not match feats {tuple(feats.shape)}")
@@ -293,7 +379,7 @@ class NerfBranch(nn.Module):
             raise ValueError(f"NerfBranch: depth must be ({b}, {n}, {image_hw[0]}, {image_hw[1]}), got {tuple(depth.shape)}")
         field = self.field_for(level_idx)
         dtype = feats.dtype if feats.dtype in (torch.float32, torch.float64) else torch.float32
-        sphere = self._sphere(sphere, feats, views)
+        sphere = self._sphere(sphere, feats, views, level_idx)
         jitter = self.training
 
         pixels, target, selected = self._select_rays(depth.to(dtype), generator, rays_per_camera or self.rays_per_camera)
@@ -318,14 +404,16 @@ class NerfBranch(nn.Module):
             return feat.to(dtype), self.pe(pts)
 
         rays = RayBatch(cam_rays, grid_rays, ray_batch, self.near, self.far, jitter, generator, guide, guide_grid,
-                        self._field_index(level_idx), density, inputs)
+                        self._field_index(level_idx), density, inputs, self.intervals)
         samples = self.sampler(rays)
         t, sigma = samples.t, samples.sigma
 
         dist = t * dirs.norm(dim=-1, keepdim=True)  # metres along the ray
-        depth_pred, weights = render_depth(sigma, dist, z=t)
+        depth_pred, weights = render_depth(sigma, dist, z=t, intervals=self.intervals)
 
         bce = self._bce_samples(field, sphere, grid2cam.to(dtype), grid, bce_labels, generator, b, n, dtype)
+        if self.training and self.calibrate and bce_labels is not None:
+            self._track_fractions(level_idx, bce_labels, bce[1])
         return NerfLevelOutput(
             level=level_idx, depth_pred=depth_pred, depth_target=target, ray_batch=ray_batch, ray_camera=ray_camera,
             ray_pixel=pixels, t=t, weights=weights, sigma=sigma, bce_sigma=bce[0], bce_target=bce[1],
@@ -378,9 +466,10 @@ class NerfBranch(nn.Module):
         b, n = self._validate(feats, views)
         field = self.field_for(level_idx)
         dtype = feats.dtype if feats.dtype in (torch.float32, torch.float64) else torch.float32
-        sphere = self._sphere(sphere, feats, views)
+        sphere = self._sphere(sphere, feats, views, level_idx)
         g2c = views.grid2cam.to(dtype)
         s = _voxel_size(grid)
+        shift = self.prior_shift(level_idx)
         num = grid.num_voxels
         out = torch.zeros(b * num, dtype=dtype, device=feats.device)
         chunk = self.proposal_chunk
@@ -389,11 +478,12 @@ class NerfBranch(nn.Module):
             centres = grid.index_to_point(grid.unflatten(flat), dtype)  # (P, 3)
             p_cam = transform_points(centres.view(1, 1, -1, 3), g2c.unsqueeze(2))  # (1, 1, P, 3) x (B, N, 1, 4, 4) -> (B, N, P, 3)
             _, inside = sphere.to_unit(p_cam)
+            inside &= p_cam[..., 2] <= self.far  # never trained beyond far: no proposal from there
             bi, ni, pi = inside.nonzero(as_tuple=True)
             for s0 in range(0, int(bi.shape[0]), chunk):
                 sl = slice(s0, s0 + chunk)
                 sigma = self._evaluate(field, sphere, bi[sl] * n + ni[sl], p_cam[bi[sl], ni[sl], pi[sl]])
-                occ = density_to_occupancy(sigma, s).to(dtype)
+                occ = calibrated_occupancy(sigma, s, shift).to(dtype)
                 out.scatter_reduce_(0, bi[sl] * num + flat[pi[sl]], occ, reduce="amax", include_self=True)
         return out.reshape(b, *grid.shape)  # (B·V,) -> (B, X, Y, Z)
 
@@ -406,7 +496,7 @@ class NerfBranch(nn.Module):
         if level not in self.level_ids:
             raise ValueError(f"NerfBranch: serves model levels {self.level_ids}, got level {level}")
         idx = self.level_ids.index(level)
-        sphere = self.build_sphere(features, views)
+        sphere = self.build_sphere(features, views, idx)
         diagnostics = loss = None
         if targets is not None:
             diagnostics = self.forward_level(

@@ -12,10 +12,10 @@ class PositionalEncoding(nn.Module):
     """gamma(x) = [x, sin(pi 2^0 x), cos(pi 2^0 x), ..., sin(pi 2^(L-1) x), cos(pi 2^(L-1) x)].
 
     x (..., D) -> (..., D * (include_input + 2 L)); with D = 3 and L = 6 that is 39 dims (SceneRF).
-    The input is divided by ``scale`` first. The branch encodes camera-frame metres and passes the far
-    plane as ``scale``: pi * 2^k frequencies assume coordinates of order 1, and on raw metres (tens of
-    metres) even the lowest frequency would wrap several times across the scene (aliasing) while the
-    highest would oscillate faster than a voxel.
+    The input is divided by ``scale`` first. SceneRF (anchors §3.4) encodes raw camera-frame metres
+    (scale 1): periods 2 m down to 6.25 cm, finer than a voxel, with the raw metres prepended; the branch
+    does the same by default (``model.nerf.pe_space=metric``). ``pe_space=far`` passes the far plane as
+    ``scale`` instead (coordinates of order 1; shortest period 2 far / 32, ~3.75 m for far = 60).
     Layout: the raw input first, then per frequency the D sines followed by the D cosines.
     """
 

@@ -50,6 +50,8 @@ class RayBatch:
     """t (R, S) -> sigma (R, S) of the level's field at the camera-frame points ``cam.at(t)``."""
     inputs: Callable[[Tensor], tuple[Tensor, Tensor]]
     """t (R, S) -> the field's inputs at ``cam.at(t)``: (sphere features (R·S, F), PE (R·S, P))."""
+    intervals: str = "previous"
+    """render_depth's delta convention (for samplers that render, e.g. the hierarchical one)."""
 
     @property
     def num_rays(self) -> int:
@@ -123,7 +125,8 @@ class HierarchicalRaySampler(nn.Module):
         hs, dirs = self.rule, rays.cam.directions
         t_c = hs.coarse(rays.num_rays, rays.near, rays.far, rays.jitter, rays.generator, dirs.device).to(dirs.dtype)
         sig_c = rays.density(t_c)
-        _, w_c = render_depth(sig_c.detach(), t_c * dirs.norm(dim=-1, keepdim=True), z=t_c)
+        _, w_c = render_depth(sig_c.detach(), t_c * dirs.norm(dim=-1, keepdim=True), z=t_c,
+                              intervals=rays.intervals)
         t_f = hs.sample_fine(t_c, w_c, rays.jitter, rays.generator, rays.near, rays.far)
         sig_f = rays.density(t_f)
         t, order = torch.cat([t_c, t_f], dim=1).sort(dim=1)  # (R, S_c + S_f)

@@ -1,11 +1,16 @@
 """Volume rendering of depth along rays (paper §III-C, DESIGN.md §3).
 
-For samples t_1 < ... < t_N on a ray with densities sigma_i:
-    delta_i = t_{i+1} - t_i,  delta_N = 1e10 (the last sample absorbs what is left)
-    alpha_i = 1 - exp(-sigma_i * delta_i)
-    T_i     = prod_{j<i} (1 - alpha_j) = exp(-sum_{j<i} sigma_j * delta_j)
-    w_i     = T_i * alpha_i,   D = sum_i w_i * z_i   (z defaults to t)
-No normalisation by sum(w) and no background term (SceneRF, anchors §3.7).
+For samples t_1 < ... < t_N on a ray with densities sigma_i, the interval delta_i of sample i is
+
+    intervals="previous" (the paper, SceneRF, default): delta_i = t_i - t_{i-1}, delta_1 = t_1
+        (the distance from the ray origin): sample i stands for the stretch that ends at it;
+    intervals="next" (the NeRF forward difference):      delta_i = t_{i+1} - t_i, delta_N = 1e10
+        (the last sample absorbs what is left of the ray);
+
+then alpha_i = 1 - exp(-sigma_i * delta_i), T_i = prod_{j<i} (1 - alpha_j) = exp(-sum_{j<i} sigma_j * delta_j),
+w_i = T_i * alpha_i, D = sum_i w_i * z_i (z defaults to t). No normalisation by sum(w) and no background
+term (SceneRF, anchors §3.7): with "previous", a ray that stays transparent up to t_N renders a depth
+short of t_N, and its weights sum to less than 1.
 """
 
 from __future__ import annotations
@@ -14,14 +19,27 @@ import torch
 from torch import Tensor
 
 LAST_DELTA = 1e10
+INTERVALS = ("previous", "next")
+"""delta conventions of ``render_depth``: the paper's / SceneRF's backward one, NeRF's forward one."""
 
 
-def render_depth(density: Tensor, t: Tensor, z: Tensor | None = None) -> tuple[Tensor, Tensor]:
+def sample_intervals(t: Tensor, intervals: str = "previous") -> Tensor:
+    """t (R, N) sorted sample positions -> delta (R, N) under the ``intervals`` convention (see module doc)."""
+    if intervals == "previous":
+        return torch.cat([t[:, :1], t[:, 1:] - t[:, :-1]], dim=1)
+    if intervals == "next":
+        return torch.cat([t[:, 1:] - t[:, :-1], torch.full_like(t[:, :1], LAST_DELTA)], dim=1)
+    raise ValueError(f"render_depth: intervals must be one of {INTERVALS}, got {intervals!r}")
+
+
+def render_depth(density: Tensor, t: Tensor, z: Tensor | None = None, intervals: str = "previous") -> tuple[Tensor, Tensor]:
     """Render depth from densities.
 
-    density (R, N) >= 0; t (R, N) sample positions along each ray, sorted ascending (the distance
-    measure that ``density`` is per unit of); z (R, N) the value to composite (camera z-depth),
-    defaults to ``t``. Returns depth (R,) and weights (R, N) with sum(weights) <= 1.
+    density (R, N) >= 0; t (R, N) sample positions along each ray from its origin, sorted ascending
+    (the distance measure that ``density`` is per unit of); z (R, N) the value to composite (camera
+    z-depth), defaults to ``t``; intervals: "previous" (delta_1 = t_1, then backward differences; the
+    paper's) or "next" (forward differences, last 1e10). Returns depth (R,) and weights (R, N) with
+    sum(weights) <= 1.
     """
     if density.ndim != 2:
         raise ValueError(f"render_depth: density must be (R, N), got shape {tuple(density.shape)}")
@@ -33,11 +51,11 @@ def render_depth(density: Tensor, t: Tensor, z: Tensor | None = None) -> tuple[T
         raise ValueError(f"render_depth: z must match density {tuple(density.shape)}, got {tuple(z.shape)}")
     if density.shape[1] == 0:
         raise ValueError("render_depth: need at least one sample per ray")
-    delta = torch.cat([t[:, 1:] - t[:, :-1], torch.full_like(t[:, :1], LAST_DELTA)], dim=1)
+    delta = sample_intervals(t, intervals)
     optical = density * delta  # (R, N)
     alpha = -torch.expm1(-optical)
     # Exclusive cumulative sum (T_i uses the samples before i only), built by shifting rather than by
-    # subtracting: the huge last term is never summed, so no precision is lost and no inf appears.
+    # subtracting: a huge last term ("next") is never summed, so no precision is lost and no inf appears.
     before = torch.cat([torch.zeros_like(optical[:, :1]), torch.cumsum(optical[:, :-1], dim=1)], dim=1)
     transmittance = torch.exp(-before)
     weights = transmittance * alpha

@@ -1,0 +1,76 @@
+"""What the query proposals miss: per level, the recall of the selected query set against the ground truth
+(a GT-occupied voxel outside Q_l,s is predicted empty and can never be recovered at that level) and the
+share of the queries that only the implicit (NeRF) branch proposed. Counts, summed over the dataset and
+over torch.distributed ranks like the confusion metrics; ``compute`` turns them into ratios.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from hybridocc.metrics._base import reduce_sum_
+
+FIELDS = ("occupied", "covered", "queries", "implicit_only", "samples")
+"""Per-level counts: GT-occupied voxels (labels 1..254), those inside the query set, queries, queries in
+O_imp but not in O_exp, samples seen."""
+
+
+class ProposalRecall:
+    """Accumulates per-level proposal counts from ``HybridOccOutput.levels`` and the batch's label pyramid."""
+
+    def __init__(self, num_levels: int = 4) -> None:
+        self.num_levels = int(num_levels)
+        self.counts = torch.zeros(self.num_levels, len(FIELDS), dtype=torch.float64)
+        self.seen = torch.zeros(self.num_levels, dtype=torch.float64)
+        """1 for levels that had a query set with proposals (V2..V4), else 0; summed over ranks too."""
+
+    def update(self, levels, labels: list[Tensor]) -> None:
+        """levels: the output's LevelOutput list; labels: the batch's label pyramid (B, X_l, Y_l, Z_l) per level."""
+        if len(levels) != self.num_levels or len(labels) != self.num_levels:
+            raise ValueError(f"ProposalRecall: need {self.num_levels} levels and label levels, got {len(levels)}, {len(labels)}")
+        for l, (level, lab) in enumerate(zip(levels, labels)):
+            if level.stats is None or level.queries is None:
+                continue
+            qs = level.queries
+            selected = qs.scatter_dense(torch.ones(qs.size, dtype=torch.bool, device=lab.device), False)  # (B, X, Y, Z)
+            occupied = (lab >= 1) & (lab <= 254)
+            implicit_only = torch.zeros_like(selected)
+            if level.implicit_mask is not None:
+                explicit = level.explicit if level.explicit is not None else torch.zeros_like(selected)
+                implicit_only = selected & level.implicit_mask.to(selected.device) & ~explicit.to(selected.device)
+            row = torch.tensor([float(occupied.sum()), float((occupied & selected).sum()), float(qs.size),
+                                float(implicit_only.sum()), float(lab.shape[0])], dtype=torch.float64)
+            self.counts[l] += row
+            self.seen[l] = 1.0
+
+    def all_reduce(self) -> "ProposalRecall":
+        """Sum the counts over torch.distributed ranks (no-op if not initialised); returns self."""
+        reduce_sum_(self.counts)
+        reduce_sum_(self.seen)
+        return self
+
+    def compute(self) -> list[dict[str, Any]]:
+        """[{"level": l (1-based, 2 = V2), "recall", "implicit_only_share", "queries_per_sample", "occupied"}, ...]
+        for the levels with proposals; ratios are None (JSON null) when their denominator is 0."""
+        out = []
+        for l in range(self.num_levels):
+            if float(self.seen[l]) == 0:
+                continue
+            occ, cov, q, imp, n = (float(v) for v in self.counts[l])
+            out.append({"level": l + 1, "recall": cov / occ if occ else None,
+                        "implicit_only_share": imp / q if q else None,
+                        "queries_per_sample": q / n if n else None, "occupied": int(occ)})
+        return out
+
+
+def format_proposals(rows: list[dict[str, Any]]) -> str:
+    """One line per level for the eval summary."""
+    def pct(v):
+        return "n/a" if v is None else f"{100 * v:.1f}%"
+
+    return "\n".join(f"proposals V{r['level']}: recall {pct(r['recall'])} of {r['occupied']} occupied voxels, "
+                     f"implicit-only {pct(r['implicit_only_share'])} of the queries, "
+                     f"{r['queries_per_sample'] or 0:.0f} queries per sample" for r in rows)

@@ -1,0 +1,76 @@
+"""A small U-Net over a level's spherical feature maps (SceneRF's sphere decoder, anchors §3.3).
+
+SceneRF decodes its image features in sphere space, so that the cells of the ±margin beyond the image
+(where no pixel projects) get features hallucinated from their neighbourhood instead of zeros. Here the
+maps already are on the sphere (``SphericalFeatures``: C resampled feature channels, zero outside the
+image, + a validity channel); the U-Net reads all C + 1 channels and adds its output to the C feature
+channels:
+
+    maps (B·N, C + 1, Hs, Ws) -> enc (C+1 -> w) -> down (stride 2, w -> 2w) -> down (stride 2, 2w -> 2w)
+    -> dilated residual blocks (1, 2, 3: the receptive field reaches across the margin) -> up + skip
+    -> up + skip -> 1x1 (w -> C), zero-initialised;  features' = features + output, validity unchanged.
+
+The zero-initialised output makes a fresh U-Net the identity (the plain sphere maps), so switching it on
+starts from the branch without it. Widths are ours (SceneRF's decoder, on EfficientNet-B7 taps, is far
+wider); norms are GroupNorm (batches of B·N sphere maps are small), activations LeakyReLU as SceneRF's.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+
+def _norm(c: int) -> nn.GroupNorm:
+    return nn.GroupNorm(8 if c % 8 == 0 else 1, c)
+
+
+class _Res(nn.Module):
+    """x + conv(lrelu(norm(conv(x)))) with dilation d, then LeakyReLU (SceneRF's BasicBlock, GroupNorm)."""
+
+    def __init__(self, c: int, dilation: int) -> None:
+        super().__init__()
+        self.body = nn.Sequential(nn.Conv2d(c, c, 3, padding=dilation, dilation=dilation), _norm(c), nn.LeakyReLU(),
+                                  nn.Conv2d(c, c, 3, padding=dilation, dilation=dilation), _norm(c))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return F.leaky_relu(x + self.body(x))
+
+
+def _conv(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride=stride, padding=1), _norm(cout), nn.LeakyReLU())
+
+
+class SphereUNet(nn.Module):
+    """channels C of the features (the maps hold C + 1 with validity); width w of the first stage."""
+
+    def __init__(self, channels: int, width: int | None = None) -> None:
+        super().__init__()
+        if channels < 1:
+            raise ValueError(f"SphereUNet: channels must be >= 1, got {channels}")
+        w = int(width or max(8, channels))
+        self.channels = int(channels)
+        self.enc = nn.Sequential(_conv(channels + 1, w), _Res(w, 1))
+        self.down1 = nn.Sequential(_conv(w, 2 * w, stride=2), _Res(2 * w, 1))
+        self.down2 = nn.Sequential(_conv(2 * w, 2 * w, stride=2), _Res(2 * w, 1), _Res(2 * w, 2), _Res(2 * w, 3))
+        self.up1 = nn.Sequential(_conv(4 * w, 2 * w), _Res(2 * w, 1))
+        self.up0 = nn.Sequential(_conv(3 * w, w), _Res(w, 1))
+        self.out = nn.Conv2d(w, channels, 1)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, maps: Tensor) -> Tensor:
+        """maps (M, C + 1, Hs, Ws), last channel validity -> (M, C + 1, Hs, Ws): features + U-Net, same validity."""
+        if maps.ndim != 4 or maps.shape[1] != self.channels + 1:
+            raise ValueError(f"SphereUNet: maps must be (M, {self.channels + 1}, Hs, Ws), got {tuple(maps.shape)}")
+        e0 = self.enc(maps)  # (M, w, Hs, Ws)
+        e1 = self.down1(e0)  # (M, 2w, Hs/2, Ws/2)
+        e2 = self.down2(e1)  # (M, 2w, Hs/4, Ws/4)
+        u1 = F.interpolate(e2, size=e1.shape[-2:], mode="bilinear", align_corners=False)
+        u1 = self.up1(torch.cat([u1, e1], dim=1))  # (M, 4w -> 2w, Hs/2, Ws/2)
+        u0 = F.interpolate(u1, size=e0.shape[-2:], mode="bilinear", align_corners=False)
+        u0 = self.up0(torch.cat([u0, e0], dim=1))  # (M, 3w -> w, Hs, Ws)
+        feats = maps[:, :-1] + self.out(u0)
+        return torch.cat([feats, maps[:, -1:]], dim=1)
+

@@ -1,0 +1,161 @@
+"""Issue 11 item 5: each NeRF-branch switch changes what it should (δ convention, PE space, proposal
+calibration, far, sphere U-Net); explicit proposals first under a binding cap."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from hybridocc.config import load_config
+from hybridocc.geometry import VoxelGrid
+from hybridocc.model.build import build_model, check_far_covers_grid
+from hybridocc.model.hybridocc import union_proposals
+from hybridocc.model.nerf import NerfBranch, render_depth
+from hybridocc.model.nerf.branch import calibrated_occupancy
+from hybridocc.model.nerf.sphere_unet import SphereUNet
+from tests.nerf.test_nerf_branch import GRID, small_branch, toy_batch
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _single_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _forward(branch, seed=0):
+    return branch.forward_level(1, **toy_batch(), generator=torch.Generator().manual_seed(seed))
+
+
+def test_intervals_switch_is_what_forward_level_renders_with():
+    outs = {}
+    for intervals in ("previous", "next"):
+        torch.manual_seed(0)
+        branch = small_branch("uniform", intervals=intervals).train()
+        o = _forward(branch)
+        outs[intervals] = o
+        assert branch.intervals == intervals
+    a, b = outs["previous"], outs["next"]
+    assert torch.equal(a.t, b.t) and torch.allclose(a.sigma, b.sigma)  # same samples, same field
+    assert not torch.allclose(a.weights, b.weights)  # only the rendering convention differs
+    # previous: the first sample's interval runs from the camera centre, so its weight is not the
+    # forward difference's
+    d_prev, _ = render_depth(a.sigma.detach(), a.t, intervals="previous")
+    d_next, _ = render_depth(a.sigma.detach(), a.t, intervals="next")
+    assert not torch.allclose(d_prev, d_next)
+    with pytest.raises(ValueError, match="intervals"):
+        small_branch("uniform", intervals="middle")
+
+
+def test_pe_space_switch_metric_vs_far():
+    metric = build_model(load_config("synthetic"))
+    far = build_model(load_config("synthetic", overrides=["model.nerf.pe_space=far"]))
+    assert metric.branch.pe.scale == 1.0 and far.branch.pe.scale == pytest.approx(40.0)
+    p = torch.tensor([[3.0, -1.0, 17.5]])
+    assert torch.allclose(metric.branch.pe(p)[0, :3], p[0])  # raw metres prepended, as SceneRF
+    # metric: the highest frequency pi * 32 changes sign within a 0.5 m voxel; /far it barely moves
+    q = p + torch.tensor([[0.0, 0.0, 0.25]])
+    assert (metric.branch.pe(p) - metric.branch.pe(q)).abs().max() > 1.0
+    assert (far.branch.pe(p) - far.branch.pe(q)).abs().max() < 0.7
+
+
+def test_calibration_shift_and_its_effect_on_proposals():
+    batch = toy_batch()
+    torch.manual_seed(0)
+    branch = small_branch("uniform", calibrate=True).train()
+    assert branch.prior_shift(1) == 0.0  # nothing seen yet
+    _forward(branch)
+    true_f, sampled_f = (float(v) for v in branch.occ_fraction[1])
+    labels = batch["bce_labels"]
+    occ = ((labels >= 1) & (labels <= 254)).sum().item()
+    assert true_f == pytest.approx(occ / (occ + (labels == 0).sum().item()))
+    assert 0.3 < sampled_f < 0.7  # the BCE sample is about half occupied
+    shift = branch.prior_shift(1)
+    assert shift == pytest.approx(math.log(true_f / (1 - true_f)) - math.log(sampled_f / (1 - sampled_f)))
+    # the fractions move by EMA, not by replacement
+    branch.occ_fraction[1] = torch.tensor([0.1, 0.5])
+    _forward(branch, seed=1)
+    assert float(branch.occ_fraction[1, 0]) == pytest.approx(0.1 + 0.01 * (true_f - 0.1), abs=1e-6)
+    branch.occ_fraction[1] = torch.tensor([0.06, 0.5])  # a ~94 % empty world, a 50/50 BCE sample
+    branch.eval()
+    on = branch.propose(1, batch["feats"], batch["views"], GRID)
+    branch.calibrate = False
+    off = branch.propose(1, batch["feats"], batch["views"], GRID)
+    seen = off > 0
+    expected = torch.sigmoid(torch.logit(off[seen].double(), eps=1e-12) + math.log(0.06 / 0.94))
+    torch.testing.assert_close(on[seen].double(), expected, rtol=1e-4, atol=1e-5)
+    assert (on[seen] < off[seen]).all() and int((on >= 0.5).sum()) <= int((off >= 0.5).sum())
+    assert calibrated_occupancy(torch.tensor([0.0, 1e4]), 0.5, -2.0).tolist() == pytest.approx([0.0, 1.0])
+
+
+def test_old_checkpoints_without_calibration_buffers_load():
+    branch = small_branch("uniform")
+    state = {k: v for k, v in branch.state_dict().items() if k != "occ_fraction"}
+    fresh = small_branch("uniform")
+    fresh.load_state_dict(state)  # strict: the missing buffer is tolerated and stays unknown
+    assert torch.isnan(fresh.occ_fraction).all() and fresh.prior_shift(0) == 0.0
+    branch.occ_fraction.fill_(0.25)
+    fresh.load_state_dict(branch.state_dict())
+    assert torch.equal(fresh.occ_fraction, branch.occ_fraction)
+
+
+def test_voxels_beyond_far_are_never_proposed():
+    batch = toy_batch()
+    torch.manual_seed(0)
+    branch = small_branch("uniform", calibrate=False, far=4.0).eval()
+    occ = branch.propose(1, batch["feats"], batch["views"], GRID)
+    centres = GRID.index_to_point(GRID.unflatten(torch.arange(GRID.num_voxels)), torch.float32)  # (V, 3)
+    # both toy cameras sit at the origin looking along +x / -x: camera z-depth = |x|
+    beyond = (centres[:, 0].abs() > 4.0).reshape(GRID.shape)
+    assert (occ[:, beyond] == 0).all() and (occ[:, ~beyond] > 0).any()
+
+
+def test_far_must_cover_the_grid():
+    check_far_covers_grid(40.0, VoxelGrid((-25.6, -25.6, -2.4), (25.6, 25.6, 4.0), (64, 64, 8)))  # synthetic: 36.4 m
+    with pytest.raises(ValueError, match=r"model.nerf.far=60 .*70.9 m.*>= 71"):
+        check_far_covers_grid(60.0, VoxelGrid((-50.0, -50.0, -5.0), (50.0, 50.0, 3.0), (200, 200, 16)))
+    with pytest.raises(ValueError, match="model.nerf.far"):
+        build_model(load_config("synthetic", overrides=["model.nerf.far=30"]))
+
+
+def test_sphere_unet_starts_as_identity_and_fills_the_margins():
+    batch = toy_batch()
+    torch.manual_seed(0)
+    plain = small_branch("uniform")
+    with_net = small_branch("uniform", sphere_unet=True)
+    assert plain.sphere_nets is None and len(with_net.sphere_nets) == 2
+    a = plain.build_sphere(batch["feats"], batch["views"], 1)
+    b = with_net.build_sphere(batch["feats"], batch["views"], 1)
+    torch.testing.assert_close(a.maps, b.maps)  # zero-initialised output: the plain maps
+    margin = a.maps[:, :, -1] == 0  # validity 0: beyond the image
+    assert margin.any() and (a.maps[:, :, :-1].permute(0, 1, 3, 4, 2)[margin] == 0).all()
+    torch.nn.init.normal_(with_net.sphere_nets[1].out.weight, std=0.1)
+    c = with_net.build_sphere(batch["feats"], batch["views"], 1)
+    assert (c.maps[:, :, :-1].permute(0, 1, 3, 4, 2)[margin].abs().sum(-1) > 0).float().mean() > 0.9
+    torch.testing.assert_close(c.maps[:, :, -1], a.maps[:, :, -1])  # validity untouched
+    # the U-Net is trained through the branch's losses
+    with_net.train()
+    o = _forward(with_net)
+    (o.depth_pred.sum() + o.bce_sigma.sum()).backward()
+    assert with_net.sphere_nets[1].out.weight.grad.abs().sum() > 0
+    assert with_net.sphere_nets[0].out.weight.grad is None  # level 0's net is not used at level 1
+    with pytest.raises(ValueError, match="SphereUNet"):
+        SphereUNet(8)(torch.zeros(1, 8, 4, 4))
+
+
+def test_binding_cap_keeps_explicit_voxels_first():
+    explicit = torch.zeros(1, 4, 1, 1, dtype=torch.bool)
+    explicit[0, :2] = True
+    implicit = torch.zeros_like(explicit)
+    implicit[0, 2:] = True
+    score = torch.tensor([0.5, 0.6, 0.99, 0.98]).reshape(1, 4, 1, 1)  # NeRF is more confident
+    kept = union_proposals(explicit, implicit, score, cap=2, explicit_first=True)
+    assert torch.equal(kept, explicit)
+    old = union_proposals(explicit, implicit, score, cap=2, explicit_first=False)
+    assert torch.equal(old, implicit)  # one ranking: the implicit voxels push the explicit ones out
+    kept3 = union_proposals(explicit, implicit, score, cap=3, explicit_first=True)
+    assert kept3.reshape(-1).tolist() == [True, True, True, False]  # then implicit-only by score
+    assert torch.equal(union_proposals(explicit, implicit, score, cap=0), explicit | implicit)
