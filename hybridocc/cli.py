@@ -275,6 +275,10 @@ def _dispatch(args) -> int:
                 print(f"eval: {result['num_samples']} samples, SC IoU {result['iou']:.4f}, SSC mIoU {result['miou']:.4f}")
             else:
                 print(f"eval: {result['num_samples']} samples, Occ3D mIoU {result['miou']:.4f}")
+            if result.get("proposals"):
+                from hybridocc.metrics.proposals import format_proposals
+
+                print(format_proposals(result["proposals"]))
             _write_json(args.json, result)
         return 0
     if args.verb == "predict":
