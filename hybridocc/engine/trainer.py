@@ -346,7 +346,9 @@ class Trainer:
             return
         result: list = [None]
         if self.info.is_main and n > 0:
+            rngs = rng_state()  # the check must not shift the training's random streams
             report = check_dataset(self.cfg, data_root, "train", max_samples=n, quick=True, dataset=self.train_set)
+            set_rng_state(rngs)
             for w in report.warnings:
                 print(f"warning: {w}", file=sys.stderr)
             result = [list(report.errors)]

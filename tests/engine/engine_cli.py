@@ -54,3 +54,11 @@ def wait_for(predicate, proc: subprocess.Popen | None = None, timeout: float = 1
         if time.time() - t0 > timeout:
             raise AssertionError(f"timed out after {timeout} s waiting for {what}")
         time.sleep(0.02)
+
+
+def kill_all(procs) -> None:
+    """SIGKILL and reap every child still running (a test's ``finally``: no orphan outlives it)."""
+    for proc in procs:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

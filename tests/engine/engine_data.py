@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 from PIL import Image
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "model"))
@@ -127,3 +128,37 @@ def engine_config(*extra: str):
     from hybridocc.config import load_config
 
     return load_config("synthetic", overrides=engine_overrides(*extra))
+
+
+def engine_dataset(root: Path) -> Path:
+    """6 train + 3 val samples on the 32 x 32 x 8 grid, 64 x 96 images under ``root``: the embedded synthetic
+    benchmark (hybridocc.synth) when importable, else :func:`make_dataset` (same layout)."""
+    try:
+        from hybridocc.geometry import VoxelGrid
+        from hybridocc.synth import generate_dataset
+    except ImportError:
+        return make_dataset(root)
+    grid = VoxelGrid(tuple(GRID_LO), tuple(GRID_HI), GRID_SHAPE)
+    generate_dataset(root, 6, 3, 0, grid, image_hw=IMAGE_HW, workers=1, progress=False)
+    return root
+
+
+def finished_run_in(run: Path, data: Path, steps: int, *extra: str) -> Path:
+    """Train the tiny engine config for ``steps`` steps into ``run`` (must finish)."""
+    from hybridocc.engine.trainer import TrainOptions, train
+
+    res = train(engine_config(f"train.max_steps={steps}", *extra), run, str(data), TrainOptions(progress=False))
+    assert res.status == "finished" and res.step == steps
+    return run
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Engine tests run torch single-threaded in this process as in their children (train.threads=1, which
+    train() restores on return): 2 OpenMP threads on a busy 2-core machine spin and crawl. Restored after."""
+    import torch
+
+    prev = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(prev)

@@ -154,7 +154,7 @@ def test_eval_cli_writes_json(finished_run, engine_data, tmp_path, capsys):
     out = tmp_path / "eval.json"
     rc = cli_main(["eval", "--checkpoint", str(ckpt), "--data", str(engine_data), "--json", str(out), "--no-progress"])
     assert rc == 0
-    line = capsys.readouterr().out.strip().splitlines()[-1]
+    (line,) = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("eval:")]
     assert line.startswith("eval: 3 samples, SC IoU ")
     res = json.loads(out.read_text())
     assert res["num_samples"] == 3 and res["step"] == 4 and res["split"] == "val" and res["checkpoint"] == str(ckpt)

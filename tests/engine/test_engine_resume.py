@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from engine_cli import start_cli, train_args, wait_for
+from engine_cli import kill_all, start_cli, train_args, wait_for
 from engine_data import engine_config
 
 from hybridocc.cli import main as cli_main
@@ -82,10 +82,7 @@ def interrupted(engine_data, tmp_path_factory):
         for th in threads:
             th.join(TIMEOUT)
     finally:
-        for proc in children.values():
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
+        kill_all(children.values())
     for name in RUNS:
         outcome[name].update(rc=children[name].returncode, output=(base / f"{name}.out").read_text(), run=base / name)
     return {"refs": refs, "runs": outcome, "data": engine_data}

@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from faults_util import GRID_HI, GRID_LO, GRID_SHAPE, IMAGE_HW, engine_config  # noqa: E402
+from faults_util import engine_dataset, finished_run_in, one_thread  # noqa: E402,F401 (one_thread: autouse)
 
 
 def pytest_collection_modifyitems(config, items):
@@ -29,39 +29,16 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.faults)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Single-threaded torch in this process, as in the children (2 spinning threads crawl on 2 cores)."""
-    import torch
-
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
-
-
-# ------------------------------------------------------------------------------------------- data, run
 @pytest.fixture(scope="session")
 def engine_data(tmp_path_factory) -> Path:
-    """6 train + 3 val samples on the 32 x 32 x 8 grid (the synthetic benchmark writer)."""
-    root = tmp_path_factory.mktemp("faults_data")
-    from hybridocc.geometry import VoxelGrid
-    from hybridocc.synth import generate_dataset
-
-    grid = VoxelGrid(tuple(GRID_LO), tuple(GRID_HI), GRID_SHAPE)
-    generate_dataset(root, 6, 3, 0, grid, image_hw=IMAGE_HW, workers=1, progress=False)
-    return root
+    """6 train + 3 val samples on the 32 x 32 x 8 grid (tests/engine's engine_dataset)."""
+    return engine_dataset(tmp_path_factory.mktemp("faults_data"))
 
 
 @pytest.fixture(scope="session")
 def faults_run(engine_data, tmp_path_factory) -> Path:
     """A finished 1-step run of the tiny engine config: <run>/checkpoints/step_00000001.pt."""
-    from hybridocc.engine.trainer import TrainOptions, train
-
-    run = tmp_path_factory.mktemp("faults_run") / "run"
-    res = train(engine_config("train.max_steps=1"), run, str(engine_data), TrainOptions(progress=False))
-    assert res.status == "finished" and res.step == 1
-    return run
+    return finished_run_in(tmp_path_factory.mktemp("faults_run") / "run", engine_data, 1)
 
 
 @pytest.fixture(scope="session")

@@ -8,8 +8,8 @@ from pathlib import Path
 
 ENGINE_TESTS = Path(__file__).resolve().parents[1] / "engine"
 sys.path.insert(0, str(ENGINE_TESTS))
-from engine_cli import REPO, cli_env, run_cli, set_args, start_cli, train_args, wait_for  # noqa: E402,F401
-from engine_data import GRID_HI, GRID_LO, GRID_SHAPE, IMAGE_HW, engine_config, make_dataset  # noqa: E402,F401
+from engine_cli import REPO, cli_env, kill_all, run_cli, set_args, start_cli, train_args, wait_for  # noqa: E402,F401
+from engine_data import engine_config, engine_dataset, finished_run_in, one_thread  # noqa: E402,F401
 
 
 # ----------------------------------------------------------------------------------------- assertions

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from faults_util import REPO, cli_env, one_line, temp_files, tree
+from faults_util import REPO, cli_env, kill_all, one_line, temp_files, tree
 
 from hybridocc.cli import main as cli_main
 from hybridocc.config import ConfigError, load_config
@@ -224,10 +224,7 @@ def test_sigterm_during_predict_and_eval_ends_cleanly(faults_ckpt, data_copy, tm
             time.sleep(0.02)
         outs = {k: p.communicate(timeout=120)[0] for k, p in procs.items()}
     finally:
-        for p in procs.values():
-            if p.poll() is None:
-                p.kill()
-                p.wait()
+        kill_all(procs.values())
     for k in procs:
         stderr = logs[k].read_text()
         assert procs[k].returncode == 3 and "Traceback" not in stderr, stderr[-3000:]
