@@ -258,12 +258,21 @@ class NerfBranch(nn.Module):
 
     @torch.no_grad()
     def _track_fractions(self, level_idx: int, labels: Tensor, bce_target: Tensor) -> None:
-        """EMA update of the level's [true, sampled] occupied fractions (training, with BCE samples)."""
+        """EMA update of the level's [true, sampled] occupied fractions (training, with BCE samples). The
+        counts are summed over torch.distributed ranks first, so every rank (and a 1-process run of the
+        same global batch) tracks the same fractions."""
+        import torch.distributed as dist
+
         occ = ((labels >= 1) & (labels <= 254)).sum()
-        known = occ + (labels == 0).sum()
-        if int(known) == 0 or bce_target.numel() == 0:
+        counts = torch.stack([occ, occ + (labels == 0).sum()]).double()
+        counts = torch.cat([counts, torch.stack([bce_target.double().sum(), torch.tensor(float(bce_target.numel()),
+                                                 dtype=torch.float64, device=bce_target.device)]).to(counts.device)])
+        if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
+            dist.all_reduce(counts)
+        occ_n, known, bce_sum, bce_n = (float(v) for v in counts)
+        if known == 0 or bce_n == 0:
             return
-        new = torch.stack([occ.float() / known.float(), bce_target.float().mean()]).to(self.occ_fraction)
+        new = torch.tensor([occ_n / known, bce_sum / bce_n]).to(self.occ_fraction)
         old = self.occ_fraction[level_idx]
         self.occ_fraction[level_idx] = torch.where(torch.isfinite(old), old + PRIOR_MOMENTUM * (new - old), new)
 
