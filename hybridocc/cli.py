@@ -159,6 +159,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", default="", help="root for relative paths in the pkl (default: its folder rules)")
     p.add_argument("--out", required=True)
     p.add_argument("--no-png", action="store_true")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="config override on the checkpoint's config, e.g. eval.bf16=true")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--json")
 
@@ -285,7 +287,7 @@ def _dispatch(args) -> int:
         from hybridocc.engine.inference import predict_infos
 
         result = predict_infos(args.checkpoint, args.info, args.out, args.data or None, png=not args.no_png,
-                               progress=not args.no_progress)
+                               progress=not args.no_progress, overrides=args.overrides)
         print(f"predict: wrote {result['num_samples']} predictions to {args.out}")
         _write_json(args.json, result)
         return 0
@@ -318,7 +320,9 @@ def _dispatch(args) -> int:
         script = Path(__file__).resolve().parents[1] / "benchmarks" / ("bench_model.py" if args.name == "model" else "bench_ops.py")
         if not script.is_file():
             raise FileNotFoundError(f"{script}: benchmark scripts live in the source checkout's benchmarks/")
-        sys.argv = [str(script), *args.args]
+        if args.json and args.name != "model":
+            raise ValueError("bench ops prints its ratios only (no --json)")
+        sys.argv = [str(script), *args.args, *(["--json", args.json] if args.json else [])]
         runpy.run_path(str(script), run_name="__main__")
         return 0
     raise ValueError(f"unknown verb {args.verb}")

@@ -118,7 +118,11 @@ class BackboneConfig:
     """DCNv2 (modulated deformable conv, mmcv semantics) in the 3x3 convs of ResNet stages 1..4
     (SurroundOcc/FCOS3D stage_with_dcn = F, F, T, T); all false for non-ResNet backbones."""
     channels_last: bool = False
-    """Run the backbone in channels_last memory format (faster convolutions under bf16 autocast on GPUs)."""
+    """Run the backbone in channels_last memory format (faster convolutions under bf16 autocast, on CPUs
+    with AMX as on GPUs; train.bf16 / eval.bf16 switch it on by themselves)."""
+    checkpoint: bool = False
+    """Activation checkpointing of the backbone stages in training: each stage's activations are recomputed
+    in backward instead of kept (less memory at paper scale, ~1 extra backbone forward per step)."""
     fpn_channels: int = F(256, ge=8)
     """FPN width (256 in the paper)."""
     num_levels: int = F(4, ge=1, le=4)
@@ -154,6 +158,9 @@ class TransformerConfig:
     (False: one ranking by max(coarse occupancy, NeRF occupancy), so NeRF voxels can push explicit ones out)."""
     query_chunk: int = F(32768, ge=256)
     """Queries per deformable-attention chunk (bounds memory)."""
+    checkpoint: bool = False
+    """Activation checkpointing of every SCA layer (attention + sparse conv + FFN) in training, also in the
+    surroundocc baseline's levels: recomputed in backward instead of kept (same gradients, less memory)."""
     dropout: float = F(0.1, ge=0.0, le=1.0)
     """Dropout in attention output and FFN."""
 
@@ -304,6 +311,9 @@ class EvalConfig:
     """ssc: SC IoU + SSC mIoU (SurroundOcc/SemanticKITTI); occ3d: camera-mask mIoU."""
     max_samples: int = F(0, ge=0)
     """Evaluate at most this many samples (0 = all)."""
+    bf16: bool = False
+    """bfloat16 autocast for the inference forward of eval / predict (and channels_last backbone); metrics
+    and the argmax labels are read as usual."""
 
 
 @dataclass(frozen=True)

@@ -50,7 +50,8 @@ def evaluate_model(model, dataset, cfg: Config, info: DistInfo | None = None, pr
     try:
         for batch in loader:
             batch = batch.to(info.device)
-            output = model(batch)
+            with torch.autocast(info.device.type, dtype=torch.bfloat16, enabled=cfg.eval.bf16):  # eval.bf16
+                output = model(batch)
             if batch.voxels is not None:
                 pred = to_metric_labels(cfg, output.labels())
                 target = to_metric_labels(cfg, batch.voxels)

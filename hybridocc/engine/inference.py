@@ -108,7 +108,8 @@ def evaluate_checkpoint(checkpoint, data_root, split="val", info: DistInfo | Non
     return result
 
 
-def predict_infos(checkpoint, info_path, out_dir, data_root=None, png: bool = True, progress: bool = True) -> dict:
+def predict_infos(checkpoint, info_path, out_dir, data_root=None, png: bool = True, progress: bool = True,
+                  overrides=()) -> dict:
     """Write ``<out>/<token>.npy`` (SurroundOcc rows [x, y, z, label], the model's labels on the config's grid)
     and optionally a BEV PNG per sample of a nuScenes-style infos pkl (no GT or LiDAR files needed).
 
@@ -118,7 +119,7 @@ def predict_infos(checkpoint, info_path, out_dir, data_root=None, png: bool = Tr
     from hybridocc.data.datasets import NuScenesOccDataset, Occ3DDataset
     from hybridocc.data.formats.surroundocc import write_surroundocc_npy
 
-    model, cfg, _ = load_model(checkpoint)
+    model, cfg, _ = load_model(checkpoint, overrides)  # e.g. eval.bf16=true
     d = cfg.data
     if d.dataset == "semantickitti":
         raise ValueError(f"{checkpoint}: a SemanticKITTI model has no nuScenes infos to predict for; "

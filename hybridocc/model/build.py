@@ -41,7 +41,8 @@ def build_encoder(cfg: Config) -> BackboneFPN:
                          "to ImageNet's (as the occ3d preset does), or pass a caffe-style file such as FCOS3D's")
     backbone = ImageBackbone(b.name, b.out_indices, b.frozen_stages, b.norm_eval,
                              TIMM_PRETRAINED if from_timm else None, style=b.style, dcn_stages=b.dcn_stages,
-                             channels_last=b.channels_last)
+                             channels_last=b.channels_last or cfg.train.bf16 or cfg.eval.bf16,
+                             checkpoint=b.checkpoint)
     fpn = FPN(backbone.channels, backbone.strides, b.fpn_channels, max(b.num_levels, len(backbone.channels)))
     grid_mask = GridMask(prob=d.grid_mask_prob) if d.grid_mask else None
     encoder = BackboneFPN(backbone, fpn, grid_mask)
@@ -96,6 +97,7 @@ def build_model(cfg: Config) -> nn.Module:
         _check_levels(cfg, encoder, 3)
         volume = SurroundOccVolume(grids, c_in, s.embed_dims, s.num_layers, s.num_points, s.decoder_dims,
                                    t.num_heads, t.ffn_ratio, t.dropout, cfg.data.num_classes, num_cams, t.query_chunk)
+        _set_checkpoint(volume, t.checkpoint)
         return SurroundOccModel(encoder, volume, grids, cfg.data.num_classes)
 
     _check_levels(cfg, encoder, NUM_LEVELS)
@@ -108,6 +110,8 @@ def build_model(cfg: Config) -> nn.Module:
                              cfg.data.num_classes, num_cams, t.sparse_conv, t.conv_backend, t.query_chunk)
             for l in range(NUM_LEVELS)
         )
+    if transformer is not None:
+        _set_checkpoint(transformer, t.checkpoint)
     branch = None
     if n.enabled:
         from hybridocc.model.nerf import NerfBranch, NerfLoss
@@ -140,6 +144,13 @@ def check_far_covers_grid(far: float, grid: VoxelGrid) -> None:
         raise ValueError(f"model.nerf.far={far:g} does not reach the grid's farthest corner ({corner:.1f} m from the "
                          f"grid-frame origin, grid lo {list(grid.lo)} hi {list(grid.hi)}): set model.nerf.far >= "
                          f"{math.ceil(corner)}")
+
+
+def _set_checkpoint(module: nn.Module, on: bool) -> None:
+    """``model.transformer.checkpoint`` on every TransformerLevel inside ``module``."""
+    for m in module.modules():
+        if isinstance(m, TransformerLevel):
+            m.checkpoint = bool(on)
 
 
 def build_criterion(cfg: Config) -> HybridOccCriterion:

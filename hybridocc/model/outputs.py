@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+import torch
 from torch import Tensor
 
 from hybridocc.geometry import CameraViews, VoxelGrid
@@ -30,8 +31,8 @@ class LevelPrediction:
         return self.queries.grid
 
     def occupancy(self) -> Tensor:
-        """(M,) class-agnostic occupancy 1 - p_empty."""
-        return 1.0 - self.logits.softmax(-1)[:, 0]
+        """(M,) class-agnostic occupancy 1 - p_empty, at least float32 (also under bf16 autocast)."""
+        return 1.0 - self.logits.softmax(-1, dtype=torch.promote_types(self.logits.dtype, torch.float32))[:, 0]
 
     def occupancy_dense(self) -> Tensor:
         """(B, X, Y, Z) float, 0 where no query."""

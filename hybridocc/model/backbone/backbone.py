@@ -165,6 +165,33 @@ def encoder_max_stride(name: str, out_indices: tuple[int, ...], num_levels: int)
     return int(strides[-1]) * 2**extra
 
 
+def checkpoint_stages(body: nn.Module, model_name: str) -> list[str]:
+    """Activation checkpointing of every stage of ``body`` (in place, state_dict keys unchanged): a stage
+    in training mode with gradients enabled keeps only its input and recomputes its activations in
+    backward (``torch.utils.checkpoint``, non-reentrant, RNG state preserved). Returns the stage names."""
+    family = detect_family(body)
+    if family is None:
+        raise ValueError(f"model.backbone.checkpoint: stages of timm model {model_name!r} are not known "
+                         f"(supported families: {sorted(_FAMILIES)}); use checkpoint=false")
+    _, stages = stage_module_names(body, family)
+    for name in stages:
+        _checkpoint_forward(body.get_submodule(name))
+    return stages
+
+
+def _checkpoint_forward(module: nn.Module) -> None:
+    from torch.utils.checkpoint import checkpoint
+
+    plain = module.forward
+
+    def forward(x: Tensor) -> Tensor:
+        if module.training and torch.is_grad_enabled():
+            return checkpoint(plain, x, use_reentrant=False)
+        return plain(x)
+
+    module.forward = forward
+
+
 def _batchnorms(module: nn.Module) -> list[nn.Module]:
     return [m for m in module.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
 
@@ -184,7 +211,9 @@ class ImageBackbone(nn.Module):
     style: "pytorch" (timm) or "caffe" (stride on the bottleneck's first 1x1 conv; ResNet family only).
     dcn_stages: 4 flags, DCNv2 in the 3x3 convs of ResNet stages 1..4 (module docstring).
     channels_last: run the backbone in ``torch.channels_last`` memory format (faster convolutions under
-        bf16 autocast on recent hardware); outputs are returned contiguous.
+        bf16 autocast on recent hardware); outputs are returned contiguous. Under autocast the input goes
+        channels_last in any case (bf16 convolutions on a contiguous input are slower than fp32 on CPU).
+    checkpoint: activation checkpointing of the stages in training (``checkpoint_stages``).
 
     ``channels`` / ``strides``: per output, read from timm's ``feature_info``, fine -> coarse.
     forward(images (B*N, 3, H, W)) -> list of (B*N, channels[i], ~H/strides[i], ~W/strides[i]).
@@ -200,6 +229,7 @@ class ImageBackbone(nn.Module):
         style: str = "pytorch",
         dcn_stages=(False, False, False, False),
         channels_last: bool = False,
+        checkpoint: bool = False,
     ) -> None:
         super().__init__()
         if style not in _STYLES:
@@ -237,6 +267,7 @@ class ImageBackbone(nn.Module):
         self.channels_last = bool(channels_last)
         if self.channels_last:
             body.to(memory_format=torch.channels_last)
+        self.checkpointed = checkpoint_stages(body, name) if checkpoint else []
         self.frozen_stages = int(frozen_stages)
         self.norm_eval = bool(norm_eval)
         self._frozen_names = frozen_module_names(body, name, self.frozen_stages)
@@ -279,7 +310,7 @@ class ImageBackbone(nn.Module):
         """images (B*N, 3, H, W) -> feature maps fine -> coarse, (B*N, channels[i], H_i, W_i)."""
         if images.dim() != 4 or images.shape[1] != 3:
             raise ValueError(f"ImageBackbone expects images (B*N, 3, H, W), got shape {tuple(images.shape)}")
-        if self.channels_last:
+        if self.channels_last or torch.is_autocast_enabled(images.device.type):
             feats = self.body(images.contiguous(memory_format=torch.channels_last))
             return [f.contiguous() for f in feats]
         return list(self.body(images))

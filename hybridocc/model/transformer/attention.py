@@ -43,7 +43,9 @@ class MSDeformableAttention3D(nn.Module):
         v = self.value_proj(value).view(g, value.shape[1], m, self.dim // m)  # (G, S, D) -> (G, S, M, D/M)
         offsets = self.sampling_offsets(query).view(g, lq, m, nl, p, 2)  # (G, Lq, M·L·P·2) -> (G, Lq, M, L, P, 2)
         # (G, Lq, M·L·P) -> (G, Lq, M, L·P), softmax over levels x points -> (G, Lq, M, L, P)
-        weights = self.attention_weights(query).view(g, lq, m, nl * p).softmax(-1).view(g, lq, m, nl, p)
+        logits = self.attention_weights(query).view(g, lq, m, nl * p)
+        # the softmax in float32 also under bf16 autocast, the weights back in the projection's dtype
+        weights = logits.softmax(-1, dtype=torch.promote_types(logits.dtype, torch.float32)).to(logits.dtype).view(g, lq, m, nl, p)
         normaliser = torch.stack([spatial_shapes[:, 1], spatial_shapes[:, 0]], -1).to(offsets.dtype)
         locations = reference[:, :, None, None, None, :] + offsets / normaliser[None, None, None, :, None, :]
         return ms_deform_attn(v, spatial_shapes, locations, weights, chunk_size=self.chunk_size)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import torch
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 
 from hybridocc.geometry import CameraViews, VoxelGrid
 from hybridocc.model.transformer.attention import flatten_levels, project_queries
@@ -52,6 +53,8 @@ class TransformerLevel(nn.Module):
         )
         self.dim = dim
         self.head = OccupancyHead(dim, num_classes) if num_classes > 0 else None
+        self.checkpoint = False
+        """Activation checkpointing of each SCA layer in training (``model.transformer.checkpoint``)."""
 
     def value(self, feats: Tensor) -> tuple[Tensor, Tensor]:
         """feats (B, N, C_in, h, w) -> value (B, N, h*w, dim) with camera embeddings, spatial_shapes (1, 2)."""
@@ -83,8 +86,12 @@ class TransformerLevel(nn.Module):
             return empty, (self.head(empty) if self.head is not None else None)
         value, shapes = self.value(feats)
         ref_uv, visible = project_queries(qs.centers(), qs.batch, views)
+        ckpt = self.checkpoint and self.training and torch.is_grad_enabled()
         for layer in self.layers:
-            query = layer(query, qs, ref_uv, visible, value, shapes)
+            if ckpt:  # keep only the layer's input; recompute in backward (same dropout masks: RNG preserved)
+                query = checkpoint(layer, query, qs, ref_uv, visible, value, shapes, use_reentrant=False)
+            else:
+                query = layer(query, qs, ref_uv, visible, value, shapes)
         if self.head is None:
             return query, None
         out = query if skip is None else query + skip

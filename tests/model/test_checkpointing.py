@@ -1,0 +1,76 @@
+"""Activation checkpointing (model.backbone.checkpoint, model.transformer.checkpoint) and the bf16 switches
+of the builder: same loss and gradients as without checkpointing, switched on where asked."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+from tiny import tiny_batch, tiny_config  # noqa: E402
+
+from hybridocc.model.build import build_criterion, build_encoder, build_model  # noqa: E402
+from hybridocc.model.transformer import TransformerLevel  # noqa: E402
+
+
+def _grads(*extra: str, preset: str = "synthetic"):
+    cfg = tiny_config("model.transformer.dropout=0.1", *extra, preset=preset)
+    torch.manual_seed(0)
+    model = build_model(cfg).train()
+    batch = tiny_batch(batch_size=1)
+    torch.manual_seed(1)  # dropout masks and NeRF samples: the same draws in both runs
+    loss = build_criterion(cfg)(model(batch), batch)["total"]
+    loss.backward()
+    grads = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+    return model, float(loss.detach()), grads
+
+
+def _assert_same(a, b):
+    (_, loss_a, ga), (_, loss_b, gb) = a, b
+    assert loss_a == loss_b
+    assert ga.keys() == gb.keys() and len(ga) > 10
+    for n in ga:
+        torch.testing.assert_close(ga[n], gb[n], rtol=1e-5, atol=1e-7, msg=lambda m: f"{n}: {m}")
+
+
+def test_checkpointing_gives_the_same_gradients():
+    plain = _grads()
+    ckpt = _grads("model.backbone.checkpoint=true", "model.transformer.checkpoint=true")
+    model = ckpt[0]
+    assert model.encoder.backbone.checkpointed == ["layer1", "layer2", "layer3", "layer4"]
+    assert all(m.checkpoint for m in model.modules() if isinstance(m, TransformerLevel))
+    assert not any(m.checkpoint for m in plain[0].modules() if isinstance(m, TransformerLevel))
+    assert plain[0].encoder.backbone.checkpointed == []
+    _assert_same(plain, ckpt)
+
+
+def test_checkpointing_the_surroundocc_levels_gives_the_same_gradients():
+    extra = ("model.surroundocc.embed_dims=[16,16,16]", "model.surroundocc.num_layers=[1,1,1]",
+             "model.surroundocc.decoder_dims=[16,16,16,16]", "model.backbone.num_levels=3")
+    plain = _grads(*extra, "model.arch=surroundocc", "model.nerf.enabled=false")
+    ckpt = _grads(*extra, "model.arch=surroundocc", "model.nerf.enabled=false", "model.transformer.checkpoint=true")
+    assert sum(m.checkpoint for m in ckpt[0].modules() if isinstance(m, TransformerLevel)) == 3
+    _assert_same(plain, ckpt)
+
+
+def test_checkpointing_is_off_in_eval_and_without_grad():
+    cfg = tiny_config("model.backbone.checkpoint=true", "model.transformer.checkpoint=true")
+    torch.manual_seed(0)
+    model = build_model(cfg).eval()
+    calls = []
+    orig = torch.utils.checkpoint.checkpoint
+    torch.utils.checkpoint.checkpoint = lambda *a, **k: calls.append(1) or orig(*a, **k)
+    try:
+        with torch.no_grad():
+            model(tiny_batch(batch_size=1))
+    finally:
+        torch.utils.checkpoint.checkpoint = orig
+    assert calls == []
+
+
+def test_bf16_switches_channels_last_on():
+    assert not build_encoder(tiny_config()).backbone.channels_last
+    assert build_encoder(tiny_config("train.bf16=true")).backbone.channels_last
+    assert build_encoder(tiny_config("eval.bf16=true")).backbone.channels_last
