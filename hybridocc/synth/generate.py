@@ -40,7 +40,9 @@ from hybridocc.synth.rig import CameraRig, nuscenes_rig
 from hybridocc.synth.scene import CLASS_NAMES, NUM_CLASSES, Scene, generate_scene
 from hybridocc.synth.voxelize import traverse, voxelize
 
-SYNTH_VERSION = "1"
+SYNTH_VERSION = "2"
+"""2: hollow buildings (facades), more road / parking / parked cars, urban-heavier styles (driveable_surface is
+the largest occupied class, as in SurroundOcc-nuScenes)."""
 SMALL_GRID = SYNTHETIC_GRID
 """Default synthetic grid: 51.2 m x 51.2 m x 6.4 m in the LiDAR frame, 0.8 m voxels (64 x 64 x 8)."""
 GRIDS = NAMED_GRIDS

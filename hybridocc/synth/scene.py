@@ -65,7 +65,11 @@ class Primitives:
     """P solid primitives. kind (P,) int8 BOX/CYLINDER/SPHERE; cls (P,) uint8 class id;
     center (P, 3) metres; size (P, 3): box half extents in its local frame (local x = yaw direction),
     cylinder (radius, radius, half height), sphere (radius, radius, radius); yaw (P,) radians about z
-    (boxes only); shade (P,) colour multiplier; texture (P,) int8 TEXTURE_*."""
+    (boxes only); shade (P,) colour multiplier; texture (P,) int8 TEXTURE_*; shell (P,) wall thickness
+    in metres of a hollow, open-topped box (a building facade: the solid is the box minus the box shrunk
+    by ``shell`` in x and y, unbounded in z), 0 = solid (default). Seen from outside and from below its
+    top a shell box looks like the solid box, so ray casting treats it as solid; only the voxel labels
+    (``sdf``) see the hollow interior."""
 
     kind: np.ndarray
     cls: np.ndarray
@@ -74,11 +78,14 @@ class Primitives:
     yaw: np.ndarray
     shade: np.ndarray
     texture: np.ndarray
+    shell: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.kind)
+        if self.shell is None:
+            self.shell = np.zeros(n)
         for name, shape in (("cls", (n,)), ("center", (n, 3)), ("size", (n, 3)), ("yaw", (n,)),
-                            ("shade", (n,)), ("texture", (n,))):
+                            ("shade", (n,)), ("texture", (n,)), ("shell", (n,))):
             if np.shape(getattr(self, name)) != shape:
                 raise ValueError(f"Primitives.{name}: expected shape {shape}, got {np.shape(getattr(self, name))}")
 
@@ -93,7 +100,7 @@ class Primitives:
     def take(self, index) -> "Primitives":
         """The primitives at ``index`` (int array or bool mask), in that order."""
         return Primitives(self.kind[index], self.cls[index], self.center[index], self.size[index], self.yaw[index],
-                          self.shade[index], self.texture[index])
+                          self.shade[index], self.texture[index], self.shell[index])
 
     def half_extents(self) -> np.ndarray:
         """(P, 3) half extents of each primitive's world-axis-aligned bounding box."""
@@ -110,7 +117,20 @@ class Primitives:
         return np.stack([self.center - e, self.center + e], axis=1)
 
     def sdf(self, i: int, points: np.ndarray) -> np.ndarray:
-        """Exact signed distance of points (..., 3) to primitive i (negative inside)."""
+        """Signed distance of points (..., 3) to primitive i (negative inside): exact for solids; for a
+        shell box the intersection max(outer, -inner), exact inside and a lower bound outside."""
+        d = self._solid_sdf(i, points)
+        t = float(self.shell[i])
+        if t > 0 and int(self.kind[i]) == BOX:
+            lp = self.local_frame(i, points)
+            hx, hy = self.size[i, 0] - t, self.size[i, 1] - t
+            q = np.stack([np.abs(lp[..., 0]) - hx, np.abs(lp[..., 1]) - hy], axis=-1)
+            inner = np.linalg.norm(np.maximum(q, 0.0), axis=-1) + np.minimum(q.max(axis=-1), 0.0)
+            d = np.maximum(d, -inner)
+        return d
+
+    def _solid_sdf(self, i: int, points: np.ndarray) -> np.ndarray:
+        """Exact signed distance of points (..., 3) to primitive i as a solid (negative inside)."""
         p = points - self.center[i]
         k = int(self.kind[i])
         if k == SPHERE:
@@ -201,7 +221,8 @@ class Road:
 
 @dataclass(frozen=True)
 class Patch:
-    """A rectangle of one ground class (parking lot = driveable_surface, plaza = other_flat).
+    """A rectangle of one ground class (parking lot = driveable_surface, plaza = other_flat; EMPTY = no
+    ground, inside a building).
     center (x, y), half extents (along yaw, across), yaw radians."""
 
     center: tuple[float, float]
@@ -234,7 +255,8 @@ class GroundLayout:
         return lats, ss, dists
 
     def ground_class(self, xy: np.ndarray) -> np.ndarray:
-        """xy (..., 2) -> class id (...) uint8 among GROUND_CLASSES."""
+        """xy (..., 2) -> class id (...) uint8 among GROUND_CLASSES, or EMPTY on a patch of class EMPTY
+        (a building's interior)."""
         out = np.full(xy.shape[:-1], TERRAIN, dtype=np.uint8)
         if not self.roads:
             return out
@@ -316,21 +338,25 @@ class _Style:
 STYLES = {
     "urban": _Style(
         building_len=(8, 22), building_depth=(8, 16), building_height=(7, 22), setback=(0.5, 3.0),
-        building_gap=(0.0, 4.0), block_skip=0.15, backfill=0.4, parking_p=0.15, plaza_p=0.12, street_tree_p=0.55,
-        tree_density=0.12, bush_density=0.05, car_gap=(5, 25), parked_p=0.45, ped_per_m=1 / 8, wall_p=0.15,
+        building_gap=(0.0, 4.0), block_skip=0.15, backfill=0.25, parking_p=0.4, plaza_p=0.12, street_tree_p=0.55,
+        tree_density=0.12, bush_density=0.05, car_gap=(8, 40), parked_p=0.45, ped_per_m=1 / 8, wall_p=0.15,
         hedge_p=0.15),
     "suburban": _Style(
-        building_len=(6, 12), building_depth=(6, 11), building_height=(3.5, 8), setback=(3.0, 9.0),
-        building_gap=(4.0, 12.0), block_skip=0.3, backfill=0.2, parking_p=0.2, plaza_p=0.08, street_tree_p=0.7,
-        tree_density=0.35, bush_density=0.3, car_gap=(10, 45), parked_p=0.35, ped_per_m=1 / 25, wall_p=0.3,
+        building_len=(6, 12), building_depth=(6, 11), building_height=(3.5, 8), setback=(2.0, 6.0),
+        building_gap=(4.0, 12.0), block_skip=0.3, backfill=0.1, parking_p=0.4, plaza_p=0.08, street_tree_p=0.7,
+        tree_density=0.35, bush_density=0.3, car_gap=(12, 60), parked_p=0.35, ped_per_m=1 / 25, wall_p=0.3,
         hedge_p=0.45),
     "open": _Style(
-        building_len=(6, 16), building_depth=(6, 14), building_height=(3.0, 6.5), setback=(5.0, 18.0),
-        building_gap=(15.0, 40.0), block_skip=0.5, backfill=0.1, parking_p=0.3, plaza_p=0.05, street_tree_p=0.45,
-        tree_density=0.6, bush_density=0.5, car_gap=(15, 70), parked_p=0.1, ped_per_m=1 / 60, wall_p=0.15,
+        building_len=(6, 16), building_depth=(6, 14), building_height=(3.0, 6.5), setback=(4.0, 12.0),
+        building_gap=(15.0, 40.0), block_skip=0.5, backfill=0.05, parking_p=0.45, plaza_p=0.05, street_tree_p=0.45,
+        tree_density=0.6, bush_density=0.5, car_gap=(14, 60), parked_p=0.2, ped_per_m=1 / 60, wall_p=0.15,
         hedge_p=0.3),
 }
-STYLE_PROBS = {"urban": 0.4, "suburban": 0.4, "open": 0.2}
+STYLE_PROBS = {"urban": 0.5, "suburban": 0.35, "open": 0.15}
+
+BUILDING_WALL = 0.5
+"""Wall thickness (metres) of the hollow buildings: SurroundOcc / Occ3D GT comes from accumulated LiDAR
+and holds facades, not solid blocks (a solid block made manmade 41 % of the occupied voxels)."""
 
 EGO_HALF = (1.1, 2.7)
 """Half extents (x, y) of the ego vehicle footprint, centred at (0, 0.5) in the LiDAR frame; kept free."""
@@ -386,6 +412,8 @@ class _Builder:
         self.extent = extent
         self.fp = _Footprints(extent)
         self.rows: list[tuple] = []
+        self.holes: list[Patch] = []
+        """Building interiors: ground patches of class EMPTY, added to the layout by ``generate_scene``."""
 
     # ------------------------------------------------------------------ checks
     def in_extent(self, x: float, y: float) -> bool:
@@ -426,15 +454,23 @@ class _Builder:
         return True
 
     # -------------------------------------------------------------- primitives
-    def box(self, cls, cx, cy, z0, z1, length, width, yaw, shade=1.0, texture=TEXTURE_PLAIN):
+    def box(self, cls, cx, cy, z0, z1, length, width, yaw, shade=1.0, texture=TEXTURE_PLAIN, shell=0.0):
         self.rows.append((BOX, cls, cx, cy, 0.5 * (z0 + z1), 0.5 * length, 0.5 * width, 0.5 * (z1 - z0),
-                          yaw, shade, texture))
+                          yaw, shade, texture, shell))
+
+    def building(self, cx, cy, height, length, depth, yaw, texture) -> None:
+        """A hollow facade box (manmade, walls BUILDING_WALL thick, no roof) whose interior has no ground
+        (real occupancy GT never sees inside a building)."""
+        self.box(MANMADE, cx, cy, self.g, self.g + height, length, depth, yaw, self.jitter(), texture, BUILDING_WALL)
+        half = (0.5 * length - BUILDING_WALL, 0.5 * depth - BUILDING_WALL)
+        if min(half) > 0:
+            self.holes.append(Patch((cx, cy), half, yaw, EMPTY))
 
     def cylinder(self, cls, cx, cy, z0, z1, r, shade=1.0, texture=TEXTURE_PLAIN):
-        self.rows.append((CYLINDER, cls, cx, cy, 0.5 * (z0 + z1), r, r, 0.5 * (z1 - z0), 0.0, shade, texture))
+        self.rows.append((CYLINDER, cls, cx, cy, 0.5 * (z0 + z1), r, r, 0.5 * (z1 - z0), 0.0, shade, texture, 0.0))
 
     def sphere(self, cls, cx, cy, cz, r, shade=1.0, texture=TEXTURE_LEAVES):
-        self.rows.append((SPHERE, cls, cx, cy, cz, r, r, r, 0.0, shade, texture))
+        self.rows.append((SPHERE, cls, cx, cy, cz, r, r, r, 0.0, shade, texture, 0.0))
 
     def jitter(self, spread=0.12) -> float:
         return float(1.0 + self.rng.uniform(-spread, spread))
@@ -446,6 +482,7 @@ class _Builder:
         return Primitives(
             kind=a[:, 0].astype(np.int8), cls=a[:, 1].astype(np.uint8), center=a[:, 2:5].copy(),
             size=a[:, 5:8].copy(), yaw=a[:, 8].copy(), shade=a[:, 9].copy(), texture=a[:, 10].astype(np.int8),
+            shell=a[:, 11].copy(),
         )
 
 
@@ -468,9 +505,9 @@ def _s_range(road: Road, extent, pad: float = 15.0) -> tuple[float, float] | Non
 # ------------------------------------------------------------------------------------------ layout
 def _sample_layout(rng: np.random.Generator, extent, style: str) -> GroundLayout:
     half = 0.5 * min(extent[2] - extent[0], extent[3] - extent[1])
-    lanes = int(rng.choice([2, 3, 4, 4, 6] if style == "urban" else [2, 2, 3, 4]))
+    lanes = int(rng.choice([3, 4, 4, 6, 6] if style == "urban" else [2, 3, 4, 4]))
     lane_w = float(rng.uniform(3.0, 3.6))
-    sidewalk = float(rng.uniform(3.0, 6.0) if style == "urban" else rng.uniform(1.5, 3.0))
+    sidewalk = float(rng.uniform(3.0, 6.0) if style == "urban" else rng.uniform(2.0, 3.5))
     hw = 0.5 * lanes * lane_w
     heading = math.pi / 2 + math.radians(float(rng.uniform(-20.0, 20.0)))
     ego_lat = float(rng.uniform(-hw + 1.4, hw - 1.4))
@@ -488,9 +525,9 @@ def _sample_layout(rng: np.random.Generator, extent, style: str) -> GroundLayout
         main = Road(origin, heading, curvature, lanes, lane_w, sidewalk, median, -limit, limit)
     roads = [main]
     n_cross = 0
-    if rng.random() < 0.65:
+    if rng.random() < 0.8:
         n_cross = 1
-    if rng.random() < (0.5 if half > 40 else 0.2):
+    if rng.random() < (0.6 if half > 40 else 0.35):
         n_cross += 1
     used_s: list[float] = []
     for _ in range(n_cross):
@@ -555,8 +592,8 @@ def _place_buildings(b: _Builder, st: _Style) -> None:
                 cx, cy = road.point(sc, lat)
                 yaw = float(road.heading_at(sc))
                 if b.try_rect(float(cx), float(cy), 0.5 * length, 0.5 * depth, yaw, allowed, margin=0.5):
-                    b.box(MANMADE, float(cx), float(cy), b.g, b.g + height, length, depth, yaw, b.jitter(),
-                          TEXTURE_WINDOWS if height > 3.0 else TEXTURE_PLAIN)
+                    b.building(float(cx), float(cy), height, length, depth, yaw,
+                               TEXTURE_WINDOWS if height > 3.0 else TEXTURE_PLAIN)
                 s += length + _uniform(rng, st.building_gap)
     # second-row buildings anywhere on free terrain
     e = b.extent
@@ -568,7 +605,7 @@ def _place_buildings(b: _Builder, st: _Style) -> None:
         yaw = float(b.layout.roads[0].heading_at(0.0)) + float(rng.choice([0.0, math.pi / 2]))
         yaw += math.radians(float(rng.uniform(-10, 10)))
         if b.try_rect(x, y, 0.5 * length, 0.5 * depth, yaw, allowed, margin=1.0):
-            b.box(MANMADE, x, y, b.g, b.g + height, length, depth, yaw, b.jitter(), TEXTURE_WINDOWS)
+            b.building(x, y, height, length, depth, yaw, TEXTURE_WINDOWS)
 
 
 def _place_boundaries(b: _Builder, st: _Style) -> None:
@@ -737,7 +774,7 @@ def _place_vehicles(b: _Builder, st: _Style) -> None:
                 yaw = float(road.heading_at(sc)) + (math.pi if backward else 0.0) + float(rng.normal(0.0, 0.03))
                 if b.try_rect(float(x), float(y), 0.5 * length, 0.5 * width, yaw, road_only, margin=0.4):
                     _vehicle(b, cls, float(x), float(y), yaw, length, width, height)
-                gap = float(rng.uniform(0.5, 4.0)) if is_parking else _uniform(rng, st.car_gap)
+                gap = float(rng.uniform(1.0, 8.0)) if is_parking else _uniform(rng, st.car_gap)
                 s += length + gap
 
 
@@ -748,7 +785,7 @@ def _place_lot_cars(b: _Builder) -> None:
         if patch.cls != DRIVEABLE_SURFACE:
             continue
         c, s = math.cos(patch.yaw), math.sin(patch.yaw)
-        fill = float(rng.uniform(0.2, 0.7))
+        fill = float(rng.uniform(0.1, 0.45))
         for row in (-1.0, 1.0):
             v = row * (patch.half[1] - 3.0)
             u = -patch.half[0] + 1.5
@@ -863,4 +900,5 @@ def generate_scene(
     _place_lot_cars(b)
     _place_pedestrians(b, st)
     _place_vegetation(b, st)
+    layout = GroundLayout(layout.roads, layout.patches + tuple(b.holes))
     return Scene(ground_z=ground_z, layout=layout, prims=b.finish(), style=style, extent=tuple(extent))

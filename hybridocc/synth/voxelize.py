@@ -5,7 +5,8 @@ lattice of sub-points (offsets (i + 0.5) / S of the voxel). An object primitive 
 where at least one sub-point lies inside it (above the ground plane); where several primitives
 claim a voxel the one with more inside sub-points wins, ties going to the class earlier in
 CLASS_PRIORITY. The voxel layer containing the ground plane gets, where no object claimed it, the
-majority ground class of its S x S sub-columns. Everything else is empty (0).
+majority ground class of its S x S sub-columns (ties to the ground class; building interiors, where
+the layout's class is EMPTY, count as empty). Everything else is empty (0).
 
 Masks: ``traverse`` walks rays through the grid voxel by voxel (exact 3D DDA, Amanatides & Woo),
 marking each voxel the ray enters up to a distance and optionally stopping at (and including) the
@@ -20,7 +21,10 @@ import math
 import numpy as np
 
 from hybridocc.geometry import VoxelGrid
-from hybridocc.synth.scene import CLASS_PRIORITY, GROUND_CLASSES, NUM_CLASSES, Scene
+from hybridocc.synth.scene import CLASS_PRIORITY, EMPTY, GROUND_CLASSES, NUM_CLASSES, Scene
+
+_VOTE_CLASSES = GROUND_CLASSES + (EMPTY,)
+"""Ground-layer vote candidates; argmax ties go to the earlier (a ground class)."""
 
 
 def _sub_offsets(samples: int) -> np.ndarray:
@@ -47,8 +51,8 @@ def _ground_layer(scene: Scene, grid: VoxelGrid, samples: int) -> tuple[int, np.
     ys = lo[1] + (np.arange(ny)[:, None] + u[None, :]).reshape(-1) * size[1]
     xy = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1)
     sub = scene.layout.ground_class(xy).reshape(nx, samples, ny, samples)
-    counts = np.stack([(sub == c).sum(axis=(1, 3)) for c in GROUND_CLASSES], axis=-1)
-    return kz, np.asarray(GROUND_CLASSES, dtype=np.uint8)[np.argmax(counts, axis=-1)]
+    counts = np.stack([(sub == c).sum(axis=(1, 3)) for c in _VOTE_CLASSES], axis=-1)
+    return kz, np.asarray(_VOTE_CLASSES, dtype=np.uint8)[np.argmax(counts, axis=-1)]
 
 
 def voxelize(scene: Scene, grid: VoxelGrid, samples: int = 4) -> np.ndarray:
@@ -113,8 +117,8 @@ def voxelize_reference(scene: Scene, grid: VoxelGrid, samples: int = 4) -> np.nd
     if 0 <= kz < grid.shape[2]:
         sub_xy = pts[:, :, :2].reshape(-1, samples, samples, samples, 2)[:, :, :, 0, :]  # one z level
         cls = scene.layout.ground_class(sub_xy.reshape(-1, 2)).reshape(-1, samples * samples)
-        votes = np.stack([(cls == c).sum(axis=1) for c in GROUND_CLASSES], axis=1)
-        gcls = np.asarray(GROUND_CLASSES, dtype=np.uint8)[np.argmax(votes, axis=1)].reshape(grid.shape)
+        votes = np.stack([(cls == c).sum(axis=1) for c in _VOTE_CLASSES], axis=1)
+        gcls = np.asarray(_VOTE_CLASSES, dtype=np.uint8)[np.argmax(votes, axis=1)].reshape(grid.shape)
         layer = labels[:, :, kz]
         free = layer == 0
         layer[free] = gcls[:, :, kz][free]

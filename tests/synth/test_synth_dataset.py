@@ -280,6 +280,8 @@ def test_layouts_vary_and_a_voxel_prior_is_weak():
     share = counts / occupied
     assert share[[DRIVEABLE_SURFACE, SIDEWALK, TERRAIN, MANMADE, VEGETATION]].sum() > 0.6
     assert share[DRIVEABLE_SURFACE] > 0.05 and share[VEGETATION] > 0.03 and share[CAR] > 0.02
+    # nuScenes-like mix: the road is the largest occupied class, buildings are facades (not 40 % solid blocks)
+    assert share[1:].argmax() + 1 == DRIVEABLE_SURFACE and share[MANMADE] < 0.3
     train, val = labels[:16], labels[16:]
     votes = np.stack([(train == c).sum(0) for c in range(17)], -1)
     prior = np.broadcast_to(votes.argmax(-1), val.shape)

@@ -70,6 +70,30 @@ def test_intersections_match_marching_reference():
     assert checked > 60
 
 
+def test_shell_box_casts_like_the_solid_box_from_below_its_top():
+    """Ray casting treats a hollow (shell) building as solid: from a sensor below its top, the first
+    surface a marching ray meets in the shell's SDF is the solid box's entry point."""
+    rng = np.random.default_rng(1)
+    a = np.array([(BOX, 3.0, 9.0, 1.5, 4.0, 2.5, 2.5, 0.4)])
+    prims = Primitives(kind=a[:, 0].astype(np.int8), cls=np.full(1, 15, np.uint8), center=a[:, 1:4],
+                       size=a[:, 4:7], yaw=a[:, 7], shade=np.ones(1), texture=np.zeros(1, np.int8),
+                       shell=np.array([0.5]))
+    origin = np.array([0.2, -0.1, 0.3])  # below the top (z = 4.0)
+    target = prims.center[0] + rng.uniform(-3.0, 3.0, size=(40, 3))
+    dirs = target - origin
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    t = ray_primitive(prims, 0, origin, dirs)
+    hits = 0
+    for k in range(len(dirs)):
+        ref = _march(prims, 0, origin, dirs[k])
+        if np.isinf(t[k]):
+            assert np.isinf(ref)
+        else:
+            assert ref == pytest.approx(t[k], abs=2e-3)
+            hits += 1
+    assert hits > 20
+
+
 def test_normals_are_sdf_gradients():
     prims = _prims([(BOX, 3.0, 8.0, 0.5, 2.0, 1.0, 1.5, 0.7), (CYLINDER, -4.0, 6.0, 0.0, 0.6, 0.6, 1.2, 0.0),
                     (SPHERE, 1.0, -7.0, 1.0, 2.5, 2.5, 2.5, 0.0)])

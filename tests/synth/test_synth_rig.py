@@ -38,6 +38,29 @@ def test_fixture_facts():
     assert np.all(np.abs(rig.camera_centres()) < 1.1)
 
 
+def test_camera_heights_and_fields_of_view_are_the_real_rigs(fixture_rig, fixtures_dir):
+    """The synthetic cameras sit where the real ones do (their cam2ego heights above the ego origin on the
+    ground, ~1.5 m; the flat synthetic ground ignores the LiDAR's 1.4 deg tilt, hence 3 cm) and keep the
+    real horizontal / vertical fields of view at the rendered size."""
+    from hybridocc.data.formats import safe_load_pickle
+
+    rig = nuscenes_rig()
+    height = rig.camera_centres()[:, 2] - rig.ground_z
+    images = safe_load_pickle(fixtures_dir / V1_PKL)["data_list"][0]["images"]
+    real = np.array([images[n]["cam2ego"][2][3] for n in CAMERA_ORDER])
+    np.testing.assert_allclose(height, real, atol=0.03)
+    assert np.all((height > 1.4) & (height < 1.7))
+
+    def fov(k, hw):
+        return (2 * np.degrees(np.arctan(0.5 * hw[1] / k[:, 0, 0])), 2 * np.degrees(np.arctan(0.5 * hw[0] / k[:, 1, 1])))
+
+    h_real, v_real = fov(fixture_rig.cam2img, (900, 1600))
+    h_small, v_small = fov(rig.intrinsics((90, 160)), (90, 160))
+    np.testing.assert_allclose(h_small, h_real, atol=1e-9)
+    np.testing.assert_allclose(v_small, v_real, atol=1e-9)
+    assert h_real[0] == pytest.approx(64.6, abs=0.1) and h_real[3] == pytest.approx(89.4, abs=0.2)  # CAM_BACK wider
+
+
 def test_scaled_intrinsics_follow_pixel_edges():
     rig = nuscenes_rig()
     small = rig.intrinsics((90, 160))

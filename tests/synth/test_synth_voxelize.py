@@ -8,7 +8,8 @@ import pytest
 from hybridocc.geometry import VoxelGrid
 from hybridocc.synth.generate import SMALL_GRID, SensorSetup, scene_rng
 from hybridocc.synth.scene import (
-    BOX, CAR, DRIVEABLE_SURFACE, MANMADE, PEDESTRIAN, TERRAIN, GroundLayout, Primitives, Road, Scene, generate_scene,
+    BOX, CAR, DRIVEABLE_SURFACE, EMPTY, MANMADE, PEDESTRIAN, TERRAIN, GroundLayout, Patch, Primitives, Road, Scene,
+    generate_scene,
 )
 from hybridocc.synth.voxelize import traverse, traverse_reference, voxelize, voxelize_reference
 
@@ -60,6 +61,41 @@ def test_hand_made_boxes():
     # ground layer elsewhere: road where |x - 4| < 1.2, terrain otherwise; nothing above the ground
     assert lab[5, 0, 0] == DRIVEABLE_SURFACE and lab[0, 9, 0] == TERRAIN
     assert np.count_nonzero(lab[:, :, 1:]) == 2 * 2 * 3 + 2
+
+
+def test_hollow_building_has_walls_and_no_interior_or_ground():
+    """A shell box (a building facade, 0.5 m walls) claims only its walls; its interior, ground layer
+    included, stays empty (a Patch of class EMPTY), and the reference agrees."""
+    grid = VoxelGrid((0.0, 0.0, -2.4), (8.0, 8.0, 0.8), (10, 10, 4))
+    prims = Primitives(kind=np.array([BOX], np.int8), cls=np.array([MANMADE], np.uint8),
+                       center=np.array([[4.0, 4.0, 0.5 * (G + 0.8)]]), size=np.array([[2.4, 2.4, 0.5 * (0.8 - G)]]),
+                       yaw=np.zeros(1), shade=np.ones(1), texture=np.zeros(1, np.int8), shell=np.array([0.5]))
+    hole = Patch((4.0, 4.0), (1.9, 1.9), 0.0, EMPTY)
+    s = Scene(ground_z=G, layout=GroundLayout((Road((20.0, 0.0), np.pi / 2, 0.0, 1, 2.4, 0.0),), (hole,)), prims=prims)
+    lab = voxelize(s, grid)
+    np.testing.assert_array_equal(lab, voxelize_reference(s, grid))
+    # outer box x, y in [1.6, 6.4) = voxels 2..7; walls 0.5 m thick -> voxels 2 and 7 only
+    assert np.all(lab[2, 2:8, :] == MANMADE) and np.all(lab[7, 2:8, :] == MANMADE)
+    assert np.all(lab[2:8, 2, :] == MANMADE) and np.all(lab[2:8, 7, :] == MANMADE)
+    assert np.all(lab[3:7, 3:7, :] == 0)  # no interior, no ground inside, no roof
+    assert lab[0, 0, 0] == TERRAIN and lab[0, 0, 1] == 0
+    # the same box without a shell is solid
+    solid = Scene(ground_z=G, layout=s.layout, prims=Primitives(prims.kind, prims.cls, prims.center, prims.size,
+                                                                  prims.yaw, prims.shade, prims.texture))
+    assert np.all(voxelize(solid, grid)[3:7, 3:7, 1:] == MANMADE)
+
+
+def test_generated_buildings_are_hollow():
+    scene = generate_scene(scene_rng(3, "train", 0), SensorSetup.create(SMALL_GRID, (9, 16)).extent, G, style="urban")
+    big = (scene.prims.cls == MANMADE) & (scene.prims.shell > 0)
+    assert big.sum() >= 3
+    assert any(p.cls == EMPTY for p in scene.layout.patches)
+    lab = voxelize(scene, SMALL_GRID)
+    i = int(np.flatnonzero(big & (np.abs(scene.prims.center[:, :2]) < 18).all(1)
+                           & (scene.prims.size[:, :2] > 2.5).all(1))[0])
+    centre = np.floor((scene.prims.center[i] - np.asarray(SMALL_GRID.lo)) / np.asarray(SMALL_GRID.voxel_size))
+    ix, iy = int(centre[0]), int(centre[1])
+    assert np.all(lab[ix, iy, :] == 0)  # the centre column of a building is empty down to the ground layer
 
 
 def test_ties_follow_priority_and_majority():
