@@ -14,7 +14,7 @@ $(BIN)/python:
 
 # Reinstall only when the project metadata changes.
 $(STAMP): pyproject.toml | $(BIN)/python
-	$(BIN)/pip install -q --disable-pip-version-check -e '.[test]'
+	$(BIN)/pip install -q --disable-pip-version-check -e '.[test,cpu]'
 	touch $(STAMP)
 
 install: $(STAMP)

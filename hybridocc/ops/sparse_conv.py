@@ -25,9 +25,11 @@ Backends:
   its gather-mm-scatter; we run it single-threaded), wrong sums in float64 (refused), indices read
   ignoring strides (``mask.nonzero().int()`` is column-major: we store contiguous int32), and a
   wrong weight view for 1x1x1 kernels (we do those as a plain matmul in both backends).
-- ``"auto"``: spconv for CUDA tensors when the installed spconv is a CUDA build (float32/16),
-  otherwise torch. On CPU the torch backend is correct on any thread count and within ~1.6x of
-  single-threaded spconv (forward on par; see benchmarks/bench_ops.py).
+- ``"auto"``: spconv for CUDA tensors when the installed spconv is a CUDA build (float32/16; the
+  ``cuda`` extra, ``pip install -e .[cuda]``, installs one), otherwise torch. On CPU the torch backend
+  is correct on any thread count and within ~1.6x of single-threaded spconv (forward on par; see
+  benchmarks/bench_ops.py). Two spconv distributions at once (the CPU ``spconv`` and a
+  ``spconv-cuXXX``, which overwrite each other's files) make spconv unusable, with a message saying so.
 """
 
 from __future__ import annotations
@@ -304,20 +306,44 @@ def spconv_importable() -> bool:
     return _spconv_module() is not None
 
 
+@functools.lru_cache(maxsize=1)
+def spconv_distributions() -> tuple[str, ...]:
+    """Installed spconv distributions ("spconv" = the CPU wheel, "spconv-cu126", ...), sorted."""
+    from importlib import metadata
+
+    names = set()
+    for dist in metadata.distributions():
+        name = (dist.metadata["Name"] or "").lower().replace("_", "-")
+        if name == "spconv" or name.startswith("spconv-cu"):
+            names.add(name)
+    return tuple(sorted(names))
+
+
+def _spconv_cuda_build() -> bool:
+    """True when the importable spconv was built with CUDA (``spconv.cppconstants.CPU_ONLY_BUILD`` false)."""
+    from spconv.cppconstants import CPU_ONLY_BUILD
+
+    return not CPU_ONLY_BUILD
+
+
 def _spconv_usable(device: torch.device, dtype: torch.dtype, explicit: bool) -> tuple[bool, str]:
     """Can spconv run this input correctly? ``explicit``: the user asked for backend="spconv"."""
     if _spconv_module() is None:
         return False, "spconv is not importable"
+    dists = spconv_distributions()
+    if len(dists) > 1:
+        return False, (f"several spconv distributions are installed ({', '.join(dists)}) and overwrite each "
+                       f"other's files; keep one: pip uninstall -y {' '.join(dists)} && pip install "
+                       "spconv-cu126 (CUDA) or spconv (CPU)")
     if device.type == "cpu":
         if dtype not in _SPCONV_CPU_DTYPES:
             return False, f"spconv on CPU is only correct for {_SPCONV_CPU_DTYPES}, got {dtype}"
         # CPU spconv is racy with several intra-op threads; it only runs on request, single-threaded
         return explicit, "" if explicit else "auto prefers the torch backend on CPU"
     if device.type == "cuda":
-        from spconv.cppconstants import CPU_ONLY_BUILD
-
-        if CPU_ONLY_BUILD:
-            return False, "the installed spconv is a CPU-only build (install spconv-cuXXX for CUDA tensors)"
+        if not _spconv_cuda_build():
+            return False, ("the installed spconv is a CPU-only build (for CUDA tensors: pip uninstall -y spconv "
+                           "&& pip install -e .[cuda], which installs spconv-cu126)")
         ok = dtype in _SPCONV_CUDA_DTYPES
         return ok, "" if ok else f"spconv on CUDA supports {_SPCONV_CUDA_DTYPES}, got {dtype}"
     return False, f"spconv does not support device {device}"
