@@ -242,6 +242,7 @@ class NuScenesOccDataset(_CameraDataset):
         fix_v1_lidar2cam: bool = False,
         grid_range: tuple[Sequence[float], Sequence[float]] | None = None,
         resize_mode: str = "stretch",
+        camera_mask_root: str | os.PathLike = "",
     ) -> None:
         super().__init__(
             grid_shape=grid_shape, num_classes=num_classes, image_hw=image_hw, crop=None, pad_divisor=pad_divisor,
@@ -251,6 +252,9 @@ class NuScenesOccDataset(_CameraDataset):
         if resize_mode not in ("stretch", "width_crop"):
             raise ValueError(f"resize_mode: expected 'stretch' or 'width_crop', got {resize_mode!r}")
         self.resize_mode = resize_mode
+        self.camera_mask_root = str(camera_mask_root) if camera_mask_root else ""
+        """Evaluation only: folder of ``<token>/labels.npz`` whose ``mask_camera`` becomes Sample.mask_camera
+        (the synthetic benchmark's ray-cast camera visibility, for the visible / occluded metrics)."""
         self.info_path = str(info_path)
         self.occ_root = str(occ_root) if occ_root else ""
         if int(lidar_dims) < 0 or 0 < int(lidar_dims) < 3:
@@ -349,7 +353,13 @@ class NuScenesOccDataset(_CameraDataset):
         if not os.path.isfile(path):
             raise FileNotFoundError(f"{self.info_path}: sample {rec.token}: ground-truth file not found: {path}")
         dense = read_surroundocc_npy(path, self.grid_shape, self.num_classes)
-        return self._check_labels(dense, rec.token, path), None, path
+        mask_camera = None
+        if self.camera_mask_root and not self.train:
+            from hybridocc.data.formats import read_occ3d_npz
+
+            vis = read_occ3d_npz(Path(self.camera_mask_root) / rec.token / "labels.npz", tuple(self.grid_shape))
+            mask_camera = torch.from_numpy(vis.mask_camera.astype(bool))
+        return self._check_labels(dense, rec.token, path), mask_camera, path
 
     def _grid_from_lidar(self, rec: SampleRecord) -> np.ndarray:
         """(4, 4) grid frame -> LiDAR frame (identity: SurroundOcc grids are in the LiDAR frame)."""
@@ -676,6 +686,8 @@ def build_dataset(cfg, split: str, root: str | None = None, load_gt: bool = True
         if info.endswith(".json"):  # the Occ3D release index has no LiDAR: depth only feeds the NeRF branch
             common["load_lidar"] = bool(cfg.model.nerf.enabled)
     common["resize_mode"] = d.image_resize
+    if d.dataset == "synthetic" and not train and os.path.isdir(os.path.join(base, "occ3d")):
+        common["camera_mask_root"] = os.path.join(base, "occ3d")  # visible / occluded metrics in eval
     return cls(info, base, cameras=tuple(d.cameras), occ_root=_under(base, d.occ_root), lidar_dims=lidar_dims,
                fix_v1_lidar2cam=bool(getattr(d, "fix_v1_lidar2cam", False)),
                grid_range=(tuple(d.grid.lo), tuple(d.grid.hi)), **common)

@@ -14,7 +14,10 @@ from hybridocc.metrics.proposals import ProposalRecall
 def make_metric(cfg: Config):
     if cfg.eval.metric == "occ3d":
         return Occ3DMetric()
-    return SSCMetric(cfg.data.num_classes)
+    from hybridocc.geometry import VoxelGrid
+
+    g = cfg.data.grid  # range bands (0-20 / 20-35 / 35+ or 35-50 m) from the grid's voxel centres
+    return SSCMetric(cfg.data.num_classes, grid=VoxelGrid(tuple(g.lo), tuple(g.hi), tuple(g.shape)))
 
 
 def to_metric_labels(cfg: Config, labels: torch.Tensor) -> torch.Tensor:
@@ -57,8 +60,8 @@ def evaluate_model(model, dataset, cfg: Config, info: DistInfo | None = None, pr
                 target = to_metric_labels(cfg, batch.voxels)
                 if cfg.eval.metric == "occ3d":
                     metric.update(pred, target, batch.mask_camera)
-                else:
-                    metric.update(pred, target)
+                else:  # a camera-visibility mask (synthetic) adds the visible / occluded results
+                    metric.update(pred, target, visible=batch.mask_camera)
             if batch.labels is not None and len(output.levels) == proposals.num_levels:
                 proposals.update(output.levels, batch.labels)
             if on_batch is not None:

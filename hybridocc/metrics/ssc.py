@@ -8,7 +8,8 @@ never as an average of per-sample IoUs.
 
 from __future__ import annotations
 
-from typing import Any
+import math
+from typing import Any, Sequence
 
 import numpy as np
 import torch
@@ -121,6 +122,26 @@ class _ConfusionMetric:
                 to_float(safe_ratio(tp, tp + fn)))
 
 
+RANGE_EDGES = (0.0, 20.0, 35.0)
+"""Range-band edges (metres of horizontal distance to the grid origin) of ``default_range_bands``."""
+
+
+def default_range_bands(grid) -> tuple[tuple[float, float], ...]:
+    """0-20, 20-35 and 35-R m, R = the grid's horizontal half extent (min over x, y of the larger of
+    |lo| and |hi|) when it exceeds 35 m (nuScenes' +-50 m grid: 35-50), else 35-inf ("35+": the synthetic
+    +-25.6 m grid, whose corners reach 36.2 m). Voxels beyond the last band are in no band."""
+    lo, hi = np.asarray(grid.lo, dtype=np.float64), np.asarray(grid.hi, dtype=np.float64)
+    half = float(min(max(abs(lo[0]), abs(hi[0])), max(abs(lo[1]), abs(hi[1]))))
+    last = half if half > RANGE_EDGES[-1] else math.inf
+    edges = list(RANGE_EDGES) + [last]
+    return tuple((edges[i], edges[i + 1]) for i in range(len(edges) - 1))
+
+
+def band_name(lo: float, hi: float) -> str:
+    """(0, 20) -> "0-20"; (35, inf) -> "35+"."""
+    return f"{lo:g}+" if math.isinf(hi) else f"{lo:g}-{hi:g}"
+
+
 class SSCMetric(_ConfusionMetric):
     """SurroundOcc / SemanticKITTI semantic scene completion metric (anchors §1.12, §5.3).
 
@@ -134,6 +155,15 @@ class SSCMetric(_ConfusionMetric):
       - ``per_class_iou``: list of C-1 floats, entry ``i`` is class ``i + 1`` (classes 1..C-1; the empty
         class 0 is not listed). IoU_c = TP_c / (G_c + P_c - TP_c) on the accumulated counts.
       - ``miou``: mean of ``per_class_iou``.
+      - ``visible`` / ``occluded``: ``{"iou", "miou", "per_class_iou"}`` (same definitions) on the scored
+        voxels where the ``visible`` mask given to ``update`` is True / False (a camera-visibility mask,
+        e.g. the synthetic or Occ3D ``mask_camera``); None when no update carried a visibility mask.
+      - ``range``: ``{"0-20": {"iou", "miou"}, "20-35": {...}, "35+" or "35-50": {...}}`` on the scored
+        voxels whose centre's horizontal distance to the grid origin, sqrt(x^2 + y^2), lies in
+        [lo, hi) of each band (``range_bands``, default ``default_range_bands(grid)``); None without a
+        grid. Needs pred / target whose last three dims are ``grid.shape``.
+      Every count behind these is summed over updates and ranks like the main confusion matrix; in JSON
+      (hybridocc.fileio) an undefined value (NaN) is written as null.
 
     Absent classes (rule chosen here): a class with G_c + P_c - TP_c = 0 over the whole evaluation (never
     in the scored ground truth and never predicted there) has IoU NaN and is left out of the mean
@@ -147,15 +177,133 @@ class SSCMetric(_ConfusionMetric):
 
     _kind = "ssc"
 
-    def __init__(self, num_classes: int, ignore_index: int = 255) -> None:
+    def __init__(self, num_classes: int, ignore_index: int = 255, grid=None,
+                 range_bands: Sequence[tuple[float, float]] | None = None) -> None:
         super().__init__(num_classes, ignore_index)
+        c = self.num_classes
+        self.visibility_confusion = torch.zeros(2, c, c, dtype=torch.int64)
+        """[0] visible, [1] occluded voxels' confusion counts."""
+        self.grid_shape: tuple[int, ...] | None = None
+        self.range_bands: tuple[tuple[float, float], ...] = ()
+        self._band_index: Tensor | None = None
+        if grid is None and range_bands is not None:
+            raise ValueError("SSCMetric: range_bands needs a grid (the voxel centres' distances come from it)")
+        if grid is not None:
+            bands = default_range_bands(grid) if range_bands is None else tuple(
+                (float(a), float(b)) for a, b in range_bands)
+            if not bands or any(not (0 <= a < b) for a, b in bands):
+                raise ValueError(f"SSCMetric: range_bands must be non-empty (lo, hi) pairs with 0 <= lo < hi, got {bands}")
+            self.range_bands = bands
+            self.grid_shape = tuple(int(v) for v in grid.shape)
+            centres = np.asarray(grid.centers_numpy(), dtype=np.float64)
+            dist = torch.from_numpy(np.hypot(centres[..., 0], centres[..., 1]))
+            index = torch.full(self.grid_shape, -1, dtype=torch.int64)
+            for k, (a, b) in enumerate(bands):  # first matching band wins on overlapping bands
+                index[(dist >= a) & (dist < b) & (index < 0)] = k
+            self._band_index = index
+        self.range_confusion = torch.zeros(len(self.range_bands), c, c, dtype=torch.int64)
+
+    def _fields(self) -> dict[str, Any]:
+        return {**super()._fields(), "grid_shape": None if self.grid_shape is None else list(self.grid_shape),
+                "range_bands": [list(b) for b in self.range_bands]}
+
+    def update(self, pred: ArrayLike, target: ArrayLike, mask: ArrayLike | None = None,
+               visible: ArrayLike | None = None) -> None:
+        """Add one batch (see the base class); ``visible`` (same shape, bool) splits the scored voxels into
+        visible / occluded for the ``visible`` / ``occluded`` results."""
+        before = self.confusion.clone()
+        super().update(pred, target, mask)  # validates everything first
+        if visible is None and self._band_index is None:
+            return
+        p = as_long_tensor(pred, "pred")
+        t = as_long_tensor(target, "target").to(p.device)
+        keep = t != self.ignore_index
+        if mask is not None:
+            keep &= as_bool_tensor(mask, "mask", p.device)
+        c = self.num_classes
+        try:
+            if visible is not None:
+                v = as_bool_tensor(visible, "visible", p.device)
+                check_same_shape(v, t, "visible", "target")
+                for k, sel in enumerate((keep & v, keep & ~v)):
+                    self.visibility_confusion[k] += _confusion(t[sel], p[sel], c)
+            if self._band_index is not None:
+                if tuple(t.shape[-3:]) != self.grid_shape:
+                    raise ValueError(f"target has shape {tuple(t.shape)}; range bands need the grid's "
+                                     f"{self.grid_shape} as the last three dims")
+                band = self._band_index.to(p.device).expand(t.shape)
+                for k in range(len(self.range_bands)):
+                    sel = keep & (band == k)
+                    self.range_confusion[k] += _confusion(t[sel], p[sel], c)
+        except ValueError:
+            self.confusion.copy_(before)  # an update is all or nothing
+            raise
+
+    def reset(self) -> None:
+        super().reset()
+        self.visibility_confusion.zero_()
+        self.range_confusion.zero_()
+
+    def merge(self, other: "SSCMetric") -> "SSCMetric":
+        super().merge(other)
+        self.visibility_confusion += other.visibility_confusion
+        self.range_confusion += other.range_confusion
+        return self
+
+    def all_reduce(self) -> "SSCMetric":
+        super().all_reduce()
+        reduce_sum_(self.visibility_confusion)
+        reduce_sum_(self.range_confusion)
+        return self
+
+    def state(self) -> dict[str, Any]:
+        return {**super().state(), "visibility_confusion": self.visibility_confusion.clone(),
+                "range_confusion": self.range_confusion.clone()}
+
+    def load_state(self, state: dict[str, Any]) -> None:
+        super().load_state(state)
+        for key in ("visibility_confusion", "range_confusion"):
+            want = getattr(self, key)
+            got = torch.as_tensor(state.get(key, torch.zeros_like(want)), dtype=torch.int64)
+            if got.shape != want.shape:
+                raise ValueError(f"load_state: {key} has shape {tuple(got.shape)}, expected {tuple(want.shape)}")
+            setattr(self, key, got.clone())
 
     def compute(self) -> dict[str, Any]:
-        occupied = torch.arange(self.num_classes) != 0
-        iou, precision, recall = self._binary(occupied)
-        per_class = self.class_iou()[1:]
-        return {"iou": iou, "precision": precision, "recall": recall, "miou": nanmean(per_class),
-                "per_class_iou": [float(v) for v in per_class.tolist()]}
+        out = _ssc_summary(self.confusion)
+        vis = self.visibility_confusion
+        seen = bool(vis.sum() > 0)
+        out["visible"] = _ssc_summary(vis[0], per_class=True, short=True) if seen else None
+        out["occluded"] = _ssc_summary(vis[1], per_class=True, short=True) if seen else None
+        out["range"] = None if self.grid_shape is None else {
+            band_name(a, b): _ssc_summary(self.range_confusion[k], per_class=False, short=True)
+            for k, (a, b) in enumerate(self.range_bands)}
+        return out
+
+
+def _confusion(t: Tensor, p: Tensor, c: int) -> Tensor:
+    """(C, C) int64 counts of (target, pred) pairs (already validated), on the CPU."""
+    return torch.bincount(t * c + p, minlength=c * c).reshape(c, c).cpu()
+
+
+def _ssc_summary(conf: Tensor, per_class: bool = True, short: bool = False) -> dict[str, Any]:
+    """SC IoU (+ precision / recall unless short), mIoU over classes 1..C-1 and per-class IoU of a
+    (C, C) confusion matrix (class 0 = empty)."""
+    c = conf.shape[0]
+    occupied = torch.arange(c) != 0
+    tp = conf[occupied][:, occupied].sum()
+    fp = conf[~occupied][:, occupied].sum()
+    fn = conf[occupied][:, ~occupied].sum()
+    diag = conf.diagonal()
+    per = safe_ratio(diag, conf.sum(1) + conf.sum(0) - diag)[1:]
+    out: dict[str, Any] = {"iou": to_float(safe_ratio(tp, tp + fp + fn))}
+    if not short:
+        out["precision"] = to_float(safe_ratio(tp, tp + fp))
+        out["recall"] = to_float(safe_ratio(tp, tp + fn))
+    out["miou"] = nanmean(per)
+    if per_class:
+        out["per_class_iou"] = [float(v) for v in per.tolist()]
+    return out
 
 
 class Occ3DMetric(_ConfusionMetric):
