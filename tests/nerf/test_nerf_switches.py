@@ -100,6 +100,9 @@ def test_old_checkpoints_without_calibration_buffers_load():
     branch.occ_fraction.fill_(0.25)
     fresh.load_state_dict(branch.state_dict())
     assert torch.equal(fresh.occ_fraction, branch.occ_fraction)
+    off = small_branch("uniform", calibrate=False)  # a pre-calibration checkpoint fits it exactly
+    assert "occ_fraction" not in off.state_dict() and off.prior_shift(0) == 0.0
+    off.load_state_dict(state)
 
 
 def test_voxels_beyond_far_are_never_proposed():

@@ -210,8 +210,9 @@ class NerfBranch(nn.Module):
         self.loss = NerfLoss() if loss is None else loss
         self.intervals, self.calibrate = intervals, bool(calibrate)
         # (levels, 2): EMA of [true occupied fraction of the level, occupied fraction of the BCE sample];
-        # NaN until the first training step (then no shift). Persistent: evaluation reads them back.
-        self.register_buffer("occ_fraction", torch.full((self.num_levels, 2), float("nan")))
+        # NaN until the first training step (then no shift). Persistent: evaluation reads them back. Only
+        # with ``calibrate``, so that a checkpoint from before the switch loads with calibrate=false.
+        self.register_buffer("occ_fraction", torch.full((self.num_levels, 2), float("nan")) if self.calibrate else None)
 
         self.pe = PositionalEncoding(pe_freqs, include_input=True, scale=float(pe_scale) if pe_scale else self.far)
         feat_dim, in_dim = self.feat_channels + 1, self.pe.out_dim  # +1: the sphere validity channel
@@ -242,7 +243,7 @@ class NerfBranch(nn.Module):
     def prior_shift(self, level_idx: int) -> float:
         """Log-odds added to this level's proposal occupancy: logit(true fraction) - logit(sampled fraction)
         when ``calibrate`` and the fractions are known, else 0."""
-        if not self.calibrate:
+        if not self.calibrate or self.occ_fraction is None:
             return 0.0
         true_f, sampled_f = (float(v) for v in self.occ_fraction[self._check_level(level_idx)])
         if not (math.isfinite(true_f) and math.isfinite(sampled_f)):
@@ -421,7 +422,7 @@ class NerfBranch(nn.Module):
         depth_pred, weights = render_depth(sigma, dist, z=t, intervals=self.intervals)
 
         bce = self._bce_samples(field, sphere, grid2cam.to(dtype), grid, bce_labels, generator, b, n, dtype)
-        if self.training and self.calibrate and bce_labels is not None:
+        if self.training and self.calibrate and self.occ_fraction is not None and bce_labels is not None:
             self._track_fractions(level_idx, bce_labels, bce[1])
         return NerfLevelOutput(
             level=level_idx, depth_pred=depth_pred, depth_target=target, ray_batch=ray_batch, ray_camera=ray_camera,
