@@ -260,7 +260,7 @@ _THRESHOLD = [0.5]
 
 
 def child(name: str, precision: str, quick: bool, repeats: int, threads: int, extra: list[str],
-          calibrate: str, train: bool) -> dict:
+          calibrate: str, train: bool, warmup_steps: int = 1) -> dict:
     import torch
 
     import hybridocc  # noqa: F401  (compat shim before timm / torchvision)
@@ -301,7 +301,7 @@ def child(name: str, precision: str, quick: bool, repeats: int, threads: int, ex
         criterion = build_criterion(cfg)
         model.train()
         opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-5)
-        for i in range(repeats + 1):  # step 0: warm-up
+        for i in range(warmup_steps + repeats):  # the first warmup_steps are not timed
             timings.clear()
             opt.zero_grad(set_to_none=True)
             _reset_peak()
@@ -315,7 +315,7 @@ def child(name: str, precision: str, quick: bool, repeats: int, threads: int, ex
             opt.step()
             t3 = time.perf_counter()
             comps = dict(timings, loss_backward=t2 - t1, optimizer=t3 - t2)
-            if i:
+            if i >= warmup_steps:
                 runs.append({"step_s": t3 - t0, "forward_s": t1 - t0, "peak": _vm("VmHWM"), "comps": comps,
                              "out": _proposals(out)})
     else:
@@ -353,7 +353,7 @@ def child(name: str, precision: str, quick: bool, repeats: int, threads: int, ex
 
 # ---------------------------------------------------------------------------------------- the parent
 def run_configs(names, precision: str, quick: bool, repeats: int, threads: int, extra: list[str], calibrate: str,
-                train: bool, echo=print) -> dict:
+                train: bool, echo=print, warmup_steps: int = 1) -> dict:
     """Each config in its own subprocess -> {"precision", "configs": {name: result}} (+ "failed")."""
     results: dict[str, dict] = {}
     failed: dict[str, str] = {}
@@ -362,7 +362,8 @@ def run_configs(names, precision: str, quick: bool, repeats: int, threads: int, 
             res_path = tmp.name
         cmd = [sys.executable, str(Path(__file__).resolve()), "--child", name, "--child-out", res_path,
                "--precision", precision, "--repeats", str(repeats), "--threads", str(threads),
-               "--calibrate", calibrate] + (["--quick"] if quick else []) + (["--train"] if train else [])
+               "--calibrate", calibrate, "--warmup-steps", str(warmup_steps)] + (["--quick"] if quick else []) \
+            + (["--train"] if train else [])
         for o in extra:
             cmd += ["--set", o]
         env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
@@ -431,6 +432,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default 2)")
     ap.add_argument("--quick", action="store_true", help=f"small input: {QUICK_HW[0]}x{QUICK_HW[1]} images")
     ap.add_argument("--train", action="store_true", help="time training steps (forward + loss + backward + AdamW)")
+    ap.add_argument("--warmup-steps", type=int, default=1,
+                    help="--train: untimed training steps before the timed ones (default 1; the calibration "
+                         "forward always runs first)")
     ap.add_argument("--calibrate", choices=("gt", "none"), default="gt",
                     help="gt: query counts of a trained model on the Occ3D frame (default); none: random weights")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -442,11 +446,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.repeats < 1:
-        raise SystemExit(f"--repeats: expected >= 1, got {args.repeats}")
+    if args.repeats < 1 or args.warmup_steps < 0:
+        raise SystemExit(f"--repeats: expected >= 1, got {args.repeats}; --warmup-steps: expected >= 0")
     if args.child:
         res = child(args.child, args.precision, args.quick, args.repeats, args.threads, args.overrides,
-                    args.calibrate, args.train)
+                    args.calibrate, args.train, args.warmup_steps)
         Path(args.child_out).write_text(json.dumps(res))
         return 0
     for path, what in ((KEYFRAME, "the nuScenes keyframe"), (OCC3D_LABELS, "the Occ3D labels.npz")):
@@ -454,9 +458,11 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit(f"{path}: {what} fixture is missing (expected ../shared/fixtures next to the repo)")
     mode = "training step" if args.train else "inference forward"
     print(f"bench model: {mode}, {args.precision}, {'quick ' + 'x'.join(map(str, QUICK_HW)) if args.quick else 'nuScenes scale'}, "
-          f"{args.repeats} repeat(s) after 1 warm-up (median), {args.threads} threads, calibrate={args.calibrate}")
+          f"{args.repeats} repeat(s) (median) after 1 calibration/warm-up forward"
+          f"{f' and {args.warmup_steps} untimed step(s)' if args.train else ''}, {args.threads} threads, "
+          f"calibrate={args.calibrate}")
     result = run_configs(args.only, args.precision, args.quick, args.repeats, args.threads, args.overrides,
-                         args.calibrate, args.train)
+                         args.calibrate, args.train, warmup_steps=args.warmup_steps)
     for line in ratios(result):
         print(line)
     if args.json:

@@ -108,3 +108,19 @@ def test_ratios_compare_every_config_with_surroundocc():
                                                             "hybridocc-tiny": cfg(1.0, 2.0, 0.25)}})
     assert len(lines) == 1 and "time 0.50x" in lines[0] and "peak RSS 0.50x" in lines[0] and "NeRF 25 %" in lines[0]
     assert bench.ratios({"precision": "fp32", "configs": {"no-nerf": cfg(1.0, 1.0, 0.0)}}) == []
+
+
+def test_cli_bench_model_forwards_its_arguments_and_json(monkeypatch, tmp_path):
+    import runpy
+
+    from hybridocc.cli import main as cli_main
+
+    seen = {}
+    monkeypatch.setattr(runpy, "run_path", lambda path, run_name: seen.update(path=path, argv=list(sys.argv)))
+    monkeypatch.setattr(sys, "argv", list(sys.argv))
+    out = tmp_path / "b.json"
+    assert cli_main(["bench", "--json", str(out), "model", "--precision", "bf16", "--quick"]) == 0
+    assert Path(seen["path"]) == SCRIPT
+    assert seen["argv"][1:] == ["--precision", "bf16", "--quick", "--json", str(out)]
+    assert cli_main(["bench", "model", "--train", "--json", str(out)]) == 0  # after the name: passed through as is
+    assert seen["argv"][1:] == ["--train", "--json", str(out)]
