@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from hybridocc.fileio import write_json
 from hybridocc.fileio import write_text as _write_text
 
 # Sized for a 2-core CPU: about 20 minutes from a fresh clone, set-up included (README has the measured figure).
@@ -174,7 +175,7 @@ def write_report(report_dir: Path, results: dict, panels: list, cfg, run_dir: Pa
     from hybridocc.viz.viewer import write_html_viewer
 
     report_dir.mkdir(parents=True, exist_ok=True)
-    _write_text(report_dir / "metrics.json", json.dumps({**results, "timings": timings}, indent=2))
+    write_json(report_dir / "metrics.json", {**results, "timings": timings})
     grid = cfg.data.grid
     from hybridocc.geometry import VoxelGrid
 
