@@ -246,6 +246,11 @@ def build_subm_rulebook(voxels: SparseVoxels, kernel_size: int | Sequence[int], 
     return SubMRulebook(ks, in_rows, out_rows)
 
 
+def _acc_dtype(dtype: torch.dtype) -> torch.dtype:
+    """Sums over the kernel offsets run in at least float32 (bf16/fp16 inputs: one rounding at the end)."""
+    return torch.promote_types(dtype, torch.float32)
+
+
 class _SubMConvFunction(torch.autograd.Function):
     """features (M, Cin), weight (Cout, K, Cin), rulebook -> (M, Cout). Saves only the inputs."""
 
@@ -253,13 +258,13 @@ class _SubMConvFunction(torch.autograd.Function):
     def forward(ctx, features: Tensor, weight: Tensor, rulebook: SubMRulebook) -> Tensor:
         ctx.save_for_backward(features, weight)
         ctx.rulebook = rulebook
-        c = rulebook.center
-        out = features @ weight[:, c].t()
+        c, acc = rulebook.center, _acc_dtype(features.dtype)
+        out = (features @ weight[:, c].t()).to(acc)
         for k, (rin, rout) in enumerate(zip(rulebook.in_rows, rulebook.out_rows)):
             if k == c or rin.numel() == 0:
                 continue
-            out.index_add_(0, rout, features.index_select(0, rin) @ weight[:, k].t())
-        return out
+            out.index_add_(0, rout, (features.index_select(0, rin) @ weight[:, k].t()).to(acc))
+        return out.to(features.dtype)
 
     @staticmethod
     @once_differentiable
@@ -268,8 +273,8 @@ class _SubMConvFunction(torch.autograd.Function):
         rulebook: SubMRulebook = ctx.rulebook
         need_f, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         grad_out = grad_out.contiguous()
-        c = rulebook.center
-        grad_f = grad_out @ weight[:, c] if need_f else None
+        c, acc = rulebook.center, _acc_dtype(features.dtype)
+        grad_f = (grad_out @ weight[:, c]).to(acc) if need_f else None
         grad_w = torch.zeros_like(weight) if need_w else None
         if need_w:
             grad_w[:, c] = grad_out.t() @ features
@@ -278,10 +283,10 @@ class _SubMConvFunction(torch.autograd.Function):
                 continue
             g = grad_out.index_select(0, rout)
             if need_f:
-                grad_f.index_add_(0, rin, g @ weight[:, k])
+                grad_f.index_add_(0, rin, (g @ weight[:, k]).to(acc))
             if need_w:
                 grad_w[:, k] = g.t() @ features.index_select(0, rin)
-        return grad_f, grad_w, None
+        return (None if grad_f is None else grad_f.to(features.dtype)), grad_w, None
 
 
 def subm_conv3d_torch(voxels: SparseVoxels, weight: Tensor, lookup: str = "auto") -> Tensor:

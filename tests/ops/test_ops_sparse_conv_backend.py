@@ -71,3 +71,24 @@ def test_the_real_install_here():
     assert all(d == "spconv" or d.startswith("spconv-cu") for d in dists)
     if not torch.cuda.is_available():
         assert sc.sparse_conv_backend_available(CPU) == "torch"
+
+
+def test_torch_backend_in_bf16_sums_offsets_in_float32():
+    """bf16 features and weight: output and input gradient bf16, close to the float32 result of the same
+    (bf16-rounded) inputs: one rounding at the end, not one per kernel offset."""
+    g = torch.Generator().manual_seed(0)
+    mask = torch.rand(1, 6, 6, 6, generator=g) < 0.6
+    dense = torch.randn(1, 8, 6, 6, 6, generator=g) * mask[:, None]
+    vox = sc.SparseVoxels.from_dense(dense, mask)
+    w = torch.randn(8, 3, 3, 3, 8, generator=g) / 15
+    fb = vox.features.bfloat16().requires_grad_(True)
+    wb = w.bfloat16().requires_grad_(True)
+    out = sc.subm_conv3d_torch(vox.replace_features(fb), wb)
+    ref_f = fb.detach().float().requires_grad_(True)
+    ref = sc.subm_conv3d_torch(vox.replace_features(ref_f), wb.detach().float())
+    assert out.dtype == torch.bfloat16
+    torch.testing.assert_close(out.float(), ref, rtol=8e-3, atol=8e-3)  # bf16 has 8 bits of mantissa
+    out.float().square().sum().backward()
+    ref.square().sum().backward()
+    assert fb.grad.dtype == torch.bfloat16
+    torch.testing.assert_close(fb.grad.float(), ref_f.grad, rtol=3e-2, atol=3e-2)
