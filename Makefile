@@ -6,8 +6,9 @@ BIN     := $(VENV)/bin
 export OMP_WAIT_POLICY ?= PASSIVE
 STAMP   := $(VENV)/.installed
 DEMO    ?= runs/demo
+TABLES  ?= runs/tables
 
-.PHONY: test demo install clean bench
+.PHONY: test demo install clean bench tables tables-quick
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -24,6 +25,13 @@ test: $(STAMP)
 
 demo: $(STAMP)
 	$(BIN)/python -m hybridocc.demo --out $(DEMO)
+
+# The paper's ablation tables IV-VI on the synthetic benchmark (README: "The paper's tables"); resumable.
+tables: $(STAMP)
+	$(BIN)/python -m hybridocc ablate --table all --out $(TABLES)
+
+tables-quick: $(STAMP)
+	$(BIN)/python -m hybridocc ablate --table quick --out $(TABLES)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/run_all.py

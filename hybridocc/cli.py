@@ -17,6 +17,7 @@ VERBS = {
     "bench": "benchmarks that print ratios (HybridOcc vs SurroundOcc, ops)",
     "presets": "list the config presets",
     "check-data": "check a dataset's files (images vs K, calibration, LiDAR layout, GT grid) before training",
+    "ablate": "re-run the paper's ablation tables IV-VI on the synthetic benchmark (resumable; make tables)",
 }
 
 
@@ -67,7 +68,7 @@ def _check_outputs(args) -> None:
     if json_path:
         _check_writable(Path(json_path), "--json", want_dir=False)
     out = getattr(args, "out", None)
-    if out and args.verb in ("synth", "train", "predict"):
+    if out and args.verb in ("synth", "train", "predict", "ablate"):
         _check_writable(Path(out), "--out", want_dir=True)
     elif out and args.verb == "viz":
         _check_writable(Path(out), "--out", want_dir=False)
@@ -188,6 +189,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="image headers only, no LiDAR projection statistics")
     p.add_argument("--no-gt", action="store_true", help="skip the ground truth (inference-only data)")
     p.add_argument("--json")
+
+    p = sub.add_parser("ablate", help=VERBS["ablate"])
+    p.add_argument("--table", required=True, choices=("iv", "v", "vi", "quick", "all"),
+                   help="paper table IV / V / VI, quick (full, no-nerf, surroundocc; 2 seeds) or all")
+    p.add_argument("--out", default="runs/tables", help="results.json, tables.md, table_*.png, runs/, data/")
+    p.add_argument("--steps", type=int, default=None, help="optimizer steps per run (default: the make-tables budget)")
+    p.add_argument("--seeds", type=int, default=None, help="paired seeds 0..N-1 per row (default 3; quick 2)")
+    p.add_argument("--num-train", type=int, default=None, help="training scenes of the benchmark")
+    p.add_argument("--num-val", type=int, default=None, help="val scenes of the benchmark")
+    p.add_argument("--bench-json", default=None,
+                   help="benchmarks/bench_model.py --json output for Table VI (default <out>/bench_model.json)")
+    p.add_argument("--rows", default="", help="comma-separated subset of the table's rows (default: all)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="extra override for every row (part of each run's identity)")
     return parser
 
 
@@ -314,6 +329,13 @@ def _dispatch(args) -> int:
         print(report.format())
         _write_json(args.json, report.to_dict())
         return 0 if report.ok else 1
+    if args.verb == "ablate":
+        from hybridocc.engine import ablate
+
+        kw = {k: v for k, v in (("num_train", args.num_train), ("num_val", args.num_val)) if v is not None}
+        ablate.main(args.table, args.out, args.steps, args.seeds, extra=args.overrides, bench_json=args.bench_json,
+                    only=tuple(r for r in args.rows.split(",") if r), **kw)
+        return 0
     if args.verb == "bench":
         import runpy
 
