@@ -87,9 +87,9 @@ BENCH_NAMES = {"full": "hybridocc-resnet", "tiny-field": "hybridocc-tiny", "surr
 """Table VI row -> config name in ``benchmarks/bench_model.py --json`` output."""
 
 # budget of `make tables` (see README: measured throughput and the reasoning)
-DEFAULT_STEPS = 150
+DEFAULT_STEPS = 100
 DEFAULT_SEEDS = 3
-QUICK_STEPS = 150
+QUICK_STEPS = 100
 QUICK_SEEDS = 2
 DEFAULT_NUM_TRAIN = 240
 DEFAULT_NUM_VAL = 40
@@ -175,8 +175,9 @@ def run_name(row: str) -> str:
 
 
 def row_overrides(settings: Settings, row: str, seed: int) -> list[str]:
-    return [f"train.max_steps={settings.steps}", f"train.seed={seed}",
-            "train.val_every=0", f"train.ckpt_every={max(settings.steps // 4, 1)}", "train.log_every=10",
+    # val_every = steps: no validation before the end (the trainer's final validation is the row's result)
+    return [f"train.max_steps={settings.steps}", f"train.seed={seed}", f"train.val_every={settings.steps}",
+            f"train.ckpt_every={max(settings.steps // 4, 1)}", "train.log_every=5",
             *ROWS[row], *settings.extra]
 
 
@@ -235,7 +236,6 @@ def run_one(settings: Settings, row: str, seed: int, log: Callable[[str], None] 
     """Train (or continue) and evaluate one (row, seed); returns its result.json payload."""
     from hybridocc.config import load_config
     from hybridocc.engine.checkpoint import latest_checkpoint
-    from hybridocc.engine.inference import evaluate_checkpoint
     from hybridocc.engine.trainer import TrainOptions, train
 
     run_dir = _run_dir(settings, row, seed)
@@ -252,12 +252,15 @@ def run_one(settings: Settings, row: str, seed: int, log: Callable[[str], None] 
     write_json(run_dir / "ablate_time.json", {"train_s": train_s})
     if res.status != "finished":
         raise KeyboardInterrupt(f"{run_dir}: training interrupted at step {res.step}; rerun to continue")
-    t1 = time.time()
-    metrics = evaluate_checkpoint(res.last_checkpoint, str(settings.data), "val", progress=False)
-    eval_s = time.time() - t1
+    metrics = res.val_metrics  # the trainer's final validation: the final weights on the whole val split
+    if metrics.get("iou") is None:
+        from hybridocc.engine.inference import evaluate_checkpoint
+
+        metrics = evaluate_checkpoint(res.last_checkpoint, str(settings.data), "val", progress=False)
     payload = {
         "run": run_name(row), "seed": seed, "overrides": overrides, "steps": int(res.step),
-        "batch_size": int(cfg.train.batch_size), "train_s": train_s, "eval_s": eval_s, "wall_s": train_s + eval_s,
+        "batch_size": int(cfg.train.batch_size), "wall_s": train_s,
+        "loss_curve": loss_curve(run_dir / "log.jsonl"),
         "samples_per_second": float(res.samples_per_second), "checkpoint": str(res.last_checkpoint),
         "commit": git_commit(), "num_val_samples": int(metrics.get("num_samples", 0)),
         **{k: metrics.get(k) for k in ("iou", "miou", "per_class_iou", "precision", "recall", "visible",
@@ -265,6 +268,30 @@ def run_one(settings: Settings, row: str, seed: int, log: Callable[[str], None] 
     }
     write_json(run_dir / "result.json", payload)
     return payload
+
+
+def loss_curve(log_path: Path, points: int = 20) -> list[list[float]]:
+    """[[step, mean training loss over the records since the previous point], ...] from a run's log.jsonl
+    (at most ``points`` points): whether the learning curve flattens within the budget."""
+    import json
+
+    recs = []
+    try:
+        with open(log_path) as fh:
+            for line in fh:
+                try:
+                    r = json.loads(line)
+                except ValueError:
+                    continue
+                if r.get("kind") == "train" and isinstance(r.get("total"), (int, float)):
+                    recs.append((int(r["step"]), float(r["total"])))
+    except OSError:
+        return []
+    if not recs:
+        return []
+    size = max(1, math.ceil(len(recs) / points))
+    return [[recs[min(i + size, len(recs)) - 1][0], sum(v for _, v in recs[i:i + size]) / len(recs[i:i + size])]
+            for i in range(0, len(recs), size)]
 
 
 def _fmt_s(seconds: float) -> str:
@@ -335,7 +362,8 @@ def collect(settings: Settings, pairs: list[tuple[str, str]], results: dict) -> 
                          "per_class_iou": r["per_class_iou"], "steps": r["steps"], "wall_s": r["wall_s"],
                          "commit": r["commit"], "run_dir": str(_run_dir(settings, row, seed)),
                          "batch_size": r["batch_size"], "visible": r.get("visible"),
-                         "occluded": r.get("occluded"), "range": r.get("range"), "overrides": list(ROWS[row])})
+                         "occluded": r.get("occluded"), "range": r.get("range"), "overrides": list(ROWS[row]),
+                         "loss_curve": r.get("loss_curve", [])})
     for table in dict.fromkeys(t for t, _ in pairs):
         rows = [r for t, r in pairs if t == table]
         ref = REFERENCE_ROW.get(table, "full")
@@ -353,12 +381,25 @@ def collect(settings: Settings, pairs: list[tuple[str, str]], results: dict) -> 
                 if all(v is not None for v in vals):
                     entry[key] = {k: dict(zip(("mean", "std"), mean_std([_num(v[k]) for v in vals])))
                                   for k in ("iou", "miou")}
+            bands = [results[(run_name(row), s)].get("range") for s in range(settings.seeds)]
+            if all(b is not None for b in bands):
+                entry["range"] = {name: {k: dict(zip(("mean", "std"), mean_std([_num(b[name][k]) for b in bands])))
+                                         for k in ("iou", "miou")} for name in bands[0]}
+            curves = [results[(run_name(row), s)].get("loss_curve") or [] for s in range(settings.seeds)]
+            if all(curves):
+                entry["loss_at"] = {f"{q}%": mean_std([_loss_at(c, q / 100) for c in curves])[0] for q in (25, 50, 75, 100)}
             summary[table][row] = entry
     return {"runs": runs, "summary": summary, "settings": {
         "table": settings.table, "preset": PRESET, "steps": settings.steps, "seeds": list(range(settings.seeds)),
         "num_train": settings.num_train, "num_val": settings.num_val, "data": str(settings.data),
         "data_seed": DATA_SEED, "extra_overrides": list(settings.extra), "rows": {r: list(ROWS[r]) for _, r in pairs},
         "units": "iou / miou / per_class_iou are fractions (SSCMetric); tables.md shows percent"}}
+
+
+def _loss_at(curve: list, frac: float) -> float:
+    """Training loss of the curve point nearest to ``frac`` of its last step."""
+    target = frac * curve[-1][0]
+    return min(curve, key=lambda p: abs(p[0] - target))[1]
 
 
 def _bench(settings: Settings) -> dict | None:
@@ -465,12 +506,30 @@ def tables_markdown(settings: Settings, payload: dict) -> str:
             lines.append(f"| {t} | `{r}` | {_pm(e['visible']['iou'])} | {_pm(e['occluded']['iou'])} | "
                          f"{_pm(e['visible']['miou'])} | {_pm(e['occluded']['miou'])} |")
         lines.append("")
+    loss_rows = {r: e["loss_at"] for rows in summ.values() for r, e in rows.items() if "loss_at" in e}
+    if loss_rows:
+        lines += ["## Learning curves (training loss, mean over seeds, at a fraction of the budget)", "",
+                  "| Row | 25 % | 50 % | 75 % | 100 % |", "|---|---|---|---|---|"]
+        for r, la in loss_rows.items():
+            lines.append(f"| `{r}` | " + " | ".join(f"{la[k]:.3f}" for k in ("25%", "50%", "75%", "100%")) + " |")
+        lines += ["", "Per-run curves: `loss_curve` in results.json; full logs in runs/<row>/seed<k>/log.jsonl.", ""]
+    band_rows = [(t, r, e) for t, rows in summ.items() for r, e in rows.items() if "range" in e]
+    if band_rows:
+        names = list(band_rows[0][2]["range"])
+        lines += ["## By range band (horizontal distance of the voxel centre to the ego, m)", "",
+                  "| Table | Row | " + " | ".join(f"SC IoU {n}" for n in names) + " | "
+                  + " | ".join(f"mIoU {n}" for n in names) + " |", "|---|---|" + "---|" * (2 * len(names))]
+        for t, r, e in band_rows:
+            cells = [_pm(e["range"][n]["iou"]) for n in names] + [_pm(e["range"][n]["miou"]) for n in names]
+            lines.append(f"| {t} | `{r}` | " + " | ".join(cells) + " |")
+        lines.append("")
     lines += [f"Commit(s): {', '.join(sorted({r['commit'] for r in payload['runs']}))}.", ""]
     return "\n".join(lines)
 
 
 def plot_table(table: str, entries: dict) -> bytes:
-    """PNG bytes: SC IoU and SSC mIoU bars (mean over seeds, %) with 95 % CI whiskers of the mean."""
+    """PNG bytes: SC IoU and SSC mIoU bars (mean over seeds, %) with 95 % CI whiskers of the mean, and the
+    paper's value of each row as a marker (SurroundOcc-nuScenes, another scale: read the pattern)."""
     import io
 
     import matplotlib
@@ -479,7 +538,8 @@ def plot_table(table: str, entries: dict) -> bytes:
     import matplotlib.pyplot as plt
 
     rows = list(entries)
-    fig, axes = plt.subplots(1, 2, figsize=(2.0 + 1.3 * len(rows), 3.6))
+    paper = PAPER.get(table, {})
+    fig, axes = plt.subplots(1, 2, figsize=(max(7.0, 2.0 + 1.4 * len(rows)), 3.8))
     for ax, key, title in zip(axes, ("iou", "miou"), ("SC IoU (%)", "SSC mIoU (%)")):
         means, errs = [], []
         for r in rows:
@@ -488,10 +548,14 @@ def plot_table(table: str, entries: dict) -> bytes:
             half = t975(n - 1) * e["std"] / math.sqrt(n) if n > 1 and math.isfinite(e["std"]) else 0.0
             means.append(100 * e["mean"] if math.isfinite(e["mean"]) else 0.0)
             errs.append(100 * half)
-        ax.bar(range(len(rows)), means, yerr=errs, capsize=4, color="#5b8def")
+        ax.bar(range(len(rows)), means, yerr=errs, capsize=4, color="#5b8def", label="ours (synthetic)")
+        marks = [(i, paper[r][key]) for i, r in enumerate(rows) if key in paper.get(r, {})]
+        if marks:
+            ax.plot([i for i, _ in marks], [v for _, v in marks], "D", color="#d62728", label="paper (nuScenes)")
         ax.set_xticks(range(len(rows)), rows, rotation=30, ha="right", fontsize=8)
         ax.set_title(title, fontsize=9)
-    fig.suptitle(f"Table {table.upper()} (synthetic benchmark; whiskers: 95 % CI of the mean over seeds)", fontsize=9)
+        ax.legend(fontsize=7, loc="lower right")
+    fig.suptitle(f"Table {table.upper()}: mean over seeds, whiskers = 95 % CI of the mean", fontsize=9)
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)

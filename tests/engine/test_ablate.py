@@ -71,7 +71,7 @@ def test_end_to_end_tiny_budget_and_resume(tmp_path):
     for r in runs:
         assert {"table", "row", "seed", "iou", "miou", "per_class_iou", "steps", "wall_s", "commit"} <= set(r)
         assert r["table"] == "iv" and r["steps"] == 2 and 0.0 <= r["iou"] <= 1.0 and len(r["per_class_iou"]) == 16
-        assert r["wall_s"] > 0 and r["commit"]
+        assert r["wall_s"] > 0 and r["commit"] and r["loss_curve"] and r["loss_curve"][-1][0] <= 2
         # the synthetic val scenes carry mask_camera: visible / occluded results are present
         assert set(r["visible"]) == {"iou", "miou", "per_class_iou"} and set(r["range"]) == {"0-20", "20-35", "35+"}
     # seeds are paired and differ: the same seed gives the same data order in both rows, another seed another init
