@@ -250,8 +250,13 @@ def run_one(settings: Settings, row: str, seed: int, log: Callable[[str], None] 
                                                                 progress=False))
     train_s = float(timing.get("train_s", 0.0)) + (time.time() - t0)
     write_json(run_dir / "ablate_time.json", {"train_s": train_s})
-    if res.status != "finished":
-        raise KeyboardInterrupt(f"{run_dir}: training interrupted at step {res.step}; rerun to continue")
+    if res.status != "finished":  # SIGINT / SIGTERM: the trainer saved a checkpoint; exit code 3
+        import signal
+
+        from hybridocc.engine.signals import Interrupted
+
+        raise Interrupted(signal.SIGINT, f"{run_dir}: training interrupted at step {res.step} (checkpoint "
+                                         "saved); rerun the same command to continue")
     metrics = res.val_metrics  # the trainer's final validation: the final weights on the whole val split
     if metrics.get("iou") is None:
         from hybridocc.engine.inference import evaluate_checkpoint
