@@ -30,14 +30,18 @@ def _stage(msg: str) -> None:
 # --------------------------------------------------------------------------------------- stages
 def ensure_dataset(data_dir: Path, num_train: int, num_val: int, seed: int) -> dict:
     from hybridocc.geometry import grid_by_name
-    from hybridocc.synth import generate_dataset
+    from hybridocc.synth import SYNTH_VERSION, generate_dataset
 
     meta_path = data_dir / "meta.json"
     if meta_path.is_file():
         meta = json.loads(meta_path.read_text())
-        if meta.get("num_train") == num_train and meta.get("num_val") == num_val and meta.get("seed") == seed:
-            print(f"dataset {data_dir} already generated ({num_train}+{num_val} scenes, seed {seed}); reusing it")
+        same = (meta.get("num_train"), meta.get("num_val"), meta.get("seed"), str(meta.get("version")))
+        if same == (num_train, num_val, seed, SYNTH_VERSION):
+            print(f"dataset {data_dir} already generated ({num_train}+{num_val} scenes, seed {seed}, "
+                  f"v{SYNTH_VERSION}); reusing it")
             return meta
+        print(f"dataset {data_dir} was generated with other settings (scenes, seed or generator version "
+              f"{meta.get('version')!r} != {SYNTH_VERSION!r}); generating it again")
     t0 = time.time()
     summary = generate_dataset(data_dir, num_train, num_val, seed, grid_by_name("small"), workers=2)
     d = summary.to_dict() if hasattr(summary, "to_dict") else dict(vars(summary))
