@@ -366,7 +366,8 @@ def run_configs(names, precision: str, quick: bool, repeats: int, threads: int, 
             + (["--train"] if train else [])
         for o in extra:
             cmd += ["--set", o]
-        env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
+        # passive OpenMP waiting (as the Makefile): spinning threads crawl on a shared machine, bf16 kernels most
+        env = {"OMP_WAIT_POLICY": "PASSIVE", **os.environ, "OMP_NUM_THREADS": str(threads)}
         proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
         try:
             results[name] = json.loads(Path(res_path).read_text())
