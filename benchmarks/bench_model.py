@@ -458,7 +458,8 @@ def main(argv: list[str] | None = None) -> int:
         if not path.exists():
             raise SystemExit(f"{path}: {what} fixture is missing (expected ../shared/fixtures next to the repo)")
     mode = "training step" if args.train else "inference forward"
-    print(f"bench model: {mode}, {args.precision}, {'quick ' + 'x'.join(map(str, QUICK_HW)) if args.quick else 'nuScenes scale'}, "
+    scale = "quick " + "x".join(map(str, QUICK_HW)) if args.quick else "nuScenes scale"
+    print(f"bench model: {mode}, {args.precision}, {scale}, "
           f"{args.repeats} repeat(s) (median) after 1 calibration/warm-up forward"
           f"{f' and {args.warmup_steps} untimed step(s)' if args.train else ''}, {args.threads} threads, "
           f"calibrate={args.calibrate}")
