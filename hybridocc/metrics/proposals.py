@@ -30,7 +30,8 @@ class ProposalRecall:
     def update(self, levels, labels: list[Tensor]) -> None:
         """levels: the output's LevelOutput list; labels: the batch's label pyramid (B, X_l, Y_l, Z_l) per level."""
         if len(levels) != self.num_levels or len(labels) != self.num_levels:
-            raise ValueError(f"ProposalRecall: need {self.num_levels} levels and label levels, got {len(levels)}, {len(labels)}")
+            raise ValueError(f"ProposalRecall: need {self.num_levels} levels and label levels, "
+                             f"got {len(levels)}, {len(labels)}")
         for l, (level, lab) in enumerate(zip(levels, labels)):
             if level.stats is None or level.queries is None:
                 continue

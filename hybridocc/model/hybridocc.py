@@ -164,7 +164,8 @@ class HybridOcc(nn.Module):
                     score = torch.maximum(score, branch.occupancy)
                     self._add_branch(level, branch)
                     level.implicit_mask = implicit
-                selected = union_proposals(level.explicit, implicit, score, self.max_queries[l], self.cap_explicit_first)
+                selected = union_proposals(level.explicit, implicit, score, self.max_queries[l],
+                                           self.cap_explicit_first)
                 qs = QuerySet.from_mask(selected, grid)
                 level.stats = ProposalStats(int(level.explicit.sum()), int(implicit.sum()), qs.size, b * grid.num_voxels)
             feat, logits = self.transformer[l](feats[l], qs, batch.views, prev)

@@ -27,7 +27,8 @@ def _level(selected, explicit, implicit):
 
 def test_counts_recall_and_implicit_share_over_batches():
     m = ProposalRecall(num_levels=2)
-    v1 = LevelOutput(LevelPrediction(QuerySet.dense(GRID, 1, torch.device("cpu")), torch.zeros(8, 3)))  # dense: no stats
+    # V1 is dense: no stats, not reported
+    v1 = LevelOutput(LevelPrediction(QuerySet.dense(GRID, 1, torch.device("cpu")), torch.zeros(8, 3)))
     labels = torch.tensor([1, 0, 2, 255, 0, 3, 0, 0]).reshape(1, 4, 2, 1)  # occupied: voxels 0, 2, 5
     #            voxel:  0  1  2  3  4  5  6  7
     sel = [1, 1, 0, 0, 1, 1, 0, 0]

@@ -237,7 +237,8 @@ class NerfBranch(nn.Module):
             return sphere
         b, n, cc, hs, ws = sphere.maps.shape
         net = self.sphere_nets[self._field_index(level_idx)]
-        maps = net(sphere.maps.reshape(b * n, cc, hs, ws)).reshape(b, n, cc, hs, ws)  # (B, N, C', Hs, Ws) <-> (B·N, C', Hs, Ws)
+        # (B, N, C', Hs, Ws) -> (B·N, C', Hs, Ws) -> U-Net -> (B, N, C', Hs, Ws)
+        maps = net(sphere.maps.reshape(b * n, cc, hs, ws)).reshape(b, n, cc, hs, ws)
         return SphericalFeatures(maps=maps, h_range=sphere.h_range, v_range=sphere.v_range)
 
     def prior_shift(self, level_idx: int) -> float:

@@ -32,7 +32,8 @@ def sample_intervals(t: Tensor, intervals: str = "previous") -> Tensor:
     raise ValueError(f"render_depth: intervals must be one of {INTERVALS}, got {intervals!r}")
 
 
-def render_depth(density: Tensor, t: Tensor, z: Tensor | None = None, intervals: str = "previous") -> tuple[Tensor, Tensor]:
+def render_depth(density: Tensor, t: Tensor, z: Tensor | None = None,
+                 intervals: str = "previous") -> tuple[Tensor, Tensor]:
     """Render depth from densities.
 
     density (R, N) >= 0; t (R, N) sample positions along each ray from its origin, sorted ascending
