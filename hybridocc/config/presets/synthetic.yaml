@@ -41,6 +41,7 @@ model:
     far: 40.0
     bce_voxels: 1024
     proposal_chunk: 32768
+    sphere_unet: false  # +50 % CPU step time for no measured gain here (docs/DESIGN_NOTES.md, NeRF branch)
 train:
   epochs: 40
   batch_size: 2
