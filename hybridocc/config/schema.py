@@ -283,7 +283,8 @@ class TrainConfig:
     grad_clip: float = F(35.0, ge=0.0)
     """Max L2 gradient norm (0 = no clipping)."""
     bf16: bool = False
-    """bfloat16 autocast for the forward pass."""
+    """bfloat16 autocast for the forward pass (with a channels_last backbone). On GPUs the usual choice; on
+    CPUs torch's bf16 conv weight gradients are slower than fp32 ones, so a step gets slower (README)."""
     seed: int = 0
     """Seed of every RNG (python, numpy, torch, sampler)."""
     log_every: int = F(10, ge=1)
