@@ -284,7 +284,7 @@ class TrainConfig:
     """Max L2 gradient norm (0 = no clipping)."""
     bf16: bool = False
     """bfloat16 autocast for the forward pass (with a channels_last backbone). On GPUs the usual choice; on
-    CPUs torch's bf16 conv weight gradients are slower than fp32 ones, so a step gets slower (README)."""
+    CPUs a step is about as fast as in fp32 (the backbone's conv weight gradients run in fp32, README)."""
     seed: int = 0
     """Seed of every RNG (python, numpy, torch, sampler)."""
     log_every: int = F(10, ge=1)

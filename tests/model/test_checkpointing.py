@@ -74,3 +74,29 @@ def test_bf16_switches_channels_last_on():
     assert not build_encoder(tiny_config()).backbone.channels_last
     assert build_encoder(tiny_config("train.bf16=true")).backbone.channels_last
     assert build_encoder(tiny_config("eval.bf16=true")).backbone.channels_last
+
+
+def test_cpu_bf16_convs_take_float32_weight_gradients():
+    """Under CPU bf16 autocast the backbone's convs give the same forward as plain autocast and weight
+    gradients close to the float32 ones (computed in float32 from the bf16 activations)."""
+    from torch import nn
+
+    from hybridocc.model.backbone.backbone import fp32_weight_grads_under_cpu_bf16
+
+    torch.manual_seed(0)
+    net = nn.Sequential(nn.Conv2d(3, 16, 3, padding=1), nn.ReLU(), nn.Conv2d(16, 8, 3, stride=2, padding=1))
+    routed = nn.Sequential(*[m for m in __import__("copy").deepcopy(net)])
+    assert fp32_weight_grads_under_cpu_bf16(routed) == 2
+    x = torch.randn(2, 3, 20, 24)
+    ref = net(x).float()
+    ref.square().sum().backward()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        plain = net(x)
+        out = routed(x)
+    assert out.dtype == torch.bfloat16 and torch.equal(out, plain)  # same bf16 forward
+    assert "ConvFp32WeightGrad" in type(out.grad_fn).__name__ and "ConvFp32" not in type(plain.grad_fn).__name__
+    out.float().square().sum().backward()
+    for a, b in zip(routed.parameters(), net.parameters()):
+        torch.testing.assert_close(a.grad, b.grad, rtol=3e-2, atol=3e-2 * float(b.grad.abs().max()))
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        assert torch.equal(routed(x), net(x))  # no grad: the conv's own forward

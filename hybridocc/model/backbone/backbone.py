@@ -192,6 +192,62 @@ def _checkpoint_forward(module: nn.Module) -> None:
     module.forward = forward
 
 
+class _ConvFp32WeightGrad(torch.autograd.Function):
+    """conv2d of bf16 x, weight, bias: forward and input gradient in bf16, weight / bias gradients computed
+    in float32 (from the bf16 saved input and the upcast output gradient) and returned in bf16. On CPUs
+    torch's bf16 weight gradient is ~4.5x slower than the fp32 one (and its input gradient ~4x faster)."""
+
+    @staticmethod
+    def forward(ctx, x, weight, bias, stride, padding, dilation, groups):
+        ctx.save_for_backward(x, weight)
+        ctx.conf = (stride, padding, dilation, groups, bias is not None)
+        return torch.nn.functional.conv2d(x, weight, bias, stride, padding, dilation, groups)
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, weight = ctx.saved_tensors
+        stride, padding, dilation, groups, has_bias = ctx.conf
+        conv_bwd = torch.ops.aten.convolution_backward
+        gx = gw = gb = None
+        if ctx.needs_input_grad[0]:
+            gx = conv_bwd(grad, x, weight, None, stride, padding, dilation, False, [0, 0], groups,
+                          [True, False, False])[0]
+        if ctx.needs_input_grad[1] or (has_bias and ctx.needs_input_grad[2]):
+            _, gw, gb = conv_bwd(grad.float(), x.float(), weight.float(), [weight.shape[0]] if has_bias else None,
+                                 stride, padding, dilation, False, [0, 0], groups, [False, True, has_bias])
+            gw, gb = gw.to(weight.dtype), None if gb is None else gb.to(weight.dtype)
+        return gx, gw, gb, None, None, None, None
+
+
+def fp32_weight_grads_under_cpu_bf16(module: nn.Module) -> int:
+    """Route every plain ``nn.Conv2d`` of ``module`` (zero padding, numeric padding) through
+    ``_ConvFp32WeightGrad`` while CPU bf16 autocast is on with gradients and a trainable weight (training
+    under ``train.bf16``); anything else runs the conv's own forward. Forward values are unchanged.
+    In place, state_dict unchanged. Returns the number of convolutions routed."""
+    count = 0
+    for conv in module.modules():
+        if type(conv) is not nn.Conv2d or conv.padding_mode != "zeros" or isinstance(conv.padding, str):
+            continue
+        _route_conv(conv)
+        count += 1
+    return count
+
+
+def _route_conv(conv: nn.Conv2d) -> None:
+    plain = conv.forward
+
+    def forward(x: Tensor) -> Tensor:
+        if (x.device.type == "cpu" and torch.is_autocast_enabled("cpu") and torch.is_grad_enabled()
+                and torch.get_autocast_dtype("cpu") == torch.bfloat16 and conv.weight.requires_grad):
+            bf = torch.bfloat16
+            bias = None if conv.bias is None else conv.bias.to(bf)
+            return _ConvFp32WeightGrad.apply(x.to(bf), conv.weight.to(bf), bias, conv.stride, conv.padding,
+                                             conv.dilation, conv.groups)
+        return plain(x)
+
+    conv.forward = forward
+
+
 def _batchnorms(module: nn.Module) -> list[nn.Module]:
     return [m for m in module.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
 
@@ -268,6 +324,7 @@ class ImageBackbone(nn.Module):
         if self.channels_last:
             body.to(memory_format=torch.channels_last)
         self.checkpointed = checkpoint_stages(body, name) if checkpoint else []
+        fp32_weight_grads_under_cpu_bf16(body)
         self.frozen_stages = int(frozen_stages)
         self.norm_eval = bool(norm_eval)
         self._frozen_names = frozen_module_names(body, name, self.frozen_stages)
@@ -336,6 +393,7 @@ class BackboneFPN(nn.Module):
             )
         self.backbone = backbone
         self.fpn = fpn
+        fp32_weight_grads_under_cpu_bf16(fpn)
         self.grid_mask = grid_mask
         self.load_report = None
         """The :class:`~hybridocc.model.backbone.checkpoint.LoadReport` of the initialisation weights, if any."""
