@@ -100,3 +100,19 @@ def test_cpu_bf16_convs_take_float32_weight_gradients():
         torch.testing.assert_close(a.grad, b.grad, rtol=3e-2, atol=3e-2 * float(b.grad.abs().max()))
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
         assert torch.equal(routed(x), net(x))  # no grad: the conv's own forward
+
+
+def test_switched_backbones_deep_copy_with_their_own_weights():
+    """The checkpointed stages and routed convs are subclasses, not closures: a deep copy computes with
+    its own weights (no reference to the original module survives)."""
+    import copy
+
+    enc = build_encoder(tiny_config("model.backbone.checkpoint=true")).train()
+    twin = copy.deepcopy(enc)
+    with torch.no_grad():
+        for p in twin.parameters():
+            p.mul_(0.5)
+    x = torch.randn(1, 2, 3, 64, 96)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        a, b = enc(x)[-1], twin(x)[-1]
+    assert not torch.equal(a, b)

@@ -175,21 +175,23 @@ def checkpoint_stages(body: nn.Module, model_name: str) -> list[str]:
                          f"(supported families: {sorted(_FAMILIES)}); use checkpoint=false")
     _, stages = stage_module_names(body, family)
     for name in stages:
-        _checkpoint_forward(body.get_submodule(name))
+        stage = body.get_submodule(name)
+        if type(stage) is not nn.Sequential:
+            raise ValueError(f"model.backbone.checkpoint: stage {name!r} of {model_name!r} is a "
+                             f"{type(stage).__name__}, not an nn.Sequential; use checkpoint=false")
+        stage.__class__ = _CheckpointedSequential  # same modules and state_dict, another forward
     return stages
 
 
-def _checkpoint_forward(module: nn.Module) -> None:
-    from torch.utils.checkpoint import checkpoint
+class _CheckpointedSequential(nn.Sequential):
+    """An nn.Sequential stage whose activations are recomputed in backward when training with gradients."""
 
-    plain = module.forward
+    def forward(self, x: Tensor) -> Tensor:
+        if self.training and torch.is_grad_enabled():
+            from torch.utils.checkpoint import checkpoint
 
-    def forward(x: Tensor) -> Tensor:
-        if module.training and torch.is_grad_enabled():
-            return checkpoint(plain, x, use_reentrant=False)
-        return plain(x)
-
-    module.forward = forward
+            return checkpoint(super().forward, x, use_reentrant=False)
+        return super().forward(x)
 
 
 class _ConvFp32WeightGrad(torch.autograd.Function):
@@ -222,30 +224,28 @@ class _ConvFp32WeightGrad(torch.autograd.Function):
 def fp32_weight_grads_under_cpu_bf16(module: nn.Module) -> int:
     """Route every plain ``nn.Conv2d`` of ``module`` (zero padding, numeric padding) through
     ``_ConvFp32WeightGrad`` while CPU bf16 autocast is on with gradients and a trainable weight (training
-    under ``train.bf16``); anything else runs the conv's own forward. Forward values are unchanged.
-    In place, state_dict unchanged. Returns the number of convolutions routed."""
+    under ``train.bf16``); anything else runs the usual conv forward. Forward values are unchanged.
+    In place (the modules become ``_RoutedConv2d``), state_dict unchanged. Returns the number routed."""
     count = 0
     for conv in module.modules():
         if type(conv) is not nn.Conv2d or conv.padding_mode != "zeros" or isinstance(conv.padding, str):
             continue
-        _route_conv(conv)
+        conv.__class__ = _RoutedConv2d
         count += 1
     return count
 
 
-def _route_conv(conv: nn.Conv2d) -> None:
-    plain = conv.forward
+class _RoutedConv2d(nn.Conv2d):
+    """nn.Conv2d taking float32 weight gradients under CPU bf16 autocast (``fp32_weight_grads_under_cpu_bf16``)."""
 
-    def forward(x: Tensor) -> Tensor:
+    def forward(self, x: Tensor) -> Tensor:
         if (x.device.type == "cpu" and torch.is_autocast_enabled("cpu") and torch.is_grad_enabled()
-                and torch.get_autocast_dtype("cpu") == torch.bfloat16 and conv.weight.requires_grad):
+                and torch.get_autocast_dtype("cpu") == torch.bfloat16 and self.weight.requires_grad):
             bf = torch.bfloat16
-            bias = None if conv.bias is None else conv.bias.to(bf)
-            return _ConvFp32WeightGrad.apply(x.to(bf), conv.weight.to(bf), bias, conv.stride, conv.padding,
-                                             conv.dilation, conv.groups)
-        return plain(x)
-
-    conv.forward = forward
+            bias = None if self.bias is None else self.bias.to(bf)
+            return _ConvFp32WeightGrad.apply(x.to(bf), self.weight.to(bf), bias, self.stride, self.padding,
+                                             self.dilation, self.groups)
+        return super().forward(x)
 
 
 def _batchnorms(module: nn.Module) -> list[nn.Module]:
