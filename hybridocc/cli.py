@@ -292,13 +292,16 @@ def _dispatch(args) -> int:
                 print(f"eval: {result['num_samples']} samples, SC IoU {result['iou']:.4f}, SSC mIoU {result['miou']:.4f}")
             else:
                 print(f"eval: {result['num_samples']} samples, Occ3D mIoU {result['miou']:.4f}")
+            def _f(x):  # strict JSON holds null for an undefined value
+                return "n/a" if x is None else f"{x:.4f}"
+
             if result.get("visible") and result.get("occluded"):  # a camera-visibility mask (synthetic data)
                 v, o = result["visible"], result["occluded"]
-                print(f"eval: visible SC IoU {v['iou']:.4f} / mIoU {v['miou']:.4f}, occluded SC IoU {o['iou']:.4f} / "
-                      f"mIoU {o['miou']:.4f}")
+                print(f"visibility: visible SC IoU {_f(v['iou'])} / mIoU {_f(v['miou'])}, "
+                      f"occluded SC IoU {_f(o['iou'])} / mIoU {_f(o['miou'])}")
             if result.get("range"):
-                print("eval: by range " + ", ".join(f"{k} m SC IoU {b['iou']:.4f} / mIoU {b['miou']:.4f}"
-                                                    for k, b in result["range"].items()))
+                print("range: " + ", ".join(f"{k} m SC IoU {_f(b['iou'])} / mIoU {_f(b['miou'])}"
+                                            for k, b in result["range"].items()))
             if result.get("proposals"):
                 from hybridocc.metrics.proposals import format_proposals
 
