@@ -203,6 +203,17 @@ class _CameraDataset(Dataset):
 
 
 # ------------------------------------------------------------------------------------- nuScenes
+_CAMERA_MASK_WARNED = False
+
+
+def _warn_camera_mask_once(message: str) -> None:
+    """One warning per process about samples evaluated without their optional camera-visibility mask."""
+    global _CAMERA_MASK_WARNED
+    if not _CAMERA_MASK_WARNED:
+        _CAMERA_MASK_WARNED = True
+        warnings.warn(message, stacklevel=3)
+
+
 class NuScenesOccDataset(_CameraDataset):
     """nuScenes cameras + LiDAR + SurroundOcc GT (LiDAR-frame grid, [x, y, z], 0 empty, 255 ignore).
 
@@ -357,8 +368,18 @@ class NuScenesOccDataset(_CameraDataset):
         if self.camera_mask_root and not self.train:
             from hybridocc.data.formats import read_occ3d_npz
 
-            vis = read_occ3d_npz(Path(self.camera_mask_root) / rec.token / "labels.npz", tuple(self.grid_shape))
-            mask_camera = torch.from_numpy(vis.mask_camera.astype(bool))
+            mask_path = Path(self.camera_mask_root) / rec.token / "labels.npz" if rec.token else None
+            # The camera mask only adds the visible / occluded metrics: a missing one (or one on another grid,
+            # which check-data reports against the GT) leaves them undefined instead of failing the evaluation.
+            if mask_path is not None and mask_path.is_file():
+                try:
+                    vis = read_occ3d_npz(mask_path, tuple(self.grid_shape))
+                    mask_camera = torch.from_numpy(vis.mask_camera.astype(bool))
+                except (ValueError, OSError) as exc:
+                    _warn_camera_mask_once(f"{mask_path}: {exc}; visible / occluded metrics skipped")
+            else:
+                _warn_camera_mask_once(f"{self.info_path}: sample {rec.token!r}: no camera mask at {mask_path}; "
+                                       "visible / occluded metrics skipped")
         return self._check_labels(dense, rec.token, path), mask_camera, path
 
     def _grid_from_lidar(self, rec: SampleRecord) -> np.ndarray:
