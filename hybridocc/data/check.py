@@ -211,19 +211,22 @@ def _image_hw(path: str, quick: bool) -> tuple[int, int]:
 
 
 def _project_counts(points: np.ndarray, cams: list[_CameraView], sizes: list[tuple[int, int] | None]):
-    """-> per camera bool (P,) of points landing inside its image (depth > 0, 0 <= u < W, 0 <= v < H)."""
-    xyz = points[:, :3].astype(np.float64)
+    """-> per camera bool (P,) of points landing inside its image (geometry.project_points' visibility rule)."""
+    import torch
+
+    from hybridocc.geometry import project_points
+
+    xyz = torch.from_numpy(points[:, :3].astype(np.float64))[None]  # (1, P, 3)
     masks = []
     for cam, hw in zip(cams, sizes):
         if hw is None:
-            masks.append(np.zeros(len(xyz), dtype=bool))
+            masks.append(np.zeros(len(points), dtype=bool))
             continue
-        pc = xyz @ cam.lidar2cam[:3, :3].T + cam.lidar2cam[:3, 3]
-        uvw = pc @ np.asarray(cam.k, dtype=np.float64).T
-        z = uvw[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u, v = uvw[:, 0] / z, uvw[:, 1] / z
-        masks.append((z > 0) & (u >= 0) & (u < hw[1]) & (v >= 0) & (v < hw[0]))
+        k4 = np.eye(4)
+        k4[:3, :3] = cam.k
+        lidar2img = torch.from_numpy(k4 @ cam.lidar2cam)[None, None]  # (1, 1, 4, 4)
+        _, _, visible = project_points(xyz, lidar2img, hw)  # (1, 1, P)
+        masks.append(visible[0, 0].numpy())
     return masks
 
 
