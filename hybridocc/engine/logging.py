@@ -9,7 +9,7 @@ import os
 import time
 from pathlib import Path
 
-from hybridocc.fileio import write_text
+from hybridocc.fileio import dumps_json, write_text
 
 
 class RunLogger:
@@ -31,10 +31,9 @@ class RunLogger:
         if not self.enabled:
             return
         clean = {k: (float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else v) for k, v in values.items()}
-        record = {"kind": kind, "step": step, "time": round(time.time(), 3),
-                  **{k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in clean.items()}}
+        record = {"kind": kind, "step": step, "time": round(time.time(), 3), **clean}
         with open(self.path, "a") as fh:
-            fh.write(json.dumps(record) + "\n")
+            fh.write(dumps_json(record, indent=None) + "\n")  # strict JSON: null for a non-finite value
             fh.flush()
         if self.writer is not None:
             for k, v in clean.items():
