@@ -126,6 +126,8 @@ def build_model(cfg: Config) -> nn.Module:
             margin_deg=n.margin_deg, proposal_chunk=n.proposal_chunk, bce_voxels=n.bce_voxels,
             shared_field=n.shared_field, loss=NerfLoss(l.silog_lambda, l.depth_weight, l.bce_weight),
             intervals=n.intervals, calibrate=n.calibrate, sphere_unet=n.sphere_unet,
+            candidates=n.candidates, candidate_threshold=n.candidate_threshold,
+            candidate_dilation=n.candidate_dilation,
         )
     head = None if t.enabled else ProjectedFeatureHead(c_in, t.embed_dims[-1], cfg.data.num_classes)
     return HybridOcc(encoder, grids, transformer, branch, cfg.data.num_classes, t.threshold, t.max_queries, head,

@@ -79,13 +79,14 @@ class ProjectedFeatureHead(nn.Module):
         out = x.new_zeros(qs.size, x.shape[1])
         if qs.size:
             uv, visible = project_queries(qs.centers(), qs.batch, views)  # (M, N, 2), (M, N)
-            if bool(visible.any()):
-                q_idx, cam, group, slot, padded, _ = rebatch_visible(qs.batch, visible, n, b)
-                grid = uv.new_zeros(padded.shape + (2,))  # (G, L, 2)
-                grid[group, slot] = uv[q_idx, cam]
-                sampled = F.grid_sample(x, grid.unsqueeze(2) * 2 - 1, align_corners=False)  # (G, L, 1, 2) -> (G, D, L, 1)
-                # (G, D, L) -> (G, L, D) -> one row per visible (query, camera) pair -> mean over cameras (M, D)
-                out = scatter_mean(sampled[..., 0].permute(0, 2, 1)[group, slot].to(out.dtype), q_idx, qs.size)  # (M, D)
+            # no bool(visible.any()) guard (a host sync): with no visible pair the rows below are empty and
+            # the mean is 0, the same as the zeros above
+            q_idx, cam, group, slot, padded, _ = rebatch_visible(qs.batch, visible, n, b)
+            grid = uv.new_zeros(padded.shape + (2,))  # (G, L, 2)
+            grid[group, slot] = uv[q_idx, cam]
+            sampled = F.grid_sample(x, grid.unsqueeze(2) * 2 - 1, align_corners=False)  # (G, L, 1, 2) -> (G, D, L, 1)
+            # (G, D, L) -> (G, L, D) -> one row per visible (query, camera) pair -> mean over cameras (M, D)
+            out = scatter_mean(sampled[..., 0].permute(0, 2, 1)[group, slot].to(out.dtype), q_idx, qs.size)  # (M, D)
         return self.head(out + self.pos(qs.normalized()))
 
 
@@ -157,7 +158,8 @@ class HybridOcc(nn.Module):
                 occupied = coarse >= self.threshold
                 level.explicit = select_children(occupied, grid)
                 score = grid.upsample_mask(coarse)  # (B, X, Y, Z)
-                branch = run_branch(l, OccupancyGuide(occupied, self.grids[l - 1]))
+                # the coarse occupancy itself travels too: the NeRF branch's candidates=coarse reads it
+                branch = run_branch(l, OccupancyGuide(occupied, self.grids[l - 1], coarse))
                 implicit = torch.zeros_like(level.explicit)
                 if branch is not None:
                     implicit = branch.occupancy >= self.threshold
@@ -167,7 +169,8 @@ class HybridOcc(nn.Module):
                 selected = union_proposals(level.explicit, implicit, score, self.max_queries[l],
                                            self.cap_explicit_first)
                 qs = QuerySet.from_mask(selected, grid)
-                level.stats = ProposalStats(int(level.explicit.sum()), int(implicit.sum()), qs.size, b * grid.num_voxels)
+                # counts stay 0-d device tensors (no GPU -> CPU sync per level); readers convert
+                level.stats = ProposalStats(level.explicit.sum(), implicit.sum(), qs.size, b * grid.num_voxels)
             feat, logits = self.transformer[l](feats[l], qs, batch.views, prev)
             level.prediction = LevelPrediction(qs, logits)
             levels.append(level)
@@ -188,13 +191,13 @@ class HybridOcc(nn.Module):
             self._add_branch(level, branch)
             implicit = branch.occupancy >= self.threshold
             level.implicit_mask = implicit
-            guide = OccupancyGuide(implicit, grid)
+            guide = OccupancyGuide(implicit, grid, branch.occupancy)  # probability: for candidates=coarse
             selected = 0
             if l == len(self.grids) - 1:
                 qs = QuerySet.from_mask(cap_mask(implicit, branch.occupancy, self.max_queries[l]), grid)
                 level.prediction = LevelPrediction(qs, self.nerf_only_head(feats[l], qs, batch.views))
                 selected = qs.size
-            level.stats = ProposalStats(0, int(implicit.sum()), selected, implicit.numel())
+            level.stats = ProposalStats(0, implicit.sum(), selected, implicit.numel())
         return levels
 
     @staticmethod

@@ -45,26 +45,68 @@ class LevelPrediction:
 
 @dataclass
 class ProposalStats:
-    """Query proposal counts of a sparse level, summed over the batch."""
+    """Query proposal counts of a sparse level, summed over the batch.
 
-    explicit: int
-    """|O_exp|: children of coarse voxels with occupancy >= θ."""
-    implicit: int
-    """|O_imp|: implicit-branch occupancy >= θ."""
+    The model stores the two mask counts as 0-d device tensors (``explicit_count``, ``implicit_count``:
+    the sums are queued on the device and nothing waits for them), so that a forward pass does not stop
+    for a GPU -> CPU copy at every level; reading ``explicit`` / ``implicit`` converts to int then (one
+    sync per read). Plain ints are accepted as well."""
+
+    explicit_count: Tensor | int
+    """|O_exp|: children of coarse voxels with occupancy >= θ (0-d integer tensor or int)."""
+    implicit_count: Tensor | int
+    """|O_imp|: implicit-branch occupancy >= θ (0-d integer tensor or int)."""
     selected: int
     """|Q_l,s| after the union (and the optional cap)."""
     total: int
     """Voxels of the level over the batch."""
 
+    def __post_init__(self) -> None:
+        for name in ("explicit_count", "implicit_count"):
+            v = getattr(self, name)
+            if isinstance(v, Tensor) and (v.ndim != 0 or v.is_floating_point() or v.is_complex()):
+                raise ValueError(f"ProposalStats.{name}: expected an int or a 0-d integer tensor, got "
+                                 f"{v.dtype} {tuple(v.shape)}")
+
+    @property
+    def explicit(self) -> int:
+        """|O_exp| as an int (reads the device count: a sync on GPU)."""
+        return int(self.explicit_count)
+
+    @property
+    def implicit(self) -> int:
+        """|O_imp| as an int (reads the device count: a sync on GPU)."""
+        return int(self.implicit_count)
+
 
 # ------------------------------------------------------------------------------ implicit branch
 @dataclass
 class OccupancyGuide:
-    """Occupancy of the coarser level that guides an implicit branch (e.g. the occupancy-aware sampler)."""
+    """Occupancy of the coarser level that guides an implicit branch (the occupancy-aware sampler reads
+    ``occupied``; the NeRF branch's ``candidates=coarse`` proposal reads ``probability``)."""
 
     occupied: Tensor
-    """(B, X', Y', Z') bool on ``grid``."""
+    """(B, X', Y', Z') bool on ``grid``: the coarse voxels with occupancy >= θ."""
     grid: VoxelGrid
+    probability: Tensor | None = None
+    """(B, X', Y', Z') float occupancy of the coarse level on ``grid`` (1 - p_empty of the Transformer
+    level, 0 where it had no query; or the previous level's implicit occupancy in the no-Transformer
+    ablation), None where the caller has none."""
+
+    def __post_init__(self) -> None:
+        want = tuple(self.grid.shape)
+        if not isinstance(self.occupied, Tensor) or self.occupied.dtype != torch.bool or self.occupied.ndim != 4 \
+                or tuple(self.occupied.shape[1:]) != want:
+            got = (f"{self.occupied.dtype} {tuple(self.occupied.shape)}" if isinstance(self.occupied, Tensor)
+                   else type(self.occupied).__name__)
+            raise ValueError(f"OccupancyGuide.occupied: expected a (B, {want[0]}, {want[1]}, {want[2]}) bool tensor "
+                             f"on its grid, got {got}")
+        p = self.probability
+        if p is not None and (not isinstance(p, Tensor) or not p.is_floating_point()
+                              or tuple(p.shape) != tuple(self.occupied.shape)):
+            got = f"{p.dtype} {tuple(p.shape)}" if isinstance(p, Tensor) else type(p).__name__
+            raise ValueError(f"OccupancyGuide.probability: expected a float tensor shaped like occupied "
+                             f"{tuple(self.occupied.shape)}, got {got}")
 
 
 @dataclass

@@ -249,3 +249,79 @@ def test_proposal_recall_from_the_model_outputs():
         only = selected & lv.implicit_mask & ~lv.explicit
         assert r["implicit_only_share"] == pytest.approx(float(only.sum()) / lv.queries.size)
         assert r["queries_per_sample"] == lv.queries.size
+
+
+def _twin(model, *extra: str):
+    """A second model of tiny_config(*extra) with ``model``'s weights, in eval mode."""
+    other = build_model(tiny_config(*extra))
+    other.load_state_dict(model.state_dict())
+    return other.eval()
+
+
+def test_nerf_candidates_coarse_reads_the_coarse_occupancy():
+    """candidates=coarse: the guide carries the Transformer level's occupancy; the NeRF proposal is 0 outside
+    candidate_mask(that occupancy) and, at V2 (whose guide V1 is the same in both models), equal to the
+    candidates=all proposal at the candidates. θ_cand = 0 proposes what candidates=all proposes."""
+    from hybridocc.model.nerf.branch import candidate_mask
+
+    torch.manual_seed(0)
+    model = build_model(tiny_config()).eval()
+    batch = tiny_batch(batch_size=1)
+    with torch.no_grad():
+        full = model(batch)
+    theta = float(full.levels[0].prediction.occupancy_dense().quantile(0.5))  # half of V1 is a candidate parent
+    sparse_model = _twin(model, "model.nerf.candidates=coarse", "model.nerf.candidate_dilation=1")
+    sparse_model.branch.candidate_threshold = theta
+    assert sparse_model.branch.candidates == "coarse" and sparse_model.branch.candidate_dilation == 1
+    with torch.no_grad():
+        sparse = sparse_model(batch)
+    for l in (1, 2, 3):
+        prob = sparse.levels[l - 1].prediction.occupancy_dense()
+        mask = candidate_mask(prob, model.grids[l - 1], model.grids[l], theta, 1)
+        assert (sparse.levels[l].implicit[~mask] == 0).all()
+    mask = candidate_mask(full.levels[0].prediction.occupancy_dense(), model.grids[0], model.grids[1], theta, 1)
+    assert 0.05 < mask.float().mean() < 0.95
+    torch.testing.assert_close(sparse.levels[1].implicit[mask], full.levels[1].implicit[mask], rtol=0, atol=1e-6)
+    everywhere = _twin(model, "model.nerf.candidates=coarse", "model.nerf.candidate_threshold=0.0")
+    with torch.no_grad():
+        same = everywhere(batch)
+    for a, b in zip(full.levels[1:], same.levels[1:]):
+        torch.testing.assert_close(b.implicit, a.implicit, rtol=0, atol=1e-6)
+        assert torch.equal(a.explicit, b.explicit) and torch.equal(a.queries.to_mask(), b.queries.to_mask())
+
+
+def test_nerf_candidates_coarse_in_the_branch_only_ablation():
+    """No Transformer: the first NeRF level has no guide (every voxel), the next ones are guided by the
+    previous level's implicit occupancy."""
+    from hybridocc.model.nerf.branch import candidate_mask
+
+    torch.manual_seed(0)
+    model = build_model(tiny_config("model.transformer.enabled=false")).eval()
+    batch = tiny_batch(batch_size=1)
+    with torch.no_grad():
+        full = model(batch)
+    theta = float(full.levels[1].implicit.quantile(0.7))
+    sparse_model = _twin(model, "model.transformer.enabled=false", "model.nerf.candidates=coarse",
+                         "model.nerf.candidate_dilation=0")
+    sparse_model.branch.candidate_threshold = theta
+    with torch.no_grad():
+        sparse = sparse_model(batch)
+    torch.testing.assert_close(sparse.levels[1].implicit, full.levels[1].implicit, rtol=0, atol=0)  # no guide
+    mask = candidate_mask(sparse.levels[1].implicit, model.grids[1], model.grids[2], theta, 0)
+    assert 0.05 < mask.float().mean() < 0.95
+    assert (sparse.levels[2].implicit[~mask] == 0).all()
+    torch.testing.assert_close(sparse.levels[2].implicit[mask], full.levels[2].implicit[mask], rtol=0, atol=1e-6)
+    assert sparse.levels[3].stats.selected == sparse.levels[3].queries.size
+
+
+def test_proposal_stats_stay_on_the_device_until_read():
+    torch.manual_seed(0)
+    model = build_model(tiny_config()).eval()
+    with torch.no_grad():
+        out = model(tiny_batch(batch_size=1))
+    for lv in out.levels[1:]:
+        s = lv.stats
+        assert isinstance(s.explicit_count, torch.Tensor) and s.explicit_count.ndim == 0
+        assert isinstance(s.implicit_count, torch.Tensor) and s.implicit_count.ndim == 0
+        assert s.explicit == int(lv.explicit.sum()) and s.implicit == int(lv.implicit_mask.sum())
+        assert isinstance(s.explicit, int) and isinstance(s.implicit, int) and s.total == lv.explicit.numel()

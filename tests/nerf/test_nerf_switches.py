@@ -66,14 +66,14 @@ def test_calibration_shift_and_its_effect_on_proposals():
     batch = toy_batch()
     torch.manual_seed(0)
     branch = small_branch("uniform", calibrate=True).train()
-    assert branch.prior_shift(1) == 0.0  # nothing seen yet
+    assert float(branch.prior_shift(1)) == 0.0  # nothing seen yet
     _forward(branch)
     true_f, sampled_f = (float(v) for v in branch.occ_fraction[1])
     labels = batch["bce_labels"]
     occ = ((labels >= 1) & (labels <= 254)).sum().item()
     assert true_f == pytest.approx(occ / (occ + (labels == 0).sum().item()))
     assert 0.3 < sampled_f < 0.7  # the BCE sample is about half occupied
-    shift = branch.prior_shift(1)
+    shift = float(branch.prior_shift(1))  # a 0-d tensor (no host read inside the model)
     assert shift == pytest.approx(math.log(true_f / (1 - true_f)) - math.log(sampled_f / (1 - sampled_f)))
     # the fractions move by EMA, not by replacement
     branch.occ_fraction[1] = torch.tensor([0.1, 0.5])
@@ -96,12 +96,12 @@ def test_old_checkpoints_without_calibration_buffers_load():
     state = {k: v for k, v in branch.state_dict().items() if k != "occ_fraction"}
     fresh = small_branch("uniform")
     fresh.load_state_dict(state)  # strict: the missing buffer is tolerated and stays unknown
-    assert torch.isnan(fresh.occ_fraction).all() and fresh.prior_shift(0) == 0.0
+    assert torch.isnan(fresh.occ_fraction).all() and float(fresh.prior_shift(0)) == 0.0
     branch.occ_fraction.fill_(0.25)
     fresh.load_state_dict(branch.state_dict())
     assert torch.equal(fresh.occ_fraction, branch.occ_fraction)
     off = small_branch("uniform", calibrate=False)  # a pre-calibration checkpoint fits it exactly
-    assert "occ_fraction" not in off.state_dict() and off.prior_shift(0) == 0.0
+    assert "occ_fraction" not in off.state_dict() and float(off.prior_shift(0)) == 0.0
     off.load_state_dict(state)
 
 

@@ -4,8 +4,10 @@ camera, a density field on [spherical image feature, PE(camera-frame point)] tha
 - trained by rendering depth along rays through LiDAR pixels (``forward_level`` returns rendered and
   target depths) and by BCE on occupancy at sampled voxel centres (it returns the densities there and
   their 0/1 targets); ``NerfLoss`` turns them into the level's loss terms, and
-- queried at every voxel centre of the level, fused over cameras by max, to propose occupied voxels
-  (``propose``).
+- queried at voxel centres of the level, fused over cameras by max, to propose occupied voxels
+  (``propose``): at every voxel (``candidates="all"``, the paper) or only at the children of coarse
+  voxels that the coarser level gives some occupancy, dilated (``candidates="coarse"``, see
+  ``candidate_mask``).
 
 ``forward(level, features, views, grid, guide, targets)`` does both and returns a ``BranchOutput``
 (occupancy proposal, loss, ``NerfLevelOutput`` diagnostics).
@@ -26,14 +28,18 @@ None = divided by far); ``calibrate`` (log-odds prior shift of the proposal occu
 BCE sample to the level's true occupied fraction, tracked as persistent buffers); ``sphere_unet`` (a
 small U-Net over each level's sphere maps that fills the margins beyond the image). Voxels beyond
 ``far`` (camera z-depth) are never proposed by a camera: the field was never trained there.
+``candidates`` (issue 13): where ``propose`` evaluates the field, "all" or "coarse" (``candidate_mask``).
+
+Host syncs: the per-step path reads no tensor into Python where it can be avoided (the calibration shift
+and its EMA stay tensor ops); what remains are the nonzero() calls that size the evaluated point sets.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from hybridocc.geometry import CameraViews, Rays, VoxelGrid, pixel_rays, transform_points
@@ -125,12 +131,57 @@ def occupancy_logit(density: Tensor, voxel_size: float) -> Tensor:
     return torch.where(x > 20.0, x, torch.log(torch.expm1(x.clamp(max=20.0)).clamp_min(1e-30)))
 
 
-def calibrated_occupancy(density: Tensor, voxel_size: float, shift: float) -> Tensor:
+def calibrated_occupancy(density: Tensor, voxel_size: float, shift: float | Tensor | None) -> Tensor:
     """sigmoid(logit(1 - exp(-sigma * s)) + shift): the occupancy with its prior moved by ``shift`` log-odds
-    (shift 0 = density_to_occupancy)."""
-    if shift == 0.0:
+    (shift 0 or None = density_to_occupancy, exactly). ``shift`` may be a 0-d tensor (``prior_shift``):
+    then both forms are computed and the zero test is a tensor op, so that nothing is read to the host."""
+    if shift is None or (not isinstance(shift, Tensor) and shift == 0.0):
         return density_to_occupancy(density, voxel_size)
-    return torch.sigmoid(occupancy_logit(density, voxel_size) + shift)
+    if not isinstance(shift, Tensor):
+        return torch.sigmoid(occupancy_logit(density, voxel_size) + shift)
+    if shift.ndim != 0:
+        raise ValueError(f"calibrated_occupancy: shift must be a float or a 0-d tensor, got {tuple(shift.shape)}")
+    return torch.where(shift == 0, density_to_occupancy(density, voxel_size),
+                       torch.sigmoid(occupancy_logit(density, voxel_size) + shift))
+
+
+CANDIDATES = ("all", "coarse")
+"""Where ``NerfBranch.propose`` evaluates the field (``model.nerf.candidates``)."""
+
+
+def candidate_mask(probability: Tensor, coarse_grid: VoxelGrid, grid: VoxelGrid, threshold: float,
+                   dilation: int) -> Tensor:
+    """The voxels of ``grid`` where ``candidates="coarse"`` evaluates the density field: (B, X, Y, Z) bool.
+
+    probability (B, X', Y', Z') float occupancy of the coarser level on coarse_grid (``grid``'s shape must
+    be an integer multiple f of it, the same f on every axis); a fine voxel is a candidate when its parent
+    has probability >= ``threshold`` (θ_cand), or when it lies within ``dilation`` fine voxels (Chebyshev
+    distance: a (2·dilation + 1)^3 max-pool of the mask) of such a child.
+
+    Why: the union Q_l,s = O_exp ∪ O_imp only gains from O_imp where the field says occupied but the
+    coarse level did not pass θ (0.5). A θ_cand well below θ keeps every region the coarse level
+    considers possibly occupied (thin and small objects the coarse voxels only partly cover), and the
+    dilation keeps the surfaces just outside the coarse support, while the confidently empty bulk of
+    the scene (most of the volume) is never evaluated. The price: an object that the coarse level misses
+    completely (occupancy < θ_cand everywhere around it) cannot be recovered by the NeRF branch, which
+    ``candidates="all"`` (the paper) can. θ_cand = 0 makes every voxel a candidate."""
+    if probability.ndim != 4 or tuple(probability.shape[1:]) != tuple(coarse_grid.shape) \
+            or not probability.is_floating_point():
+        raise ValueError(f"candidate_mask: probability must be (B, {', '.join(map(str, coarse_grid.shape))}) float "
+                         f"on the coarse grid, got {probability.dtype} {tuple(probability.shape)}")
+    factor = grid.shape[0] // coarse_grid.shape[0]
+    if factor < 1 or tuple(c * factor for c in coarse_grid.shape) != tuple(grid.shape):
+        raise ValueError(f"candidate_mask: grid {grid.shape} is not an integer multiple (the same on every axis) "
+                         f"of the coarse grid {coarse_grid.shape}")
+    if not 0.0 <= float(threshold) <= 1.0 or int(dilation) < 0:
+        raise ValueError(f"candidate_mask: need 0 <= threshold <= 1 and dilation >= 0, got {threshold}, {dilation}")
+    mask = grid.upsample_mask(probability >= threshold, factor)  # (B, X', Y', Z') -> (B, X, Y, Z) children
+    d = int(dilation)
+    if d > 0:
+        # (B, X, Y, Z) -> (B, 1, X, Y, Z) float -> cube max-pool (stride 1, same size) -> (B, X, Y, Z) bool
+        pooled = F.max_pool3d(mask.unsqueeze(1).float(), kernel_size=2 * d + 1, stride=1, padding=d)
+        mask = pooled.squeeze(1) > 0
+    return mask
 
 
 class NerfBranch(nn.Module):
@@ -150,7 +201,11 @@ class NerfBranch(nn.Module):
     convention ("previous": the paper's, "next": forward differences with a 1e10 last interval);
     calibrate: shift the proposal occupancy's log-odds by logit(true occupied fraction) - logit(BCE
     sample's occupied fraction) (both EMAs over training, buffers ``occ_fraction``); sphere_unet: a
-    ``SphereUNet`` per field over the sphere maps (fills the margins beyond the image).
+    ``SphereUNet`` per field over the sphere maps (fills the margins beyond the image); candidates:
+    where ``propose`` evaluates the field, "all" (every voxel seen by a camera within far: the paper) or
+    "coarse" (only ``candidate_mask(guide.probability, ..., candidate_threshold, candidate_dilation)``,
+    every other voxel gets occupancy 0; without a guide, e.g. the first level of the no-Transformer
+    ablation, every voxel).
     """
 
     def __init__(
@@ -180,6 +235,9 @@ class NerfBranch(nn.Module):
         intervals: str = "previous",
         calibrate: bool = True,
         sphere_unet: bool = False,
+        candidates: str = "all",
+        candidate_threshold: float = 0.1,
+        candidate_dilation: int = 1,
     ) -> None:
         super().__init__()
         if field not in FIELDS:
@@ -197,6 +255,13 @@ class NerfBranch(nn.Module):
             raise ValueError(f"NerfBranch: intervals must be one of {INTERVALS}, got {intervals!r}")
         if proposal_chunk < 1 or bce_voxels < 0:
             raise ValueError(f"NerfBranch: need proposal_chunk >= 1 and bce_voxels >= 0, got {proposal_chunk}, {bce_voxels}")
+        if candidates not in CANDIDATES:
+            raise ValueError(f"NerfBranch: candidates must be one of {CANDIDATES}, got {candidates!r}")
+        if not 0.0 <= float(candidate_threshold) <= 1.0 or int(candidate_dilation) < 0:
+            raise ValueError(f"NerfBranch: need 0 <= candidate_threshold <= 1 and candidate_dilation >= 0, got "
+                             f"{candidate_threshold}, {candidate_dilation}")
+        self.candidates = candidates
+        self.candidate_threshold, self.candidate_dilation = float(candidate_threshold), int(candidate_dilation)
         self.feat_channels, self.num_levels = int(feat_channels), int(levels)
         self.field_kind, self.sampler_kind = field, sampler
         self.points_per_ray, self.rays_per_camera = int(points_per_ray), int(rays_per_camera)
@@ -241,17 +306,18 @@ class NerfBranch(nn.Module):
         maps = net(sphere.maps.reshape(b * n, cc, hs, ws)).reshape(b, n, cc, hs, ws)
         return SphericalFeatures(maps=maps, h_range=sphere.h_range, v_range=sphere.v_range)
 
-    def prior_shift(self, level_idx: int) -> float:
-        """Log-odds added to this level's proposal occupancy: logit(true fraction) - logit(sampled fraction)
-        when ``calibrate`` and the fractions are known, else 0."""
+    def prior_shift(self, level_idx: int) -> Tensor:
+        """Log-odds added to this level's proposal occupancy, a 0-d float64 tensor on the buffers' device:
+        logit(true fraction) - logit(sampled fraction) (both clamped to [1e-4, 1 - 1e-4]) when
+        ``calibrate`` and the fractions are known, else 0. A tensor op: nothing is read to the host."""
+        idx = self._check_level(level_idx)
         if not self.calibrate or self.occ_fraction is None:
-            return 0.0
-        true_f, sampled_f = (float(v) for v in self.occ_fraction[self._check_level(level_idx)])
-        if not (math.isfinite(true_f) and math.isfinite(sampled_f)):
-            return 0.0
+            return torch.zeros((), dtype=torch.float64, device=next(self.fields[0].parameters()).device)
+        f = self.occ_fraction[idx].double()  # (2,) [true, sampled]
         eps = 1e-4
-        true_f, sampled_f = min(max(true_f, eps), 1 - eps), min(max(sampled_f, eps), 1 - eps)
-        return math.log(true_f / (1 - true_f)) - math.log(sampled_f / (1 - sampled_f))
+        c = f.clamp(eps, 1 - eps)
+        logit = torch.log(c / (1 - c))  # (2,)
+        return torch.where(torch.isfinite(f).all(), logit[0] - logit[1], torch.zeros_like(logit[0]))
 
     def _check_level(self, level_idx: int) -> int:
         if not 0 <= level_idx < self.num_levels:
@@ -271,12 +337,12 @@ class NerfBranch(nn.Module):
                                                  dtype=torch.float64, device=bce_target.device)]).to(counts.device)])
         if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
             dist.all_reduce(counts)
-        occ_n, known, bce_sum, bce_n = (float(v) for v in counts)
-        if known == 0 or bce_n == 0:
-            return
-        new = torch.tensor([occ_n / known, bce_sum / bce_n]).to(self.occ_fraction)
+        occ_n, known, bce_sum, bce_n = counts.unbind()  # float64 scalars, on the device (no host read)
+        new = torch.stack([occ_n / known, bce_sum / bce_n]).to(self.occ_fraction)  # one float64 -> float32 rounding
         old = self.occ_fraction[level_idx]
-        self.occ_fraction[level_idx] = torch.where(torch.isfinite(old), old + PRIOR_MOMENTUM * (new - old), new)
+        updated = torch.where(torch.isfinite(old), old + PRIOR_MOMENTUM * (new - old), new)
+        # nothing known (no labelled voxel or no BCE sample): keep the old fractions
+        self.occ_fraction[level_idx] = torch.where((known > 0) & (bce_n > 0), updated, old)
 
     def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
                               error_msgs):
@@ -346,8 +412,10 @@ class NerfBranch(nn.Module):
         sel_e = (top_e.values >= 0) & (torch.arange(k_all, device=labels.device) < quota)
         batch = torch.arange(b, device=labels.device).unsqueeze(1)
         vb = torch.cat([batch.expand(b, k_occ)[sel_o], batch.expand(b, k_all)[sel_e]])
-        vi = torch.cat([top_o.indices[sel_o], top_e.indices[sel_e]])
-        target = torch.cat([torch.ones(int(sel_o.sum())), torch.zeros(int(sel_e.sum()))]).to(labels.device)
+        vi_o, vi_e = top_o.indices[sel_o], top_e.indices[sel_e]
+        vi = torch.cat([vi_o, vi_e])
+        # float32 1 / 0 per drawn voxel, sized by the index tensors (no host read of the counts)
+        target = torch.cat([torch.ones_like(vi_o, dtype=torch.float32), torch.zeros_like(vi_e, dtype=torch.float32)])
         return vb, vi, target
 
     def _validate(self, feats: Tensor, views: CameraViews) -> tuple[int, int]:
@@ -465,25 +533,35 @@ class NerfBranch(nn.Module):
         views: CameraViews,
         grid: VoxelGrid,
         sphere: SphericalFeatures | None = None,
+        guide: OccupancyGuide | None = None,
     ) -> Tensor:
-        """Occupancy of every voxel of ``grid``: (B, X, Y, Z) float in [0, 1].
+        """Occupancy of the voxels of ``grid``: (B, X, Y, Z) float in [0, 1].
 
         Per camera occ = 1 - exp(-sigma * s_l) at the voxel centre (camera frame via grid2cam), fused
-        over cameras by max; voxels outside every camera's extended field of view are 0. The caller
-        thresholds (theta = 0.5). Always without gradients: the proposal is thresholded, so no gradient
-        could pass it, and the BCE supervision goes through ``forward_level``. Evaluated in chunks of
-        ``proposal_chunk`` voxel centres and at most ``proposal_chunk`` field points per call.
+        over cameras by max; voxels outside every camera's extended field of view (or beyond far) are 0.
+        The caller thresholds (theta = 0.5). Always without gradients: the proposal is thresholded, so no
+        gradient could pass it, and the BCE supervision goes through ``forward_level``. Evaluated in
+        chunks of ``proposal_chunk`` voxel centres and at most ``proposal_chunk`` field points per call.
+
+        Which voxels: ``candidates="all"`` every voxel (the paper; ``guide`` is not read);
+        ``candidates="coarse"`` only ``candidate_mask(guide.probability, guide.grid, grid, θ_cand,
+        dilation)``, 0 elsewhere; with ``guide=None`` every voxel there too. At a candidate the value is
+        the one "all" gives.
         """
         b, n = self._validate(feats, views)
+        candidates = self._candidate_voxels(guide, grid, b)  # (B, X, Y, Z) bool, None = every voxel
         field = self.field_for(level_idx)
         dtype = feats.dtype if feats.dtype in (torch.float32, torch.float64) else torch.float32
         sphere = self._sphere(sphere, feats, views, level_idx)
         g2c = views.grid2cam.to(dtype)
         s = _voxel_size(grid)
-        shift = self.prior_shift(level_idx)
+        shift = self.prior_shift(level_idx) if self.calibrate and self.occ_fraction is not None else None
         num = grid.num_voxels
         out = torch.zeros(b * num, dtype=dtype, device=feats.device)
         chunk = self.proposal_chunk
+        if candidates is not None:
+            self._propose_at(candidates, field, sphere, g2c, grid, s, shift, out)
+            return out.reshape(b, *grid.shape)  # (B·V,) -> (B, X, Y, Z)
         for start in range(0, num, chunk):
             flat = torch.arange(start, min(start + chunk, num), device=feats.device)
             centres = grid.index_to_point(grid.unflatten(flat), dtype)  # (P, 3)
@@ -497,6 +575,44 @@ class NerfBranch(nn.Module):
                 occ = calibrated_occupancy(sigma, s, shift).to(dtype)
                 out.scatter_reduce_(0, bi[sl] * num + flat[pi[sl]], occ, reduce="amax", include_self=True)
         return out.reshape(b, *grid.shape)  # (B·V,) -> (B, X, Y, Z)
+
+    def _candidate_voxels(self, guide: OccupancyGuide | None, grid: VoxelGrid, b: int) -> Tensor | None:
+        """The (B, X, Y, Z) bool voxels ``propose`` evaluates, None = every voxel ("all", or no guide)."""
+        if self.candidates == "all" or guide is None:
+            return None
+        if guide.probability is None:
+            raise ValueError("NerfBranch: candidates='coarse' needs the coarse occupancy in the guide "
+                             "(OccupancyGuide.probability, (B, X', Y', Z') float), got a guide without it")
+        if guide.probability.shape[0] != b:
+            raise ValueError(f"NerfBranch: guide.probability must hold {b} samples like feats, got "
+                             f"{tuple(guide.probability.shape)}")
+        return candidate_mask(guide.probability, guide.grid, grid, self.candidate_threshold, self.candidate_dilation)
+
+    def _propose_at(self, candidates: Tensor, field: nn.Module, sphere: SphericalFeatures, g2c: Tensor,
+                    grid: VoxelGrid, s: float, shift: Tensor | None, out: Tensor) -> None:
+        """``propose`` at the candidate voxels only: max over the cameras that see each one (within far) of
+        the calibrated occupancy, into out (B·V,) (amax, the rest stays 0). Per sample: its candidates in
+        chunks of proposal_chunk voxel centres, each taken to all N camera frames."""
+        b, n = g2c.shape[:2]
+        num, chunk = grid.num_voxels, self.proposal_chunk
+        cams = torch.arange(n, device=out.device)
+        flat_cand = candidates.reshape(b, num)  # (B, X, Y, Z) -> (B, V)
+        for bi in range(b):
+            vox = flat_cand[bi].nonzero(as_tuple=True)[0]  # (K,) flat candidate voxels of sample bi
+            for start in range(0, int(vox.shape[0]), chunk):
+                flat = vox[start:start + chunk]  # (P,)
+                p = int(flat.shape[0])
+                centres = grid.index_to_point(grid.unflatten(flat), out.dtype)  # (P, 3)
+                p_cam = transform_points(centres.view(1, p, 3), g2c[bi].unsqueeze(1))  # (1, P, 3) x (N, 1, 4, 4) -> (N, P, 3)
+                camera = (bi * n + cams).repeat_interleave(p)  # (N·P,) flat b·N + n, camera-major like p_cam
+                _, inside = sphere.to_unit_flat(camera, p_cam.reshape(n * p, 3))  # (N, P, 3) -> (N·P, 3)
+                inside = inside.reshape(n, p) & (p_cam[..., 2] <= self.far)  # (N·P,) -> (N, P); never beyond far
+                ni, pi = inside.nonzero(as_tuple=True)
+                for s0 in range(0, int(ni.shape[0]), chunk):
+                    sl = slice(s0, s0 + chunk)
+                    sigma = self._evaluate(field, sphere, bi * n + ni[sl], p_cam[ni[sl], pi[sl]])
+                    occ = calibrated_occupancy(sigma, s, shift).to(out.dtype)
+                    out.scatter_reduce_(0, bi * num + flat[pi[sl]], occ, reduce="amax", include_self=True)
 
     # ------------------------------------------------------------------------------ ImplicitBranch
     def forward(self, level: int, features: Tensor, views: CameraViews, grid: VoxelGrid,
@@ -517,5 +633,5 @@ class NerfBranch(nn.Module):
             if self.training:
                 loss = self.loss(diagnostics, features.shape[0])
         with torch.no_grad():
-            occupancy = self.propose(idx, features, views, grid, sphere=sphere).float()
+            occupancy = self.propose(idx, features, views, grid, sphere=sphere, guide=guide).float()
         return BranchOutput(occupancy, loss, diagnostics)

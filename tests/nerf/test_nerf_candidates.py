@@ -1,0 +1,324 @@
+"""NerfBranch ``candidates`` (issue 13 item 2) and the host-sync-free calibration (item 4).
+
+- ``candidate_mask`` against a slow loop over every fine voxel;
+- ``candidates="coarse"``: at the candidate voxels the occupancy of ``candidates="all"`` (same weights),
+  0 elsewhere; θ_cand = 0 with a large dilation gives "all" (up to float rounding of the field's
+  batched matmuls: the two evaluate different point batches; the proposed voxels are the same exactly);
+- ``candidates="all"`` is the pre-change ``propose`` (a verbatim copy of the old code below), bit for bit,
+  with and without calibration;
+- the calibration shift and its EMA are tensor ops (no Tensor -> Python read), with the old numerics.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import pytest
+import torch
+
+from hybridocc.geometry import VoxelGrid, transform_points
+from hybridocc.model.nerf.branch import PRIOR_MOMENTUM, calibrated_occupancy, candidate_mask
+from hybridocc.model.nerf.render import density_to_occupancy
+from hybridocc.model.outputs import OccupancyGuide, ProposalStats
+from tests.nerf.test_nerf_branch import GRID, small_branch, toy_batch
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _single_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+# ------------------------------------------------------------------------------ pre-change reference
+def _old_prior_shift(branch, level_idx: int) -> float:
+    """The pre-issue-13 ``prior_shift`` (Python floats)."""
+    if not branch.calibrate or branch.occ_fraction is None:
+        return 0.0
+    true_f, sampled_f = (float(v) for v in branch.occ_fraction[level_idx])
+    if not (math.isfinite(true_f) and math.isfinite(sampled_f)):
+        return 0.0
+    eps = 1e-4
+    true_f, sampled_f = min(max(true_f, eps), 1 - eps), min(max(sampled_f, eps), 1 - eps)
+    return math.log(true_f / (1 - true_f)) - math.log(sampled_f / (1 - sampled_f))
+
+
+def _old_calibrated_occupancy(density, voxel_size, shift: float):
+    from hybridocc.model.nerf.branch import occupancy_logit
+
+    if shift == 0.0:
+        return density_to_occupancy(density, voxel_size)
+    return torch.sigmoid(occupancy_logit(density, voxel_size) + shift)
+
+
+@torch.no_grad()
+def pre_change_propose(branch, level_idx, feats, views, grid, sphere=None):
+    """The pre-issue-13 ``NerfBranch.propose`` body, verbatim but for the two helpers above."""
+    from hybridocc.model.nerf.branch import _voxel_size
+
+    b, n = branch._validate(feats, views)
+    field = branch.field_for(level_idx)
+    dtype = feats.dtype if feats.dtype in (torch.float32, torch.float64) else torch.float32
+    sphere = branch._sphere(sphere, feats, views, level_idx)
+    g2c = views.grid2cam.to(dtype)
+    s = _voxel_size(grid)
+    shift = _old_prior_shift(branch, level_idx)
+    num = grid.num_voxels
+    out = torch.zeros(b * num, dtype=dtype, device=feats.device)
+    chunk = branch.proposal_chunk
+    for start in range(0, num, chunk):
+        flat = torch.arange(start, min(start + chunk, num), device=feats.device)
+        centres = grid.index_to_point(grid.unflatten(flat), dtype)  # (P, 3)
+        p_cam = transform_points(centres.view(1, 1, -1, 3), g2c.unsqueeze(2))
+        _, inside = sphere.to_unit(p_cam)
+        inside &= p_cam[..., 2] <= branch.far
+        bi, ni, pi = inside.nonzero(as_tuple=True)
+        for s0 in range(0, int(bi.shape[0]), chunk):
+            sl = slice(s0, s0 + chunk)
+            sigma = branch._evaluate(field, sphere, bi[sl] * n + ni[sl], p_cam[bi[sl], ni[sl], pi[sl]])
+            occ = _old_calibrated_occupancy(sigma, s, shift).to(dtype)
+            out.scatter_reduce_(0, bi[sl] * num + flat[pi[sl]], occ, reduce="amax", include_self=True)
+    return out.reshape(b, *grid.shape)
+
+
+def _old_track_fractions(occ_fraction, level_idx, labels, bce_target):
+    """The pre-issue-13 ``_track_fractions`` (single process), on a copy of the buffer."""
+    occ = ((labels >= 1) & (labels <= 254)).sum()
+    counts = torch.stack([occ, occ + (labels == 0).sum()]).double()
+    counts = torch.cat([counts, torch.stack([bce_target.double().sum(), torch.tensor(float(bce_target.numel()),
+                                             dtype=torch.float64)])])
+    occ_n, known, bce_sum, bce_n = (float(v) for v in counts)
+    if known == 0 or bce_n == 0:
+        return occ_fraction
+    new = torch.tensor([occ_n / known, bce_sum / bce_n]).to(occ_fraction)
+    old = occ_fraction[level_idx]
+    occ_fraction[level_idx] = torch.where(torch.isfinite(old), old + PRIOR_MOMENTUM * (new - old), new)
+    return occ_fraction
+
+
+# ------------------------------------------------------------------------------ candidate mask
+def loop_candidate_mask(probability, fine_shape, threshold, dilation):
+    """Slow: a fine voxel is a candidate iff some fine voxel within Chebyshev distance ``dilation`` (inside
+    the grid) has a parent with probability >= threshold."""
+    b = probability.shape[0]
+    fx, fy, fz = fine_shape
+    f = fx // probability.shape[1]
+    out = torch.zeros(b, fx, fy, fz, dtype=torch.bool)
+    for bi, x, y, z in itertools.product(range(b), range(fx), range(fy), range(fz)):
+        for dx, dy, dz in itertools.product(range(-dilation, dilation + 1), repeat=3):
+            u, v, w = x + dx, y + dy, z + dz
+            if 0 <= u < fx and 0 <= v < fy and 0 <= w < fz and probability[bi, u // f, v // f, w // f] >= threshold:
+                out[bi, x, y, z] = True
+                break
+    return out
+
+
+@pytest.mark.parametrize("threshold,dilation", [(0.1, 0), (0.1, 1), (0.5, 2), (0.0, 0), (0.95, 1)])
+def test_candidate_mask_matches_a_loop(threshold, dilation):
+    g = torch.Generator().manual_seed(1)
+    fine = VoxelGrid((-4.0, -4.0, -1.0), (4.0, 4.0, 1.0), (8, 6, 4))
+    coarse = fine.coarser(2)
+    prob = torch.rand(2, *coarse.shape, generator=g) ** 3  # mostly low, a few high
+    got = candidate_mask(prob, coarse, fine, threshold, dilation)
+    want = loop_candidate_mask(prob, fine.shape, threshold, dilation)
+    assert got.dtype == torch.bool and got.shape == (2, *fine.shape)
+    assert torch.equal(got, want)
+    if threshold == 0.0:
+        assert got.all()
+
+
+def test_candidate_mask_errors():
+    coarse = GRID.coarser(2)
+    prob = torch.rand(1, *coarse.shape)
+    with pytest.raises(ValueError, match="probability must be"):
+        candidate_mask(prob[..., :1], coarse, GRID, 0.1, 1)
+    with pytest.raises(ValueError, match="probability must be"):
+        candidate_mask(prob > 0.5, coarse, GRID, 0.1, 1)
+    with pytest.raises(ValueError, match="integer multiple"):
+        candidate_mask(torch.rand(1, 3, 3, 3), VoxelGrid((0.0,) * 3, (3.0,) * 3, (3, 3, 3)), GRID, 0.1, 1)
+    with pytest.raises(ValueError, match="threshold"):
+        candidate_mask(prob, coarse, GRID, 1.5, 1)
+    with pytest.raises(ValueError, match="candidates must be"):
+        small_branch("uniform", candidates="near")
+    with pytest.raises(ValueError, match="candidate_threshold"):
+        small_branch("uniform", candidate_threshold=-0.1)
+    with pytest.raises(ValueError, match="candidate_dilation"):
+        small_branch("uniform", candidate_dilation=-1)
+
+
+def test_occupancy_guide_validates_its_fields():
+    coarse = GRID.coarser(2)
+    occ = torch.zeros(2, *coarse.shape, dtype=torch.bool)
+    OccupancyGuide(occ, coarse, torch.zeros(2, *coarse.shape))
+    with pytest.raises(ValueError, match="OccupancyGuide.occupied"):
+        OccupancyGuide(occ.float(), coarse)
+    with pytest.raises(ValueError, match="OccupancyGuide.occupied"):
+        OccupancyGuide(occ[..., :1], coarse)
+    with pytest.raises(ValueError, match="OccupancyGuide.probability"):
+        OccupancyGuide(occ, coarse, torch.zeros(1, *coarse.shape))
+    with pytest.raises(ValueError, match="OccupancyGuide.probability"):
+        OccupancyGuide(occ, coarse, occ)
+
+
+# ------------------------------------------------------------------------------ coarse vs all
+def _calibrated_branch(field: str, **kw):
+    torch.manual_seed(0)
+    branch = small_branch("uniform", field=field, **kw).eval()
+    branch.occ_fraction[0] = torch.tensor([0.06, 0.5])  # a real shift, so the calibrated form is exercised
+    return branch
+
+
+def _guide(seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    coarse = GRID.coarser(2)
+    prob = torch.rand(2, *coarse.shape, generator=g) ** 2
+    return OccupancyGuide(prob >= 0.5, coarse, prob)
+
+
+@pytest.mark.parametrize("field,chunk,far", [("tiny", 65536, 12.0), ("resnet", 97, 12.0), ("tiny", 131, 4.0)])
+def test_coarse_equals_all_at_candidates_and_is_zero_elsewhere(field, chunk, far):
+    batch, guide = toy_batch(), _guide()
+    branch = _calibrated_branch(field, proposal_chunk=chunk, far=far)  # far 4: half the grid is beyond it
+    full = branch.propose(0, batch["feats"], batch["views"], GRID, guide=guide)  # "all" ignores the guide
+    assert torch.equal(full, branch.propose(0, batch["feats"], batch["views"], GRID))
+    branch.candidates, branch.candidate_threshold, branch.candidate_dilation = "coarse", 0.3, 1
+    sparse = branch.propose(0, batch["feats"], batch["views"], GRID, guide=guide)
+    mask = loop_candidate_mask(guide.probability, GRID.shape, 0.3, 1)
+    assert 0.1 < mask.float().mean() < 0.9 and (full[mask] > 0).any() and (full[~mask] > 0).any()  # not trivial
+    torch.testing.assert_close(sparse[mask], full[mask], rtol=0, atol=1e-6)
+    assert torch.equal(sparse[mask] > 0, full[mask] > 0)
+    assert (sparse[~mask] == 0).all()
+
+
+def test_coarse_with_zero_threshold_and_a_large_dilation_is_all():
+    batch, guide = toy_batch(2), _guide(1)
+    branch = _calibrated_branch("tiny", proposal_chunk=113)
+    full = branch.propose(0, batch["feats"], batch["views"], GRID, guide=guide)
+    branch.candidates, branch.candidate_threshold, branch.candidate_dilation = "coarse", 0.0, 50
+    sparse = branch.propose(0, batch["feats"], batch["views"], GRID, guide=guide)
+    torch.testing.assert_close(sparse, full, rtol=0, atol=1e-6)
+    assert torch.equal(sparse > 0, full > 0) and (full > 0).any()
+    # only a large dilation (θ_cand near 1: a single candidate parent) reaches every voxel as well
+    one = torch.zeros_like(guide.probability)
+    one[:, 0, 0, 0] = 1.0
+    branch.candidate_threshold = 1.0
+    far_reach = branch.propose(0, batch["feats"], batch["views"], GRID, guide=OccupancyGuide(one >= 0.5, guide.grid, one))
+    torch.testing.assert_close(far_reach, full, rtol=0, atol=1e-6)
+    # no guide (the first level of the branch-only path): every voxel
+    torch.testing.assert_close(branch.propose(0, batch["feats"], batch["views"], GRID), full, rtol=0, atol=1e-6)
+    with pytest.raises(ValueError, match="guide.probability|OccupancyGuide.probability"):
+        branch.propose(0, batch["feats"], batch["views"], GRID, guide=OccupancyGuide(guide.occupied, guide.grid))
+    with pytest.raises(ValueError, match="samples like feats"):
+        half = OccupancyGuide(guide.occupied[:1], guide.grid, guide.probability[:1])
+        branch.propose(0, batch["feats"], batch["views"], GRID, guide=half)
+
+
+def test_forward_passes_the_guide_to_the_proposal():
+    batch, guide = toy_batch(), _guide()
+    branch = _calibrated_branch("tiny", levels=2, level_ids=(1, 2), candidates="coarse", candidate_threshold=0.3,
+                                candidate_dilation=0)
+    out = branch(1, batch["feats"], batch["views"], GRID, guide, None)
+    mask = loop_candidate_mask(guide.probability, GRID.shape, 0.3, 0)
+    assert (out.occupancy[~mask] == 0).all() and (out.occupancy[mask] > 0).any()
+
+
+# ------------------------------------------------------------------------------ "all" is unchanged
+@pytest.mark.parametrize("calibrated", [True, False])
+@pytest.mark.parametrize("field,chunk", [("tiny", 65536), ("resnet", 97)])
+def test_all_is_the_pre_change_propose_bit_for_bit(calibrated, field, chunk):
+    batch = toy_batch(4)
+    torch.manual_seed(0)
+    branch = small_branch("uniform", field=field, proposal_chunk=chunk, calibrate=calibrated).eval()
+    if calibrated:
+        branch.occ_fraction[1] = torch.tensor([0.07, 0.45])
+        assert _old_prior_shift(branch, 1) != 0.0
+    new = branch.propose(1, batch["feats"], batch["views"], GRID)
+    old = pre_change_propose(branch, 1, batch["feats"], batch["views"], GRID)
+    assert torch.equal(new, old) and (new > 0).any()
+    if calibrated:  # fractions not known yet (NaN): no shift, the plain occupancy, as before
+        branch.occ_fraction.fill_(float("nan"))
+        assert torch.equal(branch.propose(1, batch["feats"], batch["views"], GRID),
+                           pre_change_propose(branch, 1, batch["feats"], batch["views"], GRID))
+
+
+def test_prior_shift_is_a_tensor_with_the_old_value():
+    branch = small_branch("uniform")
+    for fr in ([0.06, 0.5], [0.3, 0.3], [0.0, 1.0], [float("nan"), 0.5], [0.2, float("inf")]):
+        branch.occ_fraction[0] = torch.tensor(fr)
+        shift = branch.prior_shift(0)
+        assert isinstance(shift, torch.Tensor) and shift.ndim == 0
+        assert float(shift) == _old_prior_shift(branch, 0)
+    density = torch.tensor([0.0, 0.01, 0.3, 2.0, 40.0])
+    for shift in (0.0, -2.5, 1.25):
+        assert torch.equal(calibrated_occupancy(density, 0.8, torch.tensor(shift, dtype=torch.float64)),
+                           _old_calibrated_occupancy(density, 0.8, shift))
+    assert torch.equal(calibrated_occupancy(density, 0.8, None), density_to_occupancy(density, 0.8))
+    with pytest.raises(ValueError, match="shift"):
+        calibrated_occupancy(density, 0.8, torch.zeros(2))
+    off = small_branch("uniform", calibrate=False)
+    assert float(off.prior_shift(0)) == 0.0
+
+
+def test_track_fractions_matches_the_old_update():
+    g = torch.Generator().manual_seed(0)
+    branch = small_branch("uniform").train()
+    ref = branch.occ_fraction.clone()
+    for step in range(4):
+        labels = torch.randint(0, 6, (2, *GRID.shape), generator=g)
+        labels[torch.rand(2, *GRID.shape, generator=g) < 0.1] = 255
+        target = (torch.rand(40, generator=g) < 0.5).float()
+        branch._track_fractions(1, labels, target)
+        ref = _old_track_fractions(ref, 1, labels, target)
+        assert torch.equal(torch.nan_to_num(branch.occ_fraction, 7.0), torch.nan_to_num(ref, 7.0))
+    # nothing known (all ignore / no BCE sample): unchanged
+    before = branch.occ_fraction.clone()
+    branch._track_fractions(1, torch.full((1, *GRID.shape), 255), torch.ones(3))
+    branch._track_fractions(1, labels, torch.zeros(0))
+    assert torch.equal(torch.nan_to_num(branch.occ_fraction, 7.0), torch.nan_to_num(before, 7.0))
+
+
+class _HostReads:
+    """Counts Tensor -> Python reads (item, bool, int, float, index, tolist) while active."""
+
+    NAMES = ("item", "__bool__", "__int__", "__float__", "__index__", "tolist")
+
+    def __enter__(self):
+        self.count, self.saved = 0, {}
+        for name in self.NAMES:
+            orig = getattr(torch.Tensor, name)
+            self.saved[name] = orig
+
+            def counted(t, *a, _orig=orig, **k):
+                self.count += 1
+                return _orig(t, *a, **k)
+
+            setattr(torch.Tensor, name, counted)
+        return self
+
+    def __exit__(self, *exc):
+        for name, orig in self.saved.items():
+            setattr(torch.Tensor, name, orig)
+
+
+def test_calibration_and_stats_read_nothing_to_the_host():
+    branch = small_branch("uniform").train()
+    labels = torch.randint(0, 6, (2, *GRID.shape))
+    density = torch.rand(100)
+    with _HostReads() as reads:
+        branch._track_fractions(0, labels, torch.ones(8))
+        shift = branch.prior_shift(0)
+        calibrated_occupancy(density, 1.0, shift)
+        stats = ProposalStats(labels.bool().sum(), (labels > 2).sum(), 5, labels.numel())
+        bce = branch._select_voxels(labels, torch.Generator().manual_seed(0))
+    assert reads.count == 0
+    with _HostReads() as reads:  # the probe counts: reading a count converts (once)
+        assert stats.explicit == int(labels.bool().sum()) and stats.implicit == int((labels > 2).sum())
+    assert reads.count >= 2
+    vb, vi, target = bce
+    assert target.dtype == torch.float32 and target.shape == vi.shape
+    flat = labels.reshape(2, -1)[vb, vi]
+    assert torch.equal(target, ((flat >= 1) & (flat <= 254)).float())
+    with pytest.raises(ValueError, match="ProposalStats.explicit_count"):
+        ProposalStats(torch.tensor(1.5), 0, 0, 0)
