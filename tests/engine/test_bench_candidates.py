@@ -1,0 +1,62 @@
+"""benchmarks/bench_candidates.py on a tiny trained checkpoint (2 steps, NeRF on) and on the no-NeRF run."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from engine_data import finished_run_in
+
+SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_candidates.py"
+
+
+def _bench():
+    spec = importlib.util.spec_from_file_location("bench_candidates", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["bench_candidates"] = mod  # its dataclass resolves annotations through sys.modules
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_bench_candidates_all_and_coarse_on_a_trained_checkpoint(engine_data, finished_run, tmp_path, capsys):
+    run = finished_run_in(tmp_path / "run", engine_data, 2, "model.nerf.enabled=true", "model.nerf.sphere_unet=false")
+    ckpt = next((run / "checkpoints").glob("*.pt"))
+    no_nerf = next((finished_run / "checkpoints").glob("*.pt"))
+    out = tmp_path / "candidates.json"
+    bench = _bench()
+    assert bench.main(["--checkpoint", str(ckpt), str(no_nerf), "--data", str(engine_data), "--thresholds", "0.0",
+                       "1.0", "--dilation", "0", "--max-samples", "2", "--threads", "1", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    payload = json.loads(out.read_text())
+    nerf, plain = payload["checkpoints"]
+    modes = nerf["modes"]
+    assert [(m["mode"], m["threshold"], m["dilation"]) for m in modes] == [("all", None, None), ("coarse", 0.0, 0),
+                                                                            ("coarse", 1.0, 0)]
+    for m in modes:
+        assert m["num_samples"] == 2 and 0.0 <= m["iou"] <= 1.0 and m["miou"] is not None
+        assert m["propose_s_median"] > 0 and len(m["propose_s"]) == 2 and m["propose_points_median"] >= 0
+        assert [r["level"] for r in m["proposals"]] == [2, 3, 4]
+        assert all(r["implicit_only_per_sample"] >= 0 and 0 <= r["recall"] <= 1 for r in m["proposals"])
+        assert len(m["implicit_per_sample"]) == 4 and m["implicit_per_sample"][0] == 0
+    everything, strict = modes[1], modes[2]
+    assert modes[0]["propose_points_median"] > 0
+    # θ_cand = 0: every voxel is a candidate, the same field evaluations and the same result as all
+    assert everything["propose_points_median"] == modes[0]["propose_points_median"]
+    assert everything["iou"] == pytest.approx(modes[0]["iou"], abs=1e-3)
+    assert everything["propose_points_ratio"] == 1.0 and everything["delta_miou"] == pytest.approx(0.0, abs=1e-3)
+    # θ_cand = 1, no dilation: only children of coarse voxels with occupancy exactly 1 (none after 2 steps)
+    assert strict["propose_points_median"] < modes[0]["propose_points_median"]
+    assert [m["mode"] for m in plain["modes"]] == ["all"] and "propose_s_median" not in plain["modes"][0]
+    assert "coarse θ=0 d=0" in printed and "no NeRF branch" in printed and "implicit-only V2/V3/V4" in printed
+
+
+def test_bench_candidates_refuses_bad_arguments(tmp_path):
+    bench = _bench()
+    with pytest.raises(SystemExit, match="thresholds"):
+        bench.main(["--checkpoint", "x.pt", "--data", str(tmp_path), "--thresholds", "1.5"])
+    with pytest.raises(SystemExit, match="no such file"):
+        bench.main(["--checkpoint", str(tmp_path / "missing.pt"), "--data", str(tmp_path)])
