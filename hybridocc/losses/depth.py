@@ -19,7 +19,8 @@ def silog_loss(pred: Tensor, target: Tensor, valid: Tensor | None = None, lam: f
     the paper's level weights α_l and β balance it against the other terms as written; BTS/AdaBins use
     scale = 10, which only rescales it. The argument of the sqrt is floored at 1e-12 (finite gradient
     at a perfect, or perfectly scaled with lam = 1, prediction). Returns 0 with grad_fn when no pixel
-    is valid. Scalar float32.
+    is valid. Scalar float32. No host sync: invalid pixels are masked (not removed) and the means divide
+    by the clamped count, so the empty case needs no branch.
     """
     if pred.shape != target.shape:
         raise ValueError(f"silog_loss: pred shape {tuple(pred.shape)} != target shape {tuple(target.shape)}")
@@ -30,8 +31,13 @@ def silog_loss(pred: Tensor, target: Tensor, valid: Tensor | None = None, lam: f
         if valid.shape != target.shape:
             raise ValueError(f"silog_loss: valid shape {tuple(valid.shape)} != target shape {tuple(target.shape)}")
         keep = keep & valid.to(torch.bool)
-    if not bool(keep.any()):
-        return pred.sum() * 0.0
-    d = torch.log(pred[keep].float().clamp_min(min_depth)) - torch.log(target[keep].float())
-    var = d.square().mean() - lam * d.mean().square()
-    return torch.sqrt(var.clamp_min(1e-12)) * scale
+    one = torch.ones((), dtype=torch.float32, device=pred.device)
+    p = torch.where(keep, pred.float(), one).clamp_min(min_depth)  # 1 at masked pixels: finite log, no NaN grad
+    t = torch.where(keep, target.float(), one)
+    d = torch.where(keep, torch.log(p) - torch.log(t), one.new_zeros(()))
+    count = keep.sum()
+    n = count.clamp_min(1).to(torch.float32)
+    mean = d.sum() / n
+    var = d.square().sum() / n - lam * mean.square()
+    loss = torch.sqrt(var.clamp_min(1e-12)) * scale
+    return torch.where(count > 0, loss, loss.new_zeros(()))

@@ -17,7 +17,9 @@ def multiscale_labels(voxels: Tensor, factor: int, num_classes: int | None = Non
       - else (all children ignore): ``ignore_index``.
     This differs from SurroundOcc's scatter ("last write wins", anchors §1.10) by being deterministic.
     num_classes: C (labels must lie in [0, C) or equal ignore_index); inferred as max label + 1 if None.
-    factor 1 returns a copy.
+    factor 1 returns a copy. The label range is read back in one host read (min and max together, no
+    boolean-mask copy): this runs where the batch is made (``data.batch.collate``, on the loader's CPU
+    tensors), the boundary where labels are checked, not in the model's hot path.
     """
     if voxels.dim() != 4:
         raise ValueError(f"multiscale_labels: voxels must be (B, X, Y, Z), got shape {tuple(voxels.shape)}")
@@ -28,11 +30,10 @@ def multiscale_labels(voxels: Tensor, factor: int, num_classes: int | None = Non
     if f < 1 or x % f or y % f or z % f:
         raise ValueError(f"multiscale_labels: factor {factor} must be >= 1 and divide the grid {(x, y, z)}")
     v = voxels.long()
-    is_ignore = v == ignore_index
-    labels = v[~is_ignore]
-    if labels.numel() and int(labels.min()) < 0:
-        raise ValueError(f"multiscale_labels: negative label {int(labels.min())} in voxels")
-    top = int(labels.max()) + 1 if labels.numel() else 1
+    lo, hi = _label_range(v, ignore_index)
+    if lo < 0:
+        raise ValueError(f"multiscale_labels: negative label {lo} in voxels")
+    top = hi + 1 if hi >= 0 else 1
     c = max(int(num_classes) if num_classes is not None else top, 2)
     if top > c:
         raise ValueError(f"multiscale_labels: label {top - 1} >= num_classes {c} (and not ignore {ignore_index})")
@@ -48,6 +49,17 @@ def multiscale_labels(voxels: Tensor, factor: int, num_classes: int | None = Non
     fallback = torch.where(counts[:, 0] > 0, torch.zeros_like(majority), torch.full_like(majority, ignore_index))
     out = torch.where(semantic.sum(dim=1) > 0, majority, fallback)
     return out.reshape(b, x // f, y // f, z // f)  # (B·X'·Y'·Z',) -> (B, X', Y', Z')
+
+
+def _label_range(v: Tensor, ignore_index: int) -> tuple[int, int]:
+    """(min, max) over the labels != ignore_index of v (int64) in one host read; (0, -1) if there are none."""
+    if v.numel() == 0:
+        return 0, -1
+    ignored = v == ignore_index
+    big = torch.iinfo(torch.int64).max
+    lo, hi = torch.stack([torch.where(ignored, torch.full_like(v, big), v).amin(),
+                          torch.where(ignored, torch.full_like(v, -1), v).amax()]).tolist()
+    return (0, -1) if lo == big else (lo, hi)
 
 
 def level_weights(num_levels: int = 4, decay: float = 0.5) -> list[float]:

@@ -13,6 +13,17 @@ def per_sample_mean(fn: Callable[..., Tensor], sample: Tensor, batch_size: int, 
 
     Each sample weighs the same whatever its number of rows (query voxels, rays), so a batch of B is
     exactly the mean of B single-sample losses (what DDP's gradient averaging computes over B ranks).
+
+    B = 1 calls fn on the tensors as they are (every row belongs to sample 0: same values, and no boolean
+    mask, whose data-dependent size is a host sync on a GPU). For B > 1 this is the slow, obvious form;
+    the criterion's CE / scal terms use the batched ``*_per_sample`` losses instead.
     """
+    if int(batch_size) < 1:
+        raise ValueError(f"per_sample_mean: batch_size must be >= 1, got {batch_size}")
+    if sample.dim() != 1 or any(t.shape[:1] != sample.shape for t in tensors):
+        raise ValueError(f"per_sample_mean: sample (M,) and every tensor (M, ...) must share M, got sample "
+                         f"{tuple(sample.shape)} and {[tuple(t.shape) for t in tensors]}")
+    if batch_size == 1:
+        return fn(*tensors)
     values = [fn(*(t[sample == b] for t in tensors)) for b in range(batch_size)]
     return torch.stack(values).mean()

@@ -8,15 +8,18 @@ terms as ``<name>_<l+1>``. α_l = decay^(L - l). Targets come from the batch's l
 
 Every term is computed per sample and then averaged over the B samples of the batch, so each sample weighs
 the same whatever its number of query voxels or rays. This makes a 1-process batch of B exactly the mean of
-B single-sample losses, which is what DDP's gradient averaging computes over B ranks.
+B single-sample losses, which is what DDP's gradient averaging computes over B ranks. The per-sample values
+come from one batched computation per term (``losses.*_per_sample``: no Python loop over samples, no host
+sync); the terms are tensors, read by the trainer on log steps only.
 """
 
 from __future__ import annotations
 
+import torch
 from torch import Tensor
 
 from hybridocc.data.batch import OccBatch
-from hybridocc.losses import ce_loss, geo_scal_loss, level_weights, per_sample_mean, sem_scal_loss
+from hybridocc.losses import ce_loss_per_sample, geo_scal_loss_per_sample, level_weights, sem_scal_loss_per_sample
 from hybridocc.model.outputs import HybridOccOutput
 
 
@@ -27,6 +30,14 @@ class HybridOccCriterion:
         self.num_levels = num_levels
         self.beta, self.scal = beta_imp, scal
         self.class_weights, self.ignore_index = class_weights, ignore_index
+        self._weights_on: dict[torch.device, Tensor] = {}  # class_weights moved to each device once
+
+    def _weights(self, device: torch.device) -> Tensor | None:
+        if self.class_weights is None:
+            return None
+        if device not in self._weights_on:
+            self._weights_on[device] = self.class_weights.to(device)
+        return self._weights_on[device]
 
     def __call__(self, output: HybridOccOutput, batch: OccBatch) -> dict[str, Tensor]:
         if batch.voxels is None or batch.labels is None:
@@ -42,12 +53,12 @@ class HybridOccCriterion:
                 continue
             target = pred.queries.gather_dense(batch.labels[l])  # (M,) labels at the query voxels
             sample, b = pred.queries.batch, pred.queries.batch_size
-            weights = None if self.class_weights is None else self.class_weights.to(pred.logits.device)
-            loss = per_sample_mean(lambda x, t: ce_loss(x, t, self.ignore_index, weights), sample, b, pred.logits, target)
+            weights = self._weights(pred.logits.device)
+            loss = ce_loss_per_sample(pred.logits, target, sample, b, self.ignore_index, weights).mean()  # (B,) -> ()
             terms[f"ce_{l + 1}"] = loss.detach()
             if self.scal and pred.logits.shape[0] > 0:
-                sem = per_sample_mean(lambda x, t: sem_scal_loss(x, t, self.ignore_index), sample, b, pred.logits, target)
-                geo = per_sample_mean(lambda x, t: geo_scal_loss(x, t, self.ignore_index), sample, b, pred.logits, target)
+                sem = sem_scal_loss_per_sample(pred.logits, target, sample, b, self.ignore_index).mean()
+                geo = geo_scal_loss_per_sample(pred.logits, target, sample, b, self.ignore_index).mean()
                 terms[f"sem_scal_{l + 1}"], terms[f"geo_scal_{l + 1}"] = sem.detach(), geo.detach()
                 loss = loss + sem + geo
             l_exp = l_exp + self.alpha[l] * loss

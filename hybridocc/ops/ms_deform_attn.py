@@ -5,7 +5,10 @@ P points per level):
 
 - value (B, S, M, D): the L feature maps flattened row-major (index ``h * W_l + w``) and concatenated
   in level order.
-- spatial_shapes (L, 2) integer: ``(H_l, W_l)`` of each level.
+- spatial_shapes (L, 2) integer: ``(H_l, W_l)`` of each level, a Python sequence of pairs or a tensor.
+  The kernel needs them as Python ints (they set the split of ``value`` and the map sizes): a tensor is
+  read back once per call (a device -> host sync on a GPU), so hot paths pass the Python pairs (the caller
+  knows its feature maps' shapes; see ``hybridocc.model.transformer.attention.flatten_levels``).
 - sampling_locations (B, Q, M, L, P, 2): ``(x, y)`` normalised by ``(W_l, H_l)``; ``(0, 0)`` is the
   top-left corner of the map and ``(1, 1)`` the bottom-right one. Values outside ``[0, 1]`` are allowed.
 - attention_weights (B, Q, M, L, P): used as given (the caller applies the softmax).
@@ -35,8 +38,8 @@ CHUNK_BYTES = 256 * 1024 * 1024
 
 
 # ----------------------------------------------------------------------------- validation
-def _level_shapes(spatial_shapes: Tensor | Sequence[Sequence[int]]) -> list[tuple[int, int]]:
-    """spatial_shapes (L, 2) -> [(H_l, W_l), ...] as Python ints (one host sync)."""
+def level_shapes(spatial_shapes: Tensor | Sequence[Sequence[int]]) -> list[tuple[int, int]]:
+    """spatial_shapes (L, 2) -> [(H_l, W_l), ...] as Python ints (a tensor costs one host read)."""
     if isinstance(spatial_shapes, Tensor):
         if spatial_shapes.is_floating_point() or spatial_shapes.is_complex():
             raise ValueError(f"spatial_shapes: expected an integer tensor, got dtype {spatial_shapes.dtype}")
@@ -55,7 +58,7 @@ def _check_inputs(
     value: Tensor, spatial_shapes, sampling_locations: Tensor, attention_weights: Tensor
 ) -> tuple[list[tuple[int, int]], torch.dtype]:
     """Validate shapes; return the level shapes and the common floating dtype."""
-    shapes = _level_shapes(spatial_shapes)
+    shapes = level_shapes(spatial_shapes)
     if value.dim() != 4:
         raise ValueError(f"value: expected (B, S, M, D), got shape {tuple(value.shape)}")
     b, s, m, d = value.shape

@@ -58,7 +58,8 @@ class SparseVoxels:
 
     features (M, C) float; indices (M, 4) integer ``[batch, x, y, z]`` (stored as contiguous int32);
     spatial_shape (X, Y, Z); batch_size B. Sites must be unique and inside the grid; ``check=True``
-    verifies this (one sort of the flat keys, reused by the torch backend). Treat as immutable:
+    verifies this (one sort of the flat keys, reused by the torch backend; one host read). Callers whose
+    sites are valid by construction (``QuerySet.sparse_voxels``) pass ``check=False`` outside debug mode. Treat as immutable:
     derived tensors (rulebooks) are cached per instance and shared with :meth:`replace_features`.
     """
 
@@ -132,17 +133,19 @@ class SparseVoxels:
         return self._cache["sorted"]
 
     def _check_sites(self) -> None:
+        """Sites inside the grid and unique: one host read (per-axis min / max and a duplicate flag)."""
         if self.num_active == 0:
             return
-        lo = self.indices.amin(dim=0).tolist()
-        hi = self.indices.amax(dim=0).tolist()
         limits = (self.batch_size, *self.spatial_shape)
+        keys, _ = self.sorted_keys()  # keys of out-of-grid sites are meaningless, but then the range check fails first
+        dup = (keys[1:] == keys[:-1]).any().to(torch.int64).view(1)
+        summary = torch.cat([self.indices.amin(dim=0).long(), self.indices.amax(dim=0).long(), dup]).tolist()
+        lo, hi, has_dup = summary[:4], summary[4:8], summary[8]
         for axis, name in enumerate(("batch", "x", "y", "z")):
             if lo[axis] < 0 or hi[axis] >= limits[axis]:
                 raise ValueError(f"SparseVoxels.indices[:, {axis}] ({name}) spans [{lo[axis]}, {hi[axis]}], "
                                  f"expected within [0, {limits[axis] - 1}]")
-        keys, _ = self.sorted_keys()
-        if self.num_active > 1 and bool((keys[1:] == keys[:-1]).any()):
+        if has_dup:
             raise ValueError("SparseVoxels.indices: duplicate sites (each [batch, x, y, z] must appear once)")
 
     # ------------------------------------------------------------------ dense conversion

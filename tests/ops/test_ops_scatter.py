@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from hybridocc.ops import scatter_count, scatter_mean, scatter_sum
+from hybridocc.ops import debug, scatter_count, scatter_mean, scatter_sum
 
 
 def _loop_reference(src, index, size):
@@ -49,10 +49,14 @@ def test_mean_gradient_is_one_over_count():
 def test_empty_and_bad_inputs():
     assert scatter_sum(torch.zeros(0, 3), torch.zeros(0, dtype=torch.long), 5).shape == (5, 3)
     assert scatter_mean(torch.zeros(0, 3), torch.zeros(0, dtype=torch.long), 2).abs().sum() == 0
-    with pytest.raises(ValueError, match="within"):
-        scatter_sum(torch.ones(2, 1), torch.tensor([0, 3]), 3)
-    with pytest.raises(ValueError, match="within"):
-        scatter_mean(torch.ones(2, 1), torch.tensor([-1, 0]), 3)
+    with debug.checks():  # index values: checked with the debug checks on
+        with pytest.raises(ValueError, match="within"):
+            scatter_sum(torch.ones(2, 1), torch.tensor([0, 3]), 3)
+        with pytest.raises(ValueError, match="within"):
+            scatter_mean(torch.ones(2, 1), torch.tensor([-1, 0]), 3)
+    with debug.checks(False):  # off: torch's own index error, no host read of the values
+        with pytest.raises((IndexError, RuntimeError)):
+            scatter_sum(torch.ones(2, 1), torch.tensor([0, 3]), 3)
     with pytest.raises(ValueError, match="rows"):
         scatter_sum(torch.ones(2, 1), torch.tensor([0, 1, 2]), 3)
     with pytest.raises(ValueError, match="integer"):

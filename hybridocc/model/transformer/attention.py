@@ -4,16 +4,23 @@ Every query owns one reference point (its voxel centre), projected into every ca
 (batch, camera) the visible queries are re-batched with ONE padded gather, attend to that camera's
 feature map(s) with multi-scale deformable attention, and the results are averaged over the cameras that
 see the voxel. Invisible queries receive zeros (then the residual keeps them unchanged).
+
+The re-batching depends only on the level's queries and cameras, not on the layer: a level builds one
+:class:`RebatchPlan` (its one host read: the longest group) and every SCA layer of the level reuses it.
+Feature-map shapes travel as Python ``(h, w)`` pairs, so no layer reads a tensor back to the host.
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
 
 import torch
 
 from torch import Tensor, nn
 
 from hybridocc.geometry import CameraViews, project_points
-from hybridocc.ops import deform_attn_init_, ms_deform_attn, scatter_mean
+from hybridocc.ops import deform_attn_init_, level_shapes, ms_deform_attn, scatter_mean
 
 
 class MSDeformableAttention3D(nn.Module):
@@ -35,9 +42,11 @@ class MSDeformableAttention3D(nn.Module):
         nn.init.xavier_uniform_(self.value_proj.weight)
         nn.init.zeros_(self.value_proj.bias)
 
-    def forward(self, query: Tensor, reference: Tensor, value: Tensor, spatial_shapes: Tensor) -> Tensor:
+    def forward(self, query: Tensor, reference: Tensor, value: Tensor,
+                spatial_shapes: Sequence[tuple[int, int]] | Tensor) -> Tensor:
         """query (G, L, C); reference (G, L, 2) normalised (x, y); value (G, S, C) flattened levels;
-        spatial_shapes (num_levels, 2) -> (G, L, C)."""
+        spatial_shapes: num_levels pairs (h, w) (a (num_levels, 2) tensor is read back once) -> (G, L, C)."""
+        shapes = level_shapes(spatial_shapes)
         g, lq, _ = query.shape
         m, nl, p = self.num_heads, self.num_levels, self.num_points
         v = self.value_proj(value).view(g, value.shape[1], m, self.dim // m)  # (G, S, D) -> (G, S, M, D/M)
@@ -46,9 +55,13 @@ class MSDeformableAttention3D(nn.Module):
         logits = self.attention_weights(query).view(g, lq, m, nl * p)
         # the softmax in float32 also under bf16 autocast, the weights back in the projection's dtype
         weights = logits.softmax(-1, dtype=torch.promote_types(logits.dtype, torch.float32)).to(logits.dtype).view(g, lq, m, nl, p)
-        normaliser = torch.stack([spatial_shapes[:, 1], spatial_shapes[:, 0]], -1).to(offsets.dtype)
-        locations = reference[:, :, None, None, None, :] + offsets / normaliser[None, None, None, :, None, :]
-        return ms_deform_attn(v, spatial_shapes, locations, weights, chunk_size=self.chunk_size)
+        if len(shapes) != nl:
+            raise ValueError(f"MSDeformableAttention3D: built for {nl} feature levels, spatial_shapes has {len(shapes)}")
+        # offsets in pixels of level l -> normalised: x / W_l, y / H_l (Python divisors: no shape tensor)
+        scaled = torch.stack([torch.stack([offsets[:, :, :, l, :, 0] / w, offsets[:, :, :, l, :, 1] / h], -1)
+                              for l, (h, w) in enumerate(shapes)], 3)  # L x (G, Lq, M, P, 2) -> (G, Lq, M, L, P, 2)
+        locations = reference[:, :, None, None, None, :] + scaled
+        return ms_deform_attn(v, shapes, locations, weights, chunk_size=self.chunk_size)
 
 
 def rebatch_visible(query_batch: Tensor, visible: Tensor, num_groups_per_batch: int, batch_size: int):
@@ -57,6 +70,7 @@ def rebatch_visible(query_batch: Tensor, visible: Tensor, num_groups_per_batch: 
     query_batch (M,) long; visible (M, N) bool. Returns
     pair_query (V,) long, pair_cam (V,), group (V,) = b*N + n, slot (V,) position in its group,
     padded (G=B*N, L_max) long query rows (0 where padding), pad_mask (G, L_max) bool (True = real).
+    Host syncs: the ``nonzero`` of ``visible`` and the read of L_max (the padded width), one each.
     """
     n = num_groups_per_batch
     q_idx, cam = visible.nonzero(as_tuple=True)
@@ -75,6 +89,38 @@ def rebatch_visible(query_batch: Tensor, visible: Tensor, num_groups_per_batch: 
     return q_idx, cam, group, slot, padded, pad_mask
 
 
+@dataclass
+class RebatchPlan:
+    """The (batch, camera) re-batching of one level's M queries, shared by all SCA layers of the level.
+
+    q_idx, cam, group, slot (V,) long: the V visible (query, camera) pairs, their group b*N + n and
+    position in it; padded (G, L) long query rows and pad_mask (G, L) bool (True = real), G = B*N;
+    ref (G, L, 2): each pair's reference point in its camera (0 at padding); num_queries M.
+    """
+
+    q_idx: Tensor
+    cam: Tensor
+    group: Tensor
+    slot: Tensor
+    padded: Tensor
+    pad_mask: Tensor
+    ref: Tensor
+    num_queries: int
+
+    @classmethod
+    def build(cls, query_batch: Tensor, ref_uv: Tensor, visible: Tensor, num_cams: int, batch_size: int) -> "RebatchPlan":
+        """query_batch (M,); ref_uv (M, N, 2) normalised; visible (M, N) bool -> the plan (see rebatch_visible)."""
+        if visible.dim() != 2 or visible.shape[1] != num_cams or query_batch.shape != visible.shape[:1]:
+            raise ValueError(f"RebatchPlan: visible must be (M, {num_cams}) with query_batch (M,), got "
+                             f"{tuple(visible.shape)} and {tuple(query_batch.shape)}")
+        if ref_uv.shape != (*visible.shape, 2):
+            raise ValueError(f"RebatchPlan: ref_uv must be {(*visible.shape, 2)}, got {tuple(ref_uv.shape)}")
+        q_idx, cam, group, slot, padded, pad_mask = rebatch_visible(query_batch, visible, num_cams, batch_size)
+        ref = ref_uv.new_zeros(padded.shape + (2,))  # (G, L, 2)
+        ref[group, slot] = ref_uv[q_idx, cam]
+        return cls(q_idx, cam, group, slot, padded, pad_mask, ref, int(visible.shape[0]))
+
+
 class SpatialCrossAttention(nn.Module):
     """SCA: camera-visibility re-batching + deformable attention + camera averaging + out-proj + residual."""
 
@@ -87,21 +133,29 @@ class SpatialCrossAttention(nn.Module):
         nn.init.xavier_uniform_(self.output_proj.weight)
         nn.init.zeros_(self.output_proj.bias)
 
-    def forward(self, query: Tensor, query_batch: Tensor, ref_uv: Tensor, visible: Tensor,
-                value: Tensor, spatial_shapes: Tensor, batch_size: int) -> Tensor:
+    def forward(self, query: Tensor, query_batch: Tensor, ref_uv: Tensor | None, visible: Tensor | None,
+                value: Tensor, spatial_shapes: Sequence[tuple[int, int]] | Tensor, batch_size: int,
+                plan: RebatchPlan | None = None) -> Tensor:
         """query (M, C); query_batch (M,); ref_uv (M, N, 2) normalised; visible (M, N) bool;
-        value (B, N, S, C) per-camera flattened features; spatial_shapes (levels, 2) -> (M, C)."""
+        value (B, N, S, C) per-camera flattened features; spatial_shapes: (h, w) per level -> (M, C).
+
+        plan: the level's RebatchPlan (then ref_uv / visible are not read); built here when None.
+        No branch on the data: a query no camera sees gets zeros, also when none is seen at all."""
         m, c = query.shape
         n = value.shape[1]
+        if plan is None:
+            if ref_uv is None or visible is None:
+                raise ValueError("SpatialCrossAttention: pass ref_uv and visible, or a RebatchPlan")
+            plan = RebatchPlan.build(query_batch, ref_uv, visible, n, batch_size)
+        if plan.num_queries != m or plan.padded.shape[0] != batch_size * n:
+            raise ValueError(f"SpatialCrossAttention: the plan is for {plan.num_queries} queries and "
+                             f"{plan.padded.shape[0]} (batch, camera) groups, got {m} queries and {batch_size * n}")
         out = query.new_zeros(m, c)
-        if m > 0 and bool(visible.any()):
-            q_idx, cam, group, slot, padded, pad_mask = rebatch_visible(query_batch, visible, n, batch_size)
-            q_in = query[padded] * pad_mask.unsqueeze(-1)  # (G, L, C)
-            ref = ref_uv.new_zeros(padded.shape + (2,))
-            ref[group, slot] = ref_uv[q_idx, cam]
-            attn = self.deform(q_in, ref, value.reshape(batch_size * n, *value.shape[2:]), spatial_shapes)  # (B, N, S, C) -> (B·N, S, C)
+        if m > 0:
+            q_in = query[plan.padded] * plan.pad_mask.unsqueeze(-1)  # (M, C) -> (G, L, C), 0 at padding
+            attn = self.deform(q_in, plan.ref, value.reshape(batch_size * n, *value.shape[2:]), spatial_shapes)  # (B, N, S, C) -> (B·N, S, C)
             # mean over the cameras that see each query (its visible pairs); unseen queries stay 0
-            out = scatter_mean(attn[group, slot].to(out.dtype), q_idx, m)
+            out = scatter_mean(attn[plan.group, plan.slot].to(out.dtype), plan.q_idx, m)
         return self.dropout(self.output_proj(out)) + query
 
 
@@ -116,9 +170,9 @@ def project_queries(centers: Tensor, query_batch: Tensor, views: CameraViews):
     return uv[:, :, 0].to(centers.dtype), visible[:, :, 0]
 
 
-def flatten_levels(feats: list[Tensor]) -> tuple[Tensor, Tensor]:
-    """feats: list of (B, N, C, H_l, W_l) -> (value (B, N, S, C), spatial_shapes (L, 2) long)."""
-    shapes = torch.tensor([f.shape[-2:] for f in feats], dtype=torch.long, device=feats[0].device)
+def flatten_levels(feats: list[Tensor]) -> tuple[Tensor, tuple[tuple[int, int], ...]]:
+    """feats: list of (B, N, C, H_l, W_l) -> (value (B, N, S, C), spatial_shapes: L Python pairs (H_l, W_l))."""
+    shapes = tuple((int(f.shape[-2]), int(f.shape[-1])) for f in feats)
     value = torch.cat([f.flatten(3).transpose(2, 3) for f in feats], dim=2)  # (B, N, C, H_l·W_l) -> (B, N, H_l·W_l, C) -> (B, N, S, C)
     return value, shapes
 

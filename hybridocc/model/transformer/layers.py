@@ -5,9 +5,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from hybridocc.model.transformer.attention import FFN, SpatialCrossAttention
+from hybridocc.model.transformer.attention import FFN, RebatchPlan, SpatialCrossAttention
 from hybridocc.model.transformer.queries import QuerySet
-from hybridocc.ops.sparse_conv import SparseVoxels, SubMConv3d
+from hybridocc.ops.sparse_conv import SubMConv3d
 
 
 def group_norm_groups(channels: int, preferred: int = 16) -> int:
@@ -40,7 +40,10 @@ class DenseConvBlock(nn.Module):
 
 
 class SparseConvBlock(nn.Module):
-    """2 x [submanifold SubMConv3d 3x3x3 -> LayerNorm -> ReLU] with a residual, over the selected voxels only."""
+    """2 x [submanifold SubMConv3d 3x3x3 -> LayerNorm -> ReLU] with a residual, over the selected voxels only.
+
+    The sites and the rulebook come from ``qs.sparse_voxels`` (cached on the QuerySet): built by the first
+    block of a level, reused by both convs of every block of that level."""
 
     def __init__(self, dim: int, backend: str = "auto"):
         super().__init__()
@@ -51,9 +54,8 @@ class SparseConvBlock(nn.Module):
     def forward(self, x: Tensor, qs: QuerySet) -> Tensor:
         if x.shape[0] == 0:
             return x
-        idx = torch.cat([qs.batch.unsqueeze(1), qs.index], 1).int()
-        sv = SparseVoxels(x, idx, qs.grid.shape, qs.batch_size)
-        out = self.conv1(sv)  # the rulebook is built once and shared through replace_features
+        sv = qs.sparse_voxels(x)
+        out = self.conv1(sv)  # the rulebook is cached on qs and shared through replace_features
         h = torch.relu(self.norm1(out.features))
         h = torch.relu(self.norm2(self.conv2(out.replace_features(h)).features))
         return x + h
@@ -78,9 +80,11 @@ class VoxelEncoderLayer(nn.Module):
         else:
             raise ValueError(f"VoxelEncoderLayer: conv must be 'dense', 'sparse' or None, got {conv!r}")
 
-    def forward(self, query: Tensor, qs: QuerySet, ref_uv: Tensor, visible: Tensor, value: Tensor,
-                spatial_shapes: Tensor) -> Tensor:
-        q = self.cross_attn(query, qs.batch, ref_uv, visible, value, spatial_shapes, qs.batch_size)
+    def forward(self, query: Tensor, qs: QuerySet, plan: RebatchPlan, value: Tensor,
+                spatial_shapes: tuple[tuple[int, int], ...]) -> Tensor:
+        """query (M, C) of ``qs``; plan: the level's camera re-batching; value (B, N, S, C); spatial_shapes
+        (h, w) per feature level -> (M, C)."""
+        q = self.cross_attn(query, qs.batch, None, None, value, spatial_shapes, qs.batch_size, plan=plan)
         q = self.norm2(self.ffn(self.norm1(q)))
         if self.conv is not None:
             q = self.conv(q, qs)

@@ -7,7 +7,7 @@ from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
 from hybridocc.geometry import CameraViews, VoxelGrid
-from hybridocc.model.transformer.attention import flatten_levels, project_queries
+from hybridocc.model.transformer.attention import RebatchPlan, flatten_levels, project_queries
 from hybridocc.model.transformer.layers import VoxelEncoderLayer
 from hybridocc.model.transformer.queries import QuerySet
 
@@ -56,8 +56,8 @@ class TransformerLevel(nn.Module):
         self.checkpoint = False
         """Activation checkpointing of each SCA layer in training (``model.transformer.checkpoint``)."""
 
-    def value(self, feats: Tensor) -> tuple[Tensor, Tensor]:
-        """feats (B, N, C_in, h, w) -> value (B, N, h*w, dim) with camera embeddings, spatial_shapes (1, 2)."""
+    def value(self, feats: Tensor) -> tuple[Tensor, tuple[tuple[int, int], ...]]:
+        """feats (B, N, C_in, h, w) -> value (B, N, h*w, dim) with camera embeddings, spatial_shapes ((h, w),)."""
         b, n = feats.shape[:2]
         x = self.transfer(feats.flatten(0, 1)).unflatten(0, (b, n))  # (B, N, C, h, w) -> (B·N, ...) -> (B, N, D, h, w)
         value, shapes = flatten_levels([x])
@@ -86,12 +86,16 @@ class TransformerLevel(nn.Module):
             return empty, (self.head(empty) if self.head is not None else None)
         value, shapes = self.value(feats)
         ref_uv, visible = project_queries(qs.centers(), qs.batch, views)
+        # the camera re-batching is the same for every layer: built once per level (its host syncs included)
+        plan = RebatchPlan.build(qs.batch, ref_uv, visible, feats.shape[1], qs.batch_size)
         ckpt = self.checkpoint and self.training and torch.is_grad_enabled()
         for layer in self.layers:
             if ckpt:  # keep only the layer's input; recompute in backward (same dropout masks: RNG preserved)
-                query = checkpoint(layer, query, qs, ref_uv, visible, value, shapes, use_reentrant=False)
+                query = checkpoint(layer, query, qs, plan, value, shapes, use_reentrant=False)
             else:
-                query = layer(query, qs, ref_uv, visible, value, shapes)
+                query = layer(query, qs, plan, value, shapes)
+        if not torch.is_grad_enabled():  # no backward will recompute a layer: free the cached rulebooks now
+            qs.clear_cache()
         if self.head is None:
             return query, None
         out = query if skip is None else query + skip

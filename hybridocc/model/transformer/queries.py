@@ -2,25 +2,30 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
 
 from hybridocc.geometry import VoxelGrid
+from hybridocc.ops.debug import checks_enabled
+from hybridocc.ops.sparse_conv import SparseVoxels
 
 
 @dataclass
 class QuerySet:
     """M selected voxels of one level over a batch, sorted by (batch, flat index).
 
-    batch (M,) long; index (M, 3) long [x, y, z] in ``grid``; batch_size B.
+    batch (M,) long; index (M, 3) long [x, y, z] in ``grid``; batch_size B. Treat as immutable: what is
+    derived from the voxels alone (the sparse-conv sites and rulebooks, :meth:`sparse_voxels`) is cached on
+    the set and shared by every layer of its level.
     """
 
     batch: Tensor
     index: Tensor
     grid: VoxelGrid
     batch_size: int
+    _cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def size(self) -> int:
@@ -77,6 +82,25 @@ class QuerySet:
         )
         return table
 
+    def sparse_voxels(self, features: Tensor) -> SparseVoxels:
+        """features (M, C) at this set's voxels -> SparseVoxels over ``grid``, indices [b, x, y, z].
+
+        The int32 indices and every rulebook a sparse conv derives from them are cached on this set, so
+        the convs of all layers of a level build them once. The sites are valid by construction (unique,
+        inside the grid); they are re-checked only with the debug checks on (``hybridocc.ops.debug``)."""
+        if features.dim() != 2 or features.shape[0] != self.size:
+            raise ValueError(f"QuerySet.sparse_voxels: features must be ({self.size}, C), got {tuple(features.shape)}")
+        cache = self._cache.setdefault("sparse_voxels", {})
+        if "indices" not in cache:
+            cache["indices"] = torch.cat([self.batch.unsqueeze(1), self.index], 1).to(torch.int32).contiguous()  # (M, 4)
+            cache["derived"] = {}
+        return SparseVoxels(features, cache["indices"], self.grid.shape, self.batch_size, check=checks_enabled(),
+                            _cache=cache["derived"])
+
+    def clear_cache(self) -> None:
+        """Drop the cached sites / rulebooks (a level does so after its forward when no graph needs them)."""
+        self._cache.clear()
+
     def parents_in(self, coarse: "QuerySet") -> Tensor:
         """(M,) long: row in ``coarse`` of each query's parent voxel (factor 2), -1 if the parent is unselected."""
         if self.size == 0:
@@ -97,6 +121,10 @@ def cap_mask(mask: Tensor, score: Tensor, max_count: int) -> Tensor:
     """Keep at most ``max_count`` True voxels per batch element, the highest ``score`` first.
 
     mask (B, X, Y, Z) bool, score (B, X, Y, Z) float. max_count <= 0 means no cap.
+
+    One host read (the largest count) decides whether the cap binds: it saves a top-k over the whole grid
+    when it does not, and costs no extra stall on a GPU because ``QuerySet.from_mask`` (a nonzero, which
+    syncs anyway) follows it.
     """
     if max_count <= 0:
         return mask
