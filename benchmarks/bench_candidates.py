@@ -38,47 +38,51 @@ MODES_DOC = "all = the paper (every voxel); coarse = children of coarse voxels >
 @dataclass
 class ProposeProbe:
     """Wraps ``model.branch.propose`` (wall time, field evaluations) and ``model.forward`` (per-sample
-    bookkeeping) of one loaded model. Per forward: seconds in propose and field points, divided by the
-    batch size, appended to ``seconds`` / ``points``; the level's |O_imp| to ``implicit``."""
+    bookkeeping) of one loaded model. Per forward: seconds in propose and field points (all levels, and per
+    NeRF level in ``level_points``), divided by the batch size, appended to ``seconds`` / ``points``; the
+    levels' |O_imp| to ``implicit``."""
 
     model: Any
     seconds: list[float] = field(default_factory=list)
     points: list[float] = field(default_factory=list)
+    level_points: list[list[float]] = field(default_factory=list)
     implicit: list[list[int]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         branch, model = self.model.branch, self.model
         cuda = next(model.parameters()).is_cuda
-        state = {"s": 0.0, "p": 0, "inside": False}
+        levels = len(branch.level_ids)
+        state = {"s": 0.0, "p": [0] * levels, "level": None}
         propose, evaluate, forward = branch.propose, branch._evaluate, model.forward
 
         def sync():
             if cuda:
                 torch.cuda.synchronize()
 
-        def timed_propose(*a, **k):
+        def timed_propose(level_idx, *a, **k):
             sync()
             t0 = time.perf_counter()
-            state["inside"] = True
+            state["level"] = int(level_idx)
             try:
-                out = propose(*a, **k)
+                out = propose(level_idx, *a, **k)
                 sync()
             finally:
-                state["inside"] = False
+                state["level"] = None
             state["s"] += time.perf_counter() - t0
             return out
 
         def counted_evaluate(fld, sphere, camera, points):
-            if state["inside"]:
-                state["p"] += int(points.reshape(-1, 3).shape[0])
+            if state["level"] is not None:  # inside propose (not the training / diagnostic rays)
+                state["p"][state["level"]] += int(points.reshape(-1, 3).shape[0])
             return evaluate(fld, sphere, camera, points)
 
         def tracked_forward(batch, *a, **k):
-            state["s"], state["p"] = 0.0, 0
+            state["s"], state["p"] = 0.0, [0] * levels
             out = forward(batch, *a, **k)
             b = max(int(batch.batch_size), 1)
             self.seconds.append(state["s"] / b)
-            self.points.append(state["p"] / b)
+            self.points.append(sum(state["p"]) / b)
+            self.level_points.append([p / b for p in state["p"]])
             self.implicit.append([0 if lv.stats is None else lv.stats.implicit for lv in out.levels])
             return out
 
@@ -117,6 +121,8 @@ def evaluate_mode(checkpoint: str, data: str, split: str, overrides: list[str], 
         levels = len(probe.implicit[0]) if probe.implicit else 0
         out.update({
             "propose_s_median": _median(probe.seconds), "propose_points_median": _median(probe.points),
+            "propose_points_per_level": {f"V{lid + 1}": _median([p[i] for p in probe.level_points])
+                                         for i, lid in enumerate(model.branch.level_ids)},
             "propose_s": probe.seconds,
             "implicit_per_sample": [statistics.fmean(s[l] for s in probe.implicit) for l in range(levels)],
         })
@@ -171,15 +177,16 @@ def format_table(result: dict[str, Any]) -> list[str]:
         return lines
     levels = [f"V{r['level']}" for r in base["proposals"]]
     lines.append(f"  {'mode':<22} {'SC IoU':>7} {'mIoU':>7} {'propose ms':>11} {'x all':>6} {'field pts':>10} "
-                 f" implicit-only {'/'.join(levels)}   recall {'/'.join(levels)}")
+                 f" implicit-only {'/'.join(levels)}   recall {'/'.join(levels)}   field pts {'/'.join(levels)}")
     for m in modes:
         name = "all" if m["mode"] == "all" else f"coarse θ={m['threshold']:g} d={m['dilation']}"
         t, p = m["propose_s_median"], m["propose_points_median"]
         ratio = 1.0 if m is base else m.get("propose_s_ratio")
         imp = "/".join(_fmt(r["implicit_only_per_sample"], ".0f") for r in m["proposals"])
         rec = "/".join(_fmt(None if r["recall"] is None else 100 * r["recall"], ".1f") for r in m["proposals"])
+        per = "/".join(_fmt(v, ".0f") for v in m["propose_points_per_level"].values())
         lines.append(f"  {name:<22} {_fmt(m['iou']):>7} {_fmt(m['miou']):>7} {_fmt(None if t is None else 1e3 * t, '.1f'):>11} "
-                     f"{_fmt(ratio, '.2f'):>6} {_fmt(p, '.0f'):>10}  {imp:>18}   {rec} %")
+                     f"{_fmt(ratio, '.2f'):>6} {_fmt(p, '.0f'):>10}  {imp:>18}   {rec} %   {per}")
     return lines
 
 

@@ -52,6 +52,8 @@ def test_bench_candidates_all_and_coarse_on_a_trained_checkpoint(engine_data, fi
     assert strict["propose_points_median"] < modes[0]["propose_points_median"]
     assert [m["mode"] for m in plain["modes"]] == ["all"] and "propose_s_median" not in plain["modes"][0]
     assert "coarse θ=0 d=0" in printed and "no NeRF branch" in printed and "implicit-only V2/V3/V4" in printed
+    assert set(modes[0]["propose_points_per_level"]) == {"V2", "V3", "V4"}
+    assert sum(modes[0]["propose_points_per_level"].values()) == pytest.approx(modes[0]["propose_points_median"], rel=0.5)
 
 
 def test_bench_candidates_refuses_bad_arguments(tmp_path):
