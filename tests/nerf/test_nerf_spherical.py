@@ -144,3 +144,48 @@ def test_bad_inputs():
     sph = SphericalFeatures.build(ramp_features(2, 2), rig(), IMAGE_HW)
     with pytest.raises(ValueError, match="points"):
         sph.lookup(torch.zeros(2, 3, 4, 3))
+
+
+def test_device_ranges_and_directions_match_the_per_camera_mapping():
+    """sphere_ranges / sphere_directions (all cameras at once, tensor ops) against SphericalMapping (one camera,
+    numpy), the reference: same ranges and cell directions to float64 rounding, nuScenes-sized input too."""
+    from hybridocc.model.nerf.spherical import sphere_directions, sphere_ranges
+
+    g = torch.Generator().manual_seed(0)
+    for image_hw in (IMAGE_HW, (928, 1600)):
+        h, w = image_hw
+        k = torch.eye(3, dtype=torch.float64).repeat(5, 1, 1)
+        k[:, 0, 0] = (0.5 + torch.rand(5, generator=g, dtype=torch.float64)) * w
+        k[:, 1, 1] = k[:, 0, 0] * (1 + 0.02 * torch.rand(5, generator=g, dtype=torch.float64))
+        k[:, 0, 2] = w / 2 + 10 * torch.randn(5, generator=g, dtype=torch.float64)
+        k[:, 1, 2] = h / 2 + 10 * torch.randn(5, generator=g, dtype=torch.float64)
+        h_range, v_range = sphere_ranges(k, image_hw, (8.0, 20.0))
+        dirs = sphere_directions(h_range, v_range, (7, 11))
+        for i in range(5):
+            m = SphericalMapping.from_intrinsics(k[i].numpy(), image_hw, (8.0, 20.0))
+            assert h_range[i].tolist() == pytest.approx(m.h_range, abs=1e-9)
+            assert v_range[i].tolist() == pytest.approx(m.v_range, abs=1e-9)
+            torch.testing.assert_close(dirs[i], m.grid_directions((7, 11), dtype=torch.float64), atol=1e-12, rtol=0)
+
+
+def test_build_reads_the_host_once():
+    """The map size is a shape (host), read together with the pinhole check: one read per build, no numpy."""
+    reads = []
+    originals = {name: getattr(torch.Tensor, name) for name in ("tolist", "item", "numpy", "cpu", "__float__")}
+
+    def counting(name):
+        def fn(self, *args, **kwargs):
+            reads.append(name)
+            return originals[name](self, *args, **kwargs)
+        return fn
+
+    sph = SphericalFeatures.build(ramp_features(2, 2), rig(), IMAGE_HW)  # warm the border-pixel constant
+    try:
+        for name in originals:
+            setattr(torch.Tensor, name, counting(name))
+        again = SphericalFeatures.build(ramp_features(2, 2), rig(), IMAGE_HW)
+    finally:
+        for name, fn in originals.items():
+            setattr(torch.Tensor, name, fn)
+    assert reads == ["tolist"]
+    assert torch.equal(again.maps, sph.maps)

@@ -5,10 +5,13 @@ onto an angular grid that covers the camera's field of view extended by ``margin
 horizontal) on each side, so 3D points just outside the image still land on the map. The image
 extent used for the field of view is the PADDED size: the feature map covers the padded image, and the
 padding rows/columns are part of what the features describe (zeros in, whatever the backbone made of
-them out). The angular grid is built with ``hybridocc.geometry.SphericalMapping`` (one per camera and
-batch element: augmentation changes intrinsics); its size is (round(h * sv), round(w * sh)) with sv, sh
-the ratios of the extended to the image field of view (maximum over the cameras, so one tensor holds
-every map) — the angular resolution then roughly matches the feature map's.
+them out). The angular grid follows ``hybridocc.geometry.SphericalMapping`` (one per camera and batch
+element: augmentation changes intrinsics), computed for all cameras at once with tensor ops on the
+features' device (no numpy round trip; ``SphericalMapping`` is the reference the tests compare with); its
+size is (round(h * sv), round(w * sh)) with sv, sh the ratios of the extended to the image field of view
+(maximum over the cameras, so one tensor holds every map) — the angular resolution then roughly matches
+the feature map's. The map size is a shape, so it comes back to the host: one read per build, which also
+carries the pinhole check of the intrinsics.
 
 Cells whose direction does not hit the image get zero features (the "no feature" value); a validity
 channel (1 inside the image, 0 outside) is appended so the field can tell "no feature" from a feature
@@ -26,38 +29,86 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from hybridocc.geometry import SphericalMapping, direction_angles
+from hybridocc.geometry import direction_angles
 
 MAX_SPHERE_SCALE = 32.0
 """Bound on (sphere cells) / (feature-map cells) per camera; nuScenes / KITTI cameras need about 2-3."""
 _OUTSIDE = -4.0  # normalised grid_sample coordinate far outside [-1, 1]: zero padding returns exactly 0
 
 
-@functools.lru_cache(maxsize=256)
-def _mapping(k: tuple[float, ...], image_hw: tuple[int, int], margin_deg: tuple[float, float]) -> SphericalMapping:
-    return SphericalMapping.from_intrinsics(np.asarray(k, dtype=np.float64).reshape(3, 3), image_hw, margin_deg)  # 9 -> (3, 3)
+_BORDER_SAMPLES = 64  # points per image edge whose directions bound the field of view (SphericalMapping's)
 
 
-@functools.lru_cache(maxsize=256)
-def _directions(mapping: SphericalMapping, sphere_hw: tuple[int, int]) -> Tensor:
-    return mapping.grid_directions(sphere_hw, dtype=torch.float64)
+@functools.lru_cache(maxsize=64)
+def _border_pixels(image_hw: tuple[int, int], device: torch.device) -> Tensor:
+    """(3, 4 * 64) float64 homogeneous pixels along the image border, as SphericalMapping.from_intrinsics
+    samples it (a constant: made once per size and device)."""
+    h, w = image_hw
+    n = _BORDER_SAMPLES
+    us = np.concatenate([np.linspace(0, w, n), np.full(n, w), np.linspace(w, 0, n), np.zeros(n)])
+    vs = np.concatenate([np.zeros(n), np.linspace(0, h, n), np.full(n, h), np.linspace(h, 0, n)])
+    return torch.from_numpy(np.stack([us, vs, np.ones_like(us)])).to(device)
+
+
+def pinhole_errors(cam2img: Tensor) -> Tensor:
+    """cam2img (..., 4, 4) -> (3,) float64 on its device: max |translation|, bottom-row error and third-row
+    error against [[K, 0], [0, 1]] with K's last row (0, 0, 1) (zeros when there is no matrix)."""
+    if cam2img.numel() == 0:
+        return torch.zeros(3, dtype=torch.float64, device=cam2img.device)
+    m = cam2img.detach()  # errors in the matrix's own dtype; the expected 0 / 1 entries without a host tensor
+    trans = m[..., :3, 3].abs().amax()
+    bottom = torch.maximum(m[..., 3, :3].abs().amax(), (m[..., 3, 3] - 1.0).abs().amax())
+    third = torch.maximum(m[..., 2, :2].abs().amax(), (m[..., 2, 2] - 1.0).abs().amax())
+    return torch.stack([trans, bottom, third]).to(torch.float64)
+
+
+def _raise_if_not_pinhole(errors: list[float], where: str) -> None:
+    trans, bottom, third = errors
+    if trans > 1e-3 or bottom > 1e-6 or third > 1e-6:
+        raise ValueError(
+            f"{where}: cam2img must be a pinhole intrinsic [[K, 0], [0, 1]] with K's last row (0, 0, 1) "
+            f"(max |translation| {trans:.3g}, bottom-row error {bottom:.3g}, third-row error {third:.3g})"
+        )
 
 
 def check_pinhole(cam2img: Tensor, where: str) -> None:
-    """cam2img (..., 4, 4) must be [[K, 0], [0, 1]]: rays start at the camera-frame origin."""
+    """cam2img (..., 4, 4) must be [[K, 0], [0, 1]]: rays start at the camera-frame origin (one host read)."""
     if cam2img.ndim < 2 or cam2img.shape[-2:] != (4, 4):
         raise ValueError(f"{where}: cam2img must be (..., 4, 4), got {tuple(cam2img.shape)}")
-    if cam2img.numel() == 0:
-        return
-    m = cam2img.detach()
-    trans = m[..., :3, 3].abs().max()
-    bottom = (m[..., 3, :] - m.new_tensor([0.0, 0.0, 0.0, 1.0])).abs().max()
-    third = (m[..., 2, :3] - m.new_tensor([0.0, 0.0, 1.0])).abs().max()
-    if float(trans) > 1e-3 or float(bottom) > 1e-6 or float(third) > 1e-6:
-        raise ValueError(
-            f"{where}: cam2img must be a pinhole intrinsic [[K, 0], [0, 1]] with K's last row (0, 0, 1) "
-            f"(max |translation| {float(trans):.3g}, bottom-row error {float(bottom):.3g}, third-row error {float(third):.3g})"
-        )
+    _raise_if_not_pinhole(pinhole_errors(cam2img).tolist(), where)
+
+
+def sphere_ranges(k: Tensor, image_hw: tuple[int, int], margin_deg: tuple[float, float]) -> tuple[Tensor, Tensor]:
+    """SphericalMapping.from_intrinsics for C cameras at once, on k's device.
+
+    k (C, 3, 3) float64 intrinsics -> h_range, v_range (C, 2) float64 degrees: the extremes of the border
+    directions, extended by margin_deg = (vertical, horizontal) on each side."""
+    pix = _border_pixels((int(image_hw[0]), int(image_hw[1])), k.device)  # (3, P)
+    k_inv, _ = torch.linalg.inv_ex(k)  # no error check (a sync); a pinhole K is always invertible
+    rays = (k_inv @ pix).transpose(1, 2)  # (C, 3, 3) @ (3, P) -> (C, 3, P) -> (C, P, 3)
+    hh, vv = direction_angles(rays)  # (C, P) each
+    mv, mh = margin_deg
+    h_range = torch.stack([hh.amin(1) - mh, hh.amax(1) + mh], 1)
+    v_range = torch.stack([vv.amin(1) - mv, vv.amax(1) + mv], 1)
+    return h_range, v_range
+
+
+def sphere_directions(h_range: Tensor, v_range: Tensor, sphere_hw: tuple[int, int]) -> Tensor:
+    """SphericalMapping.grid_directions for C cameras at once: ranges (C, 2) float64 -> unit camera-frame
+    directions of the sphere-grid cell centres (C, Hs, Ws, 3) float64, on the ranges' device."""
+    hs, ws = sphere_hw
+    dev = h_range.device
+    u = (torch.arange(ws, dtype=torch.float64, device=dev) + 0.5) / ws  # (Ws,)
+    w = (torch.arange(hs, dtype=torch.float64, device=dev) + 0.5) / hs  # (Hs,)
+    h = h_range[:, :1] + u * (h_range[:, 1:] - h_range[:, :1])  # (C, Ws)
+    v = v_range[:, :1] + w * (v_range[:, 1:] - v_range[:, :1])  # (C, Hs)
+    hh = torch.deg2rad(180.0 - h).unsqueeze(1)  # (C, 1, Ws): varies along the columns
+    vv = torch.deg2rad(v).unsqueeze(2)  # (C, Hs, 1): varies along the rows
+    # invert: atan2(z, x) = 180 - h, arccos(-y) = v  ->  y = -cos v, (x, z) = sin v (cos a, sin a)
+    s = torch.sin(vv)
+    shape = (h_range.shape[0], hs, ws)
+    return torch.stack([(s * torch.cos(hh)).expand(shape), (-torch.cos(vv)).expand(shape),
+                        (s * torch.sin(hh)).expand(shape)], dim=-1)
 
 
 @dataclass
@@ -88,23 +139,29 @@ class SphericalFeatures:
         b, n, c, h, w = feats.shape
         if cam2img.shape != (b, n, 4, 4):
             raise ValueError(f"SphericalFeatures: cam2img must be ({b}, {n}, 4, 4), got {tuple(cam2img.shape)}")
-        check_pinhole(cam2img, "SphericalFeatures")
+        if b * n == 0:
+            raise ValueError(f"SphericalFeatures: feats {tuple(feats.shape)} hold no camera")
         img_h, img_w = (int(v) for v in image_hw)
         if img_h < 1 or img_w < 1:
             raise ValueError(f"SphericalFeatures: bad image_hw {image_hw}")
         margin = (float(margin_deg[0]), float(margin_deg[1]))
-        k_all = cam2img[..., :3, :3].detach().to("cpu", torch.float64).reshape(b * n, 9).numpy()  # (B, N, 3, 3) -> (B·N, 9)
-        mappings = [_mapping(tuple(float(x) for x in row), (img_h, img_w), margin) for row in k_all]
+        device = feats.device
+        k = cam2img[..., :3, :3].detach().reshape(b * n, 3, 3).to(device, torch.float64)  # (B, N, 3, 3) -> (B·N, 3, 3)
+        h_rng, v_rng = sphere_ranges(k, (img_h, img_w), margin)  # (B·N, 2) each, float64
+        v_span, h_span = v_rng[:, 1] - v_rng[:, 0], h_rng[:, 1] - h_rng[:, 0]
+        sv_all, sh_all = v_span / (v_span - 2 * margin[0]), h_span / (h_span - 2 * margin[1])  # (B·N,)
+        # the build's one host read: the pinhole check and the grid scales (they set the map size)
+        trans, bottom, third, sv, sh = torch.cat([pinhole_errors(cam2img), sv_all.amax().view(1),
+                                                  sh_all.amax().view(1)]).tolist()
+        _raise_if_not_pinhole([trans, bottom, third], "SphericalFeatures")
         if sphere_hw is None:
-            sv = max((m.v_range[1] - m.v_range[0]) / (m.v_range[1] - m.v_range[0] - 2 * margin[0]) for m in mappings)
-            sh = max((m.h_range[1] - m.h_range[0]) / (m.h_range[1] - m.h_range[0] - 2 * margin[1]) for m in mappings)
             if sv * sh > MAX_SPHERE_SCALE:  # a K that does not fit the image would allocate without bound
-                fov = [(m.h_range[1] - m.h_range[0] - 2 * margin[1], m.v_range[1] - m.v_range[0] - 2 * margin[0])
-                       for m in mappings]
-                i = min(range(len(fov)), key=lambda j: fov[j][0] * fov[j][1])
+                fov_h, fov_v = (h_span - 2 * margin[1]).tolist(), (v_span - 2 * margin[0]).tolist()
+                i = min(range(len(fov_h)), key=lambda j: fov_h[j] * fov_v[j])
+                fx, fy = k[i, 0, 0].item(), k[i, 1, 1].item()
                 raise ValueError(
-                    f"SphericalFeatures: camera {i % n} of sample {i // n} sees only {fov[i][0]:.3g} x {fov[i][1]:.3g} "
-                    f"degrees (fx = {k_all[i][0]:.4g}, fy = {k_all[i][4]:.4g} for a {img_w}x{img_h} input): the "
+                    f"SphericalFeatures: camera {i % n} of sample {i // n} sees only {fov_h[i]:.3g} x {fov_v[i]:.3g} "
+                    f"degrees (fx = {fx:.4g}, fy = {fy:.4g} for a {img_w}x{img_h} input): the "
                     f"spherical grid would be {sv * sh:.0f} x the feature map (at most {MAX_SPHERE_SCALE}); "
                     "K is in the wrong units or does not belong to the image"
                 )
@@ -113,9 +170,8 @@ class SphericalFeatures:
         # Resample in float32 at least: a bf16/fp16 sampling grid would be off by a fraction of a pixel.
         if feats.dtype in (torch.float16, torch.bfloat16):
             feats = feats.float()
-        device, dtype = feats.device, feats.dtype
-        dirs = torch.stack([_directions(m, (hs, ws)) for m in mappings]).to(device)  # (BN, Hs, Ws, 3) f64
-        k = cam2img[..., :3, :3].reshape(b * n, 3, 3).to(device, torch.float64)  # (B, N, 3, 3) -> (B·N, 3, 3)
+        dtype = feats.dtype
+        dirs = sphere_directions(h_rng, v_rng, (hs, ws))  # (B·N, Hs, Ws, 3) f64
         pix = torch.einsum("cij,cyxj->cyxi", k, dirs)
         depth = pix[..., 2]
         ok = depth > 1e-9
@@ -128,8 +184,8 @@ class SphericalFeatures:
         sampled = F.grid_sample(feats.reshape(b * n, c, h, w), grid, mode="bilinear", padding_mode="zeros", align_corners=False)
         validity = valid.to(dtype).unsqueeze(1)  # (BN, 1, Hs, Ws)
         maps = torch.cat([sampled * validity, validity], dim=1).reshape(b, n, c + 1, hs, ws)  # (B·N, C+1, Hs, Ws) -> (B, N, C+1, Hs, Ws)
-        h_range = torch.tensor([m.h_range for m in mappings], dtype=torch.float32, device=device).reshape(b, n, 2)  # (B·N, 2) -> (B, N, 2)
-        v_range = torch.tensor([m.v_range for m in mappings], dtype=torch.float32, device=device).reshape(b, n, 2)  # (B·N, 2) -> (B, N, 2)
+        h_range = h_rng.to(torch.float32).reshape(b, n, 2)  # (B·N, 2) -> (B, N, 2)
+        v_range = v_rng.to(torch.float32).reshape(b, n, 2)  # (B·N, 2) -> (B, N, 2)
         return cls(maps=maps, h_range=h_range, v_range=v_range)
 
     # ------------------------------------------------------------------------- properties
