@@ -334,7 +334,12 @@ class Trainer:
         self.stop = StopFlag()
         self.bar = None
         self.t0, self.samples_seen, self.invocation_steps = time.time(), 0, 0
-        self._accum: dict = {}
+        self._accum: dict[str, torch.Tensor] = {}
+        """Loss terms of the current step, float64 device tensors (sum over micro-batches of term / accumulate)."""
+        self._nonfinite: torch.Tensor | None = None
+        """Non-finite micro-batch losses of the current step on this rank (0-d device tensor)."""
+        self._empty_lidar = 0
+        """Samples with an empty LiDAR sweep in the current step on this rank."""
 
     def _check_data(self, data_root: str | None) -> None:
         """The cheap subset of ``hybridocc check-data`` on the first ``train.check_samples`` training samples
@@ -409,8 +414,11 @@ class Trainer:
                         world_size=info.world_size, **({"skipped_corrupt": [str(p) for p, _ in bad]} if bad else {}))
 
     def _forward_backward(self, batch: OccBatch, sync: bool) -> None:
-        """One micro-batch: forward (bf16 autocast if asked), loss, backward of loss / accumulate unless the
-        loss is non-finite on some rank; the loss terms are accumulated for the step's log record."""
+        """One micro-batch: forward (bf16 autocast if asked), loss, backward of loss / accumulate; the loss
+        terms and a non-finite flag are accumulated as device tensors for the step (no host read here).
+
+        A non-finite loss is backpropagated like any other: its NaN / inf gradients are never applied, since
+        :meth:`train_step` sees the flag (summed over the ranks) and skips the step on every rank."""
         info, t = self.info, self.cfg.train
         ctx = self.ddp_model.no_sync() if (info.distributed and not sync) else _null()
         with ctx:
@@ -420,30 +428,55 @@ class Trainer:
             loss = terms["total"].float()
             if self.state.step in self.opts.inject_nonfinite:
                 loss = loss * float("nan")
-            # [finite on this rank, empty LiDAR sweeps in this batch], summed over the ranks
-            flags = torch.tensor([float(torch.isfinite(loss)), float(count_empty_lidar(batch.meta))], device=info.device)
-            all_reduce_sum(flags)
-            self.state.empty_lidar_samples += int(flags[1].item())
-            if flags[0].item() == info.world_size:
-                (loss / t.accumulate).backward()
-            else:
-                self._accum["nonfinite"] = 1.0
-        for k, v in terms.items():
-            self._accum[k] = self._accum.get(k, 0.0) + float(v.detach()) / t.accumulate
+            (loss / t.accumulate).backward()
+        bad = (~torch.isfinite(loss.detach())).to(torch.float32)
+        self._nonfinite = bad if self._nonfinite is None else self._nonfinite + bad
+        self._empty_lidar += count_empty_lidar(batch.meta)
+        for k, v in terms.items():  # float64 sums of v / accumulate: the values Python floats gave before
+            part = v.detach().double() / t.accumulate
+            self._accum[k] = part if k not in self._accum else self._accum[k] + part
         self.samples_seen += batch.batch_size * info.world_size
+
+    def _reset_step(self) -> None:
+        """Empty the per-step accumulators (loss terms, non-finite flag, empty-LiDAR count of this rank)."""
+        self._accum, self._nonfinite, self._empty_lidar = {}, None, 0
+
+    def _read_terms(self) -> dict[str, float]:
+        """The step's accumulated loss terms as Python floats (one host read)."""
+        if not self._accum:
+            return {}
+        return dict(zip(self._accum, torch.stack(list(self._accum.values())).tolist()))
 
     def train_step(self) -> float:
         """The optimizer step after ``train.accumulate`` micro-batches: scheduled lr, clipping, AdamW unless
-        the loss / gradient norm is non-finite (then skipped and counted); logs it. Returns the grad norm."""
-        t, st = self.cfg.train, self.state
+        the loss / gradient norm is non-finite (then skipped and counted); logs it. Returns the grad norm.
+
+        One host read per step: the gradient norm and the non-finite flag (and, on a log step, the loss
+        terms; with a progress bar, the total) come back together."""
+        t, st, info = self.cfg.train, self.state, self.info
         factor = lr_factor(st.step, self.total_steps, t.warmup_steps, t.warmup_ratio, t.min_lr_ratio)
         for g in self.optimizer.param_groups:
             g["lr"] = g["base_lr"] * factor
         params = [p for p in self.model.parameters() if p.grad is not None]
-        if "nonfinite" in self._accum:
-            gnorm = float("nan")
+        if params:
+            norm = torch.nn.utils.clip_grad_norm_(params, t.grad_clip if t.grad_clip > 0 else float("inf"))
         else:
-            gnorm = float(torch.nn.utils.clip_grad_norm_(params, t.grad_clip if t.grad_clip > 0 else float("inf")))
+            norm = torch.zeros((), device=info.device)
+        nonfinite = self._nonfinite if self._nonfinite is not None else torch.zeros((), device=info.device)
+        if info.distributed:  # [non-finite micro-batches, empty LiDAR sweeps], summed over the ranks
+            flags = torch.stack([nonfinite, torch.full((), float(self._empty_lidar), device=info.device)])
+            all_reduce_sum(flags)
+            nonfinite, empty = flags[0], flags[1]
+        will_log = (st.step + 1) % t.log_every == 0 or st.step + 1 == 1
+        reads = [norm.detach().double(), nonfinite.double()]
+        if info.distributed:
+            reads.append(empty.double())
+        keys = list(self._accum) if will_log else (["total"] if self.bar is not None and "total" in self._accum else [])
+        reads += [self._accum[k] for k in keys]
+        values = torch.stack(reads).tolist()  # the step's one host read
+        gnorm = values[0] if values[1] == 0 else float("nan")
+        st.empty_lidar_samples += int(values[2]) if info.distributed else self._empty_lidar
+        read = dict(zip(keys, values[3 if info.distributed else 2:]))
         if math.isfinite(gnorm):
             self.optimizer.step()
             st.consecutive_nonfinite = 0
@@ -455,12 +488,15 @@ class Trainer:
         self.invocation_steps += 1
         if self.bar is not None:
             self.bar.update(1)
-            self.bar.set_postfix(loss=f"{self._accum.get('total', float('nan')):.3f}", ep=st.epoch, skip=st.skipped_steps)
-        if st.step % t.log_every == 0 or st.step == 1 or not math.isfinite(gnorm):
+            self.bar.set_postfix(loss=f"{read.get('total', float('nan')):.3f}", ep=st.epoch, skip=st.skipped_steps)
+        if will_log or not math.isfinite(gnorm):
+            terms = read if will_log else self._read_terms()  # a non-finite step off the log schedule: read now
+            if values[1] != 0:
+                terms = {"nonfinite": 1.0, **terms}
             self.logger.log("train", st.step, epoch=st.epoch, lr=t.lr * factor, grad_norm=gnorm, skipped=st.skipped_steps,
                             empty_lidar=st.empty_lidar_samples,
-                            samples_per_s=self.samples_seen / max(time.time() - self.t0, 1e-9), **self._accum)
-        self._accum = {}
+                            samples_per_s=self.samples_seen / max(time.time() - self.t0, 1e-9), **terms)
+        self._reset_step()
         if st.consecutive_nonfinite >= t.max_nonfinite:
             raise NonFiniteError(
                 f"stopping: {st.consecutive_nonfinite} consecutive steps had a non-finite loss or gradient "
@@ -498,6 +534,8 @@ class Trainer:
         """SIGTERM / SIGINT (or the stop_after_steps testing aid) on any rank -> every rank stops."""
         opts = self.opts
         local = self.stop.requested or (opts.stop_after_steps and self.invocation_steps >= opts.stop_after_steps)
+        if not self.info.distributed:  # nothing to agree on: no tensor, no host read
+            return bool(local)
         want = torch.tensor([float(local)], device=self.info.device)
         all_reduce_sum(want)
         return want.item() > 0
@@ -515,7 +553,8 @@ class Trainer:
         if hasattr(self.train_set, "set_epoch"):
             self.train_set.set_epoch(st.epoch)
         self.sampler.set_start(st.batch_in_epoch * t.batch_size)
-        micro, self._accum = 0, {}
+        micro = 0
+        self._reset_step()
         self.optimizer.zero_grad(set_to_none=True)
         for batch in make_loader(self.train_set, self.sampler, t.batch_size, self.cfg.data.num_workers,
                                  t.seed * 1000 + st.epoch):
