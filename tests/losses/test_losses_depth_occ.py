@@ -63,3 +63,25 @@ def test_density_bce_is_finite_at_extremes():
     assert abs(grad[2].item()) < 1e-12  # p = 1 already
     # per-voxel losses: σ=0,y=1 -> -log(eps) ≈ 13.8; σ=0,y=0 -> 0; σ=1e4,y=1 -> 0; σ=1e4,y=0 -> 5000
     assert loss.item() == pytest.approx((-math.log(1e-6) + 0 + 0 + 5000) / 4, rel=1e-4)
+
+
+def _silog_on_kept(pred, target, keep, lam=0.85):
+    """Slow form: the SILog formula on the kept pixels only (boolean selection, then plain means)."""
+    d = torch.log(pred[keep].double().clamp_min(1e-3)) - torch.log(target[keep].double())
+    return math.sqrt(max(float(d.square().mean() - lam * d.mean().square()), 1e-12))
+
+
+def test_silog_masked_form_matches_the_selection_and_nan_outside_is_harmless():
+    g = torch.Generator().manual_seed(3)
+    gt = torch.rand(3, 50, generator=g) * 40
+    gt[gt < 8] = 0.0  # no LiDAR there
+    pred = (gt + torch.rand(3, 50, generator=g) * 5 + 0.1).requires_grad_(True)
+    valid = torch.rand(3, 50, generator=g) > 0.3
+    keep = (gt > 0) & valid
+    assert silog_loss(pred, gt, valid).item() == pytest.approx(_silog_on_kept(pred.detach(), gt, keep), rel=1e-5)
+    # garbage where nothing is supervised changes neither the loss nor the gradient of the kept pixels
+    wild = torch.where(keep, pred.detach(), torch.full_like(gt, float("nan"))).requires_grad_(True)
+    (g_wild,) = torch.autograd.grad(silog_loss(wild, gt, valid), wild)
+    (g_ref,) = torch.autograd.grad(silog_loss(pred, gt, valid), pred)
+    assert torch.isfinite(g_wild).all() and torch.equal(g_wild[~keep], torch.zeros_like(g_wild[~keep]))
+    torch.testing.assert_close(g_wild[keep], g_ref[keep])

@@ -120,3 +120,64 @@ def test_scal_losses_guard_empty_denominators():
         assert torch.isfinite(loss) and torch.isfinite(grad).all()
         loss = fn(logits, torch.full((4,), 255))
         assert loss.item() == 0.0 and loss.requires_grad
+
+
+# ------------------------------------------------------------------ per-sample (batched) forms
+def _batch_case(seed: int):
+    """Sparse logits of 3 samples (rows interleaved, not sorted), some ignored rows, sample 2 all ignored."""
+    g = torch.Generator().manual_seed(seed)
+    logits = torch.randn(40, 5, generator=g, dtype=torch.float64).float().requires_grad_()
+    target = torch.randint(0, 5, (40,), generator=g)
+    sample = torch.randint(0, 2, (40,), generator=g)
+    sample[::7] = 2
+    target[torch.rand(40, generator=g) < 0.2] = 255
+    target[sample == 2] = 255
+    return logits, target, sample
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_per_sample_losses_match_the_per_sample_loop(seed):
+    """The batched per-sample losses against the slow form: the scalar loss on each sample's rows (mask)."""
+    from hybridocc.losses import ce_loss_per_sample, geo_scal_loss_per_sample, per_sample_mean, sem_scal_loss_per_sample
+
+    logits, target, sample = _batch_case(seed)
+    w = torch.tensor([0.3, 1.0, 2.0, 0.5, 1.5])
+    cases = [(ce_loss_per_sample, ce_loss, {}), (ce_loss_per_sample, ce_loss, {"class_weights": w}),
+             (geo_scal_loss_per_sample, geo_scal_loss, {}), (sem_scal_loss_per_sample, sem_scal_loss, {})]
+    for batched, scalar, kw in cases:
+        got = batched(logits, target, sample, 3, **kw)
+        loop = torch.stack([scalar(logits[sample == b], target[sample == b], **kw) for b in range(3)])
+        torch.testing.assert_close(got, loop, rtol=1e-5, atol=1e-6)
+        assert got[2].item() == 0.0  # no supervised voxel in sample 2
+        (g_b,) = torch.autograd.grad(got.mean(), logits)
+        (g_l,) = torch.autograd.grad(per_sample_mean(lambda x, t: scalar(x, t, **kw), sample, 3, logits, target), logits)
+        torch.testing.assert_close(g_b, g_l, rtol=1e-5, atol=1e-7)
+
+
+def test_group_sum_is_the_sum_of_each_samples_rows():
+    from hybridocc.losses import group_sum
+
+    values = torch.arange(24, dtype=torch.float32).view(6, 2, 2)
+    sample = torch.tensor([2, 0, 2, 1, 0, 2])
+    got = group_sum(values, sample, 4)
+    expect = torch.stack([values[sample == b].sum(0) for b in range(4)])
+    assert torch.equal(got, expect) and got[3].abs().sum() == 0
+    assert torch.equal(group_sum(values, None, 1), values.sum(0, keepdim=True))
+    with pytest.raises(ValueError, match="sample"):
+        group_sum(values, sample[:5], 4)
+
+
+def test_label_range_is_checked_with_the_debug_checks_on():
+    from hybridocc.losses import ce_loss_per_sample
+    from hybridocc.ops import debug
+
+    logits, bad = torch.randn(3, 4), torch.tensor([0, 7, 255])
+    with debug.checks():
+        for fn in (ce_loss, sem_scal_loss, geo_scal_loss):
+            with pytest.raises(ValueError, match="label 7"):
+                fn(logits, bad)
+    with debug.checks(False):  # off: no host read of the labels; torch's own index check still refuses
+        with pytest.raises((IndexError, RuntimeError)):
+            ce_loss(logits, bad)
+        with pytest.raises(ValueError, match="sample"):
+            ce_loss_per_sample(logits, torch.tensor([0, 1, 255]), torch.zeros(2, dtype=torch.long), 1)
