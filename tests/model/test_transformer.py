@@ -160,3 +160,98 @@ def test_degenerate_every_voxel_selected():
         head.bias[4] = 50.0  # "car" everywhere
     out = model(tiny_batch(batch_size=1))
     assert out.levels[-1].queries.size == 32 * 32 * 8
+
+
+# ------------------------------------------------------------------ per-level plans (issue 13 item 4)
+def test_sca_with_the_level_plan_equals_sca_building_its_own():
+    from hybridocc.model.transformer import RebatchPlan
+
+    torch.manual_seed(0)
+    sca = SpatialCrossAttention(8, num_heads=2, num_levels=1, num_points=2, dropout=0.0)
+    m, n, b = 30, 3, 2
+    query, qbatch = torch.randn(m, 8), torch.randint(0, b, (m,)).sort().values
+    ref, visible = torch.rand(m, n, 2), torch.rand(m, n) > 0.4
+    value = torch.randn(b, n, 5 * 7, 8)
+    own = sca(query, qbatch, ref, visible, value, torch.tensor([[5, 7]]), b)  # tensor shapes: read once
+    plan = RebatchPlan.build(qbatch, ref, visible, n, b)
+    shared = sca(query, qbatch, None, None, value, ((5, 7),), b, plan=plan)
+    assert torch.equal(own, shared)
+    with pytest.raises(ValueError, match="plan is for"):
+        sca(query[:5], qbatch[:5], None, None, value, ((5, 7),), b, plan=plan)
+
+
+def test_sca_when_no_camera_sees_any_query_adds_only_the_projection_bias():
+    sca = _identity_sca(3)
+    with torch.no_grad():
+        sca.output_proj.bias.copy_(torch.tensor([1.0, 2.0, 3.0]))
+    query = torch.randn(4, 3)
+    out = sca(query, torch.zeros(4, dtype=torch.long), torch.rand(4, 2, 2), torch.zeros(4, 2, dtype=torch.bool),
+              torch.randn(1, 2, 6, 3), ((2, 3),), 1)
+    torch.testing.assert_close(out, query + torch.tensor([1.0, 2.0, 3.0]))
+
+
+def test_deform_offsets_are_normalised_per_level_as_with_a_shape_tensor():
+    """MSDeformableAttention3D divides the pixel offsets by (W_l, H_l) with Python divisors; the locations
+    it samples equal the old (L, 2) shape-tensor formula, also for 2 levels of different sizes."""
+    from hybridocc.model.transformer.attention import MSDeformableAttention3D
+
+    torch.manual_seed(0)
+    attn = MSDeformableAttention3D(8, num_heads=2, num_levels=2, num_points=3)
+    with torch.no_grad():
+        attn.sampling_offsets.weight.normal_()
+    shapes = ((4, 6), (3, 5))
+    seen = {}
+
+    def spy(v, spatial_shapes, loc, w, chunk_size=None):
+        seen["shapes"], seen["loc"] = spatial_shapes, loc
+        return torch.zeros(loc.shape[0], loc.shape[1], 8)
+
+    import hybridocc.model.transformer.attention as att
+
+    real, att.ms_deform_attn = att.ms_deform_attn, spy
+    try:
+        query, reference = torch.randn(2, 5, 8), torch.rand(2, 5, 2)
+        attn(query, reference, torch.randn(2, 4 * 6 + 3 * 5, 8), shapes)
+    finally:
+        att.ms_deform_attn = real
+    offsets = attn.sampling_offsets(query).view(2, 5, 2, 2, 3, 2)
+    normaliser = torch.tensor([[6.0, 4.0], [5.0, 3.0]])  # (W_l, H_l)
+    expect = reference[:, :, None, None, None, :] + offsets / normaliser[None, None, None, :, None, :]
+    assert [tuple(s) for s in seen["shapes"]] == list(shapes) and torch.equal(seen["loc"], expect)
+    with pytest.raises(ValueError, match="2 feature levels"):
+        attn(query, reference, torch.randn(2, 24, 8), ((4, 6),))
+
+
+def test_a_level_rebatches_once_and_builds_one_rulebook_for_all_its_layers(monkeypatch):
+    """3 SCA layers with sparse convs at V4: one visibility re-batching, one rulebook (6 convs share it);
+    the rulebook cache is dropped after a no-grad forward."""
+    import hybridocc.model.transformer.attention as att
+    import hybridocc.ops.sparse_conv as sc
+
+    calls = {"rebatch": 0, "rulebook": 0}
+
+    def counted(name, fn):
+        def wrapper(*args, **kwargs):
+            calls[name] += 1
+            return fn(*args, **kwargs)
+        return wrapper
+
+    monkeypatch.setattr(att, "rebatch_visible", counted("rebatch", att.rebatch_visible))
+    monkeypatch.setattr(sc, "build_subm_rulebook", counted("rulebook", sc.build_subm_rulebook))
+    torch.manual_seed(0)
+    cfg = tiny_config("model.nerf.enabled=false", "model.transformer.num_layers=[1, 1, 1, 3]",
+                      "model.transformer.conv_backend=torch")
+    model = build_model(cfg)
+    batch = tiny_batch()
+    feats = model.encoder(batch.images)
+    level, prev_level = model.transformer[3], model.transformer[2]
+    coarse = QuerySet.from_mask(torch.rand(2, *prev_level.grid.shape) > 0.7, prev_level.grid)
+    qs = QuerySet.from_mask(select_children(coarse.to_mask(), level.grid), level.grid)
+    prev = (torch.randn(coarse.size, prev_level.dim), coarse)
+    feat, logits = level(feats[3], qs, batch.views, prev)
+    assert calls == {"rebatch": 1, "rulebook": 1} and logits.shape == (qs.size, 17)
+    assert qs._cache  # kept for backward (a checkpointed layer recomputes with it)
+    with torch.no_grad():
+        again, _ = level(feats[3].detach(), qs, batch.views, prev)
+    assert qs._cache == {}
+    torch.testing.assert_close(again, feat.detach())

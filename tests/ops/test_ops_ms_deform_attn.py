@@ -234,3 +234,19 @@ def test_many_tokens_and_heads_first_value_layout():
     (out * g).sum().backward()
     (ms_deform_attn(dense_v, shapes, loc, w) * g).sum().backward()
     torch.testing.assert_close(base.grad.permute(0, 3, 1, 2), dense_v.grad, rtol=0, atol=1e-12)
+
+
+def test_python_shapes_need_no_host_read(monkeypatch):
+    """spatial_shapes as Python pairs: no read-back; as a tensor: the one tolist, same result."""
+    g = torch.Generator().manual_seed(0)
+    shapes = [(3, 4), (2, 2)]
+    value = torch.randn(1, 16, 2, 3, generator=g)
+    loc = torch.rand(1, 5, 2, 2, 2, 2, generator=g)
+    w = torch.rand(1, 5, 2, 2, 2, generator=g)
+    reads = []
+    real = torch.Tensor.tolist
+    monkeypatch.setattr(torch.Tensor, "tolist", lambda self: reads.append(1) or real(self))
+    from_list = ms_deform_attn(value, shapes, loc, w)
+    assert reads == []
+    from_tensor = ms_deform_attn(value, torch.tensor(shapes), loc, w)
+    assert len(reads) == 1 and torch.equal(from_list, from_tensor)

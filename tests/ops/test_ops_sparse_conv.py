@@ -287,3 +287,26 @@ def test_autocast_bfloat16_runs_close():
         out = conv(voxels).features
     assert out.dtype == torch.bfloat16
     torch.testing.assert_close(out.float(), _dense_reference(dense, mask, conv.weight), rtol=0.05, atol=0.05)
+
+
+def test_site_check_is_one_host_read_and_query_sets_check_only_in_debug_mode(monkeypatch):
+    from hybridocc.geometry import VoxelGrid
+    from hybridocc.model.transformer import QuerySet
+    from hybridocc.ops import debug
+
+    reads = []
+    real = torch.Tensor.tolist
+    monkeypatch.setattr(torch.Tensor, "tolist", lambda self: reads.append(1) or real(self))
+    SparseVoxels(torch.randn(3, 2), torch.tensor([[0, 1, 1, 1], [0, 2, 1, 1], [0, 4, 5, 6]]), SHAPE, 1)
+    assert len(reads) == 1
+    grid = VoxelGrid((0.0, 0.0, 0.0), (5.0, 6.0, 7.0), SHAPE)
+    dup = QuerySet(batch=torch.zeros(2, dtype=torch.long), index=torch.tensor([[1, 1, 1], [1, 1, 1]]), grid=grid,
+                   batch_size=1)  # not from a mask: a duplicate that from_mask can never produce
+    with debug.checks(False):
+        reads.clear()
+        sv = dup.sparse_voxels(torch.randn(2, 3))
+        assert reads == [] and sv.indices.shape == (2, 4)
+        assert dup.sparse_voxels(torch.randn(2, 5)).indices is sv.indices  # cached on the QuerySet
+    dup.clear_cache()
+    with debug.checks(), pytest.raises(ValueError, match="duplicate"):
+        dup.sparse_voxels(torch.randn(2, 3))
