@@ -229,20 +229,30 @@ def build_subm_rulebook(voxels: SparseVoxels, kernel_size: int | Sequence[int], 
     # per axis and per shift: does coordinate + shift stay inside the grid? (M,) bool each
     inside = [[(coords[:, a] + (t - ks[a] // 2) >= 0) & (coords[:, a] + (t - ks[a] // 2) < voxels.spatial_shape[a])
                for t in range(ks[a])] for a in range(3)]
-    for k in range(n_offsets // 2):  # offsets before the centre; the rest are their mirrors
+    half = n_offsets // 2  # offsets before the centre; the rest are their mirrors
+    if half == 0:  # 1x1x1: the centre only
+        return SubMRulebook(ks, in_rows, out_rows)
+    valid_all, nkeys_all = [], []
+    for k in range(half):
         i, j, l = k // (ks[1] * ks[2]), (k // ks[2]) % ks[1], k % ks[2]
         dx, dy, dz = i - ks[0] // 2, j - ks[1] // 2, l - ks[2] // 2
         valid = inside[0][i] & inside[1][j] & inside[2][l]
-        nkeys = torch.where(valid, keys + ((dx * y_dim + dy) * z_dim + dz), keys)
-        if lookup == "dense":
-            found_row = table[nkeys].long()
-            hit = valid & (found_row >= 0)
-        else:
-            pos = torch.searchsorted(sorted_keys, nkeys).clamp_max(m - 1)
-            hit = valid & (sorted_keys[pos] == nkeys)
-            found_row = perm[pos]
-        out_k = rows[hit]          # output site s ...
-        in_k = found_row[hit]      # ... reads its neighbour s + delta
+        valid_all.append(valid)
+        nkeys_all.append(torch.where(valid, keys + ((dx * y_dim + dy) * z_dim + dz), keys))
+    valid, nkeys = torch.stack(valid_all), torch.stack(nkeys_all)  # (K/2, M) each
+    if lookup == "dense":
+        found_row = table[nkeys].long()
+        hit = valid & (found_row >= 0)
+    else:
+        pos = torch.searchsorted(sorted_keys, nkeys.reshape(-1)).clamp_max(m - 1).view(half, m)  # (K/2·M,) -> (K/2, M)
+        hit = valid & (sorted_keys[pos] == nkeys)
+        found_row = perm[pos]
+    # all offsets' pairs at once (2 host syncs per rulebook: the nonzero and the per-offset counts, instead
+    # of two masked selections per offset); nonzero is row-major, so each offset keeps its rows ascending
+    k_idx, out_all = hit.nonzero(as_tuple=True)  # output site s ...
+    in_all = found_row[k_idx, out_all]           # ... reads its neighbour s + delta
+    counts = hit.sum(1).tolist()
+    for k, out_k, in_k in zip(range(half), out_all.split(counts), in_all.split(counts)):
         in_rows[k], out_rows[k] = in_k, out_k
         mirror = n_offsets - 1 - k  # offset -delta: the neighbour reads s
         in_rows[mirror], out_rows[mirror] = out_k, in_k
