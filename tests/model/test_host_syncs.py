@@ -3,16 +3,24 @@
 A host sync is a call that needs a tensor's value on the host: ``Tensor.item``, ``bool(t)``, ``int(t)``,
 ``float(t)``, ``t.__index__``, ``t.tolist()``, ``t.cpu()``, ``t.numpy()``. On a GPU each one waits for the
 device to finish everything queued before it. The test patches those methods with counting wrappers and
-runs one optimizer step of the real :class:`~hybridocc.engine.trainer.Trainer` (preset ``synthetic`` with the
-tiny test overrides: 2 cameras at 64 x 96, 32 x 32 x 8 grid, 2 / 2 / 1 / 2 SCA layers, NeRF branch on,
-batch 1). It counts the calls
-made directly from hybridocc's code (the immediate caller's file is under ``hybridocc/``); torch's own
-internals are not counted (e.g. AdamW's ``.item()`` on its CPU step counters, which is no device sync).
+runs one optimizer step of the real :class:`~hybridocc.engine.trainer.Trainer` on CPU (preset ``synthetic``
+with the tiny test overrides: 2 cameras at 64 x 96, 32 x 32 x 8 grid, 2 / 2 / 1 / 2 SCA layers, NeRF branch
+on, batch 1). It counts the calls made directly from hybridocc's code (the immediate caller's file is under
+``hybridocc/``); torch's own internals are not counted (e.g. AdamW's ``.item()`` on its CPU step counters,
+which is no device sync).
+
+Counted at HEAD before issue 13 item 4: 122 per step (plain and log steps alike). After: 13, all of them one
+per level or per step by design: the longest camera group of each level's re-batching (4, it sizes the
+padded tensor), the sphere-map size of each NeRF level (3, a shape), the per-offset pair counts of each
+sparse level's rulebook (3; they replace 26 masked selections per rulebook, syncs this method does not
+see), the query cap of the capped levels (2, right before ``QuerySet.from_mask``'s nonzero, which syncs
+anyway) and the trainer's one read per optimizer step (grad norm + non-finite flag; the loss terms join it
+on log steps).
 
 Not counted by this method, and inherent to sparsity: the syncs hidden inside torch ops whose output size
-depends on the data (``nonzero`` in ``QuerySet.from_mask`` and in the visibility re-batching, boolean-mask
-indexing, ``repeat_interleave`` without ``output_size``). ``torch.cuda.set_sync_debug_mode`` sees those too;
-the GPU test below reports it where CUDA is available.
+depends on the data (``nonzero`` in ``QuerySet.from_mask``, in the re-batching and in the sparse-conv
+rulebook, boolean-mask indexing, ``repeat_interleave`` without ``output_size``).
+``torch.cuda.set_sync_debug_mode`` sees those too: the CUDA test below reports them (skipped without CUDA).
 """
 
 from __future__ import annotations
@@ -34,10 +42,13 @@ import hybridocc  # noqa: E402
 PACKAGE_DIR = os.path.dirname(os.path.abspath(hybridocc.__file__)) + os.sep
 SYNC_METHODS = ("item", "__bool__", "__int__", "__float__", "__index__", "tolist", "cpu", "numpy")
 
-MAX_SYNCS_PLAIN_STEP = 1000
-"""Bound on the counted syncs of a step that writes no log record (before issue 13 item 4: see the report)."""
-MAX_SYNCS_LOG_STEP = 1000
-"""Bound on the counted syncs of a step that writes its log record (the loss terms are read then)."""
+MAX_SYNCS_PLAIN_STEP = 15
+"""Bound on the counted syncs of a step that writes no log record (122 before issue 13 item 4, 13 after)."""
+MAX_SYNCS_LOG_STEP = 15
+"""Bound on the counted syncs of a step that writes its log record (the loss terms ride on the step's read)."""
+MAX_CUDA_SYNCS_STEP = 120
+"""Bound on what ``torch.cuda.set_sync_debug_mode`` reports for one step (nonzero-type syncs included).
+Not yet measured on a GPU: the tasks that wrote it had none; the first GPU run should tighten it."""
 
 
 @contextlib.contextmanager
@@ -65,20 +76,18 @@ def count_host_syncs():
 
 
 def test_the_counter_sees_each_kind_of_sync():
-    """The patched methods count calls made from hybridocc code and only those."""
-    from hybridocc.ops import scatter_sum  # any hybridocc function that syncs would do; use a direct exec
-
+    """The patched methods count calls made from hybridocc code (here: code compiled under its folder) only."""
     t = torch.tensor([1.5, 2.0])
     code = compile("(t[0].item(), bool(t[0]), int(t[0]), float(t[0]), t.tolist(), t.cpu(), t.numpy(), "
                    "[0, 1, 2][t.long()[0]])", PACKAGE_DIR + "fake_module.py", "eval")
     with count_host_syncs() as counts:
         eval(code, {"t": t})
         t[0].item()  # from this test file: not counted
-        scatter_sum(t.unsqueeze(1), torch.tensor([0, 1]), 2)
-    kinds = collections.Counter(k.split()[1] for k, v in counts.items() for _ in range(v) if "fake_module" in k)
+    kinds = collections.Counter(k.split()[1] for k, v in counts.items() for _ in range(v))
     assert kinds == {"item": 1, "__bool__": 1, "__int__": 1, "__float__": 1, "tolist": 1, "cpu": 1, "numpy": 1,
                      "__index__": 1}
-    assert all(k.startswith(("fake_module", "ops/")) for k in counts)
+    assert all(k.startswith("fake_module.py:1 ") for k in counts)
+    assert torch.Tensor.item is not None and t[0].item() == 1.5  # restored
 
 
 @pytest.fixture
@@ -89,7 +98,7 @@ def one_thread():
     torch.set_num_threads(prev)
 
 
-def _trainer(tmp_path: Path):
+def _trainer(tmp_path: Path, device: str = "cpu"):
     from hybridocc.engine.distributed import init_distributed
     from hybridocc.engine.logging import RunLogger
     from hybridocc.engine.trainer import Trainer, TrainOptions
@@ -101,7 +110,7 @@ def _trainer(tmp_path: Path):
                      workers=1, progress=False)
     cfg = engine_config("model.nerf.enabled=true", "model.transformer.num_layers=[2, 2, 1, 2]", "train.log_every=3",
                         "train.max_steps=10", "train.check_samples=0")
-    trainer = Trainer(cfg, tmp_path / "run", str(data), TrainOptions(progress=False), init_distributed())
+    trainer = Trainer(cfg, tmp_path / "run", str(data), TrainOptions(progress=False), init_distributed(device))
     trainer.logger = RunLogger(tmp_path / "run", enabled=True, tensorboard=False)
     trainer.model.train()
     return trainer
@@ -116,6 +125,7 @@ def test_one_training_step_has_few_host_syncs(tmp_path, one_thread):
 
     trainer = _trainer(tmp_path)
     batch = collate([trainer.train_set[0]])
+    assert trainer.info.device.type == "cpu" and trainer.cfg.train.log_every == 3
     trainer._forward_backward(batch, True)  # step 1: warm-up (lazy caches) and always a log step
     trainer.train_step()
     with count_host_syncs() as plain:  # step 2: no log record (log_every = 3)
@@ -129,3 +139,30 @@ def test_one_training_step_has_few_host_syncs(tmp_path, one_thread):
     print("log step:", _summary(logged))
     assert sum(plain.values()) <= MAX_SYNCS_PLAIN_STEP, _summary(plain)
     assert sum(logged.values()) <= MAX_SYNCS_LOG_STEP, _summary(logged)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA (torch.cuda.set_sync_debug_mode)")
+def test_one_training_step_on_cuda_syncs_little(tmp_path):
+    """What CUDA itself reports as synchronizing for one plain step, nonzero-type syncs included."""
+    import warnings
+
+    from hybridocc.data.batch import collate
+
+    trainer = _trainer(tmp_path, "cuda")
+    batch = collate([trainer.train_set[0]]).to(trainer.info.device)
+    trainer._forward_backward(batch, True)  # step 1 (warm-up, log step)
+    trainer.train_step()
+    torch.cuda.synchronize()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        torch.cuda.set_sync_debug_mode("warn")
+        try:
+            trainer._forward_backward(batch, True)
+            trainer.train_step()
+        finally:
+            torch.cuda.set_sync_debug_mode("default")
+    trainer.logger.close()
+    sites = collections.Counter(f"{w.filename.replace(PACKAGE_DIR, '')}:{w.lineno}" for w in caught
+                                if "synchroniz" in str(w.message))
+    print("cuda step:", _summary(sites))
+    assert sum(sites.values()) <= MAX_CUDA_SYNCS_STEP, _summary(sites)
