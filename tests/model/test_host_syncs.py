@@ -77,6 +77,7 @@ def count_host_syncs():
 
 def test_the_counter_sees_each_kind_of_sync():
     """The patched methods count calls made from hybridocc code (here: code compiled under its folder) only."""
+    before = {name: getattr(torch.Tensor, name) for name in SYNC_METHODS}
     t = torch.tensor([1.5, 2.0])
     code = compile("(t[0].item(), bool(t[0]), int(t[0]), float(t[0]), t.tolist(), t.cpu(), t.numpy(), "
                    "[0, 1, 2][t.long()[0]])", PACKAGE_DIR + "fake_module.py", "eval")
@@ -87,7 +88,7 @@ def test_the_counter_sees_each_kind_of_sync():
     assert kinds == {"item": 1, "__bool__": 1, "__int__": 1, "__float__": 1, "tolist": 1, "cpu": 1, "numpy": 1,
                      "__index__": 1}
     assert all(k.startswith("fake_module.py:1 ") for k in counts)
-    assert torch.Tensor.item is not None and t[0].item() == 1.5  # restored
+    assert all(getattr(torch.Tensor, name) is fn for name, fn in before.items())  # restored
 
 
 @pytest.fixture
