@@ -66,13 +66,17 @@ def count_host_syncs():
             return fn(self, *args, **kwargs)
         return counted
 
+    own = {name: name in vars(torch.Tensor) for name in SYNC_METHODS}  # else inherited from torch._C.TensorBase
     for name, fn in originals.items():
         setattr(torch.Tensor, name, wrap(name, fn))
     try:
         yield counts
     finally:
         for name, fn in originals.items():
-            setattr(torch.Tensor, name, fn)
+            if own[name]:
+                setattr(torch.Tensor, name, fn)
+            else:
+                delattr(torch.Tensor, name)
 
 
 def test_the_counter_sees_each_kind_of_sync():
