@@ -9,13 +9,14 @@ on, batch 1). It counts the calls made directly from hybridocc's code (the immed
 ``hybridocc/``); torch's own internals are not counted (e.g. AdamW's ``.item()`` on its CPU step counters,
 which is no device sync).
 
-Counted at HEAD before issue 13 item 4: 122 per step (plain and log steps alike). After: 13, all of them one
-per level or per step by design: the longest camera group of each level's re-batching (4, it sizes the
-padded tensor), the sphere-map size of each NeRF level (3, a shape), the per-offset pair counts of each
-sparse level's rulebook (3; they replace 26 masked selections per rulebook, syncs this method does not
-see), the query cap of the capped levels (2, right before ``QuerySet.from_mask``'s nonzero, which syncs
-anyway) and the trainer's one read per optimizer step (grad norm + non-finite flag; the loss terms join it
-on log steps).
+Counted at HEAD before issue 13 item 4: 122 per step (plain and log steps alike). After: 13, then 11 with
+the sphere geometry shared by the NeRF levels; all of them one per level or per step by design: the longest
+camera group of each level's re-batching (4, it sizes the padded tensor), the sphere-map size (1 per step,
+a shape: the cameras' ``SphereGeometry`` is worked out once per forward for the 3 NeRF levels), the
+per-offset pair counts of each sparse level's rulebook (3; they replace 26 masked selections per
+rulebook, syncs this method does not see), the query cap of the capped levels (2, right before
+``QuerySet.from_mask``'s nonzero, which syncs anyway) and the trainer's one read per optimizer step
+(grad norm + non-finite flag; the loss terms join it on log steps).
 
 Not counted by this method, and inherent to sparsity: the syncs hidden inside torch ops whose output size
 depends on the data (``nonzero`` in ``QuerySet.from_mask``, in the re-batching and in the sparse-conv
@@ -42,9 +43,10 @@ import hybridocc  # noqa: E402
 PACKAGE_DIR = os.path.dirname(os.path.abspath(hybridocc.__file__)) + os.sep
 SYNC_METHODS = ("item", "__bool__", "__int__", "__float__", "__index__", "tolist", "cpu", "numpy")
 
-MAX_SYNCS_PLAIN_STEP = 15
-"""Bound on the counted syncs of a step that writes no log record (122 before issue 13 item 4, 13 after)."""
-MAX_SYNCS_LOG_STEP = 15
+MAX_SYNCS_PLAIN_STEP = 13
+"""Bound on the counted syncs of a step that writes no log record (122 before issue 13 item 4, 13 after,
+11 with one sphere geometry per forward; bound = 11 + 2)."""
+MAX_SYNCS_LOG_STEP = 13
 """Bound on the counted syncs of a step that writes its log record (the loss terms ride on the step's read)."""
 MAX_CUDA_SYNCS_STEP = 120
 """Bound on what ``torch.cuda.set_sync_debug_mode`` reports for one step (nonzero-type syncs included).

@@ -18,11 +18,11 @@ from hybridocc.model.nerf.sampling import (
     sample_pdf,
     uniform_depths,
 )
-from hybridocc.model.nerf.spherical import SphericalFeatures
+from hybridocc.model.nerf.spherical import SphereGeometry, SphericalFeatures
 
 __all__ = [
     "NerfBranch", "NerfLevelOutput", "NerfLoss", "SAMPLERS", "RayBatch", "RaySamples", "PositionalEncoding", "GaussianHead", "ResnetField", "ResnetMLP", "TinyField",
     "TinyMLP", "density_to_occupancy", "render_depth", "HierarchicalSampler", "OccupancyAwareSampler",
     "ProbabilisticSampler", "UniformSampler", "closest_mean_distance", "lookup_occupancy", "occupancy_aware_indices",
-    "sample_pdf", "uniform_depths", "SphericalFeatures",
+    "sample_pdf", "uniform_depths", "SphereGeometry", "SphericalFeatures",
 ]

@@ -31,11 +31,14 @@ small U-Net over each level's sphere maps that fills the margins beyond the imag
 ``candidates`` (issue 13): where ``propose`` evaluates the field, "all" or "coarse" (``candidate_mask``).
 
 Host syncs: the per-step path reads no tensor into Python where it can be avoided (the calibration shift
-and its EMA stay tensor ops); what remains are the nonzero() calls that size the evaluated point sets.
+and its EMA stay tensor ops); what remains are the sphere-map size, read once per forward (the camera
+geometry, ``SphereGeometry``, is shared by the levels through ``SphereGeometryCache``), and the nonzero()
+calls that size the evaluated point sets.
 """
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 
 import torch
@@ -51,7 +54,7 @@ from hybridocc.model.nerf.ray_samplers import SAMPLERS, RayBatch, SamplerSpec
 from hybridocc.model.nerf.render import INTERVALS, density_to_occupancy, render_depth
 from hybridocc.model.nerf.sampling import closest_mean_distance
 from hybridocc.model.nerf.sphere_unet import SphereUNet
-from hybridocc.model.nerf.spherical import SphericalFeatures
+from hybridocc.model.nerf.spherical import SphereGeometry, SphericalFeatures
 from hybridocc.model.outputs import BranchOutput, LevelTargets, OccupancyGuide
 
 FIELDS: dict[str, tuple[type[nn.Module], int, int]] = {"resnet": (ResnetField, 512, 3), "tiny": (TinyField, 64, 2)}
@@ -143,6 +146,49 @@ def calibrated_occupancy(density: Tensor, voxel_size: float, shift: float | Tens
         raise ValueError(f"calibrated_occupancy: shift must be a float or a 0-d tensor, got {tuple(shift.shape)}")
     return torch.where(shift == 0, density_to_occupancy(density, voxel_size),
                        torch.sigmoid(occupancy_logit(density, voxel_size) + shift))
+
+
+class SphereGeometryCache:
+    """The last ``SphereGeometry`` a branch made, reused while its cameras are the same: the same cam2img
+    tensor object (held by a weak reference, so the cache keeps no batch alive), not modified in place
+    since (its version counter), with the same image size, margin and device. The NeRF branch refreshes it
+    at its first level of each forward, so one geometry (one host read) serves the levels of one forward.
+    Not pickled (a copy starts empty)."""
+
+    def __init__(self) -> None:
+        self.clear()
+
+    def clear(self) -> None:
+        self._ref: weakref.ref | None = None
+        self._key: tuple | None = None
+        self._geometry: SphereGeometry | None = None
+
+    @staticmethod
+    def _key_of(cam2img: Tensor, image_hw: tuple[int, int], margin_deg: tuple[float, float], device) -> tuple:
+        version = -1 if cam2img.is_inference() else cam2img._version  # inference tensors keep no version
+        return (tuple(int(v) for v in image_hw), tuple(float(v) for v in margin_deg), torch.device(device),
+                tuple(cam2img.shape), version)
+
+    def get(self, cam2img: Tensor, image_hw: tuple[int, int], margin_deg: tuple[float, float],
+            device) -> SphereGeometry:
+        """The geometry of cam2img (B, N, 4, 4) on ``device``: the cached one when it was made from this
+        very tensor, unmodified, with these arguments; else made now (one host read) and cached."""
+        key = self._key_of(cam2img, image_hw, margin_deg, device)
+        held = None if self._ref is None else self._ref()
+        if held is cam2img and key == self._key and self._geometry is not None:
+            return self._geometry
+        geometry = SphereGeometry.from_cameras(cam2img, image_hw, margin_deg, device)
+        self._ref, self._key, self._geometry = weakref.ref(cam2img), key, geometry
+        return geometry
+
+    def __getstate__(self) -> dict:
+        return {}
+
+    def __setstate__(self, state: dict) -> None:
+        self.clear()
+
+    def __deepcopy__(self, memo) -> "SphereGeometryCache":
+        return SphereGeometryCache()
 
 
 CANDIDATES = ("all", "coarse")
@@ -291,13 +337,16 @@ class NerfBranch(nn.Module):
         spec = SamplerSpec(self.points_per_ray, int(num_candidates), int(num_gaussians), float(gaussian_base_std),
                            float(gaussian_eps), feat_dim, in_dim, num_fields)
         self.sampler = SAMPLERS[sampler](spec)
+        self.geometry_cache = SphereGeometryCache()  # the cameras' sphere geometry, shared by the levels
 
     # ------------------------------------------------------------------------------ helpers
     def build_sphere(self, feats: Tensor, views: CameraViews, level_idx: int = 0) -> SphericalFeatures:
         """Sphere maps of feats (B, N, C, h, w) with this branch's margin (through the level's sphere U-Net
         when ``sphere_unet``), to pass to ``forward_level`` and ``propose`` of the same level (built once
-        instead of twice)."""
-        sphere = SphericalFeatures.build(feats, views.cam2img, views.image_hw, self.margin_deg)
+        instead of twice). The camera geometry comes from ``geometry_cache`` (made once for the levels of
+        one forward); the maps are those of a separate ``SphericalFeatures.build``, bit for bit."""
+        geometry = self.geometry_cache.get(views.cam2img, views.image_hw, self.margin_deg, feats.device)
+        sphere = SphericalFeatures.build(feats, views.cam2img, views.image_hw, self.margin_deg, geometry=geometry)
         if self.sphere_nets is None:
             return sphere
         b, n, cc, hs, ws = sphere.maps.shape
@@ -619,10 +668,14 @@ class NerfBranch(nn.Module):
                 guide: OccupancyGuide | None, targets: LevelTargets | None) -> BranchOutput:
         """The ``ImplicitBranch`` call at model level ``level`` (one of ``level_ids``): rays through the
         targets' LiDAR pixels when targets are given (their loss in training mode), then the occupancy
-        proposal on ``grid`` (no gradients). The sphere feature maps are built once and shared by both."""
+        proposal on ``grid`` (no gradients). The sphere feature maps are built once and shared by both; the
+        cameras' sphere geometry is worked out at the first level of a forward (``level_ids[0]``) and reused
+        by the later levels of the same cameras."""
         if level not in self.level_ids:
             raise ValueError(f"NerfBranch: serves model levels {self.level_ids}, got level {level}")
         idx = self.level_ids.index(level)
+        if idx == 0:  # a new forward: its cameras' geometry is made once, here, for every level
+            self.geometry_cache.clear()
         sphere = self.build_sphere(features, views, idx)
         diagnostics = loss = None
         if targets is not None:

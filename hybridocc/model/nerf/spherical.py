@@ -10,8 +10,9 @@ element: augmentation changes intrinsics), computed for all cameras at once with
 features' device (no numpy round trip; ``SphericalMapping`` is the reference the tests compare with); its
 size is (round(h * sv), round(w * sh)) with sv, sh the ratios of the extended to the image field of view
 (maximum over the cameras, so one tensor holds every map) — the angular resolution then roughly matches
-the feature map's. The map size is a shape, so it comes back to the host: one read per build, which also
-carries the pinhole check of the intrinsics.
+the feature map's. The map size is a shape, so the scales come back to the host: one read per
+``SphereGeometry`` (the camera-only part of a build, which also carries the pinhole check of the
+intrinsics); maps built on a shared geometry (the NeRF branch's levels, same cameras) read nothing.
 
 Cells whose direction does not hit the image get zero features (the "no feature" value); a validity
 channel (1 inside the image, 0 outside) is appended so the field can tell "no feature" from a feature
@@ -22,7 +23,7 @@ outside the image), so outside-image points are described by the validity channe
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -111,6 +112,115 @@ def sphere_directions(h_range: Tensor, v_range: Tensor, sphere_hw: tuple[int, in
                         (s * torch.sin(hh)).expand(shape)], dim=-1)
 
 
+@dataclass(eq=False)
+class SphereGeometry:
+    """The camera-only part of a sphere-map build, worked out once for B x N cameras and shared by every
+    feature map built on them (the NeRF branch's levels): intrinsics, angular ranges and the grid scales.
+
+    k (B·N, 3, 3) float64 intrinsics on the features' device; h_range, v_range (B·N, 2) float64 degrees;
+    scale (sv, sh): the largest ratio of the extended to the image field of view over the cameras (host
+    floats: they set the map size, so ``from_cameras`` reads them back, together with the pinhole check,
+    in its one host read). The per-size sampling grids are cached on the object (``sampling_grid``), so
+    two maps of the same size on the same geometry share one grid and are bit-identical to separate builds.
+    """
+
+    cameras: tuple[int, int]
+    """(B, N)."""
+    image_hw: tuple[int, int]
+    """Padded network input size (H, W) the intrinsics refer to."""
+    margin_deg: tuple[float, float]
+    """(vertical, horizontal) degrees added on each side of every camera's field of view."""
+    k: Tensor
+    h_range: Tensor
+    v_range: Tensor
+    scale: tuple[float, float]
+    _grids: dict = field(default_factory=dict, repr=False)
+
+    @classmethod
+    def from_cameras(cls, cam2img: Tensor, image_hw: tuple[int, int], margin_deg: tuple[float, float] = (8.0, 20.0),
+                     device: torch.device | str | None = None) -> "SphereGeometry":
+        """cam2img (B, N, 4, 4) pinhole intrinsics [[K, 0], [0, 1]] of the padded input image_hw = (H, W),
+        computed on ``device`` (default cam2img's). One host read (the pinhole check and the scales)."""
+        if cam2img.ndim != 4 or cam2img.shape[-2:] != (4, 4):
+            raise ValueError(f"SphereGeometry: cam2img must be (B, N, 4, 4), got {tuple(cam2img.shape)}")
+        b, n = (int(v) for v in cam2img.shape[:2])
+        if b * n == 0:
+            raise ValueError(f"SphereGeometry: cam2img {tuple(cam2img.shape)} holds no camera")
+        img_h, img_w = (int(v) for v in image_hw)
+        if img_h < 1 or img_w < 1:
+            raise ValueError(f"SphereGeometry: bad image_hw {image_hw}, expected (H, W) >= 1")
+        margin = (float(margin_deg[0]), float(margin_deg[1]))
+        device = cam2img.device if device is None else torch.device(device)
+        k = cam2img[..., :3, :3].detach().reshape(b * n, 3, 3).to(device, torch.float64)  # (B, N, 3, 3) -> (B·N, 3, 3)
+        h_rng, v_rng = sphere_ranges(k, (img_h, img_w), margin)  # (B·N, 2) each, float64
+        v_span, h_span = v_rng[:, 1] - v_rng[:, 0], h_rng[:, 1] - h_rng[:, 0]
+        sv_all, sh_all = v_span / (v_span - 2 * margin[0]), h_span / (h_span - 2 * margin[1])  # (B·N,)
+        # the one host read: the pinhole check and the grid scales (they set the map size)
+        trans, bottom, third, sv, sh = torch.cat([pinhole_errors(cam2img).to(device), sv_all.amax().view(1),
+                                                  sh_all.amax().view(1)]).tolist()
+        _raise_if_not_pinhole([trans, bottom, third], "SphericalFeatures")
+        return cls(cameras=(b, n), image_hw=(img_h, img_w), margin_deg=margin, k=k, h_range=h_rng, v_range=v_rng,
+                   scale=(float(sv), float(sh)))
+
+    @property
+    def device(self) -> torch.device:
+        return self.k.device
+
+    def map_size(self, feat_hw: tuple[int, int]) -> tuple[int, int]:
+        """(Hs, Ws) = (round(h * sv), round(w * sh)) of a sphere map for (h, w) feature maps (at least 1).
+
+        Raises when sv * sh > MAX_SPHERE_SCALE: a K that does not fit the image (wrong units) would make
+        the map, and its memory, grow without bound."""
+        h, w = (int(v) for v in feat_hw)
+        sv, sh = self.scale
+        if sv * sh > MAX_SPHERE_SCALE:
+            margin_v, margin_h = self.margin_deg
+            fov_h = (self.h_range[:, 1] - self.h_range[:, 0] - 2 * margin_h).tolist()  # error path only
+            fov_v = (self.v_range[:, 1] - self.v_range[:, 0] - 2 * margin_v).tolist()
+            i = min(range(len(fov_h)), key=lambda j: fov_h[j] * fov_v[j])
+            fx, fy = self.k[i, 0, 0].item(), self.k[i, 1, 1].item()
+            n = self.cameras[1]
+            raise ValueError(
+                f"SphericalFeatures: camera {i % n} of sample {i // n} sees only {fov_h[i]:.3g} x {fov_v[i]:.3g} "
+                f"degrees (fx = {fx:.4g}, fy = {fy:.4g} for a {self.image_hw[1]}x{self.image_hw[0]} input): the "
+                f"spherical grid would be {sv * sh:.0f} x the feature map (at most {MAX_SPHERE_SCALE}); "
+                "K is in the wrong units or does not belong to the image"
+            )
+        return max(1, round(h * sv)), max(1, round(w * sh))
+
+    def sampling_grid(self, sphere_hw: tuple[int, int], dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+        """grid_sample coordinates of the sphere cells in the feature maps and their validity, for a map of
+        size sphere_hw = (Hs, Ws): grid (B·N, Hs, Ws, 2) ``dtype`` (normalised, align_corners=False;
+        _OUTSIDE behind the camera), valid (B·N, Hs, Ws) bool (the cell's direction hits the image).
+        Made once per (size, dtype) and cached on this geometry."""
+        hs, ws = (int(v) for v in sphere_hw)
+        if hs < 1 or ws < 1:
+            raise ValueError(f"SphereGeometry: sphere_hw must be (Hs, Ws) >= 1, got {sphere_hw}")
+        key = (hs, ws, dtype)
+        if key not in self._grids:
+            img_h, img_w = self.image_hw
+            dirs = sphere_directions(self.h_range, self.v_range, (hs, ws))  # (B·N, Hs, Ws, 3) f64
+            pix = torch.einsum("cij,cyxj->cyxi", self.k, dirs)
+            depth = pix[..., 2]
+            ok = depth > 1e-9
+            uv = pix[..., :2] / torch.where(ok, depth, torch.ones_like(depth)).unsqueeze(-1)
+            u, v = uv[..., 0], uv[..., 1]
+            valid = ok & (u >= 0) & (u <= img_w) & (v >= 0) & (v <= img_h)
+            grid = torch.stack([2.0 * u / img_w - 1.0, 2.0 * v / img_h - 1.0], dim=-1)
+            grid = torch.where(ok.unsqueeze(-1), grid, torch.full_like(grid, _OUTSIDE)).to(dtype)
+            self._grids[key] = (grid, valid)
+        return self._grids[key]
+
+    def check_matches(self, b: int, n: int, image_hw: tuple[int, int], margin_deg: tuple[float, float],
+                      device: torch.device, where: str) -> None:
+        """Raise unless this geometry was made for (b, n) cameras, image_hw, margin_deg, on device."""
+        want = ((int(b), int(n)), (int(image_hw[0]), int(image_hw[1])), (float(margin_deg[0]), float(margin_deg[1])))
+        have = (self.cameras, self.image_hw, self.margin_deg)
+        if want != have or self.device != torch.device(device):
+            raise ValueError(f"{where}: the sphere geometry is for cameras {have[0]}, image {have[1]}, margin "
+                             f"{have[2]} on {self.device}; expected {want[0]}, {want[1]}, {want[2]} on {device}")
+
+
 @dataclass
 class SphericalFeatures:
     """Sphere feature maps of B x N cameras and their angular ranges.
@@ -132,8 +242,13 @@ class SphericalFeatures:
         image_hw: tuple[int, int],
         margin_deg: tuple[float, float] = (8.0, 20.0),
         sphere_hw: tuple[int, int] | None = None,
+        geometry: SphereGeometry | None = None,
     ) -> "SphericalFeatures":
-        """feats (B, N, C, h, w) on the padded input of size image_hw = (H, W); cam2img (B, N, 4, 4)."""
+        """feats (B, N, C, h, w) on the padded input of size image_hw = (H, W); cam2img (B, N, 4, 4).
+
+        geometry: ``SphereGeometry.from_cameras(cam2img, image_hw, margin_deg, feats.device)`` worked out
+        before (shared by several feature maps on the same cameras: no host read here then); None = made
+        here (one host read). The maps are the same either way, bit for bit."""
         if feats.ndim != 5:
             raise ValueError(f"SphericalFeatures: feats must be (B, N, C, h, w), got {tuple(feats.shape)}")
         b, n, c, h, w = feats.shape
@@ -141,51 +256,22 @@ class SphericalFeatures:
             raise ValueError(f"SphericalFeatures: cam2img must be ({b}, {n}, 4, 4), got {tuple(cam2img.shape)}")
         if b * n == 0:
             raise ValueError(f"SphericalFeatures: feats {tuple(feats.shape)} hold no camera")
-        img_h, img_w = (int(v) for v in image_hw)
-        if img_h < 1 or img_w < 1:
-            raise ValueError(f"SphericalFeatures: bad image_hw {image_hw}")
-        margin = (float(margin_deg[0]), float(margin_deg[1]))
-        device = feats.device
-        k = cam2img[..., :3, :3].detach().reshape(b * n, 3, 3).to(device, torch.float64)  # (B, N, 3, 3) -> (B·N, 3, 3)
-        h_rng, v_rng = sphere_ranges(k, (img_h, img_w), margin)  # (B·N, 2) each, float64
-        v_span, h_span = v_rng[:, 1] - v_rng[:, 0], h_rng[:, 1] - h_rng[:, 0]
-        sv_all, sh_all = v_span / (v_span - 2 * margin[0]), h_span / (h_span - 2 * margin[1])  # (B·N,)
-        # the build's one host read: the pinhole check and the grid scales (they set the map size)
-        trans, bottom, third, sv, sh = torch.cat([pinhole_errors(cam2img), sv_all.amax().view(1),
-                                                  sh_all.amax().view(1)]).tolist()
-        _raise_if_not_pinhole([trans, bottom, third], "SphericalFeatures")
-        if sphere_hw is None:
-            if sv * sh > MAX_SPHERE_SCALE:  # a K that does not fit the image would allocate without bound
-                fov_h, fov_v = (h_span - 2 * margin[1]).tolist(), (v_span - 2 * margin[0]).tolist()
-                i = min(range(len(fov_h)), key=lambda j: fov_h[j] * fov_v[j])
-                fx, fy = k[i, 0, 0].item(), k[i, 1, 1].item()
-                raise ValueError(
-                    f"SphericalFeatures: camera {i % n} of sample {i // n} sees only {fov_h[i]:.3g} x {fov_v[i]:.3g} "
-                    f"degrees (fx = {fx:.4g}, fy = {fy:.4g} for a {img_w}x{img_h} input): the "
-                    f"spherical grid would be {sv * sh:.0f} x the feature map (at most {MAX_SPHERE_SCALE}); "
-                    "K is in the wrong units or does not belong to the image"
-                )
-            sphere_hw = (max(1, round(h * sv)), max(1, round(w * sh)))
-        hs, ws = (int(v) for v in sphere_hw)
+        if geometry is None:
+            geometry = SphereGeometry.from_cameras(cam2img, image_hw, margin_deg, feats.device)
+        else:
+            geometry.check_matches(b, n, image_hw, margin_deg, feats.device, "SphericalFeatures")
+        hs, ws = geometry.map_size((h, w)) if sphere_hw is None else (int(v) for v in sphere_hw)
         # Resample in float32 at least: a bf16/fp16 sampling grid would be off by a fraction of a pixel.
         if feats.dtype in (torch.float16, torch.bfloat16):
             feats = feats.float()
         dtype = feats.dtype
-        dirs = sphere_directions(h_rng, v_rng, (hs, ws))  # (B·N, Hs, Ws, 3) f64
-        pix = torch.einsum("cij,cyxj->cyxi", k, dirs)
-        depth = pix[..., 2]
-        ok = depth > 1e-9
-        uv = pix[..., :2] / torch.where(ok, depth, torch.ones_like(depth)).unsqueeze(-1)
-        u, v = uv[..., 0], uv[..., 1]
-        valid = ok & (u >= 0) & (u <= img_w) & (v >= 0) & (v <= img_h)
-        grid = torch.stack([2.0 * u / img_w - 1.0, 2.0 * v / img_h - 1.0], dim=-1)
-        grid = torch.where(ok.unsqueeze(-1), grid, torch.full_like(grid, _OUTSIDE)).to(dtype)
+        grid, valid = geometry.sampling_grid((hs, ws), dtype)  # (B·N, Hs, Ws, 2), (B·N, Hs, Ws)
         # (B, N, C, h, w) -> (B·N, C, h, w), sampled at (B·N, Hs, Ws, 2) -> (B·N, C, Hs, Ws)
         sampled = F.grid_sample(feats.reshape(b * n, c, h, w), grid, mode="bilinear", padding_mode="zeros", align_corners=False)
         validity = valid.to(dtype).unsqueeze(1)  # (BN, 1, Hs, Ws)
         maps = torch.cat([sampled * validity, validity], dim=1).reshape(b, n, c + 1, hs, ws)  # (B·N, C+1, Hs, Ws) -> (B, N, C+1, Hs, Ws)
-        h_range = h_rng.to(torch.float32).reshape(b, n, 2)  # (B·N, 2) -> (B, N, 2)
-        v_range = v_rng.to(torch.float32).reshape(b, n, 2)  # (B·N, 2) -> (B, N, 2)
+        h_range = geometry.h_range.to(torch.float32).reshape(b, n, 2)  # (B·N, 2) -> (B, N, 2)
+        v_range = geometry.v_range.to(torch.float32).reshape(b, n, 2)  # (B·N, 2) -> (B, N, 2)
         return cls(maps=maps, h_range=h_range, v_range=v_range)
 
     # ------------------------------------------------------------------------- properties
