@@ -2,13 +2,80 @@
 
 level loss = w_d · SILog(rendered depth, LiDAR depth) + w_b · BCE(1 - exp(-σ s_l), occupied)
              (+ w_g · |closest Gaussian mean - LiDAR depth| with the probabilistic sampler),
-each term a per-sample mean (``losses.per_sample_mean``). The criterion weighs it by α_l and β.
+each term the mean over the batch of its per-sample values (a sample weighs the same whatever its number
+of rays or BCE voxels, as ``losses.per_sample_mean`` defines it). The criterion weighs it by α_l and β.
+
+The per-sample values come from one batched computation per term (``silog_per_sample``,
+``density_bce_per_sample``, ``mean_per_sample``: masked per-sample sums through ``losses.group_sum``), not
+from a Python loop over the samples with a boolean selection each (a host sync per sample on a GPU); the
+values are those of ``silog_loss`` / ``density_bce_loss`` on each sample's rows, to float32 rounding.
 """
 
 from __future__ import annotations
 
-from hybridocc.losses import density_bce_loss, per_sample_mean, silog_loss
+import torch
+from torch import Tensor
+
+from hybridocc.losses import group_sum
 from hybridocc.model.outputs import BranchLoss
+
+
+def _check_rows(fn: str, sample: Tensor, batch_size: int, **tensors: Tensor) -> None:
+    """sample (M,) integer batch index and every named tensor (M,): same M; batch_size >= 1."""
+    if int(batch_size) < 1:
+        raise ValueError(f"{fn}: batch_size must be >= 1, got {batch_size}")
+    if sample.dim() != 1 or sample.is_floating_point() or sample.dtype == torch.bool:
+        raise ValueError(f"{fn}: sample must be a (M,) integer batch index, got {sample.dtype} {tuple(sample.shape)}")
+    for name, t in tensors.items():
+        if tuple(t.shape) != tuple(sample.shape):
+            raise ValueError(f"{fn}: {name} must be ({sample.shape[0]},) like sample, got {tuple(t.shape)}")
+
+
+def silog_per_sample(pred: Tensor, target: Tensor, sample: Tensor, batch_size: int, lam: float = 0.85,
+                     min_depth: float = 1e-3) -> Tensor:
+    """SILog of each sample: pred, target (M,) depths, sample (M,) long in [0, B) -> (B,) float32.
+
+    Entry b = sqrt(max(mean(d²) - lam · mean(d)², 1e-12)), d = log(max(pred, min_depth)) - log(target), over
+    the rows of sample b with target > 0; 0 for a sample without any (``silog_loss`` on that sample's rows,
+    scale 1). Rows outside the mask are replaced (not removed): no data-dependent shape, no host sync."""
+    _check_rows("silog_per_sample", sample, batch_size, pred=pred, target=target)
+    if not 0.0 <= lam <= 1.0:
+        raise ValueError(f"silog_per_sample: lam must be in [0, 1], got {lam}")
+    keep = target > 0
+    one = torch.ones((), dtype=torch.float32, device=pred.device)
+    p = torch.where(keep, pred.float(), one).clamp_min(min_depth)  # 1 at masked rows: finite log, no NaN grad
+    t = torch.where(keep, target.float(), one)
+    d = torch.where(keep, torch.log(p) - torch.log(t), one.new_zeros(()))
+    sums = group_sum(torch.stack([d, d.square(), keep.float()], 1), sample.long(), batch_size)  # (M, 3) -> (B, 3)
+    count = sums[:, 2]
+    n = count.clamp_min(1.0)
+    mean = sums[:, 0] / n
+    var = sums[:, 1] / n - lam * mean.square()
+    loss = torch.sqrt(var.clamp_min(1e-12))
+    return torch.where(count > 0, loss, loss.new_zeros(()))
+
+
+def density_bce_per_sample(sigma: Tensor, voxel_size: float, target: Tensor, sample: Tensor, batch_size: int,
+                           eps: float = 1e-6) -> Tensor:
+    """BCE of the occupancy 1 - exp(-σ·s) of each sample: sigma, target (M,), sample (M,) -> (B,) float32.
+
+    Entry b = the mean over sample b's rows of -y·log(-expm1(-(τ + eps))) + (1 - y)·τ, τ = max(σ, 0)·s
+    (``density_bce_loss`` on that sample's rows); 0 for a sample without rows."""
+    _check_rows("density_bce_per_sample", sample, batch_size, sigma=sigma, target=target)
+    if not float(voxel_size) > 0:
+        raise ValueError(f"density_bce_per_sample: voxel_size must be > 0, got {voxel_size}")
+    tau = sigma.float().clamp_min(0.0) * float(voxel_size)
+    y = target.float()
+    per = -(y * torch.log(-torch.expm1(-(tau + eps)))) + (1.0 - y) * tau  # (M,)
+    return mean_per_sample(per, sample, batch_size)
+
+
+def mean_per_sample(values: Tensor, sample: Tensor, batch_size: int) -> Tensor:
+    """values (M,), sample (M,) -> (B,) float32: the mean of each sample's rows, 0 for a sample without rows."""
+    _check_rows("mean_per_sample", sample, batch_size, values=values)
+    v = values.float()
+    sums = group_sum(torch.stack([v, torch.ones_like(v)], 1), sample.long(), batch_size)  # (M, 2) -> (B, 2)
+    return sums[:, 0] / sums[:, 1].clamp_min(1.0)
 
 
 class NerfLoss:
@@ -20,18 +87,16 @@ class NerfLoss:
         self.gaussian_weight = gaussian_weight
 
     def __call__(self, o, batch_size: int) -> BranchLoss:
-        """o: a ``NerfLevelOutput``; batch_size B -> BranchLoss with terms silog, bce (and gauss)."""
+        """o: a ``NerfLevelOutput``; batch_size B -> BranchLoss with terms silog, bce (and gauss), each the
+        mean over the B samples of the per-sample value."""
         b = batch_size
-        depth = per_sample_mean(lambda p, t: silog_loss(p, t, lam=self.silog_lambda), o.ray_batch, b,
-                                o.depth_pred, o.depth_target)
-        bce = per_sample_mean(lambda s_, t: density_bce_loss(s_, o.voxel_size, t), o.bce_batch, b,
-                              o.bce_sigma, o.bce_target)
+        depth = silog_per_sample(o.depth_pred, o.depth_target, o.ray_batch, b, lam=self.silog_lambda).mean()  # (B,) -> ()
+        bce = density_bce_per_sample(o.bce_sigma, o.voxel_size, o.bce_target, o.bce_batch, b).mean()  # (B,) -> ()
         terms = {"silog": depth.detach(), "bce": bce.detach()}
         value = self.depth_weight * depth + self.bce_weight * bce
         dist = o.gaussian_distance()
         if dist is not None:  # probabilistic sampler: pull the closest Gaussian to the LiDAR depth
-            extra = self.gaussian_weight * per_sample_mean(lambda d: d.mean() if d.numel() else d.sum(),
-                                                           o.ray_batch, b, dist)
+            extra = self.gaussian_weight * mean_per_sample(dist, o.ray_batch, b).mean()  # (B,) -> ()
             terms["gauss"] = extra.detach()
             value = value + extra
         return BranchLoss(value, terms)
