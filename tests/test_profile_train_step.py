@@ -1,0 +1,82 @@
+"""benchmarks/profile_train_step.py: the disjoint per-component timer (against a fake clock), and one real
+demo-configuration step end to end (components add up to the step, every component is seen, the --set
+override reaches the config, the patches are removed)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+import hybridocc  # noqa: F401  (compat shim)
+
+SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "profile_train_step.py"
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("profile_train_step", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["profile_train_step"] = mod  # its dataclass resolves annotations through sys.modules
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_nested_spans_charge_self_time_only():
+    mod = _script()
+    clock = iter([0.0, 1.0, 3.0, 4.0, 4.5, 10.0, 20.0, 21.0])
+    timer = mod.StepTimer()
+    timer._now = lambda: next(clock)
+    with timer.span("outer"):          # 0 .. 10
+        with timer.span("a"):          # 1 .. 3
+            pass
+        with timer.span("b"):          # 4 .. 4.5
+            pass
+    with timer.span("a"):              # 20 .. 21
+        pass
+    got = timer.take()
+    # the slow, obvious form: outer's self time = its span minus its children's spans
+    assert got == {"outer": 10.0 - (3.0 - 1.0) - (4.5 - 4.0), "a": 2.0 + 1.0, "b": 0.5}
+    assert timer.take() == {}
+
+
+def test_table_order_and_shares():
+    mod = _script()
+    ms = {"backward": 50.0, "V2 NeRF rays": 10.0, "encoder": 20.0, "V1 SCA": 5.0, "V2 SCA": 5.0, "optimizer": 10.0}
+    table = mod.format_table(ms, "t")
+    names = [line.split("  ")[0] for line in table.splitlines()[3:-2]]
+    assert names == ["encoder", "V1 SCA", "V2 SCA", "V2 NeRF rays", "backward", "optimizer"]
+    assert "50.0%" in table and table.splitlines()[-1].split()[-2] == "100.0"
+
+
+@pytest.mark.slow
+def test_one_demo_step_end_to_end(tmp_path, capsys):
+    mod = _script()
+    backward = torch.Tensor.backward
+    out = tmp_path / "profile.json"
+    assert mod.main(["--steps", "1", "--warmup", "0", "--scenes", "1", "--threads", "1",
+                     "--set", "model.nerf.candidates=coarse", "--json", str(out)]) == 0
+    assert torch.Tensor.backward is backward  # patches removed
+    payload = json.loads(out.read_text())
+    comps = payload["components_ms"]
+    assert payload["resolved"] == {"model.nerf.candidates": "'coarse'"}
+    expected = {"encoder", "forward other", "criterion", "backward", "optimizer", "step other",
+                *(f"V{l} SCA" for l in (1, 2, 3, 4)), *(f"V{l} transformer other" for l in (1, 2, 3, 4)),
+                "V1 conv (dense)", *(f"V{l} conv (sparse)" for l in (2, 3, 4)),
+                *(f"V{l} NeRF {p}" for l in (2, 3, 4) for p in ("sphere maps", "rays", "loss", "propose"))}
+    assert set(comps) == expected
+    assert all(v >= 0 for v in comps.values()) and comps["backward"] > 0 and comps["encoder"] > 0
+    # disjoint components add up to the measured step (the loop around them is all that is left out)
+    assert payload["step_ms"] == pytest.approx(sum(comps.values()))
+    assert payload["step_ms"] <= payload["wall_ms"][0] <= payload["step_ms"] + 50.0
+    printed = capsys.readouterr().out
+    assert "step total" in printed and "model.nerf.candidates='coarse'" in printed
+
+
+def test_bad_arguments():
+    mod = _script()
+    with pytest.raises(SystemExit):
+        mod.main(["--steps", "0"])
