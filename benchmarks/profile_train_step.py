@@ -19,8 +19,15 @@ first ``--warmup`` steps are not measured. Each measured step is split into disj
 
 Printed: a table of component, ms per step (mean over the measured steps), share of the step. Loading the
 batch (dataset read + augmentation + collate, in the demo done by a loader worker alongside) is timed apart
-and not part of the step. ``--profiler N`` also prints torch.profiler's N most expensive CPU ops over the
-measured steps; ``--json PATH`` writes the table.
+and not part of the step. Also printed: the selected queries per sample of each sparse level and the field
+points per sample that ``propose`` evaluated at each NeRF level (the machine-independent cost that
+``model.nerf.candidates`` changes; read after each step, outside the timing). ``--profiler N`` also prints
+torch.profiler's N most expensive CPU ops over the measured steps; ``--json PATH`` writes the table.
+
+Freshly initialised weights select every voxel (the level heads and the field start near occupancy 0.5),
+so the query counts, and with them the sparse levels, the NeRF proposals and the backward, are those of
+a saturated model; ``--checkpoint PATH`` (e.g. the demo's runs/demo/run/checkpoints/*.pt) starts from trained
+weights instead (model and AdamW state; the architecture must be the one the overrides give).
 
     python benchmarks/profile_train_step.py                                  # 8 steps after 2 warm-up steps
     python benchmarks/profile_train_step.py --set model.nerf.candidates=coarse --steps 4
@@ -92,11 +99,34 @@ class StepTimer:
         return out
 
 
-def instrument(trainer, timer: StepTimer) -> Callable[[], None]:
+@dataclass
+class Probe:
+    """What the instrumented step saw besides time: the model outputs of the step (their per-level
+    ``ProposalStats``, read after the step) and the field points ``propose`` evaluated per NeRF level."""
+
+    outputs: list = field(default_factory=list)
+    propose_points: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+
+    def take(self) -> tuple[dict[str, int], dict[str, int]]:
+        """-> (selected queries of each sparse level, field points of each NeRF level's propose), summed
+        over the batches since the last take (and reset). Call after the step: nothing here is timed."""
+        queries: dict[str, int] = defaultdict(int)
+        for out in self.outputs:
+            for l, level in enumerate(out.levels):
+                if level.stats is not None:
+                    queries[LEVEL_NAMES[l]] += int(level.stats.selected)
+        points = dict(self.propose_points)
+        self.outputs, self.propose_points = [], defaultdict(int)
+        return dict(queries), points
+
+
+def instrument(trainer, timer: StepTimer, probe: Probe | None = None) -> Callable[[], None]:
     """Wrap the model's components, the criterion, Tensor.backward and train_step with timer spans (instance
-    attributes over the methods; nothing in hybridocc changes). Returns the function that removes them."""
+    attributes over the methods; nothing in hybridocc changes); ``probe`` collects the step's outputs and
+    propose's field points. Returns the function that removes the wrappers."""
     model = trainer.model
     undo: list[Callable[[], None]] = []
+    probe = Probe() if probe is None else probe
 
     def patch(obj, attr: str, name: str) -> None:
         had_own = attr in vars(obj)
@@ -104,7 +134,15 @@ def instrument(trainer, timer: StepTimer) -> Callable[[], None]:
         setattr(obj, attr, timer.wrap(name, original))
         undo.append(lambda: setattr(obj, attr, original) if had_own else delattr(obj, attr))
 
-    patch(model, "forward", "forward other")
+    model_forward = model.forward
+
+    def forward_kept(*args, **kwargs):
+        with timer.span("forward other"):
+            out = model_forward(*args, **kwargs)
+        probe.outputs.append(out)
+        return out
+    model.forward = forward_kept
+    undo.append(lambda: delattr(model, "forward"))
     patch(model.encoder, "forward", "encoder")
     if model.transformer is not None:
         for l, level in enumerate(model.transformer):
@@ -117,7 +155,7 @@ def instrument(trainer, timer: StepTimer) -> Callable[[], None]:
                     patch(layer.conv, "forward", f"{v} conv ({kind})")
     branch = model.branch
     if branch is not None:
-        current = {"level": None}
+        current = {"level": None, "in_propose": False}
         forward = branch.forward
 
         def tracked(level, *args, **kwargs):  # the branch's calls know their model level through this
@@ -138,6 +176,23 @@ def instrument(trainer, timer: StepTimer) -> Callable[[], None]:
                     return _fn(*args, **kwargs)
             setattr(branch, attr, per_level)
             undo.append(lambda _attr=attr: delattr(branch, _attr))
+        evaluate = branch._evaluate
+
+        def counted_evaluate(fld, sphere, camera, points):  # field points inside propose (a shape: no sync)
+            if current["in_propose"]:
+                probe.propose_points[current["level"]] += int(points.reshape(-1, 3).shape[0])
+            return evaluate(fld, sphere, camera, points)
+        branch._evaluate = counted_evaluate
+        undo.append(lambda: delattr(branch, "_evaluate"))
+        propose_timed = branch.propose
+
+        def propose_flagged(*args, **kwargs):
+            current["in_propose"] = True
+            try:
+                return propose_timed(*args, **kwargs)
+            finally:
+                current["in_propose"] = False
+        branch.propose = propose_flagged  # its removal is the propose entry's above (an instance attribute)
         loss = branch.loss
 
         def timed_loss(*args, **kwargs):
@@ -183,6 +238,22 @@ def format_table(ms: dict[str, float], title: str) -> str:
     return "\n".join(rows)
 
 
+def load_weights(trainer, path: str) -> None:
+    """The model (and, when stored, AdamW) state of checkpoint ``path`` into the trainer; a checkpoint of
+    another architecture is a clear error."""
+    from hybridocc.engine.checkpoint import load_checkpoint
+
+    ckpt = load_checkpoint(path, map_location=trainer.info.device)
+    try:
+        trainer.model.load_state_dict(ckpt["model"])
+        if "optimizer" in ckpt:
+            trainer.optimizer.load_state_dict(ckpt["optimizer"])
+    except (RuntimeError, ValueError, KeyError) as exc:
+        raise SystemExit(f"--checkpoint {path}: does not fit the profiled configuration (--set overrides must "
+                         f"give the checkpoint's architecture): {str(exc).splitlines()[0]}") from None
+    print(f"weights from {path} (step {ckpt.get('step', '?')})", flush=True)
+
+
 def resolved(cfg, overrides: list[str]) -> dict[str, str]:
     """The config's value at each ``--set`` key after loading (to show that the override reached it)."""
     out = {}
@@ -206,6 +277,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (default: the config's train.threads)")
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--checkpoint", default=None, help="start from these weights (a hybridocc checkpoint of this "
+                                                        "configuration, e.g. the demo's); default: fresh init")
     ap.add_argument("--profiler", type=int, default=0, metavar="N",
                     help="also print torch.profiler's N most expensive CPU ops (self time) over the measured steps")
     ap.add_argument("--json", default=None, metavar="PATH", help="write the table as JSON")
@@ -237,16 +310,21 @@ def main(argv: list[str] | None = None) -> int:
         info = init_distributed(args.device)
         trainer = Trainer(cfg, tmp_dir / "run", str(data_dir), TrainOptions(progress=False), info)
         trainer.logger = RunLogger(tmp_dir / "run", enabled=True, tensorboard=False)
+        if args.checkpoint:
+            load_weights(trainer, args.checkpoint)
         threads = args.threads if args.threads > 0 else t.threads
         prev_threads = torch.get_num_threads()
         if threads > 0:
             torch.set_num_threads(threads)
         prev_det = _set_deterministic(t.deterministic, info.device)
         timer = StepTimer(cuda=info.device.type == "cuda")
-        remove = instrument(trainer, timer)
+        probe = Probe()
+        remove = instrument(trainer, timer, probe)
         n_train = len(trainer.train_set)
         order = torch.randperm(n_train, generator=torch.Generator().manual_seed(args.seed)).tolist()
         per_step: list[dict[str, float]] = []
+        queries: list[dict[str, int]] = []
+        points: list[dict[str, int]] = []
         load_s: list[float] = []
         step_wall: list[float] = []
         cursor = 0
@@ -266,6 +344,7 @@ def main(argv: list[str] | None = None) -> int:
                     micro_batches.append(collate([trainer.train_set[i] for i in idx]).to(info.device))
                 load = time.perf_counter() - t0
                 timer.take()
+                probe.take()
                 t0 = time.perf_counter()
                 for m, batch in enumerate(micro_batches):
                     trainer._forward_backward(batch, m + 1 == t.accumulate)
@@ -274,8 +353,11 @@ def main(argv: list[str] | None = None) -> int:
                     torch.cuda.synchronize()
                 wall = time.perf_counter() - t0
                 parts = timer.take()
+                q, pts = probe.take()
                 if measured:
                     per_step.append(parts)
+                    queries.append(q)
+                    points.append(pts)
                     load_s.append(load)
                     step_wall.append(wall)
                 print(f"step {step + 1}/{total_steps}{'' if measured else ' (warm-up)'}: {1000 * wall:.0f} ms",
@@ -304,6 +386,13 @@ def main(argv: list[str] | None = None) -> int:
         samples = t.batch_size * t.accumulate
         print(f"{'throughput':34s} {1000 * samples / wall_ms:10.2f} samples/s (step only)")
         print(f"{'batch loading (apart)':34s} {1000 * statistics.fmean(load_s):10.1f} ms/step (not in the step)")
+        q_mean = {k: statistics.fmean(q.get(k, 0) for q in queries) / samples for k in sorted({k for q in queries for k in q})}
+        p_mean = {k: statistics.fmean(p.get(k, 0) for p in points) / samples for k in sorted({k for p in points for k in p})}
+        if q_mean:
+            print(f"{'queries per sample':34s} " + ", ".join(f"{k} {v:.0f}" for k, v in q_mean.items()))
+        if p_mean:
+            print(f"{'propose field points per sample':34s} " + ", ".join(f"{k} {v:.0f}" for k, v in p_mean.items())
+                  + f" (total {sum(p_mean.values()):.0f})")
         if prof is not None:
             print()
             print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=args.profiler))
@@ -313,7 +402,8 @@ def main(argv: list[str] | None = None) -> int:
                 "warmup": args.warmup, "threads": threads or prev_threads,
                 "batch_size": t.batch_size, "accumulate": t.accumulate, "device": str(info.device),
                 "components_ms": ms, "step_ms": sum(ms.values()), "wall_ms": [1000 * s for s in step_wall],
-                "load_ms": 1000 * statistics.fmean(load_s)}, indent=2) + "\n")
+                "load_ms": 1000 * statistics.fmean(load_s), "queries_per_sample": q_mean,
+                "propose_points_per_sample": p_mean}, indent=2) + "\n")
     return 0
 
 

@@ -72,11 +72,45 @@ def test_one_demo_step_end_to_end(tmp_path, capsys):
     # disjoint components add up to the measured step (the loop around them is all that is left out)
     assert payload["step_ms"] == pytest.approx(sum(comps.values()))
     assert payload["step_ms"] <= payload["wall_ms"][0] <= payload["step_ms"] + 50.0
+    assert set(payload["queries_per_sample"]) == {"V2", "V3", "V4"}  # the sparse levels
+    assert set(payload["propose_points_per_sample"]) == {"V2", "V3", "V4"}
+    assert all(v > 0 for v in payload["queries_per_sample"].values())
     printed = capsys.readouterr().out
-    assert "step total" in printed and "model.nerf.candidates='coarse'" in printed
+    assert "step total" in printed and "model.nerf.candidates='coarse'" in printed and "propose field points" in printed
 
 
 def test_bad_arguments():
     mod = _script()
     with pytest.raises(SystemExit):
         mod.main(["--steps", "0"])
+
+
+def test_checkpoint_weights_are_loaded_and_a_wrong_one_is_refused(tmp_path):
+    sys.path.insert(0, str(Path(__file__).resolve().parent / "engine"))
+    from engine_data import GRID_HI, GRID_LO, GRID_SHAPE, IMAGE_HW, engine_config
+
+    from hybridocc.engine.distributed import init_distributed
+    from hybridocc.engine.trainer import Trainer, TrainOptions
+    from hybridocc.geometry import VoxelGrid
+    from hybridocc.synth import generate_dataset
+
+    mod = _script()
+    data = tmp_path / "data"
+    generate_dataset(data, 1, 1, 0, VoxelGrid(tuple(GRID_LO), tuple(GRID_HI), GRID_SHAPE), image_hw=IMAGE_HW,
+                     workers=1, progress=False)
+
+    def trainer(name, *extra):
+        cfg = engine_config("train.check_samples=0", *extra)
+        return Trainer(cfg, tmp_path / name, str(data), TrainOptions(progress=False), init_distributed("cpu"))
+
+    source, target = trainer("a"), trainer("b")
+    state = {k: v + 1.0 if v.is_floating_point() else v for k, v in source.model.state_dict().items()}
+    torch.save({"model": state, "step": 7}, tmp_path / "ckpt.pt")
+    mod.load_weights(target, str(tmp_path / "ckpt.pt"))
+    for k, v in target.model.state_dict().items():
+        assert torch.equal(v, state[k]), k
+    other = trainer("c", "model.nerf.enabled=true")
+    with pytest.raises(SystemExit, match="does not fit the profiled configuration"):
+        mod.load_weights(other, str(tmp_path / "ckpt.pt"))
+    for t in (source, target, other):
+        t.lock.release()
