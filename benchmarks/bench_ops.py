@@ -7,6 +7,15 @@
 2. ms_deform_attn vs ms_deform_attn_reference on a small size (the speed-up of the fast path).
 3. SubMConv3d 64 -> 64, 3x3x3, on 20k active voxels of a 200x200x16 grid (two layouts: uniform random
    sites, and surface-like clustered sites with many neighbours): torch backend vs spconv.
+4. The torch backend's two algorithms (``--only subm_paths``), rulebook (per-offset gather / matmul /
+   index_add) vs gather-GEMM (neighbour table, one GEMM per row chunk), at the V4 sizes of the model:
+   the demo's 64x64x8 grid with all 32,768 sites active (what the demo's training step sees) and a
+   nuScenes 200x200x16 grid with ~89k sites: the children of an occupied 100x100x8 V3 grid of a
+   plausible scene (ground + objects, tuned to the real Occ3D fixture: 88,784 sites, 18.6 active taps
+   per site; ``--labels PATH`` uses a real Occ3D ``labels.npz`` instead), and at the sparse end 2,500
+   isolated 2x2x2 blocks (20k sites, where ``algorithm="auto"`` keeps the rulebook); C 32 and 128;
+   forward and forward+backward (features and weight gradients), median of 3, ratios from the same run.
+    Run it as ``OMP_NUM_THREADS=1 python benchmarks/bench_ops.py --only subm_paths``.
 """
 
 from __future__ import annotations
@@ -18,6 +27,7 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse  # noqa: E402
+import math  # noqa: E402
 import statistics  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -28,7 +38,12 @@ import torch  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from hybridocc.ops import SparseVoxels, SubMConv3d, ms_deform_attn, ms_deform_attn_reference  # noqa: E402
-from hybridocc.ops.sparse_conv import build_subm_rulebook, spconv_importable  # noqa: E402
+from hybridocc.ops.sparse_conv import (  # noqa: E402
+    build_subm_rulebook,
+    choose_torch_algorithm,
+    spconv_importable,
+    subm_conv3d_torch,
+)
 
 
 def _sync(device: torch.device) -> None:
@@ -192,11 +207,104 @@ def bench_subm(device: torch.device, quick: bool) -> None:
                   f"(<1 = torch faster; spconv on CPU runs single-threaded for correctness)")
 
 
+def plausible_v4_occupancy(coarse_shape=(100, 100, 8), coarse_cells: int = 11098, ground: float = 0.37,
+                           seed: int = 0) -> torch.Tensor:
+    """(2X, 2Y, 2Z) bool V4 query mask: the 2x2x2 children of a plausible occupied V3 grid.
+
+    V3 occupancy: a patchy ground layer (z = 0, smoothed noise thresholded to a ``ground`` fraction of
+    the columns) plus boxes (1-4 cells wide, 1 to Z-1 high, standing on the ground) until
+    ``coarse_cells`` cells are occupied. The defaults reproduce the real Occ3D fixture's any-child V4 set
+    (88,784 sites, 18.6 active 3x3x3 taps per site; this gives ~89.2k and 18.7).
+    """
+    g = torch.Generator().manual_seed(seed)
+    x_dim, y_dim, z_dim = coarse_shape
+    occ = torch.zeros(coarse_shape, dtype=torch.bool)
+    noise = torch.rand(1, 1, x_dim, y_dim, generator=g)
+    smooth = torch.nn.functional.avg_pool2d(torch.nn.functional.pad(noise, (3, 3, 3, 3), mode="circular"),
+                                            7, stride=1)[0, 0]  # (X, Y)
+    occ[:, :, 0] = smooth > smooth.flatten().kthvalue(int((1 - ground) * x_dim * y_dim)).values
+    while int(occ.sum()) < coarse_cells:
+        cx, cy = torch.randint(0, x_dim, (2,), generator=g).tolist()
+        sx, sy = torch.randint(1, 5, (2,), generator=g).tolist()
+        sz = int(torch.randint(1, z_dim, (1,), generator=g))
+        occ[cx:cx + sx, cy:cy + sy, 1:1 + sz] = True
+    return occ.repeat_interleave(2, 0).repeat_interleave(2, 1).repeat_interleave(2, 2)
+
+
+def isolated_blocks(n_blocks: int, coarse_shape=(100, 100, 8), seed: int = 0) -> torch.Tensor:
+    """(2X, 2Y, 2Z) bool: the children of ``n_blocks`` uniformly random V3 cells (mostly isolated 2x2x2
+    blocks: the sparsest set a coarse-to-fine level can select, ~8.5 active taps per site)."""
+    g = torch.Generator().manual_seed(seed)
+    occ = torch.zeros(coarse_shape, dtype=torch.bool)
+    occ.view(-1)[torch.randperm(occ.numel(), generator=g)[:n_blocks]] = True
+    return occ.repeat_interleave(2, 0).repeat_interleave(2, 1).repeat_interleave(2, 2)
+
+
+def occ3d_v4_occupancy(labels_path: str, free_class: int = 17) -> torch.Tensor:
+    """(200, 200, 16) bool: the any-child V4 query set of a real Occ3D ``labels.npz`` (children of every
+    V3 cell with an occupied child)."""
+    import numpy as np
+
+    sem = torch.from_numpy(np.load(labels_path)["semantics"].astype("int64"))
+    x_dim, y_dim, z_dim = sem.shape
+    occ = sem != free_class
+    coarse = occ.view(x_dim // 2, 2, y_dim // 2, 2, z_dim // 2, 2).any(5).any(3).any(1)  # (X/2, Y/2, Z/2)
+    return coarse.repeat_interleave(2, 0).repeat_interleave(2, 1).repeat_interleave(2, 2)
+
+
+def bench_subm_paths(device: torch.device, quick: bool, labels: str | None = None) -> dict:
+    """Rulebook vs gather-GEMM torch algorithms; returns {(case, C, mode): (old, new)} Timings."""
+    repeats = 1 if quick else 3
+    nus = occ3d_v4_occupancy(labels) if labels else plausible_v4_occupancy()
+    cases = [("demo V4 64x64x8 (all sites)", torch.ones(64, 64, 8, dtype=torch.bool)),
+             ("nuScenes V4 200x200x16 (" + ("Occ3D labels" if labels else "plausible scene") + ")", nus),
+             ("sparse end: 2,500 isolated 2x2x2 blocks in 200x200x16", isolated_blocks(2500))]
+    print(f"\n[SubMConv3d torch algorithms] 3x3x3, C -> C, float32, {device}, threads={torch.get_num_threads()}, "
+          f"median of {repeats}; old = rulebook, new = gather_gemm")
+    results = {}
+    for name, mask in cases:
+        xyz = mask.nonzero()
+        idx = torch.cat([torch.zeros(len(xyz), 1, dtype=torch.long), xyz], 1).to(device)
+        shape = tuple(mask.shape)
+        for c in (32, 128):
+            g = torch.Generator().manual_seed(0)
+            feats = torch.randn(len(idx), c, generator=g).to(device)
+            weight = (torch.randn(c, 3, 3, 3, c, generator=g) / math.sqrt(27 * c)).to(device)
+            voxels = SparseVoxels(feats, idx, shape, 1, check=False)
+            t_book = timeit(lambda: build_subm_rulebook(voxels, 3), device, repeats=repeats)
+            book = build_subm_rulebook(voxels, 3)
+            t_nbr = timeit(lambda: (setattr(book, "_neighbours", None), book.neighbours()), device, repeats=repeats)
+            voxels._cache[("torch_rulebook", (3, 3, 3), "auto")] = book
+            taps = book.num_pairs / max(1, len(idx)) + 1
+            print(f"  {name}: {len(idx)} sites, {taps:.1f} active taps per site (fill {taps / 27:.2f}, auto picks "
+                  f"{choose_torch_algorithm(book)}), C={c}; rulebook build {t_book}, neighbour table from it {t_nbr}")
+            gf = feats.clone().requires_grad_(True)
+            gw = weight.clone().requires_grad_(True)
+
+            def fwd(alg):
+                with torch.no_grad():
+                    subm_conv3d_torch(voxels, weight, algorithm=alg)
+
+            def fwd_bwd(alg):
+                subm_conv3d_torch(voxels.replace_features(gf), gw, algorithm=alg).sum().backward()
+                gf.grad = gw.grad = None
+
+            for mode, fn in (("fwd", fwd), ("fwd+bwd", fwd_bwd)):
+                old = timeit(lambda: fn("rulebook"), device, repeats=repeats)
+                new = timeit(lambda: fn("gather_gemm"), device, repeats=repeats)
+                results[(name, c, mode)] = (old, new)
+                print(f"    {mode:8s} old {old} | new {new} | old/new wall {old / new:.2f}x, "
+                      f"cpu {old.cpu / max(new.cpu, 1e-9):.2f}x", flush=True)
+    return results
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="smaller sizes, fewer repeats")
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
-    parser.add_argument("--only", choices=["msda", "subm"], default=None)
+    parser.add_argument("--only", choices=["msda", "subm", "subm_paths"], default=None)
+    parser.add_argument("--labels", default=None, help="a real Occ3D labels.npz for the nuScenes V4 sites of "
+                                                       "subm_paths (default: a generated plausible scene)")
     args = parser.parse_args()
     device = torch.device(args.device)
     print(f"torch {torch.__version__}, device {device}, threads {torch.get_num_threads()}, "
@@ -205,6 +313,8 @@ def main() -> None:
         bench_msda(device, args.quick)
     if args.only in (None, "subm"):
         bench_subm(device, args.quick)
+    if args.only in (None, "subm_paths"):
+        bench_subm_paths(device, args.quick, args.labels)
 
 
 if __name__ == "__main__":

@@ -48,6 +48,18 @@ from hybridocc.compat import import_spconv
 BACKENDS = ("auto", "spconv", "torch")
 # Above this many B*X*Y*Z cells the torch backend uses sorted keys + searchsorted instead of a table.
 DENSE_LOOKUP_LIMIT = 8 * 1024 * 1024
+# torch backend algorithms (see the module docstring); TORCH_ALGORITHM is the default of subm_conv3d_torch
+TORCH_ALGORITHMS = ("auto", "gather_gemm", "rulebook")
+TORCH_ALGORITHM = "auto"
+# "auto" takes gather_gemm when at least this fraction of the M * K kernel taps are active neighbours (it
+# multiplies the inactive ones by zero rows; the rulebook path skips them). Measured crossover, fwd+bwd,
+# 1 thread: fill 0.31 (isolated 2x2x2 blocks) rulebook 1.5-1.9x faster; fill 0.46 gather 1.0-1.8x faster.
+GATHER_GEMM_MIN_FILL = 0.4
+# byte budget of one (rows, K * C) gathered block of the gather-GEMM path (bounds its temporaries). On CPU a
+# block that stays in cache is fastest (measured: 2 MiB beats 0.25 / 16 / 64 MiB by 1.1-2.5x, see the module
+# docstring); on accelerators fewer, larger blocks (fewer kernel launches), still far below the activations.
+GATHER_CHUNK_BYTES = 2 * 1024 * 1024
+GATHER_CHUNK_BYTES_ACCELERATOR = 64 * 1024 * 1024
 _SPCONV_CPU_DTYPES = (torch.float32,)
 _SPCONV_CUDA_DTYPES = (torch.float32, torch.float16)
 
@@ -178,18 +190,43 @@ def _kernel_tuple(kernel_size: int | Sequence[int]) -> tuple[int, int, int]:
 class SubMRulebook:
     """For each flat kernel offset k (C order over (kx, ky, kz)): rows ``in_rows[k]`` feed
     ``out_rows[k]`` through ``weight[:, k]``. The centre offset maps every row to itself and is
-    stored as ``None``."""
+    stored as ``None``. ``num_sites`` (M, the number of active sites) and ``device`` are needed by
+    :meth:`neighbours` only."""
 
     def __init__(self, kernel_size: tuple[int, int, int], in_rows: list[Tensor | None],
-                 out_rows: list[Tensor | None]) -> None:
+                 out_rows: list[Tensor | None], num_sites: int | None = None,
+                 device: torch.device | str | None = None) -> None:
         self.kernel_size = kernel_size
         self.in_rows = in_rows
         self.out_rows = out_rows
         self.center = len(in_rows) // 2
+        self.num_sites = None if num_sites is None else int(num_sites)
+        ref = next((r for r in in_rows if r is not None), None)
+        self.device = torch.device(device) if device is not None else (ref.device if ref is not None else
+                                                                        torch.device("cpu"))
+        self._neighbours: Tensor | None = None
 
     @property
     def num_pairs(self) -> int:
         return sum(int(r.numel()) for r in self.in_rows if r is not None)
+
+    def neighbours(self) -> Tensor:
+        """(M, K) neighbour table of the gather-GEMM path: ``nbr[s, k]`` is the input row at
+        ``s + delta_k`` or the sentinel M (an appended zero row) where that neighbour is inactive. int32
+        (half the memory of int64, and a faster gather index on CPU) while M < 2**31 - 1, else int64.
+        Built from the pairs on first use (K - 1 scatters, no host sync) and kept on the rulebook."""
+        if self._neighbours is None:
+            if self.num_sites is None:
+                raise ValueError("SubMRulebook.neighbours: the rulebook was made without num_sites (M)")
+            m, k_total, device = self.num_sites, len(self.in_rows), self.device
+            dtype = torch.int32 if m < 2 ** 31 - 1 else torch.long
+            nbr = torch.full((m, k_total), m, dtype=dtype, device=device)
+            nbr[:, self.center] = torch.arange(m, dtype=dtype, device=device)
+            for k, (rin, rout) in enumerate(zip(self.in_rows, self.out_rows)):
+                if k != self.center:
+                    nbr[:, k].index_put_((rout,), rin.to(dtype))  # output site rout reads input row rin at offset k
+            self._neighbours = nbr
+        return self._neighbours
 
 
 def build_subm_rulebook(voxels: SparseVoxels, kernel_size: int | Sequence[int], lookup: str = "auto") -> SubMRulebook:
@@ -216,7 +253,7 @@ def build_subm_rulebook(voxels: SparseVoxels, kernel_size: int | Sequence[int], 
         for k in range(n_offsets):
             if k != n_offsets // 2:
                 in_rows[k], out_rows[k] = empty, empty
-        return SubMRulebook(ks, in_rows, out_rows)
+        return SubMRulebook(ks, in_rows, out_rows, 0, device)
 
     keys = voxels.flat_keys()
     coords = voxels.indices[:, 1:].long()
@@ -231,7 +268,7 @@ def build_subm_rulebook(voxels: SparseVoxels, kernel_size: int | Sequence[int], 
                for t in range(ks[a])] for a in range(3)]
     half = n_offsets // 2  # offsets before the centre; the rest are their mirrors
     if half == 0:  # 1x1x1: the centre only
-        return SubMRulebook(ks, in_rows, out_rows)
+        return SubMRulebook(ks, in_rows, out_rows, m, device)
     valid_all, nkeys_all = [], []
     for k in range(half):
         i, j, l = k // (ks[1] * ks[2]), (k // ks[2]) % ks[1], k % ks[2]
@@ -256,7 +293,7 @@ def build_subm_rulebook(voxels: SparseVoxels, kernel_size: int | Sequence[int], 
         in_rows[k], out_rows[k] = in_k, out_k
         mirror = n_offsets - 1 - k  # offset -delta: the neighbour reads s
         in_rows[mirror], out_rows[mirror] = out_k, in_k
-    return SubMRulebook(ks, in_rows, out_rows)
+    return SubMRulebook(ks, in_rows, out_rows, m, device)
 
 
 def _acc_dtype(dtype: torch.dtype) -> torch.dtype:
@@ -302,15 +339,123 @@ class _SubMConvFunction(torch.autograd.Function):
         return (None if grad_f is None else grad_f.to(features.dtype)), grad_w, None
 
 
-def subm_conv3d_torch(voxels: SparseVoxels, weight: Tensor, lookup: str = "auto") -> Tensor:
-    """Pure-PyTorch submanifold conv. weight (out, kx, ky, kz, in) -> features (M, out), no bias."""
+def _gather_rows(rows_padded: Tensor, nbr: Tensor) -> Tensor:
+    """rows_padded (M + 1, C) (last row zero), nbr (m, K) -> (m, K * C): row s is the concatenation over
+    the offsets k of ``rows_padded[nbr[s, k]]`` (an implicit im2col of the sparse grid)."""
+    m, k_total = nbr.shape
+    return rows_padded.index_select(0, nbr.reshape(-1)).view(m, k_total * rows_padded.shape[1])  # (m*K, C) -> (m, K*C)
+
+
+def _chunk_rows(k_total: int, channels: int, element_size: int, device: torch.device) -> int:
+    """Rows per chunk so that one (rows, K * channels) gathered block stays within the byte budget of the
+    device (:data:`GATHER_CHUNK_BYTES` on CPU, :data:`GATHER_CHUNK_BYTES_ACCELERATOR` elsewhere)."""
+    budget = GATHER_CHUNK_BYTES if device.type == "cpu" else GATHER_CHUNK_BYTES_ACCELERATOR
+    return max(1, budget // max(1, k_total * channels * element_size))
+
+
+def _zero_row_appended(rows: Tensor) -> Tensor:
+    """(M, C) -> (M + 1, C) contiguous, the extra row zero (the target of the sentinel neighbour M)."""
+    return torch.cat([rows, rows.new_zeros(1, rows.shape[1])])
+
+
+class _SubMGatherGemmFunction(torch.autograd.Function):
+    """features (M, Cin), weight (Cout, K, Cin), neighbour table (M, K) -> (M, Cout), as one GEMM per row
+    chunk: ``out[s] = sum_k W[:, k] @ f[nbr[s, k]] = concat_k(f[nbr[s, k]]) @ W_r``, with
+    ``W_r = W.permute(1, 2, 0).reshape(K * Cin, Cout)`` (row ``k * Cin + c`` is ``W[:, k, c]``).
+
+    Backward, with no scatter:
+      grad_W_r = sum over chunks  im2col(f)_chunk^T @ grad_out_chunk   (the gather recomputed per chunk);
+      grad_f[j] = sum_{(s, k): nbr[s, k] = j} W[:, k]^T grad_out[s]. For a submanifold kernel j is the
+      neighbour of s at offset k (delta_k) iff s is the neighbour of j at offset K - 1 - k (delta_{K-1-k} =
+      -delta_k: C order over odd sizes), so grad_f[j] = sum_k W[:, K-1-k]^T grad_out[nbr[j, k]], i.e.
+      ``im2col(grad_out) @ W_t`` with ``W_t = W.flip(1).permute(1, 0, 2).reshape(K * Cout, Cin)``.
+    Saves only the inputs; the (chunk, K * C) temporaries are bounded by :data:`GATHER_CHUNK_BYTES`.
+    """
+
+    @staticmethod
+    def forward(ctx, features: Tensor, weight: Tensor, nbr: Tensor) -> Tensor:
+        ctx.save_for_backward(features, weight, nbr)
+        m, k_total = nbr.shape
+        c_out, c_in = weight.shape[0], weight.shape[2]
+        w_r = weight.permute(1, 2, 0).reshape(k_total * c_in, c_out)  # (Cout, K, Cin) -> (K*Cin, Cout)
+        out = features.new_empty(m, c_out)
+        if m == 0:
+            return out
+        f_pad = _zero_row_appended(features)
+        step = _chunk_rows(k_total, c_in, features.element_size(), features.device)
+        for s in range(0, m, step):
+            torch.mm(_gather_rows(f_pad, nbr[s:s + step]), w_r, out=out[s:s + step])
+        return out
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out: Tensor):
+        features, weight, nbr = ctx.saved_tensors
+        need_f, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        m, k_total = nbr.shape
+        c_out, c_in = weight.shape[0], weight.shape[2]
+        grad_out = grad_out.to(features.dtype).contiguous()
+        acc = _acc_dtype(features.dtype)
+        grad_f = features.new_zeros(m, c_in) if need_f else None
+        grad_w_r = torch.zeros(k_total * c_in, c_out, dtype=acc, device=weight.device) if need_w else None
+        if m > 0 and (need_f or need_w):
+            f_pad = _zero_row_appended(features) if need_w else None
+            g_pad = _zero_row_appended(grad_out) if need_f else None
+            w_t = weight.flip(1).permute(1, 0, 2).reshape(k_total * c_out, c_in) if need_f else None  # (K*Cout, Cin)
+            step = _chunk_rows(k_total, max(c_in, c_out), features.element_size(), features.device)
+            for s in range(0, m, step):
+                rows = nbr[s:s + step]
+                if need_w:
+                    part = _gather_rows(f_pad, rows).t()  # (K*Cin, m)
+                    if acc == features.dtype:
+                        grad_w_r.addmm_(part, grad_out[s:s + step])
+                    else:  # bf16 / fp16: one rounding per chunk, the chunks summed in float32
+                        grad_w_r += (part @ grad_out[s:s + step]).to(acc)
+                if need_f:
+                    torch.mm(_gather_rows(g_pad, rows), w_t, out=grad_f[s:s + step])
+        grad_w = None
+        if need_w:  # (K*Cin, Cout) -> (Cout, K, Cin)
+            grad_w = grad_w_r.view(k_total, c_in, c_out).permute(2, 0, 1).to(weight.dtype).contiguous()
+        return grad_f, grad_w, None
+
+
+def choose_torch_algorithm(rulebook: SubMRulebook) -> str:
+    """"gather_gemm" when the active taps fill at least :data:`GATHER_GEMM_MIN_FILL` of the M * K table,
+    else "rulebook". Reads only tensor sizes (no host sync)."""
+    m, k_total = rulebook.num_sites, len(rulebook.in_rows)
+    if not m:
+        return "rulebook"
+    fill = (rulebook.num_pairs + m) / (m * k_total)
+    return "gather_gemm" if fill >= GATHER_GEMM_MIN_FILL else "rulebook"
+
+
+def subm_conv3d_torch(voxels: SparseVoxels, weight: Tensor, lookup: str = "auto",
+                      algorithm: str | None = None) -> Tensor:
+    """Pure-PyTorch submanifold conv. weight (out, kx, ky, kz, in) -> features (M, out), no bias.
+
+    algorithm: ``"gather_gemm"`` (neighbour table + one GEMM per row chunk), ``"rulebook"`` (per offset
+    gather / matmul / index_add, the reference) or ``"auto"`` (:func:`choose_torch_algorithm`); None reads
+    the module-level :data:`TORCH_ALGORITHM`. Both use the same cached rulebook (the neighbour table is
+    derived from it once and kept on it).
+    """
+    algorithm = TORCH_ALGORITHM if algorithm is None else algorithm
+    if algorithm not in TORCH_ALGORITHMS:
+        raise ValueError(f"subm_conv3d_torch.algorithm: expected one of {TORCH_ALGORITHMS}, got {algorithm!r}")
+    if weight.dim() != 5 or weight.shape[4] != voxels.num_channels:
+        raise ValueError(f"subm_conv3d_torch.weight: expected (out, kx, ky, kz, {voxels.num_channels}), got "
+                         f"{tuple(weight.shape)}")
     ks = tuple(int(k) for k in weight.shape[1:4])
     key = ("torch_rulebook", ks, lookup)
     if key not in voxels._cache:
         voxels._cache[key] = build_subm_rulebook(voxels, ks, lookup)
+    rulebook: SubMRulebook = voxels._cache[key]
+    if algorithm == "auto":
+        algorithm = choose_torch_algorithm(rulebook)
     flat_w = weight.reshape(weight.shape[0], -1, weight.shape[-1])  # (out, K, in)
     with torch.autocast(device_type=voxels.device.type, enabled=False):
-        return _SubMConvFunction.apply(voxels.features, flat_w, voxels._cache[key])
+        if algorithm == "gather_gemm":
+            return _SubMGatherGemmFunction.apply(voxels.features, flat_w, rulebook.neighbours())
+        return _SubMConvFunction.apply(voxels.features, flat_w, rulebook)
 
 
 # ----------------------------------------------------------------------------- spconv backend
