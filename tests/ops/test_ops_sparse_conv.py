@@ -1,4 +1,5 @@
-"""SubMConv3d: both backends vs dense F.conv3d at the active sites, vs each other, edge cases."""
+"""SubMConv3d: both backends (the torch one with each of its algorithms, gather_gemm and rulebook) vs
+dense F.conv3d at the active sites, vs each other, edge cases."""
 
 from __future__ import annotations
 
@@ -9,12 +10,25 @@ import torch
 import torch.nn.functional as F
 
 from hybridocc.ops import SparseVoxels, SubMConv3d, build_subm_rulebook, sparse_conv_backend_available
+from hybridocc.ops import sparse_conv as sc
 from hybridocc.ops.sparse_conv import spconv_importable, subm_conv3d_torch
 
 HAS_SPCONV = spconv_importable()
 needs_spconv = pytest.mark.skipif(not HAS_SPCONV, reason="spconv not importable")
-BACKENDS = ["torch", pytest.param("spconv", marks=needs_spconv)]
+# "torch:<algorithm>": the torch backend with sc.TORCH_ALGORITHM forced (the small random cases here are
+# below auto's fill threshold, so auto alone would test only the rulebook path)
+BACKEND_PARAMS = ["torch:gather_gemm", "torch:rulebook", pytest.param("spconv", marks=needs_spconv)]
 SHAPE = (5, 6, 7)
+
+
+@pytest.fixture(params=BACKEND_PARAMS)
+def backend(request, monkeypatch):
+    """Backend name for SubMConv3d; for "torch:<algorithm>" the torch algorithm is forced meanwhile."""
+    name = request.param
+    if name.startswith("torch:"):
+        monkeypatch.setattr(sc, "TORCH_ALGORITHM", name.split(":", 1)[1])
+        return "torch"
+    return name
 
 
 def _random_voxels(batch=2, shape=SHAPE, channels=3, density=0.35, dtype=torch.float32, seed=0):
@@ -41,7 +55,6 @@ def _conv(backend, in_ch=3, out_ch=4, k=3, bias=False, seed=1, dtype=torch.float
 
 
 # ----------------------------------------------------------------------------- vs dense conv
-@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("k", [1, 3, 5, (3, 1, 5)])
 def test_forward_matches_dense_conv3d(backend, k):
     voxels, dense, mask = _random_voxels()
@@ -54,13 +67,14 @@ def test_forward_matches_dense_conv3d(backend, k):
     assert conv.resolved_backend(voxels) == backend
 
 
-def test_torch_backend_float64_exact():
+@pytest.mark.parametrize("algorithm", sc.TORCH_ALGORITHMS)
+def test_torch_backend_float64_exact(algorithm, monkeypatch):
+    monkeypatch.setattr(sc, "TORCH_ALGORITHM", algorithm)
     voxels, dense, mask = _random_voxels(dtype=torch.float64, seed=3)
     conv = _conv("torch", dtype=torch.float64)
     torch.testing.assert_close(conv(voxels).features, _dense_reference(dense, mask, conv.weight), rtol=0, atol=1e-12)
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
 def test_gradients_match_dense_conv3d(backend):
     voxels, dense, mask = _random_voxels(seed=4)
     feats = voxels.features.clone().requires_grad_(True)
@@ -105,7 +119,6 @@ def test_state_dict_is_portable_between_backends():
 
 
 # ----------------------------------------------------------------------------- facts by hand
-@pytest.mark.parametrize("backend", BACKENDS)
 def test_isolated_sites_see_only_the_centre_tap(backend):
     # same (x, y, z) in two batch elements, and two sites whose flat keys are adjacent across a z row
     # wrap ((0, 0, Z-1) and (0, 1, 0)): none of them are neighbours.
@@ -118,7 +131,6 @@ def test_isolated_sites_see_only_the_centre_tap(backend):
     torch.testing.assert_close(out, expected, rtol=0, atol=1e-6)
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
 def test_two_neighbours_use_the_matching_taps(backend):
     # a at (1, 1, 1), b at (2, 1, 1): out[a] = W[centre] f_a + W[+x tap] f_b; out[b] uses the -x tap.
     idx = torch.tensor([[0, 1, 1, 1], [0, 2, 1, 1]])
@@ -131,7 +143,6 @@ def test_two_neighbours_use_the_matching_taps(backend):
     torch.testing.assert_close(out, torch.stack([exp_a, exp_b]), rtol=0, atol=1e-6)
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
 def test_empty_input(backend):
     feats = torch.zeros(0, 3, requires_grad=True)
     voxels = SparseVoxels(feats, torch.zeros(0, 4, dtype=torch.long), SHAPE, 2)
@@ -142,7 +153,6 @@ def test_empty_input(backend):
     assert conv.weight.grad is not None and conv.weight.grad.abs().max() == 0
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
 def test_deterministic(backend):
     voxels, _, _ = _random_voxels(seed=7, channels=16, density=0.6)
     conv = _conv(backend, in_ch=16, out_ch=16)
@@ -190,12 +200,15 @@ def test_large_grid_uses_sorted_keys_and_matches():
     idx = torch.cat([torch.randint(0, 2, (xyz.shape[0], 1), generator=g), xyz], 1).unique(dim=0)
     voxels = SparseVoxels(torch.randn(idx.shape[0], 3, generator=g, dtype=torch.float64), idx, shape, 2)
     w = torch.randn(2, 3, 3, 3, 3, generator=g, dtype=torch.float64)
-    auto = subm_conv3d_torch(voxels, w)
-    sorted_ = subm_conv3d_torch(voxels, w, lookup="sorted")
-    dense_table = subm_conv3d_torch(voxels, w, lookup="dense")
+    auto = subm_conv3d_torch(voxels, w, algorithm="rulebook")
+    sorted_ = subm_conv3d_torch(voxels, w, lookup="sorted", algorithm="rulebook")
+    dense_table = subm_conv3d_torch(voxels, w, lookup="dense", algorithm="rulebook")
     assert torch.equal(auto, sorted_)
     torch.testing.assert_close(auto, dense_table, rtol=0, atol=1e-12)
     assert ("torch_rulebook", (3, 3, 3), "auto") in voxels._cache
+    for lookup in ("auto", "sorted", "dense"):  # the neighbour table of each lookup's rulebook
+        gathered = subm_conv3d_torch(voxels, w, lookup=lookup, algorithm="gather_gemm")
+        torch.testing.assert_close(gathered, auto, rtol=0, atol=1e-12)
 
 
 # ----------------------------------------------------------------------------- container and switch
@@ -271,16 +284,23 @@ def test_spconv_cpu_is_correct_with_several_threads():
         torch.set_num_threads(before)
 
 
-def test_rulebook_is_cached_and_shared():
+@pytest.mark.parametrize("algorithm", sc.TORCH_ALGORITHMS)
+def test_rulebook_is_cached_and_shared(algorithm, monkeypatch):
+    monkeypatch.setattr(sc, "TORCH_ALGORITHM", algorithm)
     voxels, _, _ = _random_voxels(seed=13)
     conv1, conv2 = _conv("torch", out_ch=3), _conv("torch", in_ch=3, out_ch=5, seed=2)
     hidden = conv1(voxels)
     book = voxels._cache[("torch_rulebook", (3, 3, 3), "auto")]
+    table = book._neighbours
+    assert (table is not None) == (algorithm == "gather_gemm")  # auto takes the rulebook at this fill
     conv2(hidden)
     assert hidden._cache is voxels._cache and voxels._cache[("torch_rulebook", (3, 3, 3), "auto")] is book
+    assert book._neighbours is table  # the neighbour table is kept on the rulebook, built once
 
 
-def test_autocast_bfloat16_runs_close():
+@pytest.mark.parametrize("algorithm", sc.TORCH_ALGORITHMS)
+def test_autocast_bfloat16_runs_close(algorithm, monkeypatch):
+    monkeypatch.setattr(sc, "TORCH_ALGORITHM", algorithm)
     voxels, dense, mask = _random_voxels(seed=14)
     conv = _conv("torch")
     with torch.autocast("cpu", dtype=torch.bfloat16):
