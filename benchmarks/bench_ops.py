@@ -14,7 +14,8 @@
    plausible scene (ground + objects, tuned to the real Occ3D fixture: 88,784 sites, 18.6 active taps
    per site; ``--labels PATH`` uses a real Occ3D ``labels.npz`` instead), and at the sparse end 2,500
    isolated 2x2x2 blocks (20k sites, where ``algorithm="auto"`` keeps the rulebook); C 32 and 128;
-   forward and forward+backward (features and weight gradients), median of 3, ratios from the same run.
+   forward and forward+backward (features and weight gradients), median of 3 (old and new timed
+   alternately, so load changes on a shared machine hit both), ratios from the same run.
     Run it as ``OMP_NUM_THREADS=1 python benchmarks/bench_ops.py --only subm_paths``.
 """
 
@@ -76,6 +77,30 @@ def timeit(fn, device: torch.device, repeats: int = 3, warmup: int = 1) -> Timin
     out = Timing(statistics.median(walls))
     out.cpu = statistics.median(cpus)
     return out
+
+
+def timeit_pair(fn_a, fn_b, device: torch.device, repeats: int = 3, warmup: int = 1) -> tuple[Timing, Timing]:
+    """Medians of ``fn_a()`` and ``fn_b()`` timed alternately (a, b, a, b, ...): on a shared machine a load
+    change then hits both alike, so their ratio is steadier than from two separate runs of :func:`timeit`."""
+    samples: dict[int, tuple[list, list]] = {0: ([], []), 1: ([], [])}
+    for _ in range(warmup):
+        fn_a()
+        fn_b()
+    _sync(device)
+    for _ in range(repeats):
+        for which, fn in ((0, fn_a), (1, fn_b)):
+            t0, c0 = time.perf_counter(), time.process_time()
+            fn()
+            _sync(device)
+            samples[which][0].append(time.perf_counter() - t0)
+            samples[which][1].append(time.process_time() - c0)
+    out = []
+    for which in (0, 1):
+        walls, cpus = samples[which]
+        t = Timing(statistics.median(walls))
+        t.cpu = statistics.median(cpus)
+        out.append(t)
+    return out[0], out[1]
 
 
 def _msda_inputs(bn, q, m, d, shapes, p, device, dtype=torch.float32, grad=False, seed=0):
@@ -252,14 +277,15 @@ def occ3d_v4_occupancy(labels_path: str, free_class: int = 17) -> torch.Tensor:
     return coarse.repeat_interleave(2, 0).repeat_interleave(2, 1).repeat_interleave(2, 2)
 
 
-def bench_subm_paths(device: torch.device, quick: bool, labels: str | None = None) -> dict:
+def bench_subm_paths(device: torch.device, quick: bool, labels: str | None = None,
+                     dtype: torch.dtype = torch.float32) -> dict:
     """Rulebook vs gather-GEMM torch algorithms; returns {(case, C, mode): (old, new)} Timings."""
     repeats = 1 if quick else 3
     nus = occ3d_v4_occupancy(labels) if labels else plausible_v4_occupancy()
     cases = [("demo V4 64x64x8 (all sites)", torch.ones(64, 64, 8, dtype=torch.bool)),
              ("nuScenes V4 200x200x16 (" + ("Occ3D labels" if labels else "plausible scene") + ")", nus),
              ("sparse end: 2,500 isolated 2x2x2 blocks in 200x200x16", isolated_blocks(2500))]
-    print(f"\n[SubMConv3d torch algorithms] 3x3x3, C -> C, float32, {device}, threads={torch.get_num_threads()}, "
+    print(f"\n[SubMConv3d torch algorithms] 3x3x3, C -> C, {str(dtype).replace('torch.', '')}, {device}, threads={torch.get_num_threads()}, "
           f"median of {repeats}; old = rulebook, new = gather_gemm")
     results = {}
     for name, mask in cases:
@@ -268,8 +294,8 @@ def bench_subm_paths(device: torch.device, quick: bool, labels: str | None = Non
         shape = tuple(mask.shape)
         for c in (32, 128):
             g = torch.Generator().manual_seed(0)
-            feats = torch.randn(len(idx), c, generator=g).to(device)
-            weight = (torch.randn(c, 3, 3, 3, c, generator=g) / math.sqrt(27 * c)).to(device)
+            feats = torch.randn(len(idx), c, generator=g).to(device, dtype)
+            weight = (torch.randn(c, 3, 3, 3, c, generator=g) / math.sqrt(27 * c)).to(device, dtype)
             voxels = SparseVoxels(feats, idx, shape, 1, check=False)
             t_book = timeit(lambda: build_subm_rulebook(voxels, 3), device, repeats=repeats)
             book = build_subm_rulebook(voxels, 3)
@@ -290,8 +316,7 @@ def bench_subm_paths(device: torch.device, quick: bool, labels: str | None = Non
                 gf.grad = gw.grad = None
 
             for mode, fn in (("fwd", fwd), ("fwd+bwd", fwd_bwd)):
-                old = timeit(lambda: fn("rulebook"), device, repeats=repeats)
-                new = timeit(lambda: fn("gather_gemm"), device, repeats=repeats)
+                old, new = timeit_pair(lambda: fn("rulebook"), lambda: fn("gather_gemm"), device, repeats=repeats)
                 results[(name, c, mode)] = (old, new)
                 print(f"    {mode:8s} old {old} | new {new} | old/new wall {old / new:.2f}x, "
                       f"cpu {old.cpu / max(new.cpu, 1e-9):.2f}x", flush=True)
@@ -305,6 +330,8 @@ def main() -> None:
     parser.add_argument("--only", choices=["msda", "subm", "subm_paths"], default=None)
     parser.add_argument("--labels", default=None, help="a real Occ3D labels.npz for the nuScenes V4 sites of "
                                                        "subm_paths (default: a generated plausible scene)")
+    parser.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32",
+                        help="features and weight dtype of subm_paths")
     args = parser.parse_args()
     device = torch.device(args.device)
     print(f"torch {torch.__version__}, device {device}, threads {torch.get_num_threads()}, "
@@ -314,7 +341,7 @@ def main() -> None:
     if args.only in (None, "subm"):
         bench_subm(device, args.quick)
     if args.only in (None, "subm_paths"):
-        bench_subm_paths(device, args.quick, args.labels)
+        bench_subm_paths(device, args.quick, args.labels, getattr(torch, args.dtype))
 
 
 if __name__ == "__main__":

@@ -358,6 +358,36 @@ def _zero_row_appended(rows: Tensor) -> Tensor:
     return torch.cat([rows, rows.new_zeros(1, rows.shape[1])])
 
 
+@functools.lru_cache(maxsize=None)
+def _cpu_has_fast_gemm(dtype: torch.dtype) -> bool:
+    """Does this CPU have a native bf16 / fp16 GEMM (oneDNN: AVX512-BF16 / AMX / AVX512-FP16)? Without
+    one, torch's bf16 matmul falls back to a scalar loop (measured here, AVX2: 12.5 s vs 0.21 s for the
+    same float32 GEMM on float32 copies)."""
+    probe = {torch.bfloat16: "_is_mkldnn_bf16_supported", torch.float16: "_is_mkldnn_fp16_supported"}.get(dtype)
+    if probe is None:
+        return True
+    try:
+        return bool(getattr(torch.ops.mkldnn, probe)())
+    except (AttributeError, RuntimeError):
+        return False
+
+
+def _gemm_dtype(dtype: torch.dtype, device: torch.device) -> torch.dtype:
+    """The dtype the gather-GEMM multiplies in: the input dtype, except bf16 / fp16 on a CPU without a
+    native GEMM for it (then float32 copies of each chunk: faster there, and one rounding at the end)."""
+    if device.type == "cpu" and dtype in (torch.bfloat16, torch.float16) and not _cpu_has_fast_gemm(dtype):
+        return torch.float32
+    return dtype
+
+
+def _mm_into(dst: Tensor, a: Tensor, b: Tensor) -> None:
+    """dst = a @ b (b already in the GEMM dtype; a cast to it; the product cast to dst's dtype)."""
+    if a.dtype == b.dtype == dst.dtype:
+        torch.mm(a, b, out=dst)
+    else:
+        dst.copy_(a.to(b.dtype) @ b)
+
+
 class _SubMGatherGemmFunction(torch.autograd.Function):
     """features (M, Cin), weight (Cout, K, Cin), neighbour table (M, K) -> (M, Cout), as one GEMM per row
     chunk: ``out[s] = sum_k W[:, k] @ f[nbr[s, k]] = concat_k(f[nbr[s, k]]) @ W_r``, with
@@ -370,6 +400,9 @@ class _SubMGatherGemmFunction(torch.autograd.Function):
       -delta_k: C order over odd sizes), so grad_f[j] = sum_k W[:, K-1-k]^T grad_out[nbr[j, k]], i.e.
       ``im2col(grad_out) @ W_t`` with ``W_t = W.flip(1).permute(1, 0, 2).reshape(K * Cout, Cin)``.
     Saves only the inputs; the (chunk, K * C) temporaries are bounded by :data:`GATHER_CHUNK_BYTES`.
+    bf16 / fp16: each output row is one GEMM over all K * Cin products (accumulated in float32 by the
+    GEMM, or computed on float32 copies, :func:`_gemm_dtype`), rounded once; grad_W sums its chunks in
+    float32.
     """
 
     @staticmethod
@@ -377,14 +410,15 @@ class _SubMGatherGemmFunction(torch.autograd.Function):
         ctx.save_for_backward(features, weight, nbr)
         m, k_total = nbr.shape
         c_out, c_in = weight.shape[0], weight.shape[2]
-        w_r = weight.permute(1, 2, 0).reshape(k_total * c_in, c_out)  # (Cout, K, Cin) -> (K*Cin, Cout)
+        gemm = _gemm_dtype(features.dtype, features.device)
+        w_r = weight.permute(1, 2, 0).reshape(k_total * c_in, c_out).to(gemm)  # (Cout, K, Cin) -> (K*Cin, Cout)
         out = features.new_empty(m, c_out)
         if m == 0:
             return out
         f_pad = _zero_row_appended(features)
         step = _chunk_rows(k_total, c_in, features.element_size(), features.device)
         for s in range(0, m, step):
-            torch.mm(_gather_rows(f_pad, nbr[s:s + step]), w_r, out=out[s:s + step])
+            _mm_into(out[s:s + step], _gather_rows(f_pad, nbr[s:s + step]), w_r)
         return out
 
     @staticmethod
@@ -395,24 +429,27 @@ class _SubMGatherGemmFunction(torch.autograd.Function):
         m, k_total = nbr.shape
         c_out, c_in = weight.shape[0], weight.shape[2]
         grad_out = grad_out.to(features.dtype).contiguous()
-        acc = _acc_dtype(features.dtype)
+        acc, gemm = _acc_dtype(features.dtype), _gemm_dtype(features.dtype, features.device)
         grad_f = features.new_zeros(m, c_in) if need_f else None
         grad_w_r = torch.zeros(k_total * c_in, c_out, dtype=acc, device=weight.device) if need_w else None
         if m > 0 and (need_f or need_w):
             f_pad = _zero_row_appended(features) if need_w else None
             g_pad = _zero_row_appended(grad_out) if need_f else None
-            w_t = weight.flip(1).permute(1, 0, 2).reshape(k_total * c_out, c_in) if need_f else None  # (K*Cout, Cin)
+            w_t = None
+            if need_f:  # (Cout, K, Cin) -> (K*Cout, Cin), offsets reversed
+                w_t = weight.flip(1).permute(1, 0, 2).reshape(k_total * c_out, c_in).to(gemm)
             step = _chunk_rows(k_total, max(c_in, c_out), features.element_size(), features.device)
             for s in range(0, m, step):
                 rows = nbr[s:s + step]
                 if need_w:
-                    part = _gather_rows(f_pad, rows).t()  # (K*Cin, m)
-                    if acc == features.dtype:
-                        grad_w_r.addmm_(part, grad_out[s:s + step])
-                    else:  # bf16 / fp16: one rounding per chunk, the chunks summed in float32
-                        grad_w_r += (part @ grad_out[s:s + step]).to(acc)
+                    part = _gather_rows(f_pad, rows).t().to(gemm)  # (K*Cin, m)
+                    g_rows = grad_out[s:s + step].to(gemm)
+                    if gemm == acc:
+                        grad_w_r.addmm_(part, g_rows)
+                    else:  # bf16 / fp16 GEMM: one rounding per chunk, the chunks summed in float32
+                        grad_w_r += (part @ g_rows).to(acc)
                 if need_f:
-                    torch.mm(_gather_rows(g_pad, rows), w_t, out=grad_f[s:s + step])
+                    _mm_into(grad_f[s:s + step], _gather_rows(g_pad, rows), w_t)
         grad_w = None
         if need_w:  # (K*Cin, Cout) -> (Cout, K, Cin)
             grad_w = grad_w_r.view(k_total, c_in, c_out).permute(2, 0, 1).to(weight.dtype).contiguous()

@@ -202,9 +202,16 @@ def test_isolated_sites_read_only_the_zero_row():
     torch.testing.assert_close(out, feats @ weight[:, 1, 1, 1].t(), rtol=0, atol=1e-6)
 
 
-def test_bf16_sums_the_taps_in_float32():
+@pytest.mark.parametrize("native_bf16_gemm", [True, False])
+def test_bf16_sums_the_taps_in_float32(native_bf16_gemm, monkeypatch):
     """bf16 features and weight: bf16 output / gradients close to the float32 result of the same
-    (bf16-rounded) inputs, i.e. one rounding at the end and not one per tap."""
+    (bf16-rounded) inputs, i.e. one rounding at the end and not one per tap; with the CPU's bf16 GEMM
+    and with float32 copies (what a CPU without a native bf16 GEMM gets)."""
+    monkeypatch.setattr(sc, "_cpu_has_fast_gemm", lambda dtype: native_bf16_gemm)
+    cpu = torch.device("cpu")
+    assert sc._gemm_dtype(torch.bfloat16, cpu) == (torch.bfloat16 if native_bf16_gemm else torch.float32)
+    assert sc._gemm_dtype(torch.bfloat16, torch.device("cuda")) == torch.bfloat16
+    assert sc._gemm_dtype(torch.float32, cpu) == torch.float32 and sc._gemm_dtype(torch.float64, cpu) == torch.float64
     g = torch.Generator().manual_seed(0)
     mask = torch.rand(1, 6, 6, 6, generator=g) < 0.8
     dense = torch.randn(1, 16, 6, 6, 6, generator=g) * mask[:, None]
