@@ -15,7 +15,9 @@
    per site; ``--labels PATH`` uses a real Occ3D ``labels.npz`` instead), and at the sparse end 2,500
    isolated 2x2x2 blocks (20k sites, where ``algorithm="auto"`` keeps the rulebook); C 32 and 128;
    forward and forward+backward (features and weight gradients), median of 3 (old and new timed
-   alternately, so load changes on a shared machine hit both), ratios from the same run.
+   alternately, so load changes on a shared machine hit both), ratios from the same run. Then each
+   sparse level of the model (demo V2-V4, nuScenes V2-V4) at its width, forward+backward, with the
+   algorithm ``"auto"`` picks for it.
     Run it as ``OMP_NUM_THREADS=1 python benchmarks/bench_ops.py --only subm_paths``.
 """
 
@@ -253,7 +255,7 @@ def plausible_v4_occupancy(coarse_shape=(100, 100, 8), coarse_cells: int = 11098
         sx, sy = torch.randint(1, 5, (2,), generator=g).tolist()
         sz = int(torch.randint(1, z_dim, (1,), generator=g))
         occ[cx:cx + sx, cy:cy + sy, 1:1 + sz] = True
-    return occ.repeat_interleave(2, 0).repeat_interleave(2, 1).repeat_interleave(2, 2)
+    return _up(occ)
 
 
 def isolated_blocks(n_blocks: int, coarse_shape=(100, 100, 8), seed: int = 0) -> torch.Tensor:
@@ -262,7 +264,7 @@ def isolated_blocks(n_blocks: int, coarse_shape=(100, 100, 8), seed: int = 0) ->
     g = torch.Generator().manual_seed(seed)
     occ = torch.zeros(coarse_shape, dtype=torch.bool)
     occ.view(-1)[torch.randperm(occ.numel(), generator=g)[:n_blocks]] = True
-    return occ.repeat_interleave(2, 0).repeat_interleave(2, 1).repeat_interleave(2, 2)
+    return _up(occ)
 
 
 def occ3d_v4_occupancy(labels_path: str, free_class: int = 17) -> torch.Tensor:
@@ -270,11 +272,56 @@ def occ3d_v4_occupancy(labels_path: str, free_class: int = 17) -> torch.Tensor:
     V3 cell with an occupied child)."""
     import numpy as np
 
-    sem = torch.from_numpy(np.load(labels_path)["semantics"].astype("int64"))
-    x_dim, y_dim, z_dim = sem.shape
-    occ = sem != free_class
-    coarse = occ.view(x_dim // 2, 2, y_dim // 2, 2, z_dim // 2, 2).any(5).any(3).any(1)  # (X/2, Y/2, Z/2)
-    return coarse.repeat_interleave(2, 0).repeat_interleave(2, 1).repeat_interleave(2, 2)
+    sem = torch.from_numpy(np.load(labels_path)["semantics"].astype("int64"))  # (200, 200, 16)
+    return _up(_down(sem != free_class))
+
+
+def _up(mask: torch.Tensor) -> torch.Tensor:
+    """(X, Y, Z) -> (2X, 2Y, 2Z): every cell's 2x2x2 children."""
+    return mask.repeat_interleave(2, 0).repeat_interleave(2, 1).repeat_interleave(2, 2)
+
+
+def _down(mask: torch.Tensor) -> torch.Tensor:
+    """(X, Y, Z) -> (X/2, Y/2, Z/2): a cell is set when any of its 8 children is."""
+    x_dim, y_dim, z_dim = mask.shape
+    return mask.view(x_dim // 2, 2, y_dim // 2, 2, z_dim // 2, 2).any(5).any(3).any(1)
+
+
+def _compare_algorithms(name: str, mask: torch.Tensor, c: int, device: torch.device, dtype: torch.dtype,
+                        repeats: int, modes=("fwd", "fwd+bwd")) -> dict:
+    """Times old (rulebook) vs new (gather_gemm) on the sites of ``mask`` (batch 1), C -> C; prints a block."""
+    xyz = mask.nonzero()
+    idx = torch.cat([torch.zeros(len(xyz), 1, dtype=torch.long), xyz], 1).to(device)
+    g = torch.Generator().manual_seed(0)
+    feats = torch.randn(len(idx), c, generator=g).to(device, dtype)
+    weight = (torch.randn(c, 3, 3, 3, c, generator=g) / math.sqrt(27 * c)).to(device, dtype)
+    voxels = SparseVoxels(feats, idx, tuple(mask.shape), 1, check=False)
+    t_book = timeit(lambda: build_subm_rulebook(voxels, 3), device, repeats=repeats)
+    book = build_subm_rulebook(voxels, 3)
+    t_nbr = timeit(lambda: (setattr(book, "_neighbours", None), book.neighbours()), device, repeats=repeats)
+    voxels._cache[("torch_rulebook", (3, 3, 3), "auto")] = book
+    taps = book.num_pairs / max(1, len(idx)) + 1
+    print(f"  {name}: {len(idx)} sites, {taps:.1f} active taps per site (fill {taps / 27:.2f}), C={c}, auto picks "
+          f"{choose_torch_algorithm(book, c, c)}; rulebook build {t_book}, neighbour table from it {t_nbr}")
+    gf = feats.clone().requires_grad_(True)
+    gw = weight.clone().requires_grad_(True)
+
+    def fwd(alg):
+        with torch.no_grad():
+            subm_conv3d_torch(voxels, weight, algorithm=alg)
+
+    def fwd_bwd(alg):
+        subm_conv3d_torch(voxels.replace_features(gf), gw, algorithm=alg).sum().backward()
+        gf.grad = gw.grad = None
+
+    results = {}
+    for mode in modes:
+        fn = fwd if mode == "fwd" else fwd_bwd
+        old, new = timeit_pair(lambda: fn("rulebook"), lambda: fn("gather_gemm"), device, repeats=repeats)
+        results[mode] = (old, new)
+        print(f"    {mode:8s} old {old} | new {new} | old/new wall {old / new:.2f}x, "
+              f"cpu {old.cpu / max(new.cpu, 1e-9):.2f}x", flush=True)
+    return results
 
 
 def bench_subm_paths(device: torch.device, quick: bool, labels: str | None = None,
@@ -282,44 +329,30 @@ def bench_subm_paths(device: torch.device, quick: bool, labels: str | None = Non
     """Rulebook vs gather-GEMM torch algorithms; returns {(case, C, mode): (old, new)} Timings."""
     repeats = 1 if quick else 3
     nus = occ3d_v4_occupancy(labels) if labels else plausible_v4_occupancy()
+    source = "Occ3D labels" if labels else "plausible scene"
     cases = [("demo V4 64x64x8 (all sites)", torch.ones(64, 64, 8, dtype=torch.bool)),
-             ("nuScenes V4 200x200x16 (" + ("Occ3D labels" if labels else "plausible scene") + ")", nus),
+             (f"nuScenes V4 200x200x16 ({source})", nus),
              ("sparse end: 2,500 isolated 2x2x2 blocks in 200x200x16", isolated_blocks(2500))]
-    print(f"\n[SubMConv3d torch algorithms] 3x3x3, C -> C, {str(dtype).replace('torch.', '')}, {device}, threads={torch.get_num_threads()}, "
-          f"median of {repeats}; old = rulebook, new = gather_gemm")
+    print(f"\n[SubMConv3d torch algorithms] 3x3x3, C -> C, {str(dtype).replace('torch.', '')}, {device}, "
+          f"threads={torch.get_num_threads()}, median of {repeats}; old = rulebook, new = gather_gemm")
     results = {}
     for name, mask in cases:
-        xyz = mask.nonzero()
-        idx = torch.cat([torch.zeros(len(xyz), 1, dtype=torch.long), xyz], 1).to(device)
-        shape = tuple(mask.shape)
         for c in (32, 128):
-            g = torch.Generator().manual_seed(0)
-            feats = torch.randn(len(idx), c, generator=g).to(device, dtype)
-            weight = (torch.randn(c, 3, 3, 3, c, generator=g) / math.sqrt(27 * c)).to(device, dtype)
-            voxels = SparseVoxels(feats, idx, shape, 1, check=False)
-            t_book = timeit(lambda: build_subm_rulebook(voxels, 3), device, repeats=repeats)
-            book = build_subm_rulebook(voxels, 3)
-            t_nbr = timeit(lambda: (setattr(book, "_neighbours", None), book.neighbours()), device, repeats=repeats)
-            voxels._cache[("torch_rulebook", (3, 3, 3), "auto")] = book
-            taps = book.num_pairs / max(1, len(idx)) + 1
-            print(f"  {name}: {len(idx)} sites, {taps:.1f} active taps per site (fill {taps / 27:.2f}, auto picks "
-                  f"{choose_torch_algorithm(book)}), C={c}; rulebook build {t_book}, neighbour table from it {t_nbr}")
-            gf = feats.clone().requires_grad_(True)
-            gw = weight.clone().requires_grad_(True)
-
-            def fwd(alg):
-                with torch.no_grad():
-                    subm_conv3d_torch(voxels, weight, algorithm=alg)
-
-            def fwd_bwd(alg):
-                subm_conv3d_torch(voxels.replace_features(gf), gw, algorithm=alg).sum().backward()
-                gf.grad = gw.grad = None
-
-            for mode, fn in (("fwd", fwd), ("fwd+bwd", fwd_bwd)):
-                old, new = timeit_pair(lambda: fn("rulebook"), lambda: fn("gather_gemm"), device, repeats=repeats)
-                results[(name, c, mode)] = (old, new)
-                print(f"    {mode:8s} old {old} | new {new} | old/new wall {old / new:.2f}x, "
-                      f"cpu {old.cpu / max(new.cpu, 1e-9):.2f}x", flush=True)
+            for mode, pair in _compare_algorithms(name, mask, c, device, dtype, repeats).items():
+                results[(name, c, mode)] = pair
+    # the model's sparse levels at their widths (what "auto" decides on): demo (synthetic preset, saturated
+    # selection) V2-V4 = 16x16x2 / 32x32x4 / 64x64x8 at 64 / 48 / 32 channels; nuScenes V2-V4 (any-child
+    # sets of the scene's coarser occupancies) at the default 256 / 128 / 64
+    occ3 = _down(nus)
+    levels = [("demo V2 16x16x2 (all sites)", torch.ones(16, 16, 2, dtype=torch.bool), 64),
+              ("demo V3 32x32x4 (all sites)", torch.ones(32, 32, 4, dtype=torch.bool), 48),
+              (f"nuScenes V2 50x50x4 ({source})", _up(_down(_down(occ3))), 256),
+              (f"nuScenes V3 100x100x8 ({source})", _up(_down(occ3)), 128),
+              (f"nuScenes V4 200x200x16 ({source})", nus, 64)]
+    print("  the model's sparse levels at their embed dims (fwd+bwd):")
+    for name, mask, c in levels:
+        for mode, pair in _compare_algorithms(name, mask, c, device, dtype, repeats, modes=("fwd+bwd",)).items():
+            results[(name, c, mode)] = pair
     return results
 
 

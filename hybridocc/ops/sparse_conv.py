@@ -51,10 +51,14 @@ DENSE_LOOKUP_LIMIT = 8 * 1024 * 1024
 # torch backend algorithms (see the module docstring); TORCH_ALGORITHM is the default of subm_conv3d_torch
 TORCH_ALGORITHMS = ("auto", "gather_gemm", "rulebook")
 TORCH_ALGORITHM = "auto"
-# "auto" takes gather_gemm when at least this fraction of the M * K kernel taps are active neighbours (it
-# multiplies the inactive ones by zero rows; the rulebook path skips them). Measured crossover, fwd+bwd,
-# 1 thread: fill 0.31 (isolated 2x2x2 blocks) rulebook 1.5-1.9x faster; fill 0.46 gather 1.0-1.8x faster.
-GATHER_GEMM_MIN_FILL = 0.4
+# "auto" (choose_torch_algorithm) takes gather_gemm when M >= GATHER_GEMM_MIN_SITES and
+#   fill * (1 + GATHER_GEMM_INDEX_COST * (Cin + Cout) / (Cin * Cout)) >= 1,
+# fill = active taps / (M * K): gather-GEMM multiplies the inactive taps by zero rows, the rulebook path
+# skips them but pays per pair for an index_select of Cin and an index_add_ of Cout values, worth about
+# GATHER_GEMM_INDEX_COST multiply-adds each once M is past the cache (CPU, 1 thread; fitted to the
+# measurements in the module docstring). Below GATHER_GEMM_MIN_SITES the rulebook's gathers stay in cache.
+GATHER_GEMM_MIN_SITES = 16384
+GATHER_GEMM_INDEX_COST = 24.0
 # byte budget of one (rows, K * C) gathered block of the gather-GEMM path (bounds its temporaries). On CPU a
 # block that stays in cache is fastest (measured: 2 MiB beats 0.25 / 16 / 64 MiB by 1.1-2.5x, see the module
 # docstring); on accelerators fewer, larger blocks (fewer kernel launches), still far below the activations.
@@ -456,14 +460,16 @@ class _SubMGatherGemmFunction(torch.autograd.Function):
         return grad_f, grad_w, None
 
 
-def choose_torch_algorithm(rulebook: SubMRulebook) -> str:
-    """"gather_gemm" when the active taps fill at least :data:`GATHER_GEMM_MIN_FILL` of the M * K table,
-    else "rulebook". Reads only tensor sizes (no host sync)."""
+def choose_torch_algorithm(rulebook: SubMRulebook, in_channels: int, out_channels: int) -> str:
+    """The torch algorithm "auto" runs: "gather_gemm" where its cost model says it is faster (at least
+    :data:`GATHER_GEMM_MIN_SITES` sites and enough active taps for the channel counts, see
+    :data:`GATHER_GEMM_INDEX_COST`), else "rulebook". Reads only tensor sizes (no host sync)."""
     m, k_total = rulebook.num_sites, len(rulebook.in_rows)
-    if not m:
+    if not m or m < GATHER_GEMM_MIN_SITES or k_total == 1:
         return "rulebook"
     fill = (rulebook.num_pairs + m) / (m * k_total)
-    return "gather_gemm" if fill >= GATHER_GEMM_MIN_FILL else "rulebook"
+    per_pair = 1.0 + GATHER_GEMM_INDEX_COST * (in_channels + out_channels) / (in_channels * out_channels)
+    return "gather_gemm" if fill * per_pair >= 1.0 else "rulebook"
 
 
 def subm_conv3d_torch(voxels: SparseVoxels, weight: Tensor, lookup: str = "auto",
@@ -487,7 +493,7 @@ def subm_conv3d_torch(voxels: SparseVoxels, weight: Tensor, lookup: str = "auto"
         voxels._cache[key] = build_subm_rulebook(voxels, ks, lookup)
     rulebook: SubMRulebook = voxels._cache[key]
     if algorithm == "auto":
-        algorithm = choose_torch_algorithm(rulebook)
+        algorithm = choose_torch_algorithm(rulebook, weight.shape[4], weight.shape[0])
     flat_w = weight.reshape(weight.shape[0], -1, weight.shape[-1])  # (out, K, in)
     with torch.autocast(device_type=voxels.device.type, enabled=False):
         if algorithm == "gather_gemm":

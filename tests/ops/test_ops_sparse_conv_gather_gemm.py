@@ -91,7 +91,7 @@ def test_neighbour_table_is_built_once_and_needs_num_sites():
     bare = sc.SubMRulebook(book.kernel_size, book.in_rows, book.out_rows)
     with pytest.raises(ValueError, match="num_sites"):
         bare.neighbours()
-    assert choose_torch_algorithm(bare) == "rulebook"
+    assert choose_torch_algorithm(bare, 3, 3) == "rulebook"
 
 
 # ----------------------------------------------------------------------------- values and gradients
@@ -233,27 +233,37 @@ def test_bf16_sums_the_taps_in_float32(native_bf16_gemm, monkeypatch):
 
 
 # ----------------------------------------------------------------------------- choice and switch
-def test_auto_takes_gather_gemm_on_dense_sets_and_the_rulebook_on_sparse_ones(monkeypatch):
+def test_auto_follows_the_cost_model(monkeypatch):
+    """gather_gemm iff M >= GATHER_GEMM_MIN_SITES and fill * (1 + cost * (Cin + Cout) / (Cin * Cout)) >= 1."""
     full = torch.ones(1, 6, 6, 6, dtype=torch.bool)
-    dense_set = SparseVoxels.from_dense(torch.randn(1, 2, 6, 6, 6), full)
+    dense_set = SparseVoxels.from_dense(torch.randn(1, 2, 6, 6, 6), full)   # fill 0.70 (216 sites)
     sparse_set = _voxels(batch=1, shape=(8, 8, 8), channels=2, density=0.1, seed=12)[0]
-    assert choose_torch_algorithm(build_subm_rulebook(dense_set, 3)) == "gather_gemm"  # fill 0.58
-    assert choose_torch_algorithm(build_subm_rulebook(sparse_set, 3)) == "rulebook"
-    monkeypatch.setattr(sc, "GATHER_GEMM_MIN_FILL", 0.01)
-    assert choose_torch_algorithm(build_subm_rulebook(sparse_set, 3)) == "gather_gemm"
+    dense_book, sparse_book = build_subm_rulebook(dense_set, 3), build_subm_rulebook(sparse_set, 3)
+    fill = (dense_book.num_pairs + 216) / (216 * 27)
+    assert abs(fill - 0.70) < 0.01
+    assert choose_torch_algorithm(dense_book, 8, 8) == "rulebook"        # 216 sites < GATHER_GEMM_MIN_SITES
+    monkeypatch.setattr(sc, "GATHER_GEMM_MIN_SITES", 0)
+    assert choose_torch_algorithm(dense_book, 8, 8) == "gather_gemm"     # 0.70 * (1 + 24 * 16 / 64) = 4.9
+    assert choose_torch_algorithm(dense_book, 256, 256) == "rulebook"    # 0.70 * (1 + 24 * 512 / 65536) = 0.83
+    assert choose_torch_algorithm(sparse_book, 8, 8) == "rulebook"       # fill ~0.1: 0.1 * 7 = 0.7
+    monkeypatch.setattr(sc, "GATHER_GEMM_INDEX_COST", 100.0)
+    assert choose_torch_algorithm(sparse_book, 8, 8) == "gather_gemm"    # 0.1 * 26 > 1
     empty = SparseVoxels(torch.zeros(0, 2), torch.zeros(0, 4, dtype=torch.long), SHAPE, 1)
-    assert choose_torch_algorithm(build_subm_rulebook(empty, 3)) == "rulebook"
+    assert choose_torch_algorithm(build_subm_rulebook(empty, 3), 8, 8) == "rulebook"
+    monkeypatch.setattr(sc, "GATHER_GEMM_INDEX_COST", 24.0)
+    monkeypatch.setattr(sc, "GATHER_GEMM_MIN_SITES", 16384)
 
+    # at the default minimum: a full 32x32x16 grid (16,384 sites, fill 0.8) at 4 channels takes gather_gemm
+    big = SparseVoxels.from_dense(torch.randn(1, 4, 32, 32, 16), torch.ones(1, 32, 32, 16, dtype=torch.bool))
     calls = []
     real = sc._SubMGatherGemmFunction.apply
     monkeypatch.setattr(sc._SubMGatherGemmFunction, "apply", lambda *a: calls.append(1) or real(*a))
-    monkeypatch.setattr(sc, "GATHER_GEMM_MIN_FILL", 0.4)
-    weight = _weight(3, (3, 3, 3), 2)
-    subm_conv3d_torch(dense_set, weight)            # TORCH_ALGORITHM "auto": gather_gemm here
-    subm_conv3d_torch(sparse_set, weight)           # ... and the rulebook here
+    weight = _weight(4, (3, 3, 3), 4)
+    subm_conv3d_torch(big, weight)                                # TORCH_ALGORITHM "auto": gather_gemm here
+    subm_conv3d_torch(sparse_set, _weight(3, (3, 3, 3), 2))       # ... and the rulebook here
     monkeypatch.setattr(sc, "TORCH_ALGORITHM", "rulebook")
-    subm_conv3d_torch(dense_set, weight)            # the module switch
-    subm_conv3d_torch(sparse_set, weight, algorithm="gather_gemm")  # the argument beats the switch
+    subm_conv3d_torch(big, weight)                                # the module switch
+    subm_conv3d_torch(sparse_set, _weight(3, (3, 3, 3), 2), algorithm="gather_gemm")  # the argument beats it
     assert calls == [1, 1]
 
 
