@@ -15,11 +15,52 @@ Weight layout, identical for both backends (so a state_dict is portable): spconv
 Backends:
 - ``"torch"``: a rulebook (for each kernel offset, the pairs (input row, output row) of active
   neighbours) built from the sorted flat keys with ``torch.searchsorted``, or a dense int32 lookup
-  table of B*X*Y*Z entries when that is below :data:`DENSE_LOOKUP_LIMIT`; then per offset a gather,
-  a matmul and an ``index_add_`` (each output row receives at most one contribution per offset, so
-  the result is deterministic). A custom autograd function keeps only features, weight and the
-  rulebook for backward; no dense X*Y*Z*C tensor is ever made. The rulebook is cached on the
-  :class:`SparseVoxels` and shared by :meth:`SparseVoxels.replace_features` and the conv output.
+  table of B*X*Y*Z entries when that is below :data:`DENSE_LOOKUP_LIMIT`. The rulebook is cached on the
+  :class:`SparseVoxels` and shared by :meth:`SparseVoxels.replace_features` and the conv output. No dense
+  X*Y*Z*C tensor is ever made; custom autograd functions keep only features, weight and the tables for
+  backward. Two algorithms (``algorithm=`` of :func:`subm_conv3d_torch`, default the module switch
+  :data:`TORCH_ALGORITHM` = ``"auto"``), equal to float rounding (tested against each other and against
+  autograd of dense ``F.conv3d``):
+
+  * ``"rulebook"`` (the reference): per offset a gather, a matmul and an ``index_add_`` (each output row
+    receives at most one contribution per offset, so the result is deterministic); backward likewise.
+  * ``"gather_gemm"`` (implicit im2col): a neighbour table (M, K) int32 (the input row at each offset, or
+    the sentinel M for an appended zero row), derived once from the rulebook and kept on it; forward is
+    ``features_padded[nbr] (rows, K*Cin) @ W (K*Cin, Cout)`` per row chunk of at most
+    :data:`GATHER_CHUNK_BYTES` (2 MiB on CPU: cache-sized blocks were fastest; 64 MiB elsewhere);
+    backward has no scatter: grad_W sums ``im2col^T @ grad_out`` over chunks (the gather recomputed) and
+    grad_in is ``gather(grad_out_padded, nbr) @ W_flipped`` by submanifold symmetry (derivation at
+    :class:`_SubMGatherGemmFunction`). It multiplies the inactive taps by zero rows, so it wins where the
+    rulebook's per-pair index traffic costs more than those wasted multiply-adds: many sites, small
+    channel counts, dense neighbourhoods.
+  * ``"auto"`` (:func:`choose_torch_algorithm`): gather_gemm iff M >= :data:`GATHER_GEMM_MIN_SITES` and
+    ``fill * (1 + 24 (Cin + Cout) / (Cin * Cout)) >= 1`` (fill = active taps / (M * K)); else rulebook.
+
+  Measured (``OMP_NUM_THREADS=1 nice -n 10 python benchmarks/bench_ops.py --only subm_paths``, CPU AVX2,
+  1 thread, with another job loading the 2-core machine, which moves the memory-bound rulebook path
+  most: ranges over 5 runs, 4 of them medians of 3, plus one on the real Occ3D fixture's sites
+  (``--labels``); old = rulebook / new = gather_gemm, 3x3x3, C -> C float32):
+
+  ============================================  ====  ==============  ===============  ================
+  sites                                         C     fwd old / new   fwd+bwd old/new  fwd+bwd new (ms)
+  ============================================  ====  ==============  ===============  ================
+  demo V4 64x64x8, all 32,768 (fill 0.90)       32    1.4 - 3.2x      1.4 - 2.9x       92 - 147
+  demo V4 64x64x8, all 32,768                   128   1.4 - 2.6x      1.1 - 1.8x       1115 - 1826
+  nuScenes V4 ~89k (Occ3D-like, fill 0.69)      32    1.5 - 3.1x      1.4 - 2.6x       250 - 295
+  nuScenes V4 ~89k                              128   1.05 - 1.7x     1.0 - 1.5x       3037 - 3784
+  isolated 2x2x2 blocks, 20k (fill 0.32)        32    0.6 - 0.9x      0.5 - 0.65x      56 - 66
+  isolated 2x2x2 blocks, 20k                    128   0.4 - 0.6x      0.4 - 0.5x       679 - 856
+  ============================================  ====  ==============  ===============  ================
+
+  At the model's own sparse levels (fwd+bwd): nuScenes V2 (6.6k sites, C 256) 0.64 - 0.68x and V3 (25k,
+  C 128) 0.89 - 0.92x (auto: rulebook), V4 (89k, C 64) 1.06 - 1.23x (auto: gather_gemm); demo V2 / V3
+  (512 / 4,096 sites, C 64 / 48; a few ms each) 0.9 - 2.0x / 0.8 - 1.0x (auto: rulebook, below
+  16,384 sites), demo V4 as above (auto: gather_gemm).
+  The demo's training step (``benchmarks/profile_train_step.py --threads 1``, 3 steps) went from
+  2,622 to 2,246 ms (0.76 -> 0.89 samples/s; backward 1,383 -> 1,096 ms, V4 sparse conv 315 -> 231 ms).
+  bf16 / fp16 on a CPU without a native GEMM for them (oneDNN probe; this AVX2 machine) multiply float32
+  copies of each chunk in the gather path (a bf16 matmul there is a scalar loop: 12.5 s vs 0.21 s);
+  the rulebook path keeps bf16 matmuls (demo V4 C 32 fwd+bwd in bf16: 1.6 s vs 0.13 s gather_gemm).
 - ``"spconv"``: ``spconv.pytorch`` (via :func:`hybridocc.compat.import_spconv`). Pitfalls of spconv
   2.3.8 on CPU, measured here and guarded: wrong sums with more than one intra-op thread (a race in
   its gather-mm-scatter; we run it single-threaded), wrong sums in float64 (refused), indices read
@@ -60,8 +101,9 @@ TORCH_ALGORITHM = "auto"
 GATHER_GEMM_MIN_SITES = 16384
 GATHER_GEMM_INDEX_COST = 24.0
 # byte budget of one (rows, K * C) gathered block of the gather-GEMM path (bounds its temporaries). On CPU a
-# block that stays in cache is fastest (measured: 2 MiB beats 0.25 / 16 / 64 MiB by 1.1-2.5x, see the module
-# docstring); on accelerators fewer, larger blocks (fewer kernel launches), still far below the activations.
+# block that stays in cache is fastest (measured, 1 thread: 2 MiB the fastest of 0.25 - 64 MiB, by 1.0-1.9x
+# against 0.25 MiB and 2-4x against 64 MiB); on accelerators fewer, larger blocks (fewer kernel launches),
+# still far below the activations.
 GATHER_CHUNK_BYTES = 2 * 1024 * 1024
 GATHER_CHUNK_BYTES_ACCELERATOR = 64 * 1024 * 1024
 _SPCONV_CPU_DTYPES = (torch.float32,)
