@@ -209,13 +209,16 @@ class NerfConfig:
     sphere_unet: bool = True
     """SceneRF-style small U-Net over each level's sphere maps (fills the margins beyond the image); False
     = zero features and a validity channel there."""
-    candidates: str = F("all", choices=("all", "coarse"))
+    candidates: str = F("coarse", choices=("all", "coarse"))
     """Where the implicit proposal evaluates the field at V2..V4 (its largest inference cost): all = every
     voxel centre in every camera that sees it (the paper); coarse = only the children of V_{l-1} voxels
     with coarse occupancy 1 - p_empty >= candidate_threshold, dilated by candidate_dilation fine voxels
     (still in some camera's view and within far), occupancy 0 elsewhere. The NeRF branch then only adds
     voxels near where the coarse level sees something (it cannot recover an object the coarse level
-    misses entirely); the voxels it evaluates get the same values as with all."""
+    misses entirely); the voxels it evaluates get the same values as with all. Default coarse, by
+    measurement (benchmarks/bench_candidates.py on the 3 seeds of the `full` table run, 40 val scenes):
+    SC IoU / mIoU equal to all within 1e-4 at 0.5-0.7x the proposal time; on the real Occ3D frame's
+    occupancy about 1/3 of the field evaluations. all keeps the paper's behaviour."""
     candidate_threshold: float = F(0.1, ge=0.0, le=1.0)
     """θ_cand of candidates=coarse: coarse occupancy from which a voxel's children are evaluated (well below
     the proposal θ, so the uncertain coarse voxels are searched too); 0 = every voxel."""
