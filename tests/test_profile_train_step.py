@@ -4,25 +4,19 @@ override reaches the config, the patches are removed)."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import sys
 from pathlib import Path
 
 import pytest
 import torch
+from bench_scripts import load_benchmark
 
 import hybridocc  # noqa: F401  (compat shim)
 
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "profile_train_step.py"
-
 
 def _script():
-    spec = importlib.util.spec_from_file_location("profile_train_step", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["profile_train_step"] = mod  # its dataclass resolves annotations through sys.modules
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("profile_train_step")
 
 
 def test_nested_spans_charge_self_time_only():

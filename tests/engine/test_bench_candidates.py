@@ -2,24 +2,15 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import pytest
-
+from bench_scripts import load_benchmark
 from engine_data import finished_run_in
-
-SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_candidates.py"
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("bench_candidates", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["bench_candidates"] = mod  # its dataclass resolves annotations through sys.modules
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("bench_candidates")
 
 
 def test_bench_candidates_all_and_coarse_on_a_trained_checkpoint(engine_data, finished_run, tmp_path, capsys):

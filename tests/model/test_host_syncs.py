@@ -27,8 +27,6 @@ rulebook, boolean-mask indexing, ``repeat_interleave`` without ``output_size``).
 from __future__ import annotations
 
 import collections
-import contextlib
-import os
 import sys
 from pathlib import Path
 
@@ -38,10 +36,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "engine"))
 from engine_data import GRID_HI, GRID_LO, GRID_SHAPE, IMAGE_HW, engine_config  # noqa: E402
 
-import hybridocc  # noqa: E402
-
-PACKAGE_DIR = os.path.dirname(os.path.abspath(hybridocc.__file__)) + os.sep
-SYNC_METHODS = ("item", "__bool__", "__int__", "__float__", "__index__", "tolist", "cpu", "numpy")
+from sync_counter import PACKAGE_DIR, SYNC_METHODS, count_host_syncs  # noqa: E402
 
 MAX_SYNCS_PLAIN_STEP = 13
 """Bound on the counted syncs of a step that writes no log record (122 before issue 13 item 4, 13 after,
@@ -51,34 +46,6 @@ MAX_SYNCS_LOG_STEP = 13
 MAX_CUDA_SYNCS_STEP = 120
 """Bound on what ``torch.cuda.set_sync_debug_mode`` reports for one step (nonzero-type syncs included).
 Not yet measured on a GPU: the tasks that wrote it had none; the first GPU run should tighten it."""
-
-
-@contextlib.contextmanager
-def count_host_syncs():
-    """Patch the sync methods of torch.Tensor; yields a Counter of 'file:line method' -> calls from hybridocc."""
-    counts: collections.Counter = collections.Counter()
-    originals = {name: getattr(torch.Tensor, name) for name in SYNC_METHODS}
-
-    def wrap(name, fn):
-        def counted(self, *args, **kwargs):
-            caller = sys._getframe(1)
-            path = caller.f_code.co_filename
-            if path.startswith(PACKAGE_DIR):
-                counts[f"{path[len(PACKAGE_DIR):]}:{caller.f_lineno} {name}"] += 1
-            return fn(self, *args, **kwargs)
-        return counted
-
-    own = {name: name in vars(torch.Tensor) for name in SYNC_METHODS}  # else inherited from torch._C.TensorBase
-    for name, fn in originals.items():
-        setattr(torch.Tensor, name, wrap(name, fn))
-    try:
-        yield counts
-    finally:
-        for name, fn in originals.items():
-            if own[name]:
-                setattr(torch.Tensor, name, fn)
-            else:
-                delattr(torch.Tensor, name)
 
 
 def test_the_counter_sees_each_kind_of_sync():

@@ -4,20 +4,18 @@ same values and gradients to float32 rounding, at batch 1 and above, with empty 
 
 from __future__ import annotations
 
-import os
-import sys
 
 import pytest
 import torch
 
-import hybridocc
+from sync_counter import SYNC_METHODS, count_host_syncs
+
 from hybridocc.losses import density_bce_loss, per_sample_mean, silog_loss
 from hybridocc.model.nerf import NerfLevelOutput, NerfLoss
 from hybridocc.model.nerf.loss import density_bce_per_sample, mean_per_sample, silog_per_sample
 from hybridocc.model.outputs import BranchLoss
 
 VOXEL = 0.4
-PACKAGE_DIR = os.path.dirname(os.path.abspath(hybridocc.__file__)) + os.sep
 
 
 def reference_loss(loss: NerfLoss, o: NerfLevelOutput, b: int) -> BranchLoss:
@@ -112,30 +110,10 @@ def test_float64_outputs_and_no_rays_at_all():
 
 def test_no_host_sync_and_no_python_loop_over_samples():
     """The batched terms read nothing to the host (the loop's boolean selections did, one per sample)."""
-    names = ("item", "__bool__", "__int__", "__float__", "__index__", "tolist", "cpu", "numpy", "nonzero")
-    originals = {name: getattr(torch.Tensor, name) for name in names}
-    own = {name: name in vars(torch.Tensor) for name in names}
-    calls = []
-
-    def wrap(name, f):
-        def counted(self, *args, **kwargs):
-            if sys._getframe(1).f_code.co_filename.startswith(PACKAGE_DIR):
-                calls.append(name)
-            return f(self, *args, **kwargs)
-        return counted
-
     o = level_output(3, gaussians=True, seed=7)
-    for name, f in originals.items():
-        setattr(torch.Tensor, name, wrap(name, f))
-    try:
+    with count_host_syncs(methods=SYNC_METHODS + ("nonzero",)) as calls:
         NerfLoss()(o, 3).value.backward()
-    finally:
-        for name, f in originals.items():
-            if own[name]:
-                setattr(torch.Tensor, name, f)
-            else:
-                delattr(torch.Tensor, name)
-    assert calls == []
+    assert not calls, dict(calls)
 
 
 def test_bad_inputs():

@@ -5,11 +5,13 @@ and a cache that never serves the geometry of other or modified cameras."""
 from __future__ import annotations
 
 import copy
+import os
 import pickle
-import sys
 
 import pytest
 import torch
+
+from sync_counter import PACKAGE_DIR, count_host_syncs
 
 from hybridocc.model.nerf import NerfBranch, SphereGeometry, SphericalFeatures
 from hybridocc.model.nerf.branch import SphereGeometryCache
@@ -20,12 +22,7 @@ LEVEL_FEAT_HW = ((16, 24), (8, 12), (16, 24))
 """Feature-map sizes of three levels: two share a size (one cached sampling grid), one differs."""
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _single_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("single_thread")  # tests/nerf/conftest.py
 
 
 def level_feats(seed: int = 0, b: int = 2, n: int = 2, c: int = 8) -> list[torch.Tensor]:
@@ -48,32 +45,12 @@ class NoCache(SphereGeometryCache):
         return SphereGeometry.from_cameras(cam2img, image_hw, margin_deg, device)
 
 
-def count_reads(fn, folder: str = "hybridocc/model/nerf/"):
+def count_reads(fn, folder: str = os.path.join("model", "nerf") + os.sep):
     """Run fn(); -> (its result, number of host reads (tolist/item/bool/int/float/index/cpu/numpy) made
     directly from files under ``folder``)."""
-    names = ("item", "__bool__", "__int__", "__float__", "__index__", "tolist", "cpu", "numpy")
-    originals = {name: getattr(torch.Tensor, name) for name in names}
-    own = {name: name in vars(torch.Tensor) for name in names}
-    reads = []
-
-    def wrap(name, f):
-        def counted(self, *args, **kwargs):
-            if folder in sys._getframe(1).f_code.co_filename.replace("\\", "/"):
-                reads.append(name)
-            return f(self, *args, **kwargs)
-        return counted
-
-    for name, f in originals.items():
-        setattr(torch.Tensor, name, wrap(name, f))
-    try:
+    with count_host_syncs(prefix=PACKAGE_DIR + folder) as reads:
         out = fn()
-    finally:
-        for name, f in originals.items():
-            if own[name]:
-                setattr(torch.Tensor, name, f)
-            else:
-                delattr(torch.Tensor, name)
-    return out, len(reads)
+    return out, sum(reads.values())
 
 
 # ------------------------------------------------------------------------------ SphereGeometry

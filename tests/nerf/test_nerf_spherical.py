@@ -7,6 +7,8 @@ import math
 import pytest
 import torch
 
+from sync_counter import count_host_syncs, kinds
+
 from hybridocc.geometry import SphericalMapping
 from hybridocc.model.nerf import SphericalFeatures
 
@@ -170,22 +172,8 @@ def test_device_ranges_and_directions_match_the_per_camera_mapping():
 
 def test_build_reads_the_host_once():
     """The map size is a shape (host), read together with the pinhole check: one read per build, no numpy."""
-    reads = []
-    originals = {name: getattr(torch.Tensor, name) for name in ("tolist", "item", "numpy", "cpu", "__float__")}
-
-    def counting(name):
-        def fn(self, *args, **kwargs):
-            reads.append(name)
-            return originals[name](self, *args, **kwargs)
-        return fn
-
     sph = SphericalFeatures.build(ramp_features(2, 2), rig(), IMAGE_HW)  # warm the border-pixel constant
-    try:
-        for name in originals:
-            setattr(torch.Tensor, name, counting(name))
+    with count_host_syncs(prefix="", methods=("tolist", "item", "numpy", "cpu", "__float__")) as reads:
         again = SphericalFeatures.build(ramp_features(2, 2), rig(), IMAGE_HW)
-    finally:
-        for name, fn in originals.items():
-            setattr(torch.Tensor, name, fn)
-    assert reads == ["tolist"]
+    assert kinds(reads) == {"tolist": 1}
     assert torch.equal(again.maps, sph.maps)

@@ -18,12 +18,7 @@ from hybridocc.model.nerf.sphere_unet import SphereUNet
 from tests.nerf.test_nerf_branch import GRID, small_branch, toy_batch
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _single_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("single_thread")  # tests/nerf/conftest.py
 
 
 def _forward(branch, seed=0):
