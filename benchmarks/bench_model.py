@@ -21,7 +21,9 @@ model on a nuScenes frame:
   set from the warm-up forward so that as many voxels as the frame has occupied at that level (2,970 /
   11,098 / 39,092 at V2 / V3 / V4) reach occupancy >= θ: a field trained by the voxel BCE proposes about
   as many voxels as are occupied. Its random weights put them anywhere, so the implicit-only count
-  (proposals outside the explicit set) is an upper bound of a trained field's.
+  (proposals outside the explicit set) is an upper bound of a trained field's. The warm-up counts them
+  over every voxel (``skip_explicit`` off); the timed forwards use the config's switch, which leaves the
+  implicit-only proposals as they are and only skips the evaluations at O_exp.
 
 ``--calibrate none``: the random weights as they are (the saturated counts of an untrained model).
 
@@ -153,6 +155,10 @@ class FieldCalibration:
     def record(self) -> None:
         import torch.nn.functional as F
 
+        # the count is over every voxel, as a field that never skips O_exp would propose; skip_explicit
+        # (restored in apply) then only leaves out evaluations, not implicit-only proposals
+        self._skip = getattr(self.branch, "skip_explicit", False)
+        self.branch.skip_explicit = False
         for f in self.branch.fields:
             f.forward = (lambda fld: (lambda feat, enc: F.softplus(fld.raw(feat, enc).float()) * self.SCALE))(f)
 
@@ -162,6 +168,7 @@ class FieldCalibration:
 
         for f in self.branch.fields:
             del f.forward  # back to the class's forward
+        self.branch.skip_explicit = getattr(self, "_skip", False)
         chosen: dict[int, float] = {}
         for level_id in self.branch.level_ids:
             occ = levels[level_id].implicit
@@ -408,7 +415,11 @@ def ratios(result: dict, base: str = "surroundocc") -> list[str]:
         if name == base:
             continue
         share = r["nerf_s"] / r["forward_s"] if r["forward_s"] else 0.0
-        lines.append(f"{name:17s} / {base}: time {r[key] / b[key]:.2f}x, peak RSS "
+        # the same R101-DCN + FPN runs in every config; its time varies most between processes, so the
+        # ratio of what the configs do differently is given too
+        rest, base_rest = (x[key] - x.get("components", {}).get("backbone+fpn", 0.0) for x in (r, b))
+        heads = f" (without backbone+fpn {rest / base_rest:.2f}x)" if base_rest > 0 else ""
+        lines.append(f"{name:17s} / {base}: time {r[key] / b[key]:.2f}x{heads}, peak RSS "
                      f"{r['peak_rss_gib'] / b['peak_rss_gib']:.2f}x, params {r['params'] / b['params']:.2f}x, "
                      f"NeRF {100 * share:.0f} % of its forward")
     return lines

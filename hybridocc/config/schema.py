@@ -209,6 +209,12 @@ class NerfConfig:
     sphere_unet: bool = True
     """SceneRF-style small U-Net over each level's sphere maps (fills the margins beyond the image); False
     = zero features and a validity channel there."""
+    sphere_unet_width: int = F(64, ge=0)
+    """Width w of the sphere U-Net's first stage (2w in the two stride-2 stages); 0 = max(8, C) with C the
+    FPN width (the U-Net's own default, 256 on nuScenes). Default 64 by cost (issue 13): at nuScenes scale
+    (6 sphere maps of 166x324 at V4) w = 256 took 42 s of a 142 s CPU forward, w = 64 5.2 s; the paper gives
+    no width (SceneRF's decoder is a MonoScene U-Net on EfficientNet taps). Presets whose FPN is 64 wide
+    (synthetic) get the same U-Net either way."""
     candidates: str = F("coarse", choices=("all", "coarse"))
     """Where the implicit proposal evaluates the field at V2..V4 (its largest inference cost): all = every
     voxel centre in every camera that sees it (the paper); coarse = only the children of V_{l-1} voxels
@@ -225,6 +231,13 @@ class NerfConfig:
     candidate_dilation: int = F(1, ge=0)
     """candidates=coarse: the candidate mask grows by this many fine voxels (a (2k+1)^3 max-pool), so that
     surfaces just outside the coarse support are evaluated as well."""
+    skip_explicit: bool = True
+    """Never evaluate the field at the explicit proposals O_exp (the children of the coarse voxels >= θ):
+    they are queries whatever the field says, so Q_l,s = O_exp ∪ O_imp is the same, and the field is
+    evaluated only where it can add a query (on the real Occ3D frame's occupancy about half of the
+    coarse candidates at V4). The proposal volume is 0 at O_exp then, which only matters for the ranking
+    among explicit voxels when a max_queries cap binds on them alone. False (with candidates=all) is the
+    paper's evaluation at every voxel."""
 
 
 @dataclass(frozen=True)

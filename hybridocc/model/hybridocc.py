@@ -158,8 +158,9 @@ class HybridOcc(nn.Module):
                 occupied = coarse >= self.threshold
                 level.explicit = select_children(occupied, grid)
                 score = grid.upsample_mask(coarse)  # (B, X, Y, Z)
-                # the coarse occupancy itself travels too: the NeRF branch's candidates=coarse reads it
-                branch = run_branch(l, OccupancyGuide(occupied, self.grids[l - 1], coarse))
+                # the coarse occupancy and O_exp travel too: the NeRF branch's candidates=coarse reads the
+                # first, its skip_explicit the second
+                branch = run_branch(l, OccupancyGuide(occupied, self.grids[l - 1], coarse, level.explicit))
                 implicit = torch.zeros_like(level.explicit)
                 if branch is not None:
                     implicit = branch.occupancy >= self.threshold

@@ -92,6 +92,11 @@ class OccupancyGuide:
     """(B, X', Y', Z') float occupancy of the coarse level on ``grid`` (1 - p_empty of the Transformer
     level, 0 where it had no query; or the previous level's implicit occupancy in the no-Transformer
     ablation), None where the caller has none."""
+    explicit: Tensor | None = None
+    """(B, X, Y, Z) bool on the level's own (finer) grid: the voxels already in the query set Q_l,s whatever
+    the implicit branch says (O_exp, the children of ``occupied`` in the hybrid model). The NeRF branch's
+    ``skip_explicit`` leaves them out of its proposal. None where there is none (the no-Transformer
+    ablation, whose queries are the implicit proposals alone)."""
 
     def __post_init__(self) -> None:
         want = tuple(self.grid.shape)
@@ -107,6 +112,13 @@ class OccupancyGuide:
             got = f"{p.dtype} {tuple(p.shape)}" if isinstance(p, Tensor) else type(p).__name__
             raise ValueError(f"OccupancyGuide.probability: expected a float tensor shaped like occupied "
                              f"{tuple(self.occupied.shape)}, got {got}")
+        e = self.explicit
+        if e is not None and (not isinstance(e, Tensor) or e.dtype != torch.bool or e.ndim != 4
+                              or e.shape[0] != self.occupied.shape[0]
+                              or any(f % c for f, c in zip(e.shape[1:], want))):
+            got = f"{e.dtype} {tuple(e.shape)}" if isinstance(e, Tensor) else type(e).__name__
+            raise ValueError(f"OccupancyGuide.explicit: expected a ({self.occupied.shape[0]}, X, Y, Z) bool tensor on "
+                             f"the level's grid (a multiple of the coarse {want}), got {got}")
 
 
 @dataclass

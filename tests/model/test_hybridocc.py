@@ -325,3 +325,34 @@ def test_proposal_stats_stay_on_the_device_until_read():
         assert isinstance(s.implicit_count, torch.Tensor) and s.implicit_count.ndim == 0
         assert s.explicit == int(lv.explicit.sum()) and s.implicit == int(lv.implicit_mask.sum())
         assert isinstance(s.explicit, int) and isinstance(s.implicit, int) and s.total == lv.explicit.numel()
+
+
+@pytest.mark.parametrize("train", [False, True])
+def test_skip_explicit_keeps_the_query_sets_and_the_loss(train):
+    """model.nerf.skip_explicit: the NeRF proposal is not evaluated at O_exp (0 there), elsewhere it is
+    the full evaluation's; the query set of every level, and so the training loss, is the same."""
+    torch.manual_seed(0)
+    cfg = tiny_config("model.nerf.skip_explicit=false", "model.nerf.candidates=all")
+    model = build_model(cfg)
+    skip = _twin(model, "model.nerf.skip_explicit=true", "model.nerf.candidates=all")
+    assert skip.branch.skip_explicit and not model.branch.skip_explicit
+    batch = tiny_batch(batch_size=2)
+    with torch.no_grad():  # θ at the median V1 occupancy: a fresh model would make every voxel explicit
+        theta = float(model.eval()(batch).levels[0].prediction.occupancy_dense().median())
+    model.threshold = skip.threshold = theta
+    outs, losses = [], []
+    for m in (model.train(train), skip.train(train)):
+        torch.manual_seed(1)  # the same rays, BCE voxels and dropout in both
+        with torch.set_grad_enabled(train):
+            out = m(batch)
+        outs.append(out)
+        if train:
+            losses.append(build_criterion(cfg)(out, batch)["total"])
+    full, sparse = outs
+    for a, b in zip(full.levels[1:], sparse.levels[1:]):
+        assert torch.equal(a.explicit, b.explicit) and a.explicit.any() and (~a.explicit).any()
+        assert (b.implicit[b.explicit] == 0).all() and (a.implicit[a.explicit] > 0).any()
+        torch.testing.assert_close(b.implicit[~b.explicit], a.implicit[~a.explicit], rtol=0, atol=1e-6)
+        assert torch.equal(a.queries.to_mask(), b.queries.to_mask())
+    if train:
+        torch.testing.assert_close(losses[1], losses[0], rtol=1e-6, atol=1e-6)

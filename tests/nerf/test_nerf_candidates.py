@@ -317,3 +317,39 @@ def test_calibration_and_stats_read_nothing_to_the_host():
     assert torch.equal(target, ((flat >= 1) & (flat <= 254)).float())
     with pytest.raises(ValueError, match="ProposalStats.explicit_count"):
         ProposalStats(torch.tensor(1.5), 0, 0, 0)
+
+
+# ------------------------------------------------------------------------------ skip_explicit
+def _explicit(seed: int = 2) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return torch.rand(2, *GRID.shape, generator=g) < 0.4  # (B, X, Y, Z) bool: about 40 % of the voxels
+
+
+@pytest.mark.parametrize("candidates", ["all", "coarse"])
+def test_skip_explicit_leaves_out_the_explicit_voxels_and_nothing_else(candidates):
+    batch, guide = toy_batch(), _guide()
+    explicit = _explicit()
+    with_explicit = OccupancyGuide(guide.occupied, guide.grid, guide.probability, explicit)
+    branch = _calibrated_branch("resnet", proposal_chunk=89, candidates=candidates, candidate_threshold=0.3)
+    plain = branch.propose(0, batch["feats"], batch["views"], GRID, guide=with_explicit)  # skip_explicit off
+    branch.skip_explicit = True
+    skipped = branch.propose(0, batch["feats"], batch["views"], GRID, guide=with_explicit)
+    assert (plain[explicit] > 0).any() and (plain[~explicit] > 0).any()  # not trivial
+    assert (skipped[explicit] == 0).all()
+    torch.testing.assert_close(skipped[~explicit], plain[~explicit], rtol=0, atol=1e-6)
+    assert torch.equal(skipped[~explicit] >= 0.5, plain[~explicit] >= 0.5)
+    # a guide without an explicit set (the no-Transformer ablation): nothing is skipped
+    torch.testing.assert_close(branch.propose(0, batch["feats"], batch["views"], GRID, guide=guide), plain,
+                               rtol=0, atol=1e-6)
+
+
+def test_skip_explicit_refuses_an_explicit_set_on_another_grid():
+    batch, guide = toy_batch(), _guide()
+    branch = _calibrated_branch("tiny", skip_explicit=True)
+    coarse_sized = OccupancyGuide(guide.occupied, guide.grid, guide.probability, guide.occupied)  # the coarse shape
+    with pytest.raises(ValueError, match="guide.explicit must be"):
+        branch.propose(0, batch["feats"], batch["views"], GRID, guide=coarse_sized)
+    with pytest.raises(ValueError, match="OccupancyGuide.explicit"):
+        OccupancyGuide(guide.occupied, guide.grid, guide.probability, _explicit().float())
+    with pytest.raises(ValueError, match="OccupancyGuide.explicit"):
+        OccupancyGuide(guide.occupied, guide.grid, guide.probability, _explicit()[:1])

@@ -7,7 +7,8 @@ camera, a density field on [spherical image feature, PE(camera-frame point)] tha
 - queried at voxel centres of the level, fused over cameras by max, to propose occupied voxels
   (``propose``): at every voxel (``candidates="all"``, the paper) or only at the children of coarse
   voxels that the coarser level gives some occupancy, dilated (``candidates="coarse"``, see
-  ``candidate_mask``).
+  ``candidate_mask``); with ``skip_explicit`` never at the voxels the coarse level already put in the
+  query set (``OccupancyGuide.explicit``), where an implicit proposal cannot add a query.
 
 ``forward(level, features, views, grid, guide, targets)`` does both and returns a ``BranchOutput``
 (occupancy proposal, loss, ``NerfLevelOutput`` diagnostics).
@@ -28,7 +29,8 @@ None = divided by far); ``calibrate`` (log-odds prior shift of the proposal occu
 BCE sample to the level's true occupied fraction, tracked as persistent buffers); ``sphere_unet`` (a
 small U-Net over each level's sphere maps that fills the margins beyond the image). Voxels beyond
 ``far`` (camera z-depth) are never proposed by a camera: the field was never trained there.
-``candidates`` (issue 13): where ``propose`` evaluates the field, "all" or "coarse" (``candidate_mask``).
+``candidates`` (issue 13): where ``propose`` evaluates the field, "all" or "coarse" (``candidate_mask``);
+``skip_explicit`` (issue 13): not at O_exp either. ``sphere_unet_width``: the U-Net's first-stage width.
 
 Host syncs: the per-step path reads no tensor into Python where it can be avoided (the calibration shift
 and its EMA stay tensor ops); what remains are the sphere-map size, read once per forward (the camera
@@ -251,7 +253,12 @@ class NerfBranch(nn.Module):
     where ``propose`` evaluates the field, "all" (every voxel seen by a camera within far: the paper) or
     "coarse" (only ``candidate_mask(guide.probability, ..., candidate_threshold, candidate_dilation)``,
     every other voxel gets occupancy 0; without a guide, e.g. the first level of the no-Transformer
-    ablation, every voxel).
+    ablation, every voxel); skip_explicit: leave the guide's explicit voxels (``OccupancyGuide.explicit``,
+    O_exp) out of the evaluated set as well (occupancy 0 there). Q_l,s = O_exp ∪ O_imp is the same either
+    way: an explicit voxel is a query whatever the field says. What changes is only the proposal volume
+    itself at O_exp (0 instead of the field's value) and so the ranking among explicit voxels when a
+    ``max_queries`` cap binds on explicit proposals alone (then by the coarse occupancy only);
+    sphere_unet_width: width of the sphere U-Net's first stage (None: the U-Net's default, max(8, C)).
     """
 
     def __init__(
@@ -284,6 +291,8 @@ class NerfBranch(nn.Module):
         candidates: str = "all",
         candidate_threshold: float = 0.1,
         candidate_dilation: int = 1,
+        skip_explicit: bool = False,
+        sphere_unet_width: int | None = None,
     ) -> None:
         super().__init__()
         if field not in FIELDS:
@@ -306,7 +315,9 @@ class NerfBranch(nn.Module):
         if not 0.0 <= float(candidate_threshold) <= 1.0 or int(candidate_dilation) < 0:
             raise ValueError(f"NerfBranch: need 0 <= candidate_threshold <= 1 and candidate_dilation >= 0, got "
                              f"{candidate_threshold}, {candidate_dilation}")
-        self.candidates = candidates
+        if sphere_unet_width is not None and int(sphere_unet_width) < 1:
+            raise ValueError(f"NerfBranch: sphere_unet_width must be >= 1 or None, got {sphere_unet_width}")
+        self.candidates, self.skip_explicit = candidates, bool(skip_explicit)
         self.candidate_threshold, self.candidate_dilation = float(candidate_threshold), int(candidate_dilation)
         self.feat_channels, self.num_levels = int(feat_channels), int(levels)
         self.field_kind, self.sampler_kind = field, sampler
@@ -331,7 +342,7 @@ class NerfBranch(nn.Module):
         cls, default_width, default_blocks = FIELDS[field]
         self.fields = nn.ModuleList(cls(feat_dim, in_dim, width or default_width, num_blocks or default_blocks)
                                     for _ in range(num_fields))
-        self.sphere_nets = (nn.ModuleList(SphereUNet(self.feat_channels) for _ in range(num_fields))
+        self.sphere_nets = (nn.ModuleList(SphereUNet(self.feat_channels, sphere_unet_width) for _ in range(num_fields))
                             if sphere_unet else None)
 
         spec = SamplerSpec(self.points_per_ray, int(num_candidates), int(num_gaussians), float(gaussian_base_std),
@@ -594,8 +605,8 @@ class NerfBranch(nn.Module):
 
         Which voxels: ``candidates="all"`` every voxel (the paper; ``guide`` is not read);
         ``candidates="coarse"`` only ``candidate_mask(guide.probability, guide.grid, grid, θ_cand,
-        dilation)``, 0 elsewhere; with ``guide=None`` every voxel there too. At a candidate the value is
-        the one "all" gives.
+        dilation)``, 0 elsewhere; with ``guide=None`` every voxel there too. ``skip_explicit``: minus
+        ``guide.explicit`` (0 there). At an evaluated voxel the value is the one "all" gives.
         """
         b, n = self._validate(feats, views)
         candidates = self._candidate_voxels(guide, grid, b)  # (B, X, Y, Z) bool, None = every voxel
@@ -626,9 +637,19 @@ class NerfBranch(nn.Module):
         return out.reshape(b, *grid.shape)  # (B·V,) -> (B, X, Y, Z)
 
     def _candidate_voxels(self, guide: OccupancyGuide | None, grid: VoxelGrid, b: int) -> Tensor | None:
-        """The (B, X, Y, Z) bool voxels ``propose`` evaluates, None = every voxel ("all", or no guide)."""
-        if self.candidates == "all" or guide is None:
+        """The (B, X, Y, Z) bool voxels ``propose`` evaluates, None = every voxel ("all" without
+        skip_explicit, or no guide)."""
+        if guide is None:
             return None
+        mask = None if self.candidates == "all" else self._coarse_candidates(guide, grid, b)
+        if self.skip_explicit and guide.explicit is not None:
+            if tuple(guide.explicit.shape) != (b, *grid.shape):
+                raise ValueError(f"NerfBranch: guide.explicit must be ({b}, {', '.join(map(str, grid.shape))}) bool "
+                                 f"on the level's grid, got {tuple(guide.explicit.shape)}")
+            mask = ~guide.explicit if mask is None else mask & ~guide.explicit
+        return mask
+
+    def _coarse_candidates(self, guide: OccupancyGuide, grid: VoxelGrid, b: int) -> Tensor:
         if guide.probability is None:
             raise ValueError("NerfBranch: candidates='coarse' needs the coarse occupancy in the guide "
                              "(OccupancyGuide.probability, (B, X', Y', Z') float), got a guide without it")
