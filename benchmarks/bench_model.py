@@ -74,6 +74,23 @@ def _vm(key: str) -> float:
     return float("nan")
 
 
+def cpu_ticks() -> tuple[int, int]:
+    """(steal, total) jiffies of all CPUs from /proc/stat ((0, 0) where there is none): on a VM, steal is the
+    time the hypervisor gave this machine's CPUs to someone else, which slows every config of a run unevenly."""
+    try:
+        with open("/proc/stat") as fh:
+            vals = [int(v) for v in fh.readline().split()[1:]]
+    except (OSError, ValueError):
+        return 0, 0
+    return (vals[7] if len(vals) > 7 else 0), sum(vals[:8])
+
+
+def steal_share(before: tuple[int, int], after: tuple[int, int]) -> float:
+    """Share of the CPU time between two ``cpu_ticks`` readings that was stolen (0 where unknown)."""
+    total = after[1] - before[1]
+    return (after[0] - before[0]) / total if total > 0 else 0.0
+
+
 def _reset_peak() -> None:
     try:
         with open("/proc/self/clear_refs", "w") as fh:
@@ -312,6 +329,7 @@ def child(name: str, precision: str, quick: bool, repeats: int, threads: int, ex
             timings.clear()
             opt.zero_grad(set_to_none=True)
             _reset_peak()
+            ticks = cpu_ticks()
             t0 = time.perf_counter()
             with autocast:
                 out = model(batch)
@@ -324,16 +342,18 @@ def child(name: str, precision: str, quick: bool, repeats: int, threads: int, ex
             comps = dict(timings, loss_backward=t2 - t1, optimizer=t3 - t2)
             if i >= warmup_steps:
                 runs.append({"step_s": t3 - t0, "forward_s": t1 - t0, "peak": _vm("VmHWM"), "comps": comps,
-                             "out": _proposals(out)})
+                             "out": _proposals(out), "steal": steal_share(ticks, cpu_ticks())})
     else:
         for _ in range(repeats):
             timings.clear()
             _reset_peak()
+            ticks = cpu_ticks()
             t0 = time.perf_counter()
             with torch.no_grad(), autocast:
                 out = model(batch)
             total = time.perf_counter() - t0
-            runs.append({"forward_s": total, "peak": _vm("VmHWM"), "comps": dict(timings), "out": _proposals(out)})
+            runs.append({"forward_s": total, "peak": _vm("VmHWM"), "comps": dict(timings), "out": _proposals(out),
+                         "steal": steal_share(ticks, cpu_ticks())})
 
     med = statistics.median
     keys = sorted({k for r in runs for k in r["comps"]})
@@ -351,6 +371,7 @@ def child(name: str, precision: str, quick: bool, repeats: int, threads: int, ex
         "proposals": runs[-1]["out"],
         "calibration": calib,
         "repeats": len(runs),
+        "cpu_steal": med([r["steal"] for r in runs]),
         "input": list(batch.images.shape),
     }
     if train:
@@ -359,11 +380,60 @@ def child(name: str, precision: str, quick: bool, repeats: int, threads: int, ex
 
 
 # ---------------------------------------------------------------------------------------- the parent
+ROUND_MEDIANS = ("forward_s", "nerf_s", "step_s", "peak_rss_gib", "cpu_steal")
+
+
+def merge_rounds(rounds: list[dict]) -> dict:
+    """One config's child results of several rounds -> one result: the median over the rounds of each time,
+    peak RSS, steal share and component (the rest from the last round), with ``rounds`` and the per-round
+    ``round_forward_s`` (``round_step_s`` in training) kept for the record."""
+    if len(rounds) == 1:
+        return rounds[0]
+    med = statistics.median
+    out = dict(rounds[-1])
+    for key in ROUND_MEDIANS:
+        vals = [r[key] for r in rounds if key in r]
+        if vals:
+            out[key] = med(vals)
+    keys = sorted({k for r in rounds for k in r["components"]})
+    out["components"] = {k: med([r["components"].get(k, 0.0) for r in rounds]) for k in keys}
+    out["rounds"] = len(rounds)
+    out["round_forward_s"] = [r["forward_s"] for r in rounds]
+    if "step_s" in out:
+        out["round_step_s"] = [r["step_s"] for r in rounds]
+    return out
+
+
 def run_configs(names, precision: str, quick: bool, repeats: int, threads: int, extra: list[str], calibrate: str,
-                train: bool, echo=print, warmup_steps: int = 1) -> dict:
-    """Each config in its own subprocess -> {"precision", "configs": {name: result}} (+ "failed")."""
-    results: dict[str, dict] = {}
+                train: bool, echo=print, warmup_steps: int = 1, rounds: int = 1) -> dict:
+    """Each config in its own subprocess -> {"precision", "configs": {name: result}} (+ "failed"). With
+    ``rounds`` > 1 the configs run in turn that many times (A B C D A B C D ...), so that a machine that
+    slows down or speeds up during the run (CPU steal on a VM) slows every config alike; each config's
+    result is then ``merge_rounds`` of its rounds."""
+    per_round: dict[str, list[dict]] = {}
     failed: dict[str, str] = {}
+    for r in range(rounds):
+        got = _run_round([n for n in names if n not in failed], precision, quick, repeats, threads, extra,
+                         calibrate, train, echo, warmup_steps, failed, f" (round {r + 1}/{rounds})" if rounds > 1 else "")
+        for name, res in got.items():
+            per_round.setdefault(name, []).append(res)
+    results = {name: merge_rounds(per_round[name]) for name in names if name in per_round and name not in failed}
+    if rounds > 1:
+        for name, res in results.items():
+            echo(f"median of {rounds} rounds: " + _row(name, res, train))
+    out = {"precision": precision, "configs": results}
+    if train:
+        out["mode"] = "train"
+    if rounds > 1:
+        out["rounds"] = rounds
+    if failed:
+        out["failed"] = failed
+    return out
+
+
+def _run_round(names, precision, quick, repeats, threads, extra, calibrate, train, echo, warmup_steps, failed,
+               label) -> dict:
+    results: dict[str, dict] = {}
     for name in names:
         with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as tmp:
             res_path = tmp.name
@@ -385,13 +455,8 @@ def run_configs(names, precision: str, quick: bool, repeats: int, threads: int, 
             continue
         finally:
             Path(res_path).unlink(missing_ok=True)
-        echo(_row(name, results[name], train))
-    out = {"precision": precision, "configs": results}
-    if train:
-        out["mode"] = "train"
-    if failed:
-        out["failed"] = failed
-    return out
+        echo(_row(name, results[name], train) + label)
+    return results
 
 
 def _row(name: str, r: dict, train: bool) -> str:
@@ -399,7 +464,8 @@ def _row(name: str, r: dict, train: bool) -> str:
     p = r["proposals"]
     head = f"step {r['step_s']:.2f}s (forward {r['forward_s']:.2f}s)" if train else f"forward {r['forward_s']:.2f}s"
     return (f"{name:17s} {head}  NeRF {r['nerf_s']:.2f}s  peak RSS {r['peak_rss_gib']:.2f} GiB  "
-            f"params {r['params'] / 1e6:.1f}M\n    queries {r['queries']} (explicit {p['explicit']}, "
+            f"params {r['params'] / 1e6:.1f}M  CPU steal {100 * r.get('cpu_steal', 0.0):.0f} %\n"
+            f"    queries {r['queries']} (explicit {p['explicit']}, "
             f"implicit {p['implicit']}, implicit-only {p['implicit_only']})\n    {comps}")
 
 
@@ -441,6 +507,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--only", nargs="+", choices=list(CONFIGS), default=list(CONFIGS), metavar="CONFIG",
                     help=f"configs to run (default all: {' '.join(CONFIGS)})")
     ap.add_argument("--repeats", type=int, default=3, help="timed forwards (or steps) after one warm-up (default 3)")
+    ap.add_argument("--rounds", type=int, default=1,
+                    help="run the configs in turn this many times, each with --repeats, and take the median "
+                         "over the rounds (default 1; more on a machine whose speed drifts, e.g. CPU steal)")
     ap.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default 2)")
     ap.add_argument("--quick", action="store_true", help=f"small input: {QUICK_HW[0]}x{QUICK_HW[1]} images")
     ap.add_argument("--train", action="store_true", help="time training steps (forward + loss + backward + AdamW)")
@@ -458,8 +527,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.repeats < 1 or args.warmup_steps < 0:
-        raise SystemExit(f"--repeats: expected >= 1, got {args.repeats}; --warmup-steps: expected >= 0")
+    if args.repeats < 1 or args.warmup_steps < 0 or args.rounds < 1:
+        raise SystemExit(f"--repeats and --rounds: expected >= 1, got {args.repeats}, {args.rounds}; "
+                         f"--warmup-steps: expected >= 0, got {args.warmup_steps}")
     if args.child:
         res = child(args.child, args.precision, args.quick, args.repeats, args.threads, args.overrides,
                     args.calibrate, args.train, args.warmup_steps)
@@ -472,10 +542,11 @@ def main(argv: list[str] | None = None) -> int:
     scale = "quick " + "x".join(map(str, QUICK_HW)) if args.quick else "nuScenes scale"
     print(f"bench model: {mode}, {args.precision}, {scale}, "
           f"{args.repeats} repeat(s) (median) after 1 calibration/warm-up forward"
+          f"{f', {args.rounds} rounds in turn (median over the rounds)' if args.rounds > 1 else ''}"
           f"{f' and {args.warmup_steps} untimed step(s)' if args.train else ''}, {args.threads} threads, "
           f"calibrate={args.calibrate}")
     result = run_configs(args.only, args.precision, args.quick, args.repeats, args.threads, args.overrides,
-                         args.calibrate, args.train, warmup_steps=args.warmup_steps)
+                         args.calibrate, args.train, warmup_steps=args.warmup_steps, rounds=args.rounds)
     for line in ratios(result):
         print(line)
     if args.json:

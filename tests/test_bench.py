@@ -129,3 +129,18 @@ def test_cli_bench_model_forwards_its_arguments_and_json(monkeypatch, tmp_path):
     assert seen["argv"][1:] == ["--precision", "bf16", "--quick", "--json", str(out)]
     assert cli_main(["bench", "model", "--train", "--json", str(out)]) == 0  # after the name: passed through as is
     assert seen["argv"][1:] == ["--train", "--json", str(out)]
+
+
+def test_rounds_merge_by_the_median_and_steal_is_a_share():
+    bench = _bench()
+    one = lambda t, c, steal: {"forward_s": t, "nerf_s": t / 4, "peak_rss_gib": 3.0, "cpu_steal": steal,  # noqa: E731
+                               "components": {"backbone+fpn": c}, "proposals": {}, "params": 1}
+    rounds = [one(10.0, 8.0, 0.1), one(30.0, 20.0, 0.3), one(12.0, 9.0, 0.0)]
+    merged = bench.merge_rounds(rounds)
+    assert merged["forward_s"] == 12.0 and merged["nerf_s"] == 3.0 and merged["cpu_steal"] == 0.1
+    assert merged["components"] == {"backbone+fpn": 9.0} and merged["rounds"] == 3
+    assert merged["round_forward_s"] == [10.0, 30.0, 12.0]
+    assert bench.merge_rounds(rounds[:1]) is rounds[0]
+    assert bench.steal_share((10, 100), (40, 200)) == 0.3 and bench.steal_share((0, 0), (0, 0)) == 0.0
+    steal, total = bench.cpu_ticks()
+    assert 0 <= steal <= total

@@ -224,7 +224,7 @@ class NerfConfig:
     misses entirely); the voxels it evaluates get the same values as with all. Default coarse, by
     measurement (benchmarks/bench_candidates.py on the 3 seeds of the `full` table run, 40 val scenes):
     SC IoU / mIoU equal to all within 1e-4 at 0.5-0.7x the proposal time; on the real Occ3D frame's
-    occupancy about 1/3 of the field evaluations. all keeps the paper's behaviour."""
+    occupancy about 1/3 of the field evaluations. all (with skip_explicit=false) keeps the paper's behaviour."""
     candidate_threshold: float = F(0.1, ge=0.0, le=1.0)
     """θ_cand of candidates=coarse: coarse occupancy from which a voxel's children are evaluated (well below
     the proposal θ, so the uncertain coarse voxels are searched too); 0 = every voxel."""
