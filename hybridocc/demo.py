@@ -19,9 +19,8 @@ import torch
 from hybridocc.fileio import write_json
 from hybridocc.fileio import write_text as _write_text
 
-# Sized for a 2-core CPU: within 20 minutes from a fresh clone, set-up included (README has the measured figure);
-# 600 steps of batch 2 = 5 epochs of the 240 training scenes.
-DEFAULTS = dict(num_train=240, num_val=40, steps=600, seed=0)
+# Sized for a 2-core CPU: about 20 minutes from a fresh clone, set-up included (README has the measured figure).
+DEFAULTS = dict(num_train=240, num_val=40, steps=360, seed=0)
 
 
 def _stage(msg: str) -> None:
