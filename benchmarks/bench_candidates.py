@@ -1,9 +1,11 @@
 """NeRF proposal candidates (issue 13 item 2): quality and cost of ``model.nerf.candidates=coarse`` against
 the paper's ``all`` on trained checkpoints, on a dataset split.
 
-For each checkpoint, the model is rebuilt from its stored config with ``--set model.nerf.candidates=all``,
-then once per ``--thresholds`` value with ``candidates=coarse`` and that ``candidate_threshold`` (and
-``--dilation``, default the config's), the same weights each time (the switch changes no weight), and
+For each checkpoint, the model is rebuilt from its stored config with ``--set model.nerf.candidates=all``
+and ``skip_explicit=false`` (the paper's evaluation at every voxel), then once per ``--thresholds`` value
+with ``candidates=coarse`` and that ``candidate_threshold`` (and ``--dilation``, default the config's;
+``skip_explicit=false`` too, unless ``--skip-explicit``: then also without the explicit voxels, the
+default model), the same weights each time (the switch changes no weight), and
 evaluated on the split exactly as ``hybridocc eval`` does (``engine.evaluate.evaluate_model``). Printed
 per checkpoint and mode: SC IoU, mIoU, the implicit-only proposals per sample and level (queries that
 only the NeRF branch proposed), the proposal recall per level, and the median over the split's samples
@@ -113,7 +115,7 @@ def evaluate_mode(checkpoint: str, data: str, split: str, overrides: list[str], 
                      "implicit_only_per_sample": None if share is None or q is None else share * q})
     out: dict[str, Any] = {
         "mode": n.candidates, "threshold": n.candidate_threshold if n.candidates == "coarse" else None,
-        "dilation": n.candidate_dilation if n.candidates == "coarse" else None,
+        "dilation": n.candidate_dilation if n.candidates == "coarse" else None, "skip_explicit": n.skip_explicit,
         "iou": res.get("iou"), "miou": res.get("miou"), "num_samples": res.get("num_samples"),
         "step": int(ckpt.get("step", 0)), "proposals": rows,
     }
@@ -130,13 +132,15 @@ def evaluate_mode(checkpoint: str, data: str, split: str, overrides: list[str], 
 
 
 def bench_checkpoint(checkpoint: str, data: str, split: str, thresholds: list[float], dilation: int | None,
-                     extra: list[str], device: torch.device, max_samples: int) -> dict[str, Any]:
-    base = [*extra, "model.nerf.candidates=all"]
+                     extra: list[str], device: torch.device, max_samples: int,
+                     skip_explicit: bool = False) -> dict[str, Any]:
+    base = [*extra, "model.nerf.candidates=all", "model.nerf.skip_explicit=false"]
     first = evaluate_mode(checkpoint, data, split, base, device, max_samples)
     modes = [first]
     if "propose_s_median" in first:  # a NeRF branch: the coarse settings
         for theta in thresholds:
-            sets = [*extra, "model.nerf.candidates=coarse", f"model.nerf.candidate_threshold={theta}"]
+            sets = [*extra, "model.nerf.candidates=coarse", f"model.nerf.candidate_threshold={theta}",
+                    f"model.nerf.skip_explicit={'true' if skip_explicit else 'false'}"]
             if dilation is not None:
                 sets.append(f"model.nerf.candidate_dilation={dilation}")
             modes.append(evaluate_mode(checkpoint, data, split, sets, device, max_samples))
@@ -200,6 +204,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="θ_cand values of candidates=coarse (default 0.05 0.1 0.2)")
     ap.add_argument("--dilation", type=int, default=None,
                     help="model.nerf.candidate_dilation for coarse (default: the checkpoint config's)")
+    ap.add_argument("--skip-explicit", action="store_true",
+                    help="coarse modes also skip the explicit voxels (model.nerf.skip_explicit, the default model)")
     ap.add_argument("--max-samples", type=int, default=0, help="evaluate the first N samples only (0 = all)")
     ap.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0 = torch's default)")
     ap.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (default cpu)")
@@ -229,7 +235,7 @@ def main(argv: list[str] | None = None) -> int:
     results = []
     for ckpt in args.checkpoint:
         r = bench_checkpoint(ckpt, args.data, args.split, args.thresholds, args.dilation, args.overrides, device,
-                             args.max_samples)
+                             args.max_samples, skip_explicit=args.skip_explicit)
         for line in format_table(r):
             print(line, flush=True)
         results.append(r)
