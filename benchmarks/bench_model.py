@@ -482,8 +482,10 @@ def ratios(result: dict, base: str = "surroundocc") -> list[str]:
             continue
         share = r["nerf_s"] / r["forward_s"] if r["forward_s"] else 0.0
         # the same R101-DCN + FPN runs in every config; its time varies most between processes, so the
-        # ratio of what the configs do differently is given too
-        rest, base_rest = (x[key] - x.get("components", {}).get("backbone+fpn", 0.0) for x in (r, b))
+        # ratio of what the configs do differently is given too: the sum of the other forward components
+        # (consistent with the components also when they are medians over rounds)
+        rest, base_rest = (sum(v for k, v in x.get("components", {}).items()
+                               if k not in ("backbone+fpn", "loss_backward", "optimizer")) for x in (r, b))
         heads = f" (without backbone+fpn {rest / base_rest:.2f}x)" if base_rest > 0 else ""
         lines.append(f"{name:17s} / {base}: time {r[key] / b[key]:.2f}x{heads}, peak RSS "
                      f"{r['peak_rss_gib'] / b['peak_rss_gib']:.2f}x, params {r['params'] / b['params']:.2f}x, "

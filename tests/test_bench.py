@@ -109,7 +109,7 @@ def test_ratios_compare_every_config_with_surroundocc():
     assert len(lines) == 1 and "time 0.50x" in lines[0] and "peak RSS 0.50x" in lines[0] and "NeRF 25 %" in lines[0]
     assert bench.ratios({"precision": "fp32", "configs": {"no-nerf": cfg(1.0, 1.0, 0.0)}}) == []
     # the shared backbone + FPN taken out: (1.0 - 0.5) / (2.0 - 1.5)
-    with_backbone = {name: dict(c, components={"backbone+fpn": bb}) for name, c, bb in
+    with_backbone = {name: dict(c, components={"backbone+fpn": bb, "other": c["forward_s"] - bb}) for name, c, bb in
                      (("surroundocc", cfg(2.0, 4.0, 0.0), 1.5), ("hybridocc-tiny", cfg(1.0, 2.0, 0.25), 0.5))}
     line, = bench.ratios({"precision": "fp32", "configs": with_backbone})
     assert "time 0.50x (without backbone+fpn 1.00x)" in line
