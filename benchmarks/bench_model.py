@@ -165,6 +165,7 @@ class FieldCalibration:
     def __init__(self, branch, grids, threshold: float, targets: dict[int, int]):
         self.branch, self.grids, self.threshold, self.targets = branch, grids, float(threshold), dict(targets)
         self.shifts: dict[int, float] = {}
+        self._skip: bool | None = None  # the branch's skip_explicit while record() has it switched off
         for f in branch.fields:
             if not (hasattr(f, "raw") and hasattr(f, "density_shift")):
                 raise ValueError(f"--calibrate gt: the NeRF field {type(f).__name__} has no raw()/density_shift")
@@ -174,7 +175,7 @@ class FieldCalibration:
 
         # the count is over every voxel, as a field that never skips O_exp would propose; skip_explicit
         # (restored in apply) then only leaves out evaluations, not implicit-only proposals
-        self._skip = getattr(self.branch, "skip_explicit", False)
+        self._skip = bool(getattr(self.branch, "skip_explicit", False))
         self.branch.skip_explicit = False
         for f in self.branch.fields:
             f.forward = (lambda fld: (lambda feat, enc: F.softplus(fld.raw(feat, enc).float()) * self.SCALE))(f)
@@ -185,7 +186,8 @@ class FieldCalibration:
 
         for f in self.branch.fields:
             del f.forward  # back to the class's forward
-        self.branch.skip_explicit = getattr(self, "_skip", False)
+        if self._skip is not None:
+            self.branch.skip_explicit, self._skip = self._skip, None
         chosen: dict[int, float] = {}
         for level_id in self.branch.level_ids:
             occ = levels[level_id].implicit

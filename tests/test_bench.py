@@ -80,7 +80,7 @@ def test_field_calibration_gives_the_target_count_per_level():
     torch.manual_seed(0)
     grids = VoxelGrid((-8.0, -8.0, -2.0), (8.0, 8.0, 2.0), (32, 32, 8)).pyramid(4)
     fields = torch.nn.ModuleList(TinyField(5, 3, 16, 2) for _ in range(3))
-    branch = SimpleNamespace(fields=fields, level_ids=(1, 2, 3), shared_field=False)
+    branch = SimpleNamespace(fields=fields, level_ids=(1, 2, 3), shared_field=False, skip_explicit=True)
     targets = {1: 30, 2: 100, 3: 700}
     cal = bench.FieldCalibration(branch, grids, 0.5, targets)
     inputs = {l: (torch.randn(3, grids[l].num_voxels, 5), torch.randn(3, grids[l].num_voxels, 3)) for l in (1, 2, 3)}
@@ -93,12 +93,14 @@ def test_field_calibration_gives_the_target_count_per_level():
 
     before = {l: int((propose(l) >= 0.5).sum()) for l in (1, 2, 3)}
     cal.record()
+    assert branch.skip_explicit is False  # the warm-up counts over every voxel
     levels = [SimpleNamespace(implicit=None)] + [SimpleNamespace(implicit=propose(l)) for l in (1, 2, 3)]
     shifts = cal.apply(levels)
     assert set(shifts) == {"V2", "V3", "V4"}
     after = {l: int((propose(l) >= 0.5).sum()) for l in (1, 2, 3)}
     assert after == targets, (before, after)
     assert all("forward" not in vars(f) for f in fields)  # the recording forward is gone
+    assert branch.skip_explicit is True  # and the config's switch is back
 
 
 def test_ratios_compare_every_config_with_surroundocc():
