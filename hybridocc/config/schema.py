@@ -121,8 +121,9 @@ class BackboneConfig:
     """Run the backbone in channels_last memory format (faster convolutions under bf16 autocast, on CPUs
     with AMX as on GPUs; train.bf16 / eval.bf16 switch it on by themselves)."""
     checkpoint: bool = False
-    """Activation checkpointing of the backbone stages in training: each stage's activations are recomputed
-    in backward instead of kept (less memory at paper scale, ~1 extra backbone forward per step)."""
+    """Activation checkpointing of the backbone stages in training: only each block's (residual unit's)
+    input is kept and its activations are recomputed in backward, one block at a time (less memory at
+    paper scale, ~1 extra backbone forward per step)."""
     fpn_channels: int = F(256, ge=8)
     """FPN width (256 in the paper)."""
     num_levels: int = F(4, ge=1, le=4)

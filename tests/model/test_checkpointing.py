@@ -116,3 +116,20 @@ def test_switched_backbones_deep_copy_with_their_own_weights():
     with torch.autocast("cpu", dtype=torch.bfloat16):
         a, b = enc(x)[-1], twin(x)[-1]
     assert not torch.equal(a, b)
+
+
+def test_backbone_checkpointing_recomputes_one_block_at_a_time():
+    """Each residual block of a checkpointed stage is its own checkpoint (the recompute peak is one
+    block's activations, not a whole stage's), in training with gradients only."""
+    enc = build_encoder(tiny_config("model.backbone.checkpoint=true")).train()
+    body = enc.backbone.body
+    stage_blocks = [block for name in enc.backbone.checkpointed for block in body.get_submodule(name)]
+    assert len(stage_blocks) > len(enc.backbone.checkpointed)  # the tiny ResNet's stages hold several blocks
+    calls = []
+    orig = torch.utils.checkpoint.checkpoint
+    torch.utils.checkpoint.checkpoint = lambda fn, *a, **k: calls.append(fn) or orig(fn, *a, **k)
+    try:
+        enc(torch.randn(1, 2, 3, 64, 96))[-1].sum().backward()
+    finally:
+        torch.utils.checkpoint.checkpoint = orig
+    assert [id(f) for f in calls] == [id(m) for m in stage_blocks]

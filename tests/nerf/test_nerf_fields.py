@@ -81,3 +81,50 @@ def test_tiny_field_and_gaussian_head():
         field(torch.randn(6, 5), e)
     with pytest.raises(ValueError, match="ResnetMLP"):
         ResnetMLP(4, 39)(torch.randn(3, 4), torch.randn(2, 39))
+
+
+@pytest.mark.parametrize("rows", [1, 5, 4096 + 3])
+def test_resnet_no_grad_path_matches_autograd_path(rows, monkeypatch):
+    """The proposals' in-place, row-blocked no-grad path computes the same function as the autograd path
+    (and as the hand-written reference), for any leading shape, across block boundaries."""
+    import hybridocc.model.nerf.fields as fields
+
+    monkeypatch.setattr(fields, "NO_GRAD_BLOCK_ROWS", 7)  # several blocks and a ragged last one
+    torch.manual_seed(1)
+    mlp = ResnetMLP(feat_dim=9, in_dim=39, width=32, num_blocks=3)
+    for blk in mlp.blocks:  # non-identity blocks
+        torch.nn.init.normal_(blk.fc1.weight, std=0.2)
+        torch.nn.init.normal_(blk.fc1.bias, std=0.2)
+    f, e = torch.randn(rows, 2, 9), torch.randn(rows, 2, 39)
+    with_grad = mlp(f, e)
+    assert with_grad.requires_grad
+    with torch.no_grad():
+        fast = mlp(f, e)
+        ref = reference_resnet(mlp, f, e)
+    assert fast.shape == (rows, 2, 1) and not fast.requires_grad
+    torch.testing.assert_close(fast, with_grad.detach(), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(fast, ref, rtol=1e-5, atol=1e-5)
+    # the inputs are not modified in place
+    torch.testing.assert_close(mlp(f, e), with_grad)
+
+
+def test_resnet_no_grad_path_under_autocast():
+    torch.manual_seed(2)
+    mlp = ResnetMLP(feat_dim=9, in_dim=39, width=64, num_blocks=2)
+    for blk in mlp.blocks:
+        torch.nn.init.normal_(blk.fc1.weight, std=0.1)
+    f, e = torch.randn(300, 9), torch.randn(300, 39)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        slow = mlp(f, e)
+        with torch.no_grad():
+            fast = mlp(f, e)
+    assert fast.dtype == slow.dtype == torch.bfloat16
+    exact = reference_resnet(mlp, f, e)
+    scale = exact.abs().max()
+    # both are bf16 computations of the same function (their roundings differ)
+    assert (fast.float() - exact).abs().max() <= 0.05 * scale
+    assert (slow.float() - exact).abs().max() <= 0.05 * scale
+    with torch.no_grad(), pytest.raises(ValueError, match="dtype"):
+        mlp(f.double(), e)
+    with torch.no_grad():  # zero points: the normal path's empty result
+        assert mlp(f[:0], e[:0]).shape == (0, 1)

@@ -167,8 +167,8 @@ def encoder_max_stride(name: str, out_indices: tuple[int, ...], num_levels: int)
 
 def checkpoint_stages(body: nn.Module, model_name: str) -> list[str]:
     """Activation checkpointing of every stage of ``body`` (in place, state_dict keys unchanged): a stage
-    in training mode with gradients enabled keeps only its input and recomputes its activations in
-    backward (``torch.utils.checkpoint``, non-reentrant, RNG state preserved). Returns the stage names."""
+    in training mode with gradients enabled keeps only its blocks' inputs and recomputes each block's
+    activations in backward (``torch.utils.checkpoint``, non-reentrant, RNG state preserved). Returns the stage names."""
     family = detect_family(body)
     if family is None:
         raise ValueError(f"model.backbone.checkpoint: stages of timm model {model_name!r} are not known "
@@ -184,13 +184,19 @@ def checkpoint_stages(body: nn.Module, model_name: str) -> list[str]:
 
 
 class _CheckpointedSequential(nn.Sequential):
-    """An nn.Sequential stage whose activations are recomputed in backward when training with gradients."""
+    """An nn.Sequential stage whose activations are recomputed in backward when training with gradients,
+    one block (residual unit) at a time: the stage keeps each block's input, and backward recomputes one
+    block's activations at once, never the whole stage's. Checkpointing the stage as one piece would
+    recompute all its blocks together; at paper scale (6 x 960x1600) ResNet-101's 23-block stage 3 then
+    held ~15 GB at once and the 6-camera training step went past 22 GB (issue 13, measured)."""
 
     def forward(self, x: Tensor) -> Tensor:
         if self.training and torch.is_grad_enabled():
             from torch.utils.checkpoint import checkpoint
 
-            return checkpoint(super().forward, x, use_reentrant=False)
+            for block in self:
+                x = checkpoint(block, x, use_reentrant=False)
+            return x
         return super().forward(x)
 
 

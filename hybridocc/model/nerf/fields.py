@@ -14,6 +14,10 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 
+NO_GRAD_BLOCK_ROWS = 4096
+"""Rows per block of :meth:`ResnetMLP._forward_no_grad` (4096 x width 512 float32 = 8 MiB per temporary)."""
+
+
 def _kaiming(layer: nn.Linear) -> nn.Linear:
     nn.init.kaiming_normal_(layer.weight, a=0.0, mode="fan_in")
     nn.init.zeros_(layer.bias)
@@ -61,10 +65,45 @@ class ResnetMLP(nn.Module):
 
     def forward(self, features: Tensor, encoded: Tensor) -> Tensor:
         _check_inputs(features, encoded, self.feat_dim, self.in_dim, type(self).__name__)
+        if not torch.is_grad_enabled() and features.numel():
+            return self._forward_no_grad(features, encoded)
         x = self.lin_in(encoded)
         for lin_feat, block in zip(self.lin_feat, self.blocks):
             x = block(x + lin_feat(features))
         return self.lin_out(F.relu(x))
+
+    def _forward_no_grad(self, features: Tensor, encoded: Tensor) -> Tensor:
+        """The same function without autograd (the proposals' field evaluations, issue 13): the residual
+        stream is updated in place (``addmm_``, biases folded into the GEMMs), the ReLUs are in place, and
+        the points go through in row blocks of :data:`NO_GRAD_BLOCK_ROWS`, so that a block's (rows, width)
+        temporaries stay in cache instead of streaming (P, width) tensors through memory between GEMMs.
+        Under CPU / CUDA autocast it computes in the autocast dtype (weights cast once per call), as the
+        autograd path's autocast linears do. Equal to :meth:`forward` with grad to float rounding (tested)."""
+        lead = features.shape[:-1]
+        f2, e2 = features.reshape(-1, self.feat_dim), encoded.reshape(-1, self.in_dim)  # (..., F) -> (P, F)
+        dtype = f2.dtype
+        if torch.is_autocast_enabled(f2.device.type):
+            dtype = torch.get_autocast_dtype(f2.device.type)
+        elif f2.dtype != e2.dtype:
+            raise ValueError(f"ResnetMLP: features and encoded must share a dtype, got {f2.dtype} and {e2.dtype}")
+
+        def wt(layer: nn.Linear) -> tuple[Tensor, Tensor]:  # (out, in) -> (in, out) transposed view, bias
+            return layer.weight.to(dtype).t(), layer.bias.to(dtype)
+
+        w_in, w_feat = wt(self.lin_in), [wt(lf) for lf in self.lin_feat]
+        w_blocks = [(wt(b.fc0), wt(b.fc1)) for b in self.blocks]
+        w_out = wt(self.lin_out)
+        out = f2.new_empty(f2.shape[0], w_out[0].shape[1], dtype=dtype)
+        with torch.autocast(f2.device.type, enabled=False):
+            for s in range(0, f2.shape[0], NO_GRAD_BLOCK_ROWS):
+                f, e = f2[s:s + NO_GRAD_BLOCK_ROWS].to(dtype), e2[s:s + NO_GRAD_BLOCK_ROWS].to(dtype)
+                x = torch.addmm(w_in[1], e, w_in[0])  # (r, width)
+                for (wf, bf), ((w0, b0), (w1, b1)) in zip(w_feat, w_blocks):
+                    x.addmm_(f, wf).add_(bf)  # x + lin_feat(features)
+                    h = torch.addmm(b0, torch.relu(x), w0).relu_()  # relu(fc0(relu(x)))
+                    x.addmm_(h, w1).add_(b1)  # x + fc1(h)
+                torch.addmm(w_out[1], x.relu_(), w_out[0], out=out[s:s + NO_GRAD_BLOCK_ROWS])
+        return out.reshape(*lead, out.shape[1])
 
 
 class TinyMLP(nn.Module):
