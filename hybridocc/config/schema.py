@@ -239,6 +239,13 @@ class NerfConfig:
     coarse candidates at V4). The proposal volume is 0 at O_exp then, which only matters for the ranking
     among explicit voxels when a max_queries cap binds on them alone. False (with candidates=all) is the
     paper's evaluation at every voxel."""
+    proposal_views: str = F("all", choices=("all", "image_first"))
+    """Which cameras the implicit proposal evaluates a voxel in: all = every camera whose extended field of
+    view (image + the sphere margin) holds it, fused by max (the paper); image_first = only the cameras
+    whose image holds its projection, and the margin cameras only for a voxel that no image sees. On the
+    nuScenes rig the ±20° horizontal margins overlap the neighbouring images, so all evaluates most
+    voxels twice; image_first changes the fusion (a margin's hallucinated feature no longer competes with
+    an image's real one), so it is a measured option, not the default (README, issue 13)."""
 
 
 @dataclass(frozen=True)

@@ -127,7 +127,7 @@ def build_model(cfg: Config) -> nn.Module:
             shared_field=n.shared_field, loss=NerfLoss(l.silog_lambda, l.depth_weight, l.bce_weight),
             intervals=n.intervals, calibrate=n.calibrate, sphere_unet=n.sphere_unet,
             candidates=n.candidates, candidate_threshold=n.candidate_threshold,
-            candidate_dilation=n.candidate_dilation, skip_explicit=n.skip_explicit,
+            candidate_dilation=n.candidate_dilation, skip_explicit=n.skip_explicit, proposal_views=n.proposal_views,
             sphere_unet_width=n.sphere_unet_width or None,
         )
     head = None if t.enabled else ProjectedFeatureHead(c_in, t.embed_dims[-1], cfg.data.num_classes)

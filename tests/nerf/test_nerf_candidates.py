@@ -353,3 +353,82 @@ def test_skip_explicit_refuses_an_explicit_set_on_another_grid():
         OccupancyGuide(guide.occupied, guide.grid, guide.probability, _explicit().float())
     with pytest.raises(ValueError, match="OccupancyGuide.explicit"):
         OccupancyGuide(guide.occupied, guide.grid, guide.probability, _explicit()[:1])
+
+
+# ------------------------------------------------------------------------------ proposal_views
+def test_proposal_pairs_keeps_image_pairs_and_margins_only_where_no_image_sees():
+    from hybridocc.model.nerf.branch import proposal_pairs
+
+    # 3 cameras x 5 voxels
+    inside = torch.tensor([[1, 1, 0, 1, 0], [1, 1, 1, 0, 0], [0, 1, 1, 0, 0]], dtype=torch.bool)
+    in_image = torch.tensor([[1, 0, 0, 0, 1], [0, 0, 1, 0, 0], [0, 1, 0, 0, 0]], dtype=torch.bool)
+    expected = torch.tensor([
+        [1, 0, 0, 1, 0],  # v0: image of cam 0 only; v3: seen by no image, cam 0's margin holds it
+        [0, 0, 1, 0, 0],  # v2: image of cam 1 (cam 2 only by margin)
+        [0, 1, 0, 0, 0],  # v1: image of cam 2; v4: in_image but outside the extended view: never
+    ], dtype=torch.bool)
+    assert torch.equal(proposal_pairs(inside, in_image), expected)
+
+
+def _overlapping_batch():
+    """toy_batch with the second camera turned to 50 deg: the cameras' margins reach into each other's image."""
+    from tests.nerf.test_nerf_branch import looking_along, views_of
+
+    data = toy_batch(0)
+    v = data["views"]
+    g2c = v.grid2cam.clone()
+    g2c[:, 1] = looking_along(50.0)
+    data["views"] = views_of(v.cam2img, g2c)
+    return data
+
+
+def _per_camera_occupancy(branch, data, level_idx, grid):
+    """Slow reference: each camera's calibrated occupancy at every voxel (B, N, V), -1 where the camera's
+    extended view does not hold the voxel, and the image visibility (B, N, V)."""
+    from hybridocc.geometry import project_points
+    from hybridocc.model.nerf.branch import _voxel_size
+
+    feats, views = data["feats"], data["views"]
+    b, n = feats.shape[:2]
+    sphere = branch.build_sphere(feats, views, level_idx)
+    field = branch.field_for(level_idx)
+    centres = grid.index_to_point(grid.all_indices())  # (V, 3)
+    occ = torch.full((b, n, grid.num_voxels), -1.0)
+    for bi, ci in itertools.product(range(b), range(n)):
+        p_cam = transform_points(centres, views.grid2cam[bi, ci])  # (V, 3)
+        cam = torch.full((centres.shape[0],), bi * n + ci)
+        _, inside = sphere.to_unit_flat(cam, p_cam)
+        inside &= p_cam[:, 2] <= branch.far
+        sigma = branch._evaluate(field, sphere, cam[inside], p_cam[inside])
+        occ[bi, ci, inside] = calibrated_occupancy(sigma, _voxel_size(grid), branch.prior_shift(level_idx)).float()
+    _, _, visible = project_points(centres.unsqueeze(0).expand(b, -1, -1), views.grid2img, views.image_hw)
+    return occ, visible
+
+
+@pytest.mark.parametrize("candidates", ["all", "coarse"])
+def test_propose_image_first_is_the_max_over_the_kept_cameras(candidates):
+    data = _overlapping_batch()
+    torch.manual_seed(0)
+    branch = small_branch("uniform", proposal_views="image_first", candidates=candidates, candidate_threshold=0.0,
+                          candidate_dilation=0).eval()
+    with torch.no_grad():
+        got = branch.propose(0, data["feats"], data["views"], GRID, guide=None)
+        occ, visible = _per_camera_occupancy(branch, data, 0, GRID)
+        branch.proposal_views = "all"
+        every = branch.propose(0, data["feats"], data["views"], GRID, guide=None)
+    inside = occ >= 0
+    seen = inside & visible
+    keep = seen | (inside & ~seen.any(1, keepdim=True))
+    expected = torch.where(keep, occ, torch.zeros_like(occ)).amax(1).reshape(got.shape)  # max over kept cameras
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(every, torch.where(inside, occ, torch.zeros_like(occ)).amax(1).reshape(got.shape),
+                               rtol=1e-5, atol=1e-6)
+    # the rig overlaps: some voxels lose a margin evaluation, and those differ between the two modes
+    assert int(keep.sum()) < int(inside.sum())
+    assert (got <= every + 1e-6).all()  # a max over a subset of the cameras
+    assert ((got > 0) == (every > 0)).all()  # every voxel some camera holds is still evaluated
+
+
+def test_proposal_views_is_validated():
+    with pytest.raises(ValueError, match="proposal_views"):
+        small_branch("uniform", proposal_views="images")

@@ -186,9 +186,9 @@ def checkpoint_stages(body: nn.Module, model_name: str) -> list[str]:
 class _CheckpointedSequential(nn.Sequential):
     """An nn.Sequential stage whose activations are recomputed in backward when training with gradients,
     one block (residual unit) at a time: the stage keeps each block's input, and backward recomputes one
-    block's activations at once, never the whole stage's. Checkpointing the stage as one piece would
-    recompute all its blocks together; at paper scale (6 x 960x1600) ResNet-101's 23-block stage 3 then
-    held ~15 GB at once and the 6-camera training step went past 22 GB (issue 13, measured)."""
+    block's activations at once, never the whole stage's. Checkpointing the stage as one piece recomputes
+    all its blocks together (ResNet-101's stage 3 has 23): at paper scale (6 x 960x1600, fp32) that
+    training step passed 21.8 GiB, one block at a time it peaks at 18.4 GiB (issue 13, measured)."""
 
     def forward(self, x: Tensor) -> Tensor:
         if self.training and torch.is_grad_enabled():

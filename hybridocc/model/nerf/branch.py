@@ -47,7 +47,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from hybridocc.geometry import CameraViews, Rays, VoxelGrid, pixel_rays, transform_points
+from hybridocc.geometry import CameraViews, Rays, VoxelGrid, pixel_rays, project_points, transform_points
 from hybridocc.model.nerf import rng
 from hybridocc.model.nerf.encoding import PositionalEncoding
 from hybridocc.model.nerf.fields import ResnetField, TinyField
@@ -232,6 +232,22 @@ def candidate_mask(probability: Tensor, coarse_grid: VoxelGrid, grid: VoxelGrid,
     return mask
 
 
+PROPOSAL_VIEWS = ("all", "image_first")
+
+
+def proposal_pairs(inside: Tensor, in_image: Tensor) -> Tensor:
+    """The (camera, voxel) pairs ``propose(proposal_views="image_first")`` evaluates.
+
+    inside (N, P) bool: the voxel is in the camera's extended field of view (image + sphere margin,
+    within far); in_image (N, P) bool: its centre projects into the camera's image (``project_points``'
+    visibility, the rule of the Transformer's queries). A pair is kept where both hold, and, for a voxel
+    that no image holds, wherever it is inside (a margin: the sphere U-Net's fill is all there is).
+    -> (N, P) bool, a subset of ``inside`` with at least one pair for every voxel inside some camera.
+    """
+    seen = inside & in_image
+    return seen | (inside & ~seen.any(dim=0, keepdim=True))
+
+
 class NerfBranch(nn.Module):
     """Per-level NeRF branch; one density field per level (one shared if ``shared_field``).
 
@@ -258,7 +274,11 @@ class NerfBranch(nn.Module):
     way: an explicit voxel is a query whatever the field says. What changes is only the proposal volume
     itself at O_exp (0 instead of the field's value) and so the ranking among explicit voxels when a
     ``max_queries`` cap binds on explicit proposals alone (then by the coarse occupancy only);
-    sphere_unet_width: width of the sphere U-Net's first stage (None: the U-Net's default, max(8, C)).
+    sphere_unet_width: width of the sphere U-Net's first stage (None: the U-Net's default, max(8, C));
+    proposal_views: which cameras ``propose`` evaluates a voxel in, "all" (every camera whose extended
+    field of view, image + margin, holds it: the paper's max over cameras) or "image_first" (the cameras
+    whose image holds its projection; the margin cameras only for a voxel that no image sees), see
+    :func:`proposal_pairs`.
     """
 
     def __init__(
@@ -293,6 +313,7 @@ class NerfBranch(nn.Module):
         candidate_dilation: int = 1,
         skip_explicit: bool = False,
         sphere_unet_width: int | None = None,
+        proposal_views: str = "all",
     ) -> None:
         super().__init__()
         if field not in FIELDS:
@@ -317,7 +338,10 @@ class NerfBranch(nn.Module):
                              f"{candidate_threshold}, {candidate_dilation}")
         if sphere_unet_width is not None and int(sphere_unet_width) < 1:
             raise ValueError(f"NerfBranch: sphere_unet_width must be >= 1 or None, got {sphere_unet_width}")
+        if proposal_views not in PROPOSAL_VIEWS:
+            raise ValueError(f"NerfBranch: proposal_views must be one of {PROPOSAL_VIEWS}, got {proposal_views!r}")
         self.candidates, self.skip_explicit = candidates, bool(skip_explicit)
+        self.proposal_views = proposal_views
         self.candidate_threshold, self.candidate_dilation = float(candidate_threshold), int(candidate_dilation)
         self.feat_channels, self.num_levels = int(feat_channels), int(levels)
         self.field_kind, self.sampler_kind = field, sampler
@@ -619,8 +643,10 @@ class NerfBranch(nn.Module):
         num = grid.num_voxels
         out = torch.zeros(b * num, dtype=dtype, device=feats.device)
         chunk = self.proposal_chunk
+        if candidates is None and self.proposal_views != "all":
+            candidates = torch.ones(b, *grid.shape, dtype=torch.bool, device=feats.device)
         if candidates is not None:
-            self._propose_at(candidates, field, sphere, g2c, grid, s, shift, out)
+            self._propose_at(candidates, field, sphere, g2c, grid, s, shift, out, views)
             return out.reshape(b, *grid.shape)  # (B·V,) -> (B, X, Y, Z)
         for start in range(0, num, chunk):
             flat = torch.arange(start, min(start + chunk, num), device=feats.device)
@@ -659,8 +685,10 @@ class NerfBranch(nn.Module):
         return candidate_mask(guide.probability, guide.grid, grid, self.candidate_threshold, self.candidate_dilation)
 
     def _propose_at(self, candidates: Tensor, field: nn.Module, sphere: SphericalFeatures, g2c: Tensor,
-                    grid: VoxelGrid, s: float, shift: Tensor | None, out: Tensor) -> None:
-        """``propose`` at the candidate voxels only: max over the cameras that see each one (within far) of
+                    grid: VoxelGrid, s: float, shift: Tensor | None, out: Tensor,
+                    views: CameraViews | None = None) -> None:
+        """``propose`` at the candidate voxels only: max over the cameras that see each one (within far;
+        with ``proposal_views="image_first"`` only those of :func:`proposal_pairs`, ``views`` needed) of
         the calibrated occupancy, into out (B·V,) (amax, the rest stays 0). Per sample: its candidates in
         chunks of proposal_chunk voxel centres, each taken to all N camera frames."""
         b, n = g2c.shape[:2]
@@ -677,6 +705,9 @@ class NerfBranch(nn.Module):
                 camera = (bi * n + cams).repeat_interleave(p)  # (N·P,) flat b·N + n, camera-major like p_cam
                 _, inside = sphere.to_unit_flat(camera, p_cam.reshape(n * p, 3))  # (N, P, 3) -> (N·P, 3)
                 inside = inside.reshape(n, p) & (p_cam[..., 2] <= self.far)  # (N·P,) -> (N, P); never beyond far
+                if self.proposal_views == "image_first":
+                    _, _, in_image = project_points(centres.unsqueeze(0), views.grid2img[bi:bi + 1], views.image_hw)
+                    inside = proposal_pairs(inside, in_image[0])  # (1, N, P) -> (N, P)
                 ni, pi = inside.nonzero(as_tuple=True)
                 for s0 in range(0, int(ni.shape[0]), chunk):
                     sl = slice(s0, s0 + chunk)
