@@ -631,6 +631,7 @@ class NerfBranch(nn.Module):
         ``candidates="coarse"`` only ``candidate_mask(guide.probability, guide.grid, grid, θ_cand,
         dilation)``, 0 elsewhere; with ``guide=None`` every voxel there too. ``skip_explicit``: minus
         ``guide.explicit`` (0 there). At an evaluated voxel the value is the one "all" gives.
+        ``proposal_views="image_first"``: the max over the cameras of :func:`proposal_pairs` only.
         """
         b, n = self._validate(feats, views)
         candidates = self._candidate_voxels(guide, grid, b)  # (B, X, Y, Z) bool, None = every voxel
@@ -692,6 +693,8 @@ class NerfBranch(nn.Module):
         the calibrated occupancy, into out (B·V,) (amax, the rest stays 0). Per sample: its candidates in
         chunks of proposal_chunk voxel centres, each taken to all N camera frames."""
         b, n = g2c.shape[:2]
+        if self.proposal_views == "image_first" and views is None:
+            raise ValueError("NerfBranch: proposal_views='image_first' needs the batch's CameraViews")
         num, chunk = grid.num_voxels, self.proposal_chunk
         cams = torch.arange(n, device=out.device)
         flat_cand = candidates.reshape(b, num)  # (B, X, Y, Z) -> (B, V)
