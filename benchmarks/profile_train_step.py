@@ -188,7 +188,7 @@ def instrument(trainer, timer: StepTimer, probe: Probe | None = None) -> Callabl
 
         def propose_flagged(*args, **kwargs):
             current["in_propose"] = True
-            probe.propose_points[current["level"]] += 0  # a level whose candidates are all skipped counts 0
+            probe.propose_points.setdefault(current["level"], 0)  # a level whose candidates are all skipped counts 0
             try:
                 return propose_timed(*args, **kwargs)
             finally:

@@ -74,7 +74,8 @@ class ResnetMLP(nn.Module):
 
     def _forward_no_grad(self, features: Tensor, encoded: Tensor) -> Tensor:
         """The same function without autograd (the proposals' field evaluations, issue 13): the residual
-        stream is updated in place (``addmm_``, biases folded into the GEMMs), the ReLUs are in place, and
+        stream is updated in place (``addmm_``; the input, fc0 and output biases go into their GEMMs, the
+        feature and fc1 biases are added in place), the ReLUs are in place, and
         the points go through in row blocks of :data:`NO_GRAD_BLOCK_ROWS`, so that a block's (rows, width)
         temporaries stay in cache instead of streaming (P, width) tensors through memory between GEMMs.
         Under CPU / CUDA autocast it computes in the autocast dtype (weights cast once per call), as the
