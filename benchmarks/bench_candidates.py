@@ -116,6 +116,7 @@ def evaluate_mode(checkpoint: str, data: str, split: str, overrides: list[str], 
     out: dict[str, Any] = {
         "mode": n.candidates, "threshold": n.candidate_threshold if n.candidates == "coarse" else None,
         "dilation": n.candidate_dilation if n.candidates == "coarse" else None, "skip_explicit": n.skip_explicit,
+        "proposal_views": n.proposal_views,
         "iou": res.get("iou"), "miou": res.get("miou"), "num_samples": res.get("num_samples"),
         "step": int(ckpt.get("step", 0)), "proposals": rows,
     }
@@ -184,6 +185,8 @@ def format_table(result: dict[str, Any]) -> list[str]:
                  f" implicit-only {'/'.join(levels)}   recall {'/'.join(levels)}   field pts {'/'.join(levels)}")
     for m in modes:
         name = "all" if m["mode"] == "all" else f"coarse θ={m['threshold']:g} d={m['dilation']}"
+        if m.get("proposal_views", "all") != "all":
+            name += f" {m['proposal_views']}"
         t, p = m["propose_s_median"], m["propose_points_median"]
         ratio = 1.0 if m is base else m.get("propose_s_ratio")
         imp = "/".join(_fmt(r["implicit_only_per_sample"], ".0f") for r in m["proposals"])
@@ -210,7 +213,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0 = torch's default)")
     ap.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (default cpu)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                    help="extra override for every mode (e.g. eval.bf16=true)")
+                    help="extra override for every mode (e.g. eval.bf16=true, model.nerf.proposal_views=image_first)")
     ap.add_argument("--json", help="write {checkpoints: [{checkpoint, split, step, modes: [...]}]}")
     return ap
 

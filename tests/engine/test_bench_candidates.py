@@ -45,6 +45,19 @@ def test_bench_candidates_all_and_coarse_on_a_trained_checkpoint(engine_data, fi
     assert "coarse θ=0 d=0" in printed and "no NeRF branch" in printed and "implicit-only V2/V3/V4" in printed
     assert set(modes[0]["propose_points_per_level"]) == {"V2", "V3", "V4"}
     assert sum(modes[0]["propose_points_per_level"].values()) == pytest.approx(modes[0]["propose_points_median"], rel=0.5)
+    assert all(m["proposal_views"] == "all" for m in modes)
+
+
+def test_bench_candidates_names_the_proposal_views(engine_data, tmp_path, capsys):
+    run = finished_run_in(tmp_path / "run", engine_data, 2, "model.nerf.enabled=true", "model.nerf.sphere_unet=false")
+    ckpt = next((run / "checkpoints").glob("*.pt"))
+    out = tmp_path / "views.json"
+    assert _bench().main(["--checkpoint", str(ckpt), "--data", str(engine_data), "--thresholds", "0.1",
+                          "--max-samples", "1", "--threads", "1", "--set", "model.nerf.proposal_views=image_first",
+                          "--json", str(out)]) == 0
+    modes = json.loads(out.read_text())["checkpoints"][0]["modes"]
+    assert [m["proposal_views"] for m in modes] == ["image_first", "image_first"]
+    assert "image_first" in capsys.readouterr().out
 
 
 def test_bench_candidates_refuses_bad_arguments(tmp_path):

@@ -144,6 +144,57 @@ def test_sphere_unet_starts_as_identity_and_fills_the_margins():
         SphereUNet(8)(torch.zeros(1, 8, 4, 4))
 
 
+def _reference_unet(net: SphereUNet, maps: torch.Tensor) -> torch.Tensor:
+    """The U-Net written out in NCHW (contiguous weights and maps), as before the channels-last layout."""
+    import copy
+
+    ref = copy.deepcopy(net).to(memory_format=torch.contiguous_format)
+    m = maps.contiguous()
+    e0 = ref.enc(m)
+    e1 = ref.down1(e0)
+    e2 = ref.down2(e1)
+    u1 = ref.up1(torch.cat([torch.nn.functional.interpolate(e2, size=e1.shape[-2:], mode="bilinear"), e1], 1))
+    u0 = ref.up0(torch.cat([torch.nn.functional.interpolate(u1, size=e0.shape[-2:], mode="bilinear"), e0], 1))
+    return torch.cat([m[:, :-1] + ref.out(u0), m[:, -1:]], dim=1)
+
+
+def test_sphere_maps_are_channels_last_and_the_unet_can_add_in_place():
+    """Issue 13: SphericalFeatures.build stores the maps channels-last (their table is a view, no copy);
+    the U-Net runs channels-last, equals its NCHW reference, and without autograd adds into the maps."""
+    batch = toy_batch()
+    torch.manual_seed(0)
+    branch = small_branch("uniform", sphere_unet=True)
+    net = branch.sphere_nets[1]
+    torch.nn.init.normal_(net.out.weight, std=0.1)
+    assert net.out.weight.is_contiguous(memory_format=torch.channels_last)
+    plain = small_branch("uniform").build_sphere(batch["feats"], batch["views"], 1)
+    b, n, cc, hs, ws = plain.maps.shape
+    assert plain.maps.permute(0, 1, 3, 4, 2).is_contiguous()  # channels innermost
+    assert plain.table.data_ptr() == plain.maps.data_ptr()  # a view, not a copy
+    flat = plain.maps.reshape(b * n, cc, hs, ws)
+    expected = _reference_unet(net, flat)
+    out = net(flat)  # autograd path: a new tensor, the input untouched
+    assert out.is_contiguous(memory_format=torch.channels_last) and out.data_ptr() != flat.data_ptr()
+    # the layouts pick different convolution kernels: equal up to float rounding
+    torch.testing.assert_close(out, expected, rtol=1e-4, atol=1e-4)
+    assert torch.equal(net(flat.contiguous()), out)  # NCHW maps are accepted (and taken channels-last)
+    with torch.no_grad():
+        mine = flat.clone(memory_format=torch.channels_last)
+        same = net(mine, inplace=True)
+        assert same.data_ptr() == mine.data_ptr()
+        assert torch.equal(same, out.detach())
+        with pytest.raises(ValueError, match="channels-last"):
+            net(flat.contiguous(), inplace=True)
+    with pytest.raises(ValueError, match="autograd"):
+        net(flat.clone(memory_format=torch.channels_last), inplace=True)
+    # the branch: the same maps with and without autograd (in place only in the second)
+    with_grad = branch.build_sphere(batch["feats"], batch["views"], 1)
+    with torch.no_grad():
+        without = branch.build_sphere(batch["feats"], batch["views"], 1)
+    assert torch.equal(with_grad.maps.detach(), without.maps)
+    assert without.table.data_ptr() == without.maps.data_ptr()
+
+
 def test_binding_cap_keeps_explicit_voxels_first():
     explicit = torch.zeros(1, 4, 1, 1, dtype=torch.bool)
     explicit[0, :2] = True

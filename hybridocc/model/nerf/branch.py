@@ -386,8 +386,10 @@ class NerfBranch(nn.Module):
             return sphere
         b, n, cc, hs, ws = sphere.maps.shape
         net = self.sphere_nets[self._field_index(level_idx)]
-        # (B, N, C', Hs, Ws) -> (B·N, C', Hs, Ws) -> U-Net -> (B, N, C', Hs, Ws)
-        maps = net(sphere.maps.reshape(b * n, cc, hs, ws)).reshape(b, n, cc, hs, ws)
+        flat = sphere.maps.reshape(b * n, cc, hs, ws)  # (B, N, C', Hs, Ws) -> (B·N, C', Hs, Ws), a view
+        # without autograd the U-Net adds into the fresh maps (one map volume less at the memory peak)
+        inplace = not torch.is_grad_enabled() and flat.is_contiguous(memory_format=torch.channels_last)
+        maps = net(flat, inplace=inplace).reshape(b, n, cc, hs, ws)  # -> U-Net -> (B, N, C', Hs, Ws)
         return SphericalFeatures(maps=maps, h_range=sphere.h_range, v_range=sphere.v_range)
 
     def prior_shift(self, level_idx: int) -> Tensor:

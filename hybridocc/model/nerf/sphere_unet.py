@@ -11,7 +11,12 @@ channels:
     -> up + skip -> 1x1 (w -> C), zero-initialised;  features' = features + output, validity unchanged.
 
 The zero-initialised output makes a fresh U-Net the identity (the plain sphere maps), so switching it on
-starts from the branch without it. Widths are ours (SceneRF's decoder, on EfficientNet-B7 taps, is far
+starts from the branch without it.
+
+Layout: the U-Net runs channels-last (its 4-d weights are stored so, and the maps are taken so; at nuScenes
+scale on CPU 0.83x the time of NCHW in fp32, 0.80x under bf16 autocast) and returns channels-last maps.
+``forward(maps, inplace=True)`` adds its output into ``maps`` instead of into a copy (inference: one map
+volume less at the branch's memory peak; refused where autograd would need the input). Widths are ours (SceneRF's decoder, on EfficientNet-B7 taps, is far
 wider); norms are GroupNorm (batches of B·N sphere maps are small), activations LeakyReLU as SceneRF's.
 """
 
@@ -59,11 +64,22 @@ class SphereUNet(nn.Module):
         self.out = nn.Conv2d(w, channels, 1)
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
+        self.to(memory_format=torch.channels_last)  # the conv weights; state_dict loads keep their layout
 
-    def forward(self, maps: Tensor) -> Tensor:
-        """maps (M, C + 1, Hs, Ws), last channel validity -> (M, C + 1, Hs, Ws): features + U-Net, same validity."""
+    def forward(self, maps: Tensor, inplace: bool = False) -> Tensor:
+        """maps (M, C + 1, Hs, Ws), last channel validity -> (M, C + 1, Hs, Ws) channels-last: features +
+        U-Net, same validity. inplace: the sum is written into ``maps`` (which must then be channels-last,
+        and not need gradients) and ``maps`` is returned."""
         if maps.ndim != 4 or maps.shape[1] != self.channels + 1:
             raise ValueError(f"SphereUNet: maps must be (M, {self.channels + 1}, Hs, Ws), got {tuple(maps.shape)}")
+        if inplace:
+            if torch.is_grad_enabled() and (maps.requires_grad or any(p.requires_grad for p in self.parameters())):
+                raise ValueError("SphereUNet: inplace=True only without autograd (torch.no_grad()): the "
+                                 "convolutions keep their input for the backward pass")
+            if not maps.is_contiguous(memory_format=torch.channels_last):
+                raise ValueError("SphereUNet: inplace=True needs channels-last maps (SphericalFeatures.build's layout)")
+        else:
+            maps = maps.contiguous(memory_format=torch.channels_last)  # no copy when it already is
         e0 = self.enc(maps)  # (M, w, Hs, Ws)
         e1 = self.down1(e0)  # (M, 2w, Hs/2, Ws/2)
         e2 = self.down2(e1)  # (M, 2w, Hs/4, Ws/4)
@@ -71,6 +87,8 @@ class SphereUNet(nn.Module):
         u1 = self.up1(torch.cat([u1, e1], dim=1))  # (M, 4w -> 2w, Hs/2, Ws/2)
         u0 = F.interpolate(u1, size=e0.shape[-2:], mode="bilinear", align_corners=False)
         u0 = self.up0(torch.cat([u0, e0], dim=1))  # (M, 3w -> w, Hs, Ws)
-        feats = maps[:, :-1] + self.out(u0)
-        return torch.cat([feats, maps[:, -1:]], dim=1)
+        delta = self.out(u0)  # (M, C, Hs, Ws); under autocast in its dtype, added in the maps' dtype
+        out = maps if inplace else maps.clone()  # clone keeps the channels-last layout
+        out[:, :-1] += delta
+        return out
 

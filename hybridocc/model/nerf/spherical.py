@@ -225,7 +225,8 @@ class SphereGeometry:
 class SphericalFeatures:
     """Sphere feature maps of B x N cameras and their angular ranges.
 
-    maps (B, N, C + 1, Hs, Ws): resampled features, last channel = validity (1 = inside the image);
+    maps (B, N, C + 1, Hs, Ws): resampled features, last channel = validity (1 = inside the image); ``build``
+    stores them channels-last (strides of a (B, N, Hs, Ws, C + 1) tensor), any layout is accepted;
     h_range, v_range (B, N, 2): degrees covered by the map (SphericalMapping convention).
     """
 
@@ -269,7 +270,12 @@ class SphericalFeatures:
         # (B, N, C, h, w) -> (B·N, C, h, w), sampled at (B·N, Hs, Ws, 2) -> (B·N, C, Hs, Ws)
         sampled = F.grid_sample(feats.reshape(b * n, c, h, w), grid, mode="bilinear", padding_mode="zeros", align_corners=False)
         validity = valid.to(dtype).unsqueeze(1)  # (BN, 1, Hs, Ws)
-        maps = torch.cat([sampled * validity, validity], dim=1).reshape(b, n, c + 1, hs, ws)  # (B·N, C+1, Hs, Ws) -> (B, N, C+1, Hs, Ws)
+        sampled = sampled.mul_(validity)  # in place: grid_sample's backward does not read its output
+        # Channels-last storage (the maps' values are the same in any layout): the sphere U-Net's convolutions
+        # run faster on it, and ``table`` is then a view instead of a copy of the maps.
+        # (B·N, C, Hs, Ws) + (B·N, 1, Hs, Ws) -> (B·N, Hs, Ws, C+1) -> (B·N, C+1, Hs, Ws) -> (B, N, C+1, Hs, Ws)
+        cells = torch.cat([sampled.permute(0, 2, 3, 1), validity.permute(0, 2, 3, 1)], dim=-1)
+        maps = cells.permute(0, 3, 1, 2).reshape(b, n, c + 1, hs, ws)
         h_range = geometry.h_range.to(torch.float32).reshape(b, n, 2)  # (B·N, 2) -> (B, N, 2)
         v_range = geometry.v_range.to(torch.float32).reshape(b, n, 2)  # (B·N, 2) -> (B, N, 2)
         return cls(maps=maps, h_range=h_range, v_range=v_range)
@@ -277,7 +283,8 @@ class SphericalFeatures:
     # ------------------------------------------------------------------------- properties
     @functools.cached_property
     def table(self) -> Tensor:
-        """Channels-last copy of the maps for gathers: (B * N * Hs * Ws, C + 1), built once."""
+        """The maps channels-last for gathers: (B * N * Hs * Ws, C + 1), made once; a view of the maps when
+        they are stored channels-last (as ``build`` and the sphere U-Net make them), else a copy."""
         b, n, cc, hs, ws = self.maps.shape
         return self.maps.permute(0, 1, 3, 4, 2).reshape(b * n * hs * ws, cc)  # (B, N, C', Hs, Ws) -> (B·N·Hs·Ws, C')
 
