@@ -182,17 +182,23 @@ def test_sphere_maps_are_channels_last_and_the_unet_can_add_in_place():
         mine = flat.clone(memory_format=torch.channels_last)
         same = net(mine, inplace=True)
         assert same.data_ptr() == mine.data_ptr()
-        assert torch.equal(same, out.detach())
+        torch.testing.assert_close(same, out.detach(), rtol=1e-4, atol=1e-5)  # one map at a time: rounding only
         with pytest.raises(ValueError, match="channels-last"):
             net(flat.contiguous(), inplace=True)
     with pytest.raises(ValueError, match="autograd"):
         net(flat.clone(memory_format=torch.channels_last), inplace=True)
-    # the branch: the same maps with and without autograd (in place only in the second)
-    with_grad = branch.build_sphere(batch["feats"], batch["views"], 1)
+    # the branch: the same maps with and without autograd (batched vs one camera at a time, in place)
+    feats = batch["feats"].clone().requires_grad_()
+    with_grad = branch.build_sphere(feats, batch["views"], 1)
+    assert with_grad.maps.requires_grad
     with torch.no_grad():
-        without = branch.build_sphere(batch["feats"], batch["views"], 1)
-    assert torch.equal(with_grad.maps.detach(), without.maps)
+        without = branch.build_sphere(feats, batch["views"], 1)
+        plain_without = small_branch("uniform").build_sphere(feats, batch["views"], 1)
+    plain_with = small_branch("uniform").build_sphere(feats, batch["views"], 1)
+    assert plain_with.maps.requires_grad and torch.equal(plain_with.maps.detach(), plain_without.maps)  # bit for bit
+    torch.testing.assert_close(with_grad.maps.detach(), without.maps, rtol=1e-4, atol=1e-5)
     assert without.table.data_ptr() == without.maps.data_ptr()
+    assert with_grad.maps.permute(0, 1, 3, 4, 2).is_contiguous()
 
 
 def test_binding_cap_keeps_explicit_voxels_first():

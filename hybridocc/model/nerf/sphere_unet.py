@@ -15,8 +15,9 @@ starts from the branch without it.
 
 Layout: the U-Net runs channels-last (its 4-d weights are stored so, and the maps are taken so; at nuScenes
 scale on CPU 0.83x the time of NCHW in fp32, 0.80x under bf16 autocast) and returns channels-last maps.
-``forward(maps, inplace=True)`` adds its output into ``maps`` instead of into a copy (inference: one map
-volume less at the branch's memory peak; refused where autograd would need the input). Widths are ours (SceneRF's decoder, on EfficientNet-B7 taps, is far
+``forward(maps, inplace=True)`` adds its output into ``maps`` instead of into a copy, one map at a time
+(inference: at the branch's memory peak one map volume less, and the U-Net's temporaries are one map's;
+refused where autograd would need the input). Widths are ours (SceneRF's decoder, on EfficientNet-B7 taps, is far
 wider); norms are GroupNorm (batches of B·N sphere maps are small), activations LeakyReLU as SceneRF's.
 """
 
@@ -80,6 +81,17 @@ class SphereUNet(nn.Module):
                 raise ValueError("SphereUNet: inplace=True needs channels-last maps (SphericalFeatures.build's layout)")
         else:
             maps = maps.contiguous(memory_format=torch.channels_last)  # no copy when it already is
+        if inplace:  # one map at a time (GroupNorm is per map): the U-Net's temporaries are one map's
+            for i in range(maps.shape[0]):
+                maps[i:i + 1, :-1] += self._residual(maps[i:i + 1])
+            return maps
+        out = maps.clone()  # clone keeps the channels-last layout
+        out[:, :-1] += self._residual(maps)
+        return out
+
+    def _residual(self, maps: Tensor) -> Tensor:
+        """maps (M, C + 1, Hs, Ws) -> the U-Net's output (M, C, Hs, Ws), added to the feature channels;
+        under autocast in its dtype (the sum is in the maps' dtype)."""
         e0 = self.enc(maps)  # (M, w, Hs, Ws)
         e1 = self.down1(e0)  # (M, 2w, Hs/2, Ws/2)
         e2 = self.down2(e1)  # (M, 2w, Hs/4, Ws/4)
@@ -87,8 +99,4 @@ class SphereUNet(nn.Module):
         u1 = self.up1(torch.cat([u1, e1], dim=1))  # (M, 4w -> 2w, Hs/2, Ws/2)
         u0 = F.interpolate(u1, size=e0.shape[-2:], mode="bilinear", align_corners=False)
         u0 = self.up0(torch.cat([u0, e0], dim=1))  # (M, 3w -> w, Hs, Ws)
-        delta = self.out(u0)  # (M, C, Hs, Ws); under autocast in its dtype, added in the maps' dtype
-        out = maps if inplace else maps.clone()  # clone keeps the channels-last layout
-        out[:, :-1] += delta
-        return out
-
+        return self.out(u0)  # (M, C, Hs, Ws)

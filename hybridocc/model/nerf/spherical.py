@@ -263,19 +263,29 @@ class SphericalFeatures:
             geometry.check_matches(b, n, image_hw, margin_deg, feats.device, "SphericalFeatures")
         hs, ws = geometry.map_size((h, w)) if sphere_hw is None else (int(v) for v in sphere_hw)
         # Resample in float32 at least: a bf16/fp16 sampling grid would be off by a fraction of a pixel.
-        if feats.dtype in (torch.float16, torch.bfloat16):
-            feats = feats.float()
-        dtype = feats.dtype
+        dtype = torch.float32 if feats.dtype in (torch.float16, torch.bfloat16) else feats.dtype
         grid, valid = geometry.sampling_grid((hs, ws), dtype)  # (B·N, Hs, Ws, 2), (B·N, Hs, Ws)
-        # (B, N, C, h, w) -> (B·N, C, h, w), sampled at (B·N, Hs, Ws, 2) -> (B·N, C, Hs, Ws)
-        sampled = F.grid_sample(feats.reshape(b * n, c, h, w), grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        flat = feats.reshape(b * n, c, h, w)  # (B, N, C, h, w) -> (B·N, C, h, w)
         validity = valid.to(dtype).unsqueeze(1)  # (BN, 1, Hs, Ws)
-        sampled = sampled.mul_(validity)  # in place: grid_sample's backward does not read its output
         # Channels-last storage (the maps' values are the same in any layout): the sphere U-Net's convolutions
         # run faster on it, and ``table`` is then a view instead of a copy of the maps.
-        # (B·N, C, Hs, Ws) + (B·N, 1, Hs, Ws) -> (B·N, Hs, Ws, C+1) -> (B·N, C+1, Hs, Ws) -> (B, N, C+1, Hs, Ws)
-        cells = torch.cat([sampled.permute(0, 2, 3, 1), validity.permute(0, 2, 3, 1)], dim=-1)
-        maps = cells.permute(0, 3, 1, 2).reshape(b, n, c + 1, hs, ws)
+        if torch.is_grad_enabled() and feats.requires_grad:
+            # (B·N, C, h, w) sampled at (B·N, Hs, Ws, 2) -> (B·N, C, Hs, Ws); in place: grid_sample's backward
+            # does not read its output
+            sampled = F.grid_sample(flat.to(dtype), grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+            sampled = sampled.mul_(validity)
+            # (B·N, C, Hs, Ws) + (B·N, 1, Hs, Ws) -> (B·N, Hs, Ws, C+1)
+            cells = torch.cat([sampled.permute(0, 2, 3, 1), validity.permute(0, 2, 3, 1)], dim=-1)
+        else:
+            # without autograd one camera at a time into the (B·N, Hs, Ws, C+1) result: the temporaries (the
+            # float32 copy of the features, the resampled NCHW map) are one camera's, not B·N cameras'
+            cells = torch.empty(b * n, hs, ws, c + 1, dtype=dtype, device=feats.device)
+            cells[..., c] = validity[:, 0]
+            for i in range(b * n):
+                one = F.grid_sample(flat[i:i + 1].to(dtype), grid[i:i + 1], mode="bilinear", padding_mode="zeros",
+                                    align_corners=False)  # (1, C, Hs, Ws)
+                cells[i, :, :, :c] = (one[0] * validity[i]).permute(1, 2, 0)  # -> (Hs, Ws, C)
+        maps = cells.permute(0, 3, 1, 2).reshape(b, n, c + 1, hs, ws)  # -> (B·N, C+1, Hs, Ws) -> (B, N, C+1, Hs, Ws)
         h_range = geometry.h_range.to(torch.float32).reshape(b, n, 2)  # (B·N, 2) -> (B, N, 2)
         v_range = geometry.v_range.to(torch.float32).reshape(b, n, 2)  # (B·N, 2) -> (B, N, 2)
         return cls(maps=maps, h_range=h_range, v_range=v_range)
