@@ -2,7 +2,8 @@
 the paper's ``all`` on trained checkpoints, on a dataset split.
 
 For each checkpoint, the model is rebuilt from its stored config with ``--set model.nerf.candidates=all``
-and ``skip_explicit=false`` (the paper's evaluation at every voxel), then once per ``--thresholds`` value
+and ``skip_explicit=false`` (the evaluation at every voxel; the paper's with ``--set
+model.nerf.proposal_views=all``, else the checkpoint's proposal cameras), then once per ``--thresholds`` value
 with ``candidates=coarse`` and that ``candidate_threshold`` (and ``--dilation``, default the config's;
 ``skip_explicit=false`` too, unless ``--skip-explicit``: then also without the explicit voxels, the
 default model), the same weights each time (the switch changes no weight), and

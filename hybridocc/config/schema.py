@@ -225,7 +225,8 @@ class NerfConfig:
     misses entirely); the voxels it evaluates get the same values as with all. Default coarse, by
     measurement (benchmarks/bench_candidates.py on the 3 seeds of the `full` table run, 40 val scenes):
     SC IoU / mIoU equal to all within 1e-4 at 0.5-0.7x the proposal time; on the real Occ3D frame's
-    occupancy about 1/3 of the field evaluations. all (with skip_explicit=false) keeps the paper's behaviour."""
+    occupancy about 1/3 of the field evaluations. all (with skip_explicit=false, proposal_views=all) keeps the
+    paper's behaviour."""
     candidate_threshold: float = F(0.1, ge=0.0, le=1.0)
     """θ_cand of candidates=coarse: coarse occupancy from which a voxel's children are evaluated (well below
     the proposal θ, so the uncertain coarse voxels are searched too); 0 = every voxel."""
@@ -237,15 +238,18 @@ class NerfConfig:
     they are queries whatever the field says, so Q_l,s = O_exp ∪ O_imp is the same, and the field is
     evaluated only where it can add a query (on the real Occ3D frame's occupancy about half of the
     coarse candidates at V4). The proposal volume is 0 at O_exp then, which only matters for the ranking
-    among explicit voxels when a max_queries cap binds on them alone. False (with candidates=all) is the
-    paper's evaluation at every voxel."""
-    proposal_views: str = F("all", choices=("all", "image_first"))
+    among explicit voxels when a max_queries cap binds on them alone. False (with candidates=all,
+    proposal_views=all) is the paper's evaluation at every voxel."""
+    proposal_views: str = F("image_first", choices=("all", "image_first"))
     """Which cameras the implicit proposal evaluates a voxel in: all = every camera whose extended field of
     view (image + the sphere margin) holds it, fused by max (the paper); image_first = only the cameras
     whose image holds its projection, and the margin cameras only for a voxel that no image sees. On the
     nuScenes rig the ±20° horizontal margins overlap the neighbouring images, so all evaluates most
-    voxels twice; image_first changes the fusion (a margin's hallucinated feature no longer competes with
-    an image's real one), so it is a measured option, not the default (README, issue 13)."""
+    voxels twice. Default image_first by measurement (issue 13, benchmarks/bench_candidates.py on 3
+    trained synthetic seeds, 40 val scenes each): SC IoU / mIoU equal to all within 1e-4 on every seed at
+    0.63x the field evaluations (nuScenes V4: 0.64x, the V4 proposal 0.57x the time). It changes the
+    fusion (a margin's hallucinated feature no longer competes with an image's real one);
+    candidates=all skip_explicit=false proposal_views=all is the paper's evaluation."""
 
 
 @dataclass(frozen=True)

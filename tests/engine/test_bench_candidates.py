@@ -42,10 +42,10 @@ def test_bench_candidates_all_and_coarse_on_a_trained_checkpoint(engine_data, fi
     # θ_cand = 1, no dilation: only children of coarse voxels with occupancy exactly 1 (none after 2 steps)
     assert strict["propose_points_median"] < modes[0]["propose_points_median"]
     assert [m["mode"] for m in plain["modes"]] == ["all"] and "propose_s_median" not in plain["modes"][0]
-    assert "coarse θ=0 d=0" in printed and "no NeRF branch" in printed and "implicit-only V2/V3/V4" in printed
+    assert "coarse θ=0 d=0 image_first" in printed and "no NeRF branch" in printed and "implicit-only V2/V3/V4" in printed
     assert set(modes[0]["propose_points_per_level"]) == {"V2", "V3", "V4"}
     assert sum(modes[0]["propose_points_per_level"].values()) == pytest.approx(modes[0]["propose_points_median"], rel=0.5)
-    assert all(m["proposal_views"] == "all" for m in modes)
+    assert all(m["proposal_views"] == "image_first" for m in modes)  # the checkpoint's (the default)
 
 
 def test_bench_candidates_names_the_proposal_views(engine_data, tmp_path, capsys):
@@ -53,11 +53,12 @@ def test_bench_candidates_names_the_proposal_views(engine_data, tmp_path, capsys
     ckpt = next((run / "checkpoints").glob("*.pt"))
     out = tmp_path / "views.json"
     assert _bench().main(["--checkpoint", str(ckpt), "--data", str(engine_data), "--thresholds", "0.1",
-                          "--max-samples", "1", "--threads", "1", "--set", "model.nerf.proposal_views=image_first",
+                          "--max-samples", "1", "--threads", "1", "--set", "model.nerf.proposal_views=all",
                           "--json", str(out)]) == 0
     modes = json.loads(out.read_text())["checkpoints"][0]["modes"]
-    assert [m["proposal_views"] for m in modes] == ["image_first", "image_first"]
-    assert "image_first" in capsys.readouterr().out
+    assert [m["proposal_views"] for m in modes] == ["all", "all"]
+    printed = capsys.readouterr().out
+    assert "coarse θ=0.1 d=1 " in printed and "image_first" not in printed
 
 
 def test_bench_candidates_refuses_bad_arguments(tmp_path):
