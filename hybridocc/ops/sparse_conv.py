@@ -55,9 +55,16 @@ Backends:
   At the model's own sparse levels (fwd+bwd): nuScenes V2 (6.6k sites, C 256) 0.64 - 0.68x and V3 (25k,
   C 128) 0.89 - 0.92x (auto: rulebook), V4 (89k, C 64) 1.06 - 1.23x (auto: gather_gemm); demo V2 / V3
   (512 / 4,096 sites, C 64 / 48; a few ms each) 0.9 - 2.0x / 0.8 - 1.0x (auto: rulebook, below
-  16,384 sites), demo V4 as above (auto: gather_gemm).
+  the then minimum of 16,384 sites), demo V4 as above (auto: gather_gemm).
   The demo's training step (``benchmarks/profile_train_step.py --threads 1``, 3 steps) went from
   2,622 to 2,246 ms (0.76 -> 0.89 samples/s; backward 1,383 -> 1,096 ms, V4 sparse conv 315 -> 231 ms).
+  2026-12-20 (2-core AVX-512 VM, 2 threads, nothing else running; ``profile_train_step.py --steps 4
+  --checkpoint`` the trained demo checkpoint, whose batches of 2 hold ~1k / ~4.7k / ~15-17k sites at V2 /
+  V3 / V4 with fill 0.61 / 0.67 / 0.65 and C 64 / 48 / 32; the settings in turn, 3 rounds): the minimum
+  lowered from 16,384 to 512 sites (the fill criterion then picks gather_gemm at every demo level) took the
+  step from 2,395 / 2,715 / 2,594 ms to 2,183 / 2,353 / 2,282 ms (0.88x median) and the forward sparse convs
+  from 275-335 ms to 118-154 ms. The nuScenes levels keep their choice (V2: fill below the 0.84 that C 256
+  needs; V3 / V4 were above the old minimum already).
   bf16 / fp16 on a CPU without a native GEMM for them (oneDNN probe; this AVX2 machine) multiply float32
   copies of each chunk in the gather path (a bf16 matmul there is a scalar loop: 12.5 s vs 0.21 s);
   the rulebook path keeps bf16 matmuls (demo V4 C 32 fwd+bwd in bf16: 1.6 s vs 0.13 s gather_gemm).
@@ -97,8 +104,10 @@ TORCH_ALGORITHM = "auto"
 # fill = active taps / (M * K): gather-GEMM multiplies the inactive taps by zero rows, the rulebook path
 # skips them but pays per pair for an index_select of Cin and an index_add_ of Cout values, worth about
 # GATHER_GEMM_INDEX_COST multiply-adds each once M is past the cache (CPU, 1 thread; fitted to the
-# measurements in the module docstring). Below GATHER_GEMM_MIN_SITES the rulebook's gathers stay in cache.
-GATHER_GEMM_MIN_SITES = 16384
+# measurements in the module docstring). Below GATHER_GEMM_MIN_SITES both are a few ms; the rulebook is kept
+# there. (16,384 until 2026-12-20: on the 2-core AVX-512 VM the demo's levels of ~1k-17k sites ran faster
+# with gather_gemm, module docstring.)
+GATHER_GEMM_MIN_SITES = 512
 GATHER_GEMM_INDEX_COST = 24.0
 # byte budget of one (rows, K * C) gathered block of the gather-GEMM path (bounds its temporaries). On CPU a
 # block that stays in cache is fastest (measured, 1 thread: 2 MiB the fastest of 0.25 - 64 MiB, by 1.0-1.9x

@@ -242,6 +242,10 @@ def test_auto_follows_the_cost_model(monkeypatch):
     fill = (dense_book.num_pairs + 216) / (216 * 27)
     assert abs(fill - 0.70) < 0.01
     assert choose_torch_algorithm(dense_book, 8, 8) == "rulebook"        # 216 sites < GATHER_GEMM_MIN_SITES
+    # the default minimum (512) lets the demo's small levels take gather_gemm: 1,000 sites, fill ~0.73, C 32
+    demo_like = build_subm_rulebook(SparseVoxels.from_dense(torch.randn(1, 2, 10, 10, 10),
+                                                            torch.ones(1, 10, 10, 10, dtype=torch.bool)), 3)
+    assert choose_torch_algorithm(demo_like, 32, 32) == "gather_gemm"
     monkeypatch.setattr(sc, "GATHER_GEMM_MIN_SITES", 0)
     assert choose_torch_algorithm(dense_book, 8, 8) == "gather_gemm"     # 0.70 * (1 + 24 * 16 / 64) = 4.9
     assert choose_torch_algorithm(dense_book, 256, 256) == "rulebook"    # 0.70 * (1 + 24 * 512 / 65536) = 0.83
@@ -251,7 +255,7 @@ def test_auto_follows_the_cost_model(monkeypatch):
     empty = SparseVoxels(torch.zeros(0, 2), torch.zeros(0, 4, dtype=torch.long), SHAPE, 1)
     assert choose_torch_algorithm(build_subm_rulebook(empty, 3), 8, 8) == "rulebook"
     monkeypatch.setattr(sc, "GATHER_GEMM_INDEX_COST", 24.0)
-    monkeypatch.setattr(sc, "GATHER_GEMM_MIN_SITES", 16384)
+    monkeypatch.setattr(sc, "GATHER_GEMM_MIN_SITES", 512)
 
     # at the default minimum: a full 32x32x16 grid (16,384 sites, fill 0.8) at 4 channels takes gather_gemm
     big = SparseVoxels.from_dense(torch.randn(1, 4, 32, 32, 16), torch.ones(1, 32, 32, 16, dtype=torch.bool))
