@@ -79,12 +79,10 @@ class SphereUNet(nn.Module):
                                  "convolutions keep their input for the backward pass")
             if not maps.is_contiguous(memory_format=torch.channels_last):
                 raise ValueError("SphereUNet: inplace=True needs channels-last maps (SphericalFeatures.build's layout)")
-        else:
-            maps = maps.contiguous(memory_format=torch.channels_last)  # no copy when it already is
-        if inplace:  # one map at a time (GroupNorm is per map): the U-Net's temporaries are one map's
-            for i in range(maps.shape[0]):
+            for i in range(maps.shape[0]):  # one map at a time (GroupNorm is per map): one map's temporaries
                 maps[i:i + 1, :-1] += self._residual(maps[i:i + 1])
             return maps
+        maps = maps.contiguous(memory_format=torch.channels_last)  # no copy when it already is
         out = maps.clone()  # clone keeps the channels-last layout
         out[:, :-1] += self._residual(maps)
         return out
