@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from dataclasses import replace
@@ -49,11 +50,78 @@ def ensure_dataset(data_dir: Path, num_train: int, num_val: int, seed: int) -> d
     return d
 
 
+# What the demo sets on top of preset ``synthetic`` (README "What works today" has the measurements):
+# loss.scal adds SurroundOcc's geo/sem scene-class-affinity terms to every level's CE. In the demo's 3-epoch
+# budget the CE-only objective learns the ground and little above it (SC IoU = the per-voxel prior's);
+# with scal the model finds the objects too.
+DEMO_OVERRIDES = ("train.ckpt_every=60", "train.val_every=180", "loss.scal=true")
+
+
+def demo_overrides(data_dir: Path, steps: int, extra=()) -> list[str]:
+    """The ``--set`` overrides of the demo's training on preset ``synthetic`` (one process)."""
+    return [f"data.root={data_dir}", f"train.max_steps={steps}", *DEMO_OVERRIDES, *extra]
+
+
 def demo_config(data_dir: Path, steps: int, extra=()):
     from hybridocc.config import load_config
 
-    return load_config("synthetic", overrides=[f"data.root={data_dir}", f"train.max_steps={steps}",
-                                                "train.ckpt_every=60", "train.val_every=180", *extra])
+    return load_config("synthetic", overrides=demo_overrides(data_dir, steps, extra))
+
+
+def _cpu_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def auto_procs(cfg) -> int:
+    """Training processes the demo starts by default: 2 on a CPU-only machine with >= 2 cores (data-parallel
+    ranks of one thread each use 2 cores better than one process with 2 intra-op threads: the demo's ops are
+    small), when the global batch splits evenly; else 1."""
+    if torch.cuda.is_available() or _cpu_cores() < 2 or cfg.train.batch_size % 2:
+        return 1
+    return 2
+
+
+def rank_overrides(cfg, procs: int) -> list[str]:
+    """Per-process settings for ``procs`` data-parallel ranks with the same global batch (and so the same
+    optimisation recipe): batch_size / procs samples and cores / procs intra-op threads per rank."""
+    if procs < 1:
+        raise ValueError(f"--procs: expected >= 1 training processes, got {procs}")
+    if cfg.train.batch_size % procs:
+        raise ValueError(f"--procs {procs}: the demo's global batch (train.batch_size={cfg.train.batch_size}) "
+                         "must split evenly over the processes")
+    if procs == 1:
+        return []
+    return [f"train.batch_size={cfg.train.batch_size // procs}", f"train.threads={max(1, _cpu_cores() // procs)}"]
+
+
+def train_ddp(overrides: list[str], data_dir: Path, run_dir: Path, procs: int, resume: bool,
+              force: bool = False) -> dict:
+    """Train preset ``synthetic`` + ``overrides`` with ``procs`` gloo ranks (torchrun --standalone, the same
+    ``hybridocc train`` a user runs); returns rank 0's TrainResult as a dict. Ranks print to this terminal."""
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="hybridocc_demo_") as tmp:
+        result_path = Path(tmp) / "train.json"
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(procs),
+               "-m", "hybridocc", "train", "--preset", "synthetic", "--data", str(data_dir), "--out", str(run_dir),
+               "--json", str(result_path), *(["--resume"] if resume else []), *(["--force"] if force else [])]
+        for o in overrides:
+            cmd += ["--set", o]
+        env = dict(os.environ, OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
+        try:
+            rc = subprocess.call(cmd, env=env)
+        except KeyboardInterrupt:  # the ranks got the same Ctrl-C and checkpoint on their own
+            rc = 3
+        if not result_path.is_file():
+            if rc == 3 or rc < 0:
+                return {"status": "interrupted"}
+            raise RuntimeError(f"demo: training with {procs} processes failed (exit code {rc}); its errors are "
+                               f"printed above; `python -m hybridocc.demo --procs 1` trains in this process")
+        return json.loads(result_path.read_text())
 
 
 def class_prior(dataset) -> np.ndarray:
@@ -234,6 +302,18 @@ def write_report(report_dir: Path, results: dict, panels: list, cfg, run_dir: Pa
     _write_text(report_dir / "report.md", "\n".join(md))
 
 
+def _procs_arg(text: str):
+    if text == "auto":
+        return text
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected 'auto' or a number of processes >= 1, got {text!r}")
+    return value
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="hybridocc.demo", description=__doc__)
     ap.add_argument("--out", default="runs/demo")
@@ -242,6 +322,11 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=DEFAULTS["steps"])
     ap.add_argument("--seed", type=int, default=DEFAULTS["seed"])
     ap.add_argument("--set", dest="overrides", action="append", default=[])
+    ap.add_argument("--procs", default="auto", type=_procs_arg,
+                    help="training processes (gloo data-parallel ranks sharing the global batch); auto = 2 on a "
+                         "CPU-only machine with >= 2 cores, else 1")
+    ap.add_argument("--force", action="store_true",
+                    help="train again from scratch in <out>/run (e.g. it holds a run of an older demo config)")
     args = ap.parse_args(argv)
     out = Path(args.out)
     data_dir, run_dir, report_dir = out / "data", out / "run", out / "report"
@@ -258,11 +343,20 @@ def main(argv=None) -> int:
     from hybridocc.engine.trainer import TrainOptions, train
 
     cfg = demo_config(data_dir, args.steps, args.overrides)
+    procs = auto_procs(cfg) if args.procs == "auto" else args.procs
+    per_rank = rank_overrides(cfg, procs)
+    resume = latest_checkpoint(run_dir) is not None and not args.force
+    print(f"training processes: {procs}" + (f" (data-parallel gloo ranks: {', '.join(per_rank)})" if per_rank else ""))
     t0 = time.time()
-    res = train(cfg, run_dir, str(data_dir), TrainOptions(resume=latest_checkpoint(run_dir) is not None))
+    if procs > 1:
+        res = train_ddp(demo_overrides(data_dir, args.steps, args.overrides) + per_rank, data_dir, run_dir, procs,
+                        resume, args.force)
+    else:
+        res = vars(train(cfg, run_dir, str(data_dir), TrainOptions(resume=resume, force=args.force)))
     timings["train_seconds"] = time.time() - t0
-    timings["train_samples_per_second"] = res.samples_per_second
-    if res.status != "finished":
+    timings["train_processes"] = procs
+    timings["train_samples_per_second"] = res.get("samples_per_second", float("nan"))
+    if res["status"] != "finished":
         print("training interrupted; rerun `make demo` to continue", file=sys.stderr)
         return 3
 

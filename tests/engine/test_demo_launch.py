@@ -1,0 +1,81 @@
+"""The demo's training launch: its overrides on preset synthetic, the data-parallel split of its global batch
+over ``--procs`` gloo ranks, and ``train_ddp`` (torchrun + ``hybridocc train``) end to end on the tiny engine
+dataset."""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+import pytest
+import torch
+
+from engine_data import engine_overrides
+
+from hybridocc import demo
+from hybridocc.engine.checkpoint import load_checkpoint
+
+
+def test_demo_config_is_preset_synthetic_with_scal(tmp_path):
+    cfg = demo.demo_config(tmp_path, 12, ["train.seed=3"])
+    assert cfg.loss.scal is True  # the demo's one change of recipe (README: what it buys)
+    assert (cfg.train.max_steps, cfg.train.seed, cfg.data.root) == (12, 3, str(tmp_path))
+    assert cfg.train.batch_size == 2 and cfg.train.ckpt_every == 60 and cfg.train.val_every == 180
+
+
+def test_rank_overrides_keep_the_global_batch(tmp_path, monkeypatch):
+    monkeypatch.setattr(demo, "_cpu_cores", lambda: 2)
+    cfg = demo.demo_config(tmp_path, 10)
+    assert demo.rank_overrides(cfg, 1) == []
+    per_rank = demo.rank_overrides(cfg, 2)
+    assert per_rank == ["train.batch_size=1", "train.threads=1"]
+    ranked = demo.demo_config(tmp_path, 10, per_rank)
+    assert ranked.train.batch_size * 2 == cfg.train.batch_size
+    with pytest.raises(ValueError, match=r"--procs 3: .*train.batch_size=2.* split evenly"):
+        demo.rank_overrides(cfg, 3)
+    with pytest.raises(ValueError, match="--procs"):
+        demo.rank_overrides(cfg, 0)
+    monkeypatch.setattr(demo, "_cpu_cores", lambda: 16)
+    assert demo.rank_overrides(cfg, 2)[1] == "train.threads=8"
+
+
+def test_auto_procs(tmp_path, monkeypatch):
+    cfg = demo.demo_config(tmp_path, 10)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    monkeypatch.setattr(demo, "_cpu_cores", lambda: 2)
+    assert demo.auto_procs(cfg) == 2
+    monkeypatch.setattr(demo, "_cpu_cores", lambda: 1)
+    assert demo.auto_procs(cfg) == 1
+    monkeypatch.setattr(demo, "_cpu_cores", lambda: 8)
+    assert demo.auto_procs(demo.demo_config(tmp_path, 10, ["train.batch_size=3"])) == 1
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    assert demo.auto_procs(cfg) == 1
+
+
+def test_procs_argument():
+    assert demo._procs_arg("auto") == "auto" and demo._procs_arg("2") == 2
+    for bad in ("0", "-1", "two", ""):
+        with pytest.raises(argparse.ArgumentTypeError, match="'auto' or a number of processes >= 1"):
+            demo._procs_arg(bad)
+
+
+@pytest.mark.slow
+def test_train_ddp_runs_two_ranks_and_reports_rank0(engine_data, tmp_path, monkeypatch):
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    overrides = engine_overrides("train.max_steps=2", "train.ckpt_every=0", "train.val_every=0",
+                                 "train.batch_size=1", "train.threads=1", "train.log_every=1")
+    res = demo.train_ddp(overrides, engine_data, tmp_path / "run", 2, resume=False)
+    assert res["status"] == "finished" and res["step"] == 2
+    assert res["samples_per_second"] > 0
+    ckpt = load_checkpoint(res["last_checkpoint"])
+    assert ckpt["world_size"] == 2 and len(ckpt["rng"]) == 2
+    # a second call continues the same run (the demo's rerun): nothing left to train, the same step
+    again = demo.train_ddp(overrides, engine_data, tmp_path / "run", 2, resume=True)
+    assert again["status"] == "finished" and again["step"] == 2
+
+
+def test_train_ddp_failure_names_the_exit_code(engine_data, tmp_path, monkeypatch):
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    with pytest.raises(RuntimeError, match=r"training with 2 processes failed \(exit code [1-9]\d*\).*--procs 1"):
+        demo.train_ddp(["train.no_such_key=1"], engine_data, tmp_path / "run", 2, resume=False)
+    assert not (tmp_path / "run" / "checkpoints").exists() or not os.listdir(tmp_path / "run" / "checkpoints")
