@@ -97,31 +97,67 @@ def rank_overrides(cfg, procs: int) -> list[str]:
     return [f"train.batch_size={cfg.train.batch_size // procs}", f"train.threads={max(1, _cpu_cores() // procs)}"]
 
 
+class DemoError(RuntimeError):
+    """A demo failure with a one-line reason (printed without a traceback)."""
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def _wait_ranks(ranks: list, grace_s: float = 10.0) -> list[int]:
+    """Wait for every rank; once one fails, give the others ``grace_s`` (they may wait on it in a collective)
+    and then terminate them. Ctrl-C reaches every rank (same process group): they checkpoint and exit."""
+    failed_at = None
+    while any(r.poll() is None for r in ranks):
+        codes = [r.poll() for r in ranks]
+        if failed_at is None and any(c not in (None, 0) for c in codes):
+            failed_at = time.time()
+        if failed_at is not None and time.time() - failed_at > grace_s:
+            for r in ranks:
+                if r.poll() is None:
+                    r.terminate()
+        time.sleep(0.2)
+    return [r.returncode for r in ranks]
+
+
 def train_ddp(overrides: list[str], data_dir: Path, run_dir: Path, procs: int, resume: bool,
               force: bool = False) -> dict:
-    """Train preset ``synthetic`` + ``overrides`` with ``procs`` gloo ranks (torchrun --standalone, the same
-    ``hybridocc train`` a user runs); returns rank 0's TrainResult as a dict. Ranks print to this terminal."""
+    """Train preset ``synthetic`` + ``overrides`` with ``procs`` gloo ranks on this machine: ``procs`` processes
+    of the same ``hybridocc train`` a user runs, with torchrun's environment (RANK, WORLD_SIZE, MASTER_ADDR /
+    PORT on 127.0.0.1). Returns rank 0's TrainResult as a dict ({"status": "interrupted"} after a Ctrl-C).
+    The ranks print to this terminal (rank 0 the progress bar); a failure raises :class:`DemoError`."""
     import subprocess
     import tempfile
 
     with tempfile.TemporaryDirectory(prefix="hybridocc_demo_") as tmp:
         result_path = Path(tmp) / "train.json"
-        cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(procs),
-               "-m", "hybridocc", "train", "--preset", "synthetic", "--data", str(data_dir), "--out", str(run_dir),
-               "--json", str(result_path), *(["--resume"] if resume else []), *(["--force"] if force else [])]
+        cmd = [sys.executable, "-m", "hybridocc", "train", "--preset", "synthetic", "--data", str(data_dir),
+               "--out", str(run_dir), "--json", str(result_path), *(["--resume"] if resume else []),
+               *(["--force"] if force else [])]
         for o in overrides:
             cmd += ["--set", o]
-        env = dict(os.environ, OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
+        port = _free_port()
+        ranks = []
         try:
-            rc = subprocess.call(cmd, env=env)
+            for rank in range(procs):
+                env = dict(os.environ, MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE=str(procs),
+                           RANK=str(rank), LOCAL_RANK=str(rank), LOCAL_WORLD_SIZE=str(procs),
+                           OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
+                ranks.append(subprocess.Popen(cmd, env=env))
+            codes = _wait_ranks(ranks)
         except KeyboardInterrupt:  # the ranks got the same Ctrl-C and checkpoint on their own
-            rc = 3
-        if not result_path.is_file():
-            if rc == 3 or rc < 0:
-                return {"status": "interrupted"}
-            raise RuntimeError(f"demo: training with {procs} processes failed (exit code {rc}); its errors are "
-                               f"printed above; `python -m hybridocc.demo --procs 1` trains in this process")
-        return json.loads(result_path.read_text())
+            codes = [r.wait() for r in ranks]
+        if all(c == 0 for c in codes) and result_path.is_file():
+            return json.loads(result_path.read_text())
+        if all(c in (0, 3) or c < 0 for c in codes) and any(c == 3 or c < 0 for c in codes):
+            return {"status": "interrupted"}
+        raise DemoError(f"training with {procs} processes failed (exit codes {codes}; the ranks' errors are "
+                        "printed above); `python -m hybridocc.demo --procs 1` trains in this process")
 
 
 def class_prior(dataset) -> np.ndarray:
@@ -287,9 +323,12 @@ def write_report(report_dir: Path, results: dict, panels: list, cfg, run_dir: Pa
     verdict = (f"SC IoU {100 * h['iou']:.1f} vs prior {100 * p['iou']:.1f} (needs ≥ +10 points: "
                f"{'yes' if h['iou'] >= p['iou'] + 0.10 else 'NO'}); SSC mIoU {100 * h['miou']:.1f} vs prior "
                f"{100 * p['miou']:.1f} (needs ≥ 1.5×: {'yes' if h['miou'] >= 1.5 * p['miou'] else 'NO'})")
+    procs = timings.get("train_processes", 1)
+    recipe = "preset `synthetic`" + (" + `loss.scal=true`" if cfg.loss.scal else "") + (
+        f", {procs} data-parallel training processes" if procs > 1 else "")
     md = [
         "# hybridocc demo report", "",
-        f"HybridOcc (preset `synthetic`) trained for {results['step']} steps on the embedded synthetic surround "
+        f"HybridOcc ({recipe}) trained for {results['step']} steps on the embedded synthetic surround "
         f"benchmark and evaluated on {results['num_val_samples']} held-out val scenes (never seen in training).", "",
         "## Results (val split, %)", "", *rows, "", verdict, "",
         "## Timing", "",
@@ -328,6 +367,14 @@ def main(argv=None) -> int:
     ap.add_argument("--force", action="store_true",
                     help="train again from scratch in <out>/run (e.g. it holds a run of an older demo config)")
     args = ap.parse_args(argv)
+    try:
+        return _run(args)
+    except (DemoError, ValueError) as exc:  # bad flags / overrides, a run folder of another config, failed ranks
+        print(f"demo: error: {exc}", file=sys.stderr)
+        return 1
+
+
+def _run(args) -> int:
     out = Path(args.out)
     data_dir, run_dir, report_dir = out / "data", out / "run", out / "report"
     t_all = time.time()
@@ -340,14 +387,20 @@ def main(argv=None) -> int:
 
     _stage(f"2/4 train HybridOcc (preset synthetic, {args.steps} steps) -> {run_dir}")
     from hybridocc.engine.checkpoint import latest_checkpoint
-    from hybridocc.engine.trainer import TrainOptions, train
+    from hybridocc.engine.trainer import TrainOptions, _run_dir_decision, train
 
     cfg = demo_config(data_dir, args.steps, args.overrides)
     procs = auto_procs(cfg) if args.procs == "auto" else args.procs
     per_rank = rank_overrides(cfg, procs)
-    resume = latest_checkpoint(run_dir) is not None and not args.force
+    resume = ((run_dir / "config.yaml").is_file() or latest_checkpoint(run_dir) is not None) and not args.force
     print(f"training processes: {procs}" + (f" (data-parallel gloo ranks: {', '.join(per_rank)})" if per_rank else ""))
     t0 = time.time()
+    # the run folder's verdict here, in one line, before any rank starts (the trainer checks it again)
+    ranked = demo_config(data_dir, args.steps, [*args.overrides, *per_rank])
+    verdict, why = _run_dir_decision(ranked, run_dir, TrainOptions(resume=resume, force=args.force))
+    if verdict == "error":
+        raise DemoError(why.replace("use another --out, or --force to start over there",
+                                    f"use another --out, the demo's --force, or delete {run_dir} to start over"))
     if procs > 1:
         res = train_ddp(demo_overrides(data_dir, args.steps, args.overrides) + per_rank, data_dir, run_dir, procs,
                         resume, args.force)

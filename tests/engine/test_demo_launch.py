@@ -76,6 +76,34 @@ def test_train_ddp_runs_two_ranks_and_reports_rank0(engine_data, tmp_path, monke
 
 def test_train_ddp_failure_names_the_exit_code(engine_data, tmp_path, monkeypatch):
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
-    with pytest.raises(RuntimeError, match=r"training with 2 processes failed \(exit code [1-9]\d*\).*--procs 1"):
+    with pytest.raises(demo.DemoError, match=r"training with 2 processes failed \(exit codes \[[^]]*[1-9].*--procs 1"):
         demo.train_ddp(["train.no_such_key=1"], engine_data, tmp_path / "run", 2, resume=False)
     assert not (tmp_path / "run" / "checkpoints").exists() or not os.listdir(tmp_path / "run" / "checkpoints")
+
+
+def test_wait_ranks_stops_the_others_when_one_fails():
+    import subprocess
+    import sys
+    import time
+
+    hang = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    fail = subprocess.Popen([sys.executable, "-c", "raise SystemExit(5)"])
+    t0 = time.time()
+    codes = demo._wait_ranks([hang, fail], grace_s=0.5)
+    assert codes[1] == 5 and codes[0] != 0  # terminated, not left waiting in a collective
+    assert time.time() - t0 < 30
+
+
+def test_demo_refuses_a_run_folder_of_another_config_in_one_line(tmp_path, capsys):
+    from hybridocc.config.loader import save_config
+
+    (tmp_path / "run").mkdir()
+    other = demo.demo_config(tmp_path / "data", 5, ["loss.scal=false"])
+    save_config(other, tmp_path / "run" / "config.yaml")
+    rc = demo.main(["--out", str(tmp_path), "--num-train", "2", "--num-val", "1", "--steps", "5", "--procs", "1"])
+    err = capsys.readouterr().err
+    assert rc == 1
+    assert "demo: error:" in err and "holds a run with a different config" in err and "the demo's --force, or delete" in err
+    assert "Traceback" not in err
+    rc = demo.main(["--out", str(tmp_path), "--num-train", "2", "--num-val", "1", "--steps", "5", "--procs", "3"])
+    assert rc == 1 and "split evenly" in capsys.readouterr().err
