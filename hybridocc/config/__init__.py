@@ -6,6 +6,7 @@ from hybridocc.config.loader import (
     config_hash,
     dump_yaml,
     from_dict,
+    from_stored,
     load_config,
     load_resolved,
     presets,
@@ -15,6 +16,6 @@ from hybridocc.config.loader import (
 from hybridocc.config.schema import Config
 
 __all__ = [
-    "Config", "ConfigError", "apply_overrides", "config_hash", "dump_yaml", "from_dict", "load_config", "load_resolved",
+    "Config", "ConfigError", "apply_overrides", "config_hash", "dump_yaml", "from_dict", "from_stored", "load_config", "load_resolved",
     "presets", "save_config", "to_dict",
 ]

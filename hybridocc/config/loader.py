@@ -227,6 +227,35 @@ def from_dict(data: dict, source: str = "<dict>") -> Config:
     return _merge(Config(), data, "", source)
 
 
+# Keys added to the schema after configs were stored, with the value the code had before them: a stored
+# (resolved) config without the key was trained with that value, not with today's default.
+STORED_BEFORE: dict[tuple[str, ...], object] = {
+    ("model", "nerf", "sphere_unet_stride"): 1,
+}
+
+
+def upgrade_stored(data: dict) -> dict:
+    """A stored resolved config (checkpoint or run folder config.yaml) -> the same with every key of
+    :data:`STORED_BEFORE` it lacks filled with its old value (a copy; other keys untouched)."""
+    import copy
+
+    out = copy.deepcopy(data)
+    for path, old in STORED_BEFORE.items():
+        node = out
+        for key in path[:-1]:
+            if not isinstance(node, dict) or not isinstance(node.get(key), dict):
+                break
+            node = node[key]
+        else:
+            node.setdefault(path[-1], old)
+    return out
+
+
+def from_stored(data: dict, source: str = "<dict>") -> Config:
+    """A config stored by an earlier run (see :func:`upgrade_stored`), strict otherwise."""
+    return from_dict(upgrade_stored(data), source)
+
+
 def dump_yaml(cfg: Config) -> str:
     return yaml.safe_dump(to_dict(cfg), sort_keys=False)
 
@@ -237,8 +266,9 @@ def save_config(cfg: Config, path: str | os.PathLike) -> None:
 
 
 def load_resolved(path: str | os.PathLike) -> Config:
-    """Load a resolved config written by :func:`save_config` (every key present)."""
-    return from_dict(_read_yaml(Path(path)), str(path))
+    """Load a resolved config written by :func:`save_config` (every key present, or filled by
+    :func:`upgrade_stored` when it was written before the key existed)."""
+    return from_stored(_read_yaml(Path(path)), str(path))
 
 
 def config_hash(cfg: Config) -> str:

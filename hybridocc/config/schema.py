@@ -216,6 +216,13 @@ class NerfConfig:
     (6 sphere maps of 166x324 at V4) w = 256 took 42 s of a 142 s CPU forward, w = 64 5.2 s; the paper gives
     no width (SceneRF's decoder is a MonoScene U-Net on EfficientNet taps). Presets whose FPN is 64 wide
     (synthetic) get the same U-Net either way."""
+    sphere_unet_stride: int = F(2, choices=(1, 2))
+    """1: the sphere U-Net runs on the full-resolution sphere maps; 2: on half-resolution maps (its first
+    conv has stride 2), its output upsampled bilinearly and added to the full-resolution maps. Default 2 by
+    cost (issue 13): at nuScenes scale (6 maps of 166x324 at V4, width 64) the V4 U-Net 3.6 s -> 1.2 s fp32,
+    2.2 s -> 0.8 s bf16 (CPU, README); the margin it fills is ~60 map columns wide, so the coarser U-Net
+    still reaches across it. Not quality-checked at nuScenes scale (no data here; the synthetic preset runs
+    without the U-Net). A checkpoint or run folder from before this switch loads with 1, its architecture."""
     candidates: str = F("coarse", choices=("all", "coarse"))
     """Where the implicit proposal evaluates the field at V2..V4 (its largest inference cost): all = every
     voxel centre in every camera that sees it (the paper); coarse = only the children of V_{l-1} voxels

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from hybridocc.config import Config, apply_overrides, from_dict, to_dict
+from hybridocc.config import Config, apply_overrides, from_stored, to_dict
 from hybridocc.engine.checkpoint import CheckpointError, load_checkpoint
 from hybridocc.engine.distributed import DistInfo
 from hybridocc.engine.evaluate import evaluate_model
@@ -21,7 +21,7 @@ def load_model(checkpoint: str | os.PathLike, overrides=(), device="cpu") -> tup
     """Rebuild the model from the config stored in the checkpoint and load its weights."""
     ckpt = load_checkpoint(checkpoint, map_location=device)
     try:
-        cfg = from_dict(ckpt["config"], f"{checkpoint}:config")
+        cfg = from_stored(ckpt["config"], f"{checkpoint}:config")
     except KeyError:
         raise CheckpointError(f"{checkpoint}: the checkpoint holds no config (not written by hybridocc train)") from None
     saved = cfg

@@ -128,7 +128,7 @@ def build_model(cfg: Config) -> nn.Module:
             intervals=n.intervals, calibrate=n.calibrate, sphere_unet=n.sphere_unet,
             candidates=n.candidates, candidate_threshold=n.candidate_threshold,
             candidate_dilation=n.candidate_dilation, skip_explicit=n.skip_explicit, proposal_views=n.proposal_views,
-            sphere_unet_width=n.sphere_unet_width or None,
+            sphere_unet_width=n.sphere_unet_width or None, sphere_unet_stride=n.sphere_unet_stride,
         )
     head = None if t.enabled else ProjectedFeatureHead(c_in, t.embed_dims[-1], cfg.data.num_classes)
     return HybridOcc(encoder, grids, transformer, branch, cfg.data.num_classes, t.threshold, t.max_queries, head,

@@ -153,7 +153,9 @@ def _attend_chunk(locations: Tensor, weights: Tensor, *maps: Tensor) -> Tensor:
     b, q, m, n_levels, p, _ = locations.shape
     d = maps[0].shape[1]
     # (B, q, M, L, P, 2) -> (B, M, L, P, q, 2) -> (B*M, L, P, q, 2), grid in [-1, 1]
-    grid = (2.0 * locations - 1.0).permute(0, 2, 3, 4, 1, 5).reshape(b * m, n_levels, p, q, 2)
+    # one permuting copy (q inner), then the affine map in place on it (a fresh tensor: autograd-safe)
+    grid = locations.permute(0, 2, 3, 4, 1, 5).clone(memory_format=torch.contiguous_format)
+    grid = grid.mul_(2.0).sub_(1.0).view(b * m, n_levels, p, q, 2)
     w = weights.permute(0, 2, 3, 4, 1).reshape(b * m, n_levels, 1, p, q)
     out = None
     for lvl, fmap in enumerate(maps):

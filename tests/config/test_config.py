@@ -272,3 +272,24 @@ def test_schema_parse_finds_every_dataclass_field() -> None:
 def test_every_schema_field_has_a_docstring() -> None:
     missing = _dataclass_fields_without_doc()
     assert not missing, f"schema fields without a docstring under them: {', '.join(missing)}"
+
+
+def test_a_stored_config_from_before_a_new_key_loads_with_the_old_behaviour(tmp_path: Path) -> None:
+    """Keys added after configs were stored (loader.STORED_BEFORE, e.g. model.nerf.sphere_unet_stride, 1
+    before the switch) are filled with their old value when a stored config lacks them, not with today's
+    default; a stored config that has the key keeps it; user configs get the default."""
+    from hybridocc.config import from_stored
+    from hybridocc.config.loader import STORED_BEFORE, upgrade_stored
+
+    assert STORED_BEFORE[("model", "nerf", "sphere_unet_stride")] == 1
+    assert Config().model.nerf.sphere_unet_stride == 2
+    old = to_dict(Config())
+    del old["model"]["nerf"]["sphere_unet_stride"]
+    assert from_stored(old).model.nerf.sphere_unet_stride == 1
+    assert "sphere_unet_stride" not in old["model"]["nerf"]  # the input is not modified
+    assert from_dict(old).model.nerf.sphere_unet_stride == 2
+    kept = to_dict(Config())
+    assert upgrade_stored(kept) == kept and from_stored(kept).model.nerf.sphere_unet_stride == 2
+    path = tmp_path / "config.yaml"
+    path.write_text(yaml.safe_dump(old))
+    assert load_resolved(path).model.nerf.sphere_unet_stride == 1  # a run folder from before the switch

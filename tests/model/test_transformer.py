@@ -217,7 +217,8 @@ def test_deform_offsets_are_normalised_per_level_as_with_a_shape_tensor():
     offsets = attn.sampling_offsets(query).view(2, 5, 2, 2, 3, 2)
     normaliser = torch.tensor([[6.0, 4.0], [5.0, 3.0]])  # (W_l, H_l)
     expect = reference[:, :, None, None, None, :] + offsets / normaliser[None, None, None, :, None, :]
-    assert [tuple(s) for s in seen["shapes"]] == list(shapes) and torch.equal(seen["loc"], expect)
+    # x * (1 / W) instead of x / W: equal to float rounding
+    assert [tuple(s) for s in seen["shapes"]] == list(shapes) and torch.allclose(seen["loc"], expect, rtol=1e-6, atol=1e-7)
     with pytest.raises(ValueError, match="2 feature levels"):
         attn(query, reference, torch.randn(2, 24, 8), ((4, 6),))
 

@@ -155,7 +155,40 @@ def _reference_unet(net: SphereUNet, maps: torch.Tensor) -> torch.Tensor:
     e2 = ref.down2(e1)
     u1 = ref.up1(torch.cat([torch.nn.functional.interpolate(e2, size=e1.shape[-2:], mode="bilinear"), e1], 1))
     u0 = ref.up0(torch.cat([torch.nn.functional.interpolate(u1, size=e0.shape[-2:], mode="bilinear"), e0], 1))
-    return torch.cat([m[:, :-1] + ref.out(u0), m[:, -1:]], dim=1)
+    out = ref.out(u0)
+    if net.stride == 2:  # the U-Net ran on half-resolution maps: its output back to the maps' size
+        out = torch.nn.functional.interpolate(out, size=m.shape[-2:], mode="bilinear")
+    return torch.cat([m[:, :-1] + out, m[:, -1:]], dim=1)
+
+
+def test_sphere_unet_stride_2_runs_at_half_resolution():
+    """Issue 13: sphere_unet_stride=2 runs the U-Net on (Hs/2, Ws/2) (its first conv strided) and adds its
+    upsampled output to the full-resolution maps; same parameters as stride 1, identity at initialisation,
+    equal to its NCHW reference, also in place; odd map sizes included."""
+    torch.manual_seed(0)
+    full, half = SphereUNet(8, 8, 1), SphereUNet(8, 8, 2)
+    assert [p.shape for p in full.parameters()] == [p.shape for p in half.parameters()]
+    maps = torch.randn(3, 9, 13, 22)
+    assert torch.equal(half(maps), maps.contiguous(memory_format=torch.channels_last))  # zero-initialised output
+    half.load_state_dict(full.state_dict())
+    torch.nn.init.normal_(half.out.weight, std=0.1)
+    sizes = []
+    hook = half.enc.register_forward_hook(lambda mod, args, out: sizes.append(tuple(out.shape[-2:])))
+    out = half(maps)
+    hook.remove()
+    assert sizes == [(7, 11)] and out.shape == maps.shape  # ceil(13 / 2), ceil(22 / 2)
+    torch.testing.assert_close(out, _reference_unet(half, maps), rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(out[:, -1], maps[:, -1])  # validity untouched
+    full.load_state_dict(half.state_dict())
+    assert not torch.allclose(out, full(maps), atol=1e-3)  # the same weights at stride 1: another function
+    with torch.no_grad():
+        mine = maps.clone(memory_format=torch.channels_last)
+        torch.testing.assert_close(half(mine, inplace=True), out, rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="stride must be 1 or 2"):
+        SphereUNet(8, 8, 3)
+    branch = small_branch("uniform", sphere_unet=True, sphere_unet_stride=2)
+    assert all(net.stride == 2 for net in branch.sphere_nets)
+    assert all(net.stride == 1 for net in small_branch("uniform", sphere_unet=True).sphere_nets)
 
 
 def test_sphere_maps_are_channels_last_and_the_unet_can_add_in_place():

@@ -275,6 +275,7 @@ class NerfBranch(nn.Module):
     itself at O_exp (0 instead of the field's value) and so the ranking among explicit voxels when a
     ``max_queries`` cap binds on explicit proposals alone (then by the coarse occupancy only);
     sphere_unet_width: width of the sphere U-Net's first stage (None: the U-Net's default, max(8, C));
+    sphere_unet_stride: 1 (the U-Net at the maps' resolution) or 2 (at half resolution, output upsampled);
     proposal_views: which cameras ``propose`` evaluates a voxel in, "all" (every camera whose extended
     field of view, image + margin, holds it: the paper's max over cameras) or "image_first" (the cameras
     whose image holds its projection; the margin cameras only for a voxel that no image sees), see
@@ -314,6 +315,7 @@ class NerfBranch(nn.Module):
         skip_explicit: bool = False,
         sphere_unet_width: int | None = None,
         proposal_views: str = "all",
+        sphere_unet_stride: int = 1,
     ) -> None:
         super().__init__()
         if field not in FIELDS:
@@ -366,7 +368,8 @@ class NerfBranch(nn.Module):
         cls, default_width, default_blocks = FIELDS[field]
         self.fields = nn.ModuleList(cls(feat_dim, in_dim, width or default_width, num_blocks or default_blocks)
                                     for _ in range(num_fields))
-        self.sphere_nets = (nn.ModuleList(SphereUNet(self.feat_channels, sphere_unet_width) for _ in range(num_fields))
+        self.sphere_nets = (nn.ModuleList(SphereUNet(self.feat_channels, sphere_unet_width, sphere_unet_stride)
+                                          for _ in range(num_fields))
                             if sphere_unet else None)
 
         spec = SamplerSpec(self.points_per_ray, int(num_candidates), int(num_gaussians), float(gaussian_base_std),

@@ -10,6 +10,12 @@ channels:
     -> dilated residual blocks (1, 2, 3: the receptive field reaches across the margin) -> up + skip
     -> up + skip -> 1x1 (w -> C), zero-initialised;  features' = features + output, validity unchanged.
 
+``stride`` 2 makes the first conv stride 2 as well: the whole U-Net runs on (Hs/2, Ws/2) and its output is
+upsampled bilinearly to (Hs, Ws) before the sum (full-resolution detail comes from the maps themselves, the
+U-Net only adds a smooth correction and its receptive field doubles in pixels). About 1/4 of the
+multiply-adds of stride 1: at nuScenes scale (6 maps of 166x324 at V4, width 64) 3.7 s -> 1.0 s of the CPU
+forward (fp32, README).
+
 The zero-initialised output makes a fresh U-Net the identity (the plain sphere maps), so switching it on
 starts from the branch without it.
 
@@ -49,15 +55,18 @@ def _conv(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
 
 
 class SphereUNet(nn.Module):
-    """channels C of the features (the maps hold C + 1 with validity); width w of the first stage."""
+    """channels C of the features (the maps hold C + 1 with validity); width w of the first stage; stride
+    1 (full resolution) or 2 (the U-Net on half-resolution maps, output upsampled)."""
 
-    def __init__(self, channels: int, width: int | None = None) -> None:
+    def __init__(self, channels: int, width: int | None = None, stride: int = 1) -> None:
         super().__init__()
         if channels < 1:
             raise ValueError(f"SphereUNet: channels must be >= 1, got {channels}")
+        if stride not in (1, 2):
+            raise ValueError(f"SphereUNet: stride must be 1 or 2, got {stride}")
         w = int(width or max(8, channels))
-        self.channels = int(channels)
-        self.enc = nn.Sequential(_conv(channels + 1, w), _Res(w, 1))
+        self.channels, self.stride = int(channels), int(stride)
+        self.enc = nn.Sequential(_conv(channels + 1, w, stride=stride), _Res(w, 1))
         self.down1 = nn.Sequential(_conv(w, 2 * w, stride=2), _Res(2 * w, 1))
         self.down2 = nn.Sequential(_conv(2 * w, 2 * w, stride=2), _Res(2 * w, 1), _Res(2 * w, 2), _Res(2 * w, 3))
         self.up1 = nn.Sequential(_conv(4 * w, 2 * w), _Res(2 * w, 1))
@@ -90,11 +99,14 @@ class SphereUNet(nn.Module):
     def _residual(self, maps: Tensor) -> Tensor:
         """maps (M, C + 1, Hs, Ws) -> the U-Net's output (M, C, Hs, Ws), added to the feature channels;
         under autocast in its dtype (the sum is in the maps' dtype)."""
-        e0 = self.enc(maps)  # (M, w, Hs, Ws)
-        e1 = self.down1(e0)  # (M, 2w, Hs/2, Ws/2)
-        e2 = self.down2(e1)  # (M, 2w, Hs/4, Ws/4)
+        e0 = self.enc(maps)  # (M, w, Hs/s, Ws/s), s = stride
+        e1 = self.down1(e0)  # (M, 2w, Hs/2s, Ws/2s)
+        e2 = self.down2(e1)  # (M, 2w, Hs/4s, Ws/4s)
         u1 = F.interpolate(e2, size=e1.shape[-2:], mode="bilinear", align_corners=False)
-        u1 = self.up1(torch.cat([u1, e1], dim=1))  # (M, 4w -> 2w, Hs/2, Ws/2)
+        u1 = self.up1(torch.cat([u1, e1], dim=1))  # (M, 4w -> 2w, Hs/2s, Ws/2s)
         u0 = F.interpolate(u1, size=e0.shape[-2:], mode="bilinear", align_corners=False)
-        u0 = self.up0(torch.cat([u0, e0], dim=1))  # (M, 3w -> w, Hs, Ws)
-        return self.out(u0)  # (M, C, Hs, Ws)
+        u0 = self.up0(torch.cat([u0, e0], dim=1))  # (M, 3w -> w, Hs/s, Ws/s)
+        out = self.out(u0)  # (M, C, Hs/s, Ws/s)
+        if out.shape[-2:] != maps.shape[-2:]:  # stride 2: back to the maps' size
+            out = F.interpolate(out, size=maps.shape[-2:], mode="bilinear", align_corners=False)
+        return out  # (M, C, Hs, Ws)

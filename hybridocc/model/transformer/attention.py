@@ -53,15 +53,28 @@ class MSDeformableAttention3D(nn.Module):
         offsets = self.sampling_offsets(query).view(g, lq, m, nl, p, 2)  # (G, Lq, M·L·P·2) -> (G, Lq, M, L, P, 2)
         # (G, Lq, M·L·P) -> (G, Lq, M, L·P), softmax over levels x points -> (G, Lq, M, L, P)
         logits = self.attention_weights(query).view(g, lq, m, nl * p)
-        # the softmax in float32 also under bf16 autocast, the weights back in the projection's dtype
-        weights = logits.softmax(-1, dtype=torch.promote_types(logits.dtype, torch.float32)).to(logits.dtype).view(g, lq, m, nl, p)
+        # softmax over levels x points along a middle axis of (G, M, L·P, Lq): on CPU a softmax over a
+        # trailing axis of 4-32 is ~10x slower. In float32 also under bf16 autocast, the weights back in the
+        # projection's dtype; (G, M, L·P, Lq) -> (G, Lq, M, L, P) is a view (the kernel's own layout).
+        weights = logits.permute(0, 2, 3, 1).softmax(2, dtype=torch.promote_types(logits.dtype, torch.float32))
+        weights = weights.to(logits.dtype).permute(0, 3, 1, 2).unflatten(3, (nl, p))
         if len(shapes) != nl:
             raise ValueError(f"MSDeformableAttention3D: built for {nl} feature levels, spatial_shapes has {len(shapes)}")
-        # offsets in pixels of level l -> normalised: x / W_l, y / H_l (Python divisors: no shape tensor)
-        scaled = torch.stack([torch.stack([offsets[:, :, :, l, :, 0] / w, offsets[:, :, :, l, :, 1] / h], -1)
-                              for l, (h, w) in enumerate(shapes)], 3)  # L x (G, Lq, M, P, 2) -> (G, Lq, M, L, P, 2)
-        locations = reference[:, :, None, None, None, :] + scaled
+        # offsets in pixels of level l -> normalised: reference + (x / W_l, y / H_l), one fused op
+        scale = self._offset_scale(shapes, reference)  # (L, 1, 2)
+        locations = torch.addcmul(reference[:, :, None, None, None, :], offsets, scale)  # (G, Lq, M, L, P, 2)
         return ms_deform_attn(v, shapes, locations, weights, chunk_size=self.chunk_size)
+
+    def _offset_scale(self, shapes: Sequence[tuple[int, int]], like: Tensor) -> Tensor:
+        """(L, 1, 2) [1 / W_l, 1 / H_l] in ``like``'s dtype and device, made once per feature-map shapes (a
+        small cache on the module, not state: no host -> device copy per forward)."""
+        key = (tuple(shapes), like.device, like.dtype)
+        cache = self.__dict__.setdefault("_scale_cache", {})
+        if key not in cache:
+            if len(cache) > 16:  # many image sizes (e.g. multi-scale tests): keep the cache small
+                cache.clear()
+            cache[key] = torch.tensor([[1.0 / w, 1.0 / h] for h, w in shapes], dtype=like.dtype).view(-1, 1, 2).to(like.device)
+        return cache[key]
 
 
 def rebatch_visible(query_batch: Tensor, visible: Tensor, num_groups_per_batch: int, batch_size: int):
