@@ -244,12 +244,13 @@ def load_weights(trainer, path: str) -> None:
     """The model (and, when stored, AdamW) state of checkpoint ``path`` into the trainer; a checkpoint of
     another architecture is a clear error."""
     from hybridocc.engine.checkpoint import load_checkpoint
+    from hybridocc.engine.trainer import load_optimizer_state
 
     ckpt = load_checkpoint(path, map_location=trainer.info.device)
     try:
         trainer.model.load_state_dict(ckpt["model"])
         if "optimizer" in ckpt:
-            trainer.optimizer.load_state_dict(ckpt["optimizer"])
+            load_optimizer_state(trainer.optimizer, ckpt["optimizer"])
     except (RuntimeError, ValueError, KeyError) as exc:
         raise SystemExit(f"--checkpoint {path}: does not fit the profiled configuration (--set overrides must "
                          f"give the checkpoint's architecture): {str(exc).splitlines()[0]}") from None

@@ -251,6 +251,20 @@ def _adamw(groups: list[dict], t, device: torch.device) -> torch.optim.AdamW:
     return torch.optim.AdamW(groups, lr=t.lr, weight_decay=t.weight_decay, fused=fused or None)
 
 
+def load_optimizer_state(optimizer: torch.optim.Optimizer, state: dict) -> None:
+    """``optimizer.load_state_dict(state)`` keeping this optimizer's implementation switches (``fused``,
+    ``foreach``, ``capturable``, ``differentiable``): a checkpoint stores them per parameter group and would
+    otherwise bring back the kernel of the code that wrote it (e.g. the per-tensor loop of a checkpoint from
+    before the fused AdamW); the state (moments, step counts) and hyper-parameters come from ``state``."""
+    keep = [{k: g[k] for k in _IMPL_KEYS if k in g} for g in optimizer.param_groups]
+    optimizer.load_state_dict(state)
+    for group, impl in zip(optimizer.param_groups, keep):
+        group.update(impl)
+
+
+_IMPL_KEYS = ("fused", "foreach", "capturable", "differentiable")
+
+
 def _gather_rng(info: DistInfo) -> list[dict]:
     state = rng_state()
     if not info.distributed:
@@ -381,7 +395,7 @@ class Trainer:
         ckpt = load_checkpoint(ckpt_file, map_location=info.device)
         try:
             self.model.load_state_dict(ckpt["model"])
-            self.optimizer.load_state_dict(ckpt["optimizer"])
+            load_optimizer_state(self.optimizer, ckpt["optimizer"])
             counters = (int(ckpt["step"]), int(ckpt["epoch"]), int(ckpt["batch_in_epoch"]),
                         int(ckpt["consecutive_nonfinite"]), int(ckpt["skipped_steps"]))
             rngs = ckpt["rng"]

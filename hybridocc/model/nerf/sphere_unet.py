@@ -13,8 +13,8 @@ channels:
 ``stride`` 2 makes the first conv stride 2 as well: the whole U-Net runs on (Hs/2, Ws/2) and its output is
 upsampled bilinearly to (Hs, Ws) before the sum (full-resolution detail comes from the maps themselves, the
 U-Net only adds a smooth correction and its receptive field doubles in pixels). About 1/4 of the
-multiply-adds of stride 1: at nuScenes scale (6 maps of 166x324 at V4, width 64) 3.7 s -> 1.0 s of the CPU
-forward (fp32, README).
+multiply-adds of stride 1: at nuScenes scale (the real keyframe's 6 maps of 166x324 at V4, width 64, 2 CPU
+threads, median of 3, in turn) 3.64 s -> 1.16 s fp32, 2.17 s -> 0.78 s under bf16 autocast.
 
 The zero-initialised output makes a fresh U-Net the identity (the plain sphere maps), so switching it on
 starts from the branch without it.
