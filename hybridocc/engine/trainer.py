@@ -251,6 +251,10 @@ def _adamw(groups: list[dict], t, device: torch.device) -> torch.optim.AdamW:
     return torch.optim.AdamW(groups, lr=t.lr, weight_decay=t.weight_decay, fused=fused or None)
 
 
+_IMPL_KEYS = ("fused", "foreach", "capturable", "differentiable")
+"""Optimizer implementation switches that a restored state must not override (``load_optimizer_state``)."""
+
+
 def load_optimizer_state(optimizer: torch.optim.Optimizer, state: dict) -> None:
     """``optimizer.load_state_dict(state)`` keeping this optimizer's implementation switches (``fused``,
     ``foreach``, ``capturable``, ``differentiable``): a checkpoint stores them per parameter group and would
@@ -260,9 +264,6 @@ def load_optimizer_state(optimizer: torch.optim.Optimizer, state: dict) -> None:
     optimizer.load_state_dict(state)
     for group, impl in zip(optimizer.param_groups, keep):
         group.update(impl)
-
-
-_IMPL_KEYS = ("fused", "foreach", "capturable", "differentiable")
 
 
 def _gather_rng(info: DistInfo) -> list[dict]:
