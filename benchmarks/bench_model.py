@@ -17,6 +17,15 @@ model on a nuScenes frame:
   the explicit proposals are the children of its occupied voxels: 5,632 / 23,760 / 88,784 at V2 / V3 /
   V4. The occupancy pattern is the Occ3D frame's, laid on the keyframe's grid (both are 200x200x16;
   the keyframe itself has no occupancy ground truth).
+- Uncertain band (``gt``, not ``gt-binary``): a trained head is not binary. Next to its occupied voxels it
+  leaves some at an occupancy between θ_cand and θ (queries of neither branch unless the field proposes
+  them, but candidates of ``model.nerf.candidates=coarse``). The demo's trained checkpoints (3 seeds, 40
+  val scenes) have, per occupied voxel, 0.07 / 0.20 / 0.48 such voxels at V1 / V2 / V3 (the guides of V2 /
+  V3 / V4), 73-100 % of them next to an occupied one: :data:`UNCERTAIN_RATIO`. So at level l that many
+  times the occupied count of free voxels next to the occupied set (26-neighbourhood, a seeded pick)
+  get occupancy 0.3 (the empty logit set to log(7/3) above the log-sum-exp of the class logits). The
+  explicit proposals stay those of the frame; ``gt-binary`` (the calibration of the JSONs up to 2026-12-20c) leaves the
+  band out, so that a coarse-candidate proposal searches only the ring its dilation adds.
 - Implicit proposals: the density shift of each level's NeRF field (sigma = softplus(raw - shift)) is
   set from the warm-up forward so that as many voxels as the frame has occupied at that level (2,970 /
   11,098 / 39,092 at V2 / V3 / V4) reach occupancy >= θ: a field trained by the voxel BCE proposes about
@@ -63,6 +72,11 @@ PRECISIONS = ("fp32", "bf16")
 QUICK_HW = (256, 704)
 HEAD_OFFSET = 30.0
 """Empty-logit offset of the GT-driven heads: p_empty ~ 1 - 1e-12 (free) or ~ 1e-12 (occupied)."""
+UNCERTAIN_RATIO = (0.07, 0.20, 0.48, 0.0)
+"""Per level V1..V4: voxels at occupancy in [θ_cand, θ) per occupied voxel of a trained head (module
+docstring; the finest level guides nothing and stays binary)."""
+UNCERTAIN_OCCUPANCY = 0.3
+CALIBRATIONS = ("gt", "gt-binary", "none")
 
 
 # ----------------------------------------------------------------------------------------- memory
@@ -126,19 +140,46 @@ def explicit_targets(pyramid) -> list[int]:
     return [0] + [8 * int(p.sum()) for p in pyramid[:-1]]
 
 
-def gt_head(level_module, occupied):
-    """Wrap a TransformerLevel so its empty logit follows ``occupied`` (1, X, Y, Z) bool (module docstring)."""
+def uncertain_band(occupied, ratio: float, seed: int = 0):
+    """(1, X, Y, Z) bool occupied -> (1, X, Y, Z) bool: round(ratio * occupied count) free voxels next to
+    the occupied set (26-neighbourhood), a seeded pick among them (all of them when there are fewer)."""
+    import torch
+    import torch.nn.functional as F
+
+    ring = (F.max_pool3d(occupied[:, None].float(), 3, 1, 1)[:, 0] > 0) & ~occupied
+    out = torch.zeros_like(occupied)
+    n = min(int(round(ratio * int(occupied.sum()))), int(ring.sum()))
+    if n > 0:
+        idx = ring.flatten().nonzero()[:, 0]
+        pick = idx[torch.randperm(idx.numel(), generator=torch.Generator().manual_seed(seed))[:n]]
+        out.view(-1)[pick] = True
+    return out
+
+
+def gt_head(level_module, occupied, uncertain=None):
+    """Wrap a TransformerLevel so its empty logit follows ``occupied`` (1, X, Y, Z) bool, with occupancy
+    :data:`UNCERTAIN_OCCUPANCY` at ``uncertain`` (1, X, Y, Z) bool or None (module docstring)."""
     import torch
 
     orig = level_module.forward
+    unc_logit = math.log((1.0 - UNCERTAIN_OCCUPANCY) / UNCERTAIN_OCCUPANCY)
 
     def forward(feats, qs, views, prev=None):
         feat, logits = orig(feats, qs, views, prev)
         if logits is None or qs.size == 0:
             return feat, logits
-        occ = qs.gather_dense(occupied.to(logits.device).expand(qs.batch_size, *occupied.shape[1:]))  # (M,)
+
+        def at_queries(mask):  # (1, X, Y, Z) -> (M,)
+            return qs.gather_dense(mask.to(logits.device).expand(qs.batch_size, *mask.shape[1:]))
+
+        occ = at_queries(occupied)
         offset = torch.where(occ, -HEAD_OFFSET, HEAD_OFFSET).to(logits.dtype)
-        return feat, torch.cat([logits[:, :1] + offset[:, None], logits[:, 1:]], dim=1)
+        empty = logits[:, :1] + offset[:, None]
+        if uncertain is not None:
+            # p_empty = e / (e + sum others) = 1 - UNCERTAIN_OCCUPANCY
+            band = (torch.logsumexp(logits[:, 1:].float(), dim=1, keepdim=True) + unc_logit).to(logits.dtype)
+            empty = torch.where(at_queries(uncertain)[:, None], band, empty)
+        return feat, torch.cat([empty, logits[:, 1:]], dim=1)
 
     level_module.forward = forward
 
@@ -272,6 +313,28 @@ def _wrap_timers(model, timings: dict[str, float]) -> None:
         wrap(model.volume, lambda *a: "surroundocc_volume")
 
 
+def _count_field_points(branch, counts: dict[str, int]) -> None:
+    """Count the field evaluations (points x cameras) that ``branch.propose`` makes per level into
+    ``counts`` ("V2": n, ...; the training rays are not counted): the machine-independent proposal cost."""
+    propose, evaluate = branch.propose, branch._evaluate
+    level: list[int | None] = [None]
+
+    def counted_propose(level_idx, *a, **k):
+        level[0] = int(branch.level_ids[level_idx])
+        try:
+            return propose(level_idx, *a, **k)
+        finally:
+            level[0] = None
+
+    def counted_evaluate(fld, sphere, camera, points):
+        if level[0] is not None:
+            key = f"V{level[0] + 1}"
+            counts[key] = counts.get(key, 0) + int(points.reshape(-1, 3).shape[0])
+        return evaluate(fld, sphere, camera, points)
+
+    branch.propose, branch._evaluate = counted_propose, counted_evaluate
+
+
 def _proposals(out) -> dict:
     """Proposal counts per level V1..V4 (0 where a level has none) and the selected query counts."""
     ex = [0 if lv.stats is None else lv.stats.explicit for lv in out.levels]
@@ -299,16 +362,22 @@ def child(name: str, precision: str, quick: bool, repeats: int, threads: int, ex
     pyramid = occupancy_pyramid(OCC3D_LABELS, tuple(grids[-1].shape), len(grids))
     calib: dict = {"mode": calibrate}
     field_cal = None
-    if calibrate == "gt" and getattr(model, "transformer", None) is not None:
+    if calibrate in ("gt", "gt-binary") and getattr(model, "transformer", None) is not None:
+        bands = [uncertain_band(p, UNCERTAIN_RATIO[l] if calibrate == "gt" else 0.0, seed=l)
+                 for l, p in enumerate(pyramid)]
         for l, lv in enumerate(model.transformer):
-            gt_head(lv, pyramid[l])
+            gt_head(lv, pyramid[l], bands[l] if bands[l].any() else None)
         calib["explicit_target"] = explicit_targets(pyramid)
+        calib["uncertain"] = [int(b.sum()) for b in bands]
         if getattr(model, "branch", None) is not None:
             targets = {l: int(pyramid[l].sum()) for l in model.branch.level_ids}
             field_cal = FieldCalibration(model.branch, grids, _THRESHOLD[0], targets)
             calib["implicit_target"] = [targets.get(l, 0) for l in range(len(grids))]
     timings: dict[str, float] = {}
     _wrap_timers(model, timings)
+    points: dict[str, int] = {}
+    if getattr(model, "branch", None) is not None:
+        _count_field_points(model.branch, points)
     autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
 
     # warm-up (and field calibration) in eval mode, without gradients
@@ -329,6 +398,7 @@ def child(name: str, precision: str, quick: bool, repeats: int, threads: int, ex
         opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-5)
         for i in range(warmup_steps + repeats):  # the first warmup_steps are not timed
             timings.clear()
+            points.clear()
             opt.zero_grad(set_to_none=True)
             _reset_peak()
             ticks = cpu_ticks()
@@ -348,6 +418,7 @@ def child(name: str, precision: str, quick: bool, repeats: int, threads: int, ex
     else:
         for _ in range(repeats):
             timings.clear()
+            points.clear()
             _reset_peak()
             ticks = cpu_ticks()
             t0 = time.perf_counter()
@@ -370,7 +441,7 @@ def child(name: str, precision: str, quick: bool, repeats: int, threads: int, ex
         "params": int(params),
         "queries": runs[-1]["out"]["selected"],
         "components": comps,
-        "proposals": runs[-1]["out"],
+        "proposals": dict(runs[-1]["out"], field_points=[points.get(f"V{l + 1}", 0) for l in range(len(grids))]),
         "calibration": calib,
         "repeats": len(runs),
         "cpu_steal": med([r["steal"] for r in runs]),
@@ -520,8 +591,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--warmup-steps", type=int, default=1,
                     help="--train: untimed training steps before the timed ones (default 1; the calibration "
                          "forward always runs first)")
-    ap.add_argument("--calibrate", choices=("gt", "none"), default="gt",
-                    help="gt: query counts of a trained model on the Occ3D frame (default); none: random weights")
+    ap.add_argument("--calibrate", choices=CALIBRATIONS, default="gt",
+                    help="gt: query counts of a trained model on the Occ3D frame, with its uncertain band "
+                         "(default); gt-binary: without the band (the JSONs up to docs/bench_model_2026-12-20c_*); none: random weights")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="extra config override for every config (e.g. model.backbone.checkpoint=true)")
     ap.add_argument("--child", choices=list(CONFIGS), help=argparse.SUPPRESS)

@@ -70,6 +70,10 @@ def test_quick_bench_writes_the_json_with_calibrated_queries(fixtures_dir, tmp_p
     for got, want in zip(r["proposals"]["explicit"][1:], targets):
         assert abs(got - want) <= 0.02 * want, (r["proposals"], targets)
     assert r["queries"][1:] == r["proposals"]["explicit"][1:]  # no implicit branch: queries = explicit
+    # the uncertain band: free voxels at occupancy 0.3, never explicit; none at V4 (it guides nothing)
+    band = r["calibration"]["uncertain"]
+    assert len(band) == 4 and band[3] == 0 and all(n > 0 for n in band[:3]), band
+    assert r["proposals"]["field_points"] == [0, 0, 0, 0]  # no NeRF branch: no field evaluations
     assert "no-nerf" in proc.stdout
 
 
@@ -101,6 +105,47 @@ def test_field_calibration_gives_the_target_count_per_level():
     assert after == targets, (before, after)
     assert all("forward" not in vars(f) for f in fields)  # the recording forward is gone
     assert branch.skip_explicit is True  # and the config's switch is back
+
+
+def test_uncertain_band_is_free_voxels_next_to_the_occupied_ones():
+    bench = _bench()
+    occ = torch.zeros(1, 12, 12, 4, dtype=torch.bool)
+    occ[0, 3:6, 3:6, 1:3] = True
+    occ[0, 9, 9, 0] = True
+    n_occ = int(occ.sum())  # 19
+    band = bench.uncertain_band(occ, 0.5, seed=0)
+    assert int(band.sum()) == round(0.5 * n_occ)
+    assert not (band & occ).any()
+    # each band voxel has an occupied voxel in its 26-neighbourhood (checked by shifting, not by pooling)
+    idx = band[0].nonzero()
+    for x, y, z in idx.tolist():
+        nb = occ[0, max(x - 1, 0):x + 2, max(y - 1, 0):y + 2, max(z - 1, 0):z + 2]
+        assert nb.any(), (x, y, z)
+    assert torch.equal(band, bench.uncertain_band(occ, 0.5, seed=0))  # seeded
+    assert not bench.uncertain_band(occ, 0.0).any()
+    ring = int((torch.nn.functional.max_pool3d(occ[:, None].float(), 3, 1, 1)[:, 0] > 0).sum()) - n_occ
+    assert int(bench.uncertain_band(occ, 100.0).sum()) == ring  # capped by the ring
+
+
+def test_gt_head_sets_occupied_free_and_uncertain_occupancy():
+    bench = _bench()
+    torch.manual_seed(0)
+    shape = (1, 4, 4, 2)
+    occ = torch.zeros(shape, dtype=torch.bool)
+    occ[0, 0, 0, 0] = occ[0, 1, 1, 1] = True
+    unc = torch.zeros(shape, dtype=torch.bool)
+    unc[0, 2, 2, 0] = unc[0, 0, 1, 1] = True
+    m = 32
+    logits = torch.randn(m, 5) * 3
+    level = SimpleNamespace(forward=lambda feats, qs, views, prev=None: ("feat", logits))
+    qs = SimpleNamespace(size=m, batch_size=1, gather_dense=lambda dense: dense.reshape(-1))
+    bench.gt_head(level, occ, unc)
+    feat, out = level.forward(None, qs, None)
+    occupancy = 1.0 - out.softmax(dim=1)[:, 0]
+    o, u = occ.reshape(-1), unc.reshape(-1)
+    assert torch.all(occupancy[o] > 1 - 1e-6) and torch.all(occupancy[~o & ~u] < 1e-6)
+    assert torch.allclose(occupancy[u], torch.full((2,), bench.UNCERTAIN_OCCUPANCY), atol=1e-5)
+    assert torch.equal(out[:, 1:], logits[:, 1:])  # class logits untouched
 
 
 def test_ratios_compare_every_config_with_surroundocc():

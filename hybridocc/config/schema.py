@@ -237,9 +237,13 @@ class NerfConfig:
     candidate_threshold: float = F(0.1, ge=0.0, le=1.0)
     """θ_cand of candidates=coarse: coarse occupancy from which a voxel's children are evaluated (well below
     the proposal θ, so the uncertain coarse voxels are searched too); 0 = every voxel."""
-    candidate_dilation: int = F(1, ge=0)
+    candidate_dilation: int = F(0, ge=0)
     """candidates=coarse: the candidate mask grows by this many fine voxels (a (2k+1)^3 max-pool), so that
-    surfaces just outside the coarse support are evaluated as well."""
+    surfaces just outside the coarse support are evaluated as well. Default 0 by measurement (issue 13,
+    benchmarks/bench_candidates.py, the 3 demo seeds, 40 val scenes, with skip_explicit): SC IoU / mIoU
+    within 3e-4 / 1e-4 of 1 at 0.41-0.46x the field evaluations; at nuScenes scale (bench_model.py, the
+    Occ3D frame with a trained head's uncertain band) the V4 field evaluations 170k -> 30k. 1 was the
+    default until 2026-12-20 (stored configs carry their value)."""
     skip_explicit: bool = True
     """Never evaluate the field at the explicit proposals O_exp (the children of the coarse voxels >= θ):
     they are queries whatever the field says, so Q_l,s = O_exp ∪ O_imp is the same, and the field is

@@ -311,7 +311,7 @@ class NerfBranch(nn.Module):
         sphere_unet: bool = False,
         candidates: str = "all",
         candidate_threshold: float = 0.1,
-        candidate_dilation: int = 1,
+        candidate_dilation: int = 0,
         skip_explicit: bool = False,
         sphere_unet_width: int | None = None,
         proposal_views: str = "all",
