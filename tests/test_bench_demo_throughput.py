@@ -1,0 +1,47 @@
+"""benchmarks/bench_demo_throughput.py: the samples/s it reads from a run's log and the dataset it refuses."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from tests.bench_scripts import load_benchmark
+
+
+def _log(path, rows):
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    return path
+
+
+def test_samples_per_second_counts_from_the_given_step_to_the_last(tmp_path):
+    mod = load_benchmark("bench_demo_throughput")
+    rows = [{"kind": "train", "step": s, "time": 100.0 + 2.0 * s} for s in (1, 5, 10, 15, 20)]
+    rows.insert(3, {"kind": "val", "step": 10, "time": 999.0})  # not a train record: ignored
+    log = _log(tmp_path / "log.jsonl", rows)
+    # steps 10 -> 20 in 20 s, 2 samples per step
+    assert mod.samples_per_second(log, 10) == pytest.approx(1.0)
+    assert mod.samples_per_second(log, 10, global_batch=4) == pytest.approx(2.0)
+    with pytest.raises(ValueError, match="step 12"):
+        mod.samples_per_second(log, 12)  # no record at that step
+    (tmp_path / "bad.jsonl").write_text('{"kind": "train", "step": 1, "time": 1}\nnot json\n')
+    with pytest.raises(ValueError, match="bad.jsonl:2"):
+        mod.samples_per_second(tmp_path / "bad.jsonl", 1)
+
+
+def test_check_dataset_refuses_anything_but_the_demos_dataset(tmp_path):
+    from hybridocc.demo import DEFAULTS
+    from hybridocc.synth import SYNTH_VERSION
+
+    mod = load_benchmark("bench_demo_throughput")
+    with pytest.raises(SystemExit, match="no meta.json"):
+        mod.check_dataset(tmp_path)
+    meta = {"num_train": DEFAULTS["num_train"], "num_val": DEFAULTS["num_val"], "seed": DEFAULTS["seed"],
+            "version": SYNTH_VERSION}
+    (tmp_path / "meta.json").write_text(json.dumps(meta))
+    assert mod.check_dataset(tmp_path)["num_train"] == DEFAULTS["num_train"]
+    (tmp_path / "meta.json").write_text(json.dumps(dict(meta, num_train=4)))
+    with pytest.raises(SystemExit, match="meta.json: expected the demo's dataset"):
+        mod.check_dataset(tmp_path)
+    with pytest.raises(SystemExit, match="--steps > --from-step"):
+        mod.main(["--data", str(tmp_path), "--steps", "5", "--from-step", "10"])
