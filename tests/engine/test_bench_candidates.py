@@ -58,7 +58,7 @@ def test_bench_candidates_names_the_proposal_views(engine_data, tmp_path, capsys
     modes = json.loads(out.read_text())["checkpoints"][0]["modes"]
     assert [m["proposal_views"] for m in modes] == ["all", "all"]
     printed = capsys.readouterr().out
-    assert "coarse θ=0.1 d=1 " in printed and "image_first" not in printed
+    assert "coarse θ=0.1 d=0 " in printed and "image_first" not in printed  # the config default dilation
 
 
 def test_bench_candidates_refuses_bad_arguments(tmp_path):
