@@ -24,8 +24,9 @@ model on a nuScenes frame:
   V3 / V4), 73-100 % of them next to an occupied one: :data:`UNCERTAIN_RATIO`. So at level l that many
   times the occupied count of free voxels next to the occupied set (26-neighbourhood, a seeded pick)
   get occupancy 0.3 (the empty logit set to log(7/3) above the log-sum-exp of the class logits). The
-  explicit proposals stay those of the frame; ``gt-binary`` (the calibration of the JSONs up to 2026-12-20c) leaves the
-  band out, so that a coarse-candidate proposal searches only the ring its dilation adds.
+  explicit proposals stay those of the frame. ``gt-binary`` (the calibration of the JSONs up to
+  docs/bench_model_2026-12-20c_*) leaves the band out: a coarse-candidate proposal then searches only the
+  ring its dilation adds.
 - Implicit proposals: the density shift of each level's NeRF field (sigma = softplus(raw - shift)) is
   set from the warm-up forward so that as many voxels as the frame has occupied at that level (2,970 /
   11,098 / 39,092 at V2 / V3 / V4) reach occupancy >= θ: a field trained by the voxel BCE proposes about
@@ -593,7 +594,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "forward always runs first)")
     ap.add_argument("--calibrate", choices=CALIBRATIONS, default="gt",
                     help="gt: query counts of a trained model on the Occ3D frame, with its uncertain band "
-                         "(default); gt-binary: without the band (the JSONs up to docs/bench_model_2026-12-20c_*); none: random weights")
+                         "(default); gt-binary: without the band (the JSONs up to docs/bench_model_2026-12-20c_*); "
+                         "none: random weights")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="extra config override for every config (e.g. model.backbone.checkpoint=true)")
     ap.add_argument("--child", choices=list(CONFIGS), help=argparse.SUPPRESS)
