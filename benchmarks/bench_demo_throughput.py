@@ -63,17 +63,17 @@ def samples_per_second(log_jsonl: Path, from_step: int, global_batch: int = 2) -
 
 def check_dataset(data: Path) -> dict:
     """The demo reuses DATA only when its meta.json matches the demo's defaults; anything else is refused."""
-    from hybridocc.demo import DEFAULTS
+    from hybridocc.demo import DEFAULTS, dataset_matches
     from hybridocc.synth import SYNTH_VERSION
 
     meta_path = data / "meta.json"
     if not meta_path.is_file():
         raise SystemExit(f"--data {data}: no meta.json (expected a synthetic dataset written by hybridocc synth)")
     meta = json.loads(meta_path.read_text())
-    want = {"num_train": DEFAULTS["num_train"], "num_val": DEFAULTS["num_val"], "seed": DEFAULTS["seed"],
-            "version": SYNTH_VERSION}
-    got = {k: (str(meta.get(k)) if k == "version" else meta.get(k)) for k in want}
-    if got != want:
+    if not dataset_matches(meta, DEFAULTS["num_train"], DEFAULTS["num_val"], DEFAULTS["seed"]):
+        want = {"num_train": DEFAULTS["num_train"], "num_val": DEFAULTS["num_val"], "seed": DEFAULTS["seed"],
+                "version": SYNTH_VERSION}
+        got = {k: meta.get(k) for k in want}
         raise SystemExit(f"--data {data}/meta.json: expected the demo's dataset {want}, got {got} (the demo "
                          "would generate into the linked folder)")
     return meta

@@ -314,26 +314,30 @@ def _wrap_timers(model, timings: dict[str, float]) -> None:
         wrap(model.volume, lambda *a: "surroundocc_volume")
 
 
-def _count_field_points(branch, counts: dict[str, int]) -> None:
-    """Count the field evaluations (points x cameras) that ``branch.propose`` makes per level into
-    ``counts`` ("V2": n, ...; the training rays are not counted): the machine-independent proposal cost."""
-    propose, evaluate = branch.propose, branch._evaluate
-    level: list[int | None] = [None]
+def _propose_probe(model):
+    """bench_candidates.ProposeProbe on ``model`` (field evaluations of ``propose`` per level and forward),
+    None without a NeRF branch. bench_candidates is loaded from its file: benchmarks/ is not a package."""
+    if getattr(model, "branch", None) is None:
+        return None
+    import importlib.util
 
-    def counted_propose(level_idx, *a, **k):
-        level[0] = int(branch.level_ids[level_idx])
-        try:
-            return propose(level_idx, *a, **k)
-        finally:
-            level[0] = None
+    name = "bench_candidates"
+    mod = sys.modules.get(name)
+    if mod is None:
+        spec = importlib.util.spec_from_file_location(name, Path(__file__).with_name(f"{name}.py"))
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[name] = mod  # its dataclass resolves its annotations through it
+        spec.loader.exec_module(mod)
+    return mod.ProposeProbe(model)
 
-    def counted_evaluate(fld, sphere, camera, points):
-        if level[0] is not None:
-            key = f"V{level[0] + 1}"
-            counts[key] = counts.get(key, 0) + int(points.reshape(-1, 3).shape[0])
-        return evaluate(fld, sphere, camera, points)
 
-    branch.propose, branch._evaluate = counted_propose, counted_evaluate
+def _field_points(probe, model, num_levels: int) -> list[int]:
+    """The last forward's field evaluations (points x cameras, per sample) per level V1..V4, 0 where none."""
+    out = [0] * num_levels
+    if probe is not None and probe.level_points:
+        for i, level in enumerate(model.branch.level_ids):
+            out[level] = int(probe.level_points[-1][i])
+    return out
 
 
 def _proposals(out) -> dict:
@@ -376,9 +380,7 @@ def child(name: str, precision: str, quick: bool, repeats: int, threads: int, ex
             calib["implicit_target"] = [targets.get(l, 0) for l in range(len(grids))]
     timings: dict[str, float] = {}
     _wrap_timers(model, timings)
-    points: dict[str, int] = {}
-    if getattr(model, "branch", None) is not None:
-        _count_field_points(model.branch, points)
+    probe = _propose_probe(model)
     autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
 
     # warm-up (and field calibration) in eval mode, without gradients
@@ -399,7 +401,6 @@ def child(name: str, precision: str, quick: bool, repeats: int, threads: int, ex
         opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-5)
         for i in range(warmup_steps + repeats):  # the first warmup_steps are not timed
             timings.clear()
-            points.clear()
             opt.zero_grad(set_to_none=True)
             _reset_peak()
             ticks = cpu_ticks()
@@ -419,7 +420,6 @@ def child(name: str, precision: str, quick: bool, repeats: int, threads: int, ex
     else:
         for _ in range(repeats):
             timings.clear()
-            points.clear()
             _reset_peak()
             ticks = cpu_ticks()
             t0 = time.perf_counter()
@@ -442,7 +442,7 @@ def child(name: str, precision: str, quick: bool, repeats: int, threads: int, ex
         "params": int(params),
         "queries": runs[-1]["out"]["selected"],
         "components": comps,
-        "proposals": dict(runs[-1]["out"], field_points=[points.get(f"V{l + 1}", 0) for l in range(len(grids))]),
+        "proposals": dict(runs[-1]["out"], field_points=_field_points(probe, model, len(grids))),
         "calibration": calib,
         "repeats": len(runs),
         "cpu_steal": med([r["steal"] for r in runs]),

@@ -29,6 +29,15 @@ def _stage(msg: str) -> None:
 
 
 # --------------------------------------------------------------------------------------- stages
+def dataset_matches(meta: dict, num_train: int, num_val: int, seed: int) -> bool:
+    """Whether a synthetic dataset's meta.json is the one the demo would generate (scenes, seed and this
+    code's generator version): the demo reuses such a dataset instead of generating it again."""
+    from hybridocc.synth import SYNTH_VERSION
+
+    same = (meta.get("num_train"), meta.get("num_val"), meta.get("seed"), str(meta.get("version")))
+    return same == (num_train, num_val, seed, SYNTH_VERSION)
+
+
 def ensure_dataset(data_dir: Path, num_train: int, num_val: int, seed: int) -> dict:
     from hybridocc.geometry import grid_by_name
     from hybridocc.synth import SYNTH_VERSION, generate_dataset
@@ -36,8 +45,7 @@ def ensure_dataset(data_dir: Path, num_train: int, num_val: int, seed: int) -> d
     meta_path = data_dir / "meta.json"
     if meta_path.is_file():
         meta = json.loads(meta_path.read_text())
-        same = (meta.get("num_train"), meta.get("num_val"), meta.get("seed"), str(meta.get("version")))
-        if same == (num_train, num_val, seed, SYNTH_VERSION):
+        if dataset_matches(meta, num_train, num_val, seed):
             print(f"dataset {data_dir} already generated ({num_train}+{num_val} scenes, seed {seed}, "
                   f"v{SYNTH_VERSION}); reusing it")
             return meta

@@ -241,7 +241,7 @@ class NerfConfig:
     """candidates=coarse: the candidate mask grows by this many fine voxels (a (2k+1)^3 max-pool), so that
     surfaces just outside the coarse support are evaluated as well. Default 0 by measurement (issue 13,
     benchmarks/bench_candidates.py, the 3 demo seeds, 40 val scenes, with skip_explicit): SC IoU / mIoU
-    within 3e-4 / 1e-4 of 1 at 0.41-0.46x the field evaluations; at nuScenes scale (bench_model.py, the
+    within 3e-4 / 1e-4 of 1 at 0.41-0.45x the field evaluations; at nuScenes scale (bench_model.py, the
     Occ3D frame with a trained head's uncertain band) the V4 field evaluations 170k -> 30k. 1 was the
     default until 2026-12-20 (stored configs carry their value)."""
     skip_explicit: bool = True
