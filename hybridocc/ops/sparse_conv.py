@@ -27,14 +27,16 @@ Backends:
   * ``"gather_gemm"`` (implicit im2col): a neighbour table (M, K) int32 (the input row at each offset, or
     the sentinel M for an appended zero row), derived once from the rulebook and kept on it; forward is
     ``features_padded[nbr] (rows, K*Cin) @ W (K*Cin, Cout)`` per row chunk of at most
-    :data:`GATHER_CHUNK_BYTES` (2 MiB on CPU: cache-sized blocks were fastest; 64 MiB elsewhere);
+    :data:`GATHER_CHUNK_BYTES` (2 MiB on CPU: cache-sized blocks were fastest at 1 thread; at least 1,024
+    rows with more threads; 64 MiB elsewhere);
     backward has no scatter: grad_W sums ``im2col^T @ grad_out`` over chunks (the gather recomputed) and
     grad_in is ``gather(grad_out_padded, nbr) @ W_flipped`` by submanifold symmetry (derivation at
     :class:`_SubMGatherGemmFunction`). It multiplies the inactive taps by zero rows, so it wins where the
     rulebook's per-pair index traffic costs more than those wasted multiply-adds: many sites, small
     channel counts, dense neighbourhoods.
   * ``"auto"`` (:func:`choose_torch_algorithm`): gather_gemm iff M >= :data:`GATHER_GEMM_MIN_SITES` and
-    ``fill * (1 + 24 (Cin + Cout) / (Cin * Cout)) >= 1`` (fill = active taps / (M * K)); else rulebook.
+    ``fill * (1 + c (Cin + Cout) / (Cin * Cout)) >= 1`` (fill = active taps / (M * K); c = 24 at 1 CPU
+    thread and on accelerators, 64 with more CPU threads); else rulebook.
 
   Measured (``OMP_NUM_THREADS=1 nice -n 10 python benchmarks/bench_ops.py --only subm_paths``, CPU AVX2,
   1 thread, with another job loading the 2-core machine, which moves the memory-bound rulebook path
@@ -115,6 +117,18 @@ GATHER_GEMM_INDEX_COST = 24.0
 # still far below the activations.
 GATHER_CHUNK_BYTES = 2 * 1024 * 1024
 GATHER_CHUNK_BYTES_ACCELERATOR = 64 * 1024 * 1024
+# With more than one intra-op thread on CPU the GEMM of a cache-sized block is too short to split: blocks get
+# at least GATHER_CHUNK_MIN_ROWS_THREADED rows (within GATHER_CHUNK_BYTES_THREADED), and the index traffic of
+# the rulebook path, which parallelises worse than a GEMM, counts GATHER_GEMM_INDEX_COST_THREADED
+# multiply-adds per value. Measured on the 2-core AVX-512 VM, 2 threads, at the nuScenes bench's sparse levels
+# (Occ3D frame, fill 0.69; median of 7, configs interleaved): 1,024 rows the fastest or within noise of it of
+# 128 - 2,048 and the 2 MiB budget at V2 / V3 / V4 (C 256 / 128 / 64) in float32 and bf16 (forward, V2 fp32
+# 0.30 -> 0.18 s, V4 bf16 0.13 -> 0.12 s), and gather_gemm faster than the rulebook path at all three (fp32
+# 1.2 - 1.4x, bf16 1.6 - 2.1x), which the 1-thread cost (24) gave to the rulebook at V2 / V3. At 1 thread
+# (the demo's ranks) nothing changes: there the 2 MiB blocks stay the fastest.
+GATHER_CHUNK_MIN_ROWS_THREADED = 1024
+GATHER_CHUNK_BYTES_THREADED = 32 * 1024 * 1024
+GATHER_GEMM_INDEX_COST_THREADED = 64.0
 _SPCONV_CPU_DTYPES = (torch.float32,)
 _SPCONV_CUDA_DTYPES = (torch.float32, torch.float16)
 
@@ -401,11 +415,22 @@ def _gather_rows(rows_padded: Tensor, nbr: Tensor) -> Tensor:
     return rows_padded.index_select(0, nbr.reshape(-1)).view(m, k_total * rows_padded.shape[1])  # (m*K, C) -> (m, K*C)
 
 
+def _cpu_threaded(device: torch.device) -> bool:
+    """CPU with more than one intra-op thread (the thread-aware chunking and cost above apply)."""
+    return device.type == "cpu" and torch.get_num_threads() > 1
+
+
 def _chunk_rows(k_total: int, channels: int, element_size: int, device: torch.device) -> int:
     """Rows per chunk so that one (rows, K * channels) gathered block stays within the byte budget of the
-    device (:data:`GATHER_CHUNK_BYTES` on CPU, :data:`GATHER_CHUNK_BYTES_ACCELERATOR` elsewhere)."""
+    device (:data:`GATHER_CHUNK_BYTES` on CPU, :data:`GATHER_CHUNK_BYTES_ACCELERATOR` elsewhere); on a
+    multi-threaded CPU at least :data:`GATHER_CHUNK_MIN_ROWS_THREADED` rows within
+    :data:`GATHER_CHUNK_BYTES_THREADED`."""
+    row_bytes = max(1, k_total * channels * element_size)
     budget = GATHER_CHUNK_BYTES if device.type == "cpu" else GATHER_CHUNK_BYTES_ACCELERATOR
-    return max(1, budget // max(1, k_total * channels * element_size))
+    rows = max(1, budget // row_bytes)
+    if _cpu_threaded(device):
+        rows = max(rows, min(GATHER_CHUNK_MIN_ROWS_THREADED, max(1, GATHER_CHUNK_BYTES_THREADED // row_bytes)))
+    return rows
 
 
 def _zero_row_appended(rows: Tensor) -> Tensor:
@@ -519,7 +544,8 @@ def choose_torch_algorithm(rulebook: SubMRulebook, in_channels: int, out_channel
     if not m or m < GATHER_GEMM_MIN_SITES or k_total == 1:
         return "rulebook"
     fill = (rulebook.num_pairs + m) / (m * k_total)
-    per_pair = 1.0 + GATHER_GEMM_INDEX_COST * (in_channels + out_channels) / (in_channels * out_channels)
+    cost = GATHER_GEMM_INDEX_COST_THREADED if _cpu_threaded(rulebook.device) else GATHER_GEMM_INDEX_COST
+    per_pair = 1.0 + cost * (in_channels + out_channels) / (in_channels * out_channels)
     return "gather_gemm" if fill * per_pair >= 1.0 else "rulebook"
 
 

@@ -457,13 +457,53 @@ def test_dcn_gradients_and_autocast():
     dcn(x).square().sum().backward()
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in dcn.parameters())
     assert x.grad is not None and x.grad.abs().sum() > 0
-    with torch.autocast("cpu", dtype=torch.bfloat16):
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
         y = dcn(x.bfloat16())
-    assert y.dtype == torch.float32  # the deformable sampling runs in float32, as torchvision's autocast rule
-    torch.testing.assert_close(y, dcn(x).detach(), rtol=0.05, atol=0.05)
+    # inference: the sampling runs in float32 (torchvision's autocast rule), the convolution in bf16 as any conv
+    assert y.dtype == torch.bfloat16
+    torch.testing.assert_close(y.float(), dcn(x).detach(), rtol=0.05, atol=0.05)
+    with torch.autocast("cpu", dtype=torch.bfloat16):  # CPU training: all float32 (bf16 weight grads are slow)
+        y_train = dcn(x.bfloat16())
+    assert y_train.dtype == torch.float32 and y_train.requires_grad
+    torch.testing.assert_close(y_train, dcn(x).detach(), rtol=0.05, atol=0.05)  # its offsets: a bf16 conv
     with pytest.raises(ValueError, match="deform_conv2d"):
         modulated_deform_conv2d(torch.randn(1, 4, 5, 5), torch.zeros(1, 17, 5, 5), torch.zeros(1, 9, 5, 5),
                                 dcn.weight, None, 1, 1, 1)
+
+
+@pytest.mark.parametrize("deform_groups, groups, stride", [(1, 1, 1), (2, 1, 2), (2, 2, 1)])
+def test_dcn_torch_path_gradients_match_finite_differences(deform_groups, groups, stride):
+    """gradcheck (float64) of the pure-PyTorch path w.r.t. the map, the offsets, the mask, the weight and
+    the bias: the gathered bilinear taps and the strided convolution differentiate as the sampling rule."""
+    g = torch.Generator().manual_seed(deform_groups * 10 + groups + stride)
+    c, o, k = 4, 6, 9
+    x = torch.randn(1, c, 5, 6, generator=g, dtype=torch.float64, requires_grad=True)
+    ho, wo = (5 - 1) // stride + 1, (6 - 1) // stride + 1
+    # offsets well off the integer grid (the bilinear weights are not differentiable at whole pixels)
+    off = (torch.randn(1, 2 * deform_groups * k, ho, wo, generator=g, dtype=torch.float64) * 1.5 + 0.37)
+    off.requires_grad_()
+    m = torch.rand(1, deform_groups * k, ho, wo, generator=g, dtype=torch.float64, requires_grad=True)
+    w = torch.randn(o, c // groups, 3, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(o, generator=g, dtype=torch.float64, requires_grad=True)
+    fn = lambda x_, off_, m_, w_, b_: deform_conv2d_torch(x_, off_, w_, b_, stride, 1, 1, m_)  # noqa: E731
+    assert torch.autograd.gradcheck(fn, (x, off, m, w, b), eps=1e-6, atol=1e-5)
+
+
+def test_dcn_torch_path_channels_last_and_groups_match_reference():
+    """channels_last in -> channels_last out, same values; grouped conv + 2 deform groups equal a per-group
+    loop of the single-group op (each deform group samples its own channels at its own offsets)."""
+    g = torch.Generator().manual_seed(5)
+    x = torch.randn(2, 4, 7, 8, generator=g, dtype=torch.float64)
+    off = torch.randn(2, 36, 7, 8, generator=g, dtype=torch.float64) * 2
+    m = torch.rand(2, 18, 7, 8, generator=g, dtype=torch.float64)
+    w = torch.randn(6, 2, 3, 3, generator=g, dtype=torch.float64)
+    y = deform_conv2d_torch(x, off, w, None, 1, 1, 1, m)
+    y_cl = deform_conv2d_torch(x.to(memory_format=torch.channels_last), off, w, None, 1, 1, 1, m)
+    assert y.is_contiguous() and y_cl.is_contiguous(memory_format=torch.channels_last)
+    torch.testing.assert_close(y_cl, y)
+    parts = [deform_conv2d_torch(x[:, 2 * i:2 * i + 2], off[:, 18 * i:18 * i + 18], w[3 * i:3 * i + 3], None,
+                                 1, 1, 1, m[:, 9 * i:9 * i + 9]) for i in range(2)]
+    torch.testing.assert_close(y, torch.cat(parts, dim=1))
 
 
 def test_dcn_stages_replace_conv2_and_errors():

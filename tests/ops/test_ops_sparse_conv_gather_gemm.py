@@ -129,6 +129,7 @@ def test_matches_autograd_of_the_dense_reference(ks, batch):
 def test_equals_the_rulebook_path_at_any_chunking(budget, channels, monkeypatch):
     """1 byte: one row per chunk; 700 bytes: a few rows and a ragged last chunk; 16 MiB: one chunk."""
     monkeypatch.setattr(sc, "GATHER_CHUNK_BYTES", budget)
+    monkeypatch.setattr(sc, "_cpu_threaded", lambda device: False)  # the 1-thread budget (threaded: below)
     c_in, c_out = channels
     voxels, _, _ = _voxels(batch=2, shape=(6, 5, 7), channels=c_in, density=0.55, seed=9)
     weight = _weight(c_out, (3, 3, 3), c_in)
@@ -235,6 +236,7 @@ def test_bf16_sums_the_taps_in_float32(native_bf16_gemm, monkeypatch):
 # ----------------------------------------------------------------------------- choice and switch
 def test_auto_follows_the_cost_model(monkeypatch):
     """gather_gemm iff M >= GATHER_GEMM_MIN_SITES and fill * (1 + cost * (Cin + Cout) / (Cin * Cout)) >= 1."""
+    monkeypatch.setattr(sc, "_cpu_threaded", lambda device: False)  # 1 thread: cost 24 (threaded: below)
     full = torch.ones(1, 6, 6, 6, dtype=torch.bool)
     dense_set = SparseVoxels.from_dense(torch.randn(1, 2, 6, 6, 6), full)   # fill 0.70 (216 sites)
     sparse_set = _voxels(batch=1, shape=(8, 8, 8), channels=2, density=0.1, seed=12)[0]
@@ -292,3 +294,29 @@ def test_gather_gemm_adds_no_host_sync(monkeypatch):
     weight = _weight(4, (3, 3, 3), 3).requires_grad_(True)
     subm_conv3d_torch(voxels.replace_features(feats), weight, algorithm="gather_gemm").sum().backward()
     assert reads == [] and feats.grad is not None and weight.grad is not None
+
+
+def test_threaded_cpu_chunks_and_cost(monkeypatch):
+    """More than one CPU thread: blocks of at least GATHER_CHUNK_MIN_ROWS_THREADED rows within
+    GATHER_CHUNK_BYTES_THREADED, the index cost GATHER_GEMM_INDEX_COST_THREADED (the nuScenes V2 shape,
+    C 256 at fill 0.70, then takes gather_gemm); results equal the rulebook path at that chunking."""
+    cpu = torch.device("cpu")
+    monkeypatch.setattr(torch, "get_num_threads", lambda: 2)
+    assert sc._cpu_threaded(cpu) and not sc._cpu_threaded(torch.device("meta"))
+    assert sc._chunk_rows(27, 64, 4, cpu) == 1024                      # 2 MiB would give 303
+    assert sc._chunk_rows(27, 1024, 4, cpu) == (32 * 1024 * 1024) // (27 * 1024 * 4)  # byte cap: 303 rows
+    assert sc._chunk_rows(27, 4, 4, cpu) == (2 * 1024 * 1024) // (27 * 4 * 4)        # budget already larger
+    full = torch.ones(1, 6, 6, 6, dtype=torch.bool)
+    dense_book = build_subm_rulebook(SparseVoxels.from_dense(torch.randn(1, 2, 6, 6, 6), full), 3)
+    monkeypatch.setattr(sc, "GATHER_GEMM_MIN_SITES", 0)
+    assert choose_torch_algorithm(dense_book, 256, 256) == "gather_gemm"  # 0.70 * (1 + 64 * 512 / 65536) = 1.05
+    monkeypatch.setattr(torch, "get_num_threads", lambda: 1)
+    assert choose_torch_algorithm(dense_book, 256, 256) == "rulebook"     # 0.70 * (1 + 24 * 512 / 65536) = 0.83
+    monkeypatch.setattr(torch, "get_num_threads", lambda: 2)
+    monkeypatch.setattr(sc, "GATHER_CHUNK_BYTES", 1)                    # several ragged chunks of 5 rows
+    monkeypatch.setattr(sc, "GATHER_CHUNK_MIN_ROWS_THREADED", 5)
+    assert sc._chunk_rows(27, 8, 4, cpu) == 5
+    voxels, _, _ = _voxels(batch=2, shape=(6, 5, 7), channels=8, density=0.55, seed=4)
+    weight = _weight(8, (3, 3, 3), 8)
+    outs = [subm_conv3d_torch(voxels, weight, algorithm=a) for a in ("gather_gemm", "rulebook")]
+    torch.testing.assert_close(outs[0], outs[1], rtol=1e-5, atol=1e-5)

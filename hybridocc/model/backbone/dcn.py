@@ -13,10 +13,12 @@ offset dy and ``g·2K + 2k + 1`` the column offset dx; mask channel ``g·K + k``
 samples input position (oy·s - p + i·d + dy, ox·s - p + j·d + dx) bilinearly, zero outside the map
 (a corner outside the image contributes 0), times the mask, then the ordinary convolution sum.
 
-The sampling runs in :func:`modulated_deform_conv2d`: ``torchvision.ops.deform_conv2d`` when
-torchvision's compiled ops are loadable, else an equivalent pure-PyTorch path (``F.grid_sample`` with
-``align_corners=False`` + zero padding, which is exactly that bilinear rule, then a matmul). Both are
-checked against a naive per-pixel reference in ``tests/model/test_backbone.py``.
+The sampling runs in :func:`modulated_deform_conv2d`: on CUDA ``torchvision.ops.deform_conv2d`` when
+torchvision's compiled ops are loadable; on the CPU (and without them) a pure-PyTorch path of two library
+ops, ``F.embedding_bag`` gathering the 4 weighted bilinear corners of every sample and ``F.conv2d`` with
+kernel = stride on the gathered image (both multi-threaded; with it the R101-DCN forward at 928x1600 is
+1.6x (fp32) / 1.9x (bf16) faster than with the ``F.grid_sample`` + matmul path it replaced). Both are checked against a
+naive per-pixel reference and by gradcheck in ``tests/model/test_backbone.py``.
 """
 
 from __future__ import annotations
@@ -51,67 +53,107 @@ def _pair(v) -> tuple[int, int]:
     return (int(v), int(v)) if isinstance(v, int) else (int(v[0]), int(v[1]))
 
 
+def _bilinear_taps(offset: Tensor, mask: Tensor, h: int, w: int, kh: int, kw: int, stride, padding, dilation):
+    """The 4 bilinear taps of every deformable sample, as rows of the input map.
+
+    offset (B, 2·G·K, Ho, Wo) as (dy, dx) per kernel location; mask (B, G·K, Ho, Wo); the input map is
+    (B, G, H, W) rows of C/G channels, row index ((b·G + g)·H + y)·W + x. Returns (index, weight), both
+    (B, Ho, kh, Wo, kw, G, 4): the rows of the 4 corners (clamped into the map) and bilinear weight x mask,
+    0 for a corner outside the map (mmcv's rule: each corner contributes only when it lies inside).
+    Ordered so that the sampled rows, read in that order, are the image (B, Ho·kh, Wo·kw, C) whose
+    (kh, kw)-strided convolution is the deformable one.
+    """
+    b, _, ho, wo = offset.shape
+    k = kh * kw
+    dg = offset.shape[1] // (2 * k)
+    sh, sw = _pair(stride)
+    ph, pw = _pair(padding)
+    dh, dw = _pair(dilation)
+    dev, dtype = offset.device, offset.dtype
+    off = offset.reshape(b, dg, kh, kw, 2, ho, wo).permute(0, 5, 2, 6, 3, 1, 4)  # (B, Ho, kh, Wo, kw, G, 2)
+    base_y = (torch.arange(ho, device=dev, dtype=dtype) * sh - ph)[:, None] + \
+        (torch.arange(kh, device=dev, dtype=dtype) * dh)[None, :]  # (Ho, kh)
+    base_x = (torch.arange(wo, device=dev, dtype=dtype) * sw - pw)[:, None] + \
+        (torch.arange(kw, device=dev, dtype=dtype) * dw)[None, :]  # (Wo, kw)
+    py = base_y[None, :, :, None, None, None] + off[..., 0]  # (B, Ho, kh, Wo, kw, G)
+    px = base_x[None, None, None, :, :, None] + off[..., 1]
+    m = mask.reshape(b, dg, kh, kw, ho, wo).permute(0, 4, 2, 5, 3, 1)
+    y0, x0 = torch.floor(py), torch.floor(px)
+    ly, lx = py - y0, px - x0
+    y0, x0 = y0.long(), x0.long()
+    ys = torch.stack((y0, y0, y0 + 1, y0 + 1), dim=-1)
+    xs = torch.stack((x0, x0 + 1, x0, x0 + 1), dim=-1)
+    wy = torch.stack((1 - ly, 1 - ly, ly, ly), dim=-1)
+    wx = torch.stack((1 - lx, lx, 1 - lx, lx), dim=-1)
+    inside = (ys >= 0) & (ys < h) & (xs >= 0) & (xs < w)
+    weight = wy * wx * m[..., None] * inside
+    bg = (torch.arange(b, device=dev)[:, None] * dg + torch.arange(dg, device=dev)[None, :]).reshape(b, 1, 1, 1, 1, dg, 1)
+    index = (bg * h + ys.clamp(0, h - 1)) * w + xs.clamp(0, w - 1)
+    return index, weight
+
+
 def deform_conv2d_torch(
     x: Tensor, offset: Tensor, weight: Tensor, bias: Tensor | None, stride, padding, dilation, mask: Tensor
 ) -> Tensor:
     """Pure-PyTorch modulated deformable conv, same contract as ``torchvision.ops.deform_conv2d``.
 
     x (B, C, H, W); offset (B, 2·G·K, Ho, Wo) as (dy, dx) per kernel location; mask (B, G·K, Ho, Wo);
-    weight (O, C / groups, kh, kw); bias (O,) or None -> (B, O, Ho, Wo). G (deform groups) and groups
-    are read from the shapes as torchvision does.
+    weight (O, C / groups, kh, kw); bias (O,) or None -> (B, O, Ho, Wo) in x's memory format. G (deform
+    groups) and groups are read from the shapes as torchvision does.
+
+    Two library ops: ``F.embedding_bag`` (mode sum, per-sample weights) gathers each sample's 4 bilinear
+    corners (rows of C/G channels of the channels-last map) into the image (B, Ho·kh, Wo·kw, C) of all
+    samples, kernel location (i, j) of output pixel (oy, ox) at (oy·kh + i, ox·kw + j); the convolution
+    is then ``F.conv2d`` with kernel = stride = (kh, kw) on that image (im2col by layout). Both run
+    multi-threaded, both have autograd (gradients reach x, the offsets through the bilinear weights, the
+    mask and the weight). Under autocast the convolution takes the autocast dtype, as any conv; the
+    sampling stays in x's dtype.
     """
     b, c, h, w = x.shape
     o, c_per_group, kh, kw = weight.shape
-    sh, sw = _pair(stride)
-    ph, pw = _pair(padding)
-    dh, dw = _pair(dilation)
     k = kh * kw
     ho, wo = offset.shape[-2:]
     groups = c // c_per_group
     dg = offset.shape[1] // (2 * k)
-    if offset.shape[1] != 2 * dg * k or mask.shape[1] != dg * k or c % dg or c % c_per_group or o % groups:
+    if (offset.shape[1] != 2 * dg * k or mask.shape[1] != dg * k or c % dg or c % c_per_group or o % groups
+            or offset.shape[0] != b or tuple(mask.shape[-2:]) != (ho, wo) or mask.shape[0] != b):
         raise ValueError(
             f"deform_conv2d: inconsistent shapes x {tuple(x.shape)}, offset {tuple(offset.shape)}, "
             f"mask {tuple(mask.shape)}, weight {tuple(weight.shape)}"
         )
-    dtype = x.dtype
-    # base sampling positions (Ho, Wo, K) in input pixels
-    ky, kx = torch.meshgrid(torch.arange(kh, device=x.device), torch.arange(kw, device=x.device), indexing="ij")
-    oy = torch.arange(ho, device=x.device, dtype=dtype) * sh - ph
-    ox = torch.arange(wo, device=x.device, dtype=dtype) * sw - pw
-    base_y = oy[:, None, None] + (ky.reshape(-1) * dh).to(dtype)[None, None, :]  # (Ho, 1, K)
-    base_x = ox[None, :, None] + (kx.reshape(-1) * dw).to(dtype)[None, None, :]  # (1, Wo, K)
-    off = offset.reshape(b, dg, k, 2, ho, wo)
-    py = base_y.permute(2, 0, 1)[None, None] + off[:, :, :, 0]  # (B, G, K, Ho, Wo)
-    px = base_x.permute(2, 0, 1)[None, None] + off[:, :, :, 1]
-    # grid_sample, align_corners=False: pixel centre p -> (2p + 1) / size - 1; zeros outside
-    grid = torch.stack([(2 * px + 1) / w - 1, (2 * py + 1) / h - 1], dim=-1)  # (B, G, K, Ho, Wo, 2)
-    grid = grid.reshape(b * dg, k * ho, wo, 2)
-    sampled = F.grid_sample(
-        x.reshape(b * dg, c // dg, h, w), grid, mode="bilinear", padding_mode="zeros", align_corners=False
-    )  # (B·G, C/G, K·Ho, Wo)
-    sampled = sampled.reshape(b, dg, c // dg, k, ho, wo) * mask.reshape(b, dg, 1, k, ho, wo)
-    cols = sampled.reshape(b, groups, c_per_group * k, ho * wo)  # channel-major, then kernel location
-    wmat = weight.reshape(groups, o // groups, c_per_group * k)
-    out = torch.einsum("gok,bgkp->bgop", wmat, cols).reshape(b, o, ho, wo)
-    if bias is not None:
-        out = out + bias.reshape(1, -1, 1, 1)
-    return out
+    pos = torch.float64 if x.dtype == torch.float64 else torch.float32  # pixel positions: never in 16 bits
+    index, taps = _bilinear_taps(offset.to(pos), mask.to(pos), h, w, kh, kw, stride, padding, dilation)
+    taps = taps.to(x.dtype)
+    table = x.reshape(b, dg, c // dg, h, w).permute(0, 1, 3, 4, 2).reshape(b * dg * h * w, c // dg)
+    rows = F.embedding_bag(index.reshape(-1, 4), table, per_sample_weights=taps.reshape(-1, 4), mode="sum")
+    image = rows.reshape(b, ho * kh, wo * kw, c).permute(0, 3, 1, 2)  # channels-last strides
+    out = F.conv2d(image, weight, bias, stride=(kh, kw), groups=groups)
+    fmt = torch.channels_last if x.is_contiguous(memory_format=torch.channels_last) and c > 1 else \
+        torch.contiguous_format
+    return out.contiguous(memory_format=fmt)
 
 
 def modulated_deform_conv2d(
     x: Tensor, offset: Tensor, mask: Tensor, weight: Tensor, bias: Tensor | None, stride, padding, dilation
 ) -> Tensor:
-    """DCNv2 sampling + convolution (shapes as :func:`deform_conv2d_torch`). torchvision's kernel when
-    available, else the pure-PyTorch path. Under autocast the op runs in float32 (as torchvision's
-    autocast rule does) and returns float32."""
-    if torch.is_autocast_enabled(x.device.type) or x.dtype != weight.dtype:
-        with torch.autocast(x.device.type, enabled=False):
-            return modulated_deform_conv2d(
-                x.float(), offset.float(), mask.float(), weight.float(),
-                None if bias is None else bias.float(), stride, padding, dilation,
-            )
-    fn = _torchvision_deform_conv2d()
+    """DCNv2 sampling + convolution (shapes as :func:`deform_conv2d_torch`). On CUDA torchvision's kernel
+    when it is loadable; otherwise (and always on the CPU, where torchvision's im2col is one serial loop)
+    :func:`deform_conv2d_torch`. Under autocast the sampling runs in float32 (as torchvision's autocast
+    rule has it) and, on the pure-PyTorch path, the convolution in the autocast dtype, except when it
+    trains on the CPU (there a bf16 conv's weight gradient is ~4.5x slower than a float32 one, see
+    ``backbone._ConvFp32WeightGrad``): then all of it runs in float32 and returns float32."""
+    dev = x.device.type
+    fn = _torchvision_deform_conv2d() if dev == "cuda" else None
+    autocast = torch.is_autocast_enabled(dev)
+    if autocast or x.dtype != weight.dtype:
+        cpu_training = dev == "cpu" and torch.is_grad_enabled() and weight.requires_grad
+        if fn is not None or not autocast or cpu_training:
+            with torch.autocast(dev, enabled=False):
+                args = (x.float(), offset.float(), weight.float(), None if bias is None else bias.float())
+                if fn is not None:
+                    return fn(*args, _pair(stride), _pair(padding), _pair(dilation), mask.float())
+                return deform_conv2d_torch(*args, stride, padding, dilation, mask.float())
+        return deform_conv2d_torch(x.float(), offset.float(), weight, bias, stride, padding, dilation, mask.float())
     if fn is not None:
         return fn(x, offset, weight, bias, _pair(stride), _pair(padding), _pair(dilation), mask)
     return deform_conv2d_torch(x, offset, weight, bias, stride, padding, dilation, mask)
