@@ -266,23 +266,28 @@ class SphericalFeatures:
         dtype = torch.float32 if feats.dtype in (torch.float16, torch.bfloat16) else feats.dtype
         grid, valid = geometry.sampling_grid((hs, ws), dtype)  # (B·N, Hs, Ws, 2), (B·N, Hs, Ws)
         flat = feats.reshape(b * n, c, h, w)  # (B, N, C, h, w) -> (B·N, C, h, w)
+        # grid_sample reads a channels-last map ~4x faster on CPU (C 256, 120x200 -> 166x324: 0.31 -> 0.08 s per
+        # camera here) and writes channels-last, which the (Hs, Ws, C) cells below are: a plain copy then
+        cl = torch.channels_last
         validity = valid.to(dtype).unsqueeze(1)  # (BN, 1, Hs, Ws)
         # Channels-last storage (the maps' values are the same in any layout): the sphere U-Net's convolutions
         # run faster on it, and ``table`` is then a view instead of a copy of the maps.
         if torch.is_grad_enabled() and feats.requires_grad:
             # (B·N, C, h, w) sampled at (B·N, Hs, Ws, 2) -> (B·N, C, Hs, Ws); in place: grid_sample's backward
             # does not read its output
-            sampled = F.grid_sample(flat.to(dtype), grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+            sampled = F.grid_sample(flat.to(dtype).contiguous(memory_format=cl), grid, mode="bilinear",
+                                    padding_mode="zeros", align_corners=False)
             sampled = sampled.mul_(validity)
             # (B·N, C, Hs, Ws) + (B·N, 1, Hs, Ws) -> (B·N, Hs, Ws, C+1)
             cells = torch.cat([sampled.permute(0, 2, 3, 1), validity.permute(0, 2, 3, 1)], dim=-1)
         else:
             # without autograd one camera at a time into the (B·N, Hs, Ws, C+1) result: the temporaries (the
-            # float32 copy of the features, the resampled NCHW map) are one camera's, not B·N cameras'
+            # float32 channels-last copy of the features, the resampled map) are one camera's, not B·N cameras'
             cells = torch.empty(b * n, hs, ws, c + 1, dtype=dtype, device=feats.device)
             cells[..., c] = validity[:, 0]
             for i in range(b * n):
-                one = F.grid_sample(flat[i:i + 1].to(dtype), grid[i:i + 1], mode="bilinear", padding_mode="zeros",
+                src = flat[i:i + 1].to(dtype).contiguous(memory_format=cl)
+                one = F.grid_sample(src, grid[i:i + 1], mode="bilinear", padding_mode="zeros",
                                     align_corners=False)  # (1, C, Hs, Ws)
                 cells[i, :, :, :c] = (one[0] * validity[i]).permute(1, 2, 0)  # -> (Hs, Ws, C)
         maps = cells.permute(0, 3, 1, 2).reshape(b, n, c + 1, hs, ws)  # -> (B·N, C+1, Hs, Ws) -> (B, N, C+1, Hs, Ws)
