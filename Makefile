@@ -4,6 +4,8 @@ VENV    := .venv
 BIN     := $(VENV)/bin
 # Passive OpenMP waiting: spin-waiting threads make 2-core CPU runs many times slower under any load.
 export OMP_WAIT_POLICY ?= PASSIVE
+# Huge pages for torch's large CPU tensors (hybridocc/__init__.py: far fewer page faults, same memory).
+export THP_MEM_ALLOC_ENABLE ?= 1
 STAMP   := $(VENV)/.installed
 DEMO    ?= runs/demo
 TABLES  ?= runs/tables

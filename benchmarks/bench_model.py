@@ -447,6 +447,7 @@ def child(name: str, precision: str, quick: bool, repeats: int, threads: int, ex
         "repeats": len(runs),
         "cpu_steal": med([r["steal"] for r in runs]),
         "input": list(batch.images.shape),
+        "thp_mem_alloc": os.environ.get("THP_MEM_ALLOC_ENABLE", ""),
     }
     if train:
         res["step_s"] = med([r["step_s"] for r in runs])
@@ -517,8 +518,9 @@ def _run_round(names, precision, quick, repeats, threads, extra, calibrate, trai
             + (["--train"] if train else [])
         for o in extra:
             cmd += ["--set", o]
-        # passive OpenMP waiting (as the Makefile): spinning threads crawl on a shared machine, bf16 kernels most
-        env = {"OMP_WAIT_POLICY": "PASSIVE", **os.environ, "OMP_NUM_THREADS": str(threads)}
+        # passive OpenMP waiting (as the Makefile): spinning threads crawl on a shared machine, bf16 kernels most;
+        # huge pages for torch's large CPU tensors, as hybridocc/__init__.py sets them (the environment's wins)
+        env = {"OMP_WAIT_POLICY": "PASSIVE", "THP_MEM_ALLOC_ENABLE": "1", **os.environ, "OMP_NUM_THREADS": str(threads)}
         proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
         try:
             results[name] = json.loads(Path(res_path).read_text())
