@@ -87,7 +87,8 @@ def _bilinear_taps(offset: Tensor, mask: Tensor, h: int, w: int, kh: int, kw: in
     wx = torch.stack((1 - lx, lx, 1 - lx, lx), dim=-1)
     inside = (ys >= 0) & (ys < h) & (xs >= 0) & (xs < w)
     weight = wy * wx * m[..., None] * inside
-    bg = (torch.arange(b, device=dev)[:, None] * dg + torch.arange(dg, device=dev)[None, :]).reshape(b, 1, 1, 1, 1, dg, 1)
+    bg = torch.arange(b, device=dev)[:, None] * dg + torch.arange(dg, device=dev)[None, :]  # (B, G): b·G + g
+    bg = bg.reshape(b, 1, 1, 1, 1, dg, 1)
     index = (bg * h + ys.clamp(0, h - 1)) * w + xs.clamp(0, w - 1)
     return index, weight
 
@@ -145,15 +146,13 @@ def modulated_deform_conv2d(
     dev = x.device.type
     fn = _torchvision_deform_conv2d() if dev == "cuda" else None
     autocast = torch.is_autocast_enabled(dev)
-    if autocast or x.dtype != weight.dtype:
-        cpu_training = dev == "cpu" and torch.is_grad_enabled() and weight.requires_grad
-        if fn is not None or not autocast or cpu_training:
-            with torch.autocast(dev, enabled=False):
-                args = (x.float(), offset.float(), weight.float(), None if bias is None else bias.float())
-                if fn is not None:
-                    return fn(*args, _pair(stride), _pair(padding), _pair(dilation), mask.float())
-                return deform_conv2d_torch(*args, stride, padding, dilation, mask.float())
+    cpu_training = dev == "cpu" and torch.is_grad_enabled() and weight.requires_grad
+    if autocast and fn is None and not cpu_training:  # float32 sampling, the conv in the autocast dtype
         return deform_conv2d_torch(x.float(), offset.float(), weight, bias, stride, padding, dilation, mask.float())
+    if autocast or x.dtype != weight.dtype:  # all of it in float32
+        with torch.autocast(dev, enabled=False):
+            return modulated_deform_conv2d(x.float(), offset.float(), mask.float(), weight.float(),
+                                           None if bias is None else bias.float(), stride, padding, dilation)
     if fn is not None:
         return fn(x, offset, weight, bias, _pair(stride), _pair(padding), _pair(dilation), mask)
     return deform_conv2d_torch(x, offset, weight, bias, stride, padding, dilation, mask)
