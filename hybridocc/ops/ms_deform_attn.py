@@ -148,8 +148,12 @@ def _attend_chunk(locations: Tensor, weights: Tensor, *maps: Tensor) -> Tensor:
     maps L x (B*M, D, H_l, W_l) -> (B, q, M*D).
 
     Points go before queries in the sampling grid, so the sampled tensor is (B*M, D, P, q) with q
-    innermost and the weighted sum over P is one fused ``vecdot`` along a middle axis (on CPU
-    ~1.5-2x faster than a product-then-sum over a trailing axis of length P)."""
+    innermost and the weighted sum over P is P - 1 in-place ``addcmul_`` of contiguous (B*M, D, q) slices
+    onto the first product: no (B*M, D, P, q) product is made. On the 2-core AVX-512 VM (2 threads,
+    (48, 8, 4, 24000), the nuScenes V4 shape) 2.2x faster than ``linalg.vecdot`` over the P axis in float32
+    (45 -> 20 ms) and 3.4x in bf16 (60 -> 18 ms); vecdot itself was ~1.5-2x faster than a product-then-sum
+    over a trailing axis of length P. (In-place is autograd-safe: a product's backward reads its factors,
+    not its result.)"""
     b, q, m, n_levels, p, _ = locations.shape
     d = maps[0].shape[1]
     # (B, q, M, L, P, 2) -> (B, M, L, P, q, 2) -> (B*M, L, P, q, 2), grid in [-1, 1]
@@ -161,8 +165,11 @@ def _attend_chunk(locations: Tensor, weights: Tensor, *maps: Tensor) -> Tensor:
     for lvl, fmap in enumerate(maps):
         sampled = F.grid_sample(fmap, grid[:, lvl], mode="bilinear", padding_mode="zeros",
                                 align_corners=False)  # (B*M, D, P, q)
-        term = torch.linalg.vecdot(sampled, w[:, lvl], dim=2)  # (B*M, D, q)
-        out = term if out is None else out + term
+        wl = w[:, lvl]  # (B*M, 1, P, q)
+        term = sampled[:, :, 0] * wl[:, :, 0]  # (B*M, D, q)
+        for k in range(1, p):
+            term.addcmul_(sampled[:, :, k], wl[:, :, k])
+        out = term if out is None else out.add_(term)
     # (B*M, D, q) -> (B, M*D, q) -> (B, q, M*D)
     return out.view(b, m * d, q).transpose(1, 2)
 

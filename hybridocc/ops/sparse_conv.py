@@ -28,7 +28,8 @@ Backends:
     the sentinel M for an appended zero row), derived once from the rulebook and kept on it; forward is
     ``features_padded[nbr] (rows, K*Cin) @ W (K*Cin, Cout)`` per row chunk of at most
     :data:`GATHER_CHUNK_BYTES` (2 MiB on CPU: cache-sized blocks were fastest at 1 thread; at least 1,024
-    rows with more threads; 64 MiB elsewhere);
+    rows with more threads; 64 MiB elsewhere), in float32 on CPU as oneDNN's 1x1 convolution rather than
+    torch.mm's MKL GEMM (:data:`CPU_FP32_GEMM`, :class:`_ChunkGemm`: 1.2-1.5x faster here);
     backward has no scatter: grad_W sums ``im2col^T @ grad_out`` over chunks (the gather recomputed) and
     grad_in is ``gather(grad_out_padded, nbr) @ W_flipped`` by submanifold symmetry (derivation at
     :class:`_SubMGatherGemmFunction`). It multiplies the inactive taps by zero rows, so it wins where the
@@ -90,6 +91,7 @@ import math
 from collections.abc import Sequence
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
 
@@ -129,6 +131,9 @@ GATHER_CHUNK_BYTES_ACCELERATOR = 64 * 1024 * 1024
 GATHER_CHUNK_MIN_ROWS_THREADED = 1024
 GATHER_CHUNK_BYTES_THREADED = 32 * 1024 * 1024
 GATHER_GEMM_INDEX_COST_THREADED = 64.0
+# float32 GEMM of the gather path on CPU: "onednn" (a 1x1 convolution, :class:`_ChunkGemm`) or "mm" (torch.mm,
+# MKL). oneDNN was 1.3-1.5x faster on the 2-core AVX-512 VM (class docstring); "mm" is kept as the reference.
+CPU_FP32_GEMM = "onednn"
 _SPCONV_CPU_DTYPES = (torch.float32,)
 _SPCONV_CUDA_DTYPES = (torch.float32, torch.float16)
 
@@ -468,6 +473,39 @@ def _mm_into(dst: Tensor, a: Tensor, b: Tensor) -> None:
         dst.copy_(a.to(b.dtype) @ b)
 
 
+def _use_onednn_gemm(b: Tensor) -> bool:
+    """float32 GEMMs on CPU go through oneDNN (as a 1x1 convolution) when :data:`CPU_FP32_GEMM` is
+    "onednn" and torch has oneDNN; torch.mm's float32 CPU GEMM is MKL's, bf16 is oneDNN's already."""
+    return (CPU_FP32_GEMM == "onednn" and b.device.type == "cpu" and b.dtype == torch.float32
+            and torch.backends.mkldnn.is_available() and torch.backends.mkldnn.enabled)
+
+
+class _ChunkGemm:
+    """``dst = a @ b`` for the row chunks of one call, b (K, N) in the GEMM dtype, prepared once.
+
+    On CPU in float32 (:func:`_use_onednn_gemm`) the product is oneDNN's 1x1 convolution: a (m, K) is read
+    as the channels-last image (1, K, m, 1) (a view), the weight is b^T (N, K, 1, 1) (one copy per call,
+    not per chunk), and the channels-last (1, N, m, 1) result is copied into dst (m, N). Measured on the
+    2-core AVX-512 VM (2 threads, median of 5, in turn): a whole forward of the nuScenes bench's sparse
+    convs 1.3-1.5x faster than with torch.mm (V4 C 64 534 -> 366 ms, V3 C 128 352 -> 279 ms, V2 C 256
+    278 -> 205 ms); MKL's sgemm reached 50-80 GFLOP/s on these narrow products, oneDNN 80-113."""
+
+    def __init__(self, b: Tensor) -> None:
+        self.b = b
+        self.conv_weight = None
+        if _use_onednn_gemm(b):
+            self.conv_weight = b.t().contiguous().view(b.shape[1], b.shape[0], 1, 1)  # (K, N) -> (N, K, 1, 1)
+
+    def __call__(self, dst: Tensor, a: Tensor) -> None:
+        if self.conv_weight is None:
+            _mm_into(dst, a, self.b)
+            return
+        m, k = a.shape
+        image = a.to(torch.float32).contiguous().view(1, m, 1, k).permute(0, 3, 1, 2)  # (1, K, m, 1) channels-last
+        out = F.conv2d(image, self.conv_weight)  # (1, N, m, 1), channels-last
+        dst.copy_(out.permute(0, 2, 3, 1).reshape(m, -1))  # -> (m, N), a view
+
+
 class _SubMGatherGemmFunction(torch.autograd.Function):
     """features (M, Cin), weight (Cout, K, Cin), neighbour table (M, K) -> (M, Cout), as one GEMM per row
     chunk: ``out[s] = sum_k W[:, k] @ f[nbr[s, k]] = concat_k(f[nbr[s, k]]) @ W_r``, with
@@ -497,8 +535,9 @@ class _SubMGatherGemmFunction(torch.autograd.Function):
             return out
         f_pad = _zero_row_appended(features)
         step = _chunk_rows(k_total, c_in, features.element_size(), features.device)
+        gemm_into = _ChunkGemm(w_r)
         for s in range(0, m, step):
-            _mm_into(out[s:s + step], _gather_rows(f_pad, nbr[s:s + step]), w_r)
+            gemm_into(out[s:s + step], _gather_rows(f_pad, nbr[s:s + step]))
         return out
 
     @staticmethod
@@ -515,9 +554,9 @@ class _SubMGatherGemmFunction(torch.autograd.Function):
         if m > 0 and (need_f or need_w):
             f_pad = _zero_row_appended(features) if need_w else None
             g_pad = _zero_row_appended(grad_out) if need_f else None
-            w_t = None
+            grad_f_into = None
             if need_f:  # (Cout, K, Cin) -> (K*Cout, Cin), offsets reversed
-                w_t = weight.flip(1).permute(1, 0, 2).reshape(k_total * c_out, c_in).to(gemm)
+                grad_f_into = _ChunkGemm(weight.flip(1).permute(1, 0, 2).reshape(k_total * c_out, c_in).to(gemm))
             step = _chunk_rows(k_total, max(c_in, c_out), features.element_size(), features.device)
             for s in range(0, m, step):
                 rows = nbr[s:s + step]
@@ -529,7 +568,7 @@ class _SubMGatherGemmFunction(torch.autograd.Function):
                     else:  # bf16 / fp16 GEMM: one rounding per chunk, the chunks summed in float32
                         grad_w_r += (part @ g_rows).to(acc)
                 if need_f:
-                    _mm_into(grad_f[s:s + step], _gather_rows(g_pad, rows), w_t)
+                    grad_f_into(grad_f[s:s + step], _gather_rows(g_pad, rows))
         grad_w = None
         if need_w:  # (K*Cin, Cout) -> (Cout, K, Cin)
             grad_w = grad_w_r.view(k_total, c_in, c_out).permute(2, 0, 1).to(weight.dtype).contiguous()

@@ -124,10 +124,13 @@ def test_matches_autograd_of_the_dense_reference(ks, batch):
     assert grad_w.abs().max() > 0.1 and grad_f.abs().max() > 0.1
 
 
+@pytest.mark.parametrize("gemm", ["onednn", "mm"])
 @pytest.mark.parametrize("budget", [1, 700, 16 * 1024 * 1024])
 @pytest.mark.parametrize("channels", [(8, 16), (16, 8)])
-def test_equals_the_rulebook_path_at_any_chunking(budget, channels, monkeypatch):
-    """1 byte: one row per chunk; 700 bytes: a few rows and a ragged last chunk; 16 MiB: one chunk."""
+def test_equals_the_rulebook_path_at_any_chunking(budget, channels, gemm, monkeypatch):
+    """1 byte: one row per chunk; 700 bytes: a few rows and a ragged last chunk; 16 MiB: one chunk. Both
+    float32 CPU GEMMs (oneDNN's 1x1 convolution and torch.mm)."""
+    monkeypatch.setattr(sc, "CPU_FP32_GEMM", gemm)
     monkeypatch.setattr(sc, "GATHER_CHUNK_BYTES", budget)
     monkeypatch.setattr(sc, "_cpu_threaded", lambda device: False)  # the 1-thread budget (threaded: below)
     c_in, c_out = channels
@@ -145,6 +148,35 @@ def test_equals_the_rulebook_path_at_any_chunking(budget, channels, monkeypatch)
     rows = sc._chunk_rows(27, max(c_in, c_out), 4, torch.device("cpu"))
     assert rows == max(1, budget // (27 * max(c_in, c_out) * 4))
     assert rows == 1 or rows * 27 * max(c_in, c_out) * 4 <= budget
+
+
+@pytest.mark.skipif(not torch.backends.mkldnn.is_available(), reason="torch without oneDNN")
+def test_float32_cpu_gemm_goes_through_onednn(monkeypatch):
+    """CPU_FP32_GEMM = "onednn": every chunk's product (forward and the feature gradient) is one 1x1
+    convolution, equal to torch.mm's; "mm" and float64 make none."""
+    convs = []
+    real = sc.F.conv2d
+    monkeypatch.setattr(sc.F, "conv2d", lambda *a, **k: convs.append(a[0].shape) or real(*a, **k))
+    monkeypatch.setattr(sc, "_cpu_threaded", lambda device: False)
+    monkeypatch.setattr(sc, "GATHER_CHUNK_BYTES", 27 * 8 * 4 * 7)  # 7 rows per chunk
+    voxels, _, _ = _voxels(batch=1, shape=(5, 5, 5), channels=8, density=0.6, seed=3)
+    weight = _weight(8, (3, 3, 3), 8)
+    for gemm, dtype, want in (("onednn", torch.float32, True), ("mm", torch.float32, False),
+                              ("onednn", torch.float64, False)):
+        monkeypatch.setattr(sc, "CPU_FP32_GEMM", gemm)
+        convs.clear()
+        f = voxels.features.to(dtype).requires_grad_(True)
+        out = subm_conv3d_torch(voxels.replace_features(f), weight.to(dtype), algorithm="gather_gemm")
+        (grad_f,) = torch.autograd.grad(out.square().sum(), f)
+        chunks = -(-voxels.num_active // 7)
+        assert len(convs) == (2 * chunks if want else 0)
+        assert all(s[0] == 1 and s[1] == 27 * 8 and s[3] == 1 for s in convs)  # (1, K*C, rows, 1)
+        if gemm == "onednn" and dtype == torch.float32:
+            monkeypatch.setattr(sc, "CPU_FP32_GEMM", "mm")
+            f_mm = voxels.features.clone().requires_grad_(True)
+            out_mm = subm_conv3d_torch(voxels.replace_features(f_mm), weight, algorithm="gather_gemm")
+            torch.testing.assert_close(out, out_mm, rtol=1e-5, atol=1e-5)
+            torch.testing.assert_close(grad_f, torch.autograd.grad(out_mm.square().sum(), f_mm)[0], rtol=1e-5, atol=1e-4)
 
 
 def test_module_with_bias_and_only_one_gradient(monkeypatch):
