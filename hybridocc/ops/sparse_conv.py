@@ -132,7 +132,7 @@ GATHER_CHUNK_MIN_ROWS_THREADED = 1024
 GATHER_CHUNK_BYTES_THREADED = 32 * 1024 * 1024
 GATHER_GEMM_INDEX_COST_THREADED = 64.0
 # float32 GEMM of the gather path on CPU: "onednn" (a 1x1 convolution, :class:`_ChunkGemm`) or "mm" (torch.mm,
-# MKL). oneDNN was 1.3-1.5x faster on the 2-core AVX-512 VM (class docstring); "mm" is kept as the reference.
+# MKL). oneDNN was 1.2-1.5x faster on the 2-core AVX-512 VM (class docstring); "mm" is kept as the reference.
 CPU_FP32_GEMM = "onednn"
 _SPCONV_CPU_DTYPES = (torch.float32,)
 _SPCONV_CUDA_DTYPES = (torch.float32, torch.float16)
@@ -487,8 +487,9 @@ class _ChunkGemm:
     as the channels-last image (1, K, m, 1) (a view), the weight is b^T (N, K, 1, 1) (one copy per call,
     not per chunk), and the channels-last (1, N, m, 1) result is copied into dst (m, N). Measured on the
     2-core AVX-512 VM (2 threads, median of 5, in turn): a whole forward of the nuScenes bench's sparse
-    convs 1.3-1.5x faster than with torch.mm (V4 C 64 534 -> 366 ms, V3 C 128 352 -> 279 ms, V2 C 256
-    278 -> 205 ms); MKL's sgemm reached 50-80 GFLOP/s on these narrow products, oneDNN 80-113."""
+    convs 1.46x / 1.26x / 1.36x faster than with torch.mm (V4 C 64 534 -> 366 ms, V3 C 128 352 -> 279 ms,
+    V2 C 256 278 -> 205 ms; a second run 1.32x / 1.29x / 1.20x); MKL's sgemm reached 50-80 GFLOP/s on these
+    narrow products, oneDNN 80-113."""
 
     def __init__(self, b: Tensor) -> None:
         self.b = b
