@@ -117,9 +117,10 @@ class BackboneConfig:
     dcn_stages: tuple[bool, ...] = F((False, False, True, True), length=4)
     """DCNv2 (modulated deformable conv, mmcv semantics) in the 3x3 convs of ResNet stages 1..4
     (SurroundOcc/FCOS3D stage_with_dcn = F, F, T, T); all false for non-ResNet backbones."""
-    channels_last: bool = False
-    """Run the backbone in channels_last memory format (faster convolutions under bf16 autocast, on CPUs
-    with AMX as on GPUs; train.bf16 / eval.bf16 switch it on by themselves)."""
+    channels_last: bool = True
+    """Run the backbone in channels_last memory format: oneDNN's and cuDNN's fast layout, in float32 too (the
+    nuScenes R101-DCN forward at 928x1600 on this project's 2-core CPU: 8.0 s -> 6.3 s per image; the demo's
+    ResNet-18 level). false = contiguous NCHW; train.bf16 / eval.bf16 switch it on in any case."""
     checkpoint: bool = False
     """Activation checkpointing of the backbone stages in training: only each block's (residual unit's)
     input is kept and its activations are recomputed in backward, one block at a time (less memory at

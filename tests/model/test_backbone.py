@@ -216,7 +216,7 @@ def test_norm_eval_keeps_bn_statistics():
 
 def test_caffe_style_moves_stride_to_first_conv():
     torch.manual_seed(0)
-    bb = ImageBackbone("resnet26", (2, 3, 4), style="caffe").eval()
+    bb = ImageBackbone("resnet26", (2, 3, 4), style="caffe", fold_bn=False).eval()  # the BNs called alone below
     block = bb.body.layer2[0]
     assert block.conv1.stride == (2, 2) and block.conv2.stride == (1, 1)
     assert bb.body.layer1[0].conv1.stride == (1, 1)
@@ -506,6 +506,23 @@ def test_dcn_torch_path_channels_last_and_groups_match_reference():
     torch.testing.assert_close(y, torch.cat(parts, dim=1))
 
 
+
+@pytest.mark.parametrize("layout", [torch.contiguous_format, torch.channels_last])
+def test_dcn_gathers_from_a_contiguous_row_table(monkeypatch, layout):
+    """embedding_bag's fast (multi-threaded) kernel needs rows of contiguous channels; for an NCHW map with
+    one deform group the (rows, C) reshape would be a strided view (1.4x slower at the R101's sizes)."""
+    seen = []
+    real = F.embedding_bag
+
+    def spy(input, weight, *a, **k):
+        seen.append(weight.is_contiguous())
+        return real(input, weight, *a, **k)
+
+    monkeypatch.setattr(F, "embedding_bag", spy)
+    x = torch.randn(1, 8, 6, 7).contiguous(memory_format=layout)
+    deform_conv2d_torch(x, torch.randn(1, 18, 6, 7), torch.randn(4, 8, 3, 3), None, 1, 1, 1, torch.rand(1, 9, 6, 7))
+    assert seen == [True]
+
 def test_dcn_stages_replace_conv2_and_errors():
     bb = ImageBackbone("resnet26", (2, 3, 4), style="caffe", dcn_stages=(False, False, True, True))
     assert isinstance(bb.body.layer3[0].conv2, ModulatedDeformConv2d)
@@ -737,3 +754,92 @@ def test_input_padding_registers_every_fpn_level():
 
     assert misregistration(input_pad_divisor(cfg)) < 1e-9
     assert misregistration(32) > 0.1  # 96 rows -> a 2-row stride-64 map covering 128 rows
+
+
+# --- batch norm folded into the conv before it (fold.py) ---------------------------------------------------
+
+from hybridocc.model.backbone.fold import FoldedBatchNorm2d, folded_weight_bias  # noqa: E402
+
+
+def _randomise_bns(model: nn.Module, seed: int) -> None:
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for m in model.modules():
+            if isinstance(m, nn.BatchNorm2d):
+                c = m.num_features
+                m.running_mean.copy_(torch.randn(c, generator=g) * 0.3)
+                m.running_var.copy_(torch.rand(c, generator=g) + 0.5)
+                m.weight.copy_(torch.rand(c, generator=g) + 0.5)
+                m.bias.copy_(torch.randn(c, generator=g) * 0.2)
+            elif isinstance(m, ModulatedDeformConv2d):
+                m.conv_offset.weight.normal_(0, 0.05, generator=g)  # off the regular grid
+
+
+@pytest.mark.parametrize("name, kw, expect_folded", [
+    ("resnet18", {}, 20),  # stem + 2 per basic block + 3 downsamples: every BN
+    ("resnet26", {"style": "caffe", "dcn_stages": (False, False, True, True)}, 29),  # into the DCNs too
+    ("resnet26d", {}, 30),  # deep stem: its Sequential's pairs; the stem's last BN follows the Sequential
+])
+def test_folded_bn_backbone_equals_the_unfolded_one(name, kw, expect_folded):
+    """eval: same features; same state_dict names; the folded BNs pass through, the others normalise."""
+    torch.manual_seed(0)
+    plain = ImageBackbone(name, (1, 2, 3, 4), fold_bn=False, **kw)
+    torch.manual_seed(0)
+    fold = ImageBackbone(name, (1, 2, 3, 4), **kw)
+    assert list(fold.state_dict()) == list(plain.state_dict())
+    assert len(fold.folded_bns) == expect_folded
+    assert sum(isinstance(m, FoldedBatchNorm2d) for m in fold.modules()) == expect_folded
+    assert not any(isinstance(m, FoldedBatchNorm2d) for m in plain.modules())
+    _randomise_bns(plain, 1)
+    fold.load_state_dict(plain.state_dict())  # loads into the folded modules as into any
+    x = torch.randn(2, 3, 64, 96)
+    plain.eval(), fold.eval()
+    with torch.no_grad():
+        for a, b in zip(plain(x), fold(x)):
+            torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-4)
+    bn = fold.body.layer1[0].bn1
+    z = torch.randn(2, bn.num_features, 4, 4)
+    assert isinstance(bn, FoldedBatchNorm2d) and torch.equal(bn(z), z)  # applied by the conv before it
+
+
+def test_folded_bn_in_training_norm_eval_gives_the_same_gradients_and_batch_stats_otherwise():
+    """norm_eval training: folded (running stats) with identical gradients to W and x. Plain training mode:
+    nothing folded, batch statistics used and the running statistics updated as without folding."""
+    kw = {"style": "caffe", "dcn_stages": (False, False, True, True)}
+    for norm_eval in (True, False):
+        torch.manual_seed(0)
+        plain = ImageBackbone("resnet26", (2, 3, 4), norm_eval=norm_eval, fold_bn=False, **kw).double()
+        _randomise_bns(plain, 2)
+        before = plain.body.bn1.running_mean.clone()
+        fold = ImageBackbone("resnet26", (2, 3, 4), norm_eval=norm_eval, **kw).double()
+        fold.load_state_dict(plain.state_dict())
+        plain.train(), fold.train()
+        grads = []
+        for m in (plain, fold):
+            x = torch.randn(2, 3, 64, 64, generator=torch.Generator().manual_seed(3), dtype=torch.float64,
+                            requires_grad=True)
+            feats = m(x)
+            sum((f * torch.linspace(-1, 1, f.numel(), dtype=f.dtype).reshape(f.shape)).sum() for f in feats).backward()
+            grads.append([x.grad] + [m.body.layer3[0].conv2.weight.grad, m.body.conv1.weight.grad])
+        for a, b in zip(*grads):
+            torch.testing.assert_close(b, a, rtol=1e-9, atol=1e-9)
+        assert bool(fold.body.bn1.training) is not norm_eval
+        if not norm_eval:
+            torch.testing.assert_close(fold.body.bn1.running_mean, plain.body.bn1.running_mean)
+            assert not torch.allclose(fold.body.bn1.running_mean, before)  # batch statistics were used
+        else:
+            assert torch.equal(fold.body.bn1.running_mean, before)
+
+
+def test_folded_weight_bias_formula():
+    """W' = W * gamma / sqrt(var + eps), b' = (b - mean) * gamma / sqrt(var + eps) + beta."""
+    conv = ImageBackbone("resnet18", (1,)).body.conv1
+    bn = conv.__dict__["_hybridocc_folded_bn"]
+    _randomise_bns(bn, 4)
+    bn.eval()
+    w, b = folded_weight_bias(conv)
+    s = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+    torch.testing.assert_close(w, conv.weight * s[:, None, None, None])
+    torch.testing.assert_close(b, bn.bias - bn.running_mean * s)
+    bn.train()
+    assert folded_weight_bias(conv) == (conv.weight, None)

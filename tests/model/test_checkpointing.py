@@ -71,9 +71,11 @@ def test_checkpointing_is_off_in_eval_and_without_grad():
 
 
 def test_bf16_switches_channels_last_on():
-    assert not build_encoder(tiny_config()).backbone.channels_last
-    assert build_encoder(tiny_config("train.bf16=true")).backbone.channels_last
-    assert build_encoder(tiny_config("eval.bf16=true")).backbone.channels_last
+    assert build_encoder(tiny_config()).backbone.channels_last  # the default
+    off = "model.backbone.channels_last=false"
+    assert not build_encoder(tiny_config(off)).backbone.channels_last
+    assert build_encoder(tiny_config(off, "train.bf16=true")).backbone.channels_last
+    assert build_encoder(tiny_config(off, "eval.bf16=true")).backbone.channels_last
 
 
 def test_cpu_bf16_convs_take_float32_weight_gradients():

@@ -32,6 +32,7 @@ from torch import Tensor, nn
 
 from hybridocc.compat import import_timm
 from hybridocc.model.backbone.dcn import ModulatedDeformConv2d
+from hybridocc.model.backbone.fold import fold_batchnorms, folded_weight_bias
 
 _FAMILIES: dict[str, tuple[tuple[str, ...], str]] = {
     # family: (stem module names, how the stages are found)
@@ -242,16 +243,18 @@ def fp32_weight_grads_under_cpu_bf16(module: nn.Module) -> int:
 
 
 class _RoutedConv2d(nn.Conv2d):
-    """nn.Conv2d taking float32 weight gradients under CPU bf16 autocast (``fp32_weight_grads_under_cpu_bf16``)."""
+    """nn.Conv2d taking float32 weight gradients under CPU bf16 autocast (``fp32_weight_grads_under_cpu_bf16``)
+    and applying the eval-mode BatchNorm linked to it by ``fold.fold_batchnorms``."""
 
     def forward(self, x: Tensor) -> Tensor:
         if (x.device.type == "cpu" and torch.is_autocast_enabled("cpu") and torch.is_grad_enabled()
                 and torch.get_autocast_dtype("cpu") == torch.bfloat16 and self.weight.requires_grad):
             bf = torch.bfloat16
-            bias = None if self.bias is None else self.bias.to(bf)
-            return _ConvFp32WeightGrad.apply(x.to(bf), self.weight.to(bf), bias, self.stride, self.padding,
+            weight, bias = folded_weight_bias(self)
+            bias = None if bias is None else bias.to(bf)
+            return _ConvFp32WeightGrad.apply(x.to(bf), weight.to(bf), bias, self.stride, self.padding,
                                              self.dilation, self.groups)
-        return super().forward(x)
+        return self._conv_forward(x, *folded_weight_bias(self))
 
 
 def _batchnorms(module: nn.Module) -> list[nn.Module]:
@@ -276,6 +279,8 @@ class ImageBackbone(nn.Module):
         bf16 autocast on recent hardware); outputs are returned contiguous. Under autocast the input goes
         channels_last in any case (bf16 convolutions on a contiguous input are slower than fp32 on CPU).
     checkpoint: activation checkpointing of the stages in training (``checkpoint_stages``).
+    fold_bn: apply each BatchNorm inside the conv before it while the BN uses running statistics (eval, or
+        ``norm_eval`` / frozen stages in training; ``fold.py``). Same values, one pass over each map fewer.
 
     ``channels`` / ``strides``: per output, read from timm's ``feature_info``, fine -> coarse.
     forward(images (B*N, 3, H, W)) -> list of (B*N, channels[i], ~H/strides[i], ~W/strides[i]).
@@ -292,6 +297,7 @@ class ImageBackbone(nn.Module):
         dcn_stages=(False, False, False, False),
         channels_last: bool = False,
         checkpoint: bool = False,
+        fold_bn: bool = True,
     ) -> None:
         super().__init__()
         if style not in _STYLES:
@@ -331,6 +337,7 @@ class ImageBackbone(nn.Module):
             body.to(memory_format=torch.channels_last)
         self.checkpointed = checkpoint_stages(body, name) if checkpoint else []
         fp32_weight_grads_under_cpu_bf16(body)
+        self.folded_bns = fold_batchnorms(body, (_RoutedConv2d, ModulatedDeformConv2d)) if fold_bn else []
         self.frozen_stages = int(frozen_stages)
         self.norm_eval = bool(norm_eval)
         self._frozen_names = frozen_module_names(body, name, self.frozen_stages)

@@ -29,6 +29,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from hybridocc.model.backbone.fold import folded_weight_bias
+
 _TV_DEFORM: dict[str, object] = {}
 
 
@@ -125,7 +127,9 @@ def deform_conv2d_torch(
     pos = torch.float64 if x.dtype == torch.float64 else torch.float32  # pixel positions: never in 16 bits
     index, taps = _bilinear_taps(offset.to(pos), mask.to(pos), h, w, kh, kw, stride, padding, dilation)
     taps = taps.to(x.dtype)
-    table = x.reshape(b, dg, c // dg, h, w).permute(0, 1, 3, 4, 2).reshape(b * dg * h * w, c // dg)
+    # rows of C/G contiguous channels: for an NCHW x with G = 1 the reshape would be a strided *view*
+    # (stride 1 along the rows), which sends embedding_bag down its serial, zero-filled slow path (a stage-3 layer 1.4x slower)
+    table = x.reshape(b, dg, c // dg, h, w).permute(0, 1, 3, 4, 2).reshape(b * dg * h * w, c // dg).contiguous()
     rows = F.embedding_bag(index.reshape(-1, 4), table, per_sample_weights=taps.reshape(-1, 4), mode="sum")
     image = rows.reshape(b, ho * kh, wo * kw, c).permute(0, 3, 1, 2)  # channels-last strides
     out = F.conv2d(image, weight, bias, stride=(kh, kw), groups=groups)
@@ -227,8 +231,8 @@ class ModulatedDeformConv2d(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         offset, mask = self.offsets_and_mask(x)
-        return modulated_deform_conv2d(x, offset, mask, self.weight, self.bias, self.stride, self.padding,
-                                       self.dilation)
+        weight, bias = folded_weight_bias(self)  # with the following BatchNorm when it is folded in
+        return modulated_deform_conv2d(x, offset, mask, weight, bias, self.stride, self.padding, self.dilation)
 
     def extra_repr(self) -> str:
         return (f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, stride={self.stride}, "
