@@ -45,7 +45,7 @@ def build_encoder(cfg: Config) -> BackboneFPN:
                              checkpoint=b.checkpoint)
     fpn = FPN(backbone.channels, backbone.strides, b.fpn_channels, max(b.num_levels, len(backbone.channels)))
     grid_mask = GridMask(prob=d.grid_mask_prob) if d.grid_mask else None
-    encoder = BackboneFPN(backbone, fpn, grid_mask)
+    encoder = BackboneFPN(backbone, fpn, grid_mask, infer_chunk_mpix=b.infer_chunk_mpix)
     if b.pretrained and not from_timm:
         encoder.load_report = load_encoder_pretrained(encoder, b.pretrained, strict=b.strict_load)
         _print_main(f"model.backbone.pretrained: {encoder.load_report.summary()}")

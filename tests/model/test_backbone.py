@@ -92,6 +92,38 @@ def test_backbone_fpn_keeps_cameras_apart():
         model(images[0])
 
 
+def test_backbone_fpn_inference_in_chunks_equals_one_batch(monkeypatch):
+    """eval + no_grad: images go through backbone + FPN in chunks of <= infer_chunk_mpix megapixels (at least
+    one image; the last chunk short), same outputs as all at once; with gradients, or in training, one batch."""
+    torch.manual_seed(0)
+    model = _resnet18_fpn().eval()
+    images = torch.randn(2, 3, 3, 64, 96)
+    calls = []
+    real = model.backbone.forward
+    monkeypatch.setattr(model.backbone, "forward", lambda x: calls.append(x.shape[0]) or real(x))
+    with torch.no_grad():
+        model.infer_chunk_mpix = 0.0
+        whole = model(images)
+        assert calls == [6]
+        for mpix, expect in ((1e-6, [1] * 6), (64 * 96 * 4.5e-6, [4, 2]), (1.0, [6])):
+            calls.clear()
+            model.infer_chunk_mpix = mpix
+            parts = model(images)
+            assert calls == expect
+            for a, b in zip(whole, parts):
+                assert a.shape == b.shape
+                torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5)
+    calls.clear()
+    model.infer_chunk_mpix = 1e-6
+    model(images)  # autograd on: one batch
+    model.train()
+    with torch.no_grad():
+        model(images)  # training mode (batch-statistics BN): one batch
+    assert calls == [6, 6]
+    with pytest.raises(ValueError, match="infer_chunk_mpix"):
+        BackboneFPN(model.backbone, model.fpn, infer_chunk_mpix=-1)
+
+
 def test_backbone_fpn_rejects_mismatched_fpn():
     bb = ImageBackbone("resnet18", (2, 3, 4))
     with pytest.raises(ValueError, match="channels"):
@@ -761,7 +793,7 @@ def test_input_padding_registers_every_fpn_level():
 from hybridocc.model.backbone.fold import FoldedBatchNorm2d, folded_weight_bias  # noqa: E402
 
 
-def _randomise_bns(model: nn.Module, seed: int) -> None:
+def _randomise_bn_affine_and_offsets(model: nn.Module, seed: int) -> None:
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for m in model.modules():
@@ -790,7 +822,7 @@ def test_folded_bn_backbone_equals_the_unfolded_one(name, kw, expect_folded):
     assert len(fold.folded_bns) == expect_folded
     assert sum(isinstance(m, FoldedBatchNorm2d) for m in fold.modules()) == expect_folded
     assert not any(isinstance(m, FoldedBatchNorm2d) for m in plain.modules())
-    _randomise_bns(plain, 1)
+    _randomise_bn_affine_and_offsets(plain, 1)
     fold.load_state_dict(plain.state_dict())  # loads into the folded modules as into any
     x = torch.randn(2, 3, 64, 96)
     plain.eval(), fold.eval()
@@ -809,7 +841,7 @@ def test_folded_bn_in_training_norm_eval_gives_the_same_gradients_and_batch_stat
     for norm_eval in (True, False):
         torch.manual_seed(0)
         plain = ImageBackbone("resnet26", (2, 3, 4), norm_eval=norm_eval, fold_bn=False, **kw).double()
-        _randomise_bns(plain, 2)
+        _randomise_bn_affine_and_offsets(plain, 2)
         before = plain.body.bn1.running_mean.clone()
         fold = ImageBackbone("resnet26", (2, 3, 4), norm_eval=norm_eval, **kw).double()
         fold.load_state_dict(plain.state_dict())
@@ -835,7 +867,7 @@ def test_folded_weight_bias_formula():
     """W' = W * gamma / sqrt(var + eps), b' = (b - mean) * gamma / sqrt(var + eps) + beta."""
     conv = ImageBackbone("resnet18", (1,)).body.conv1
     bn = conv.__dict__["_hybridocc_folded_bn"]
-    _randomise_bns(bn, 4)
+    _randomise_bn_affine_and_offsets(bn, 4)
     bn.eval()
     w, b = folded_weight_bias(conv)
     s = bn.weight / torch.sqrt(bn.running_var + bn.eps)

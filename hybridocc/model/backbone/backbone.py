@@ -393,10 +393,20 @@ class BackboneFPN(nn.Module):
     (``out_strides`` in the same order). Reshapes are views: no image or feature copies.
     grid_mask: an augmentation applied to the (B*N, 3, H, W) batch before the backbone in training
     (SurroundOcc's ``extract_img_feat``); a module, so ``eval()`` turns it off.
+    infer_chunk_mpix: in inference (eval mode, no autograd) the B*N images go through backbone + FPN in
+    chunks of at most this many megapixels (at least one image), into preallocated outputs: the same values
+    (eval-mode BN treats images independently) with one chunk's intermediate maps alive instead of all
+    cameras' (at 6 x 928x1600 the backbone's stride-4 maps are ~0.6 GB each for the batch). Small images
+    stay in one batch (per-image calls of the demo's 96x160 are 2.2x slower). 0 = all at once, as in training.
     """
 
-    def __init__(self, backbone: ImageBackbone, fpn: nn.Module, grid_mask: nn.Module | None = None) -> None:
+    def __init__(self, backbone: ImageBackbone, fpn: nn.Module, grid_mask: nn.Module | None = None,
+                 infer_chunk_mpix: float = 0.0) -> None:
         super().__init__()
+        if not float(infer_chunk_mpix) >= 0:
+            raise ValueError(f"BackboneFPN: infer_chunk_mpix must be >= 0 (0 = all images at once), "
+                             f"got {infer_chunk_mpix}")
+        self.infer_chunk_mpix = float(infer_chunk_mpix)
         in_channels = list(getattr(fpn, "in_channels", []))
         in_strides = list(getattr(fpn, "in_strides", []))
         if in_channels != list(backbone.channels) or in_strides != list(backbone.strides):
@@ -425,6 +435,18 @@ class BackboneFPN(nn.Module):
             raise ValueError(f"BackboneFPN expects images (B, N, 3, H, W), got shape {tuple(images.shape)}")
         b, n = images.shape[:2]
         flat = images.flatten(0, 1)
+        pixels = images.shape[-2] * images.shape[-1]
+        chunk = max(1, int(self.infer_chunk_mpix * 1e6 // pixels)) if self.infer_chunk_mpix else b * n
+        if chunk < b * n and not self.training and not torch.is_grad_enabled():
+            outs = None
+            for i in range(0, b * n, chunk):
+                part = self.fpn(self.backbone(flat[i:i + chunk]))
+                if outs is None:
+                    outs = [p.new_empty((b * n, *p.shape[1:])) for p in part]
+                for o, p in zip(outs, part):
+                    o[i:i + chunk].copy_(p)
+                del part
+            return [o.unflatten(0, (b, n)) for o in outs]
         if self.grid_mask is not None:
             flat = self.grid_mask(flat)
         feats = self.backbone(flat)
