@@ -219,3 +219,25 @@ def test_branch_copies_and_pickles_with_an_empty_cache():
     assert again.geometry_cache._geometry is None
     f = level_feats()[0]
     assert torch.equal(again.build_sphere(f, batch["views"]).maps, branch.build_sphere(f, batch["views"]).maps)
+
+
+def test_sampling_taps_read_what_grid_sample_reads():
+    """The cached 4-tap (index, weight x validity) form of the sampling grid, gathered as rows of a
+    channels-last map, equals F.grid_sample(bilinear, zeros, align_corners=False) times validity, float64,
+    for a map size that is not the image's (cells off the map, behind the camera and invalid included)."""
+    batch = toy_batch()
+    cam2img, hw = batch["views"].cam2img, batch["views"].image_hw
+    geometry = SphereGeometry.from_cameras(cam2img, hw, (8.0, 20.0))
+    sphere_hw, (h, w), c = (11, 37), (7, 13), 5
+    grid, valid = geometry.sampling_grid(sphere_hw, torch.float64)
+    index, weight = geometry.sampling_taps(sphere_hw, (h, w), torch.float64)
+    bn = grid.shape[0]
+    assert index.shape == weight.shape == (bn, sphere_hw[0] * sphere_hw[1], 4) and weight.dtype == torch.float64
+    assert geometry.sampling_taps(sphere_hw, (h, w), torch.float64)[0] is index  # cached
+    assert (~valid).any() and valid.any() and int(index.max()) < h * w and int(index.min()) >= 0
+    maps = torch.randn(bn, c, h, w, dtype=torch.float64)
+    want = torch.nn.functional.grid_sample(maps, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    want = (want * valid[:, None]).permute(0, 2, 3, 1).reshape(bn, -1, c)
+    rows = maps.permute(0, 2, 3, 1).reshape(bn, h * w, c)
+    got = (rows[torch.arange(bn)[:, None, None], index] * weight[..., None]).sum(2)
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)

@@ -228,7 +228,9 @@ def test_sphere_maps_are_channels_last_and_the_unet_can_add_in_place():
         without = branch.build_sphere(feats, batch["views"], 1)
         plain_without = small_branch("uniform").build_sphere(feats, batch["views"], 1)
     plain_with = small_branch("uniform").build_sphere(feats, batch["views"], 1)
-    assert plain_with.maps.requires_grad and torch.equal(plain_with.maps.detach(), plain_without.maps)  # bit for bit
+    # grid_sample with autograd, its bilinear taps as one embedding_bag without: float rounding only
+    assert plain_with.maps.requires_grad
+    torch.testing.assert_close(plain_with.maps.detach(), plain_without.maps, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(with_grad.maps.detach(), without.maps, rtol=1e-4, atol=1e-5)
     assert without.table.data_ptr() == without.maps.data_ptr()
     assert with_grad.maps.permute(0, 1, 3, 4, 2).is_contiguous()
