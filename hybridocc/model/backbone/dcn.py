@@ -30,6 +30,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from hybridocc.model.backbone.fold import folded_weight_bias
+from hybridocc.ops.bilinear import bilinear_taps
 
 _TV_DEFORM: dict[str, object] = {}
 
@@ -80,19 +81,10 @@ def _bilinear_taps(offset: Tensor, mask: Tensor, h: int, w: int, kh: int, kw: in
     py = base_y[None, :, :, None, None, None] + off[..., 0]  # (B, Ho, kh, Wo, kw, G)
     px = base_x[None, None, None, :, :, None] + off[..., 1]
     m = mask.reshape(b, dg, kh, kw, ho, wo).permute(0, 4, 2, 5, 3, 1)
-    y0, x0 = torch.floor(py), torch.floor(px)
-    ly, lx = py - y0, px - x0
-    y0, x0 = y0.long(), x0.long()
-    ys = torch.stack((y0, y0, y0 + 1, y0 + 1), dim=-1)
-    xs = torch.stack((x0, x0 + 1, x0, x0 + 1), dim=-1)
-    wy = torch.stack((1 - ly, 1 - ly, ly, ly), dim=-1)
-    wx = torch.stack((1 - lx, lx, 1 - lx, lx), dim=-1)
-    inside = (ys >= 0) & (ys < h) & (xs >= 0) & (xs < w)
-    weight = wy * wx * m[..., None] * inside
+    rows, weight = bilinear_taps(py, px, h, w)  # (B, Ho, kh, Wo, kw, G, 4) rows of one (h, w) map
     bg = torch.arange(b, device=dev)[:, None] * dg + torch.arange(dg, device=dev)[None, :]  # (B, G): b·G + g
     bg = bg.reshape(b, 1, 1, 1, 1, dg, 1)
-    index = (bg * h + ys.clamp(0, h - 1)) * w + xs.clamp(0, w - 1)
-    return index, weight
+    return bg * (h * w) + rows, weight * m[..., None]
 
 
 def deform_conv2d_torch(

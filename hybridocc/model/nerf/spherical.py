@@ -31,6 +31,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from hybridocc.geometry import direction_angles
+from hybridocc.ops.bilinear import bilinear_taps
 
 MAX_SPHERE_SCALE = 32.0
 """Bound on (sphere cells) / (feature-map cells) per camera; nuScenes / KITTI cameras need about 2-3."""
@@ -226,15 +227,8 @@ class SphereGeometry:
             grid = grid.reshape(grid.shape[0], hs * ws, 2)
             px = ((grid[..., 0] + 1) * w - 1) / 2  # grid_sample's unnormalisation (align_corners=False)
             py = ((grid[..., 1] + 1) * h - 1) / 2
-            x0, y0 = torch.floor(px), torch.floor(py)
-            lx, ly = px - x0, py - y0
-            x0, y0 = x0.long(), y0.long()
-            xs = torch.stack((x0, x0 + 1, x0, x0 + 1), dim=-1)  # (B·N, Hs·Ws, 4)
-            ys = torch.stack((y0, y0, y0 + 1, y0 + 1), dim=-1)
-            weight = torch.stack(((1 - lx) * (1 - ly), lx * (1 - ly), (1 - lx) * ly, lx * ly), dim=-1)
-            inside = (xs >= 0) & (xs < w) & (ys >= 0) & (ys < h) & valid.reshape(-1, hs * ws, 1)
-            index = ys.clamp(0, h - 1) * w + xs.clamp(0, w - 1)
-            self._taps[key] = (index, weight * inside)
+            index, weight = bilinear_taps(py, px, h, w)  # (B·N, Hs·Ws, 4)
+            self._taps[key] = (index, weight * valid.reshape(-1, hs * ws, 1))
         return self._taps[key]
 
     def check_matches(self, b: int, n: int, image_hw: tuple[int, int], margin_deg: tuple[float, float],
@@ -292,13 +286,13 @@ class SphericalFeatures:
         dtype = torch.float32 if feats.dtype in (torch.float16, torch.bfloat16) else feats.dtype
         grid, valid = geometry.sampling_grid((hs, ws), dtype)  # (B·N, Hs, Ws, 2), (B·N, Hs, Ws)
         flat = feats.reshape(b * n, c, h, w)  # (B, N, C, h, w) -> (B·N, C, h, w)
-        # grid_sample reads a channels-last map ~4x faster on CPU (C 256, 120x200 -> 166x324: 0.31 -> 0.08 s per
-        # camera here) and writes channels-last, which the (Hs, Ws, C) cells below are: a plain copy then
-        cl = torch.channels_last
         validity = valid.to(dtype).unsqueeze(1)  # (BN, 1, Hs, Ws)
         # Channels-last storage (the maps' values are the same in any layout): the sphere U-Net's convolutions
         # run faster on it, and ``table`` is then a view instead of a copy of the maps.
         if torch.is_grad_enabled() and feats.requires_grad:
+            # grid_sample reads a channels-last map ~4x faster on CPU (C 256, 120x200 -> 166x324: 0.31 -> 0.08 s
+            # per camera here) and writes channels-last, which the (Hs, Ws, C) cells below are: a plain copy then
+            cl = torch.channels_last
             # (B·N, C, h, w) sampled at (B·N, Hs, Ws, 2) -> (B·N, C, Hs, Ws); in place: grid_sample's backward
             # does not read its output
             sampled = F.grid_sample(flat.to(dtype).contiguous(memory_format=cl), grid, mode="bilinear",
