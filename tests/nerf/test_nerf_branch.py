@@ -312,8 +312,11 @@ def test_shared_sphere_and_low_precision_features():
     occ = branch.propose(0, batch["feats"], batch["views"], GRID, sphere=sphere)
     assert torch.equal(occ, branch.propose(0, batch["feats"], batch["views"], GRID))
     low = branch.build_sphere(batch["feats"].bfloat16(), batch["views"])
-    assert low.maps.dtype == torch.float32
-    torch.testing.assert_close(low.maps, sphere.maps, atol=0.05, rtol=0.02)
+    assert low.maps.dtype == torch.bfloat16  # maps in the features' reduced precision (no autograd here)
+    torch.testing.assert_close(low.maps.float(), sphere.maps, atol=0.05, rtol=0.02)
+    occ_low = branch.propose(0, batch["feats"].bfloat16(), batch["views"], GRID, sphere=low)
+    assert occ_low.dtype == occ.dtype
+    torch.testing.assert_close(occ_low, occ, atol=0.05, rtol=0.05)
     with pytest.raises(ValueError, match="sphere"):
         branch.forward_level(0, **dict(batch, feats=batch["feats"][:1], views=batch["views"].select(slice(0, 1)),
                                        depth=batch["depth"][:1], guide=batch["guide"][:1],

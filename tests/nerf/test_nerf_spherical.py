@@ -177,3 +177,32 @@ def test_build_reads_the_host_once():
         again = SphericalFeatures.build(ramp_features(2, 2), rig(), IMAGE_HW)
     assert kinds(reads) == {"tolist": 1}
     assert torch.equal(again.maps, sph.maps)
+
+
+def test_reduced_precision_features_give_maps_in_their_dtype_without_autograd():
+    """bf16 features (autocast inference): the no-grad maps are bf16 and equal the float32 maps of the same
+    features to bf16 rounding (positions of the taps stay float32); with autograd they stay float32. The flat
+    lookup reads bf16 maps in float32 and agrees with the float32 maps' lookup."""
+    torch.manual_seed(1)
+    cam = rig()
+    feats = torch.randn(2, 2, 5, *FEAT_HW).bfloat16()
+    with torch.no_grad():
+        low = SphericalFeatures.build(feats, cam, IMAGE_HW)
+        full = SphericalFeatures.build(feats.float(), cam, IMAGE_HW)
+    assert low.maps.dtype == torch.bfloat16 and full.maps.dtype == torch.float32
+    assert low.maps.permute(0, 1, 3, 4, 2).is_contiguous()  # channels-last, as the float32 maps
+    assert full.maps.abs().amax() > 1.0
+    torch.testing.assert_close(low.maps.float(), full.maps, atol=0.02, rtol=0.02)
+    assert torch.equal(low.maps[:, :, -1].float(), full.maps[:, :, -1])  # validity is exact
+    assert not torch.equal(low.maps.float(), full.maps)  # really rounded (the test would pass on float32 maps)
+    pts = torch.randn(4 * 200, 3) * torch.tensor([4.0, 3.0, 2.0]) + torch.tensor([0.0, 0.0, 3.0])
+    cam_index = torch.arange(4).repeat_interleave(200)
+    got, inside = low.lookup_flat(cam_index, pts)
+    want, inside_full = full.lookup_flat(cam_index, pts)
+    assert got.dtype == torch.float32 and torch.equal(inside, inside_full) and inside.any()
+    torch.testing.assert_close(got, want, atol=0.03, rtol=0.03)
+    dense, _ = low.lookup(pts.reshape(2, 2, 200, 3))
+    assert dense.dtype == torch.float32
+    torch.testing.assert_close(dense.reshape(-1, 6), got, atol=1e-5, rtol=1e-5)
+    grad_feats = feats.float().requires_grad_()
+    assert SphericalFeatures.build(grad_feats.bfloat16(), cam, IMAGE_HW).maps.dtype == torch.float32

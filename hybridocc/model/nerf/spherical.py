@@ -246,7 +246,8 @@ class SphericalFeatures:
     """Sphere feature maps of B x N cameras and their angular ranges.
 
     maps (B, N, C + 1, Hs, Ws): resampled features, last channel = validity (1 = inside the image); ``build``
-    stores them channels-last (strides of a (B, N, Hs, Ws, C + 1) tensor), any layout is accepted;
+    stores them channels-last (strides of a (B, N, Hs, Ws, C + 1) tensor), any layout is accepted; float32
+    (or the features' float64), except without autograd from bf16 / fp16 features: then in that dtype;
     h_range, v_range (B, N, 2): degrees covered by the map (SphericalMapping convention).
     """
 
@@ -306,11 +307,18 @@ class SphericalFeatures:
             # The resampling is grid_sample's bilinear read as one embedding_bag over the channels-last rows
             # (4 weighted taps per cell, validity folded into the weights): contiguous C-channel rows instead of
             # grid_sample's per-channel loop; C 256, 120x200 -> 166x324: 159 -> 60 ms per camera here.
-            cells = torch.empty(b * n, hs, ws, c + 1, dtype=dtype, device=feats.device)
+            # Reduced-precision features (bf16 / fp16: autocast inference) give maps in that precision, as
+            # every consumer would read them (the sphere U-Net's convolutions, the field's layers): half the
+            # memory, no cast per read. The taps' positions stay float32; only their weights are rounded
+            # (relative 2^-9 in bf16, the size of the storage rounding). nuScenes V4 (6 x 166x324 x 257,
+            # bf16 autocast): build 203 -> 100 ms, the U-Net over them 773 -> 628 ms.
+            store = feats.dtype if feats.dtype in (torch.float16, torch.bfloat16) else dtype
+            cells = torch.empty(b * n, hs, ws, c + 1, dtype=store, device=feats.device)
             cells[..., c] = validity[:, 0]
             index, weight = geometry.sampling_taps((hs, ws), (h, w), dtype)
+            weight = weight.to(store)
             for i in range(b * n):
-                table = flat[i].to(dtype).permute(1, 2, 0).reshape(h * w, c).contiguous()  # (h·w, C) rows
+                table = flat[i].to(store).permute(1, 2, 0).reshape(h * w, c).contiguous()  # (h·w, C) rows
                 rows = F.embedding_bag(index[i], table, per_sample_weights=weight[i], mode="sum")  # (Hs·Ws, C)
                 cells[i, :, :, :c].copy_(rows.view(hs, ws, c))
                 del rows
@@ -371,29 +379,33 @@ class SphericalFeatures:
         camera or outside the extended field of view get zeros and inside = False."""
         uv, inside = self.to_unit(points)
         b, n, cc, hs, ws = self.maps.shape
-        grid = (2.0 * uv - 1.0).to(self.maps.dtype).reshape(b * n, 1, -1, 2)  # (B, N, P, 2) -> (B·N, 1, P, 2)
-        maps = self.maps.reshape(b * n, cc, hs, ws)  # (B, N, C', Hs, Ws) -> (B·N, C', Hs, Ws)
+        dtype = torch.promote_types(self.maps.dtype, torch.float32)  # no bf16 / fp16 sampling grid
+        grid = (2.0 * uv - 1.0).to(dtype).reshape(b * n, 1, -1, 2)  # (B, N, P, 2) -> (B·N, 1, P, 2)
+        maps = self.maps.reshape(b * n, cc, hs, ws).to(dtype)  # (B, N, C', Hs, Ws) -> (B·N, C', Hs, Ws)
         out = F.grid_sample(maps, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
         out = out.reshape(b, n, cc, -1).permute(0, 1, 3, 2)  # (B·N, C', 1, P) -> (B, N, C', P) -> (B, N, P, C')
         return out * inside.unsqueeze(-1).to(out.dtype), inside
 
     def lookup_flat(self, camera: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
         """Gather-based lookup of M (camera, point) pairs: camera (M,) long flat index b * N + n,
-        points (M, 3) in that camera's frame -> (features (M, C + 1), inside (M,)). Same values as
-        ``lookup`` (hand-written bilinear, align_corners=False, zeros outside the map)."""
+        points (M, 3) in that camera's frame -> (features (M, C + 1) in the maps' dtype, float32 at least;
+        inside (M,)). Same values as ``lookup`` (hand-written bilinear, align_corners=False, zeros outside
+        the map)."""
         uv, inside = self.to_unit_flat(camera, points)
         b, n, cc, hs, ws = self.maps.shape
         table = self.table
+        # weights and sum at least in float32 (maps stored in bf16 / fp16: the taps are read in that precision)
+        acc = torch.promote_types(table.dtype, torch.float32)
         x = uv[:, 0] * ws - 0.5
         y = uv[:, 1] * hs - 0.5
         x0, y0 = torch.floor(x), torch.floor(y)
-        fx, fy = (x - x0).unsqueeze(1).to(table.dtype), (y - y0).unsqueeze(1).to(table.dtype)
+        fx, fy = (x - x0).unsqueeze(1).to(acc), (y - y0).unsqueeze(1).to(acc)
         x0, y0 = x0.long(), y0.long()
         base = camera * (hs * ws)
-        out = torch.zeros(points.shape[0], cc, dtype=table.dtype, device=table.device)
+        out = torch.zeros(points.shape[0], cc, dtype=acc, device=table.device)
         for dx, dy, wgt in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
             xi, yi = x0 + dx, y0 + dy
-            ok = ((xi >= 0) & (xi < ws) & (yi >= 0) & (yi < hs) & inside).unsqueeze(1).to(table.dtype)
+            ok = ((xi >= 0) & (xi < ws) & (yi >= 0) & (yi < hs) & inside).unsqueeze(1).to(acc)
             idx = base + yi.clamp(0, hs - 1) * ws + xi.clamp(0, ws - 1)
-            out = out + table.index_select(0, idx) * (wgt * ok)
+            out = out + table.index_select(0, idx).to(acc) * (wgt * ok)
         return out, inside
