@@ -13,7 +13,9 @@ from tiny import tiny_batch, tiny_config  # noqa: E402
 
 from hybridocc.geometry import NUSCENES_GRID, SEMANTICKITTI_GRID, VoxelGrid  # noqa: E402
 from hybridocc.model.build import build_criterion, build_model  # noqa: E402
-from hybridocc.model.transformer import QuerySet, SpatialCrossAttention, cap_mask, rebatch_visible, select_children  # noqa: E402
+from hybridocc.model.transformer import (  # noqa: E402
+    QuerySet, RebatchPlan, SpatialCrossAttention, cap_mask, rebatch_visible, select_children,
+)
 from hybridocc.model.transformer.attention import project_queries  # noqa: E402
 
 
@@ -256,3 +258,41 @@ def test_a_level_rebatches_once_and_builds_one_rulebook_for_all_its_layers(monke
         again, _ = level(feats[3].detach(), qs, batch.views, prev)
     assert qs._cache == {}
     torch.testing.assert_close(again, feat.detach())
+
+
+@pytest.mark.parametrize("chunk", [32768, 7])
+def test_packed_sca_equals_the_padded_batch_values_and_gradients(chunk):
+    """The unpadded (camera-mosaic) attention gives the padded (B·N, max visible) batch's values and
+    gradients (float64), with offsets that throw many points beyond their own map (they must read zeros,
+    not the neighbouring map of the mosaic), two levels, two batch elements and a camera that sees nothing."""
+    torch.manual_seed(0)
+    dt = torch.float64
+    sca = SpatialCrossAttention(8, num_heads=2, num_levels=2, num_points=3, dropout=0.0, chunk_size=chunk).to(dt)
+    with torch.no_grad():
+        sca.deform.sampling_offsets.weight.normal_(0, 2.0)
+        sca.deform.sampling_offsets.bias.normal_(0, 6.0)  # pixels on 5x7 and 3x4 maps
+    m, n, b = 60, 3, 2
+    query = torch.randn(m, 8, dtype=dt, requires_grad=True)
+    qbatch = torch.randint(0, b, (m,)).sort().values
+    ref, visible = torch.rand(m, n, 2, dtype=dt) * 1.2 - 0.1, torch.rand(m, n) > 0.4
+    visible[:, 1] &= qbatch != 1  # group 1·3 + 1 is empty
+    value = torch.randn(b, n, 5 * 7 + 3 * 4, 8, dtype=dt, requires_grad=True)
+    plan = RebatchPlan.build(qbatch, ref, visible, n, b)
+    assert torch.equal(plan.pair_group, plan.pair_group.sort().values)  # sorted by group
+    results = []
+    for packed in (True, False):
+        sca.packed = packed
+        out = sca(query, qbatch, None, None, value, ((5, 7), (3, 4)), b, plan=plan)
+        results.append((out, *torch.autograd.grad((out * torch.linspace(-1, 1, 8, dtype=dt)).sum(), (query, value))))
+    for got, want in zip(*results):
+        torch.testing.assert_close(got, want, atol=1e-12, rtol=1e-12)
+    assert (results[1][0] - query).abs().amax() > 0.1  # the attention did something
+
+
+def test_packed_attention_rejects_bad_pair_shapes():
+    from hybridocc.model.transformer.attention import MSDeformableAttention3D
+
+    attn = MSDeformableAttention3D(8, num_heads=2)
+    with pytest.raises(ValueError, match="forward_packed"):
+        attn.forward_packed(torch.randn(4, 8), torch.rand(4, 3), torch.zeros(4, dtype=torch.long),
+                            torch.randn(2, 6, 8), ((2, 3),))

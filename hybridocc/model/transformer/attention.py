@@ -1,9 +1,11 @@
 """Spatial cross-attention (SurroundOcc/BEVFormer semantics) over sparse or dense voxel queries.
 
-Every query owns one reference point (its voxel centre), projected into every camera. For each
-(batch, camera) the visible queries are re-batched with ONE padded gather, attend to that camera's
-feature map(s) with multi-scale deformable attention, and the results are averaged over the cameras that
-see the voxel. Invisible queries receive zeros (then the residual keeps them unchanged).
+Every query owns one reference point (its voxel centre), projected into every camera. Each visible
+(query, camera) pair attends to that camera's feature map(s) with multi-scale deformable attention, and
+the results are averaged over the cameras that see the voxel. Invisible queries receive zeros (then the
+residual keeps them unchanged). By default the pairs attend unpadded, on a mosaic of the cameras' maps
+(``MSDeformableAttention3D.forward_packed``); the plain form re-batches the visible queries of each
+(batch, camera) with ONE padded gather (``SpatialCrossAttention.packed = False``; same values).
 
 The re-batching depends only on the level's queries and cameras, not on the layer: a level builds one
 :class:`RebatchPlan` (its one host read: the longest group) and every SCA layer of the level reuses it.
@@ -21,6 +23,7 @@ from torch import Tensor, nn
 
 from hybridocc.geometry import CameraViews, project_points
 from hybridocc.ops import deform_attn_init_, level_shapes, ms_deform_attn, scatter_mean
+from hybridocc.ops.ms_deform_attn import _Transpose12
 
 
 class MSDeformableAttention3D(nn.Module):
@@ -47,9 +50,71 @@ class MSDeformableAttention3D(nn.Module):
         """query (G, L, C); reference (G, L, 2) normalised (x, y); value (G, S, C) flattened levels;
         spatial_shapes: num_levels pairs (h, w) (a (num_levels, 2) tensor is read back once) -> (G, L, C)."""
         shapes = level_shapes(spatial_shapes)
+        g = query.shape[0]
+        m = self.num_heads
+        v = self.value_proj(value).view(g, value.shape[1], m, self.dim // m)  # (G, S, D) -> (G, S, M, D/M)
+        locations, weights = self._locations_weights(query, reference, shapes)
+        return ms_deform_attn(v, shapes, locations, weights, chunk_size=self.chunk_size)
+
+    def forward_packed(self, query: Tensor, reference: Tensor, group: Tensor, value: Tensor,
+                       spatial_shapes: Sequence[tuple[int, int]] | Tensor) -> Tensor:
+        """The same attention for V (query, map group) pairs without padding: query (V, C); reference (V, 2)
+        normalised (x, y) in the pair's group; group (V,) long in [0, G); value (G, S, C) -> (V, C).
+
+        The G groups' maps of each level are stacked into one (G·(h+2), w) mosaic, each map between two
+        zero rows, and a pair's sampling rows are moved into its group's band: a row clamped into [-1, h]
+        (beyond it bilinear reads only zero rows, also in the per-group form) keeps every tap inside the
+        band, so the values (and gradients) are those of :meth:`forward` on the padded (G, L) batch, to
+        rounding. The work is V pairs instead of G x max-per-group (nuScenes: 25 % less at every level).
+        Pairs sorted by group keep each chunk's reads within one map (cache locality)."""
+        shapes = level_shapes(spatial_shapes)
+        if query.dim() != 2 or reference.shape != (query.shape[0], 2) or group.shape != query.shape[:1]:
+            raise ValueError(f"MSDeformableAttention3D.forward_packed: need query (V, C), reference (V, 2), group (V,); "
+                             f"got {tuple(query.shape)}, {tuple(reference.shape)}, {tuple(group.shape)}")
+        g = value.shape[0]
+        m, md = self.num_heads, self.dim
+        locations, weights = self._locations_weights(query.unsqueeze(0), reference.unsqueeze(0), shapes)
+        # (1, V, M, L, P, 2): y of each level -> the pair's band of that level's mosaic
+        x, y = locations.unbind(-1)
+        hs = self._level_heights(shapes, locations)  # (L, 1) float: h_l
+        rows = (y * hs - 0.5).clamp(min=-1.0).clamp_max(hs)  # pixel rows of the own map, clamped into [-1, h]
+        band_top = group.to(locations.dtype).view(1, -1, 1, 1, 1) * (hs + 2.0) + 1.0  # (1, V, 1, L, 1)
+        y = (rows + band_top + 0.5) / (hs + 2.0) / g
+        # the mosaic in the layout and dtype ms_deform_attn samples ((1, M·D, S') memory: no copy there):
+        # the projected value transposed once per group map (blocked), then its rows into the bands
+        v = _Transpose12.apply(self.value_proj(value))  # (G, S, D) -> (G, D, S)
+        dtype = torch.promote_types(torch.promote_types(v.dtype, locations.dtype), weights.dtype)
+        mosaic_shapes = [(g * (h + 2), w) for h, w in shapes]
+        mosaic = v.new_zeros(md, sum(hm * w for hm, w in mosaic_shapes), dtype=dtype)  # (M·D, S')
+        start = 0
+        for (h, w), part in zip(shapes, v.split([h * w for h, w in shapes], dim=2)):
+            bands = mosaic[:, start:start + g * (h + 2) * w].view(md, g, h + 2, w)
+            bands[:, :, 1:h + 1] = part.view(g, md, h, w).transpose(0, 1)  # (G, M·D, h, w) -> (M·D, G, h, w)
+            start += g * (h + 2) * w
+        value_m = mosaic.view(1, m, md // m, -1).permute(0, 3, 1, 2)  # (1, S', M, D/M) view
+        # chunks of about one group's pairs: a chunk then reads ~1 map of the mosaic per sweep over its
+        # points (V4 of nuScenes, 108k pairs, 6 x 120x200, bf16 autocast: SCA 255 ms padded; packed in
+        # chunks of 4k / 8k / 16k / 32k / all pairs 232 / 199 / 193 / 198 / 297 ms)
+        chunk = min(self.chunk_size, max(4096, -(-query.shape[0] // g)))
+        out = ms_deform_attn(value_m, mosaic_shapes, torch.stack([x, y], dim=-1), weights, chunk_size=chunk)
+        return out[0]  # (1, V, C) -> (V, C)
+
+    def _level_heights(self, shapes: Sequence[tuple[int, int]], like: Tensor) -> Tensor:
+        """(L, 1) [h_l] in ``like``'s dtype and device (cached, as _offset_scale)."""
+        key = ("h", tuple(shapes), like.device, like.dtype)
+        cache = self.__dict__.setdefault("_scale_cache", {})
+        if key not in cache:
+            if len(cache) > 16:
+                cache.clear()
+            cache[key] = torch.tensor([[float(h)] for h, _ in shapes], dtype=like.dtype).to(like.device)
+        return cache[key]
+
+    def _locations_weights(self, query: Tensor, reference: Tensor, shapes: list[tuple[int, int]]
+                           ) -> tuple[Tensor, Tensor]:
+        """query (G, Lq, C), reference (G, Lq, 2) -> sampling locations (G, Lq, M, L, P, 2) normalised per
+        level, attention weights (G, Lq, M, L, P) (softmax over levels x points)."""
         g, lq, _ = query.shape
         m, nl, p = self.num_heads, self.num_levels, self.num_points
-        v = self.value_proj(value).view(g, value.shape[1], m, self.dim // m)  # (G, S, D) -> (G, S, M, D/M)
         offsets = self.sampling_offsets(query).view(g, lq, m, nl, p, 2)  # (G, Lq, M·L·P·2) -> (G, Lq, M, L, P, 2)
         # (G, Lq, M·L·P) -> (G, Lq, M, L·P), softmax over levels x points -> (G, Lq, M, L, P)
         logits = self.attention_weights(query).view(g, lq, m, nl * p)
@@ -63,7 +128,7 @@ class MSDeformableAttention3D(nn.Module):
         # offsets in pixels of level l -> normalised: reference + (x / W_l, y / H_l), one fused op
         scale = self._offset_scale(shapes, reference)  # (L, 1, 2)
         locations = torch.addcmul(reference[:, :, None, None, None, :], offsets, scale)  # (G, Lq, M, L, P, 2)
-        return ms_deform_attn(v, shapes, locations, weights, chunk_size=self.chunk_size)
+        return locations, weights
 
     def _offset_scale(self, shapes: Sequence[tuple[int, int]], like: Tensor) -> Tensor:
         """(L, 1, 2) [1 / W_l, 1 / H_l] in ``like``'s dtype and device, made once per feature-map shapes (a
@@ -109,6 +174,8 @@ class RebatchPlan:
     q_idx, cam, group, slot (V,) long: the V visible (query, camera) pairs, their group b*N + n and
     position in it; padded (G, L) long query rows and pad_mask (G, L) bool (True = real), G = B*N;
     ref (G, L, 2): each pair's reference point in its camera (0 at padding); num_queries M.
+    The same pairs sorted by group (for the unpadded attention): pair_query, pair_group (V,) long,
+    pair_ref (V, 2).
     """
 
     q_idx: Tensor
@@ -119,6 +186,9 @@ class RebatchPlan:
     pad_mask: Tensor
     ref: Tensor
     num_queries: int
+    pair_query: Tensor | None = None
+    pair_group: Tensor | None = None
+    pair_ref: Tensor | None = None
 
     @classmethod
     def build(cls, query_batch: Tensor, ref_uv: Tensor, visible: Tensor, num_cams: int, batch_size: int) -> "RebatchPlan":
@@ -130,8 +200,11 @@ class RebatchPlan:
             raise ValueError(f"RebatchPlan: ref_uv must be {(*visible.shape, 2)}, got {tuple(ref_uv.shape)}")
         q_idx, cam, group, slot, padded, pad_mask = rebatch_visible(query_batch, visible, num_cams, batch_size)
         ref = ref_uv.new_zeros(padded.shape + (2,))  # (G, L, 2)
-        ref[group, slot] = ref_uv[q_idx, cam]
-        return cls(q_idx, cam, group, slot, padded, pad_mask, ref, int(visible.shape[0]))
+        pair_ref = ref_uv[q_idx, cam]  # (V, 2)
+        ref[group, slot] = pair_ref
+        order = torch.sort(group, stable=True).indices  # group-major, slot order within a group
+        return cls(q_idx, cam, group, slot, padded, pad_mask, ref, int(visible.shape[0]),
+                   q_idx[order], group[order], pair_ref[order])
 
 
 class SpatialCrossAttention(nn.Module):
@@ -141,6 +214,9 @@ class SpatialCrossAttention(nn.Module):
                  dropout: float = 0.1, chunk_size: int = 32768):
         super().__init__()
         self.deform = MSDeformableAttention3D(dim, num_heads, num_levels, num_points, chunk_size)
+        self.packed = True
+        """Attend the visible pairs unpadded (``MSDeformableAttention3D.forward_packed``); False: the
+        (B·N, max visible) padded batch (same values to rounding; kept as the plain form)."""
         self.output_proj = nn.Linear(dim, dim)
         self.dropout = nn.Dropout(dropout)
         nn.init.xavier_uniform_(self.output_proj.weight)
@@ -164,7 +240,11 @@ class SpatialCrossAttention(nn.Module):
             raise ValueError(f"SpatialCrossAttention: the plan is for {plan.num_queries} queries and "
                              f"{plan.padded.shape[0]} (batch, camera) groups, got {m} queries and {batch_size * n}")
         out = query.new_zeros(m, c)
-        if m > 0:
+        if m > 0 and self.packed and plan.pair_query is not None:
+            attn = self.deform.forward_packed(query[plan.pair_query], plan.pair_ref, plan.pair_group,
+                                              value.reshape(batch_size * n, *value.shape[2:]), spatial_shapes)  # (V, C)
+            out = scatter_mean(attn.to(out.dtype), plan.pair_query, m)  # mean over each query's visible pairs
+        elif m > 0:
             q_in = query[plan.padded] * plan.pad_mask.unsqueeze(-1)  # (M, C) -> (G, L, C), 0 at padding
             attn = self.deform(q_in, plan.ref, value.reshape(batch_size * n, *value.shape[2:]), spatial_shapes)  # (B, N, S, C) -> (B·N, S, C)
             # mean over the cameras that see each query (its visible pairs); unseen queries stay 0
