@@ -19,6 +19,8 @@
    sparse level of the model (demo V2-V4, nuScenes V2-V4) at its width, forward+backward, with the
    algorithm ``"auto"`` picks for it.
     Run it as ``OMP_NUM_THREADS=1 python benchmarks/bench_ops.py --only subm_paths``.
+5. SpatialCrossAttention at nuScenes V4 (``--only sca [--dtype bfloat16]``): the padded (B·N, max visible)
+   batch vs the unpadded camera mosaic (the default), forward and forward+backward, timed alternately.
 """
 
 from __future__ import annotations
@@ -356,15 +358,58 @@ def bench_subm_paths(device: torch.device, quick: bool, labels: str | None = Non
     return results
 
 
+def bench_sca(device: torch.device, quick: bool, dtype: torch.dtype = torch.float32) -> dict:
+    """SpatialCrossAttention at nuScenes V4 (98k queries, 64 ch, 8 heads x 4 points, 6 cameras of 120x200,
+    the camera loads of the real keyframe: 5.4k-24k visible pairs, 10 % of queries seen by two cameras):
+    the padded (B·N, max visible) batch vs the unpadded camera mosaic, forward (no grad) and forward+backward,
+    timed alternately. ``dtype`` bfloat16 = under CPU/CUDA autocast."""
+    from hybridocc.model.transformer import RebatchPlan, SpatialCrossAttention
+
+    torch.manual_seed(0)
+    m, n, dim, hw = (20000, 6, 64, (60, 100)) if quick else (98000, 6, 64, (120, 200))
+    sca = SpatialCrossAttention(dim, num_heads=8, num_levels=1, num_points=4, dropout=0.0).to(device)
+    load = torch.tensor([5430, 21575, 19341, 22048, 24026, 15632], dtype=torch.float)
+    primary = torch.multinomial(load / load.sum(), m, replacement=True).sort().values  # neighbours share a camera
+    visible = torch.zeros(m, n, dtype=torch.bool)
+    visible[torch.arange(m), primary] = True
+    second = torch.rand(m) < 0.1
+    visible[torch.arange(m)[second], (primary[second] + 1) % n] = True
+    qbatch = torch.zeros(m, dtype=torch.long, device=device)
+    plan = RebatchPlan.build(qbatch, torch.rand(m, n, 2).to(device), visible.to(device), n, 1)
+    query = torch.randn(m, dim, device=device, requires_grad=True)
+    value = torch.randn(1, n, hw[0] * hw[1], dim, device=device, requires_grad=True)
+    fill = float(plan.pad_mask.float().mean())
+    print(f"\n[sca] {m} queries, {int(plan.pad_mask.sum())} visible pairs, padded batch {tuple(plan.padded.shape)} "
+          f"({fill:.0%} real), {hw[0]}x{hw[1]} maps, {dtype}")
+    autocast = dtype != torch.float32
+
+    def run(packed: bool, backward: bool):
+        def fn():
+            sca.packed = packed
+            with torch.autocast(device.type, dtype=dtype, enabled=autocast), torch.set_grad_enabled(backward):
+                out = sca(query, qbatch, None, None, value, (hw,), 1, plan=plan)
+            if backward:
+                out.float().square().mean().backward()
+        return fn
+
+    results = {}
+    for mode, backward in (("forward", False), ("forward+backward", True)):
+        padded, packed = timeit_pair(run(False, backward), run(True, backward), device, repeats=3 if quick else 5)
+        results[mode] = (padded, packed)
+        print(f"  {mode:17s} padded {padded}  packed {packed}  packed/padded {packed / padded:.2f}")
+    sca.packed = True
+    return results
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="smaller sizes, fewer repeats")
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
-    parser.add_argument("--only", choices=["msda", "subm", "subm_paths"], default=None)
+    parser.add_argument("--only", choices=["msda", "subm", "subm_paths", "sca"], default=None)
     parser.add_argument("--labels", default=None, help="a real Occ3D labels.npz for the nuScenes V4 sites of "
                                                        "subm_paths (default: a generated plausible scene)")
     parser.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32",
-                        help="features and weight dtype of subm_paths")
+                        help="features and weight dtype of subm_paths; sca: bfloat16 = under autocast")
     args = parser.parse_args()
     device = torch.device(args.device)
     print(f"torch {torch.__version__}, device {device}, threads {torch.get_num_threads()}, "
@@ -375,6 +420,8 @@ def main() -> None:
         bench_subm(device, args.quick)
     if args.only in (None, "subm_paths"):
         bench_subm_paths(device, args.quick, args.labels, getattr(torch, args.dtype))
+    if args.only in (None, "sca"):
+        bench_sca(device, args.quick, getattr(torch, args.dtype))
 
 
 if __name__ == "__main__":
