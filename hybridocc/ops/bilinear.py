@@ -2,8 +2,9 @@
 
 Used where a bilinear read runs as one ``F.embedding_bag`` (mode sum, the tap weights as per-sample weights)
 over the channels-last rows of the map: the DCNv2 sampling (``model/backbone/dcn.py``) and the sphere maps'
-resampling (``model/nerf/spherical.py``). The reference is ``F.grid_sample(bilinear, zeros)``, which the tests
-of both users compare against.
+resampling (``model/nerf/spherical.py``); and by the sphere maps' point lookup (``SphericalFeatures.lookup_flat``,
+one weighted gather per corner). The reference is ``F.grid_sample(bilinear, zeros)``, which the tests
+of its users compare against.
 """
 
 from __future__ import annotations

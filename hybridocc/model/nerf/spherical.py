@@ -396,16 +396,10 @@ class SphericalFeatures:
         table = self.table
         # weights and sum at least in float32 (maps stored in bf16 / fp16: the taps are read in that precision)
         acc = torch.promote_types(table.dtype, torch.float32)
-        x = uv[:, 0] * ws - 0.5
-        y = uv[:, 1] * hs - 0.5
-        x0, y0 = torch.floor(x), torch.floor(y)
-        fx, fy = (x - x0).unsqueeze(1).to(acc), (y - y0).unsqueeze(1).to(acc)
-        x0, y0 = x0.long(), y0.long()
-        base = camera * (hs * ws)
+        index, weight = bilinear_taps(uv[:, 1] * hs - 0.5, uv[:, 0] * ws - 0.5, hs, ws)  # (M, 4) rows of one map
+        rows = camera.unsqueeze(1) * (hs * ws) + index  # (M, 4) rows of the (B·N·Hs·Ws, C') table
+        weight = (weight * inside.unsqueeze(1)).to(acc)
         out = torch.zeros(points.shape[0], cc, dtype=acc, device=table.device)
-        for dx, dy, wgt in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
-            xi, yi = x0 + dx, y0 + dy
-            ok = ((xi >= 0) & (xi < ws) & (yi >= 0) & (yi < hs) & inside).unsqueeze(1).to(acc)
-            idx = base + yi.clamp(0, hs - 1) * ws + xi.clamp(0, ws - 1)
-            out = out + table.index_select(0, idx).to(acc) * (wgt * ok)
+        for k in range(4):  # one (M, C') gather per corner: no (M, 4, C') intermediate
+            out = out + table.index_select(0, rows[:, k]).to(acc) * weight[:, k:k + 1]
         return out, inside

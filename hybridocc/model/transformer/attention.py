@@ -100,14 +100,8 @@ class MSDeformableAttention3D(nn.Module):
         return out[0]  # (1, V, C) -> (V, C)
 
     def _level_heights(self, shapes: Sequence[tuple[int, int]], like: Tensor) -> Tensor:
-        """(L, 1) [h_l] in ``like``'s dtype and device (cached, as _offset_scale)."""
-        key = ("h", tuple(shapes), like.device, like.dtype)
-        cache = self.__dict__.setdefault("_scale_cache", {})
-        if key not in cache:
-            if len(cache) > 16:
-                cache.clear()
-            cache[key] = torch.tensor([[float(h)] for h, _ in shapes], dtype=like.dtype).to(like.device)
-        return cache[key]
+        """(L, 1) [h_l] in ``like``'s dtype and device (cached, see _level_constant)."""
+        return self._level_constant("heights", shapes, like, lambda: [[float(h)] for h, _ in shapes], (-1, 1))
 
     def _locations_weights(self, query: Tensor, reference: Tensor, shapes: list[tuple[int, int]]
                            ) -> tuple[Tensor, Tensor]:
@@ -133,12 +127,18 @@ class MSDeformableAttention3D(nn.Module):
     def _offset_scale(self, shapes: Sequence[tuple[int, int]], like: Tensor) -> Tensor:
         """(L, 1, 2) [1 / W_l, 1 / H_l] in ``like``'s dtype and device, made once per feature-map shapes (a
         small cache on the module, not state: no host -> device copy per forward)."""
-        key = (tuple(shapes), like.device, like.dtype)
+        return self._level_constant("scale", shapes, like, lambda: [[1.0 / w, 1.0 / h] for h, w in shapes], (-1, 1, 2))
+
+    def _level_constant(self, kind: str, shapes: Sequence[tuple[int, int]], like: Tensor, rows, view: tuple[int, ...]
+                        ) -> Tensor:
+        """The per-level constant ``kind`` (``rows()``: nested Python floats, viewed as ``view``) in ``like``'s
+        dtype and device, made once per (kind, shapes, device, dtype) and kept in a small module cache."""
+        key = (kind, tuple(shapes), like.device, like.dtype)
         cache = self.__dict__.setdefault("_scale_cache", {})
         if key not in cache:
             if len(cache) > 16:  # many image sizes (e.g. multi-scale tests): keep the cache small
                 cache.clear()
-            cache[key] = torch.tensor([[1.0 / w, 1.0 / h] for h, w in shapes], dtype=like.dtype).view(-1, 1, 2).to(like.device)
+            cache[key] = torch.tensor(rows(), dtype=like.dtype).view(*view).to(like.device)
         return cache[key]
 
 
@@ -186,9 +186,9 @@ class RebatchPlan:
     pad_mask: Tensor
     ref: Tensor
     num_queries: int
-    pair_query: Tensor | None = None
-    pair_group: Tensor | None = None
-    pair_ref: Tensor | None = None
+    pair_query: Tensor
+    pair_group: Tensor
+    pair_ref: Tensor
 
     @classmethod
     def build(cls, query_batch: Tensor, ref_uv: Tensor, visible: Tensor, num_cams: int, batch_size: int) -> "RebatchPlan":
@@ -240,7 +240,7 @@ class SpatialCrossAttention(nn.Module):
             raise ValueError(f"SpatialCrossAttention: the plan is for {plan.num_queries} queries and "
                              f"{plan.padded.shape[0]} (batch, camera) groups, got {m} queries and {batch_size * n}")
         out = query.new_zeros(m, c)
-        if m > 0 and self.packed and plan.pair_query is not None:
+        if m > 0 and self.packed:
             attn = self.deform.forward_packed(query[plan.pair_query], plan.pair_ref, plan.pair_group,
                                               value.reshape(batch_size * n, *value.shape[2:]), spatial_shapes)  # (V, C)
             out = scatter_mean(attn.to(out.dtype), plan.pair_query, m)  # mean over each query's visible pairs
