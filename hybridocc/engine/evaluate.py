@@ -9,6 +9,7 @@ from hybridocc.engine.distributed import DistInfo, ResumableSampler
 from hybridocc.engine.loader import make_loader
 from hybridocc.metrics import Occ3DMetric, SSCMetric
 from hybridocc.metrics.proposals import ProposalRecall
+from hybridocc.ops.precision import warn_if_slow_bf16
 
 
 def make_metric(cfg: Config):
@@ -37,6 +38,7 @@ def evaluate_model(model, dataset, cfg: Config, info: DistInfo | None = None, pr
     on_batch(batch, output) is called per batch (e.g. to write predictions).
     """
     info = info or DistInfo()
+    warn_if_slow_bf16("eval.bf16", info.device, cfg.eval.bf16)
     was_training = model.training
     model.eval()
     limit = cfg.eval.max_samples if max_samples is None else max_samples

@@ -53,6 +53,7 @@ from hybridocc.engine.logging import RunLogger
 from hybridocc.engine.schedule import lr_factor
 from hybridocc.engine.signals import StopFlag
 from hybridocc.model.build import build_criterion, build_model
+from hybridocc.ops.precision import warn_if_slow_bf16
 
 
 class RunFolderError(RuntimeError):
@@ -338,6 +339,7 @@ class Trainer:
 
         _seed_all(t.seed)  # identical init on every rank (DDP also broadcasts rank 0's)
         self.model = build_model(cfg).to(info.device)
+        warn_if_slow_bf16("train.bf16", info.device, t.bf16)
         self.criterion = build_criterion(cfg)
         self.optimizer = _adamw(_param_groups(self.model, cfg), t, info.device)
         _seed_all(t.seed + 7919 * info.rank)  # per-rank streams for ray sampling / dropout

@@ -131,12 +131,19 @@ class _Transpose12(torch.autograd.Function):
         return _blocked_transpose(grad)
 
 
+def transpose12(x: Tensor) -> Tensor:
+    """(B, S, C) -> contiguous (B, C, S), differentiable, with the cache-blocked copy forward and backward
+    (the layout change the attention's value maps need; faster on CPU than ``x.transpose(1, 2).contiguous()``
+    at the attention's shapes)."""
+    return _Transpose12.apply(x)
+
+
 def _split_levels(value: Tensor, shapes: list[tuple[int, int]]) -> list[Tensor]:
     """value (B, S, M, D) -> per level a (B*M, D, H_l, W_l) view of one (B, M*D, S) copy.
 
     The copy is skipped when ``value`` already is a view of memory laid out as (B, M, D, S)."""
     b, s, m, d = value.shape
-    heads_first = _Transpose12.apply(value.reshape(b, s, m * d))  # (B, M*D, S)
+    heads_first = transpose12(value.reshape(b, s, m * d))  # (B, M*D, S)
     maps = []
     for (h, w), chunk in zip(shapes, heads_first.split([h * w for h, w in shapes], dim=2)):
         maps.append(chunk.reshape(b * m, d, h, w))  # (B, M*D, HW) -> (B*M, D, H, W)

@@ -96,6 +96,7 @@ from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
 
 from hybridocc.compat import import_spconv
+from hybridocc.ops.precision import native_reduced_precision
 
 BACKENDS = ("auto", "spconv", "torch")
 # Above this many B*X*Y*Z cells the torch backend uses sorted keys + searchsorted instead of a table.
@@ -443,18 +444,12 @@ def _zero_row_appended(rows: Tensor) -> Tensor:
     return torch.cat([rows, rows.new_zeros(1, rows.shape[1])])
 
 
-@functools.lru_cache(maxsize=None)
 def _cpu_has_fast_gemm(dtype: torch.dtype) -> bool:
-    """Does this CPU have a native bf16 / fp16 GEMM (oneDNN: AVX512-BF16 / AMX / AVX512-FP16)? Without
-    one, torch's bf16 matmul falls back to a scalar loop (measured here, AVX2: 12.5 s vs 0.21 s for the
-    same float32 GEMM on float32 copies)."""
-    probe = {torch.bfloat16: "_is_mkldnn_bf16_supported", torch.float16: "_is_mkldnn_fp16_supported"}.get(dtype)
-    if probe is None:
-        return True
-    try:
-        return bool(getattr(torch.ops.mkldnn, probe)())
-    except (AttributeError, RuntimeError):
-        return False
+    """Does this CPU have a native bf16 / fp16 GEMM (oneDNN: AVX-512, native with AVX512-BF16 / AMX /
+    AVX512-FP16; :func:`hybridocc.ops.precision.native_reduced_precision`)? Without one, torch's bf16 matmul
+    falls back to a scalar loop (measured here, AVX2: 12.5 s vs 0.21 s for the same float32 GEMM on float32
+    copies)."""
+    return native_reduced_precision(dtype, "cpu")
 
 
 def _gemm_dtype(dtype: torch.dtype, device: torch.device) -> torch.dtype:

@@ -250,3 +250,20 @@ def test_python_shapes_need_no_host_read(monkeypatch):
     assert reads == []
     from_tensor = ms_deform_attn(value, torch.tensor(shapes), loc, w)
     assert len(reads) == 1 and torch.equal(from_list, from_tensor)
+
+
+def test_transpose12_equals_plain_transpose_values_and_gradients():
+    from hybridocc.ops.ms_deform_attn import _TRANSPOSE_BLOCK, transpose12
+
+    torch.manual_seed(0)
+    s = 2 * _TRANSPOSE_BLOCK + 7  # several blocks and a partial last one
+    x = torch.randn(2, s, 5, dtype=torch.float64, requires_grad=True)
+    y = transpose12(x)
+    assert y.shape == (2, 5, s) and y.is_contiguous()
+    assert torch.equal(y, x.transpose(1, 2))
+    g = torch.randn(2, 5, s, dtype=torch.float64)
+    (gx,) = torch.autograd.grad(y, x, g)
+    assert torch.equal(gx, g.transpose(1, 2))
+    # memory already laid out as (B, C, S): a view, no copy
+    z = torch.randn(2, 5, s).transpose(1, 2)
+    assert transpose12(z).data_ptr() == z.data_ptr()

@@ -23,7 +23,7 @@ from torch import Tensor, nn
 
 from hybridocc.geometry import CameraViews, project_points
 from hybridocc.ops import deform_attn_init_, level_shapes, ms_deform_attn, scatter_mean
-from hybridocc.ops.ms_deform_attn import _Transpose12
+from hybridocc.ops.ms_deform_attn import transpose12
 
 
 class MSDeformableAttention3D(nn.Module):
@@ -82,7 +82,7 @@ class MSDeformableAttention3D(nn.Module):
         y = (rows + band_top + 0.5) / (hs + 2.0) / g
         # the mosaic in the layout and dtype ms_deform_attn samples ((1, M·D, S') memory: no copy there):
         # the projected value transposed once per group map (blocked), then its rows into the bands
-        v = _Transpose12.apply(self.value_proj(value))  # (G, S, D) -> (G, D, S)
+        v = transpose12(self.value_proj(value))  # (G, S, D) -> (G, D, S)
         dtype = torch.promote_types(torch.promote_types(v.dtype, locations.dtype), weights.dtype)
         mosaic_shapes = [(g * (h + 2), w) for h, w in shapes]
         mosaic = v.new_zeros(md, sum(hm * w for hm, w in mosaic_shapes), dtype=dtype)  # (M·D, S')

@@ -1,0 +1,48 @@
+"""hybridocc.ops.precision: the native-bf16 probe and the warning for train.bf16 / eval.bf16 where it is slow."""
+
+import warnings
+
+import pytest
+import torch
+
+from hybridocc.ops import precision
+from hybridocc.ops import sparse_conv as sc
+
+
+def test_probe_is_boolean_and_float32_is_always_native():
+    assert isinstance(precision.native_reduced_precision(torch.bfloat16, "cpu"), bool)
+    assert precision.native_reduced_precision(torch.float32, "cpu") is True
+    # the sparse conv's GEMM choice reads the same probe
+    assert sc._cpu_has_fast_gemm(torch.bfloat16) == precision.native_reduced_precision(torch.bfloat16, "cpu")
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_warns_once_naming_the_setting_only_without_native_bf16(monkeypatch, native):
+    monkeypatch.setattr(precision, "_cpu_native", lambda dtype: native or dtype == torch.float32)
+    monkeypatch.setattr(precision, "_WARNED", set())
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        first = precision.warn_if_slow_bf16("train.bf16", "cpu")
+        second = precision.warn_if_slow_bf16("train.bf16", torch.device("cpu"))
+        off = precision.warn_if_slow_bf16("eval.bf16", "cpu", enabled=False)
+    assert off is None
+    if native:
+        assert first is None and second is None and not caught
+        return
+    assert first == second and "train.bf16=true" in first and "train.bf16=false" in first
+    assert "no native bfloat16" in first
+    msgs = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
+    assert msgs == [first]  # once per process and setting
+    # another setting warns on its own
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        other = precision.warn_if_slow_bf16("eval.bf16", "cpu")
+    assert "eval.bf16=true" in other and [str(w.message) for w in caught] == [other]
+
+
+def test_sparse_conv_gemm_dtype_follows_the_probe(monkeypatch):
+    cpu = torch.device("cpu")
+    monkeypatch.setattr(precision, "_cpu_native", lambda dtype: False)
+    assert sc._gemm_dtype(torch.bfloat16, cpu) == torch.float32
+    monkeypatch.setattr(precision, "_cpu_native", lambda dtype: True)
+    assert sc._gemm_dtype(torch.bfloat16, cpu) == torch.bfloat16
