@@ -56,3 +56,22 @@ def test_bf16_parity_script_evaluates_both_ways(finished_run, engine_data, capsy
     assert mod.main(["--checkpoint", str(ckpt), "--data", str(engine_data), "--max-samples", "1"]) == 0
     out = capsys.readouterr().out
     assert "fp32: iou" in out and "bf16: iou" in out and "bf16 - fp32 miou" in out
+
+
+def test_eval_bf16_warns_where_the_cpu_has_no_native_bf16(engine_data, monkeypatch):
+    import warnings
+
+    from hybridocc.ops import precision
+
+    cfg = engine_config("eval.bf16=true")
+    dataset = build_dataset(cfg, "val", str(engine_data))
+    for native in (True, False):
+        monkeypatch.setattr(precision, "_cpu_native", lambda dtype, native=native: native)
+        monkeypatch.setattr(precision, "_WARNED", set())
+        model = AutocastProbe(build_grid(cfg), cfg.data.num_classes)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            evaluate_model(model, dataset, cfg, progress=False, max_samples=1)
+        slow = [str(w.message) for w in caught if "eval.bf16=true" in str(w.message)]
+        assert len(slow) == (0 if native else 1)
+        assert model.seen and all(s == (True, torch.bfloat16) for s in model.seen)  # bf16 all the same
