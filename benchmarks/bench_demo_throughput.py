@@ -115,6 +115,9 @@ def main(argv: list[str] | None = None) -> int:
     if not tree.exists():
         subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(tree), args.old_ref],
                        check=True, capture_output=True, text=True)
+    from hybridocc.ops.precision import describe_machine, machine_info
+
+    print(f"machine: {describe_machine(machine_info())}", flush=True)
     env = {**os.environ, "OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "PASSIVE")}
     rounds = []
     try:
@@ -145,7 +148,8 @@ def main(argv: list[str] | None = None) -> int:
         from hybridocc.fileio import write_json
 
         write_json(args.json, {"old_ref": args.old_ref, "old_set": list(old_sets), "steps": args.steps,
-                               "from_step": args.from_step, "rounds": rounds, "median_ratio": ratio})
+                               "from_step": args.from_step, "rounds": rounds, "median_ratio": ratio,
+                               "machine": machine_info()})
     return 0
 
 

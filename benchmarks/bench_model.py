@@ -625,13 +625,16 @@ def main(argv: list[str] | None = None) -> int:
           f"{f', {args.rounds} rounds in turn (median over the rounds)' if args.rounds > 1 else ''}"
           f"{f' and {args.warmup_steps} untimed step(s)' if args.train else ''}, {args.threads} threads, "
           f"calibrate={args.calibrate}")
-    from hybridocc.ops.precision import warn_if_slow_bf16
+    from hybridocc.ops.precision import describe_machine, machine_info, warn_if_slow_bf16
 
+    machine = machine_info()
+    print(f"machine: {describe_machine(machine)}")
     slow_bf16 = warn_if_slow_bf16("--precision bf16", "cpu", args.precision == "bf16")
     if slow_bf16:
         print(f"note: {slow_bf16} (the bf16 timings below are this CPU's fallback, not a bf16 speed)")
     result = run_configs(args.only, args.precision, args.quick, args.repeats, args.threads, args.overrides,
                          args.calibrate, args.train, warmup_steps=args.warmup_steps, rounds=args.rounds)
+    result["machine"] = machine
     if args.precision == "bf16":
         result["bf16_native"] = slow_bf16 is None
     for line in ratios(result):

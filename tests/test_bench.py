@@ -62,6 +62,8 @@ def test_quick_bench_writes_the_json_with_calibrated_queries(fixtures_dir, tmp_p
     payload = json.loads(out.read_text())
     assert payload["precision"] == "fp32"
     assert set(payload["configs"]) == {"no-nerf"}
+    assert {"cpu", "isa", "bf16_native", "torch"} <= set(payload["machine"])  # what the timing was taken on
+    assert "machine: " in proc.stdout
     r = payload["configs"]["no-nerf"]
     assert REQUIRED <= set(r)
     assert r["forward_s"] > 0 and r["peak_rss_gib"] > 0 and r["params"] > 0 and r["nerf_s"] == 0

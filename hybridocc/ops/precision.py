@@ -12,11 +12,14 @@ switched behind the user's back: the precision asked for is the one used.
 from __future__ import annotations
 
 import functools
+import os
+import platform
 import warnings
+from pathlib import Path
 
 import torch
 
-__all__ = ["native_reduced_precision", "warn_if_slow_bf16"]
+__all__ = ["describe_machine", "machine_info", "native_reduced_precision", "warn_if_slow_bf16"]
 
 
 @functools.lru_cache(maxsize=None)
@@ -69,3 +72,41 @@ def warn_if_slow_bf16(setting: str, device: torch.device | str, enabled: bool = 
         _WARNED.add(key)
         warnings.warn(message, RuntimeWarning, stacklevel=2)
     return message
+
+
+# CPU flags that decide the speed of float32 / bf16 kernels here (as /proc/cpuinfo spells them)
+ISA_FLAGS = ("avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16", "amx_tile")
+
+
+def machine_info(cpuinfo: str | os.PathLike = "/proc/cpuinfo") -> dict:
+    """What a timing was taken on: ``{"cpu", "logical_cpus", "isa", "bf16_native", "torch", "cuda"}``.
+
+    ``isa``: the :data:`ISA_FLAGS` the CPU reports (Linux ``/proc/cpuinfo``; empty where it cannot be read);
+    ``bf16_native``: :func:`native_reduced_precision` for bf16 on CPU; ``cuda``: the first GPU's name or None.
+    Benchmarks write it beside their numbers: the same code's ratios moved with the CPU (README, 2026-12-23)."""
+    model, flags = platform.processor() or platform.machine(), set()
+    try:
+        for line in Path(cpuinfo).read_text().splitlines():
+            key, _, value = line.partition(":")
+            key = key.strip()
+            if key == "model name" and value.strip():
+                model = value.strip()
+            elif key == "flags" and not flags:
+                flags = set(value.split())
+    except OSError:
+        pass
+    cuda = None
+    if torch.cuda.is_available():
+        cuda = torch.cuda.get_device_name(0)
+    return {"cpu": model, "logical_cpus": os.cpu_count(), "isa": [f for f in ISA_FLAGS if f in flags],
+            "bf16_native": native_reduced_precision(torch.bfloat16, "cpu"), "torch": torch.__version__, "cuda": cuda}
+
+
+def describe_machine(info: dict) -> str:
+    """One line of :func:`machine_info` for a benchmark's header."""
+    isa = ", ".join(info["isa"]) or "ISA unknown"
+    if info["isa"] and "avx512f" not in info["isa"]:
+        isa += " (no AVX-512)"
+    gpu = f", GPU {info['cuda']}" if info.get("cuda") else ""
+    return (f"{info['cpu']}, {info['logical_cpus']} logical CPUs, {isa}, native bf16: "
+            f"{'yes' if info['bf16_native'] else 'no'}, torch {info['torch']}{gpu}")

@@ -46,3 +46,21 @@ def test_sparse_conv_gemm_dtype_follows_the_probe(monkeypatch):
     assert sc._gemm_dtype(torch.bfloat16, cpu) == torch.float32
     monkeypatch.setattr(precision, "_cpu_native", lambda dtype: True)
     assert sc._gemm_dtype(torch.bfloat16, cpu) == torch.bfloat16
+
+
+def test_machine_info_reads_the_cpu_model_and_the_isa_flags(tmp_path):
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text("processor\t: 0\nmodel name\t: Test CPU 9000\nflags\t\t: fpu sse avx2 fma avx512f avx512_bf16\n\n"
+                       "processor\t: 1\nmodel name\t: Test CPU 9000\nflags\t\t: fpu sse avx2 fma avx512f avx512_bf16\n")
+    info = precision.machine_info(cpuinfo)
+    assert info["cpu"] == "Test CPU 9000"
+    assert info["isa"] == ["avx2", "fma", "avx512f", "avx512_bf16"]
+    assert info["bf16_native"] == precision.native_reduced_precision(torch.bfloat16, "cpu")
+    assert info["torch"] == torch.__version__ and info["logical_cpus"] >= 1
+    line = precision.describe_machine(info)
+    assert "Test CPU 9000" in line and "no AVX-512" not in line
+    avx2 = precision.describe_machine({**info, "isa": ["avx2", "fma"], "bf16_native": False})
+    assert "no AVX-512" in avx2 and "native bf16: no" in avx2
+    # no cpuinfo (not Linux): still a dict, the ISA unknown
+    missing = precision.machine_info(tmp_path / "absent")
+    assert missing["isa"] == [] and "ISA unknown" in precision.describe_machine(missing)
