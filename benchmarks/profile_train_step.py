@@ -44,7 +44,6 @@ import hybridocc  # noqa: F401  (compat shim before timm / torchvision)
 
 import argparse
 import contextlib
-import json
 import statistics
 import sys
 import tempfile
@@ -381,8 +380,12 @@ def main(argv: list[str] | None = None) -> int:
         title = (f"demo training step (preset synthetic + demo overrides; --set {overrides}), batch {t.batch_size} x "
                  f"accumulate {t.accumulate}, bf16={t.bf16}, {threads or prev_threads} thread(s), {info.device}; "
                  f"mean of {args.steps} steps after {args.warmup} warm-up")
+        from hybridocc.ops.precision import describe_machine, machine_info
+
+        machine = machine_info()
         print()
         print(format_table(ms, title))
+        print(f"{'machine':34s} {describe_machine(machine)}")
         wall_ms = 1000 * statistics.fmean(step_wall)
         print(f"{'wall per step (incl. timers)':34s} {wall_ms:10.1f}   median {1000 * statistics.median(step_wall):.1f}, "
               f"min {1000 * min(step_wall):.1f}, max {1000 * max(step_wall):.1f}")
@@ -400,13 +403,15 @@ def main(argv: list[str] | None = None) -> int:
             print()
             print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=args.profiler))
         if args.json:
-            Path(args.json).write_text(json.dumps({
+            from hybridocc.fileio import write_json  # atomic: a temp file, then rename
+
+            write_json(args.json, {
                 "overrides": args.overrides, "resolved": resolved(cfg, args.overrides), "steps": args.steps,
                 "warmup": args.warmup, "threads": threads or prev_threads,
                 "batch_size": t.batch_size, "accumulate": t.accumulate, "device": str(info.device),
                 "components_ms": ms, "step_ms": sum(ms.values()), "wall_ms": [1000 * s for s in step_wall],
                 "load_ms": 1000 * statistics.fmean(load_s), "queries_per_sample": q_mean,
-                "propose_points_per_sample": p_mean}, indent=2) + "\n")
+                "propose_points_per_sample": p_mean, "machine": machine})
     return 0
 
 

@@ -68,6 +68,7 @@ def test_one_demo_step_end_to_end(tmp_path, capsys):
     assert payload["step_ms"] <= payload["wall_ms"][0] <= payload["step_ms"] + 50.0
     assert set(payload["queries_per_sample"]) == {"V2", "V3", "V4"}  # the sparse levels
     assert set(payload["propose_points_per_sample"]) == {"V2", "V3", "V4"}
+    assert {"cpu", "isa", "bf16_native"} <= set(payload["machine"])
     assert all(v > 0 for v in payload["queries_per_sample"].values())
     printed = capsys.readouterr().out
     assert "step total" in printed and "model.nerf.candidates='coarse'" in printed and "propose field points" in printed
