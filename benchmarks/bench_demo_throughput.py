@@ -13,7 +13,8 @@ this code's ``hybridocc synth`` or a demo, e.g. runs/demo/data):
 Each side's samples/s is read from its run's log.jsonl over steps ``--from-step`` .. the last (the first
 steps warm up; validation and the report after training are not counted). Printed: per round old / new
 samples/s and new ÷ old, then the median ratio; ``--json PATH`` writes them. The machine's speed may drift
-between rounds; the ratio within a round is the number to read. Run it alone (it is a timing).
+between rounds; the ratio within a round is the number to read. Run it alone (it is a timing). The dataset
+is read once before the first round, so that no side reads it cold.
 
     python benchmarks/bench_demo_throughput.py --data runs/demo/data --rounds 4 --json tp.json
 
@@ -33,6 +34,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -79,6 +81,19 @@ def check_dataset(data: Path) -> dict:
     return meta
 
 
+def warm_page_cache(data: Path, block: int = 1 << 20) -> int:
+    """Read every file under ``data`` once (discarding it) so that no side's first round reads the dataset
+    cold from disk: on 2026-12-23 the old side's samples/s rose round after round (1.16 / 1.42 / 1.53) while
+    the new side's did not. Returns the bytes read."""
+    total = 0
+    for path in sorted(data.rglob("*")):
+        if path.is_file():
+            with open(path, "rb") as f:
+                while chunk := f.read(block):
+                    total += len(chunk)
+    return total
+
+
 def _run(cmd: list[str], cwd: Path, env: dict, log: Path) -> None:
     with open(log, "w") as f:
         proc = subprocess.run(cmd, cwd=cwd, env=env, stdout=f, stderr=subprocess.STDOUT)
@@ -118,6 +133,10 @@ def main(argv: list[str] | None = None) -> int:
     from hybridocc.ops.precision import describe_machine, machine_info
 
     print(f"machine: {describe_machine(machine_info())}", flush=True)
+    t0 = time.perf_counter()
+    size = warm_page_cache(data)
+    print(f"read {data} once ({size / 2**20:.0f} MiB in {time.perf_counter() - t0:.1f} s) so that no round "
+          "reads it cold", flush=True)
     env = {**os.environ, "OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "PASSIVE")}
     rounds = []
     try:

@@ -45,3 +45,11 @@ def test_check_dataset_refuses_anything_but_the_demos_dataset(tmp_path):
         mod.check_dataset(tmp_path)
     with pytest.raises(SystemExit, match="--steps > --from-step"):
         mod.main(["--data", str(tmp_path), "--steps", "5", "--from-step", "10"])
+
+
+def test_warm_page_cache_reads_every_file_once(tmp_path):
+    mod = load_benchmark("bench_demo_throughput")
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "x.bin").write_bytes(b"\0" * 3000)
+    (tmp_path / "y.txt").write_bytes(b"abc")
+    assert mod.warm_page_cache(tmp_path, block=1024) == 3003
