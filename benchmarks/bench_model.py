@@ -629,7 +629,7 @@ def main(argv: list[str] | None = None) -> int:
 
     machine = machine_info()
     print(f"machine: {describe_machine(machine)}")
-    slow_bf16 = warn_if_slow_bf16("--precision bf16", "cpu", args.precision == "bf16")
+    slow_bf16 = warn_if_slow_bf16("--precision bf16", "cpu", args.precision == "bf16", instead="--precision fp32")
     if slow_bf16:
         print(f"note: {slow_bf16} (the bf16 timings below are this CPU's fallback, not a bf16 speed)")
     result = run_configs(args.only, args.precision, args.quick, args.repeats, args.threads, args.overrides,

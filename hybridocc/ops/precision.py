@@ -53,10 +53,13 @@ def native_reduced_precision(dtype: torch.dtype, device: torch.device | str = "c
 _WARNED: set[tuple[str, str]] = set()
 
 
-def warn_if_slow_bf16(setting: str, device: torch.device | str, enabled: bool = True) -> str | None:
+def warn_if_slow_bf16(setting: str, device: torch.device | str, enabled: bool = True,
+                      instead: str | None = None) -> str | None:
     """If ``enabled`` (the config's ``setting``, e.g. ``"train.bf16"``, is on) and ``device`` has no native
     bf16, warn once per process and setting (``warnings.warn``, RuntimeWarning) and return the message;
-    else return None."""
+    else return None. The message names ``setting=true`` and the way back, ``instead`` (default
+    ``setting=false``); a command-line flag passes both spelled out, e.g. ``"--precision bf16"``,
+    ``instead="--precision fp32"``."""
     device = torch.device(device)
     if not enabled or native_reduced_precision(torch.bfloat16, device):
         return None
@@ -66,7 +69,8 @@ def warn_if_slow_bf16(setting: str, device: torch.device | str, enabled: bool = 
                "(the demo's training step measured 6.6x slower on an AVX2 CPU)")
     else:
         why = f"{device.type} device without native bfloat16 (torch.cuda.is_bf16_supported() is False)"
-    message = f"{setting}=true: {why}; set {setting}=false for float32"
+    on, off = (setting, instead) if instead is not None else (f"{setting}=true", f"{setting}=false")
+    message = f"{on}: {why}; use {off} for float32"
     key = (setting, device.type)
     if key not in _WARNED:
         _WARNED.add(key)

@@ -38,6 +38,8 @@ def test_warns_once_naming_the_setting_only_without_native_bf16(monkeypatch, nat
         warnings.simplefilter("always")
         other = precision.warn_if_slow_bf16("eval.bf16", "cpu")
     assert "eval.bf16=true" in other and [str(w.message) for w in caught] == [other]
+    flag = precision.warn_if_slow_bf16("--precision bf16", "cpu", instead="--precision fp32")
+    assert flag.startswith("--precision bf16: ") and "use --precision fp32 for float32" in flag
 
 
 def test_sparse_conv_gemm_dtype_follows_the_probe(monkeypatch):
