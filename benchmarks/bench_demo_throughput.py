@@ -83,8 +83,9 @@ def check_dataset(data: Path) -> dict:
 
 def warm_page_cache(data: Path, block: int = 1 << 20) -> int:
     """Read every file under ``data`` once (discarding it) so that no side's first round reads the dataset
-    cold from disk: on 2026-12-23 the old side's samples/s rose round after round (1.16 / 1.42 / 1.53) while
-    the new side's did not. Returns the bytes read."""
+    cold from disk. A precaution, not an explanation: on 2026-12-23 the old side's samples/s rose round after
+    round (1.16 / 1.42 / 1.53) with the dataset already in the page cache, and still (1.06 / 1.13 / 1.12 /
+    1.27) in the next run after this read. Returns the bytes read."""
     total = 0
     for path in sorted(data.rglob("*")):
         if path.is_file():
@@ -132,7 +133,8 @@ def main(argv: list[str] | None = None) -> int:
                        check=True, capture_output=True, text=True)
     from hybridocc.ops.precision import describe_machine, machine_info
 
-    print(f"machine: {describe_machine(machine_info())}", flush=True)
+    machine = machine_info()
+    print(f"machine: {describe_machine(machine)}", flush=True)
     t0 = time.perf_counter()
     size = warm_page_cache(data)
     print(f"read {data} once ({size / 2**20:.0f} MiB in {time.perf_counter() - t0:.1f} s) so that no round "
@@ -168,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
 
         write_json(args.json, {"old_ref": args.old_ref, "old_set": list(old_sets), "steps": args.steps,
                                "from_step": args.from_step, "rounds": rounds, "median_ratio": ratio,
-                               "machine": machine_info()})
+                               "machine": machine})
     return 0
 
 

@@ -444,18 +444,12 @@ def _zero_row_appended(rows: Tensor) -> Tensor:
     return torch.cat([rows, rows.new_zeros(1, rows.shape[1])])
 
 
-def _cpu_has_fast_gemm(dtype: torch.dtype) -> bool:
-    """Does this CPU have a native bf16 / fp16 GEMM (oneDNN: AVX-512, native with AVX512-BF16 / AMX /
-    AVX512-FP16; :func:`hybridocc.ops.precision.native_reduced_precision`)? Without one, torch's bf16 matmul
-    falls back to a scalar loop (measured here, AVX2: 12.5 s vs 0.21 s for the same float32 GEMM on float32
-    copies)."""
-    return native_reduced_precision(dtype, "cpu")
-
-
 def _gemm_dtype(dtype: torch.dtype, device: torch.device) -> torch.dtype:
     """The dtype the gather-GEMM multiplies in: the input dtype, except bf16 / fp16 on a CPU without a
-    native GEMM for it (then float32 copies of each chunk: faster there, and one rounding at the end)."""
-    if device.type == "cpu" and dtype in (torch.bfloat16, torch.float16) and not _cpu_has_fast_gemm(dtype):
+    native GEMM for it (:func:`hybridocc.ops.precision.native_reduced_precision`; without one torch's bf16
+    matmul is a scalar loop, measured on AVX2: 12.5 s vs 0.21 s for the same float32 GEMM): then float32
+    copies of each chunk, faster there, and one rounding at the end."""
+    if device.type == "cpu" and dtype in (torch.bfloat16, torch.float16) and not native_reduced_precision(dtype, "cpu"):
         return torch.float32
     return dtype
 

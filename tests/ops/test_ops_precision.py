@@ -12,8 +12,6 @@ from hybridocc.ops import sparse_conv as sc
 def test_probe_is_boolean_and_float32_is_always_native():
     assert isinstance(precision.native_reduced_precision(torch.bfloat16, "cpu"), bool)
     assert precision.native_reduced_precision(torch.float32, "cpu") is True
-    # the sparse conv's GEMM choice reads the same probe
-    assert sc._cpu_has_fast_gemm(torch.bfloat16) == precision.native_reduced_precision(torch.bfloat16, "cpu")
 
 
 @pytest.mark.parametrize("native", [True, False])

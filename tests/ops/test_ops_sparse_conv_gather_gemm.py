@@ -240,7 +240,7 @@ def test_bf16_sums_the_taps_in_float32(native_bf16_gemm, monkeypatch):
     """bf16 features and weight: bf16 output / gradients close to the float32 result of the same
     (bf16-rounded) inputs, i.e. one rounding at the end and not one per tap; with the CPU's bf16 GEMM
     and with float32 copies (what a CPU without a native bf16 GEMM gets)."""
-    monkeypatch.setattr(sc, "_cpu_has_fast_gemm", lambda dtype: native_bf16_gemm)
+    monkeypatch.setattr(sc, "native_reduced_precision", lambda dtype, device: native_bf16_gemm)
     cpu = torch.device("cpu")
     assert sc._gemm_dtype(torch.bfloat16, cpu) == (torch.bfloat16 if native_bf16_gemm else torch.float32)
     assert sc._gemm_dtype(torch.bfloat16, torch.device("cuda")) == torch.bfloat16
