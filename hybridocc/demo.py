@@ -62,7 +62,15 @@ def ensure_dataset(data_dir: Path, num_train: int, num_val: int, seed: int) -> d
 # loss.scal adds SurroundOcc's geo/sem scene-class-affinity terms to every level's CE. In the demo's 3-epoch
 # budget the CE-only objective learns the ground and little above it (SC IoU = the per-voxel prior's);
 # with scal the model finds the objects too.
-DEMO_OVERRIDES = ("train.ckpt_every=60", "train.val_every=180", "loss.scal=true")
+# model.backbone.name=resnet10t: timm's ResNet-10-T (deep 3-conv stem, one BasicBlock per stage, the same 64 /
+# 128 / 256 / 512 channels into the FPN) instead of the preset's ResNet-18, trained from scratch like it. Its
+# forward + backward over the demo's 6 images is about half ResNet-18's (which was ~45 % of the demo's step);
+# on paired training seeds it scored the same SC IoU within 0.3 and a higher mIoU (README "What works today").
+DEMO_OVERRIDES = ("train.ckpt_every=60", "train.val_every=180", "loss.scal=true", "model.backbone.name=resnet10t")
+
+
+PRESET_BACKBONE = "resnet18"
+"""The ``synthetic`` preset's own backbone (the report names the demo's when it differs)."""
 
 
 def demo_overrides(data_dir: Path, steps: int, extra=()) -> list[str]:
@@ -283,6 +291,15 @@ def _timing_line(key: str, value) -> str:
     return f"- {key.replace('_', ' ')}: {value}"
 
 
+def recipe_text(cfg, procs: int) -> str:
+    """The report's one-line recipe: the preset and what the demo's config changes of it."""
+    changes = [*(["`loss.scal=true`"] if cfg.loss.scal else []),
+               *([f"`model.backbone.name={cfg.model.backbone.name}`"] if cfg.model.backbone.name != PRESET_BACKBONE
+                 else [])]
+    return " + ".join(["preset `synthetic`", *changes]) + (
+        f", {procs} data-parallel training processes" if procs > 1 else "")
+
+
 def write_report(report_dir: Path, results: dict, panels: list, cfg, run_dir: Path, timings: dict) -> None:
     from hybridocc.config import dump_yaml
     from hybridocc.engine.logging import read_log
@@ -332,8 +349,7 @@ def write_report(report_dir: Path, results: dict, panels: list, cfg, run_dir: Pa
                f"{'yes' if h['iou'] >= p['iou'] + 0.10 else 'NO'}); SSC mIoU {100 * h['miou']:.1f} vs prior "
                f"{100 * p['miou']:.1f} (needs ≥ 1.5×: {'yes' if h['miou'] >= 1.5 * p['miou'] else 'NO'})")
     procs = timings.get("train_processes", 1)
-    recipe = "preset `synthetic`" + (" + `loss.scal=true`" if cfg.loss.scal else "") + (
-        f", {procs} data-parallel training processes" if procs > 1 else "")
+    recipe = recipe_text(cfg, procs)
     md = [
         "# hybridocc demo report", "",
         f"HybridOcc ({recipe}) trained for {results['step']} steps on the embedded synthetic surround "

@@ -18,9 +18,21 @@ from hybridocc.engine.checkpoint import load_checkpoint
 
 def test_demo_config_is_preset_synthetic_with_scal(tmp_path):
     cfg = demo.demo_config(tmp_path, 12, ["train.seed=3"])
-    assert cfg.loss.scal is True  # the demo's one change of recipe (README: what it buys)
+    assert cfg.loss.scal is True  # the demo's changes of recipe (README: what they buy)
+    assert cfg.model.backbone.name == "resnet10t"
+    from hybridocc.config import load_config
+
+    assert load_config("synthetic").model.backbone.name == demo.PRESET_BACKBONE != cfg.model.backbone.name
     assert (cfg.train.max_steps, cfg.train.seed, cfg.data.root) == (12, 3, str(tmp_path))
     assert cfg.train.batch_size == 2 and cfg.train.ckpt_every == 60 and cfg.train.val_every == 180
+
+
+def test_recipe_text_names_what_the_demo_changes(tmp_path):
+    cfg = demo.demo_config(tmp_path, 12)
+    assert demo.recipe_text(cfg, 2) == ("preset `synthetic` + `loss.scal=true` + `model.backbone.name=resnet10t`, "
+                                        "2 data-parallel training processes")
+    plain = demo.demo_config(tmp_path, 12, ["loss.scal=false", "model.backbone.name=resnet18"])
+    assert demo.recipe_text(plain, 1) == "preset `synthetic`"
 
 
 def test_rank_overrides_keep_the_global_batch(tmp_path, monkeypatch):
