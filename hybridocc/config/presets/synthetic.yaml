@@ -18,7 +18,7 @@ data:
     shape: [64, 64, 8]
 model:
   backbone:
-    name: resnet18
+    name: resnet18  # `make demo` trains timm's resnet10t instead (hybridocc.demo.DEMO_OVERRIDES); the tables keep this
     out_indices: [1, 2, 3, 4]
     frozen_stages: -1
     norm_eval: false
