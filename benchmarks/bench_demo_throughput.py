@@ -13,7 +13,8 @@ this code's ``hybridocc synth`` or a demo, e.g. runs/demo/data):
 
 Each side's samples/s is read from its run's log.jsonl over steps ``--from-step`` .. the last (the first
 steps warm up; validation and the report after training are not counted). Printed: per round old / new
-samples/s and new ÷ old, then the median ratio; ``--json PATH`` writes them. The machine's speed may drift
+samples/s and new ÷ old, then the median ratio; ``--json PATH`` writes them, with the machine, this
+checkout's commit and the demo's overrides (``new_commit``, ``new_demo_overrides``). The machine's speed may drift
 between rounds; the ratio within a round is the number to read. Run it alone (it is a timing). The dataset
 is read once before the first round, so that no side reads it cold.
 
@@ -82,6 +83,15 @@ def check_dataset(data: Path) -> dict:
     return meta
 
 
+def new_side() -> dict:
+    """What the new side ran, for the JSON: this checkout's commit ("-dirty" with uncommitted changes) and the
+    demo's overrides of preset ``synthetic`` (a later reader sees which recipe a ratio belongs to)."""
+    from hybridocc.demo import DEMO_OVERRIDES
+    from hybridocc.engine.ablate import git_commit
+
+    return {"new_commit": git_commit(ROOT), "new_demo_overrides": list(DEMO_OVERRIDES)}
+
+
 def warm_page_cache(data: Path, block: int = 1 << 20) -> int:
     """Read every file under ``data`` once (discarding it) so that no side's first round reads the dataset
     cold from disk. A precaution, not an explanation: on 2026-12-23 the old side's samples/s rose round after
@@ -135,6 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     from hybridocc.ops.precision import describe_machine, machine_info
 
     machine = machine_info()
+    new_info = new_side()
     print(f"machine: {describe_machine(machine)}", flush=True)
     t0 = time.perf_counter()
     size = warm_page_cache(data)
@@ -171,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
 
         write_json(args.json, {"old_ref": args.old_ref, "old_set": list(old_sets), "steps": args.steps,
                                "from_step": args.from_step, "rounds": rounds, "median_ratio": ratio,
-                               "machine": machine})
+                               "machine": machine, **new_info})
     return 0
 
 

@@ -53,3 +53,15 @@ def test_warm_page_cache_reads_every_file_once(tmp_path):
     (tmp_path / "a" / "x.bin").write_bytes(b"\0" * 3000)
     (tmp_path / "y.txt").write_bytes(b"abc")
     assert mod.warm_page_cache(tmp_path, block=1024) == 3003
+
+
+def test_new_side_names_the_commit_and_the_demo_recipe():
+    from hybridocc.demo import DEMO_OVERRIDES
+
+    mod = load_benchmark("bench_demo_throughput")
+    info = mod.new_side()
+    assert info["new_demo_overrides"] == list(DEMO_OVERRIDES)
+    assert "model.backbone.name=resnet10t" in info["new_demo_overrides"]
+    if (mod.ROOT / ".git").exists():  # a git checkout, as CI's clone: HEAD's 40 hex digits (+ "-dirty")
+        head = info["new_commit"].split("-")[0]
+        assert len(head) == 40 and int(head, 16) >= 0
