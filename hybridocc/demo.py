@@ -66,11 +66,17 @@ def ensure_dataset(data_dir: Path, num_train: int, num_val: int, seed: int) -> d
 # 128 / 256 / 512 channels into the FPN) instead of the preset's ResNet-18, trained from scratch like it. Its
 # forward + backward over the demo's 6 images is about half ResNet-18's (which was ~45 % of the demo's step);
 # on paired training seeds it scored the same SC IoU within 0.3 and a higher mIoU (README "What works today").
-DEMO_OVERRIDES = ("train.ckpt_every=60", "train.val_every=180", "loss.scal=true", "model.backbone.name=resnet10t")
+# model.backbone.out_indices=[1,2,3]: the paper's encoder layout (three backbone levels, the FPN's stride-2
+# conv makes the fourth, the coarsest) instead of the preset's four backbone levels: the last stage (512
+# channels on 3 x 5 maps, whose oneDNN backward is the least efficient conv of the step) is not run.
+DEMO_OVERRIDES = ("train.ckpt_every=60", "train.val_every=180", "loss.scal=true", "model.backbone.name=resnet10t",
+                  "model.backbone.out_indices=[1,2,3]")
 
 
-PRESET_BACKBONE = "resnet18"
-"""The ``synthetic`` preset's own backbone (the report names the demo's when it differs)."""
+def recipe_keys() -> tuple[str, ...]:
+    """The config keys of :data:`DEMO_OVERRIDES` that change the model or its loss (the ``train.*`` ones
+    are bookkeeping: checkpoint and validation cadence)."""
+    return tuple(o.split("=", 1)[0] for o in DEMO_OVERRIDES if not o.startswith("train."))
 
 
 def demo_overrides(data_dir: Path, steps: int, extra=()) -> list[str]:
@@ -291,11 +297,30 @@ def _timing_line(key: str, value) -> str:
     return f"- {key.replace('_', ' ')}: {value}"
 
 
+def _config_value(cfg, key: str):
+    value = cfg
+    for part in key.split("."):
+        value = getattr(value, part)
+    return value
+
+
+def _override_text(value) -> str:
+    """A config value as ``--set`` takes it (true / false, [1,2,3], plain strings and numbers)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (tuple, list)):
+        return "[" + ",".join(_override_text(v) for v in value) + "]"
+    return str(value)
+
+
 def recipe_text(cfg, procs: int) -> str:
-    """The report's one-line recipe: the preset and what the demo's config changes of it."""
-    changes = [*(["`loss.scal=true`"] if cfg.loss.scal else []),
-               *([f"`model.backbone.name={cfg.model.backbone.name}`"] if cfg.model.backbone.name != PRESET_BACKBONE
-                 else [])]
+    """The report's one-line recipe: the preset and where the demo's config differs from it at the
+    :func:`recipe_keys` (the values ``cfg`` has, so a ``--set`` on top shows too)."""
+    from hybridocc.config import load_config
+
+    preset = load_config("synthetic")
+    changes = [f"`{key}={_override_text(_config_value(cfg, key))}`" for key in recipe_keys()
+               if _config_value(cfg, key) != _config_value(preset, key)]
     return " + ".join(["preset `synthetic`", *changes]) + (
         f", {procs} data-parallel training processes" if procs > 1 else "")
 

@@ -20,18 +20,39 @@ def test_demo_config_is_preset_synthetic_with_scal(tmp_path):
     cfg = demo.demo_config(tmp_path, 12, ["train.seed=3"])
     assert cfg.loss.scal is True  # the demo's changes of recipe (README: what they buy)
     assert cfg.model.backbone.name == "resnet10t"
+    assert cfg.model.backbone.out_indices == (1, 2, 3) and cfg.model.backbone.num_levels == 4
     from hybridocc.config import load_config
 
-    assert load_config("synthetic").model.backbone.name == demo.PRESET_BACKBONE != cfg.model.backbone.name
+    preset = load_config("synthetic")
+    assert (preset.model.backbone.name, preset.model.backbone.out_indices) == ("resnet18", (1, 2, 3, 4))
     assert (cfg.train.max_steps, cfg.train.seed, cfg.data.root) == (12, 3, str(tmp_path))
     assert cfg.train.batch_size == 2 and cfg.train.ckpt_every == 60 and cfg.train.val_every == 180
 
 
+def test_demo_encoder_is_three_backbone_levels_and_an_fpn_level(tmp_path):
+    """out_indices [1, 2, 3]: the backbone stops after its third stage (no 512-channel stage is built) and
+    the FPN's stride-2 conv makes the coarsest of the 4 levels, as in the paper's encoder."""
+    from hybridocc.model.build import build_model
+
+    model = build_model(demo.demo_config(tmp_path, 12))
+    enc = model.encoder
+    assert not any(p.shape[0] == 512 for p in enc.backbone.parameters())
+    images = torch.zeros(1, 6, 3, 96, 160)
+    with torch.no_grad():
+        feats = enc(images)
+    assert [tuple(f.shape[-2:]) for f in feats] == [(3, 5), (6, 10), (12, 20), (24, 40)]  # X1 coarsest first
+
+
+def test_recipe_keys_are_the_model_and_loss_overrides():
+    assert demo.recipe_keys() == ("loss.scal", "model.backbone.name", "model.backbone.out_indices")
+
+
 def test_recipe_text_names_what_the_demo_changes(tmp_path):
     cfg = demo.demo_config(tmp_path, 12)
-    assert demo.recipe_text(cfg, 2) == ("preset `synthetic` + `loss.scal=true` + `model.backbone.name=resnet10t`, "
-                                        "2 data-parallel training processes")
-    plain = demo.demo_config(tmp_path, 12, ["loss.scal=false", "model.backbone.name=resnet18"])
+    assert demo.recipe_text(cfg, 2) == ("preset `synthetic` + `loss.scal=true` + `model.backbone.name=resnet10t` + "
+                                        "`model.backbone.out_indices=[1,2,3]`, 2 data-parallel training processes")
+    plain = demo.demo_config(tmp_path, 12, ["loss.scal=false", "model.backbone.name=resnet18",
+                                            "model.backbone.out_indices=[1,2,3,4]"])
     assert demo.recipe_text(plain, 1) == "preset `synthetic`"
 
 
