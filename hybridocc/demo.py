@@ -75,8 +75,11 @@ DEMO_OVERRIDES = ("train.ckpt_every=60", "train.val_every=180", "loss.scal=true"
 
 def recipe_keys() -> tuple[str, ...]:
     """The config keys of :data:`DEMO_OVERRIDES` that change the model or its loss (the ``train.*`` ones
-    are bookkeeping: checkpoint and validation cadence)."""
-    return tuple(o.split("=", 1)[0] for o in DEMO_OVERRIDES if not o.startswith("train."))
+    are bookkeeping: checkpoint and validation cadence), read with the ``--set`` parser."""
+    from hybridocc.config.loader import parse_override
+
+    keys = (".".join(parse_override(o)[0]) for o in DEMO_OVERRIDES)
+    return tuple(k for k in keys if not k.startswith("train."))
 
 
 def demo_overrides(data_dir: Path, steps: int, extra=()) -> list[str]:
