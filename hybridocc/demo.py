@@ -69,8 +69,11 @@ def ensure_dataset(data_dir: Path, num_train: int, num_val: int, seed: int) -> d
 # model.backbone.out_indices=[1,2,3]: the paper's encoder layout (three backbone levels, the FPN's stride-2
 # conv makes the fourth, the coarsest) instead of the preset's four backbone levels: the last stage (512
 # channels on 3 x 5 maps, whose oneDNN backward is the least efficient conv of the step) is not run.
+# model.backbone.stem=plain: torchvision's 7x7/2 stem conv (3 -> 64) instead of ResNet-10-T's three 3x3 convs
+# (24, 32, 64 channels at stride 2, whose 32 -> 64 conv was the most expensive conv of the step, and needs its
+# input's gradient): encoder forward + backward about a quarter cheaper, the same quality on paired seeds.
 DEMO_OVERRIDES = ("train.ckpt_every=60", "train.val_every=180", "loss.scal=true", "model.backbone.name=resnet10t",
-                  "model.backbone.out_indices=[1,2,3]")
+                  "model.backbone.out_indices=[1,2,3]", "model.backbone.stem=plain")
 
 
 def recipe_keys() -> tuple[str, ...]:

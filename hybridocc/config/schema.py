@@ -100,6 +100,10 @@ class BackboneConfig:
     """timm model name (features_only): resnet18/50/101, efficientnet_b7, ..."""
     out_indices: tuple[int, ...] = (2, 3, 4)
     """Backbone stages fed to the FPN (timm feature indices; (2, 3, 4) = C3..C5 of a ResNet)."""
+    stem: str = F("model", choices=("model", "plain", "deep", "deep_tiered"))
+    """ResNet stem (timm's ``stem_type``): model = the timm model's own (resnet18/50/101: plain; resnet10t:
+    deep_tiered); plain = one 7x7 stride-2 conv to 64 channels (torchvision's); deep / deep_tiered = three 3x3
+    convs (timm's -c/-d and -t stems). Timm ResNets only; pretrained weights must have the same stem."""
     frozen_stages: int = F(1, ge=-1)
     """Freeze the stem and this many stages (-1: nothing frozen)."""
     norm_eval: bool = True

@@ -42,7 +42,7 @@ def build_encoder(cfg: Config) -> BackboneFPN:
     backbone = ImageBackbone(b.name, b.out_indices, b.frozen_stages, b.norm_eval,
                              TIMM_PRETRAINED if from_timm else None, style=b.style, dcn_stages=b.dcn_stages,
                              channels_last=b.channels_last or cfg.train.bf16 or cfg.eval.bf16,
-                             checkpoint=b.checkpoint)
+                             checkpoint=b.checkpoint, stem=b.stem)
     fpn = FPN(backbone.channels, backbone.strides, b.fpn_channels, max(b.num_levels, len(backbone.channels)))
     grid_mask = GridMask(prob=d.grid_mask_prob) if d.grid_mask else None
     encoder = BackboneFPN(backbone, fpn, grid_mask, infer_chunk_mpix=b.infer_chunk_mpix)

@@ -21,10 +21,12 @@ def test_demo_config_is_preset_synthetic_with_scal(tmp_path):
     assert cfg.loss.scal is True  # the demo's changes of recipe (README: what they buy)
     assert cfg.model.backbone.name == "resnet10t"
     assert cfg.model.backbone.out_indices == (1, 2, 3) and cfg.model.backbone.num_levels == 4
+    assert cfg.model.backbone.stem == "plain"
     from hybridocc.config import load_config
 
     preset = load_config("synthetic")
     assert (preset.model.backbone.name, preset.model.backbone.out_indices) == ("resnet18", (1, 2, 3, 4))
+    assert preset.model.backbone.stem == "model"
     assert (cfg.train.max_steps, cfg.train.seed, cfg.data.root) == (12, 3, str(tmp_path))
     assert cfg.train.batch_size == 2 and cfg.train.ckpt_every == 60 and cfg.train.val_every == 180
 
@@ -37,6 +39,8 @@ def test_demo_encoder_is_three_backbone_levels_and_an_fpn_level(tmp_path):
     model = build_model(demo.demo_config(tmp_path, 12))
     enc = model.encoder
     assert not any(p.shape[0] == 512 for p in enc.backbone.parameters())
+    stem = enc.backbone.body.conv1  # stem=plain: one 7x7/2 conv, not resnet10t's three 3x3 convs
+    assert isinstance(stem, torch.nn.Conv2d) and stem.kernel_size == (7, 7) and stem.out_channels == 64
     images = torch.zeros(1, 6, 3, 96, 160)
     with torch.no_grad():
         feats = enc(images)
@@ -44,15 +48,17 @@ def test_demo_encoder_is_three_backbone_levels_and_an_fpn_level(tmp_path):
 
 
 def test_recipe_keys_are_the_model_and_loss_overrides():
-    assert demo.recipe_keys() == ("loss.scal", "model.backbone.name", "model.backbone.out_indices")
+    assert demo.recipe_keys() == ("loss.scal", "model.backbone.name", "model.backbone.out_indices",
+                                  "model.backbone.stem")
 
 
 def test_recipe_text_names_what_the_demo_changes(tmp_path):
     cfg = demo.demo_config(tmp_path, 12)
     assert demo.recipe_text(cfg, 2) == ("preset `synthetic` + `loss.scal=true` + `model.backbone.name=resnet10t` + "
-                                        "`model.backbone.out_indices=[1,2,3]`, 2 data-parallel training processes")
+                                        "`model.backbone.out_indices=[1,2,3]` + `model.backbone.stem=plain`, "
+                                        "2 data-parallel training processes")
     plain = demo.demo_config(tmp_path, 12, ["loss.scal=false", "model.backbone.name=resnet18",
-                                            "model.backbone.out_indices=[1,2,3,4]"])
+                                            "model.backbone.out_indices=[1,2,3,4]", "model.backbone.stem=model"])
     assert demo.recipe_text(plain, 1) == "preset `synthetic`"
 
 

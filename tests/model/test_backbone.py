@@ -62,6 +62,30 @@ def test_unknown_model_and_bad_input():
         bb(torch.randn(2, 1, 3, 32, 32))
 
 
+def test_stem_choices_change_only_the_stem():
+    """stem=plain gives resnet10t torchvision's 7x7/2 stem; the stages, channels and strides are the model's."""
+    torch.manual_seed(0)
+    own = ImageBackbone("resnet10t", (1, 2, 3))
+    plain = ImageBackbone("resnet10t", (1, 2, 3), stem="plain")
+    assert isinstance(own.body.conv1, nn.Sequential)  # timm's deep_tiered stem: 3x3 convs 24, 32, 64
+    assert [m.out_channels for m in own.body.conv1 if isinstance(m, nn.Conv2d)] == [24, 32, 64]
+    assert isinstance(plain.body.conv1, nn.Conv2d)
+    assert (plain.body.conv1.kernel_size, plain.body.conv1.stride, plain.body.conv1.out_channels) == ((7, 7), (2, 2), 64)
+    assert plain.channels == own.channels == [64, 128, 256] and plain.strides == own.strides == [4, 8, 16]
+    stages = lambda bb: {n: p.shape for n, p in bb.body.named_parameters() if n.startswith("layer")}  # noqa: E731
+    assert stages(plain) == stages(own)
+    x = torch.randn(2, 3, 64, 96)
+    assert [f.shape for f in plain(x)] == [f.shape for f in own(x)]
+    # resnet18's own stem is the plain one: the same parameter shapes either way
+    r18 = {n: p.shape for n, p in ImageBackbone("resnet18", (4,), stem="plain").body.named_parameters()}
+    assert r18 == {n: p.shape for n, p in ImageBackbone("resnet18", (4,)).body.named_parameters()}
+    assert isinstance(ImageBackbone("resnet18", (1,), stem="deep").body.conv1, nn.Sequential)
+    with pytest.raises(ValueError, match="efficientnet_b0.*stem=model"):
+        ImageBackbone("efficientnet_b0", (2, 3, 4), stem="plain")
+    with pytest.raises(ValueError, match="stem must be one of"):
+        ImageBackbone("resnet18", (4,), stem="7x7")
+
+
 # ----------------------------------------------------------------------------- FPN
 def test_backbone_fpn_shapes_coarse_to_fine():
     torch.manual_seed(0)

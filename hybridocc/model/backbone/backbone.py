@@ -261,6 +261,21 @@ def _batchnorms(module: nn.Module) -> list[nn.Module]:
     return [m for m in module.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
 
 
+# ``stem`` choices -> timm ResNet ``stem_type`` ("model": the model's own, nothing passed).
+_STEMS = {"model": None, "plain": "", "deep": "deep", "deep_tiered": "deep_tiered"}
+
+
+def _is_timm_resnet(name: str) -> bool:
+    """Whether timm's entry point for ``name`` builds its ``ResNet`` class (which takes ``stem_type``)."""
+    timm = import_timm()
+    if not timm.is_model(name):
+        return False
+    from timm.models.resnet import ResNet
+
+    with torch.device("meta"):
+        return isinstance(timm.create_model(name, pretrained=False), ResNet)
+
+
 class ImageBackbone(nn.Module):
     """A timm feature extractor (``pretrained=False``; weights only from a local file).
 
@@ -279,6 +294,8 @@ class ImageBackbone(nn.Module):
         bf16 autocast on recent hardware); outputs are returned contiguous. Under autocast the input goes
         channels_last in any case (bf16 convolutions on a contiguous input are slower than fp32 on CPU).
     checkpoint: activation checkpointing of the stages in training (``checkpoint_stages``).
+    stem: a timm ResNet's stem: "model" (its own), "plain" (7x7/2 conv to 64 channels), "deep" or
+        "deep_tiered" (three 3x3 convs; timm's ``stem_type``). Strides and channels of the outputs are the same.
     fold_bn: apply each BatchNorm inside the conv before it while the BN uses running statistics (eval, or
         ``norm_eval`` / frozen stages in training; ``fold.py``). Same values, one pass over each map fewer.
 
@@ -298,6 +315,7 @@ class ImageBackbone(nn.Module):
         channels_last: bool = False,
         checkpoint: bool = False,
         fold_bn: bool = True,
+        stem: str = "model",
     ) -> None:
         super().__init__()
         if style not in _STYLES:
@@ -305,10 +323,17 @@ class ImageBackbone(nn.Module):
         out_indices = tuple(int(i) for i in out_indices)
         if not out_indices:
             raise ValueError("out_indices must name at least one feature level")
+        if stem not in _STEMS:
+            raise ValueError(f"stem must be one of {sorted(_STEMS)}, got {stem!r}")
         timm = import_timm()
         from_timm = pretrained_path == TIMM_PRETRAINED
+        stem_args = {} if stem == "model" else {"stem_type": _STEMS[stem]}
+        if stem_args and not _is_timm_resnet(name):
+            raise ValueError(f"stem={stem!r} applies to timm ResNets (resnet*, resnext*, ...), not {name!r}; "
+                             "use stem=model")
         try:
-            body = timm.create_model(name, pretrained=from_timm, features_only=True, out_indices=out_indices)
+            body = timm.create_model(name, pretrained=from_timm, features_only=True, out_indices=out_indices,
+                                     **stem_args)
         except RuntimeError as err:  # timm: "Unknown model (...)"
             raise ValueError(f"timm cannot build backbone {name!r}: {err}") from err
         except (IndexError, AssertionError) as err:
