@@ -18,9 +18,8 @@ data:
     shape: [64, 64, 8]
 model:
   backbone:
-    name: resnet18  # `make demo` trains timm's resnet10t instead (hybridocc.demo.DEMO_OVERRIDES); the tables keep this
+    name: resnet18  # `make demo` trains timm's resnet10t with stem=plain instead (hybridocc.demo.DEMO_OVERRIDES); the tables keep this
     out_indices: [1, 2, 3, 4]  # `make demo`: [1, 2, 3], the paper's 3 backbone levels + an FPN one (DEMO_OVERRIDES)
-    stem: model  # `make demo`: plain (the 7x7 stem in place of resnet10t's 3-conv one; DEMO_OVERRIDES)
     frozen_stages: -1
     norm_eval: false
     style: pytorch
