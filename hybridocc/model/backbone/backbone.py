@@ -276,6 +276,14 @@ def _is_timm_resnet(name: str) -> bool:
         return isinstance(timm.create_model(name, pretrained=False), ResNet)
 
 
+def _stem_shapes(name: str, **stem_args) -> dict[str, tuple[int, ...]]:
+    """Parameter shapes of a timm ResNet's stem (``conv1`` / ``bn1``), built on the meta device."""
+    timm = import_timm()
+    with torch.device("meta"):
+        body = timm.create_model(name, pretrained=False, **stem_args)
+    return {n: tuple(p.shape) for n, p in body.named_parameters() if n.split(".")[0] in ("conv1", "bn1")}
+
+
 class ImageBackbone(nn.Module):
     """A timm feature extractor (``pretrained=False``; weights only from a local file).
 
@@ -331,6 +339,9 @@ class ImageBackbone(nn.Module):
         if stem_args and not _is_timm_resnet(name):
             raise ValueError(f"stem={stem!r} applies to timm ResNets (resnet*, resnext*, ...), not {name!r}; "
                              "use stem=model")
+        if stem_args and from_timm and _stem_shapes(name, **stem_args) != _stem_shapes(name):
+            raise ValueError(f"stem={stem!r} with pretrained='timm': timm's weights for {name!r} have the model's "
+                             "own stem, another shape; use stem=model")
         try:
             body = timm.create_model(name, pretrained=from_timm, features_only=True, out_indices=out_indices,
                                      **stem_args)
