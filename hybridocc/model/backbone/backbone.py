@@ -265,22 +265,17 @@ def _batchnorms(module: nn.Module) -> list[nn.Module]:
 _STEMS = {"model": None, "plain": "", "deep": "deep", "deep_tiered": "deep_tiered"}
 
 
-def _is_timm_resnet(name: str) -> bool:
-    """Whether timm's entry point for ``name`` builds its ``ResNet`` class (which takes ``stem_type``)."""
+def _meta_timm_model(name: str, **kwargs) -> nn.Module | None:
+    """timm's whole model ``name`` built on the meta device (no weights allocated); None if timm has no such name."""
     timm = import_timm()
     if not timm.is_model(name):
-        return False
-    from timm.models.resnet import ResNet
-
+        return None
     with torch.device("meta"):
-        return isinstance(timm.create_model(name, pretrained=False), ResNet)
+        return timm.create_model(name, pretrained=False, **kwargs)
 
 
-def _stem_shapes(name: str, **stem_args) -> dict[str, tuple[int, ...]]:
-    """Parameter shapes of a timm ResNet's stem (``conv1`` / ``bn1``), built on the meta device."""
-    timm = import_timm()
-    with torch.device("meta"):
-        body = timm.create_model(name, pretrained=False, **stem_args)
+def _stem_shapes(body: nn.Module) -> dict[str, tuple[int, ...]]:
+    """Parameter shapes of a timm ResNet's stem (``conv1`` / ``bn1``)."""
     return {n: tuple(p.shape) for n, p in body.named_parameters() if n.split(".")[0] in ("conv1", "bn1")}
 
 
@@ -336,12 +331,16 @@ class ImageBackbone(nn.Module):
         timm = import_timm()
         from_timm = pretrained_path == TIMM_PRETRAINED
         stem_args = {} if stem == "model" else {"stem_type": _STEMS[stem]}
-        if stem_args and not _is_timm_resnet(name):
-            raise ValueError(f"stem={stem!r} applies to timm ResNets (resnet*, resnext*, ...), not {name!r}; "
-                             "use stem=model")
-        if stem_args and from_timm and _stem_shapes(name, **stem_args) != _stem_shapes(name):
-            raise ValueError(f"stem={stem!r} with pretrained='timm': timm's weights for {name!r} have the model's "
-                             "own stem, another shape; use stem=model")
+        if stem_args:
+            from timm.models.resnet import ResNet
+
+            own = _meta_timm_model(name)  # its class takes ``stem_type``; its stem is the one timm's weights have
+            if not isinstance(own, ResNet):
+                raise ValueError(f"stem={stem!r} applies to timm ResNets (resnet*, resnext*, ...), not {name!r}; "
+                                 "use stem=model")
+            if from_timm and _stem_shapes(_meta_timm_model(name, **stem_args)) != _stem_shapes(own):
+                raise ValueError(f"stem={stem!r} with pretrained='timm': timm's weights for {name!r} have the "
+                                 "model's own stem, another shape; use stem=model")
         try:
             body = timm.create_model(name, pretrained=from_timm, features_only=True, out_indices=out_indices,
                                      **stem_args)
