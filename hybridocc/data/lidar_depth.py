@@ -65,22 +65,20 @@ def lidar_depth_maps(
     if not 0 < min_depth < max_depth:
         raise ValueError(f"depth range: expected 0 < min_depth < max_depth, got {min_depth}, {max_depth}")
     pts, mat = _check_inputs(points, lidar2img)
-    n = mat.shape[0]
+    n, p = mat.shape[0], pts.shape[0]
     # (1, P, 3) x (N, 1, 4, 4) -> (N, P, 3) = (u*d, v*d, d)
-    cam = transform_points(torch.tensor(pts)[None], torch.tensor(mat)[:, None]).numpy()
-    cam_idx, pt_idx = np.nonzero((cam[..., 2] >= min_depth) & (cam[..., 2] <= max_depth))
-    c = cam[cam_idx, pt_idx]  # (K, 3), depth > 0
-    col = np.floor(c[:, 0] / c[:, 2])
-    row = np.floor(c[:, 1] / c[:, 2])
-    inside = (col >= 0) & (col < wv) & (row >= 0) & (row < hv)
-    flat = (cam_idx[inside] * h + row[inside].astype(np.int64)) * w + col[inside].astype(np.int64)
-    depth = c[inside, 2]
-    order = np.lexsort((depth, flat))  # by pixel, then by depth: the first of each pixel run is the nearest
-    flat, depth = flat[order], depth[order]
-    first = np.ones(flat.shape, dtype=bool)
-    first[1:] = flat[1:] != flat[:-1]
-    out = np.zeros(n * h * w, dtype=np.float32)
-    out[flat[first]] = depth[first]
+    cam = transform_points(torch.from_numpy(np.require(pts, requirements=("C", "W")))[None],
+                           torch.tensor(mat)[:, None]).numpy()
+    d = cam[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):  # d <= 0 is dropped by the depth test
+        u, v = cam[..., 0] / d, cam[..., 1] / d
+        # floor(u) in [0, Wv) <=> u in [0, Wv) for an integer Wv (same for v)
+        keep = np.flatnonzero((d >= min_depth) & (d <= max_depth) & (u >= 0) & (u < wv) & (v >= 0) & (v < hv))
+    flat = ((keep // p) * h + np.floor(v.reshape(-1)[keep]).astype(np.int64)) * w \
+        + np.floor(u.reshape(-1)[keep]).astype(np.int64)
+    nearest = np.full(n * h * w, np.inf)
+    np.minimum.at(nearest, flat, d.reshape(-1)[keep])  # several points in one pixel: the nearest wins
+    out = np.where(np.isfinite(nearest), nearest, 0.0).astype(np.float32)
     return torch.from_numpy(out.reshape(n, h, w))
 
 
