@@ -72,8 +72,10 @@ def ensure_dataset(data_dir: Path, num_train: int, num_val: int, seed: int) -> d
 # model.backbone.stem=plain: torchvision's 7x7/2 stem conv (3 -> 64) instead of ResNet-10-T's three 3x3 convs
 # (24, 32, 64 channels at stride 2, whose 32 -> 64 conv was the most expensive conv of the step, and needs its
 # input's gradient): encoder forward + backward about a quarter cheaper, the same quality on paired seeds.
+# model.nerf.rays_per_camera=64 instead of the preset's 96: a training step at trained weights ~5 % shorter
+# (paired per sample), SC IoU / mIoU equal within the spread of 3 paired seeds (README).
 DEMO_OVERRIDES = ("train.ckpt_every=60", "train.val_every=180", "loss.scal=true", "model.backbone.name=resnet10t",
-                  "model.backbone.out_indices=[1,2,3]", "model.backbone.stem=plain")
+                  "model.backbone.out_indices=[1,2,3]", "model.backbone.stem=plain", "model.nerf.rays_per_camera=64")
 
 
 def recipe_keys() -> tuple[str, ...]:

@@ -35,7 +35,7 @@ model:
     field: tiny
     width: 64
     num_blocks: 2
-    rays_per_camera: 96
+    rays_per_camera: 96  # `make demo`: 64 (hybridocc.demo.DEMO_OVERRIDES)
     num_candidates: 64
     points_per_ray: 16
     far: 40.0
