@@ -84,6 +84,8 @@ def test_stem_choices_change_only_the_stem():
         ImageBackbone("efficientnet_b0", (2, 3, 4), stem="plain")
     with pytest.raises(ValueError, match="stem must be one of"):
         ImageBackbone("resnet18", (4,), stem="7x7")
+    with pytest.raises(ValueError, match="timm cannot build backbone 'resnet_nope'"):  # a typo, not "not a ResNet"
+        ImageBackbone("resnet_nope", (4,), stem="plain")
     with pytest.raises(ValueError, match="pretrained='timm'.*stem=model"):  # refused before timm downloads
         ImageBackbone("resnet10t", (1, 2, 3), pretrained_path="timm", stem="plain")
 

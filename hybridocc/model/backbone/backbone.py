@@ -335,12 +335,13 @@ class ImageBackbone(nn.Module):
             from timm.models.resnet import ResNet
 
             own = _meta_timm_model(name)  # its class takes ``stem_type``; its stem is the one timm's weights have
-            if not isinstance(own, ResNet):
-                raise ValueError(f"stem={stem!r} applies to timm ResNets (resnet*, resnext*, ...), not {name!r}; "
-                                 "use stem=model")
-            if from_timm and _stem_shapes(_meta_timm_model(name, **stem_args)) != _stem_shapes(own):
-                raise ValueError(f"stem={stem!r} with pretrained='timm': timm's weights for {name!r} have the "
-                                 "model's own stem, another shape; use stem=model")
+            if own is not None:  # an unknown name gets create_model's error below
+                if not isinstance(own, ResNet):
+                    raise ValueError(f"stem={stem!r} applies to timm ResNets (resnet*, resnext*, ...), not {name!r}; "
+                                     "use stem=model")
+                if from_timm and _stem_shapes(_meta_timm_model(name, **stem_args)) != _stem_shapes(own):
+                    raise ValueError(f"stem={stem!r} with pretrained='timm': timm's weights for {name!r} have the "
+                                     "model's own stem, another shape; use stem=model")
         try:
             body = timm.create_model(name, pretrained=from_timm, features_only=True, out_indices=out_indices,
                                      **stem_args)
