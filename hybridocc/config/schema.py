@@ -158,6 +158,9 @@ class TransformerConfig:
     """Ablation switch: submanifold sparse 3D conv after each attention layer of the sparse levels."""
     conv_backend: str = F("auto", choices=("auto", "spconv", "torch"))
     """Sparse conv implementation: spconv when importable (auto), or the pure-PyTorch reference."""
+    conv_depth: tuple[int, ...] = F((2, 2, 2, 2), ge=1, le=2, length=4)
+    """3x3x3 convs in each layer's conv block per level V1..V4 (dense at V1, submanifold sparse at V2..V4),
+    each conv -> norm -> ReLU, one residual around the block: 2 = SurroundOcc's block, 1 = its first half."""
     threshold: float = F(0.5, gt=0.0, le=1.0)
     """θ: a voxel is occupied when 1 - p_empty >= θ; children of occupied voxels become queries."""
     max_queries: tuple[int, ...] = F((0, 0, 60000, 200000), ge=0, length=4)

@@ -107,7 +107,8 @@ def build_model(cfg: Config) -> nn.Module:
         transformer = nn.ModuleList(
             TransformerLevel(grids[l], c_in, t.embed_dims[l], None if l == 0 else t.embed_dims[l - 1],
                              t.num_layers[l], t.num_heads, t.num_points[l], t.ffn_ratio, t.dropout,
-                             cfg.data.num_classes, num_cams, t.sparse_conv, t.conv_backend, t.query_chunk)
+                             cfg.data.num_classes, num_cams, t.sparse_conv, t.conv_backend, t.query_chunk,
+                             t.conv_depth[l])
             for l in range(NUM_LEVELS)
         )
     if transformer is not None:

@@ -293,3 +293,26 @@ def test_a_stored_config_from_before_a_new_key_loads_with_the_old_behaviour(tmp_
     path = tmp_path / "config.yaml"
     path.write_text(yaml.safe_dump(old))
     assert load_resolved(path).model.nerf.sphere_unet_stride == 1  # a run folder from before the switch
+
+
+def _choices(cls, name: str) -> tuple:
+    return next(f for f in dataclasses.fields(cls) if f.name == name).metadata["choices"]
+
+
+def test_schema_choices_match_the_tables_the_modules_dispatch_on() -> None:
+    """The schema does not import the model, so a name list it validates against is written twice: once in
+    ``choices`` and once in the module that builds from it. Each pair must agree, or a value the config
+    accepts fails (or a module's option cannot be reached) only at build time."""
+    from hybridocc.model.backbone import backbone
+    from hybridocc.model.nerf import SAMPLERS
+    from hybridocc.model.nerf.branch import FIELDS
+    from hybridocc.ops import sparse_conv
+
+    pairs = {
+        "model.backbone.stem": (_choices(schema.BackboneConfig, "stem"), tuple(backbone._STEMS)),
+        "model.backbone.style": (_choices(schema.BackboneConfig, "style"), backbone._STYLES),
+        "model.transformer.conv_backend": (_choices(schema.TransformerConfig, "conv_backend"), sparse_conv.BACKENDS),
+        "model.nerf.field": (_choices(schema.NerfConfig, "field"), tuple(FIELDS)),
+        "model.nerf.sampler": (_choices(schema.NerfConfig, "sampler"), tuple(SAMPLERS)),
+    }
+    assert {k: sorted(a) for k, (a, _) in pairs.items()} == {k: sorted(b) for k, (_, b) in pairs.items()}

@@ -296,3 +296,38 @@ def test_packed_attention_rejects_bad_pair_shapes():
     with pytest.raises(ValueError, match="forward_packed"):
         attn.forward_packed(torch.randn(4, 8), torch.rand(4, 3), torch.zeros(4, dtype=torch.long),
                             torch.randn(2, 6, 8), ((2, 3),))
+
+
+def test_conv_depth_one_is_the_first_half_of_the_two_conv_block():
+    """model.transformer.conv_depth: with the first conv and norm shared, a depth-1 block (sparse and dense)
+    returns x + relu(norm(conv(x))), the depth-2 block's intermediate plus the residual; depth 1's parameter
+    names are a subset of depth 2's (a checkpoint loads with strict=False); other depths are refused; the
+    builder gives each level its depth."""
+    from hybridocc.model.transformer.layers import DenseConvBlock, SparseConvBlock
+
+    torch.manual_seed(0)
+    grid = VoxelGrid((-4.0, -4.0, -1.0), (4.0, 4.0, 1.0), (4, 4, 2))
+    qs = QuerySet.from_mask(torch.rand(2, *grid.shape) > 0.5, grid)
+    x = torch.randn(qs.size, 8)
+    two, one = SparseConvBlock(8, "torch", depth=2), SparseConvBlock(8, "torch", depth=1)
+    assert set(one.state_dict()) == {"conv1.weight", "norm1.weight", "norm1.bias"} < set(two.state_dict())
+    one.load_state_dict(two.state_dict(), strict=False)
+    half = torch.relu(two.norm1(two.conv1(qs.sparse_voxels(x)).features))
+    torch.testing.assert_close(one(x, qs), x + half)
+    assert not torch.allclose(two(x, qs), x + half)
+
+    dense_qs = QuerySet.dense(grid, 2, x.device)
+    xd = torch.randn(dense_qs.size, 8)
+    d2, d1 = DenseConvBlock(8, depth=2), DenseConvBlock(8, depth=1)
+    assert set(d1.state_dict()) < set(d2.state_dict())
+    d1.load_state_dict(d2.state_dict(), strict=False)
+    vol = xd.view(2, *grid.shape, 8).permute(0, 4, 1, 2, 3)
+    ref = d2.net[:3](vol).permute(0, 2, 3, 4, 1).reshape(-1, 8)
+    torch.testing.assert_close(d1(xd, dense_qs), xd + ref)
+    with pytest.raises(ValueError, match="conv_depth"):
+        SparseConvBlock(8, depth=3)
+
+    cfg = tiny_config("model.nerf.enabled=false", "model.transformer.conv_depth=[1, 2, 2, 1]")
+    model = build_model(cfg)
+    assert [lvl.layers[0].conv.net.__len__() if lvl.dense else lvl.layers[0].conv.depth
+            for lvl in model.transformer] == [3, 2, 2, 1]

@@ -18,18 +18,24 @@ def group_norm_groups(channels: int, preferred: int = 16) -> int:
     return g
 
 
+def _check_depth(depth: int, where: str) -> int:
+    if depth not in (1, 2):
+        raise ValueError(f"{where}: depth (convs per block, model.transformer.conv_depth) must be 1 or 2, got {depth!r}")
+    return depth
+
+
 class DenseConvBlock(nn.Module):
-    """2 x [Conv3d 3x3x3 (no bias) -> GroupNorm -> ReLU] with a residual (SurroundOcc's per-layer conv).
+    """depth x [Conv3d 3x3x3 (no bias) -> GroupNorm -> ReLU] with a residual (depth 2: SurroundOcc's
+    per-layer conv; 1: the first half only, same parameter names).
 
     Operates on queries that cover the whole grid of every batch element, in QuerySet.dense order.
     """
 
-    def __init__(self, dim: int):
+    def __init__(self, dim: int, depth: int = 2):
         super().__init__()
-        self.net = nn.Sequential(
-            nn.Conv3d(dim, dim, 3, padding=1, bias=False), nn.GroupNorm(group_norm_groups(dim), dim), nn.ReLU(inplace=True),
-            nn.Conv3d(dim, dim, 3, padding=1, bias=False), nn.GroupNorm(group_norm_groups(dim), dim), nn.ReLU(inplace=True),
-        )
+        unit = lambda: [nn.Conv3d(dim, dim, 3, padding=1, bias=False), nn.GroupNorm(group_norm_groups(dim), dim),  # noqa: E731
+                        nn.ReLU(inplace=True)]
+        self.net = nn.Sequential(*[m for _ in range(_check_depth(depth, "DenseConvBlock")) for m in unit()])
 
     def forward(self, x: Tensor, qs: QuerySet) -> Tensor:
         """x (B*X*Y*Z, C) in dense order -> same shape."""
@@ -40,24 +46,30 @@ class DenseConvBlock(nn.Module):
 
 
 class SparseConvBlock(nn.Module):
-    """2 x [submanifold SubMConv3d 3x3x3 -> LayerNorm -> ReLU] with a residual, over the selected voxels only.
+    """depth x [submanifold SubMConv3d 3x3x3 -> LayerNorm -> ReLU] with a residual, over the selected voxels
+    only (depth 2: conv1, norm1, conv2, norm2; depth 1: conv1, norm1).
 
     The sites and the rulebook come from ``qs.sparse_voxels`` (cached on the QuerySet): built by the first
-    block of a level, reused by both convs of every block of that level."""
+    block of a level, reused by every conv of every block of that level."""
 
-    def __init__(self, dim: int, backend: str = "auto"):
+    def __init__(self, dim: int, backend: str = "auto", depth: int = 2):
         super().__init__()
+        self.depth = _check_depth(depth, "SparseConvBlock")
         self.conv1 = SubMConv3d(dim, dim, 3, bias=False, backend=backend)
-        self.conv2 = SubMConv3d(dim, dim, 3, bias=False, backend=backend)
-        self.norm1, self.norm2 = nn.LayerNorm(dim), nn.LayerNorm(dim)
+        self.norm1 = nn.LayerNorm(dim)
+        if depth == 2:
+            self.conv2 = SubMConv3d(dim, dim, 3, bias=False, backend=backend)
+            self.norm2 = nn.LayerNorm(dim)
 
     def forward(self, x: Tensor, qs: QuerySet) -> Tensor:
+        """x (M, C) of ``qs`` -> same shape."""
         if x.shape[0] == 0:
             return x
         sv = qs.sparse_voxels(x)
         out = self.conv1(sv)  # the rulebook is cached on qs and shared through replace_features
         h = torch.relu(self.norm1(out.features))
-        h = torch.relu(self.norm2(self.conv2(out.replace_features(h)).features))
+        if self.depth == 2:
+            h = torch.relu(self.norm2(self.conv2(out.replace_features(h)).features))
         return x + h
 
 
@@ -66,15 +78,15 @@ class VoxelEncoderLayer(nn.Module):
 
     def __init__(self, dim: int, ffn_dim: int, num_heads: int, num_points: int, num_levels: int = 1,
                  dropout: float = 0.1, conv: str | None = "sparse", conv_backend: str = "auto",
-                 chunk_size: int = 32768):
+                 chunk_size: int = 32768, conv_depth: int = 2):
         super().__init__()
         self.cross_attn = SpatialCrossAttention(dim, num_heads, num_levels, num_points, dropout, chunk_size)
         self.norm1, self.norm2 = nn.LayerNorm(dim), nn.LayerNorm(dim)
         self.ffn = FFN(dim, ffn_dim, dropout)
         if conv == "dense":
-            self.conv: nn.Module | None = DenseConvBlock(dim)
+            self.conv: nn.Module | None = DenseConvBlock(dim, conv_depth)
         elif conv == "sparse":
-            self.conv = SparseConvBlock(dim, conv_backend)
+            self.conv = SparseConvBlock(dim, conv_backend, conv_depth)
         elif conv is None:
             self.conv = None
         else:

@@ -33,7 +33,8 @@ class TransformerLevel(nn.Module):
 
     def __init__(self, grid: VoxelGrid, in_channels: int, dim: int, prev_dim: int | None, num_layers: int,
                  num_heads: int, num_points: int, ffn_ratio: int, dropout: float, num_classes: int,
-                 num_cams: int, sparse_conv: bool = True, conv_backend: str = "auto", chunk_size: int = 32768):
+                 num_cams: int, sparse_conv: bool = True, conv_backend: str = "auto", chunk_size: int = 32768,
+                 conv_depth: int = 2):
         super().__init__()
         self.grid, self.dense = grid, prev_dim is None
         self.transfer = nn.Sequential(nn.Conv2d(in_channels, dim, 1), nn.ReLU(inplace=True))
@@ -48,7 +49,8 @@ class TransformerLevel(nn.Module):
             self.empty_parent = nn.Parameter(torch.zeros(prev_dim))
             conv = "sparse" if sparse_conv else None
         self.layers = nn.ModuleList(
-            VoxelEncoderLayer(dim, dim * ffn_ratio, num_heads, num_points, 1, dropout, conv, conv_backend, chunk_size)
+            VoxelEncoderLayer(dim, dim * ffn_ratio, num_heads, num_points, 1, dropout, conv, conv_backend, chunk_size,
+                              conv_depth)
             for _ in range(num_layers)
         )
         self.dim = dim
