@@ -9,7 +9,8 @@ this code's ``hybridocc synth`` or a demo, e.g. runs/demo/data):
   ``--old-set`` (default: that demo's ``train.ckpt_every=60 train.val_every=180``), one process;
 - new: this checkout's ``python -m hybridocc.demo --out DIR --steps STEPS`` with its defaults (on a CPU-only
   machine with >= 2 cores: 2 data-parallel ranks, ``hybridocc.demo.DEMO_OVERRIDES``: ``loss.scal``, the
-  ResNet-10-T backbone with a plain 7x7 stem, three backbone levels + an FPN one, 64 NeRF rays per camera),
+  ResNet-10-T backbone with a plain 7x7 stem, three backbone levels + an FPN one, 64 NeRF rays per camera,
+  one sparse conv per block at V4),
   ``DIR/data`` a link to DATA.
 
 Each side's samples/s is read from its run's log.jsonl over steps ``--from-step`` .. the last (the first

@@ -74,8 +74,12 @@ def ensure_dataset(data_dir: Path, num_train: int, num_val: int, seed: int) -> d
 # input's gradient): encoder forward + backward about a quarter cheaper, the same quality on paired seeds.
 # model.nerf.rays_per_camera=64 instead of the preset's 96: a training step at trained weights ~5 % shorter
 # (paired per sample), SC IoU / mIoU equal within the spread of 3 paired seeds (README).
+# model.transformer.conv_depth=[2,2,2,1]: one submanifold conv (not two) in each sparse conv block of the
+# finest level V4, whose two convs over ~9k queries were the largest sparse cost of the step: a step at trained
+# weights ~6 % shorter (paired per sample), SC IoU higher on 3 of 3 paired seeds, mIoU equal within the spread.
 DEMO_OVERRIDES = ("train.ckpt_every=60", "train.val_every=180", "loss.scal=true", "model.backbone.name=resnet10t",
-                  "model.backbone.out_indices=[1,2,3]", "model.backbone.stem=plain", "model.nerf.rays_per_camera=64")
+                  "model.backbone.out_indices=[1,2,3]", "model.backbone.stem=plain", "model.nerf.rays_per_camera=64",
+                  "model.transformer.conv_depth=[2,2,2,1]")
 
 
 def recipe_keys() -> tuple[str, ...]:

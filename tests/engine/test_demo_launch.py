@@ -22,12 +22,13 @@ def test_demo_config_is_preset_synthetic_with_scal(tmp_path):
     assert cfg.model.backbone.name == "resnet10t"
     assert cfg.model.backbone.out_indices == (1, 2, 3) and cfg.model.backbone.num_levels == 4
     assert cfg.model.backbone.stem == "plain"
-    assert cfg.model.nerf.rays_per_camera == 64
+    assert cfg.model.nerf.rays_per_camera == 64 and cfg.model.transformer.conv_depth == (2, 2, 2, 1)
     from hybridocc.config import load_config
 
     preset = load_config("synthetic")
     assert (preset.model.backbone.name, preset.model.backbone.out_indices) == ("resnet18", (1, 2, 3, 4))
     assert preset.model.backbone.stem == "model" and preset.model.nerf.rays_per_camera == 96
+    assert preset.model.transformer.conv_depth == (2, 2, 2, 2)
     assert (cfg.train.max_steps, cfg.train.seed, cfg.data.root) == (12, 3, str(tmp_path))
     assert cfg.train.batch_size == 2 and cfg.train.ckpt_every == 60 and cfg.train.val_every == 180
 
@@ -50,17 +51,18 @@ def test_demo_encoder_is_three_backbone_levels_and_an_fpn_level(tmp_path):
 
 def test_recipe_keys_are_the_model_and_loss_overrides():
     assert demo.recipe_keys() == ("loss.scal", "model.backbone.name", "model.backbone.out_indices",
-                                  "model.backbone.stem", "model.nerf.rays_per_camera")
+                                  "model.backbone.stem", "model.nerf.rays_per_camera", "model.transformer.conv_depth")
 
 
 def test_recipe_text_names_what_the_demo_changes(tmp_path):
     cfg = demo.demo_config(tmp_path, 12)
     assert demo.recipe_text(cfg, 2) == ("preset `synthetic` + `loss.scal=true` + `model.backbone.name=resnet10t` + "
                                         "`model.backbone.out_indices=[1,2,3]` + `model.backbone.stem=plain` + "
-                                        "`model.nerf.rays_per_camera=64`, 2 data-parallel training processes")
+                                        "`model.nerf.rays_per_camera=64` + `model.transformer.conv_depth=[2,2,2,1]`, "
+                                        "2 data-parallel training processes")
     plain = demo.demo_config(tmp_path, 12, ["loss.scal=false", "model.backbone.name=resnet18",
                                             "model.backbone.out_indices=[1,2,3,4]", "model.backbone.stem=model",
-                                            "model.nerf.rays_per_camera=96"])
+                                            "model.nerf.rays_per_camera=96", "model.transformer.conv_depth=[2,2,2,2]"])
     assert demo.recipe_text(plain, 1) == "preset `synthetic`"
 
 
