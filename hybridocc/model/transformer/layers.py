@@ -33,9 +33,11 @@ class DenseConvBlock(nn.Module):
 
     def __init__(self, dim: int, depth: int = 2):
         super().__init__()
-        unit = lambda: [nn.Conv3d(dim, dim, 3, padding=1, bias=False), nn.GroupNorm(group_norm_groups(dim), dim),  # noqa: E731
+        modules: list[nn.Module] = []
+        for _ in range(_check_depth(depth, "DenseConvBlock")):
+            modules += [nn.Conv3d(dim, dim, 3, padding=1, bias=False), nn.GroupNorm(group_norm_groups(dim), dim),
                         nn.ReLU(inplace=True)]
-        self.net = nn.Sequential(*[m for _ in range(_check_depth(depth, "DenseConvBlock")) for m in unit()])
+        self.net = nn.Sequential(*modules)
 
     def forward(self, x: Tensor, qs: QuerySet) -> Tensor:
         """x (B*X*Y*Z, C) in dense order -> same shape."""
