@@ -329,5 +329,5 @@ def test_conv_depth_one_is_the_first_half_of_the_two_conv_block():
 
     cfg = tiny_config("model.nerf.enabled=false", "model.transformer.conv_depth=[1, 2, 2, 1]")
     model = build_model(cfg)
-    assert [lvl.layers[0].conv.net.__len__() if lvl.dense else lvl.layers[0].conv.depth
+    assert [len(lvl.layers[0].conv.net) if lvl.dense else lvl.layers[0].conv.depth
             for lvl in model.transformer] == [3, 2, 2, 1]
