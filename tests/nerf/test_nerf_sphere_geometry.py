@@ -241,3 +241,36 @@ def test_sampling_taps_read_what_grid_sample_reads():
     rows = maps.permute(0, 2, 3, 1).reshape(bn, h * w, c)
     got = (rows[torch.arange(bn)[:, None, None], index] * weight[..., None]).sum(2)
     torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+
+
+def test_build_with_autograd_equals_grid_sample_values_and_feature_gradients():
+    """The training build (one embedding_bag over every camera's rows) against the plain form it replaced:
+    F.grid_sample(bilinear, zeros, align_corners=False) of each camera's map times validity, plus the validity
+    channel; values and the features' gradient under a random upstream gradient, float64, channels-last and
+    contiguous feature layouts, a map size that is not the image's (cells off the map and invalid included)."""
+    batch = toy_batch()
+    cam2img, hw = batch["views"].cam2img, batch["views"].image_hw
+    b, n = cam2img.shape[:2]
+    geometry = SphereGeometry.from_cameras(cam2img, hw, (8.0, 20.0))
+    sphere_hw, (h, w), c = (11, 37), (7, 13), 5
+    grid, valid = geometry.sampling_grid(sphere_hw, torch.float64)
+    assert (~valid).any() and valid.any()
+    g = torch.Generator().manual_seed(3)
+    base = torch.randn(b, n, c, h, w, dtype=torch.float64, generator=g)
+    upstream = torch.randn(b, n, c + 1, *sphere_hw, dtype=torch.float64, generator=g)
+    for layout in (torch.contiguous_format, torch.channels_last):
+        feats = base.reshape(b * n, c, h, w).contiguous(memory_format=layout).reshape(b, n, c, h, w)
+        feats.requires_grad_()
+        got = SphericalFeatures.build(feats, cam2img, hw, (8.0, 20.0), sphere_hw, geometry).maps
+        assert got.requires_grad and got.shape == (b, n, c + 1, *sphere_hw)
+        (got_grad,) = torch.autograd.grad((got * upstream).sum(), feats)
+
+        ref_feats = base.clone().requires_grad_()
+        sampled = torch.nn.functional.grid_sample(ref_feats.reshape(b * n, c, h, w), grid, mode="bilinear",
+                                                  padding_mode="zeros", align_corners=False)
+        v = valid.to(torch.float64)[:, None]  # (B·N, 1, Hs, Ws)
+        want = torch.cat([sampled * v, v], dim=1).reshape(b, n, c + 1, *sphere_hw)
+        (want_grad,) = torch.autograd.grad((want * upstream).sum(), ref_feats)
+        torch.testing.assert_close(got.detach(), want, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(got_grad, want_grad, rtol=1e-12, atol=1e-12)
+        assert got_grad.abs().sum() > 0

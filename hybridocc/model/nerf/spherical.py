@@ -285,22 +285,25 @@ class SphericalFeatures:
         hs, ws = geometry.map_size((h, w)) if sphere_hw is None else (int(v) for v in sphere_hw)
         # Resample in float32 at least: a bf16/fp16 sampling grid would be off by a fraction of a pixel.
         dtype = torch.float32 if feats.dtype in (torch.float16, torch.bfloat16) else feats.dtype
-        grid, valid = geometry.sampling_grid((hs, ws), dtype)  # (B·N, Hs, Ws, 2), (B·N, Hs, Ws)
+        _, valid = geometry.sampling_grid((hs, ws), dtype)  # validity (B·N, Hs, Ws)
         flat = feats.reshape(b * n, c, h, w)  # (B, N, C, h, w) -> (B·N, C, h, w)
         validity = valid.to(dtype).unsqueeze(1)  # (BN, 1, Hs, Ws)
         # Channels-last storage (the maps' values are the same in any layout): the sphere U-Net's convolutions
         # run faster on it, and ``table`` is then a view instead of a copy of the maps.
+        index, weight = geometry.sampling_taps((hs, ws), (h, w), dtype)  # (B·N, Hs·Ws, 4) each
         if torch.is_grad_enabled() and feats.requires_grad:
-            # grid_sample reads a channels-last map ~4x faster on CPU (C 256, 120x200 -> 166x324: 0.31 -> 0.08 s
-            # per camera here) and writes channels-last, which the (Hs, Ws, C) cells below are: a plain copy then
-            cl = torch.channels_last
-            # (B·N, C, h, w) sampled at (B·N, Hs, Ws, 2) -> (B·N, C, Hs, Ws); in place: grid_sample's backward
-            # does not read its output
-            sampled = F.grid_sample(flat.to(dtype).contiguous(memory_format=cl), grid, mode="bilinear",
-                                    padding_mode="zeros", align_corners=False)
-            sampled = sampled.mul_(validity)
-            # (B·N, C, Hs, Ws) + (B·N, 1, Hs, Ws) -> (B·N, Hs, Ws, C+1)
-            cells = torch.cat([sampled.permute(0, 2, 3, 1), validity.permute(0, 2, 3, 1)], dim=-1)
+            # grid_sample's bilinear read as one embedding_bag over every camera's channels-last rows (the
+            # camera's rows offset into one table; validity folded into the weights); its backward is a weighted
+            # index_add into the table's rows. Same values as F.grid_sample(bilinear, zeros, align_corners=False)
+            # times validity, and the same feature gradients (tests). nuScenes V4 (6 x 256 x 120x200 -> 166x324,
+            # 2 threads, alternated with grid_sample): forward 0.29-0.31 -> 0.08-0.09 s, backward 1.1-1.25 ->
+            # 0.20-0.22 s; at the demo's size (64 channels) a whole training step does not change measurably.
+            table = flat.to(dtype).permute(0, 2, 3, 1).reshape(b * n * h * w, c)  # (B·N, C, h, w) -> (B·N·h·w, C)
+            offset = torch.arange(b * n, device=index.device).mul_(h * w).view(b * n, 1, 1)
+            rows = F.embedding_bag((index + offset).view(-1, 4), table, per_sample_weights=weight.view(-1, 4),
+                                   mode="sum")  # (B·N·Hs·Ws, C)
+            # (B·N, Hs, Ws, C) + (B·N, Hs, Ws, 1) -> (B·N, Hs, Ws, C+1)
+            cells = torch.cat([rows.view(b * n, hs, ws, c), validity.permute(0, 2, 3, 1)], dim=-1)
         else:
             # without autograd one camera at a time into the (B·N, Hs, Ws, C+1) result: the temporaries (the
             # float32 channels-last copy of the features, the resampled map) are one camera's, not B·N cameras'.
@@ -315,7 +318,6 @@ class SphericalFeatures:
             store = feats.dtype if feats.dtype in (torch.float16, torch.bfloat16) else dtype
             cells = torch.empty(b * n, hs, ws, c + 1, dtype=store, device=feats.device)
             cells[..., c] = validity[:, 0]
-            index, weight = geometry.sampling_taps((hs, ws), (h, w), dtype)
             weight = weight.to(store)
             for i in range(b * n):
                 table = flat[i].to(store).permute(1, 2, 0).reshape(h * w, c).contiguous()  # (h·w, C) rows
