@@ -231,6 +231,11 @@ def from_dict(data: dict, source: str = "<dict>") -> Config:
 # (resolved) config without the key was trained with that value, not with today's default.
 STORED_BEFORE: dict[tuple[str, ...], object] = {
     ("model", "nerf", "sphere_unet_stride"): 1,
+    ("model", "nerf", "levels"): [2, 3, 4],
+    ("model", "nerf", "bce_target"): "any",
+    ("model", "nerf", "field_init"): "kaiming",
+    ("model", "nerf", "depth_outside"): "keep",
+    ("model", "nerf", "proposal_precision"): 0.0,
 }
 
 

@@ -274,6 +274,25 @@ class NerfConfig:
     0.63x the field evaluations (nuScenes V4: 0.64x, the V4 proposal 0.57x the time). It changes the
     fusion (a margin's hallucinated feature no longer competes with an image's real one);
     candidates=all skip_explicit=false proposal_views=all is the paper's evaluation."""
+    levels: tuple[int, ...] = F((2, 3, 4), ge=2, le=4)
+    """Model levels (2 = V2 .. 4 = V4) the NeRF branch serves, coarse to fine (the paper: V2, V3, V4). A level
+    left out gets no implicit proposals and no L_imp term."""
+    bce_target: str = F("any", choices=("any", "fraction"))
+    """Target of the occupancy BCE at a sampled voxel of level l: any = the level's own label (occupied when any
+    finest-level voxel inside it is: the label pyramid, as the paper's multi-scale supervision); fraction = the
+    fraction of the finest-level voxels inside it that are occupied (ignored ones left out). At coarse levels
+    any calls most of the free space on LiDAR rays occupied, against what the depth loss teaches there."""
+    field_init: str = F("kaiming", choices=("kaiming", "small"))
+    """Initialisation of the density field's output layer: kaiming (as its hidden layers) or small (weights
+    scaled by 1e-2: the field starts near its constant density, so L_imp's gradient into the image encoder
+    starts small instead of several times L_exp's)."""
+    depth_outside: str = F("keep", choices=("keep", "drop"))
+    """LiDAR rays whose hit lies outside the voxel grid: keep = supervised like the others (the grid has no
+    occupancy beyond its bounds, so rendering teaches a surface at its edge); drop = left out of SILog."""
+    proposal_precision: float = F(0.0, ge=0.0, le=0.99)
+    """0 = O_imp = occupancy >= θ (the paper). p > 0: each level's implicit threshold is the lowest of 20 bins in
+    [0, 1] at which the implicit-only proposals (those not already in O_exp) had precision >= p against the
+    level's labels over training (EMAs of per-bin counts, kept in the checkpoint; θ until counts exist)."""
 
 
 @dataclass(frozen=True)

@@ -119,8 +119,16 @@ def build_model(cfg: Config) -> nn.Module:
 
         l = cfg.loss
         check_far_covers_grid(n.far, grid)
+        levels = tuple(int(v) for v in n.levels)
+        if not levels or list(levels) != sorted(set(levels)):
+            raise ValueError(f"model.nerf.levels={list(levels)}: expected distinct model levels from 2 (V2) to "
+                             f"{NUM_LEVELS} (V{NUM_LEVELS}) in increasing order")
+        if not t.enabled and levels != tuple(range(2, NUM_LEVELS + 1)):
+            raise ValueError(f"model.nerf.levels={list(levels)}: the no-Transformer ablation needs the NeRF branch "
+                             f"at every level from V2 to V{NUM_LEVELS}")
         branch = NerfBranch(
-            feat_channels=c_in, levels=NUM_LEVELS - 1, level_ids=tuple(range(1, NUM_LEVELS)), field=n.field, width=n.width, num_blocks=n.num_blocks,
+            feat_channels=c_in, levels=len(levels), level_ids=tuple(v - 1 for v in levels), field=n.field,
+            width=n.width, num_blocks=n.num_blocks,
             pe_freqs=n.pe_freqs, pe_scale=1.0 if n.pe_space == "metric" else n.far, sampler=n.sampler,
             points_per_ray=n.points_per_ray,
             num_candidates=n.num_candidates, rays_per_camera=n.rays_per_camera, near=n.near, far=n.far,
@@ -130,6 +138,8 @@ def build_model(cfg: Config) -> nn.Module:
             candidates=n.candidates, candidate_threshold=n.candidate_threshold,
             candidate_dilation=n.candidate_dilation, skip_explicit=n.skip_explicit, proposal_views=n.proposal_views,
             sphere_unet_width=n.sphere_unet_width or None, sphere_unet_stride=n.sphere_unet_stride,
+            bce_target=n.bce_target, field_init=n.field_init, depth_outside=n.depth_outside,
+            proposal_precision=n.proposal_precision, threshold=t.threshold,
         )
     head = None if t.enabled else ProjectedFeatureHead(c_in, t.embed_dims[-1], cfg.data.num_classes)
     return HybridOcc(encoder, grids, transformer, branch, cfg.data.num_classes, t.threshold, t.max_queries, head,

@@ -40,6 +40,12 @@ class HybridOccCriterion:
         return self._weights_on[device]
 
     def __call__(self, output: HybridOccOutput, batch: OccBatch) -> dict[str, Tensor]:
+        """-> the logged terms (detached) and ``total`` = L_exp + β L_imp (with gradients)."""
+        return self.parts(output, batch)[0]
+
+    def parts(self, output: HybridOccOutput, batch: OccBatch) -> tuple[dict[str, Tensor], Tensor, Tensor | None]:
+        """-> (the terms of ``__call__``, L_exp, L_imp or None without an implicit branch loss), the two
+        losses with gradients (e.g. to compare their gradients, ``model.diagnostics``)."""
         if batch.voxels is None or batch.labels is None:
             raise ValueError("losses need ground-truth voxels and their label pyramid in the batch (data.batch.collate)")
         if len(output.levels) != len(batch.labels):
@@ -65,6 +71,7 @@ class HybridOccCriterion:
         total = l_exp
         terms["loss_exp"] = l_exp.detach()
         branch = [(l, lv.branch_loss) for l, lv in enumerate(output.levels) if lv.branch_loss is not None]
+        l_imp = None
         if branch:
             l_imp = anchor.new_zeros(())
             for l, loss in branch:
@@ -73,4 +80,4 @@ class HybridOccCriterion:
             terms["loss_imp"] = l_imp.detach()
             total = total + self.beta * l_imp
         terms["total"] = total
-        return terms
+        return terms, l_exp, l_imp

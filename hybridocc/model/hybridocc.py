@@ -123,7 +123,9 @@ class HybridOcc(nn.Module):
             return None
         targets = None
         if self.training or l in diagnose:
-            targets = LevelTargets(None if batch.labels is None else batch.labels[l], batch.depth, ray_budget)
+            labels = batch.labels
+            targets = LevelTargets(None if labels is None else labels[l], batch.depth, ray_budget,
+                                   None if labels is None else labels[-1])
         return self.branch(l, feats, batch.views, self.grids[l], guide, targets)
 
     def forward(self, batch: OccBatch, diagnose: tuple[int, ...] = (), ray_budget: int | None = None) -> HybridOccOutput:
@@ -163,7 +165,7 @@ class HybridOcc(nn.Module):
                 branch = run_branch(l, OccupancyGuide(occupied, self.grids[l - 1], coarse, level.explicit))
                 implicit = torch.zeros_like(level.explicit)
                 if branch is not None:
-                    implicit = branch.occupancy >= self.threshold
+                    implicit = branch.occupancy >= self.implicit_threshold(branch)
                     score = torch.maximum(score, branch.occupancy)
                     self._add_branch(level, branch)
                     level.implicit_mask = implicit
@@ -190,7 +192,7 @@ class HybridOcc(nn.Module):
             if branch is None:
                 continue
             self._add_branch(level, branch)
-            implicit = branch.occupancy >= self.threshold
+            implicit = branch.occupancy >= self.implicit_threshold(branch)
             level.implicit_mask = implicit
             guide = OccupancyGuide(implicit, grid, branch.occupancy)  # probability: for candidates=coarse
             selected = 0
@@ -200,6 +202,11 @@ class HybridOcc(nn.Module):
                 selected = qs.size
             level.stats = ProposalStats(0, implicit.sum(), selected, implicit.numel())
         return levels
+
+    def implicit_threshold(self, branch) -> float | Tensor:
+        """The threshold of O_imp on ``branch.occupancy``: the branch's own (a 0-d tensor) when it gives one,
+        else θ."""
+        return self.threshold if branch.threshold is None else branch.threshold
 
     @staticmethod
     def _add_branch(level: LevelOutput, branch) -> None:

@@ -131,6 +131,8 @@ class LevelTargets:
     """(B, N, H, W) sparse LiDAR z-depth at input pixels, 0 where none."""
     ray_budget: int | None = None
     """Rays per camera a ray-based branch draws from ``depth`` (None: its own setting)."""
+    fine_labels: Tensor | None = None
+    """(B, X_L, Y_L, Z_L) int64 labels of the finest level (the batch's last label level), None without them."""
 
 
 @dataclass
@@ -153,6 +155,8 @@ class BranchOutput:
     """Training loss at this level, None at inference (or without targets)."""
     diagnostics: Any = None
     """Branch-specific record for pictures and tests (e.g. ``NerfLevelOutput``), None if none."""
+    threshold: Tensor | None = None
+    """0-d float: the level's threshold on ``occupancy`` for O_imp (a calibrated one), None = the model's θ."""
 
 
 class ImplicitBranch(Protocol):

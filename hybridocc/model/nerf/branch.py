@@ -102,6 +102,10 @@ class NerfLevelOutput:
     """(R, G) probabilistic sampler's Gaussian means (z-depth), None for other samplers."""
     gaussian_stds: Tensor | None = None
     """(R, G) their standard deviations."""
+    depth_inside: Tensor | None = None
+    """(R,) bool: the ray's LiDAR hit lies inside the voxel grid (None: not known, e.g. no grid given)."""
+    depth_mask: Tensor | None = None
+    """(R,) bool: the rays the depth loss uses (``depth_outside="drop"``: the inside ones), None = every ray."""
 
     @property
     def num_rays(self) -> int:
@@ -150,6 +154,19 @@ def calibrated_occupancy(density: Tensor, voxel_size: float, shift: float | Tens
                        torch.sigmoid(occupancy_logit(density, voxel_size) + shift))
 
 
+def implicit_only_stats(occupancy: Tensor, explicit: Tensor | None, labels: Tensor,
+                        threshold: float | Tensor) -> dict[str, Tensor]:
+    """The implicit-only proposals of a training step (occupancy >= threshold, outside O_exp): their number
+    per sample ``imp_n`` and how many of them are GT-occupied per sample ``imp_tp`` (precision = imp_tp /
+    imp_n), 0-d float tensors. occupancy (B, X, Y, Z) float, explicit / labels the same shape."""
+    only = occupancy >= threshold
+    if explicit is not None:
+        only = only & ~explicit
+    b = float(occupancy.shape[0])
+    tp = only & (labels >= 1) & (labels <= 254)
+    return {"imp_n": only.sum().float() / b, "imp_tp": tp.sum().float() / b}
+
+
 class SphereGeometryCache:
     """The last ``SphereGeometry`` a branch made, reused while its cameras are the same: the same cam2img
     tensor object (held by a weak reference, so the cache keeps no batch alive), not modified in place
@@ -191,6 +208,60 @@ class SphereGeometryCache:
 
     def __deepcopy__(self, memo) -> "SphereGeometryCache":
         return SphereGeometryCache()
+
+
+BCE_TARGETS = ("any", "fraction")
+"""``model.nerf.bce_target``: the level's own label, or the fraction of occupied finest-level voxels in it."""
+FIELD_INITS = {"kaiming": 1.0, "small": 1e-2}
+"""``model.nerf.field_init`` -> factor on the Kaiming-initialised output layer's weights."""
+DEPTH_OUTSIDE = ("keep", "drop")
+"""``model.nerf.depth_outside``: what the depth loss does with LiDAR hits outside the grid."""
+PROPOSAL_BINS = 20
+"""Occupancy bins of the precision-controlled implicit threshold (``proposal_precision``)."""
+PROPOSAL_MOMENTUM = 0.05
+"""EMA rate of the per-bin proposal counts (about the last 20 steps)."""
+
+
+def occupied_fraction(fine_labels: Tensor, grid: VoxelGrid) -> tuple[Tensor, Tensor]:
+    """Per voxel of ``grid``: the fraction of the finest-level voxels inside it that are occupied.
+
+    fine_labels (B, X_f, Y_f, Z_f) int (0 empty, 1..254 occupied, 255 ignore), an integer multiple f of
+    grid.shape on every axis (f = 1: the level is the finest) -> fraction (B, X, Y, Z) float32 in [0, 1]
+    (occupied / labelled children; 0 where none is labelled) and known (B, X, Y, Z) bool (some child labelled)."""
+    if fine_labels.ndim != 4:
+        raise ValueError(f"occupied_fraction: fine_labels must be (B, X, Y, Z), got {tuple(fine_labels.shape)}")
+    factor = fine_labels.shape[1] // grid.shape[0]
+    if factor < 1 or tuple(c * factor for c in grid.shape) != tuple(fine_labels.shape[1:]):
+        raise ValueError(f"occupied_fraction: the finest labels {tuple(fine_labels.shape[1:])} are not an integer "
+                         f"multiple (the same on every axis) of the level grid {grid.shape}")
+    occ = ((fine_labels >= 1) & (fine_labels <= 254)).float().unsqueeze(1)  # (B, 1, Xf, Yf, Zf)
+    known = (fine_labels != 255).float().unsqueeze(1)
+    if factor > 1:  # sums over each f^3 block of children (avg_pool * f^3 would round)
+        occ = F.avg_pool3d(occ, factor) * factor ** 3
+        known = F.avg_pool3d(known, factor) * factor ** 3
+    occ, known = occ.squeeze(1), known.squeeze(1)
+    return occ / known.clamp_min(1.0), known > 0.5
+
+
+def inside_grid(points: Tensor, grid: VoxelGrid) -> Tensor:
+    """points (..., 3) in the grid frame -> (...) bool: lo <= p < hi on every axis."""
+    lo = torch.tensor(grid.lo, dtype=points.dtype, device=points.device)
+    hi = torch.tensor(grid.hi, dtype=points.dtype, device=points.device)
+    return ((points >= lo) & (points < hi)).all(dim=-1)
+
+
+def precision_threshold(hist: Tensor, precision: float, default: float) -> Tensor:
+    """The lowest bin edge k / K at which the proposals scoring >= it reach ``precision``: hist (K, 2) float
+    [count, GT-occupied count] per occupancy bin [k/K, (k+1)/K) -> 0-d float32 threshold. 1 + 1/K (nothing
+    passes) when no edge reaches it; ``default`` while there are no counts (or they are not finite)."""
+    k = hist.shape[0]
+    above = hist.flip(0).cumsum(0).flip(0)  # (K, 2): counts of bins >= k
+    prec = above[:, 1] / above[:, 0].clamp_min(1e-12)
+    ok = (above[:, 0] > 0) & (prec >= precision)
+    edges = torch.arange(k, device=hist.device, dtype=torch.float32) / k
+    best = torch.where(ok, edges, torch.full_like(edges, 1.0 + 1.0 / k)).min()
+    known = torch.isfinite(hist).all() & (hist[:, 0].sum() > 0)
+    return torch.where(known, best, torch.full_like(best, float(default)))
 
 
 CANDIDATES = ("all", "coarse")
@@ -316,6 +387,11 @@ class NerfBranch(nn.Module):
         sphere_unet_width: int | None = None,
         proposal_views: str = "all",
         sphere_unet_stride: int = 1,
+        bce_target: str = "any",
+        field_init: str = "kaiming",
+        depth_outside: str = "keep",
+        proposal_precision: float = 0.0,
+        threshold: float = 0.5,
     ) -> None:
         super().__init__()
         if field not in FIELDS:
@@ -342,6 +418,16 @@ class NerfBranch(nn.Module):
             raise ValueError(f"NerfBranch: sphere_unet_width must be >= 1 or None, got {sphere_unet_width}")
         if proposal_views not in PROPOSAL_VIEWS:
             raise ValueError(f"NerfBranch: proposal_views must be one of {PROPOSAL_VIEWS}, got {proposal_views!r}")
+        if bce_target not in BCE_TARGETS:
+            raise ValueError(f"NerfBranch: bce_target must be one of {BCE_TARGETS}, got {bce_target!r}")
+        if field_init not in FIELD_INITS:
+            raise ValueError(f"NerfBranch: field_init must be one of {tuple(FIELD_INITS)}, got {field_init!r}")
+        if depth_outside not in DEPTH_OUTSIDE:
+            raise ValueError(f"NerfBranch: depth_outside must be one of {DEPTH_OUTSIDE}, got {depth_outside!r}")
+        if not 0.0 <= float(proposal_precision) < 1.0:
+            raise ValueError(f"NerfBranch: proposal_precision must be in [0, 1), got {proposal_precision}")
+        self.bce_target, self.field_init, self.depth_outside = bce_target, field_init, depth_outside
+        self.proposal_precision, self.threshold = float(proposal_precision), float(threshold)
         self.candidates, self.skip_explicit = candidates, bool(skip_explicit)
         self.proposal_views = proposal_views
         self.candidate_threshold, self.candidate_dilation = float(candidate_threshold), int(candidate_dilation)
@@ -361,6 +447,10 @@ class NerfBranch(nn.Module):
         # NaN until the first training step (then no shift). Persistent: evaluation reads them back. Only
         # with ``calibrate``, so that a checkpoint from before the switch loads with calibrate=false.
         self.register_buffer("occ_fraction", torch.full((self.num_levels, 2), float("nan")) if self.calibrate else None)
+        # (levels, PROPOSAL_BINS, 2): EMA of [implicit-only proposals, of them GT-occupied] per occupancy bin,
+        # behind the precision-controlled threshold; only with proposal_precision > 0 (older checkpoints load).
+        self.register_buffer("proposal_counts", torch.zeros(self.num_levels, PROPOSAL_BINS, 2)
+                             if self.proposal_precision > 0 else None)
 
         self.pe = PositionalEncoding(pe_freqs, include_input=True, scale=float(pe_scale) if pe_scale else self.far)
         feat_dim, in_dim = self.feat_channels + 1, self.pe.out_dim  # +1: the sphere validity channel
@@ -368,6 +458,9 @@ class NerfBranch(nn.Module):
         cls, default_width, default_blocks = FIELDS[field]
         self.fields = nn.ModuleList(cls(feat_dim, in_dim, width or default_width, num_blocks or default_blocks)
                                     for _ in range(num_fields))
+        if FIELD_INITS[field_init] != 1.0:
+            for f in self.fields:
+                f.scale_output_(FIELD_INITS[field_init])
         self.sphere_nets = (nn.ModuleList(SphereUNet(self.feat_channels, sphere_unet_width, sphere_unet_stride)
                                           for _ in range(num_fields))
                             if sphere_unet else None)
@@ -414,14 +507,21 @@ class NerfBranch(nn.Module):
         return level_idx
 
     @torch.no_grad()
-    def _track_fractions(self, level_idx: int, labels: Tensor, bce_target: Tensor) -> None:
+    def _track_fractions(self, level_idx: int, labels: Tensor, bce_target: Tensor,
+                         fraction: tuple[Tensor, Tensor] | None = None) -> None:
         """EMA update of the level's [true, sampled] occupied fractions (training, with BCE samples). The
-        counts are summed over torch.distributed ranks first, so every rank (and a 1-process run of the
+        true fraction is that of the level's labels, or with ``fraction`` (``occupied_fraction``'s
+        (fraction, known) volumes, bce_target="fraction") the mean occupied fraction of the labelled voxels.
+        The counts are summed over torch.distributed ranks first, so every rank (and a 1-process run of the
         same global batch) tracks the same fractions."""
         import torch.distributed as dist
 
-        occ = ((labels >= 1) & (labels <= 254)).sum()
-        counts = torch.stack([occ, occ + (labels == 0).sum()]).double()
+        if fraction is None:
+            occ = ((labels >= 1) & (labels <= 254)).sum()
+            counts = torch.stack([occ, occ + (labels == 0).sum()]).double()
+        else:
+            frac, known = fraction
+            counts = torch.stack([(frac * known).double().sum(), known.double().sum()])
         counts = torch.cat([counts, torch.stack([bce_target.double().sum(), torch.tensor(float(bce_target.numel()),
                                                  dtype=torch.float64, device=bce_target.device)]).to(counts.device)])
         if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
@@ -436,11 +536,11 @@ class NerfBranch(nn.Module):
     def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
                               error_msgs):
         # Checkpoints from before the calibration buffers load as "no shift known yet" (NaN).
-        key = prefix + "occ_fraction"
         super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
                                       error_msgs)
-        if key in missing_keys:
-            missing_keys.remove(key)
+        for key in (prefix + "occ_fraction", prefix + "proposal_counts"):
+            if key in missing_keys:
+                missing_keys.remove(key)
 
     def _sphere(self, sphere, feats, views, level_idx: int = 0) -> SphericalFeatures:
         if sphere is None:
@@ -529,6 +629,7 @@ class NerfBranch(nn.Module):
         generator: torch.Generator | None = None,
         sphere: SphericalFeatures | None = None,
         rays_per_camera: int | None = None,
+        fine_labels: Tensor | None = None,
     ) -> NerfLevelOutput:
         """Render depth along LiDAR rays and evaluate BCE voxels at one level.
 
@@ -539,7 +640,10 @@ class NerfBranch(nn.Module):
         candidates); grid: this level's VoxelGrid (needed with bce_labels); bce_labels (B, X, Y, Z) int64
         this level's labels (0 empty, 1..254 occupied, 255 ignore) or None (no BCE samples); sphere: the
         result of ``build_sphere`` on the same inputs, to share it with ``propose`` (built here if None);
-        rays_per_camera: this call's ray budget (default: the branch's).
+        rays_per_camera: this call's ray budget (default: the branch's); fine_labels (B, X_f, Y_f, Z_f) the
+        finest level's labels (needed with bce_target="fraction").
+        The rays' LiDAR hits are tested against ``grid`` (``depth_inside``); with depth_outside="drop" the
+        depth loss leaves out the rays whose hit lies outside it (``depth_mask``).
         """
         b, n = self._validate(feats, views)
         cam2img, grid2cam, image_hw = views.cam2img, views.grid2cam, views.image_hw
@@ -562,6 +666,11 @@ class NerfBranch(nn.Module):
         target, pixels = target[selected], pixels[selected]
         cam_rays = Rays(origins, dirs)
         grid_rays = Rays(rays_grid.origins[selected], rays_grid.directions[selected])  # (R, 3)
+        depth_inside = depth_mask = None
+        if grid is not None:
+            depth_inside = inside_grid(grid_rays.at(target.unsqueeze(-1))[:, 0], grid)  # (R, 1, 3) -> (R,)
+            if self.depth_outside == "drop":
+                depth_mask = depth_inside
 
         def density(t: Tensor) -> Tensor:  # t (R, S) -> sigma (R, S)
             return self._evaluate(field, sphere, camera.unsqueeze(1).expand(-1, t.shape[1]), cam_rays.at(t))
@@ -579,18 +688,28 @@ class NerfBranch(nn.Module):
         dist = t * dirs.norm(dim=-1, keepdim=True)  # metres along the ray
         depth_pred, weights = render_depth(sigma, dist, z=t, intervals=self.intervals)
 
-        bce = self._bce_samples(field, sphere, grid2cam.to(dtype), grid, bce_labels, generator, b, n, dtype)
+        fraction = None
+        if self.bce_target == "fraction" and bce_labels is not None and self.bce_voxels > 0:
+            if fine_labels is None or grid is None:
+                raise ValueError("NerfBranch: bce_target='fraction' needs the finest level's labels (fine_labels) "
+                                 "and this level's grid")
+            fraction = occupied_fraction(fine_labels, grid)
+        bce = self._bce_samples(field, sphere, grid2cam.to(dtype), grid, bce_labels, generator, b, n, dtype,
+                                None if fraction is None else fraction[0])
         if self.training and self.calibrate and self.occ_fraction is not None and bce_labels is not None:
-            self._track_fractions(level_idx, bce_labels, bce[1])
+            self._track_fractions(level_idx, bce_labels, bce[1], fraction)
         return NerfLevelOutput(
             level=level_idx, depth_pred=depth_pred, depth_target=target, ray_batch=ray_batch, ray_camera=ray_camera,
             ray_pixel=pixels, t=t, weights=weights, sigma=sigma, bce_sigma=bce[0], bce_target=bce[1],
             bce_batch=bce[2], bce_camera=bce[3], bce_voxel=bce[4],
             voxel_size=_voxel_size(grid) if grid is not None else 0.0, gaussian_means=samples.gaussian_means,
-            gaussian_stds=samples.gaussian_stds,
+            gaussian_stds=samples.gaussian_stds, depth_inside=depth_inside, depth_mask=depth_mask,
         )
 
-    def _bce_samples(self, field, sphere, grid2cam, grid, labels, generator, b, n, dtype):
+    def _bce_samples(self, field, sphere, grid2cam, grid, labels, generator, b, n, dtype, fraction=None):
+        """BCE voxels (half occupied, half empty by the level's labels) evaluated in every camera that sees
+        them -> (sigma, target, batch, camera, flat voxel), each (Q,). target: 1 / 0, or with ``fraction``
+        ((B, X, Y, Z) float, ``occupied_fraction``) the occupied fraction of the voxel's finest children."""
         device = grid2cam.device
         empty_f = torch.zeros(0, dtype=dtype, device=device)
         empty_l = torch.zeros(0, dtype=torch.long, device=device)
@@ -611,6 +730,8 @@ class NerfBranch(nn.Module):
         inside = inside.reshape(-1, n)  # (Q0·N,) -> (Q0, N)
         q, c = inside.nonzero(as_tuple=True)
         sigma = self._evaluate(field, sphere, vb[q] * n + c, p_cam[q, c])
+        if fraction is not None:
+            target = fraction.reshape(b, -1)[vb, vi]  # (B, V) -> (Q0,)
         return sigma, target[q].to(dtype), vb[q], c, vi[q]
 
     # ------------------------------------------------------------------------------ proposal
@@ -742,9 +863,49 @@ class NerfBranch(nn.Module):
             diagnostics = self.forward_level(
                 idx, features, views, targets.depth,
                 guide=None if guide is None else guide.occupied, guide_grid=None if guide is None else guide.grid,
-                grid=grid, bce_labels=targets.labels, sphere=sphere, rays_per_camera=targets.ray_budget)
+                grid=grid, bce_labels=targets.labels, sphere=sphere, rays_per_camera=targets.ray_budget,
+                fine_labels=targets.fine_labels)
             if self.training:
                 loss = self.loss(diagnostics, features.shape[0])
         with torch.no_grad():
             occupancy = self.propose(idx, features, views, grid, sphere=sphere, guide=guide).float()
-        return BranchOutput(occupancy, loss, diagnostics)
+            threshold = self.proposal_threshold(idx)
+            labels = None if targets is None else targets.labels
+            if self.training and labels is not None:
+                explicit = None if guide is None else guide.explicit
+                if self.proposal_counts is not None:
+                    self._track_proposals(idx, occupancy, explicit, labels)
+                if loss is not None:  # the training proposals' count and precision, in the logs
+                    loss.terms.update(implicit_only_stats(occupancy, explicit, labels,
+                                                          self.threshold if threshold is None else threshold))
+        return BranchOutput(occupancy, loss, diagnostics, threshold)
+
+    def proposal_threshold(self, level_idx: int) -> Tensor | None:
+        """This level's threshold on the proposal occupancy (a 0-d tensor) with ``proposal_precision`` > 0
+        (``precision_threshold`` of the tracked counts; θ until there are counts), else None (the model's θ)."""
+        if self.proposal_counts is None:
+            return None
+        return precision_threshold(self.proposal_counts[self._check_level(level_idx)], self.proposal_precision,
+                                   self.threshold)
+
+    @torch.no_grad()
+    def _track_proposals(self, level_idx: int, occupancy: Tensor, explicit: Tensor | None, labels: Tensor) -> None:
+        """EMA update of the level's per-bin [count, GT-occupied] of the implicit-only candidates: voxels
+        outside O_exp with a labelled GT and occupancy > 0 (evaluated by the field); summed over ranks."""
+        import torch.distributed as dist
+
+        keep = (labels != 255) & (occupancy > 0)
+        if explicit is not None:
+            keep &= ~explicit
+        k = PROPOSAL_BINS
+        bins = (occupancy[keep] * k).long().clamp_(0, k - 1)
+        occupied = ((labels[keep] >= 1) & (labels[keep] <= 254)).float()
+        counts = torch.stack([torch.bincount(bins, minlength=k).float(),
+                              torch.bincount(bins, weights=occupied, minlength=k).float()], dim=1)  # (K, 2)
+        if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
+            dist.all_reduce(counts)
+        counts = counts / float(occupancy.shape[0] * (dist.get_world_size() if dist.is_available()
+                                                       and dist.is_initialized() else 1))  # per sample
+        old = self.proposal_counts[level_idx]
+        fresh = old.sum() == 0
+        self.proposal_counts[level_idx] = torch.where(fresh, counts, old + PROPOSAL_MOMENTUM * (counts - old))

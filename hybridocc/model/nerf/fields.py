@@ -136,6 +136,17 @@ class TinyMLP(nn.Module):
 class _DensityField(nn.Module):
     density_shift: float
 
+    def output_layer(self) -> nn.Linear:
+        """The last linear layer (the raw density)."""
+        return self.mlp.lin_out if isinstance(self.mlp, ResnetMLP) else self.mlp.net[-1]
+
+    @torch.no_grad()
+    def scale_output_(self, factor: float) -> "_DensityField":
+        """Multiply the output layer's weights by ``factor`` (in place; the bias stays): factor << 1 starts the
+        field near its constant density softplus(bias - density_shift), with a small gradient into its inputs."""
+        self.output_layer().weight.mul_(float(factor))
+        return self
+
     def raw(self, features: Tensor, encoded: Tensor) -> Tensor:
         return self.mlp(features, encoded)[..., 0]
 

@@ -90,7 +90,8 @@ class NerfLoss:
         """o: a ``NerfLevelOutput``; batch_size B -> BranchLoss with terms silog, bce (and gauss), each the
         mean over the B samples of the per-sample value."""
         b = batch_size
-        depth = silog_per_sample(o.depth_pred, o.depth_target, o.ray_batch, b, lam=self.silog_lambda).mean()  # (B,) -> ()
+        target = o.depth_target if o.depth_mask is None else torch.where(o.depth_mask, o.depth_target, 0.0)
+        depth = silog_per_sample(o.depth_pred, target, o.ray_batch, b, lam=self.silog_lambda).mean()  # (B,) -> ()
         bce = density_bce_per_sample(o.bce_sigma, o.voxel_size, o.bce_target, o.bce_batch, b).mean()  # (B,) -> ()
         terms = {"silog": depth.detach(), "bce": bce.detach()}
         value = self.depth_weight * depth + self.bce_weight * bce
