@@ -302,10 +302,23 @@ def _dispatch(args) -> int:
             if result.get("range"):
                 print("range: " + ", ".join(f"{k} m SC IoU {_f(b['iou'])} / mIoU {_f(b['miou'])}"
                                             for k, b in result["range"].items()))
+            if result.get("above_ground") or result.get("non_ground"):
+                a, g = result.get("above_ground") or {}, result.get("non_ground") or {}
+                print(f"geometry: above-ground SC IoU {_f(a.get('iou'))} ({a.get('pred', 0)} predicted / "
+                      f"{a.get('gt', 0)} GT voxels in z-layers >= 1), non-ground SC IoU {_f(g.get('iou'))}")
+            if result.get("by_height"):
+                print("by height: " + ", ".join(f"z{r['z']} {_f(r['iou'])}" for r in result["by_height"]))
             if result.get("proposals"):
                 from hybridocc.metrics.proposals import format_proposals
 
                 print(format_proposals(result["proposals"]))
+            if result.get("nerf_proposals"):
+                from hybridocc.metrics.proposals import format_nerf_proposals
+
+                print(format_nerf_proposals(result["nerf_proposals"]))
+            for r in result.get("depth") or ():
+                print(f"rendered depth V{r['level']}: AbsRel {_f(r['abs_rel'])}, RMSE {_f(r['rmse'])} m, "
+                      f"delta1 {_f(r['delta1'])} over {r['rays']} LiDAR rays inside the grid")
             _write_json(args.json, result)
         return 0
     if args.verb == "predict":

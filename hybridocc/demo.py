@@ -211,15 +211,19 @@ def class_prior(dataset) -> np.ndarray:
 
 
 def _metric_dict(m: dict, names: list[str]) -> dict:
-    return {"iou": m["iou"], "miou": m["miou"], "per_class_iou": m["per_class_iou"],
-            "per_class": {n: v for n, v in zip(names[1:], m["per_class_iou"])},
-            "precision": m.get("precision"), "recall": m.get("recall")}
+    out = {"iou": m["iou"], "miou": m["miou"], "per_class_iou": m["per_class_iou"],
+           "per_class": {n: v for n, v in zip(names[1:], m["per_class_iou"])},
+           "precision": m.get("precision"), "recall": m.get("recall")}
+    for key in ("above_ground", "non_ground", "by_height", "depth", "nerf_proposals", "proposals"):
+        if m.get(key) is not None:
+            out[key] = m[key]
+    return out
 
 
 def evaluate_all(run_dir: Path, data_dir: Path, report_dir: Path, num_panels: int = 4) -> dict:
     from hybridocc.data.datasets import build_dataset
     from hybridocc.engine.checkpoint import latest_checkpoint
-    from hybridocc.engine.evaluate import evaluate_model
+    from hybridocc.engine.evaluate import evaluate_model, ground_classes
     from hybridocc.engine.inference import load_model
     from hybridocc.metrics import SSCMetric
     from hybridocc.viz.colors import palette
@@ -230,7 +234,8 @@ def evaluate_all(run_dir: Path, data_dir: Path, report_dir: Path, num_panels: in
     val = build_dataset(cfg, "val", str(data_dir))
     train_set = build_dataset(cfg, "train", str(data_dir))
     prior = torch.from_numpy(class_prior(train_set)).long()
-    empty_m, prior_m = SSCMetric(cfg.data.num_classes), SSCMetric(cfg.data.num_classes)
+    ground = ground_classes(cfg)
+    empty_m, prior_m = (SSCMetric(cfg.data.num_classes, ground_classes=ground) for _ in range(2))
     keep: list = []
 
     def on_batch(batch, output):
@@ -382,6 +387,8 @@ def write_report(report_dir: Path, results: dict, panels: list, cfg, run_dir: Pa
         cells = " | ".join("–" if v != v else f"{100 * v:.1f}" for v in m["per_class_iou"])
         rows.append(f"| {label} | {100 * m['iou']:.2f} | {100 * m['miou']:.2f} | {cells} |")
     h, p = results["hybridocc"], results["prior"]
+    geometry = _geometry_rows(results)
+    nerf = _nerf_rows(h)
     verdict = (f"SC IoU {100 * h['iou']:.1f} vs prior {100 * p['iou']:.1f} (needs ≥ +10 points: "
                f"{'yes' if h['iou'] >= p['iou'] + 0.10 else 'NO'}); SSC mIoU {100 * h['miou']:.1f} vs prior "
                f"{100 * p['miou']:.1f} (needs ≥ 1.5×: {'yes' if h['miou'] >= 1.5 * p['miou'] else 'NO'})")
@@ -392,6 +399,8 @@ def write_report(report_dir: Path, results: dict, panels: list, cfg, run_dir: Pa
         f"HybridOcc ({recipe}) trained for {results['step']} steps on the embedded synthetic surround "
         f"benchmark and evaluated on {results['num_val_samples']} held-out val scenes (never seen in training).", "",
         "## Results (val split, %)", "", *rows, "", verdict, "",
+        "## Geometry above the ground (val split)", "", *geometry, "",
+        *(["## NeRF branch (val split)", "", *nerf, ""] if nerf else []),
         "## Timing", "",
         *[_timing_line(k, v) for k, v in timings.items()], "",
         "## Pictures", "", *[f"![{f}]({f})" for f in pictures],
@@ -400,6 +409,44 @@ def write_report(report_dir: Path, results: dict, panels: list, cfg, run_dir: Pa
         "## Config (resolved)", "", "```yaml", dump_yaml(cfg).rstrip(), "```", "",
     ]
     _write_text(report_dir / "report.md", "\n".join(md))
+
+
+def _pct(v) -> str:
+    return "–" if v is None or v != v else f"{100 * v:.1f}"
+
+
+def _geometry_rows(results: dict) -> list[str]:
+    """Markdown: above-ground SC IoU (z-layers >= 1 pooled), non-ground SC IoU and every z-layer's SC IoU
+    (predicted / GT occupied voxels) of HybridOcc and the baselines."""
+    first = results["hybridocc"].get("by_height") or []
+    head = ["| method | above-ground SC IoU | non-ground SC IoU | " + " | ".join(f"z{r['z']}" for r in first) + " |",
+            "|---|---|---|" + "---|" * len(first)]
+    for key, label in (("hybridocc", "HybridOcc"), ("prior", "per-voxel class prior"), ("empty", "all empty")):
+        m = results[key]
+        a, g = m.get("above_ground") or {}, m.get("non_ground") or {}
+        cells = " | ".join(f"{_pct(r['iou'])} ({r['pred']}/{r['gt']})" for r in m.get("by_height") or [])
+        head.append(f"| {label} | {_pct(a.get('iou'))} ({a.get('pred', 0)}/{a.get('gt', 0)}) | "
+                    f"{_pct(g.get('iou'))} | {cells} |")
+    return [*head, "", "Per z-layer: SC IoU % (predicted / GT occupied voxels over the split)."]
+
+
+def _nerf_rows(h: dict) -> list[str]:
+    """Markdown: rendered depth vs LiDAR and the implicit proposals alone, per NeRF level."""
+    depth = {r["level"]: r for r in h.get("depth") or []}
+    props = {r["level"]: r for r in h.get("nerf_proposals") or []}
+    if not depth and not props:
+        return []
+    rows = ["| level | depth AbsRel | RMSE (m) | δ1 | LiDAR rays | NeRF proposals: precision | recall | per sample |",
+            "|---|---|---|---|---|---|---|---|"]
+    for level in sorted(set(depth) | set(props)):
+        d, q = depth.get(level, {}), props.get(level, {})
+        rows.append(f"| V{level} | {d.get('abs_rel', float('nan')):.3f} | {d.get('rmse', float('nan')):.2f} | "
+                    f"{d.get('delta1', float('nan')):.3f} | {d.get('rays', 0)} | {_pct(q.get('precision'))} % | "
+                    f"{_pct(q.get('recall'))} % | {q.get('pred_per_sample') or 0:.0f} |")
+    from hybridocc.engine.evaluate import EVAL_RAYS_PER_CAMERA
+
+    return [*rows, "", f"Depth over the LiDAR rays whose hit lies inside the grid (up to {EVAL_RAYS_PER_CAMERA} per "
+                       "camera and scene, fixed seeds); proposals: O_imp of the field at every voxel."]
 
 
 def _procs_arg(text: str):
@@ -483,7 +530,9 @@ def _run(args) -> int:
     timings["dataset_scenes_per_second"] = meta.get("scenes_per_second", float("nan"))
     write_report(report_dir, results, panels, cfg, run_dir, timings)
     h, p, e = results["hybridocc"], results["prior"], results["empty"]
-    print(f"demo: HybridOcc SC IoU {100 * h['iou']:.1f} / SSC mIoU {100 * h['miou']:.1f} | prior {100 * p['iou']:.1f} / "
+    above, nong = (h.get("above_ground") or {}).get("iou"), (h.get("non_ground") or {}).get("iou")
+    print(f"demo: HybridOcc SC IoU {100 * h['iou']:.1f} / SSC mIoU {100 * h['miou']:.1f} (above-ground SC IoU "
+          f"{_pct(above)}, non-ground {_pct(nong)}) | prior {100 * p['iou']:.1f} / "
           f"{100 * p['miou']:.1f} | empty {100 * e['iou']:.1f} / {100 * e['miou']:.1f} -> {report_dir / 'report.md'}")
     return 0
 

@@ -2,23 +2,62 @@
 
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 import torch
 
 from hybridocc.config import Config
 from hybridocc.engine.distributed import DistInfo, ResumableSampler
 from hybridocc.engine.loader import make_loader
 from hybridocc.metrics import Occ3DMetric, SSCMetric
-from hybridocc.metrics.proposals import ProposalRecall
+from hybridocc.metrics.depth import RenderedDepthMetric
+from hybridocc.metrics.proposals import NerfProposalMetric, ProposalRecall
 from hybridocc.ops.precision import warn_if_slow_bf16
+
+GROUND_CLASS_NAMES = ("driveable_surface", "other_flat", "sidewalk", "terrain",  # nuScenes-16 (and Occ3D)
+                      "road", "parking", "other-ground")  # SemanticKITTI (with its sidewalk and terrain)
+"""Classes of the ground, for the ``non_ground`` result (the flat surface classes of each dataset)."""
+
+EVAL_RAYS_PER_CAMERA = 512
+"""Rendered-depth evaluation: up to this many LiDAR pixels per camera and sample, drawn uniformly with a
+seed fixed per evaluated sample (the same rays for every checkpoint on the same split and ranks)."""
+
+
+def ground_classes(cfg: Config) -> tuple[int, ...]:
+    """Ids (in the metric's labels) of the dataset's ground classes, by name (``GROUND_CLASS_NAMES``)."""
+    from hybridocc.viz.colors import palette
+
+    if cfg.eval.metric == "occ3d":  # Occ3D's own indices: 1..16 are the nuScenes classes (0 others, 17 free)
+        names = list(palette("nuscenes")[0])
+    else:
+        names = list(palette(cfg.data.dataset)[0])
+    return tuple(i for i, n in enumerate(names) if n in GROUND_CLASS_NAMES)
 
 
 def make_metric(cfg: Config):
+    ground = ground_classes(cfg)
     if cfg.eval.metric == "occ3d":
-        return Occ3DMetric()
+        return Occ3DMetric(ground_classes=ground)
     from hybridocc.geometry import VoxelGrid
 
     g = cfg.data.grid  # range bands (0-20 / 20-35 / 35+ or 35-50 m) from the grid's voxel centres
-    return SSCMetric(cfg.data.num_classes, grid=VoxelGrid(tuple(g.lo), tuple(g.hi), tuple(g.shape)))
+    return SSCMetric(cfg.data.num_classes, grid=VoxelGrid(tuple(g.lo), tuple(g.hi), tuple(g.shape)),
+                     ground_classes=ground)
+
+
+@contextmanager
+def measuring_implicit_branch(model):
+    """Within: the model's implicit branch (when it has one that can) also measures its proposals alone,
+    at every voxel (``NerfBranch.measure_everywhere``)."""
+    branch = getattr(model, "branch", None)
+    can = branch is not None and hasattr(branch, "measure_everywhere")
+    if can:
+        branch.measure_everywhere = True
+    try:
+        yield branch if can else None
+    finally:
+        if can:
+            branch.measure_everywhere = False
 
 
 def to_metric_labels(cfg: Config, labels: torch.Tensor) -> torch.Tensor:
@@ -46,17 +85,25 @@ def evaluate_model(model, dataset, cfg: Config, info: DistInfo | None = None, pr
     sampler = ResumableSampler(n, info.rank, info.world_size, shuffle=False, pad=False)
     loader = make_loader(dataset, sampler, 1, cfg.data.num_workers)
     metric = make_metric(cfg)
-    proposals = ProposalRecall(len(getattr(model, "grids", ())) or 4)  # per-level query-set recall (issue 11)
+    num_levels = len(getattr(model, "grids", ())) or 4
+    proposals = ProposalRecall(num_levels)  # per-level query-set recall
+    nerf_props = NerfProposalMetric(num_levels)
+    branch = getattr(model, "branch", None)
+    depth_levels = tuple(getattr(branch, "level_ids", ())) if branch is not None else ()
+    depth = RenderedDepthMetric(depth_levels, max_depth=cfg.model.nerf.far) if depth_levels else None
     bar = None
     if progress and info.is_main:
         from tqdm import tqdm
 
         bar = tqdm(total=len(sampler), desc="eval", dynamic_ncols=True)
     try:
-        for batch in loader:
+        for index, batch in enumerate(loader):
             batch = batch.to(info.device)
             with torch.autocast(info.device.type, dtype=torch.bfloat16, enabled=cfg.eval.bf16):  # eval.bf16
-                output = model(batch)
+                if depth is not None and batch.depth is not None:  # the implicit branch measured too
+                    output = _forward_measured(model, batch, depth_levels, seed=index * info.world_size + info.rank)
+                else:
+                    output = model(batch)
             if batch.voxels is not None:
                 pred = to_metric_labels(cfg, output.labels())
                 target = to_metric_labels(cfg, batch.voxels)
@@ -66,6 +113,11 @@ def evaluate_model(model, dataset, cfg: Config, info: DistInfo | None = None, pr
                     metric.update(pred, target, visible=batch.mask_camera)
             if batch.labels is not None and len(output.levels) == proposals.num_levels:
                 proposals.update(output.levels, batch.labels)
+                nerf_props.update(output.levels, batch.labels)
+            if depth is not None:
+                for l in depth_levels:
+                    if output.levels[l].diagnostics is not None:
+                        depth.update(l, output.levels[l].diagnostics)
             if on_batch is not None:
                 on_batch(batch, output)
             if bar is not None:
@@ -80,4 +132,21 @@ def evaluate_model(model, dataset, cfg: Config, info: DistInfo | None = None, pr
     rows = proposals.all_reduce().compute()
     if rows:  # models with sparse proposal levels (not the SurroundOcc baseline)
         result["proposals"] = rows
+    rows = nerf_props.all_reduce().compute()
+    if rows:
+        result["nerf_proposals"] = rows
+    if depth is not None:
+        rows = depth.all_reduce().compute()
+        if rows:
+            result["depth"] = rows
     return result
+
+
+def _forward_measured(model, batch, levels: tuple[int, ...], seed: int):
+    """model(batch) with the implicit branch measured: rendered depth through up to EVAL_RAYS_PER_CAMERA
+    LiDAR pixels per camera at its levels (drawn from a generator seeded with ``seed``, the global RNG left
+    as it was) and its proposals at every voxel. The prediction is the plain forward's."""
+    devices = [batch.images.device] if batch.images.device.type == "cuda" else []
+    with torch.random.fork_rng(devices=devices), measuring_implicit_branch(model):
+        torch.manual_seed(seed)
+        return model(batch, diagnose=levels, ray_budget=EVAL_RAYS_PER_CAMERA)

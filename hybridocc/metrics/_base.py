@@ -50,12 +50,21 @@ def reduce_sum_(t: Tensor) -> Tensor:
 
     The tensor is moved to the device the backend needs (CUDA for nccl) and copied back.
     """
+    return _reduce_(t, "SUM")
+
+
+def reduce_max_(t: Tensor) -> Tensor:
+    """Element-wise max of ``t`` in place across torch.distributed ranks (as :func:`reduce_sum_`)."""
+    return _reduce_(t, "MAX")
+
+
+def _reduce_(t: Tensor, op: str) -> Tensor:
     if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
         return t
     backend = dist.get_backend()
     device = torch.device("cuda", torch.cuda.current_device()) if backend == "nccl" else torch.device("cpu")
     buf = t.to(device).contiguous()
-    dist.all_reduce(buf, op=dist.ReduceOp.SUM)
+    dist.all_reduce(buf, op=getattr(dist.ReduceOp, op))
     t.copy_(buf.to(t.device))
     return t
 

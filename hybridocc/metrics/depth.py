@@ -114,3 +114,45 @@ class DepthMetric:
 
     def _fields(self) -> dict[str, Any]:
         return {"min_depth": self.min_depth, "max_depth": self.max_depth}
+
+
+class RenderedDepthMetric:
+    """Rendered depth of an implicit branch against LiDAR, per level it serves: one :class:`DepthMetric`
+    per level over the rays whose LiDAR hit lies inside the voxel grid (where the rendering can reach it),
+    plus the count of all rays and of the inside ones.
+
+    ``update(diagnostics)`` takes the per-level ``NerfLevelOutput``s of one forward (None entries skipped);
+    ``compute()`` -> [{"level" (2 = V2), "abs_rel", "rmse", "delta1", "rays", "inside_share"}]."""
+
+    def __init__(self, levels: tuple[int, ...], max_depth: float = 80.0) -> None:
+        self.levels = tuple(int(l) for l in levels)
+        self.metrics = [DepthMetric(max_depth=max_depth) for _ in self.levels]
+        self.rays = torch.zeros(len(self.levels), 2, dtype=torch.float64)  # [all rays, inside rays]
+
+    def update(self, level: int, diagnostics) -> None:
+        """level: the model level (0-based, V1 = 0) of ``diagnostics`` (a NerfLevelOutput)."""
+        if level not in self.levels:
+            raise ValueError(f"RenderedDepthMetric: level {level} is not one of {self.levels}")
+        k = self.levels.index(level)
+        inside = diagnostics.depth_inside
+        if inside is None:
+            inside = torch.ones_like(diagnostics.depth_target, dtype=torch.bool)
+        self.metrics[k].update(diagnostics.depth_pred, diagnostics.depth_target, inside)
+        self.rays[k] += torch.tensor([float(inside.numel()), float(inside.sum())], dtype=torch.float64)
+
+    def all_reduce(self) -> "RenderedDepthMetric":
+        for m in self.metrics:
+            m.all_reduce()
+        reduce_sum_(self.rays)
+        return self
+
+    def compute(self) -> list[dict[str, Any]]:
+        out = []
+        for k, level in enumerate(self.levels):
+            m = self.metrics[k].compute()
+            total, inside = (float(v) for v in self.rays[k])
+            if total == 0:
+                continue
+            out.append({"level": level + 1, "abs_rel": m["abs_rel"], "rmse": m["rmse"], "delta1": m["a1"],
+                        "rays": int(inside), "inside_share": inside / total})
+        return out

@@ -75,3 +75,67 @@ def format_proposals(rows: list[dict[str, Any]]) -> str:
     return "\n".join(f"proposals V{r['level']}: recall {pct(r['recall'])} of {r['occupied']} occupied voxels, "
                      f"implicit-only {pct(r['implicit_only_share'])} of the queries, "
                      f"{r['queries_per_sample'] or 0:.0f} queries per sample" for r in rows)
+
+
+NERF_FIELDS = ("tp", "pred", "gt", "samples")
+"""Per-level counts of the implicit proposals alone: O_imp voxels that are GT-occupied, O_imp voxels, GT-occupied
+voxels (labelled voxels only: label 255 is not scored), samples seen."""
+
+
+class NerfProposalMetric:
+    """Precision and recall of the implicit (NeRF) occupancy O_imp alone against the level's GT occupancy.
+
+    Fed with ``LevelOutput.implicit_measured`` (O_imp of the field at every voxel, whatever the proposal's
+    speed switches) where present, else ``LevelOutput.implicit_mask``; levels without either are skipped."""
+
+    def __init__(self, num_levels: int = 4) -> None:
+        self.num_levels = int(num_levels)
+        self.counts = torch.zeros(self.num_levels, len(NERF_FIELDS), dtype=torch.float64)
+        self.seen = torch.zeros(self.num_levels, dtype=torch.float64)
+
+    def update(self, levels, labels: list[Tensor]) -> None:
+        """levels: the output's LevelOutput list; labels: the batch's label pyramid (B, X_l, Y_l, Z_l) per level."""
+        if len(levels) != self.num_levels or len(labels) != self.num_levels:
+            raise ValueError(f"NerfProposalMetric: need {self.num_levels} levels and label levels, "
+                             f"got {len(levels)}, {len(labels)}")
+        for l, (level, lab) in enumerate(zip(levels, labels)):
+            pred = level.implicit_measured if level.implicit_measured is not None else level.implicit_mask
+            if pred is None:
+                continue
+            if tuple(pred.shape) != tuple(lab.shape):
+                raise ValueError(f"NerfProposalMetric: level {l + 1} proposals {tuple(pred.shape)} do not match "
+                                 f"its labels {tuple(lab.shape)}")
+            pred = pred.to(lab.device)
+            known = lab != 255
+            occupied = (lab >= 1) & (lab <= 254)
+            p = pred & known
+            row = torch.tensor([float((p & occupied).sum()), float(p.sum()), float(occupied.sum()),
+                                float(lab.shape[0])], dtype=torch.float64)
+            self.counts[l] += row
+            self.seen[l] = 1.0
+
+    def all_reduce(self) -> "NerfProposalMetric":
+        reduce_sum_(self.counts)
+        reduce_sum_(self.seen)
+        return self
+
+    def compute(self) -> list[dict[str, Any]]:
+        """[{"level" (2 = V2), "precision", "recall", "pred_per_sample", "gt_per_sample"}] for the levels with
+        implicit proposals; precision / recall None (JSON null) on a zero denominator."""
+        out = []
+        for l in range(self.num_levels):
+            if float(self.seen[l]) == 0:
+                continue
+            tp, pred, gt, n = (float(v) for v in self.counts[l])
+            out.append({"level": l + 1, "precision": tp / pred if pred else None, "recall": tp / gt if gt else None,
+                        "pred_per_sample": pred / n if n else None, "gt_per_sample": gt / n if n else None})
+        return out
+
+
+def format_nerf_proposals(rows: list[dict[str, Any]]) -> str:
+    """One line per level for the eval summary."""
+    def pct(v):
+        return "n/a" if v is None else f"{100 * v:.1f}%"
+
+    return "\n".join(f"NeRF proposals V{r['level']}: precision {pct(r['precision'])}, recall {pct(r['recall'])}, "
+                     f"{r['pred_per_sample'] or 0:.0f} per sample (GT {r['gt_per_sample'] or 0:.0f})" for r in rows)

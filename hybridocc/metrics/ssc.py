@@ -15,12 +15,15 @@ import numpy as np
 import torch
 from torch import Tensor
 
+import torch.distributed as dist
+
 from hybridocc.metrics._base import (
     as_bool_tensor,
     as_long_tensor,
     check_same_shape,
     check_state,
     nanmean,
+    reduce_max_,
     reduce_sum_,
     safe_ratio,
     to_float,
@@ -30,18 +33,30 @@ ArrayLike = Tensor | np.ndarray
 
 
 class _ConfusionMetric:
-    """Accumulates a (C, C) int64 confusion matrix (rows = ground truth, columns = prediction)."""
+    """Accumulates a (C, C) int64 confusion matrix (rows = ground truth, columns = prediction), and per z-layer
+    of the volume (the last dim of pred / target) the scored voxels' [TP, GT, Pred] occupied counts, occupied
+    = class != ``empty_index``: ``height_counts`` (Z, 3) int64, sized at the first update.
+
+    ground_classes: the class ids of the ground (flat classes: road, sidewalk, terrain, ...), for the
+    ``non_ground`` result: SC IoU between GT voxels of non-ground classes and predicted voxels of non-ground
+    classes (empty and ground both count as "not"); None = no such result."""
 
     _kind = "confusion"
+    empty_index = 0
 
-    def __init__(self, num_classes: int, ignore_index: int) -> None:
+    def __init__(self, num_classes: int, ignore_index: int, ground_classes: Sequence[int] | None = None) -> None:
         if int(num_classes) < 2:
             raise ValueError(f"num_classes must be >= 2, got {num_classes}")
         self.num_classes = int(num_classes)
         self.ignore_index = int(ignore_index)
         if 0 <= self.ignore_index < self.num_classes:
             raise ValueError(f"ignore_index {ignore_index} collides with a class id in [0, {num_classes})")
+        self.ground_classes = None if ground_classes is None else tuple(sorted({int(c) for c in ground_classes}))
+        if self.ground_classes is not None and any(not 0 <= c < self.num_classes for c in self.ground_classes):
+            raise ValueError(f"ground_classes {list(self.ground_classes)}: expected class ids in [0, {num_classes})")
         self.confusion = torch.zeros(self.num_classes, self.num_classes, dtype=torch.int64)
+        self.height_counts = torch.zeros(0, 3, dtype=torch.int64)
+        self._layers_off = False
 
     # ------------------------------------------------------------- accumulate
     def update(self, pred: ArrayLike, target: ArrayLike, mask: ArrayLike | None = None) -> None:
@@ -69,27 +84,87 @@ class _ConfusionMetric:
             raise ValueError(f"pred holds label {bad} at a scored voxel; expected classes in [0, {c})")
         counts = torch.bincount(t * c + p, minlength=c * c).reshape(c, c)
         self.confusion += counts.cpu()
+        self._add_layers(as_long_tensor(pred, "pred"), as_long_tensor(target, "target").to(p.device), keep)
+
+    def _add_layers(self, pred: Tensor, target: Tensor, keep: Tensor) -> None:
+        """Add the (Z, 3) [TP, GT, Pred] occupied counts per z-layer (last dim) over the ``keep`` voxels of a
+        volume (ndim >= 3). Updates whose layer count differs from the first volume's (or that are not
+        volumes) turn the per-layer results off (``height_counts`` (0, 3), ``by_height`` None)."""
+        z = target.shape[-1] if target.ndim >= 3 else 0
+        if self._layers_off or z == 0 or (self.height_counts.shape[0] not in (0, z)):
+            self._layers_off = True
+            self.height_counts = torch.zeros(0, 3, dtype=torch.int64)
+            return
+        gt = (target != self.empty_index) & keep
+        pr = (pred != self.empty_index) & keep
+        dims = tuple(range(target.ndim - 1))
+        counts = torch.stack([(gt & pr).sum(dims), gt.sum(dims), pr.sum(dims)], 1).cpu()  # (Z, 3)
+        self.height_counts = counts if self.height_counts.shape[0] == 0 else self.height_counts + counts
+
+    def height_summary(self) -> tuple[list[dict[str, Any]] | None, dict[str, Any] | None]:
+        """-> ``by_height``: [{"z", "iou", "gt", "pred"}] per z-layer (SC IoU of the layer and its occupied
+        voxel counts in GT and prediction over the scored voxels), and ``above_ground``: {"iou", "gt", "pred"}
+        pooled over the layers z >= 1; (None, None) without volume updates of one layer count."""
+        h = self.height_counts
+        if h.shape[0] == 0:
+            return None, None
+        rows = [{"z": z, "iou": to_float(safe_ratio(h[z, 0], h[z, 1] + h[z, 2] - h[z, 0])), "gt": int(h[z, 1]),
+                 "pred": int(h[z, 2])} for z in range(h.shape[0])]
+        up = h[1:].sum(0) if h.shape[0] > 1 else torch.zeros(3, dtype=torch.int64)
+        above = {"iou": to_float(safe_ratio(up[0], up[1] + up[2] - up[0])), "gt": int(up[1]), "pred": int(up[2])}
+        return rows, above
+
+    def non_ground(self) -> dict[str, Any] | None:
+        """{"iou", "precision", "recall"} of "class is neither empty nor ground" (GT vs prediction) on the
+        confusion counts; None without ``ground_classes``."""
+        if self.ground_classes is None:
+            return None
+        flag = torch.ones(self.num_classes, dtype=torch.bool)
+        flag[self.empty_index] = False
+        flag[list(self.ground_classes)] = False
+        iou, precision, recall = self._binary(flag)
+        return {"iou": iou, "precision": precision, "recall": recall}
+
+    def _geometry_results(self) -> dict[str, Any]:
+        rows, above = self.height_summary()
+        return {"by_height": rows, "above_ground": above, "non_ground": self.non_ground()}
 
     def reset(self) -> None:
         self.confusion.zero_()
+        self.height_counts = torch.zeros(0, 3, dtype=torch.int64)
+        self._layers_off = False
 
     def merge(self, other: "_ConfusionMetric") -> "_ConfusionMetric":
         """Add the counts of another metric of the same kind and class count (in place); returns self."""
         if type(other) is not type(self) or other._fields() != self._fields():
             raise ValueError(f"cannot merge {type(other).__name__}{other._fields()} into "
                              f"{type(self).__name__}{self._fields()}")
+        mine, theirs = self.height_counts, other.height_counts
+        if self._layers_off or other._layers_off or (mine.shape[0] and theirs.shape[0] and mine.shape != theirs.shape):
+            self._layers_off, self.height_counts = True, torch.zeros(0, 3, dtype=torch.int64)
+        elif theirs.shape[0]:
+            self.height_counts = theirs.clone() if mine.shape[0] == 0 else mine + theirs
         self.confusion += other.confusion
         return self
 
     def all_reduce(self) -> "_ConfusionMetric":
-        """Sum the confusion counts over torch.distributed ranks (no-op if not initialised); returns self."""
+        """Sum the confusion counts over torch.distributed ranks (no-op if not initialised); returns self.
+        Every rank must have seen volumes of the same z-layer count (a rank without updates takes it from
+        the others through a max-reduction of the layer count)."""
         reduce_sum_(self.confusion)
+        if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
+            z = torch.tensor([self.height_counts.shape[0]], dtype=torch.int64)
+            reduce_max_(z)
+            if self.height_counts.shape[0] == 0 and int(z) > 0:
+                self.height_counts = torch.zeros(int(z), 3, dtype=torch.int64)
+        reduce_sum_(self.height_counts)
         return self
 
     # ------------------------------------------------------------------ state
     def state(self) -> dict[str, Any]:
         """Plain dict (picklable, torch.save-able) holding a copy of the counts."""
-        return {"kind": self._kind, **self._fields(), "confusion": self.confusion.clone()}
+        return {"kind": self._kind, **self._fields(), "confusion": self.confusion.clone(),
+                "height_counts": self.height_counts.clone()}
 
     def load_state(self, state: dict[str, Any]) -> None:
         """Replace the counts by those of ``state()`` from a metric with the same settings."""
@@ -98,10 +173,17 @@ class _ConfusionMetric:
         if conf.shape != self.confusion.shape:
             raise ValueError(f"load_state: confusion has shape {tuple(conf.shape)}, expected {tuple(self.confusion.shape)}")
         self.confusion = conf.clone()
+        heights = torch.as_tensor(state.get("height_counts", torch.zeros(0, 3)), dtype=torch.int64)
+        if heights.ndim != 2 or heights.shape[1] != 3:
+            raise ValueError(f"load_state: height_counts has shape {tuple(heights.shape)}, expected (Z, 3)")
+        self.height_counts = heights.clone()
 
     # --------------------------------------------------------------- helpers
     def _fields(self) -> dict[str, Any]:
-        return {"num_classes": self.num_classes, "ignore_index": self.ignore_index}
+        out = {"num_classes": self.num_classes, "ignore_index": self.ignore_index}
+        if self.ground_classes is not None:
+            out["ground_classes"] = list(self.ground_classes)
+        return out
 
     def class_iou(self) -> Tensor:
         """(C,) float64 IoU_c = TP / (G + P - TP) on the accumulated counts; NaN where G + P - TP = 0."""
@@ -178,8 +260,9 @@ class SSCMetric(_ConfusionMetric):
     _kind = "ssc"
 
     def __init__(self, num_classes: int, ignore_index: int = 255, grid=None,
-                 range_bands: Sequence[tuple[float, float]] | None = None) -> None:
-        super().__init__(num_classes, ignore_index)
+                 range_bands: Sequence[tuple[float, float]] | None = None,
+                 ground_classes: Sequence[int] | None = None) -> None:
+        super().__init__(num_classes, ignore_index, ground_classes)
         c = self.num_classes
         self.visibility_confusion = torch.zeros(2, c, c, dtype=torch.int64)
         """[0] visible, [1] occluded voxels' confusion counts."""
@@ -211,7 +294,7 @@ class SSCMetric(_ConfusionMetric):
                visible: ArrayLike | None = None) -> None:
         """Add one batch (see the base class); ``visible`` (same shape, bool) splits the scored voxels into
         visible / occluded for the ``visible`` / ``occluded`` results."""
-        before = self.confusion.clone()
+        before, before_h = self.confusion.clone(), self.height_counts.clone()
         super().update(pred, target, mask)  # validates everything first
         if visible is None and self._band_index is None:
             return
@@ -237,6 +320,7 @@ class SSCMetric(_ConfusionMetric):
                     self.range_confusion[k] += _confusion(t[sel], p[sel], c)
         except ValueError:
             self.confusion.copy_(before)  # an update is all or nothing
+            self.height_counts = before_h
             raise
 
     def reset(self) -> None:
@@ -278,6 +362,7 @@ class SSCMetric(_ConfusionMetric):
         out["range"] = None if self.grid_shape is None else {
             band_name(a, b): _ssc_summary(self.range_confusion[k], per_class=False, short=True)
             for k, (a, b) in enumerate(self.range_bands)}
+        out.update(self._geometry_results())
         return out
 
 
@@ -324,11 +409,13 @@ class Occ3DMetric(_ConfusionMetric):
 
     _kind = "occ3d"
 
-    def __init__(self, num_classes: int = 18, free_index: int = 17, ignore_index: int = 255) -> None:
-        super().__init__(num_classes, ignore_index)
+    def __init__(self, num_classes: int = 18, free_index: int = 17, ignore_index: int = 255,
+                 ground_classes: Sequence[int] | None = None) -> None:
+        super().__init__(num_classes, ignore_index, ground_classes)
         if not 0 <= int(free_index) < self.num_classes:
             raise ValueError(f"free_index {free_index} must be a class id in [0, {num_classes})")
         self.free_index = int(free_index)
+        self.empty_index = self.free_index
 
     def _fields(self) -> dict[str, Any]:
         return {**super()._fields(), "free_index": self.free_index}
@@ -338,4 +425,4 @@ class Occ3DMetric(_ConfusionMetric):
         iou, precision, recall = self._binary(occupied)
         per_class = self.class_iou()[occupied]
         return {"miou": nanmean(per_class), "per_class_iou": [float(v) for v in per_class.tolist()],
-                "iou": iou, "precision": precision, "recall": recall}
+                "iou": iou, "precision": precision, "recall": recall, **self._geometry_results()}

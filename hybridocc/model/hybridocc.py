@@ -212,6 +212,7 @@ class HybridOcc(nn.Module):
     def _add_branch(level: LevelOutput, branch) -> None:
         if branch is not None:
             level.implicit, level.branch_loss, level.diagnostics = branch.occupancy, branch.loss, branch.diagnostics
+            level.implicit_measured = branch.measured
 
 
 class SurroundOccModel(nn.Module):

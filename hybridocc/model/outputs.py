@@ -157,6 +157,9 @@ class BranchOutput:
     """Branch-specific record for pictures and tests (e.g. ``NerfLevelOutput``), None if none."""
     threshold: Tensor | None = None
     """0-d float: the level's threshold on ``occupancy`` for O_imp (a calibrated one), None = the model's θ."""
+    measured: Tensor | None = None
+    """(B, X, Y, Z) bool: O_imp of the branch evaluated at every voxel whatever its speed switches (to measure
+    the implicit proposals alone; evaluation only), None unless the branch was asked for it."""
 
 
 class ImplicitBranch(Protocol):
@@ -196,6 +199,8 @@ class LevelOutput:
     """The implicit branch's loss terms at this level (training), None otherwise."""
     diagnostics: Any = None
     """The implicit branch's diagnostics at this level (e.g. ``NerfLevelOutput``), None otherwise."""
+    implicit_measured: Tensor | None = None
+    """(B, X, Y, Z) bool ``BranchOutput.measured`` (the implicit proposals alone, at every voxel), or None."""
 
     @property
     def queries(self) -> QuerySet | None:

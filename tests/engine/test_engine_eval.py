@@ -162,6 +162,42 @@ def test_eval_cli_writes_json(finished_run, engine_data, tmp_path, capsys):
     finite = [v for v in res["per_class_iou"] if v is not None]  # strict JSON: null for an undefined class
     assert res["miou"] == pytest.approx(sum(finite) / len(finite))
     assert f"{res['iou']:.4f}" in line and f"{res['miou']:.4f}" in line
+    # the geometry above the ground (every model); no NeRF branch in this run: no depth or NeRF proposals
+    assert [r["z"] for r in res["by_height"]] == list(range(GRID_SHAPE[2]))
+    assert all({"z", "iou", "gt", "pred"} <= set(r) for r in res["by_height"])
+    assert "iou" in res["non_ground"] and "iou" in res["above_ground"]
+    assert "depth" not in res and "nerf_proposals" not in res
+
+
+def test_eval_measures_the_nerf_branch(engine_data, tmp_path, capsys):
+    """With the NeRF branch: rendered depth per level and the implicit proposals alone, in the JSON and printed;
+    the prediction is the one of the plain forward (measuring changes nothing)."""
+    from engine_data import finished_run_in
+
+    run = finished_run_in(tmp_path / "nerf", engine_data, 1, "model.nerf.enabled=true")
+    ckpt = checkpoint_path(run, 1)
+    out = tmp_path / "eval.json"
+    rc = cli_main(["eval", "--checkpoint", str(ckpt), "--data", str(engine_data), "--json", str(out), "--no-progress"])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    res = json.loads(out.read_text())
+    assert [r["level"] for r in res["depth"]] == [2, 3, 4]
+    assert all({"level", "abs_rel", "rmse", "delta1"} <= set(r) and r["rays"] > 0 for r in res["depth"])
+    assert [r["level"] for r in res["nerf_proposals"]] == [2, 3, 4]
+    assert all({"level", "precision", "recall"} <= set(r) for r in res["nerf_proposals"])
+    assert "rendered depth V4: AbsRel" in printed and "NeRF proposals V4: precision" in printed
+    assert "geometry: above-ground SC IoU" in printed
+    # the same prediction as an unmeasured forward
+    model, cfg, _ = load_model(ckpt)
+    sample = collate([build_dataset(cfg, "val", str(engine_data))[0]])
+    with torch.no_grad():
+        plain = model.eval()(sample).labels()
+        from hybridocc.engine.evaluate import _forward_measured
+
+        measured = _forward_measured(model, sample, model.branch.level_ids, seed=0)
+    assert torch.equal(plain, measured.labels())
+    assert all(measured.levels[l].implicit_measured is not None for l in model.branch.level_ids)
+    assert model.branch.measure_everywhere is False  # switched off again
 
 
 def test_predict_cli_writes_surroundocc_npy_per_sample(finished_run, engine_data, tmp_path, capsys):

@@ -469,6 +469,8 @@ class NerfBranch(nn.Module):
                            float(gaussian_eps), feat_dim, in_dim, num_fields)
         self.sampler = SAMPLERS[sampler](spec)
         self.geometry_cache = SphereGeometryCache()  # the cameras' sphere geometry, shared by the levels
+        self.measure_everywhere = False
+        """Evaluation only: also give O_imp of the field evaluated at every voxel (``BranchOutput.measured``)."""
 
     # ------------------------------------------------------------------------------ helpers
     def build_sphere(self, feats: Tensor, views: CameraViews, level_idx: int = 0) -> SphericalFeatures:
@@ -744,6 +746,7 @@ class NerfBranch(nn.Module):
         grid: VoxelGrid,
         sphere: SphericalFeatures | None = None,
         guide: OccupancyGuide | None = None,
+        everywhere: bool = False,
     ) -> Tensor:
         """Occupancy of the voxels of ``grid``: (B, X, Y, Z) float in [0, 1].
 
@@ -758,9 +761,11 @@ class NerfBranch(nn.Module):
         dilation)``, 0 elsewhere; with ``guide=None`` every voxel there too. ``skip_explicit``: minus
         ``guide.explicit`` (0 there). At an evaluated voxel the value is the one "all" gives.
         ``proposal_views="image_first"``: the max over the cameras of :func:`proposal_pairs` only.
+        ``everywhere``: the paper's evaluation whatever the switches (every voxel, every camera that sees
+        it): the field's occupancy alone, for measuring it (``measure_everywhere``).
         """
         b, n = self._validate(feats, views)
-        candidates = self._candidate_voxels(guide, grid, b)  # (B, X, Y, Z) bool, None = every voxel
+        candidates = None if everywhere else self._candidate_voxels(guide, grid, b)  # (B, X, Y, Z) bool, None = all
         field = self.field_for(level_idx)
         dtype = feats.dtype if feats.dtype in (torch.float32, torch.float64) else torch.float32
         sphere = self._sphere(sphere, feats, views, level_idx)
@@ -770,7 +775,7 @@ class NerfBranch(nn.Module):
         num = grid.num_voxels
         out = torch.zeros(b * num, dtype=dtype, device=feats.device)
         chunk = self.proposal_chunk
-        if candidates is None and self.proposal_views != "all":
+        if candidates is None and self.proposal_views != "all" and not everywhere:
             candidates = torch.ones(b, *grid.shape, dtype=torch.bool, device=feats.device)
         if candidates is not None:
             self._propose_at(candidates, field, sphere, g2c, grid, s, shift, out, views)
@@ -870,6 +875,10 @@ class NerfBranch(nn.Module):
         with torch.no_grad():
             occupancy = self.propose(idx, features, views, grid, sphere=sphere, guide=guide).float()
             threshold = self.proposal_threshold(idx)
+            measured = None
+            if self.measure_everywhere and not self.training:
+                measured = self.propose(idx, features, views, grid, sphere=sphere, everywhere=True).float()
+                measured = measured >= (self.threshold if threshold is None else threshold)
             labels = None if targets is None else targets.labels
             if self.training and labels is not None:
                 explicit = None if guide is None else guide.explicit
@@ -878,7 +887,7 @@ class NerfBranch(nn.Module):
                 if loss is not None:  # the training proposals' count and precision, in the logs
                     loss.terms.update(implicit_only_stats(occupancy, explicit, labels,
                                                           self.threshold if threshold is None else threshold))
-        return BranchOutput(occupancy, loss, diagnostics, threshold)
+        return BranchOutput(occupancy, loss, diagnostics, threshold, measured)
 
     def proposal_threshold(self, level_idx: int) -> Tensor | None:
         """This level's threshold on the proposal occupancy (a 0-d tensor) with ``proposal_precision`` > 0
