@@ -302,6 +302,10 @@ def _dispatch(args) -> int:
             if result.get("range"):
                 print("range: " + ", ".join(f"{k} m SC IoU {_f(b['iou'])} / mIoU {_f(b['miou'])}"
                                             for k, b in result["range"].items()))
+            if result.get("rayiou"):
+                r = result["rayiou"]
+                print(f"rayiou: RayIoU {_f(r['rayiou'])} (@1 {_f(r['rayiou@1'])}, @2 {_f(r['rayiou@2'])}, "
+                      f"@4 {_f(r['rayiou@4'])}) over {r['num_rays']} rays; origins: {r['origins']}")
             if result.get("proposals"):
                 from hybridocc.metrics.proposals import format_proposals
 

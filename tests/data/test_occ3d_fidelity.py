@@ -24,7 +24,9 @@ from hybridocc.data.formats import (
     rotation_to_quaternion,
     write_legacy_infos,
 )
+from hybridocc.geometry import OCC3D_GRID
 from hybridocc.losses.semantic import ce_loss, geo_scal_loss, sem_scal_loss
+from hybridocc.metrics.rayiou import NUSCENES_LIDAR_IN_EGO, scene_ray_origins
 
 DEMO = "mmdetection3d/demo/data/nuscenes"
 DEMO_PKL = f"{DEMO}/n015-2018-07-24-11-22-45+0800.pkl"
@@ -153,6 +155,10 @@ def test_annotations_json_index_reads_like_the_infos_pkl(tmp_path: Path, fixture
     assert [r.token for r in recs] == [token, "f" * 32]  # prev -> next order, not the file's
     assert recs[0].occ_path == str(tmp_path / "gts" / "scene-0061" / token / "labels.npz")
     assert recs[0].lidar_path == "" and np.array_equal(recs[0].lidar2ego, np.eye(4))
+    assert recs[0].scene == "scene-0061" and recs[0].ego2global is not None  # RayIoU's scene origins
+    origins, how = scene_ray_origins(recs, OCC3D_GRID, "ego")
+    assert how == "scene ego poses" and origins[token].shape == (2, 3)  # both frames (same pose here)
+    assert np.allclose(origins[token].numpy(), [NUSCENES_LIDAR_IN_EGO] * 2)  # no LiDAR calibration in the json
     assert read_occ3d_annotations(path, "val") == []
     with pytest.raises(FormatError, match="test_split"):
         read_occ3d_annotations(path, "test")

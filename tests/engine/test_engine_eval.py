@@ -83,9 +83,14 @@ def test_oracle_prediction_scores_iou_and_miou_one(engine_data):
     for c in range(1, 17):  # classes present: 1; absent from GT and prediction: NaN (left out of the mean)
         assert per_class[c - 1] == 1.0 if c in present else math.isnan(per_class[c - 1]), c
 
+    ray = res["rayiou"]  # the synthetic benchmark: rays from the LiDAR (the grid frame's origin)
+    assert ray["rayiou"] == 1.0 and ray["rayiou@1"] == 1.0 and ray["origins"] == "current frame"
+    assert ray["num_rays"] > 1000 and len(ray["per_class"]) == 16 and "empty" not in ray["per_class"]
+
     empty = evaluate_model(AnswerModel(build_grid(cfg), 17, lambda b: torch.zeros_like(b.voxels)), val, cfg,
                            progress=False, max_samples=0)
     assert empty["iou"] == 0.0 and empty["miou"] == 0.0  # the same plumbing can fail
+    assert empty["rayiou"]["rayiou"] == 0.0 and empty["rayiou"]["num_rays"] == ray["num_rays"]
 
 
 def test_one_wrong_voxel_is_scored_over_the_whole_dataset(engine_data):
@@ -147,6 +152,8 @@ def test_oracle_under_the_occ3d_metric_maps_labels_and_masks(engine_data):
     shifted = evaluate_model(AnswerModel(build_grid(cfg), 17, lambda b: torch.where(b.mask_camera, torch.full_like(
         b.voxels, WRONG), oracle(b))), val, cfg, progress=False, max_samples=0)
     assert shifted["miou"] < 0.5  # the mask is really applied: wrong inside it is scored
+    assert res["rayiou"]["rayiou"] < 1.0  # RayIoU takes no camera mask: the wrong labels outside it count
+    assert len(res["rayiou"]["per_class"]) == 17 and "free" not in res["rayiou"]["per_class"]
 
 
 def test_eval_cli_writes_json(finished_run, engine_data, tmp_path, capsys):
@@ -154,14 +161,17 @@ def test_eval_cli_writes_json(finished_run, engine_data, tmp_path, capsys):
     out = tmp_path / "eval.json"
     rc = cli_main(["eval", "--checkpoint", str(ckpt), "--data", str(engine_data), "--json", str(out), "--no-progress"])
     assert rc == 0
-    (line,) = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("eval:")]
+    capsys_lines = capsys.readouterr().out.splitlines()
+    (line,) = [ln for ln in capsys_lines if ln.startswith("eval:")]
     assert line.startswith("eval: 3 samples, SC IoU ")
+    (ray_line,) = [ln for ln in capsys_lines if ln.startswith("rayiou: RayIoU ")]
     res = json.loads(out.read_text())
     assert res["num_samples"] == 3 and res["step"] == 4 and res["split"] == "val" and res["checkpoint"] == str(ckpt)
     assert 0.0 <= res["iou"] <= 1.0 and len(res["per_class_iou"]) == 16
     finite = [v for v in res["per_class_iou"] if v is not None]  # strict JSON: null for an undefined class
     assert res["miou"] == pytest.approx(sum(finite) / len(finite))
     assert f"{res['iou']:.4f}" in line and f"{res['miou']:.4f}" in line
+    assert f"RayIoU {res['rayiou']['rayiou']:.4f} " in ray_line and ray_line.endswith("origins: current frame")
 
 
 def test_predict_cli_writes_surroundocc_npy_per_sample(finished_run, engine_data, tmp_path, capsys):

@@ -403,3 +403,33 @@ def test_bad_inputs_name_the_argument():
     with pytest.raises(ValueError, match="grid"):
         RayIoUMetric(object())
     assert m.num_rays == 0  # nothing was added by the failed updates
+
+
+def test_exact_crossing_ties_step_z_then_y_then_x():
+    grid = VoxelGrid((0.0, 0.0, 0.0), (4.0, 4.0, 4.0), (4, 4, 4))
+    occ = np.zeros(grid.shape, dtype=np.uint8)
+    occ[1, 0, 0] = occ[0, 1, 0] = occ[0, 0, 1] = 1
+    s = math.sqrt(0.5)
+    voxel, depth = cast_rays(torch.from_numpy(occ)[None], grid, torch.full((2, 3), 0.5, dtype=torch.float64),
+                             torch.tensor([[s, s, 0.0], [0.0, s, s]], dtype=torch.float64), num_bits=1)
+    # x/y tie: y steps first, so (0, 1, 0) is the hit; y/z tie: z first -> (0, 0, 1); both are passed with
+    # zero length, left at 0.5 / s
+    assert voxel[0].tolist() == [np.ravel_multi_index((0, 1, 0), grid.shape), np.ravel_multi_index((0, 0, 1), grid.shape)]
+    assert torch.allclose(depth[0], torch.full((2,), 0.5 / s, dtype=torch.float64))
+    for i, d in enumerate(([s, s, 0.0], [0.0, s, s])):
+        assert ref_first_hit(occ, grid.lo, grid.voxel_size, [0.5] * 3, d)[0] == np.unravel_index(int(voxel[0, i]), grid.shape)
+
+
+def test_infos_ego_poses_and_scene_round_trip_and_feed_the_origins(tmp_path):
+    from hybridocc.data.formats import SampleRecord, load_infos, write_legacy_infos
+
+    l2e = np.eye(4)
+    l2e[:3, 3] = [0.9, 0.0, 1.8]
+    recs = [SampleRecord(f"t{i}", f"l{i}.bin", "", lidar2ego=l2e, timestamp=float(i), ego2global=pose(5.0 * i, 0.0, 0.0),
+                         scene="sc") for i in range(3)]
+    write_legacy_infos(tmp_path / "infos.pkl", recs)
+    back = load_infos(tmp_path / "infos.pkl")
+    assert [r.scene for r in back] == ["sc"] * 3 and np.allclose(back[2].ego2global, recs[2].ego2global)
+    origins, how = scene_ray_origins(back, VoxelGrid((-40.0, -40.0, -1.0), (40.0, 40.0, 5.4), (200, 200, 16)))
+    assert how == "scene ego poses"
+    assert np.allclose(origins["t1"].numpy(), [[-4.1, 0, 1.8], [0.9, 0, 1.8], [5.9, 0, 1.8]])

@@ -141,7 +141,9 @@ class CameraRecord:
 @dataclass
 class SampleRecord:
     """One key-frame. lidar2ego (4, 4) float64 or None; timestamp in seconds; '' for absent paths;
-    lidar_dims: float32 features per LiDAR point as the infos state it (v1 ``num_pts_feats``), 0 = not stated."""
+    lidar_dims: float32 features per LiDAR point as the infos state it (v1 ``num_pts_feats``), 0 = not stated;
+    ego2global (4, 4) float64 or None and scene (scene token or name, '' if not stated): where the infos
+    give them (RayIoU casts from the LiDAR positions of the scene's other frames)."""
 
     token: str
     lidar_path: str
@@ -150,10 +152,15 @@ class SampleRecord:
     lidar2ego: np.ndarray | None = None
     timestamp: float = 0.0
     lidar_dims: int = 0
+    ego2global: np.ndarray | None = None
+    scene: str = ""
 
     def __post_init__(self) -> None:
         if self.lidar2ego is not None:
             self.lidar2ego = _matrix(self.lidar2ego, (4, 4), f"sample {self.token} lidar2ego")
+        if self.ego2global is not None:
+            self.ego2global = _matrix(self.ego2global, (4, 4), f"sample {self.token} ego2global")
+        self.scene = str(self.scene or "")
         self.timestamp = float(self.timestamp)
 
     @property
@@ -253,6 +260,8 @@ def _legacy_sample(
     l2e = None
     if "lidar2ego_translation" in info and "lidar2ego_rotation" in info:
         l2e = pose_matrix(info["lidar2ego_translation"], info["lidar2ego_rotation"], f"{where}.lidar2ego")
+    e2g = _optional_pose(lambda: pose_matrix(info["ego2global_translation"], info["ego2global_rotation"], "ego2global")) \
+        if "ego2global_translation" in info and "ego2global_rotation" in info else None
     occ = info.get("occ_path") or info.get("occ_gt_path") or ""
     ts = info.get("timestamp", 0)
     return SampleRecord(
@@ -262,7 +271,24 @@ def _legacy_sample(
         cameras=cameras,
         lidar2ego=l2e,
         timestamp=float(ts) / 1e6,
+        ego2global=e2g,
+        scene=_scene(info),
     )
+
+
+def _optional_pose(build) -> np.ndarray | None:
+    """An ego pose only RayIoU's origins read: None (current frame only) when it is malformed, so it never
+    stops a dataset from loading."""
+    try:
+        return build()
+    except FormatError:
+        return None
+
+
+def _scene(info: dict) -> str:
+    """The scene an info belongs to (BEVFormer / BEVDet infos: scene_token or scene_name), '' if not stated."""
+    value = info.get("scene_token") or info.get("scene_name") or ""
+    return value if isinstance(value, str) else ""
 
 
 def _v1_camera(img: dict, name: str, where: str, res: _Resolver, l2c: np.ndarray) -> CameraRecord:
@@ -338,6 +364,9 @@ def _v1_sample(
         lidar2ego=l2e,
         timestamp=float(entry.get("timestamp", 0.0)),
         lidar_dims=_lidar_dims(lidar.get("num_pts_feats"), f"{where}.lidar_points.num_pts_feats"),
+        ego2global=None if entry.get("ego2global") is None else _optional_pose(
+            lambda: check_rigid(_matrix(entry["ego2global"], (4, 4), "ego2global"), "ego2global")),
+        scene=_scene(entry),
     )
 
 
@@ -438,6 +467,11 @@ def _legacy_info(rec: SampleRecord, pkl_dir: Path) -> dict:
     if rec.lidar2ego is not None:
         info["lidar2ego_translation"] = [float(v) for v in rec.lidar2ego[:3, 3]]
         info["lidar2ego_rotation"] = [float(v) for v in rotation_to_quaternion(rec.lidar2ego[:3, :3], "lidar2ego")]
+    if rec.ego2global is not None:
+        info["ego2global_translation"] = [float(v) for v in rec.ego2global[:3, 3]]
+        info["ego2global_rotation"] = [float(v) for v in rotation_to_quaternion(rec.ego2global[:3, :3], "ego2global")]
+    if rec.scene:
+        info["scene_token"] = rec.scene
     return info
 
 

@@ -255,6 +255,9 @@ def read_occ3d_annotations(path: str | os.PathLike, split: str, data_root: str |
                     ego2cam = ego2cam @ np.linalg.inv(cam_ego2global) @ key2global
                 cams.append(CameraRecord(name, _ann_path(cam.get("img_path"), bases, f"{cw} img_path"), k, ego2cam))
             gt = _ann_path(frame.get("gt_path") or f"gts/{scene}/{token}/labels.npz", bases, f"{where} gt_path")
+            ego = frame.get("ego_pose")
+            e2g = pose_matrix(ego["translation"], ego["rotation"], f"{where} ego_pose") if _has_pose(ego) else None
             records.append(SampleRecord(token=str(token), lidar_path="", occ_path=gt, cameras=cams,
-                                        lidar2ego=np.eye(4), timestamp=float(frame.get("timestamp", 0)) / 1e6))
+                                        lidar2ego=np.eye(4), timestamp=float(frame.get("timestamp", 0)) / 1e6,
+                                        ego2global=e2g, scene=str(scene)))
     return records
