@@ -21,6 +21,9 @@
     Run it as ``OMP_NUM_THREADS=1 python benchmarks/bench_ops.py --only subm_paths``.
 5. SpatialCrossAttention at nuScenes V4 (``--only sca [--dtype bfloat16]``): the padded (B·N, max visible)
    batch vs the unpadded camera mosaic (the default), forward and forward+backward, timed alternately.
+6. RayIoU (``--only rayiou [--labels PATH]``): one ``RayIoUMetric.update`` on the Occ3D grid (200x200x16)
+   from 8 origins (14,040 rays each; a 35 m drive along x), the GT vs a copy shifted by one voxel, on a
+   plausible generated scene or a real Occ3D ``labels.npz``; median of 3.
 """
 
 from __future__ import annotations
@@ -401,13 +404,40 @@ def bench_sca(device: torch.device, quick: bool, dtype: torch.dtype = torch.floa
     return results
 
 
+def bench_rayiou(device: torch.device, quick: bool, labels: str | None = None) -> float:
+    """Seconds per sample of RayIoU on the Occ3D grid with 8 origins (see the module docstring)."""
+    import numpy as np
+
+    from hybridocc.metrics.rayiou import RayIoUMetric
+
+    if labels:
+        gt = torch.from_numpy(np.load(labels)["semantics"].astype(np.int64))
+        source = labels
+    else:
+        occ = plausible_v4_occupancy()
+        gt = torch.where(occ, 15, 17)
+        gt[:, :, 0:2][occ[:, :, 0:2]] = 11  # the ground layer: driveable surface
+        source = "a generated plausible scene"
+    pred = torch.full_like(gt, 17)
+    pred[1:] = gt[:-1]
+    origins = torch.tensor([[0.9858 + x, 0.0, 1.8402] for x in np.linspace(-17.5, 17.5, 8)], dtype=torch.float64)
+    metric = RayIoUMetric()
+    gt, pred = gt.to(device), pred.to(device)
+    t = timeit(lambda: metric.update(pred, gt, origins), device, repeats=1 if quick else 3)
+    rays = metric.num_rays // (2 if quick else 4)
+    print(f"rayiou: Occ3D grid 200x200x16, 8 origins x {metric.dirs.shape[0]} rays ({rays} scored), {source}: "
+          f"{t} per sample; RayIoU {metric.compute()['rayiou']:.4f}")
+    return float(t)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="smaller sizes, fewer repeats")
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
-    parser.add_argument("--only", choices=["msda", "subm", "subm_paths", "sca"], default=None)
+    parser.add_argument("--only", choices=["msda", "subm", "subm_paths", "sca", "rayiou"], default=None)
     parser.add_argument("--labels", default=None, help="a real Occ3D labels.npz for the nuScenes V4 sites of "
-                                                       "subm_paths (default: a generated plausible scene)")
+                                                       "subm_paths and the scene of rayiou (default: a generated "
+                                                       "plausible scene)")
     parser.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32",
                         help="features and weight dtype of subm_paths; sca: bfloat16 = under autocast")
     args = parser.parse_args()
@@ -422,6 +452,8 @@ def main() -> None:
         bench_subm_paths(device, args.quick, args.labels, getattr(torch, args.dtype))
     if args.only in (None, "sca"):
         bench_sca(device, args.quick, getattr(torch, args.dtype))
+    if args.only in (None, "rayiou"):
+        bench_rayiou(device, args.quick, args.labels)
 
 
 if __name__ == "__main__":
