@@ -433,3 +433,12 @@ def test_infos_ego_poses_and_scene_round_trip_and_feed_the_origins(tmp_path):
     origins, how = scene_ray_origins(back, VoxelGrid((-40.0, -40.0, -1.0), (40.0, 40.0, 5.4), (200, 200, 16)))
     assert how == "scene ego poses"
     assert np.allclose(origins["t1"].numpy(), [[-4.1, 0, 1.8], [0.9, 0, 1.8], [5.9, 0, 1.8]])
+
+
+def test_the_scene_comes_from_the_occ3d_gt_path_when_the_infos_do_not_state_it(tmp_path):
+    from hybridocc.data.formats import SampleRecord, load_infos, write_legacy_infos
+
+    recs = [SampleRecord(t, "l.bin", f"gts/scene-0007/{t}/labels.npz", lidar2ego=np.eye(4), ego2global=np.eye(4))
+            for t in ("aa", "bb")]
+    write_legacy_infos(tmp_path / "infos.pkl", recs)
+    assert [r.scene for r in load_infos(tmp_path / "infos.pkl")] == ["scene-0007"] * 2

@@ -272,7 +272,7 @@ def _legacy_sample(
         lidar2ego=l2e,
         timestamp=float(ts) / 1e6,
         ego2global=e2g,
-        scene=_scene(info),
+        scene=_scene(info, occ),
     )
 
 
@@ -285,10 +285,16 @@ def _optional_pose(build) -> np.ndarray | None:
         return None
 
 
-def _scene(info: dict) -> str:
-    """The scene an info belongs to (BEVFormer / BEVDet infos: scene_token or scene_name), '' if not stated."""
+def _scene(info: dict, occ_path: Any = "") -> str:
+    """The scene an info belongs to: its scene_token or scene_name (BEVFormer / BEVDet infos), else the
+    ``<scene>`` folder of an Occ3D GT path ``.../<scene>/<token>/labels.npz``; '' if none."""
     value = info.get("scene_token") or info.get("scene_name") or ""
-    return value if isinstance(value, str) else ""
+    if isinstance(value, str) and value:
+        return value
+    parts = Path(occ_path).parts if isinstance(occ_path, str) and occ_path else ()
+    if len(parts) >= 3 and parts[-1] == "labels.npz" and parts[-2] == str(info.get("token", "")):
+        return parts[-3]
+    return ""
 
 
 def _v1_camera(img: dict, name: str, where: str, res: _Resolver, l2c: np.ndarray) -> CameraRecord:
@@ -366,7 +372,7 @@ def _v1_sample(
         lidar_dims=_lidar_dims(lidar.get("num_pts_feats"), f"{where}.lidar_points.num_pts_feats"),
         ego2global=None if entry.get("ego2global") is None else _optional_pose(
             lambda: check_rigid(_matrix(entry["ego2global"], (4, 4), "ego2global"), "ego2global")),
-        scene=_scene(entry),
+        scene=_scene(entry, occ),
     )
 
 
