@@ -22,7 +22,8 @@ from hybridocc.metrics.rayiou import (
     select_origins,
 )
 
-OCC3D_LABELS = (Path("/work/shared/fixtures/occ3d_cvpr2023/data/29796060110c4163b07f06eff4af0753/labels.npz"))
+OCC3D_LABELS = "occ3d_cvpr2023/data/29796060110c4163b07f06eff4af0753/labels.npz"
+"""The real Occ3D-nuScenes GT under the fixtures folder (tests/conftest.py ``fixtures_dir``)."""
 FOUR_RAYS = dict(pitch=torch.zeros(1), azimuth_step_deg=90.0)
 """Four horizontal rays: +x, +y, -x, -y."""
 CAR, TRUCK, FREE = 4, 10, 17
@@ -269,10 +270,8 @@ def test_cast_rays_matches_the_reference_hit_by_hit():
 
 # ----------------------------------------------------------------------------------- real Occ3D
 @pytest.fixture(scope="module")
-def occ3d_semantics() -> np.ndarray:
-    if not OCC3D_LABELS.is_file():
-        pytest.skip(f"fixture {OCC3D_LABELS} not present")
-    return np.load(OCC3D_LABELS)["semantics"].astype(np.int64)
+def occ3d_semantics(fixtures_dir: Path) -> np.ndarray:
+    return np.load(fixtures_dir / OCC3D_LABELS)["semantics"].astype(np.int64)
 
 
 LIDAR = torch.tensor([NUSCENES_LIDAR_IN_EGO], dtype=torch.float64)
@@ -442,3 +441,42 @@ def test_the_scene_comes_from_the_occ3d_gt_path_when_the_infos_do_not_state_it(t
             for t in ("aa", "bb")]
     write_legacy_infos(tmp_path / "infos.pkl", recs)
     assert [r.scene for r in load_infos(tmp_path / "infos.pkl")] == ["scene-0007"] * 2
+
+
+def test_eval_on_a_real_occ3d_frame_casts_from_the_scene_poses(fixtures_dir, tmp_path):
+    """evaluate_model on the real key-frame (cameras of the nuScenes demo, GT the real labels.npz): an oracle
+    scores RayIoU 1 from the frame's own LiDAR (its scene has one frame here), an all-free model 0."""
+    from torch import nn
+
+    from hybridocc.config import load_config
+    from hybridocc.data.datasets import Occ3DDataset
+    from hybridocc.data.formats import load_infos, write_legacy_infos
+    from hybridocc.engine.evaluate import evaluate_model
+    from hybridocc.model.outputs import HybridOccOutput, LevelOutput, dense_prediction
+
+    demo = fixtures_dir / "mmdetection3d/demo/data/nuscenes"
+    (rec,) = load_infos(demo / "n015-2018-07-24-11-22-45+0800.pkl", demo)
+    rec.occ_path, rec.scene = str(fixtures_dir / OCC3D_LABELS), "scene-0061"
+    write_legacy_infos(tmp_path / "occ3d_infos_val.pkl", [rec])
+    cams = ("CAM_FRONT", "CAM_BACK")
+    data = Occ3DDataset(tmp_path / "occ3d_infos_val.pkl", cameras=cams, load_lidar=False, resize_mode="width_crop")
+    cfg = load_config("occ3d", overrides=["data.num_workers=0", "data.cameras=[CAM_FRONT, CAM_BACK]"])
+    grid = VoxelGrid(tuple(cfg.data.grid.lo), tuple(cfg.data.grid.hi), tuple(cfg.data.grid.shape))
+
+    class Answer(nn.Module):
+        def __init__(self, answer):
+            super().__init__()
+            self.answer, self.anchor = answer, nn.Parameter(torch.zeros(()))
+
+        def forward(self, batch):
+            logits = nn.functional.one_hot(self.answer(batch), 18).permute(0, 4, 1, 2, 3).float()
+            return HybridOccOutput(levels=[LevelOutput()] * 3 + [LevelOutput(prediction=dense_prediction(logits, grid))])
+
+    res = evaluate_model(Answer(lambda b: b.voxels), data, cfg, progress=False)["rayiou"]
+    assert res["rayiou"] == 1.0 and res["origins"] == "scene ego poses" and res["num_rays"] > 5000
+    direct = RayIoUMetric()
+    semantics = np.load(rec.occ_path)["semantics"].astype(np.int64)
+    direct.update(semantics, semantics, torch.from_numpy(rec.lidar2ego[:3, 3].copy())[None])
+    assert res["num_rays"] == direct.num_rays  # the origin is this frame's LiDAR, lidar2ego's translation
+    free = evaluate_model(Answer(lambda b: torch.zeros_like(b.voxels)), data, cfg, progress=False)["rayiou"]
+    assert free["rayiou"] == 0.0 and free["num_rays"] == res["num_rays"]
