@@ -299,7 +299,7 @@ class RayIoUMetric:
     synthetic labels 0) and ``ignore_index`` (255) not a class; class_names: num_classes names (default
     Occ3D's when num_classes = 18, else the indices as strings); thresholds: depth tolerances in metres;
     pitch / azimuth_step_deg: the ray pattern (:func:`lidar_ray_directions`); max_rays: rays traversed
-    at once (memory: about 100 bytes per ray).
+    at once, in whole origins and at least one (memory: a few hundred bytes per ray).
 
     ``compute()`` returns ``{"rayiou", "rayiou@1", "rayiou@2", "rayiou@4", "per_class"}``:
     floats (NaN when undefined, e.g. before any update), and per_class = {class name: {"rayiou@1",
