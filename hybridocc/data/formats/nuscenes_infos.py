@@ -260,8 +260,10 @@ def _legacy_sample(
     l2e = None
     if "lidar2ego_translation" in info and "lidar2ego_rotation" in info:
         l2e = pose_matrix(info["lidar2ego_translation"], info["lidar2ego_rotation"], f"{where}.lidar2ego")
-    e2g = _optional_pose(lambda: pose_matrix(info["ego2global_translation"], info["ego2global_rotation"], "ego2global")) \
-        if "ego2global_translation" in info and "ego2global_rotation" in info else None
+    e2g = None
+    if "ego2global_translation" in info and "ego2global_rotation" in info:
+        e2g = _optional_pose(lambda: pose_matrix(info["ego2global_translation"], info["ego2global_rotation"],
+                                                 "ego2global"))
     occ = info.get("occ_path") or info.get("occ_gt_path") or ""
     ts = info.get("timestamp", 0)
     return SampleRecord(
