@@ -12,7 +12,7 @@ VERBS = {
     "synth": "generate the embedded synthetic surround benchmark (real on-disk formats)",
     "train": "train a preset/config (torchrun for multi-GPU / multi-node)",
     "eval": "evaluate a checkpoint (SC IoU, SSC mIoU, per-class IoU; or Occ3D mIoU)",
-    "predict": "write SurroundOcc-format .npy predictions (+ PNG) for an infos pkl",
+    "predict": "write predictions in the dataset's format (+ PNG) for an infos pkl or your own cameras (JSON)",
     "viz": "render a prediction (and GT) as a BEV PNG or a self-contained HTML 3D viewer",
     "bench": "benchmarks that print ratios (HybridOcc vs SurroundOcc, ops)",
     "presets": "list the config presets",
@@ -156,10 +156,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("predict", help=VERBS["predict"])
     p.add_argument("--checkpoint", required=True)
-    p.add_argument("--info", required=True, help="infos pkl (legacy BEVFormer/SurroundOcc or mmdet3d v1)")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--info", help="infos pkl (legacy BEVFormer/SurroundOcc or mmdet3d v1; Occ3D: also its "
+                                    "annotations.json; SemanticKITTI: a sequence folder or a folder of them)")
+    src.add_argument("--cameras", help='camera JSON: {"cameras": [{"name", "image", "intrinsics" 3x3, '
+                                       '"cam2grid" 4x4}, ...]} (image paths relative to the JSON\'s folder)')
     p.add_argument("--data", default="", help="root for relative paths in the pkl (default: its folder rules)")
     p.add_argument("--out", required=True)
     p.add_argument("--no-png", action="store_true")
+    p.add_argument("--no-html", action="store_true", help="--cameras: no 3-D viewer page")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="config override on the checkpoint's config, e.g. eval.bf16=true")
     p.add_argument("--no-progress", action="store_true")
@@ -309,11 +314,19 @@ def _dispatch(args) -> int:
             _write_json(args.json, result)
         return 0
     if args.verb == "predict":
-        from hybridocc.engine.inference import predict_infos
+        from hybridocc.engine.inference import predict_cameras, predict_infos
 
-        result = predict_infos(args.checkpoint, args.info, args.out, args.data or None, png=not args.no_png,
-                               progress=not args.no_progress, overrides=args.overrides)
-        print(f"predict: wrote {result['num_samples']} predictions to {args.out}")
+        if args.cameras:
+            if args.data:
+                raise ValueError("--data: image paths of --cameras resolve against the JSON's folder; drop --data")
+            result = predict_cameras(args.checkpoint, args.cameras, args.out, png=not args.no_png,
+                                     html=not args.no_html, progress=not args.no_progress, overrides=args.overrides)
+            print(f"predict: wrote {result['num_samples']} prediction{'s' * (result['num_samples'] != 1)} "
+                  f"({len(result['cameras'])} cameras: {', '.join(result['cameras'])}) to {args.out}")
+        else:
+            result = predict_infos(args.checkpoint, args.info, args.out, args.data or None, png=not args.no_png,
+                                   progress=not args.no_progress, overrides=args.overrides)
+            print(f"predict: wrote {result['num_samples']} predictions to {args.out}")
         _write_json(args.json, result)
         return 0
     if args.verb == "viz":

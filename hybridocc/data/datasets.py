@@ -512,6 +512,49 @@ class Occ3DDataset(NuScenesOccDataset):
         return voxels, mask_camera, path
 
 
+class CameraRigDataset(NuScenesOccDataset):
+    """One frame from a user's camera JSON (:func:`~hybridocc.data.formats.camera_rig.read_camera_rig`):
+    the images, intrinsics and camera -> grid poses of any number of cameras; no LiDAR, no GT.
+
+    The images go through the same pipeline as an infos pkl's (:meth:`_CameraDataset._views`: crop, resize
+    to image_hw by ``resize_mode``, normalise, pad to ``pad_divisor``); grid2cam = inv(cam2grid), so the
+    Sample's matrices map grid-frame points whatever frame the checkpoint was trained in. Cameras come in
+    the order of ``camera_order`` for the names it lists (the checkpoint's ``data.cameras``), then the
+    file's order for the rest. ``crop``: SemanticKITTI's (top, left, height, width) box, else None.
+    """
+
+    grid_frame = "grid"
+
+    def __init__(
+        self,
+        rig_path: str | os.PathLike,
+        grid_shape: Sequence[int],
+        num_classes: int,
+        image_hw: tuple[int, int] | None,
+        pad_divisor: int,
+        mean: Sequence[float],
+        std: Sequence[float],
+        to_rgb: bool,
+        *,
+        camera_order: Sequence[str] = (),
+        resize_mode: str = "stretch",
+        crop: tuple[int, int, int, int] | None = None,
+    ) -> None:
+        from hybridocc.data.formats.camera_rig import read_camera_rig
+
+        self._rig = read_camera_rig(rig_path)
+        names = self._rig.camera_names
+        order = [n for n in camera_order if n in names] + [n for n in names if n not in camera_order]
+        super().__init__(
+            rig_path, "", grid_shape, num_classes, tuple(order), image_hw, pad_divisor, mean, std, to_rgb,
+            False, 60.0, False, load_gt=False, load_lidar=False, resize_mode=resize_mode,
+        )
+        self.crop = None if crop is None else tuple(int(c) for c in crop)
+
+    def _read_index(self, info_path, data_root, fix_v1_lidar2cam: bool) -> tuple[list[SampleRecord], dict]:
+        return [self._rig], {}
+
+
 # -------------------------------------------------------------------------------- SemanticKITTI
 def _frame_ids(folder: Path, suffixes: Sequence[str]) -> set[str]:
     if not folder.is_dir():

@@ -31,10 +31,12 @@ from hybridocc.data.formats.occ3d import (
     read_occ3d_annotations,
     read_occ3d_npz,
     write_occ3d_npz,
+    write_occ3d_semantics,
 )
 from hybridocc.data.formats.safe_pickle import SafeUnpickler, UnsafePickleError, safe_load_pickle, safe_loads
 from hybridocc.data.formats.semantickitti import (
     LEARNING_MAP,
+    LEARNING_MAP_INV,
     SEMANTICKITTI_GRID_SHAPE,
     SEMANTICKITTI_NUM_CLASSES,
     KittiCalib,
@@ -46,6 +48,7 @@ from hybridocc.data.formats.semantickitti import (
     read_packed_bits,
     read_poses,
     velo2cam2_matrix,
+    write_label_volume,
     write_packed_bits,
 )
 from hybridocc.data.formats.surroundocc import (
@@ -65,10 +68,11 @@ __all__ = [
     "quaternion_to_rotation", "rotation_to_quaternion", "write_legacy_infos",
     "OCC3D_FREE", "OCC3D_GRID_SHAPE", "OCC3D_NUM_CLASSES", "OCC3D_NUM_MODEL_CLASSES", "Occ3DLabels",
     "model_to_occ3d", "occ3d_to_model", "read_occ3d_annotations", "read_occ3d_npz", "write_occ3d_npz",
+    "write_occ3d_semantics",
     "SafeUnpickler", "UnsafePickleError", "safe_load_pickle", "safe_loads",
-    "LEARNING_MAP", "SEMANTICKITTI_GRID_SHAPE", "SEMANTICKITTI_NUM_CLASSES", "KittiCalib", "MissingCalibrationError",
+    "LEARNING_MAP", "LEARNING_MAP_INV", "SEMANTICKITTI_GRID_SHAPE", "SEMANTICKITTI_NUM_CLASSES", "KittiCalib", "MissingCalibrationError",
     "cam2_intrinsics", "map_raw_labels", "read_calib", "read_label_volume", "read_packed_bits", "read_poses",
-    "velo2cam2_matrix", "write_packed_bits",
+    "velo2cam2_matrix", "write_label_volume", "write_packed_bits",
     "SURROUNDOCC_GRID_SHAPE", "SURROUNDOCC_NUM_CLASSES", "dense_to_rows", "read_surroundocc_npy", "rows_to_dense",
     "write_surroundocc_npy",
 ]

@@ -131,6 +131,24 @@ def write_occ3d_npz(
     return atomic_write(path, lambda fh: fh.write(buf.getvalue()))
 
 
+def write_occ3d_semantics(path: str | os.PathLike, semantics: np.ndarray) -> Path:
+    """Write a prediction as a compressed npz holding one key, ``semantics`` (X, Y, Z) uint8 in Occ3D indices
+    (0 = others, 1..16 the nuScenes classes, 17 = free), the labels.npz layout without the masks (atomic).
+
+    Occ3D evaluation code reads ``np.load(path)["semantics"]``; 255 (ignore) and values above 17 are refused.
+    """
+    sem = np.asarray(semantics)
+    if sem.ndim != 3:
+        raise ValueError(f"{path}: semantics must be (X, Y, Z), got shape {sem.shape}")
+    try:
+        sem = _check_array(sem, "semantics", tuple(sem.shape), OCC3D_FREE, str(path)).astype(np.uint8)
+    except FormatError as err:
+        raise ValueError(str(err)) from None
+    buf = io.BytesIO()
+    np.savez_compressed(buf, semantics=sem)
+    return atomic_write(path, lambda fh: fh.write(buf.getvalue()))
+
+
 def _lut(pairs: dict[int, int]) -> np.ndarray:
     lut = np.full(256, -1, dtype=np.int16)
     for src, dst in pairs.items():

@@ -25,6 +25,12 @@ LEARNING_MAP: dict[int, int] = {
 }
 """Raw SemanticKITTI id -> 20 training classes (semantic-kitti.yaml learning_map)."""
 
+LEARNING_MAP_INV: dict[int, int] = {
+    0: 0, 1: 10, 2: 11, 3: 15, 4: 18, 5: 20, 6: 30, 7: 31, 8: 32, 9: 40, 10: 44, 11: 48, 12: 49, 13: 50,
+    14: 51, 15: 70, 16: 71, 17: 72, 18: 80, 19: 81,
+}
+"""20 training classes -> raw SemanticKITTI id (semantic-kitti.yaml learning_map_inv): what ``.label`` files hold."""
+
 CLASS_NAMES = (
     "empty", "car", "bicycle", "motorcycle", "truck", "other-vehicle", "person", "bicyclist", "motorcyclist",
     "road", "parking", "sidewalk", "other-ground", "building", "fence", "vegetation", "trunk", "terrain",
@@ -111,6 +117,28 @@ def read_label_volume(
             inv = inv.astype(bool)
         labels[inv] = IGNORE_LABEL
     return labels
+
+
+def write_label_volume(path: str | os.PathLike, classes: np.ndarray) -> Path:
+    """Write class labels (X, Y, Z) 0..19 as an SSC ``.label`` file: uint16 raw ids (``LEARNING_MAP_INV``), one
+    per voxel in C order, the layout of the SemanticKITTI SSC ground truth and benchmark predictions (atomic).
+
+    :func:`read_label_volume` reads the file back to the same classes. Label 255 (ignore) has no raw id
+    and is refused, as is any value outside 0..19.
+    """
+    vol = np.asarray(classes)
+    if vol.ndim != 3:
+        raise ValueError(f"{path}: SemanticKITTI labels must be (X, Y, Z), got shape {vol.shape}")
+    if vol.dtype == bool or not np.issubdtype(vol.dtype, np.integer):
+        raise ValueError(f"{path}: SemanticKITTI labels must be integers, got dtype {vol.dtype}")
+    bad = (vol < 0) | (vol >= SEMANTICKITTI_NUM_CLASSES)
+    if bad.any():
+        at = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise ValueError(f"{path}: label {int(vol[at])} at {list(at)} is not a SemanticKITTI class "
+                         f"(expected 0..{SEMANTICKITTI_NUM_CLASSES - 1})")
+    lut = np.array([LEARNING_MAP_INV[c] for c in range(SEMANTICKITTI_NUM_CLASSES)], dtype="<u2")
+    raw = lut[vol.astype(np.int64)]
+    return atomic_write(path, lambda fh: fh.write(np.ascontiguousarray(raw).tobytes()))
 
 
 # ------------------------------------------------------------------------------ calib / poses
