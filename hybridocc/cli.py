@@ -321,8 +321,9 @@ def _dispatch(args) -> int:
                 raise ValueError("--data: image paths of --cameras resolve against the JSON's folder; drop --data")
             result = predict_cameras(args.checkpoint, args.cameras, args.out, png=not args.no_png,
                                      html=not args.no_html, progress=not args.no_progress, overrides=args.overrides)
+            n = len(result["cameras"])
             print(f"predict: wrote {result['num_samples']} prediction{'s' * (result['num_samples'] != 1)} "
-                  f"({len(result['cameras'])} cameras: {', '.join(result['cameras'])}) to {args.out}")
+                  f"({n} camera{'s' * (n != 1)}: {', '.join(result['cameras'])}) to {args.out}")
         else:
             result = predict_infos(args.checkpoint, args.info, args.out, args.data or None, png=not args.no_png,
                                    progress=not args.no_progress, overrides=args.overrides)

@@ -94,6 +94,7 @@ class Sample:
     voxels: Tensor | None
     mask_camera: Tensor | None
     meta: SampleMeta
+    camera_ids: Tensor | None = None  # (N,) int64 trained camera of each view (CameraViews.camera_ids); None = n-th
 
 
 def collate(samples: list[Sample], num_levels: int = NUM_LEVELS) -> OccBatch:
@@ -119,6 +120,7 @@ def collate(samples: list[Sample], num_levels: int = NUM_LEVELS) -> OccBatch:
         grid2cam=torch.stack([s.grid2cam for s in samples]),
         cam2img=torch.stack([s.cam2img for s in samples]),
         image_hw=(int(h), int(w)),
+        camera_ids=stack_opt("camera_ids"),
     )
     voxels = stack_opt("voxels")
     return OccBatch(

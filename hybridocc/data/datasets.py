@@ -520,7 +520,9 @@ class CameraRigDataset(NuScenesOccDataset):
     to image_hw by ``resize_mode``, normalise, pad to ``pad_divisor``); grid2cam = inv(cam2grid), so the
     Sample's matrices map grid-frame points whatever frame the checkpoint was trained in. Cameras come in
     the order of ``camera_order`` for the names it lists (the checkpoint's ``data.cameras``), then the
-    file's order for the rest. ``crop``: SemanticKITTI's (top, left, height, width) box, else None.
+    file's order for the rest; ``Sample.camera_ids`` tells the model which trained camera (embedding) each
+    one is, so a subset such as [CAM_BACK] alone is seen as CAM_BACK. ``crop``: SemanticKITTI's (top, left, height, width) box, else None;
+    ``rig``: the record :func:`read_camera_rig` already read from ``rig_path`` (read here when None).
     """
 
     grid_frame = "grid"
@@ -539,17 +541,34 @@ class CameraRigDataset(NuScenesOccDataset):
         camera_order: Sequence[str] = (),
         resize_mode: str = "stretch",
         crop: tuple[int, int, int, int] | None = None,
+        rig: SampleRecord | None = None,
     ) -> None:
         from hybridocc.data.formats.camera_rig import read_camera_rig
 
-        self._rig = read_camera_rig(rig_path)
+        self._rig = rig if rig is not None else read_camera_rig(rig_path)
         names = self._rig.camera_names
-        order = [n for n in camera_order if n in names] + [n for n in names if n not in camera_order]
+        trained = [str(c) for c in camera_order]
+        order = [n for n in trained if n in names] + [n for n in names if n not in trained]
+        if trained and len(order) > len(trained):
+            raise ValueError(f"{rig_path}: {len(order)} cameras, but the model was trained with {len(trained)} "
+                             f"({', '.join(trained)}), one camera embedding each: give at most {len(trained)}")
+        free = iter(i for i, n in enumerate(trained) if n not in names)
+        ids = [trained.index(n) if n in trained else next(free, i) for i, n in enumerate(order)]
+        self.camera_ids = torch.tensor(ids, dtype=torch.int64)
+        """(N,) the trained camera (index into ``camera_order``) each view stands for: its own when the name is
+        a trained one, else the first trained camera the file does not name."""
+        self.camera_roles = {n: trained[i] for n, i in zip(order, ids) if trained and n not in trained}
+        """{name: trained camera whose embedding it uses} for the cameras whose names the model was not trained with."""
         super().__init__(
             rig_path, "", grid_shape, num_classes, tuple(order), image_hw, pad_divisor, mean, std, to_rgb,
             False, 60.0, False, load_gt=False, load_lidar=False, resize_mode=resize_mode,
         )
         self.crop = None if crop is None else tuple(int(c) for c in crop)
+
+    def __getitem__(self, index: int) -> Sample:
+        sample = super().__getitem__(index)
+        sample.camera_ids = self.camera_ids.clone()
+        return sample
 
     def _read_index(self, info_path, data_root, fix_v1_lidar2cam: bool) -> tuple[list[SampleRecord], dict]:
         return [self._rig], {}

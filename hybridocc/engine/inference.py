@@ -195,6 +195,22 @@ def refuse_overwriting_inputs(outputs: list[Path], inputs: dict[str, str], out_f
                              "choose an --out folder that holds none of the inputs")
 
 
+def infos_dataset(cfg: Config, info_path: str | os.PathLike, data_root: str | os.PathLike | None = None):
+    """The inference dataset of an infos pkl (Occ3D: also ``annotations.json``) for ``cfg``'s model: no GT, no
+    LiDAR read; images prepared as in evaluation. GT paths (``data.occ_root`` under ``data_root``, else the
+    pkl's folder) are resolved only to be named as inputs."""
+    from hybridocc.data.datasets import NuScenesOccDataset, Occ3DDataset, _under
+
+    d = cfg.data
+    cls = Occ3DDataset if d.dataset == "occ3d" else NuScenesOccDataset
+    base = str(data_root) if data_root else str(Path(info_path).parent)
+    extra = {"split": "val"} if d.dataset == "occ3d" else {}
+    return cls(info_path, data_root or "", tuple(d.grid.shape), d.num_classes, tuple(d.cameras), d.image_hw,
+               input_pad_divisor(cfg), tuple(d.mean), tuple(d.std), d.to_rgb, False, d.depth_max,
+               train=False, occ_root=_under(base, d.occ_root), load_gt=False, load_lidar=False,
+               resize_mode=d.image_resize, fix_v1_lidar2cam=d.fix_v1_lidar2cam, **extra)
+
+
 def _kitti_datasets(info_path: str | os.PathLike, cfg: Config) -> list:
     """SemanticKITTI inputs for predict: a sequence folder (``image_2/``, ``calib.txt``) or a folder holding
     such sequences (directly or under ``sequences/``) -> one dataset per sequence (its image_2 frames)."""
@@ -296,8 +312,6 @@ def predict_infos(checkpoint, info_path, out_dir, data_root=None, png: bool = Tr
     infos must then carry lidar2ego), velodyne for semantickitti. Refused before any work: unsafe or
     duplicate tokens, and an ``--out`` where a prediction would replace one of the inputs (image, LiDAR, GT).
     """
-    from hybridocc.data.datasets import NuScenesOccDataset, Occ3DDataset, _under
-
     model, cfg, _ = load_model(checkpoint, overrides)  # e.g. eval.bf16=true
     d = cfg.data
     out = Path(out_dir)
@@ -305,13 +319,7 @@ def predict_infos(checkpoint, info_path, out_dir, data_root=None, png: bool = Tr
         datasets = _kitti_datasets(info_path, cfg)
         stems = {f"{s}/{f}": f"sequences/{s}/predictions/{f}" for ds in datasets for s, f in ds.items}
     else:
-        cls = Occ3DDataset if d.dataset == "occ3d" else NuScenesOccDataset
-        base = str(data_root) if data_root else str(Path(info_path).parent)
-        extra = {"split": "val"} if d.dataset == "occ3d" else {}
-        datasets = [cls(info_path, data_root or "", tuple(d.grid.shape), d.num_classes, tuple(d.cameras), d.image_hw,
-                        input_pad_divisor(cfg), tuple(d.mean), tuple(d.std), d.to_rgb, False, d.depth_max,
-                        train=False, occ_root=_under(base, d.occ_root), load_gt=False, load_lidar=False,
-                        resize_mode=d.image_resize, fix_v1_lidar2cam=d.fix_v1_lidar2cam, **extra)]
+        datasets = [infos_dataset(cfg, info_path, data_root)]
         tokens = [r.token for r in datasets[0].records]
         check_output_names(tokens, str(info_path))
         stems = {t: t for t in tokens}
@@ -337,15 +345,17 @@ def predict_cameras(checkpoint, cameras_path, out_dir, png: bool = True, html: b
     ``<token>.html`` (the offline 3-D viewer).
     """
     from hybridocc.data.datasets import KITTI_CROP, CameraRigDataset
+    from hybridocc.data.formats.camera_rig import read_camera_rig
 
+    rig = read_camera_rig(cameras_path)  # a bad file is refused before the model is built
+    check_output_names([rig.token], f"{cameras_path}: token")
     model, cfg, _ = load_model(checkpoint, overrides)
     d = cfg.data
     dataset = CameraRigDataset(cameras_path, tuple(d.grid.shape), d.num_classes, d.image_hw, input_pad_divisor(cfg),
                                tuple(d.mean), tuple(d.std), d.to_rgb, camera_order=tuple(d.cameras),
                                resize_mode=d.image_resize,
-                               crop=KITTI_CROP if d.dataset == "semantickitti" else None)
-    token = dataset.records[0].token
-    check_output_names([token], f"{cameras_path}: token")
+                               crop=KITTI_CROP if d.dataset == "semantickitti" else None, rig=rig)
+    token = rig.token
     out = Path(out_dir)
     stems = {token: token}
     inputs = {str(cameras_path): "the camera file", str(checkpoint): "the checkpoint", **_input_files(dataset)}
@@ -354,4 +364,5 @@ def predict_cameras(checkpoint, cameras_path, out_dir, png: bool = True, html: b
     out.mkdir(parents=True, exist_ok=True)
     written = _run_predict(model, cfg, [dataset], stems, out, png, html, progress, panel=True)
     return {"num_samples": len(written), "files": written, "format": PREDICTION_SUFFIX[d.dataset],
-            "cameras": list(dataset.cameras)}
+            "cameras": [f"{n} as {dataset.camera_roles[n]}" if n in dataset.camera_roles else n
+                        for n in dataset.cameras]}

@@ -159,6 +159,9 @@ class CameraViews:
     """(B, N, 4, 4) float32: camera frame -> input pixels (intrinsics after augmentation)."""
     image_hw: tuple[int, int]
     """Padded network input size (H, W); normalised uv are (u / W, v / H)."""
+    camera_ids: Tensor | None = None
+    """(B, N) int64: which of the model's trained cameras (``data.cameras``, its camera embeddings) each view
+    is; None = the n-th view is the n-th trained camera (the dataset's cameras are the config's)."""
 
     def __post_init__(self) -> None:
         shape = tuple(self.grid2img.shape)
@@ -170,6 +173,8 @@ class CameraViews:
         if len(self.image_hw) != 2:
             raise ValueError(f"CameraViews: image_hw must be (H, W), got {self.image_hw}")
         self.image_hw = (int(self.image_hw[0]), int(self.image_hw[1]))
+        if self.camera_ids is not None and tuple(self.camera_ids.shape) != shape[:2]:
+            raise ValueError(f"CameraViews: camera_ids must be (B, N) = {shape[:2]}, got {tuple(self.camera_ids.shape)}")
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -178,11 +183,13 @@ class CameraViews:
 
     def to(self, device, non_blocking: bool = False) -> "CameraViews":
         move = lambda m: m.to(device, non_blocking=non_blocking)  # noqa: E731
-        return CameraViews(move(self.grid2img), move(self.grid2cam), move(self.cam2img), self.image_hw)
+        ids = None if self.camera_ids is None else move(self.camera_ids)
+        return CameraViews(move(self.grid2img), move(self.grid2cam), move(self.cam2img), self.image_hw, ids)
 
     def select(self, index) -> "CameraViews":
         """The views of ``index`` (an index into B, e.g. a slice, a list or a bool mask), keeping N."""
-        return CameraViews(self.grid2img[index], self.grid2cam[index], self.cam2img[index], self.image_hw)
+        ids = None if self.camera_ids is None else self.camera_ids[index]
+        return CameraViews(self.grid2img[index], self.grid2cam[index], self.cam2img[index], self.image_hw, ids)
 
     def project(self, points: Tensor, eps: float = DEPTH_EPS) -> tuple[Tensor, Tensor, Tensor]:
         """points (B, P, 3) grid frame -> ``project_points`` (uv (B, N, P, 2), depth (B, N, P), visible (B, N, P))."""

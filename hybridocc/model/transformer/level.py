@@ -58,12 +58,16 @@ class TransformerLevel(nn.Module):
         self.checkpoint = False
         """Activation checkpointing of each SCA layer in training (``model.transformer.checkpoint``)."""
 
-    def value(self, feats: Tensor) -> tuple[Tensor, tuple[tuple[int, int], ...]]:
-        """feats (B, N, C_in, h, w) -> value (B, N, h*w, dim) with camera embeddings, spatial_shapes ((h, w),)."""
+    def value(self, feats: Tensor, camera_ids: Tensor | None = None) -> tuple[Tensor, tuple[tuple[int, int], ...]]:
+        """feats (B, N, C_in, h, w) -> value (B, N, h*w, dim) with camera embeddings, spatial_shapes ((h, w),).
+
+        camera_ids (B, N) int64: the trained camera each view is (its embedding); None = view n is camera n."""
         b, n = feats.shape[:2]
         x = self.transfer(feats.flatten(0, 1)).unflatten(0, (b, n))  # (B, N, C, h, w) -> (B·N, ...) -> (B, N, D, h, w)
         value, shapes = flatten_levels([x])
-        return value + self.cams_embed[:n, None, :], shapes
+        if camera_ids is None:
+            return value + self.cams_embed[:n, None, :], shapes
+        return value + self.cams_embed[camera_ids][:, :, None, :], shapes
 
     def forward(self, feats: Tensor, qs: QuerySet, views: CameraViews,
                 prev: tuple[Tensor, QuerySet] | None = None) -> tuple[Tensor, Tensor]:
@@ -86,7 +90,7 @@ class TransformerLevel(nn.Module):
         if qs.size == 0:
             empty = feats.new_zeros(0, self.dim)
             return empty, (self.head(empty) if self.head is not None else None)
-        value, shapes = self.value(feats)
+        value, shapes = self.value(feats, views.camera_ids)
         ref_uv, visible = project_queries(qs.centers(), qs.batch, views)
         # the camera re-batching is the same for every layer: built once per level (its host syncs included)
         plan = RebatchPlan.build(qs.batch, ref_uv, visible, feats.shape[1], qs.batch_size)
