@@ -10,7 +10,7 @@ STAMP   := $(VENV)/.installed
 DEMO    ?= runs/demo
 TABLES  ?= runs/tables
 
-.PHONY: test demo install clean bench tables tables-quick
+.PHONY: test demo install clean bench tables tables-quick gpu-check
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -37,6 +37,11 @@ tables-quick: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/run_all.py
+
+# On a CUDA machine: its own venv with .[cuda,test], the suite, spconv vs torch training, bench_model fp32 / bf16,
+# one paper-scale step -> runs/gpu_check/gpu_check.json, within 10 minutes. Elsewhere: one line, exit 0.
+gpu-check:
+	$(PY) benchmarks/gpu_check.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

@@ -41,6 +41,10 @@ model on a nuScenes frame:
     python benchmarks/bench_model.py --precision bf16 --json out_bf16.json   # bf16 autocast + channels_last
     python benchmarks/bench_model.py --train --repeats 1                  # one training step per config
     python benchmarks/bench_model.py --quick --repeats 1 --only no-nerf   # a small input (6 x 256 x 704)
+    python benchmarks/bench_model.py --device cuda --train --repeats 1    # on a GPU: + peak GPU memory
+
+``--device cuda``: model and batch on the GPU, every timer synchronises the device first, and each result
+also holds ``peak_gpu_gib`` (torch.cuda.max_memory_allocated over the timed forwards / steps).
 """
 
 from __future__ import annotations
@@ -291,13 +295,23 @@ def _build(name: str, precision: str, quick: bool, extra: list[str], train: bool
     return cfg, model, batch
 
 
-def _wrap_timers(model, timings: dict[str, float]) -> None:
+def _sync(device) -> None:
+    """Wait for the device's queued work (CUDA kernels run asynchronously; a no-op on the CPU)."""
+    if getattr(device, "type", str(device)) == "cuda":
+        import torch
+
+        torch.cuda.synchronize(device)
+
+
+def _wrap_timers(model, timings: dict[str, float], device="cpu") -> None:
     def wrap(obj, key_of):
         fn = obj.forward
 
         def timed(*a, **k):
+            _sync(device)
             t0 = time.perf_counter()
             out = fn(*a, **k)
+            _sync(device)
             key = key_of(*a)
             timings[key] = timings.get(key, 0.0) + time.perf_counter() - t0
             return out
@@ -353,14 +367,32 @@ def _proposals(out) -> dict:
 _THRESHOLD = [0.5]
 
 
+def _reset_gpu_peak(device) -> None:
+    if device.type == "cuda":
+        import torch
+
+        torch.cuda.reset_peak_memory_stats(device)
+
+
+def _gpu_peak(device) -> float:
+    """Peak GPU memory allocated since the last reset, GiB (nan on the CPU)."""
+    if device.type != "cuda":
+        return float("nan")
+    import torch
+
+    return torch.cuda.max_memory_allocated(device) / 2**30
+
+
 def child(name: str, precision: str, quick: bool, repeats: int, threads: int, extra: list[str],
-          calibrate: str, train: bool, warmup_steps: int = 1) -> dict:
+          calibrate: str, train: bool, warmup_steps: int = 1, device: str = "cpu") -> dict:
     import torch
 
     import hybridocc  # noqa: F401  (compat shim before timm / torchvision)
 
     torch.set_num_threads(threads)
+    dev = torch.device(device)
     cfg, model, batch = _build(name, precision, quick, extra, train)
+    model, batch = model.to(dev), batch.to(dev)
     params = sum(p.numel() for p in model.parameters())
     grids = model.grids
     _THRESHOLD[0] = float(getattr(model, "threshold", 0.5))
@@ -379,9 +411,9 @@ def child(name: str, precision: str, quick: bool, repeats: int, threads: int, ex
             field_cal = FieldCalibration(model.branch, grids, _THRESHOLD[0], targets)
             calib["implicit_target"] = [targets.get(l, 0) for l in range(len(grids))]
     timings: dict[str, float] = {}
-    _wrap_timers(model, timings)
+    _wrap_timers(model, timings, dev)
     probe = _propose_probe(model)
-    autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
+    autocast = torch.autocast(dev.type, dtype=torch.bfloat16, enabled=precision == "bf16")
 
     # warm-up (and field calibration) in eval mode, without gradients
     model.eval()
@@ -403,31 +435,40 @@ def child(name: str, precision: str, quick: bool, repeats: int, threads: int, ex
             timings.clear()
             opt.zero_grad(set_to_none=True)
             _reset_peak()
+            _reset_gpu_peak(dev)
             ticks = cpu_ticks()
+            _sync(dev)
             t0 = time.perf_counter()
             with autocast:
                 out = model(batch)
+            _sync(dev)
             t1 = time.perf_counter()
             loss = criterion(out, batch)["total"].float()
             loss.backward()
+            _sync(dev)
             t2 = time.perf_counter()
             opt.step()
+            _sync(dev)
             t3 = time.perf_counter()
             comps = dict(timings, loss_backward=t2 - t1, optimizer=t3 - t2)
             if i >= warmup_steps:
                 runs.append({"step_s": t3 - t0, "forward_s": t1 - t0, "peak": _vm("VmHWM"), "comps": comps,
-                             "out": _proposals(out), "steal": steal_share(ticks, cpu_ticks())})
+                             "out": _proposals(out), "steal": steal_share(ticks, cpu_ticks()),
+                             "gpu_peak": _gpu_peak(dev)})
     else:
         for _ in range(repeats):
             timings.clear()
             _reset_peak()
+            _reset_gpu_peak(dev)
             ticks = cpu_ticks()
+            _sync(dev)
             t0 = time.perf_counter()
             with torch.no_grad(), autocast:
                 out = model(batch)
+            _sync(dev)
             total = time.perf_counter() - t0
             runs.append({"forward_s": total, "peak": _vm("VmHWM"), "comps": dict(timings), "out": _proposals(out),
-                         "steal": steal_share(ticks, cpu_ticks())})
+                         "steal": steal_share(ticks, cpu_ticks()), "gpu_peak": _gpu_peak(dev)})
 
     med = statistics.median
     keys = sorted({k for r in runs for k in r["comps"]})
@@ -451,6 +492,9 @@ def child(name: str, precision: str, quick: bool, repeats: int, threads: int, ex
     }
     if train:
         res["step_s"] = med([r["step_s"] for r in runs])
+    if dev.type == "cuda":
+        res["device"] = torch.cuda.get_device_name(dev)
+        res["peak_gpu_gib"] = max(r["gpu_peak"] for r in runs)
     return res
 
 
@@ -480,7 +524,7 @@ def merge_rounds(rounds: list[dict]) -> dict:
 
 
 def run_configs(names, precision: str, quick: bool, repeats: int, threads: int, extra: list[str], calibrate: str,
-                train: bool, echo=print, warmup_steps: int = 1, rounds: int = 1) -> dict:
+                train: bool, echo=print, warmup_steps: int = 1, rounds: int = 1, device: str = "cpu") -> dict:
     """Each config in its own subprocess -> {"precision", "configs": {name: result}} (+ "failed"). With
     ``rounds`` > 1 the configs run in turn that many times (A B C D A B C D ...), so that a machine that
     slows down or speeds up during the run (CPU steal on a VM) slows every config alike; each config's
@@ -489,7 +533,8 @@ def run_configs(names, precision: str, quick: bool, repeats: int, threads: int, 
     failed: dict[str, str] = {}
     for r in range(rounds):
         got = _run_round([n for n in names if n not in failed], precision, quick, repeats, threads, extra,
-                         calibrate, train, echo, warmup_steps, failed, f" (round {r + 1}/{rounds})" if rounds > 1 else "")
+                         calibrate, train, echo, warmup_steps, failed, f" (round {r + 1}/{rounds})" if rounds > 1 else "",
+                         device)
         for name, res in got.items():
             per_round.setdefault(name, []).append(res)
     results = {name: merge_rounds(per_round[name]) for name in names if name in per_round and name not in failed}
@@ -507,7 +552,7 @@ def run_configs(names, precision: str, quick: bool, repeats: int, threads: int, 
 
 
 def _run_round(names, precision, quick, repeats, threads, extra, calibrate, train, echo, warmup_steps, failed,
-               label) -> dict:
+               label, device: str = "cpu") -> dict:
     results: dict[str, dict] = {}
     for name in names:
         with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as tmp:
@@ -515,7 +560,7 @@ def _run_round(names, precision, quick, repeats, threads, extra, calibrate, trai
         cmd = [sys.executable, str(Path(__file__).resolve()), "--child", name, "--child-out", res_path,
                "--precision", precision, "--repeats", str(repeats), "--threads", str(threads),
                "--calibrate", calibrate, "--warmup-steps", str(warmup_steps)] + (["--quick"] if quick else []) \
-            + (["--train"] if train else [])
+            + (["--train"] if train else []) + (["--device", device] if device != "cpu" else [])
         for o in extra:
             cmd += ["--set", o]
         # passive OpenMP waiting (as the Makefile): spinning threads crawl on a shared machine, bf16 kernels most;
@@ -600,6 +645,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "none: random weights")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="extra config override for every config (e.g. model.backbone.checkpoint=true)")
+    ap.add_argument("--device", default="cpu", help="cpu (default) or cuda / cuda:N: model and batch there; "
+                                                    "CUDA results add peak_gpu_gib")
     ap.add_argument("--child", choices=list(CONFIGS), help=argparse.SUPPRESS)
     ap.add_argument("--child-out", help=argparse.SUPPRESS)
     return ap
@@ -612,7 +659,7 @@ def main(argv: list[str] | None = None) -> int:
                          f"--warmup-steps: expected >= 0, got {args.warmup_steps}")
     if args.child:
         res = child(args.child, args.precision, args.quick, args.repeats, args.threads, args.overrides,
-                    args.calibrate, args.train, args.warmup_steps)
+                    args.calibrate, args.train, args.warmup_steps, args.device)
         Path(args.child_out).write_text(json.dumps(res))
         return 0
     for path, what in ((KEYFRAME, "the nuScenes keyframe"), (OCC3D_LABELS, "the Occ3D labels.npz")):
@@ -629,12 +676,15 @@ def main(argv: list[str] | None = None) -> int:
 
     machine = machine_info()
     print(f"machine: {describe_machine(machine)}")
-    slow_bf16 = warn_if_slow_bf16("--precision bf16", "cpu", args.precision == "bf16", instead="--precision fp32")
+    slow_bf16 = warn_if_slow_bf16("--precision bf16", args.device.split(":")[0], args.precision == "bf16",
+                                  instead="--precision fp32")
     if slow_bf16:
         print(f"note: {slow_bf16} (the bf16 timings below are this CPU's fallback, not a bf16 speed)")
     result = run_configs(args.only, args.precision, args.quick, args.repeats, args.threads, args.overrides,
-                         args.calibrate, args.train, warmup_steps=args.warmup_steps, rounds=args.rounds)
+                         args.calibrate, args.train, warmup_steps=args.warmup_steps, rounds=args.rounds,
+                         device=args.device)
     result["machine"] = machine
+    result["device"] = args.device
     if args.precision == "bf16":
         result["bf16_native"] = slow_bf16 is None
     for line in ratios(result):

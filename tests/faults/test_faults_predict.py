@@ -271,3 +271,31 @@ def test_predict_refuses_an_out_over_an_image_or_lidar(ckpts, ds_copy, tmp_path,
         line = one_line(err)
         assert rc == 1 and f"would replace {what} of sample {rec2.token} ({target})" in line, line
         assert target.read_bytes() == before
+
+
+# ------------------------------------------------------------------------------------------- writers
+def test_prediction_writers_map_labels_and_refuse_what_the_format_cannot_hold(tmp_path):
+    from hybridocc.config import load_config
+    from hybridocc.data.formats import write_label_volume, write_occ3d_semantics
+    from hybridocc.engine.inference import write_prediction
+
+    vol = np.zeros((2, 2, 2), dtype=np.uint8)
+    vol[0, 0, 0], vol[1, 1, 1] = 17, 5
+    write_prediction(tmp_path / "a.npz", vol, load_config("occ3d"))
+    with np.load(tmp_path / "a.npz") as npz:
+        sem = npz["semantics"]
+    assert sem[0, 0, 0] == 0 and sem[1, 1, 1] == 5 and (sem == 17).sum() == 6  # others -> 0, free -> 17
+    kitti = np.arange(8, dtype=np.uint8).reshape(2, 2, 2) + 12
+    write_prediction(tmp_path / "a.label", kitti, load_config("semantickitti"))
+    assert np.fromfile(tmp_path / "a.label", dtype="<u2").tolist() == [49, 50, 51, 70, 71, 72, 80, 81]
+    assert np.array_equal(read_label_volume(tmp_path / "a.label", None, (2, 2, 2)), kitti)
+    for write, path, bad, expected in ((write_label_volume, "b.label", 255, "label 255 at [0, 0, 0] is not a "
+                                        "SemanticKITTI class (expected 0..19)"),
+                                       (write_occ3d_semantics, "b.npz", 18, "'semantics' has values in [0, 18], "
+                                        "expected 0..17")):
+        arr = np.zeros((2, 2, 2), dtype=np.uint8)
+        arr[0, 0, 0] = bad
+        with pytest.raises(ValueError) as exc:
+            write(tmp_path / path, arr)
+        assert str(exc.value) == f"{tmp_path / path}: {expected}"
+        assert not (tmp_path / path).exists() and not temp_files(tmp_path)
