@@ -21,6 +21,11 @@ VERBS = {
 }
 
 
+FORMAT_NAMES = {".npy": "SurroundOcc rows .npy", ".npz": "Occ3D semantics .npz, 17 = free",
+                ".label": "SemanticKITTI .label raw ids"}
+"""How the predict summary line names each prediction format."""
+
+
 def _write_json(path: str | None, payload: dict) -> None:
     """Strict JSON (null for NaN / inf), written atomically."""
     if not path:
@@ -323,11 +328,12 @@ def _dispatch(args) -> int:
                                      html=not args.no_html, progress=not args.no_progress, overrides=args.overrides)
             n = len(result["cameras"])
             print(f"predict: wrote {result['num_samples']} prediction{'s' * (result['num_samples'] != 1)} "
-                  f"({n} camera{'s' * (n != 1)}: {', '.join(result['cameras'])}) to {args.out}")
+                  f"({n} camera{'s' * (n != 1)}: {', '.join(result['cameras'])}) to {args.out} "
+                  f"({FORMAT_NAMES[result['format']]})")
         else:
             result = predict_infos(args.checkpoint, args.info, args.out, args.data or None, png=not args.no_png,
                                    progress=not args.no_progress, overrides=args.overrides)
-            print(f"predict: wrote {result['num_samples']} predictions to {args.out}")
+            print(f"predict: wrote {result['num_samples']} predictions to {args.out} ({FORMAT_NAMES[result['format']]})")
         _write_json(args.json, result)
         return 0
     if args.verb == "viz":

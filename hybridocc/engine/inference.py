@@ -88,10 +88,10 @@ def check_output_names(tokens: list[str], source: str) -> None:
         if not isinstance(token, str) or not _SAFE_NAME.match(token):
             raise ValueError(f"{source}: sample {i} has the token {token!r}, which is not a safe file name "
                              "(expected letters, digits, '_', '.', '+', '=' or '-', not starting with '.', "
-                             "at most 200 characters); predictions are written as <out>/<token>.npy")
+                             "at most 200 characters); predictions are written as <out>/<token>.npy / .npz / .label")
         if token in seen:
             raise ValueError(f"{source}: samples {seen[token]} and {i} have the same token {token!r}; "
-                             "each prediction is written as <out>/<token>.npy, so tokens must be unique")
+                             "each prediction is written as <out>/<token>.npy / .npz / .label, so tokens must be unique")
         seen[token] = i
 
 
