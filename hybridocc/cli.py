@@ -176,8 +176,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json")
 
     p = sub.add_parser("viz", help=VERBS["viz"])
-    p.add_argument("--pred", required=True, help="prediction .npy (SurroundOcc rows or dense)")
-    p.add_argument("--gt", help="ground truth .npy")
+    p.add_argument("--pred", required=True, help="prediction: .npy (SurroundOcc rows or dense), Occ3D .npz "
+                                                 "(semantics; --dataset occ3d) or SemanticKITTI .label")
+    p.add_argument("--gt", help="ground truth, the same formats")
     p.add_argument("--out", required=True, help="FILE.png or FILE.html")
     p.add_argument("--dataset", default="nuscenes")
     p.add_argument("--grid", choices=("small", "nuscenes", "occ3d", "semantickitti"), default=None,

@@ -140,18 +140,51 @@ def write_html_viewer(path: str | os.PathLike, volumes: Mapping[str, np.ndarray]
 
 
 # ------------------------------------------------------------------------------------- CLI entry
-def _load_labels(path: str | os.PathLike, shape: Sequence[int] | None) -> np.ndarray:
-    """Read one label volume from a .npy file -> (X, Y, Z) uint8 labels (0 empty, 255 ignore).
+def _npz_semantics_shape(path: Path) -> tuple[int, ...] | None:
+    """Shape of the ``semantics`` member of an Occ3D ``.npz`` from its header (None if unreadable)."""
+    import zipfile
 
-    Accepts either SurroundOcc rows (N, 4) [x, y, z, label] (integer or integral float; voxels not listed
-    are empty; label 0 in rows is SurroundOcc's "noise" and becomes 255 = ignore, as its loader does), which
-    need ``shape``, or a dense (X, Y, Z) array taken as is (its shape must equal ``shape`` when given).
+    import numpy.lib.format as npy_format
+
+    try:
+        with zipfile.ZipFile(path) as zf, zf.open("semantics.npy") as fh:
+            version = npy_format.read_magic(fh)
+            header = npy_format.read_array_header_1_0 if version == (1, 0) else npy_format.read_array_header_2_0
+            return tuple(int(s) for s in header(fh)[0])
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile):
+        return None
+
+
+def _load_labels(path: str | os.PathLike, shape: Sequence[int] | None) -> np.ndarray:
+    """Read one label volume -> (X, Y, Z) uint8 labels (0 empty, 255 ignore).
+
+    Accepts a ``.npy`` of SurroundOcc rows (N, 4) [x, y, z, label] (integer or integral float; voxels not
+    listed are empty; label 0 in rows is SurroundOcc's "noise" and becomes 255 = ignore, as its loader does),
+    which need ``shape``, or of a dense (X, Y, Z) array taken as is (its shape must equal ``shape`` when
+    given); an Occ3D ``.npz`` (its ``semantics``, mapped to the model's labels: 17 free -> 0, 0 others -> 17);
+    a SemanticKITTI ``.label`` (uint16 raw ids of ``shape``, mapped to the 20 classes).
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"label file not found: {path}")
-    if path.suffix.lower() != ".npy":
-        raise ValueError(f"{path}: expected a .npy file (SurroundOcc rows [x, y, z, label] or a dense volume)")
+    suffix = path.suffix.lower()
+    if suffix == ".npz":
+        from hybridocc.data.formats.occ3d import occ3d_to_model
+
+        got = _npz_semantics_shape(path)
+        if got is None or len(got) != 3:
+            raise ValueError(f"{path}: expected an Occ3D .npz with a 3-D 'semantics' array")
+        if shape is not None and got != tuple(int(s) for s in shape):
+            raise ValueError(f"{path}: 'semantics' of shape {got}, expected {tuple(shape)}")
+        with np.load(path, allow_pickle=False) as npz:
+            return occ3d_to_model(npz["semantics"])
+    if suffix == ".label":
+        from hybridocc.data.formats.semantickitti import SEMANTICKITTI_GRID_SHAPE, read_label_volume
+
+        return read_label_volume(path, None, tuple(int(s) for s in (shape or SEMANTICKITTI_GRID_SHAPE)))
+    if suffix != ".npy":
+        raise ValueError(f"{path}: expected a .npy file (SurroundOcc rows [x, y, z, label] or a dense volume), "
+                         "an Occ3D .npz or a SemanticKITTI .label")
     try:
         arr = np.load(path, allow_pickle=False)
     except ValueError as e:
@@ -188,6 +221,10 @@ def _peek_shape(path: str | os.PathLike | None) -> tuple[int, ...] | None:
     """Shape of a plain .npy array from its header (None if unreadable: _load_labels reports the error)."""
     if path is None:
         return None
+    if str(path).lower().endswith(".npz"):
+        return _npz_semantics_shape(Path(path))
+    if str(path).lower().endswith(".label"):
+        return None
     try:
         arr = np.load(path, mmap_mode="r", allow_pickle=False)
         return tuple(int(s) for s in arr.shape) if isinstance(arr, np.ndarray) else None
@@ -208,7 +245,9 @@ def _grid_for_shape(shape: tuple[int, ...], dataset: str) -> VoxelGrid | None:
 
 def viz_main(pred_path: str | os.PathLike, gt_path: str | os.PathLike | None, out_path: str | os.PathLike,
              dataset: str = "nuscenes", grid: VoxelGrid | None = None) -> Path:
-    """Prediction (and optional GT) .npy -> ``out_path``: a BEV comparison .png or a 3-D viewer .html.
+    """Prediction (and optional GT) volume -> ``out_path``: a BEV comparison .png or a 3-D viewer .html.
+    Volumes: SurroundOcc / dense ``.npy``, Occ3D ``.npz`` (``semantics``), SemanticKITTI ``.label``
+    (:func:`_load_labels`).
 
     The grid: ``grid`` when given (``--grid``); else the shape of a dense (X, Y, Z) volume among the inputs
     (with the metric extent of a known grid of that shape, else voxel units); else, for SurroundOcc rows,
@@ -239,7 +278,7 @@ def viz_main(pred_path: str | os.PathLike, gt_path: str | os.PathLike | None, ou
     gt = None if gt_path is None else _load_labels(gt_path, shape)
     if gt is not None and gt.shape != pred.shape:
         raise ValueError(f"{gt_path}: shape {gt.shape} differs from the prediction's {pred.shape}")
-    if not explicit and dense_shape is None and grid is not None:
+    if not explicit and dense_shape is None and grid is not None and Path(pred_path).suffix.lower() == ".npy":
         occ = [np.argwhere(drawn_mask(v)) for v in (pred, gt) if v is not None]
         occ = [o for o in occ if len(o)]
         if occ:

@@ -299,3 +299,28 @@ def test_prediction_writers_map_labels_and_refuse_what_the_format_cannot_hold(tm
             write(tmp_path / path, arr)
         assert str(exc.value) == f"{tmp_path / path}: {expected}"
         assert not (tmp_path / path).exists() and not temp_files(tmp_path)
+
+
+def test_viz_draws_each_prediction_format(ckpts, occ3d_infos, tmp_path, capsys):
+    """viz reads what predict writes: the Occ3D .npz (its own shape) and a SemanticKITTI .label (the
+    SemanticKITTI grid; another size is one line naming the file)."""
+    from hybridocc.data.formats import write_label_volume
+
+    occ_out = tmp_path / "occ"
+    assert _cli(capsys, ["predict", "--checkpoint", str(ckpts["occ3d"]), "--info", str(occ3d_infos),
+                         "--out", str(occ_out), "--no-png"])[0] == 0
+    (npz,) = occ_out.glob("*.npz")
+    kitti = np.zeros((256, 256, 32), dtype=np.uint8)
+    kitti[:, :, 3], kitti[100:110, 100:105, 4:7] = 9, 1  # road, a car
+    label = write_label_volume(tmp_path / "000000.label", kitti)
+    for pred, dataset in ((npz, "occ3d"), (label, "semantickitti")):
+        for ext in (".png", ".html"):
+            out = tmp_path / f"{pred.suffix[1:]}{ext}"
+            rc = cli.main(["viz", "--pred", str(pred), "--out", str(out), "--dataset", dataset])
+            err = capsys.readouterr().err
+            assert rc == 0 and out.stat().st_size > 1000, err
+    assert '"car"' in (tmp_path / "label.html").read_text()
+    small = write_label_volume(tmp_path / "small.label", kitti[:32, :32, :8])
+    rc = cli.main(["viz", "--pred", str(small), "--out", str(tmp_path / "s.png"), "--dataset", "semantickitti"])
+    line = one_line(capsys.readouterr().err)
+    assert rc == 1 and str(small) in line and "expected 4194304 B" in line, line
