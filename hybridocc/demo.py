@@ -350,7 +350,10 @@ def write_report(report_dir: Path, results: dict, panels: list, cfg, run_dir: Pa
     from hybridocc.viz.viewer import write_html_viewer
 
     report_dir.mkdir(parents=True, exist_ok=True)
-    write_json(report_dir / "metrics.json", {**results, "timings": timings})
+    records = [r for r in read_log(run_dir / "log.jsonl")]
+    train_props = training_proposals(records)
+    write_json(report_dir / "metrics.json", {**results, "timings": timings,
+                                             **({"training_proposals": train_props} if train_props else {})})
     grid = cfg.data.grid
     from hybridocc.geometry import VoxelGrid
 
@@ -372,7 +375,6 @@ def write_report(report_dir: Path, results: dict, panels: list, cfg, run_dir: Pa
     if panels:
         write_html_viewer(report_dir / "viewer.html", {"GT": panels[0]["gt"], "HybridOcc": panels[0]["pred"]},
                           vgrid.voxel_size, vgrid.lo, dataset="nuscenes", title=f"val scene {panels[0]['token']}")
-    records = [r for r in read_log(run_dir / "log.jsonl")]
     curve = [{"step": r["step"], "loss_total": r.get("total"),
               **{k: v for k, v in r.items() if k in ("loss_exp", "loss_imp", "lr")}}
              for r in records if r.get("kind") == "train"]
@@ -389,6 +391,10 @@ def write_report(report_dir: Path, results: dict, panels: list, cfg, run_dir: Pa
     h, p = results["hybridocc"], results["prior"]
     geometry = _geometry_rows(results)
     nerf = _nerf_rows(h)
+    if train_props:
+        nerf += ["", "Training proposals (implicit-only: in O_imp, not in O_exp; the last quarter of the steps): " +
+                 "; ".join(f"V{r['level']} {r['per_sample']:.0f} per sample, precision {_pct(r['precision'])} %"
+                           for r in train_props)]
     verdict = (f"SC IoU {100 * h['iou']:.1f} vs prior {100 * p['iou']:.1f} (needs ≥ +10 points: "
                f"{'yes' if h['iou'] >= p['iou'] + 0.10 else 'NO'}); SSC mIoU {100 * h['miou']:.1f} vs prior "
                f"{100 * p['miou']:.1f} (needs ≥ 1.5×: {'yes' if h['miou'] >= 1.5 * p['miou'] else 'NO'})")
@@ -409,6 +415,22 @@ def write_report(report_dir: Path, results: dict, panels: list, cfg, run_dir: Pa
         "## Config (resolved)", "", "```yaml", dump_yaml(cfg).rstrip(), "```", "",
     ]
     _write_text(report_dir / "report.md", "\n".join(md))
+
+
+def training_proposals(records: list[dict], share: float = 0.25) -> list[dict]:
+    """From a run's log records: per NeRF level, the implicit-only training proposals per sample and their
+    precision against the GT (the ``imp_n_<l>`` / ``imp_tp_<l>`` terms) over the last ``share`` of the logged
+    training steps -> [{"level", "per_sample", "precision"}] (precision None without proposals)."""
+    train = [r for r in records if r.get("kind") == "train"]
+    train = train[int(len(train) * (1 - share)):]
+    out = []
+    for level in range(1, 10):
+        n = [r[f"imp_n_{level}"] for r in train if f"imp_n_{level}" in r]
+        if not n:
+            continue
+        tp = sum(r.get(f"imp_tp_{level}", 0.0) for r in train if f"imp_n_{level}" in r)
+        out.append({"level": level, "per_sample": sum(n) / len(n), "precision": tp / sum(n) if sum(n) else None})
+    return out
 
 
 def _pct(v) -> str:
