@@ -165,7 +165,7 @@ def test_precision_threshold_is_the_lowest_edge_reaching_the_precision():
     hist[16] = torch.tensor([20.0, 18.0])  # 0.80-0.85: 90 %
     # precision of "score >= edge": edges 0.25..0.50 -> 48/70 = 0.686; up to 0.20 -> 58/170 = 0.34
     assert float(precision_threshold(hist, 0.6, 0.5)) == pytest.approx(5 / k)
-    assert float(precision_threshold(hist, 0.3, 0.5)) == pytest.approx(0.0)
+    assert float(precision_threshold(hist, 0.3, 0.5)) == pytest.approx(1 / k)  # never 0: unevaluated voxels
     assert float(precision_threshold(hist, 0.7, 0.5)) == pytest.approx(11 / k)
     assert float(precision_threshold(hist, 0.95, 0.5)) > 1.0  # nothing reaches it: no proposals
     assert float(precision_threshold(torch.zeros(k, 2), 0.6, 0.5)) == 0.5  # no counts yet: θ

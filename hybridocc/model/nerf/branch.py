@@ -251,13 +251,15 @@ def inside_grid(points: Tensor, grid: VoxelGrid) -> Tensor:
 
 
 def precision_threshold(hist: Tensor, precision: float, default: float) -> Tensor:
-    """The lowest bin edge k / K at which the proposals scoring >= it reach ``precision``: hist (K, 2) float
-    [count, GT-occupied count] per occupancy bin [k/K, (k+1)/K) -> 0-d float32 threshold. 1 + 1/K (nothing
-    passes) when no edge reaches it; ``default`` while there are no counts (or they are not finite)."""
+    """The lowest bin edge k / K, k >= 1, at which the proposals scoring >= it reach ``precision``: hist (K, 2)
+    float [count, GT-occupied count] per occupancy bin [k/K, (k+1)/K) -> 0-d float32 threshold. Never 0 (a voxel
+    the field did not evaluate has occupancy 0 and must not pass); 1 + 1/K (nothing passes) when no edge
+    reaches it; ``default`` while there are no counts (or they are not finite)."""
     k = hist.shape[0]
     above = hist.flip(0).cumsum(0).flip(0)  # (K, 2): counts of bins >= k
     prec = above[:, 1] / above[:, 0].clamp_min(1e-12)
     ok = (above[:, 0] > 0) & (prec >= precision)
+    ok[0] = False
     edges = torch.arange(k, device=hist.device, dtype=torch.float32) / k
     best = torch.where(ok, edges, torch.full_like(edges, 1.0 + 1.0 / k)).min()
     known = torch.isfinite(hist).all() & (hist[:, 0].sum() > 0)
