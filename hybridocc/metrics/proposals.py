@@ -18,20 +18,38 @@ FIELDS = ("occupied", "covered", "queries", "implicit_only", "samples")
 O_imp but not in O_exp, samples seen."""
 
 
-class ProposalRecall:
-    """Accumulates per-level proposal counts from ``HybridOccOutput.levels`` and the batch's label pyramid."""
+class _LevelCounts:
+    """float64 counts (num_levels, len(fields)) per model level and which levels were seen, summed over the
+    dataset and over torch.distributed ranks."""
+
+    fields: tuple[str, ...] = ()
 
     def __init__(self, num_levels: int = 4) -> None:
         self.num_levels = int(num_levels)
-        self.counts = torch.zeros(self.num_levels, len(FIELDS), dtype=torch.float64)
+        self.counts = torch.zeros(self.num_levels, len(self.fields), dtype=torch.float64)
         self.seen = torch.zeros(self.num_levels, dtype=torch.float64)
-        """1 for levels that had a query set with proposals (V2..V4), else 0; summed over ranks too."""
+        """1 for levels that had something to count (V2..V4), else 0; summed over ranks too."""
+
+    def _check(self, levels, labels) -> None:
+        if len(levels) != self.num_levels or len(labels) != self.num_levels:
+            raise ValueError(f"{type(self).__name__}: need {self.num_levels} levels and label levels, "
+                             f"got {len(levels)}, {len(labels)}")
+
+    def all_reduce(self):
+        """Sum the counts over torch.distributed ranks (no-op if not initialised); returns self."""
+        reduce_sum_(self.counts)
+        reduce_sum_(self.seen)
+        return self
+
+
+class ProposalRecall(_LevelCounts):
+    """Accumulates per-level proposal counts from ``HybridOccOutput.levels`` and the batch's label pyramid."""
+
+    fields = FIELDS
 
     def update(self, levels, labels: list[Tensor]) -> None:
         """levels: the output's LevelOutput list; labels: the batch's label pyramid (B, X_l, Y_l, Z_l) per level."""
-        if len(levels) != self.num_levels or len(labels) != self.num_levels:
-            raise ValueError(f"ProposalRecall: need {self.num_levels} levels and label levels, "
-                             f"got {len(levels)}, {len(labels)}")
+        self._check(levels, labels)
         for l, (level, lab) in enumerate(zip(levels, labels)):
             if level.stats is None or level.queries is None:
                 continue
@@ -46,12 +64,6 @@ class ProposalRecall:
                                 float(implicit_only.sum()), float(lab.shape[0])], dtype=torch.float64)
             self.counts[l] += row
             self.seen[l] = 1.0
-
-    def all_reduce(self) -> "ProposalRecall":
-        """Sum the counts over torch.distributed ranks (no-op if not initialised); returns self."""
-        reduce_sum_(self.counts)
-        reduce_sum_(self.seen)
-        return self
 
     def compute(self) -> list[dict[str, Any]]:
         """[{"level": l (1-based, 2 = V2), "recall", "implicit_only_share", "queries_per_sample", "occupied"}, ...]
@@ -82,22 +94,17 @@ NERF_FIELDS = ("tp", "pred", "gt", "samples")
 voxels (labelled voxels only: label 255 is not scored), samples seen."""
 
 
-class NerfProposalMetric:
+class NerfProposalMetric(_LevelCounts):
     """Precision and recall of the implicit (NeRF) occupancy O_imp alone against the level's GT occupancy.
 
     Fed with ``LevelOutput.implicit_measured`` (O_imp of the field at every voxel, whatever the proposal's
     speed switches) where present, else ``LevelOutput.implicit_mask``; levels without either are skipped."""
 
-    def __init__(self, num_levels: int = 4) -> None:
-        self.num_levels = int(num_levels)
-        self.counts = torch.zeros(self.num_levels, len(NERF_FIELDS), dtype=torch.float64)
-        self.seen = torch.zeros(self.num_levels, dtype=torch.float64)
+    fields = NERF_FIELDS
 
     def update(self, levels, labels: list[Tensor]) -> None:
         """levels: the output's LevelOutput list; labels: the batch's label pyramid (B, X_l, Y_l, Z_l) per level."""
-        if len(levels) != self.num_levels or len(labels) != self.num_levels:
-            raise ValueError(f"NerfProposalMetric: need {self.num_levels} levels and label levels, "
-                             f"got {len(levels)}, {len(labels)}")
+        self._check(levels, labels)
         for l, (level, lab) in enumerate(zip(levels, labels)):
             pred = level.implicit_measured if level.implicit_measured is not None else level.implicit_mask
             if pred is None:
@@ -113,11 +120,6 @@ class NerfProposalMetric:
                                 float(lab.shape[0])], dtype=torch.float64)
             self.counts[l] += row
             self.seen[l] = 1.0
-
-    def all_reduce(self) -> "NerfProposalMetric":
-        reduce_sum_(self.counts)
-        reduce_sum_(self.seen)
-        return self
 
     def compute(self) -> list[dict[str, Any]]:
         """[{"level" (2 = V2), "precision", "recall", "pred_per_sample", "gt_per_sample"}] for the levels with
