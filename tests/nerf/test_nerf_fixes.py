@@ -175,7 +175,9 @@ def test_proposal_precision_tracks_counts_and_the_model_thresholds_with_them():
     torch.manual_seed(0)
     # θ = 0.99: a fresh V_{l-1} (every voxel ~0.94 occupied) proposes no explicit voxel, so the field's
     # proposals are all implicit-only
-    cfg = tiny_config("model.nerf.proposal_precision=0.9", "model.transformer.threshold=0.99")
+    # (a Kaiming field: its random occupancies spread over [0, 1], so the thresholds select different sets)
+    cfg = tiny_config("model.nerf.proposal_precision=0.9", "model.transformer.threshold=0.99",
+                      "model.nerf.field_init=kaiming")
     model = build_model(cfg).train()
     assert model.branch.proposal_counts.shape == (3, PROPOSAL_BINS, 2)
     out = model(tiny_batch())
