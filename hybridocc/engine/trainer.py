@@ -19,8 +19,10 @@ train.deterministic, same threads) ends bit-identical to an uninterrupted one (t
 
 Failures: a step whose loss or gradient norm is not finite (on any rank) is skipped (no optimizer update,
 counted in ``skipped_steps``); ``train.max_nonfinite`` consecutive ones raise :class:`NonFiniteError`.
-SIGTERM / SIGINT stop after the current step with a checkpoint (status "interrupted"); a second signal
-stops at once. ``hybridocc train`` exit codes: 0 finished, 3 interrupted (resume with --resume), 1 error
+SIGTERM / SIGINT stop after the current step with a checkpoint (status "interrupted"), or, between the
+micro-batches of an accumulated step, at once with the state after the last optimizer step (the group is
+redone on resume); a second signal stops at once. A ``train.accumulate`` larger than the micro-batches of
+an epoch is refused at start (no step could happen). ``hybridocc train`` exit codes: 0 finished, 3 interrupted (resume with --resume), 1 error
 (NonFiniteError, RunFolderError, CheckpointError, DataCheckError, bad data), 2 config error, 130 a second
 Ctrl-C (a second SIGTERM ends the process by the signal).
 """
@@ -39,7 +41,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from hybridocc.config import Config, config_hash, load_resolved, save_config, to_dict
+from hybridocc.config import Config, ConfigError, config_hash, load_resolved, save_config, to_dict
 from hybridocc.data.batch import OccBatch
 from hybridocc.data.datasets import build_dataset, count_empty_lidar
 from hybridocc.engine.checkpoint import (
@@ -349,7 +351,13 @@ class Trainer:
         self._check_data(data_root)
         self.sampler = ResumableSampler(len(self.train_set), info.rank, info.world_size, shuffle=True, seed=t.seed)
         self.batches_per_epoch = math.ceil(self.sampler.per_epoch() / t.batch_size)
-        steps_per_epoch = max(1, self.batches_per_epoch // t.accumulate)
+        if t.accumulate > self.batches_per_epoch:
+            raise ConfigError(
+                f"train.accumulate = {t.accumulate} exceeds the {self.batches_per_epoch} micro-batch(es) of an epoch "
+                f"({self.sampler.per_epoch()} training sample(s) per process / train.batch_size = {t.batch_size}): "
+                f"no optimizer step could ever happen; set train.accumulate <= {self.batches_per_epoch} "
+                "or lower train.batch_size")
+        steps_per_epoch = self.batches_per_epoch // t.accumulate
         self.total_steps = t.max_steps if t.max_steps > 0 else t.epochs * steps_per_epoch
 
         self.state = TrainState()
@@ -580,15 +588,21 @@ class Trainer:
             self.train_set.set_epoch(st.epoch)
         self.sampler.set_start(st.batch_in_epoch * t.batch_size)
         micro = 0
+        group_start: tuple[int, dict] | None = None
         self._reset_step()
         self.optimizer.zero_grad(set_to_none=True)
         for batch in make_loader(self.train_set, self.sampler, t.batch_size, self.cfg.data.num_workers,
                                  t.seed * 1000 + st.epoch):
+            if micro == 0 and t.accumulate > 1:  # where a stop inside this accumulation group rewinds to
+                group_start = (st.batch_in_epoch, rng_state())
             st.batch_in_epoch += 1
             micro += 1
             sync = micro == t.accumulate
             self._forward_backward(batch.to(self.info.device), sync)
             if not sync:
+                if self._stop_requested():
+                    self._stop_inside_group(group_start)
+                    return True
                 continue
             micro = 0
             self.train_step()
@@ -602,6 +616,18 @@ class Trainer:
             if st.step >= self.total_steps:
                 break
         return False
+
+    def _stop_inside_group(self, group_start: tuple[int, dict] | None) -> None:
+        """A stop between two micro-batches of one optimizer step: the partial gradients are dropped and the
+        position and RNG states go back to the start of the accumulation group, so the checkpoint is the state
+        after the last optimizer step and a resume redoes the group exactly."""
+        st = self.state
+        if group_start is not None:
+            st.batch_in_epoch = group_start[0]
+            set_rng_state(group_start[1])
+        self._reset_step()
+        self.optimizer.zero_grad(set_to_none=True)
+        self.save_checkpoint()
 
     def fit(self) -> TrainResult:
         """Resume if asked, train to the end (or a stop request), validate and checkpoint."""
