@@ -88,9 +88,23 @@ def _worker_error(text: str) -> str | None:
     return match.group(1).strip() if match else last
 
 
+MAX_ERROR_LINE = 1000
+"""Longest error line printed (a message quoting user data is cut there)."""
+
+
+def _cut(line: str) -> str:
+    return line if len(line) <= MAX_ERROR_LINE else line[: MAX_ERROR_LINE - 3] + "..."
+
+
 def error_line(exc: BaseException) -> str:
-    """One line for ``exc``: the message of our errors, the file and reason of an OSError, the original
-    message of an exception re-raised from a DataLoader worker, else "Type: first line"."""
+    """One line for ``exc`` (at most :data:`MAX_ERROR_LINE` characters; a report: one such line per
+    problem)."""
+    return "\n".join(_cut(line) for line in _error_text(exc).splitlines()) or type(exc).__name__
+
+
+def _error_text(exc: BaseException) -> str:
+    """The message of our errors, the file and reason of an OSError, the original message of an exception
+    re-raised from a DataLoader worker, else "Type: first line"."""
     text = str(exc)
     if getattr(exc, "multiline", False):  # a report: one line per problem
         return text

@@ -19,6 +19,7 @@ import yaml
 
 from hybridocc.config.schema import Config
 from hybridocc.fileio import write_text
+from hybridocc.limits import CONFIG_MAX_BYTES, CONFIG_MAX_DEPTH, CONFIG_MAX_ITEMS, short_repr, structure_problem
 
 PRESET_DIR = Path(__file__).resolve().parent / "presets"
 
@@ -53,13 +54,13 @@ def _check_bounds(value, meta, key: str, source: str) -> None:
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             continue
         if meta.get("ge") is not None and v < meta["ge"]:
-            raise ConfigError(f"{source}: '{key}' = {value!r} is out of range: expected >= {meta['ge']}")
+            raise ConfigError(f"{source}: '{key}' = {short_repr(value)} is out of range: expected >= {meta['ge']}")
         if meta.get("gt") is not None and v <= meta["gt"]:
-            raise ConfigError(f"{source}: '{key}' = {value!r} is out of range: expected > {meta['gt']}")
+            raise ConfigError(f"{source}: '{key}' = {short_repr(value)} is out of range: expected > {meta['gt']}")
         if meta.get("le") is not None and v > meta["le"]:
-            raise ConfigError(f"{source}: '{key}' = {value!r} is out of range: expected <= {meta['le']}")
+            raise ConfigError(f"{source}: '{key}' = {short_repr(value)} is out of range: expected <= {meta['le']}")
     if meta.get("choices") is not None and value not in meta["choices"]:
-        raise ConfigError(f"{source}: '{key}' = {value!r} is not one of {list(meta['choices'])}")
+        raise ConfigError(f"{source}: '{key}' = {short_repr(value)} is not one of {list(meta['choices'])}")
     if meta.get("length") is not None and isinstance(value, tuple) and len(value) != meta["length"]:
         raise ConfigError(f"{source}: '{key}' needs {meta['length']} values, got {len(value)}")
 
@@ -86,11 +87,11 @@ def _coerce(value: Any, tp, key: str, source: str):
         if len(errors) == 1:  # Optional[X]: X's own message says what was wrong (length, element type, ...)
             raise ConfigError(errors[0] + (" (or null)" if type(None) in args else ""))
         names = " or ".join("null" if a is type(None) else _type_name(a) for a in args)
-        raise ConfigError(f"{source}: '{key}' = {value!r} has the wrong type: expected {names}")
+        raise ConfigError(f"{source}: '{key}' = {short_repr(value)} has the wrong type: expected {names}")
     if origin is tuple:
         args = typing.get_args(tp)
         if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{source}: '{key}' = {value!r} has the wrong type: expected a list")
+            raise ConfigError(f"{source}: '{key}' = {short_repr(value)} has the wrong type: expected a list")
         if len(args) == 2 and args[1] is Ellipsis:
             return tuple(_coerce(v, args[0], f"{key}[{i}]", source) for i, v in enumerate(value))
         if len(value) != len(args):
@@ -98,21 +99,21 @@ def _coerce(value: Any, tp, key: str, source: str):
         return tuple(_coerce(v, a, f"{key}[{i}]", source) for i, (v, a) in enumerate(zip(value, args)))
     if tp is bool:
         if not isinstance(value, bool):
-            raise ConfigError(f"{source}: '{key}' = {value!r} has the wrong type: expected true/false")
+            raise ConfigError(f"{source}: '{key}' = {short_repr(value)} has the wrong type: expected true/false")
         return value
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{source}: '{key}' = {value!r} has the wrong type: expected an integer")
+            raise ConfigError(f"{source}: '{key}' = {short_repr(value)} has the wrong type: expected an integer")
         return value
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{source}: '{key}' = {value!r} has the wrong type: expected a number")
+            raise ConfigError(f"{source}: '{key}' = {short_repr(value)} has the wrong type: expected a number")
         if not math.isfinite(value):  # NaN would slip through every range check (all comparisons False)
-            raise ConfigError(f"{source}: '{key}' = {value!r} is out of range: expected a finite number")
+            raise ConfigError(f"{source}: '{key}' = {short_repr(value)} is out of range: expected a finite number")
         return float(value)
     if tp is str:
         if not isinstance(value, str):
-            raise ConfigError(f"{source}: '{key}' = {value!r} has the wrong type: expected a string")
+            raise ConfigError(f"{source}: '{key}' = {short_repr(value)} has the wrong type: expected a string")
         return value
     raise ConfigError(f"{source}: '{key}': unsupported annotation {tp}")
 
@@ -125,7 +126,8 @@ def _merge(obj, delta: dict, prefix: str, source: str):
     fields = {f.name: f for f in dataclasses.fields(obj)}
     changes = {}
     for name, value in delta.items():
-        key = f"{prefix}.{name}" if prefix else str(name)
+        shown = name if isinstance(name, str) and len(name) <= 60 else short_repr(name, 60)
+        key = f"{prefix}.{shown}" if prefix else shown
         if name not in fields:
             near = ", ".join(sorted(fields))
             raise ConfigError(f"{source}: unknown key '{key}' (known here: {near})")
@@ -140,16 +142,34 @@ def _merge(obj, delta: dict, prefix: str, source: str):
 
 
 # ------------------------------------------------------------------------------------ public API
+def _check_structure(data: Any, source: str) -> None:
+    """Refuse a config that nests deeper or holds more values than any config does (YAML anchors and
+    pickle references can make a tiny file expand to billions of values)."""
+    problem = structure_problem(data, CONFIG_MAX_DEPTH, max_items=CONFIG_MAX_ITEMS)
+    if problem:
+        raise ConfigError(f"{source}: refused: the config {problem} (a config holds a few hundred values)")
+
+
 def _read_yaml(path: Path) -> dict:
     if not path.is_file():
         raise ConfigError(f"{path}: config file not found")
+    size = path.stat().st_size
+    if size > CONFIG_MAX_BYTES:
+        raise ConfigError(f"{path}: {size} bytes is too large for a config file (at most {CONFIG_MAX_BYTES})")
     try:
-        with open(path) as fh:
+        with open(path, encoding="utf-8") as fh:
             data = yaml.load(fh, Loader=_YamlLoader)
     except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+        lines = str(exc).splitlines()
+        first = lines[0] if lines else type(exc).__name__
+        raise ConfigError(f"{path}: not valid YAML ({first if len(first) <= 160 else first[:157] + '...'})") from None
+    except RecursionError:
+        raise ConfigError(f"{path}: refused: the config nests deeper than {CONFIG_MAX_DEPTH} levels") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start})") from None
     if data is None:
         return {}
+    _check_structure(data, str(path))
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: top level must be a mapping of sections, got {type(data).__name__}")
     return data
@@ -224,6 +244,7 @@ def to_dict(cfg) -> dict:
 
 def from_dict(data: dict, source: str = "<dict>") -> Config:
     """Inverse of :func:`to_dict` (strict)."""
+    _check_structure(data, source)
     return _merge(Config(), data, "", source)
 
 
@@ -253,6 +274,7 @@ def upgrade_stored(data: dict) -> dict:
 
 def from_stored(data: dict, source: str = "<dict>") -> Config:
     """A config stored by an earlier run (see :func:`upgrade_stored`), strict otherwise."""
+    _check_structure(data, source)
     return from_dict(upgrade_stored(data), source)
 
 

@@ -29,6 +29,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from hybridocc.data.formats import FormatError, check_intrinsics, read_image_rgb, read_lidar_bin
+from hybridocc.limits import short_repr
 
 GRID_FILL_WARN = 0.5
 """Warn when the occupied GT voxels of every checked sample lie below this fraction of the grid in x and y."""
@@ -310,12 +311,12 @@ def _check_tokens(ds, report: CheckReport) -> None:
             report.errors.append(f"{where}: sample #{i}: empty token (expected a unique, non-empty sample token)")
             continue
         if tok in seen:
-            report.errors.append(f"{where}: sample #{i}: token {tok!r} repeats sample #{seen[tok]} "
+            report.errors.append(f"{where}: sample #{i}: token {short_repr(tok)} repeats sample #{seen[tok]} "
                                  "(expected unique tokens)")
             continue
         seen[tok] = i
         if tok in (".", "..") or "/" in tok or "\\" in tok or "\0" in tok or tok.startswith("."):
-            report.warnings.append(f"{where}: sample #{i}: token {tok!r} is not a safe file name "
+            report.warnings.append(f"{where}: sample #{i}: token {short_repr(tok)} is not a safe file name "
                                    "(predict writes <token>.npy)")
 
 

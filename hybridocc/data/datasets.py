@@ -45,6 +45,7 @@ from hybridocc.data.formats import (
     velo2cam2_matrix,
 )
 from hybridocc.data.lidar_depth import lidar_depth_maps
+from hybridocc.limits import short_repr
 
 IGNORE_LABEL = 255
 KITTI_TRAIN_SEQUENCES = ("00", "01", "02", "03", "04", "05", "06", "07", "09", "10")
@@ -314,7 +315,7 @@ class NuScenesOccDataset(_CameraDataset):
             hi = tuple(float(v) for v in meta.get("hi", ()))
         except (TypeError, ValueError):
             raise FormatError(
-                f"{self.info_path}: metadata 'grid' must hold numeric lo, hi, shape, got {meta!r}"
+                f"{self.info_path}: metadata 'grid' must hold numeric lo, hi, shape, got {short_repr(meta)}"
             ) from None
         wrong = shape != self.grid_shape
         if grid_range is not None and len(lo) == 3 and len(hi) == 3:
@@ -378,7 +379,7 @@ class NuScenesOccDataset(_CameraDataset):
                 except (ValueError, OSError) as exc:
                     _warn_camera_mask_once(f"{mask_path}: {exc}; visible / occluded metrics skipped")
             else:
-                _warn_camera_mask_once(f"{self.info_path}: sample {rec.token!r}: no camera mask at {mask_path}; "
+                _warn_camera_mask_once(f"{self.info_path}: sample {short_repr(rec.token)}: no camera mask at {mask_path}; "
                                        "visible / occluded metrics skipped")
         return self._check_labels(dense, rec.token, path), mask_camera, path
 

@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from hybridocc.fileio import atomic_open, write_failure
+from hybridocc.limits import DATA_MAX_DEPTH, DATA_SHARED_RATIO, DATA_SHARED_SLACK, structure_problem
 
 CKPT_RE = re.compile(r"^step_(\d{8})\.pt$")
 
@@ -94,8 +95,13 @@ def load_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict:
         obj = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # truncated zip, wrong format, disallowed globals
         raise CheckpointError(_unreadable(path, exc)) from None
-    if not isinstance(obj, dict) or "model" not in obj:
-        raise CheckpointError(f"{path}: not a hybridocc checkpoint (no 'model' entry)")
+    if not isinstance(obj, dict) or not isinstance(obj.get("model"), dict):
+        what = "no 'model' entry" if not isinstance(obj, dict) or "model" not in obj else \
+            f"its 'model' is a {type(obj['model']).__name__}, not a state dict"
+        raise CheckpointError(f"{path}: not a hybridocc checkpoint ({what})")
+    problem = structure_problem(obj, DATA_MAX_DEPTH, shared_ratio=DATA_SHARED_RATIO, shared_slack=DATA_SHARED_SLACK)
+    if problem:
+        raise CheckpointError(f"{path}: refused: the checkpoint {problem}; a hybridocc checkpoint holds plain values")
     return obj
 
 

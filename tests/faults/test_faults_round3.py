@@ -67,3 +67,78 @@ def test_stop_between_micro_batches_is_honoured_and_resumes_exactly(engine_data,
     assert all(torch.equal(a[k], b[k]) for k in a)
     steps = [r["step"] for r in read_log(run / "log.jsonl") if r["kind"] == "train"]
     assert steps == [1, 2, 3]
+
+
+# ------------------------------------------------------------------------------------------ memory bombs
+def _shared_bomb(levels: int, width: int = 9) -> list:
+    """``levels`` nested lists of ``width`` references to the same inner list: width**(levels + 1) values
+    when expanded, a few hundred bytes when pickled or written as YAML anchors."""
+    node: list = [1.0] * width
+    for _ in range(levels):
+        node = [node] * width
+    return node
+
+
+def _yaml_bomb(levels: int) -> str:
+    lines = ['a0: &a0 ["lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol"]']
+    for i in range(1, levels + 1):
+        lines.append(f"a{i}: &a{i} [" + ", ".join([f"*a{i - 1}"] * 9) + "]")
+    lines.append(f"train: {{seed: *a{levels}}}")
+    return "\n".join(lines) + "\n"
+
+
+def test_yaml_bomb_is_refused_fast_in_one_short_line(engine_data, tmp_path, capsys):
+    import time
+
+    bomb = tmp_path / "bomb.yaml"
+    bomb.write_text(_yaml_bomb(9))
+    assert bomb.stat().st_size < 1000
+    t0 = time.time()
+    rc, stdout, err = _cli(capsys, ["check-data", "--config", str(bomb), "--data", str(engine_data)])
+    line = one_line(err)
+    assert rc == 2 and time.time() - t0 < 10 and len(line) < 300, line[:500]
+    assert str(bomb) in line and "expands to more than" in line
+
+
+def test_checkpoint_config_bomb_is_refused_fast_in_one_short_line(engine_data, tmp_path, capsys):
+    import time
+
+    for levels in (9, 5):  # 5 levels: 531441 values, under the shared-reference bound of a checkpoint
+        ckpt = tmp_path / f"bomb{levels}.pt"
+        torch.save({"model": {}, "config": {"train": {"seed": _shared_bomb(levels)}}}, ckpt)
+        assert ckpt.stat().st_size < 4000
+        t0 = time.time()
+        rc, stdout, err = _cli(capsys, ["eval", "--checkpoint", str(ckpt), "--data", str(engine_data), "--no-progress"])
+        line = one_line(err)
+        assert rc in (1, 2) and time.time() - t0 < 10 and len(line) < 300, line[:500]
+        assert str(ckpt) in line and "expands to" in line, line
+
+
+def test_long_config_values_are_shortened_in_the_message(tmp_path):
+    import pytest
+
+    from hybridocc.config import ConfigError, from_dict
+
+    with pytest.raises(ConfigError) as err:
+        from_dict({"train": {"seed": list(range(5000))}}, "ckpt:config")
+    assert len(str(err.value)) < 300 and "'train.seed'" in str(err.value)
+    with pytest.raises(ConfigError) as err:
+        from_dict({"train": {"x" * 10_000: 1}}, "ckpt:config")
+    assert len(str(err.value)) < 600 and "unknown key" in str(err.value)
+
+
+def test_infos_pkl_bomb_is_refused_fast_in_one_short_line(data_copy, capsys):
+    import pickle
+    import time
+
+    pkl = data_copy / "infos_train.pkl"
+    data = pickle.loads(pkl.read_bytes())
+    cam = next(iter(data["infos"][0]["cams"].values()))
+    cam["cam_intrinsic"] = _shared_bomb(9)
+    pkl.write_bytes(pickle.dumps(data, protocol=4))
+    t0 = time.time()
+    rc, stdout, err = _cli(capsys, ["check-data", "--preset", "synthetic", "--data", str(data_copy),
+                                    "--set", "data.train_info=infos_train.pkl", "--quick"])
+    text = (stdout + err).strip()
+    assert rc == 1 and time.time() - t0 < 20 and "Traceback" not in text, text[:500]
+    assert all(len(ln) < 400 for ln in text.splitlines()) and str(pkl) in text and "expands to" in text, text[:500]

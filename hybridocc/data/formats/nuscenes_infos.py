@@ -43,6 +43,7 @@ from hybridocc.data.formats._io import FormatError, atomic_write, as_path
 from hybridocc.data.formats.calib import check_intrinsics, check_rigid, check_rotation
 from hybridocc.data.formats.safe_pickle import safe_load_pickle
 from hybridocc.geometry import intrinsic_4x4, lidar2cam_from_sensor2lidar, lidar2img_from_v1
+from hybridocc.limits import short_repr
 
 PATH_BASE_KEY = "path_base"
 PATH_BASE_PKL_DIR = "pkl_dir"
@@ -346,7 +347,7 @@ def _lidar_dims(value: Any, name: str) -> int:
     if value is None:
         return 0
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not 3 <= int(value) <= 64:
-        raise FormatError(f"{name}: expected an integer number of float32 features per point (3..64), got {value!r}")
+        raise FormatError(f"{name}: expected an integer number of float32 features per point (3..64), got {short_repr(value)}")
     return int(value)
 
 
@@ -395,7 +396,7 @@ def load_infos_with_metadata(
         found = sorted(map(str, data)) if isinstance(data, dict) else f"a {type(data).__name__}"
         raise FormatError(
             f"{p}: not a nuScenes info pkl: expected {{'infos', 'metadata'}} (legacy), a list of infos with "
-            f"'cams', or {{'metainfo', 'data_list'}} (mmdet3d v1); top-level keys found: {found}"
+            f"'cams', or {{'metainfo', 'data_list'}} (mmdet3d v1); top-level keys found: {found if isinstance(found, str) else short_repr(found)}"
         )
     if not isinstance(entries, list):
         raise FormatError(f"{p}: '{prefix}' must be a list, got {type(entries).__name__}")

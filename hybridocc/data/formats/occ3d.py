@@ -19,6 +19,7 @@ import numpy as np
 import numpy.lib.format as npy_format
 
 from hybridocc.data.formats._io import FormatError, atomic_write, require_file
+from hybridocc.limits import short_repr
 
 OCC3D_GRID_SHAPE = (200, 200, 16)
 OCC3D_FREE = 17
@@ -172,7 +173,7 @@ OCC3D_SPLITS = ("train", "val", "test", "mini_train", "mini_val")
 
 def _ann_path(value, base_dirs: list[Path], where: str) -> str:
     if not isinstance(value, str) or not value:
-        raise FormatError(f"{where}: expected a non-empty path string, got {value!r}")
+        raise FormatError(f"{where}: expected a non-empty path string, got {short_repr(value)}")
     p = Path(value)
     if p.is_absolute():
         return str(p)
@@ -215,13 +216,13 @@ def read_occ3d_annotations(path: str | os.PathLike, split: str, data_root: str |
     key = f"{split}_split"
     if split not in OCC3D_SPLITS or not isinstance(data.get(key), list):
         have = sorted(k for k in data if k.endswith("_split"))
-        raise FormatError(f"{p}: no scene list {key!r} (split must be one of {OCC3D_SPLITS}; the file has {have})")
+        raise FormatError(f"{p}: no scene list {key!r} (split must be one of {OCC3D_SPLITS}; the file has {short_repr(have)})")
     bases = [p.parent] + ([Path(data_root)] if data_root else [])
     records = []
     for scene in data[key]:
         frames = data["scene_infos"].get(scene)
         if not isinstance(frames, dict):
-            raise FormatError(f"{p}: scene {scene!r} of {key} has no entry in scene_infos")
+            raise FormatError(f"{p}: scene {short_repr(scene)} of {key} has no entry in scene_infos")
         order = list(frames)
         first = [t for t, f in frames.items() if isinstance(f, dict) and not f.get("prev")]
         if len(first) == 1:

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from hybridocc.data.formats._io import FormatError, require_file
+from hybridocc.limits import DATA_MAX_DEPTH, DATA_SHARED_RATIO, DATA_SHARED_SLACK, structure_problem
 
 SAFE_BUILTINS = frozenset(
     {
@@ -89,11 +90,23 @@ def safe_loads(data: bytes, source: str = "<bytes>") -> Any:
 
 def _load(fh: io.BufferedIOBase, source: str) -> Any:
     try:
-        return SafeUnpickler(fh, source).load()
+        obj = SafeUnpickler(fh, source).load()
     except UnsafePickleError:
         raise
-    except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, ImportError, IndexError) as err:
-        raise FormatError(f"{source}: not a readable pickle ({type(err).__name__}: {err})") from err
+    except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, ImportError, IndexError,
+            MemoryError, RecursionError) as err:
+        raise FormatError(f"{source}: not a readable pickle ({type(err).__name__}: {first_line(err)})") from None
+    problem = structure_problem(obj, DATA_MAX_DEPTH, shared_ratio=DATA_SHARED_RATIO, shared_slack=DATA_SHARED_SLACK)
+    if problem:
+        raise FormatError(f"{source}: refused: the pickle {problem}; an infos pkl holds plain nested records")
+    return obj
+
+
+def first_line(err: BaseException, limit: int = 160) -> str:
+    """The first line of ``str(err)``, at most ``limit`` characters."""
+    lines = str(err).strip().splitlines()
+    text = lines[0] if lines else type(err).__name__
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def safe_load_pickle(path: str | os.PathLike) -> Any:
