@@ -50,7 +50,15 @@ def _first_existing(path: Path) -> Path:
 
 def _check_writable(path: Path, flag: str, want_dir: bool) -> None:
     """Refuse (one line) an output path that cannot be written, before any work: a file where a folder is
-    wanted (or the reverse), a parent that is a file, a read-only folder."""
+    wanted (or the reverse), a parent that is a file, a read-only folder. A special file (``/dev/stdout``,
+    a FIFO) is checked for writing itself; a symbolic link for the file it points to."""
+    from hybridocc.fileio import is_special, resolve_link
+
+    if not want_dir and is_special(path):
+        if not os.access(path, os.W_OK):
+            raise ValueError(f"{flag} {path}: is not writable (no permission)")
+        return
+    path = resolve_link(path)
     if path.exists():
         if want_dir and not path.is_dir():
             raise ValueError(f"{flag} {path}: exists and is not a folder")

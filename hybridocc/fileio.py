@@ -5,7 +5,9 @@ Every file hybridocc writes (checkpoints, configs, predictions, figures, reports
 flushed and fsync'ed, then renamed over the target, so a reader never sees a half-written file and a failure
 (an exception, Ctrl-C, SIGTERM turned into an exception) leaves the target untouched and no temp file behind.
 The temp file is created with mode 0666 & ~umask, so outputs get the user's usual permissions (not mkstemp's
-0600). A write that fails for lack of space raises :class:`WriteError` naming the target.
+0600). A write that fails for lack of space raises :class:`WriteError` naming the target. A symbolic link
+is written through (the file it points to is replaced, the link stays); a special file (``/dev/stdout``,
+a FIFO, a character device) is written directly, since it cannot be replaced.
 
 This module imports only the standard library: anything in the package may use it.
 """
@@ -18,6 +20,7 @@ import math
 import os
 import secrets
 import shutil
+import stat
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -86,6 +89,44 @@ def write_failure(path: str | os.PathLike, exc: BaseException) -> str:
     return f"{path}: cannot write the file: {why}"
 
 
+def is_special(path: Path) -> bool:
+    """True if ``path`` (links followed) exists and is neither a regular file nor a folder: a character
+    device (``/dev/null``, a terminal), a FIFO, a socket; ``/dev/stdout`` is one of these."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return False
+    return not (stat.S_ISREG(mode) or stat.S_ISDIR(mode))
+
+
+def resolve_link(path: Path) -> Path:
+    """The file a symbolic link ``path`` points to (through a chain of links; a dangling link names the
+    file it would point to), else ``path`` itself."""
+    try:
+        if path.is_symlink():
+            return Path(os.path.realpath(path))
+    except OSError:
+        pass
+    return path
+
+
+@contextmanager
+def _open_special(target: Path, mode: str) -> Iterator[IO]:
+    """Write straight into a special file (no temp file, no rename: a device or FIFO cannot be replaced)."""
+    try:
+        fh = open(target, mode, **({"encoding": "utf-8"} if mode == "w" else {}))
+    except OSError as exc:
+        raise WriteError(getattr(exc, "errno", None) or errno.EIO, write_failure(target, exc)) from None
+    try:
+        with fh:
+            yield fh
+            fh.flush()
+    except OSError as exc:
+        if isinstance(exc, WriteError):
+            raise
+        raise WriteError(exc.errno or errno.EIO, write_failure(target, exc)) from None
+
+
 @contextmanager
 def atomic_open(path: str | os.PathLike, mode: str = "wb", fsync: bool = True) -> Iterator[IO]:
     """``with atomic_open(p, "w") as fh: ...`` -> ``p`` appears complete when the block ends, or not at all.
@@ -97,6 +138,11 @@ def atomic_open(path: str | os.PathLike, mode: str = "wb", fsync: bool = True) -
     if mode not in ("wb", "w"):
         raise ValueError(f"atomic_open: mode must be 'wb' or 'w', got {mode!r}")
     target = Path(os.fspath(path))
+    if is_special(target):
+        with _open_special(target, mode) as fh:
+            yield fh
+        return
+    target = resolve_link(target)
     try:
         target.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = _temp_beside(target)

@@ -142,3 +142,66 @@ def test_infos_pkl_bomb_is_refused_fast_in_one_short_line(data_copy, capsys):
     text = (stdout + err).strip()
     assert rc == 1 and time.time() - t0 < 20 and "Traceback" not in text, text[:500]
     assert all(len(ln) < 400 for ln in text.splitlines()) and str(pkl) in text and "expands to" in text, text[:500]
+
+
+# ------------------------------------------------------------------------------------ links and devices
+def test_json_through_a_symlink_updates_its_target_and_keeps_the_link(tmp_path):
+    import json
+
+    from hybridocc.cli import _check_writable
+    from hybridocc.fileio import write_json
+
+    target = tmp_path / "elsewhere" / "target.json"
+    target.parent.mkdir()
+    target.write_text("{}\n")
+    link = tmp_path / "link.json"
+    link.symlink_to(target)
+    chain = tmp_path / "chain.json"
+    chain.symlink_to(link)
+    _check_writable(chain, "--json", want_dir=False)
+    write_json(chain, {"a": 1})
+    assert link.is_symlink() and chain.is_symlink() and json.loads(target.read_text()) == {"a": 1}
+    dangling = tmp_path / "dangling.json"
+    dangling.symlink_to(tmp_path / "elsewhere" / "new.json")
+    write_json(dangling, {"b": 2})
+    assert dangling.is_symlink() and json.loads((tmp_path / "elsewhere" / "new.json").read_text()) == {"b": 2}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["chain.json", "dangling.json", "elsewhere", "link.json"]
+
+
+def test_json_into_special_files_is_written_directly(tmp_path):
+    import os
+    import stat
+    import subprocess
+    import sys
+    import threading
+
+    import pytest
+
+    from faults_util import REPO, cli_env
+    from hybridocc.fileio import write_json
+
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    got: list[bytes] = []
+    reader = threading.Thread(target=lambda: got.append(open(fifo, "rb").read()), daemon=True)
+    reader.start()
+    write_json(fifo, {"a": 1})
+    reader.join(10)
+    assert got == [b'{\n  "a": 1\n}\n'] and stat.S_ISFIFO(os.lstat(fifo).st_mode)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fifo"]
+
+    stdout = tmp_path / "stdout"  # what /dev/stdout is: a link to the process's descriptor 1 (a pipe here)
+    stdout.symlink_to("/proc/self/fd/1")
+    code = f"from hybridocc.fileio import write_json; write_json({str(stdout)!r}, {{'b': 2}})"
+    proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=cli_env(), capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 0 and proc.stdout == '{\n  "b": 2\n}\n', proc.stderr[-2000:]
+    assert stdout.is_symlink()
+
+    null = tmp_path / "null"
+    try:
+        os.mknod(null, stat.S_IFCHR | 0o666, os.makedev(1, 3))
+    except (OSError, AttributeError):
+        pytest.skip("cannot create a character device here")
+    write_json(null, {"c": 3})
+    assert stat.S_ISCHR(os.lstat(null).st_mode)
