@@ -196,9 +196,16 @@ def _views(ds, limit: int) -> list[_SampleView]:
     return out
 
 
-def _image_hw(path: str, quick: bool) -> tuple[int, int]:
+def _image_hw(path: str, quick: bool, errors: list[str] | None = None) -> tuple[int, int]:
+    """(H, W) of the image at ``path``: the header only when ``quick``, else a full decode, which also
+    reports (into ``errors``) an image of 64 pixels or more all of one value (all white, all black: a
+    bad export)."""
     if not quick:
-        return tuple(int(v) for v in read_image_rgb(path).shape[:2])
+        rgb = read_image_rgb(path)
+        if errors is not None and rgb.shape[0] * rgb.shape[1] >= 64 and int(rgb.min()) == int(rgb.max()):
+            errors.append(f"{path}: every pixel of the decoded image has the value {int(rgb.min())} "
+                            "(a blank or badly converted image)")
+        return tuple(int(v) for v in rgb.shape[:2])
     from PIL import Image, UnidentifiedImageError
 
     if not os.path.isfile(path):
@@ -329,7 +336,7 @@ def _check_images(view: _SampleView, ds, report: CheckReport, quick: bool,
             report.errors.append(f"{view.where}: sample {view.token}, camera {cam.name}: no image path in the infos")
         else:
             try:
-                hw = _image_hw(cam.image_path, quick)
+                hw = _image_hw(cam.image_path, quick, report.errors)
                 report.images += 1
                 sizes_seen.add(hw)
             except _EXPECTED as err:

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import torch
 
-from faults_util import engine_config, one_line, run_cli, train_args
+from faults_util import engine_config, one_line, run_cli, set_args, train_args
 
 from hybridocc.cli import main as cli_main
 from hybridocc.engine.checkpoint import list_checkpoints, load_checkpoint
@@ -137,8 +137,8 @@ def test_infos_pkl_bomb_is_refused_fast_in_one_short_line(data_copy, capsys):
     cam["cam_intrinsic"] = _shared_bomb(9)
     pkl.write_bytes(pickle.dumps(data, protocol=4))
     t0 = time.time()
-    rc, stdout, err = _cli(capsys, ["check-data", "--preset", "synthetic", "--data", str(data_copy),
-                                    "--set", "data.train_info=infos_train.pkl", "--quick"])
+    rc, stdout, err = _cli(capsys, ["check-data", "--preset", "synthetic", "--data", str(data_copy), *set_args(),
+                                    "--quick"])
     text = (stdout + err).strip()
     assert rc == 1 and time.time() - t0 < 20 and "Traceback" not in text, text[:500]
     assert all(len(ln) < 400 for ln in text.splitlines()) and str(pkl) in text and "expands to" in text, text[:500]
@@ -205,3 +205,46 @@ def test_json_into_special_files_is_written_directly(tmp_path):
         pytest.skip("cannot create a character device here")
     write_json(null, {"c": 3})
     assert stat.S_ISCHR(os.lstat(null).st_mode)
+
+
+# ---------------------------------------------------------------------------------------- 16-bit images
+def test_16_bit_png_is_scaled_by_its_bit_depth(tmp_path):
+    import numpy as np
+    from PIL import Image
+
+    from hybridocc.data.formats import read_image_rgb
+
+    ramp = (np.arange(64 * 96, dtype=np.uint32).reshape(64, 96) * 10).astype(np.uint16)
+    path = tmp_path / "cam16.png"
+    Image.fromarray(ramp).save(path)
+    assert Image.open(path).mode.startswith("I")
+    rgb = read_image_rgb(path)
+    assert rgb.shape == (64, 96, 3) and rgb.dtype == np.uint8
+    assert np.array_equal(rgb[..., 0], (ramp >> 8).astype(np.uint8)) and rgb.min() == 0 and rgb.max() == 239
+
+
+def test_float_image_is_refused_naming_the_file(tmp_path):
+    import numpy as np
+    import pytest
+    from PIL import Image
+
+    from hybridocc.data.formats import FormatError, read_image_rgb
+
+    path = tmp_path / "camf.tif"
+    Image.fromarray(np.full((8, 8), 0.5, dtype=np.float32)).save(path)
+    with pytest.raises(FormatError, match="camf.tif: a 32-bit floating-point image"):
+        read_image_rgb(path)
+
+
+def test_check_data_fails_a_single_colour_image(data_copy, capsys):
+    import numpy as np
+    from PIL import Image
+
+    from hybridocc.data.formats import load_infos
+
+    img = Path(load_infos(data_copy / "infos_train.pkl")[0].cameras[0].image_path)
+    h, w = np.asarray(Image.open(img)).shape[:2]
+    Image.fromarray(np.full((h, w, 3), 255, dtype=np.uint8)).save(img, format="PNG")
+    rc, stdout, err = _cli(capsys, ["check-data", "--preset", "synthetic", "--data", str(data_copy), *set_args(),
+                                    "--max-samples", "1"])
+    assert rc == 1 and "FAILED" in stdout and f"{img}: every pixel of the decoded image has the value 255" in stdout
