@@ -248,3 +248,35 @@ def test_check_data_fails_a_single_colour_image(data_copy, capsys):
     rc, stdout, err = _cli(capsys, ["check-data", "--preset", "synthetic", "--data", str(data_copy), *set_args(),
                                     "--max-samples", "1"])
     assert rc == 1 and "FAILED" in stdout and f"{img}: every pixel of the decoded image has the value 255" in stdout
+
+
+# --------------------------------------------------------------------------------------- logger disk full
+def test_disk_full_in_the_logger_is_one_error_naming_the_file(tmp_path, capfd):
+    import os
+
+    import pytest
+
+    from hybridocc.engine.logging import RunLogger
+    from hybridocc.fileio import WriteError
+
+    if not os.path.exists("/dev/full"):
+        pytest.skip("needs /dev/full (every write fails with ENOSPC)")
+    run = tmp_path / "run"
+    logger = RunLogger(run)
+    logger.log("train", 1, loss=1.0)
+    events = sorted((run / "tb").iterdir())
+    assert len(events) == 1 and events[0].stat().st_size > 0
+    events[0].unlink()
+    events[0].symlink_to("/dev/full")  # the disk fills up under the TensorBoard file
+    with pytest.raises(WriteError) as err:
+        logger.log("train", 2, loss=0.5)
+    assert str(err.value) == f"{events[0]}: cannot write the file: no space left on the device"
+    logger.close()
+
+    (run / "log.jsonl").unlink()
+    (run / "log.jsonl").symlink_to("/dev/full")  # ... and under log.jsonl
+    with pytest.raises(WriteError) as err:
+        RunLogger(run, tensorboard=False).log("train", 3, loss=0.25)
+    assert str(err.value) == f"{run / 'log.jsonl'}: cannot write the file: no space left on the device"
+    captured = capfd.readouterr()
+    assert "Exception in thread" not in captured.err and "Traceback" not in captured.err, captured.err[-2000:]
