@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import random
 import re
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -80,8 +81,27 @@ def _unreadable(path: Path, exc: Exception) -> str:
     if refused:
         return (f"{path}: refused to load the checkpoint: it asks to run the Python global '{refused.group(1)}' "
                 "(a hybridocc checkpoint holds only tensors and plain values; the file may be malicious)")
+    if "Weights only load failed" in text or "WeightsUnpickler" in text:
+        detail = _weights_only_detail(text)
+        return (f"{path}: refused to load the checkpoint: the tensors-only loader rejected it ({detail}); a "
+                "hybridocc checkpoint holds only tensors and plain values (the file may be malicious, or a "
+                "pickle that is not a checkpoint)")
     return (f"{path}: cannot read checkpoint ({type(exc).__name__}: {first_line(exc)}); "
             "the file is truncated or not a hybridocc checkpoint")
+
+
+def _weights_only_detail(text: str) -> str:
+    """The reason torch's tensors-only unpickler gives (the line after "WeightsUnpickler error:"), without
+    its advice to load the file unrestricted."""
+    lines = [ln.strip() for ln in text.splitlines()]
+    for i, line in enumerate(lines):
+        if "WeightsUnpickler error:" in line:
+            rest = line.split("WeightsUnpickler error:", 1)[1].strip()
+            following = [ln for ln in lines[i + 1:] if ln]
+            reason = rest or (following[0] if following else "")
+            if reason:
+                return reason[:160]
+    return "not a tensors-and-plain-values pickle"
 
 
 def load_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict:
@@ -92,7 +112,9 @@ def load_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict:
     if path.stat().st_size == 0:
         raise CheckpointError(f"{path}: the checkpoint is an empty file (0 bytes): a write that was cut off?")
     try:
-        obj = torch.load(path, map_location=map_location, weights_only=True)
+        with warnings.catch_warnings():  # torch's note on the pickle protocol of a file it may refuse anyway
+            warnings.filterwarnings("ignore", message=r"Detected pickle protocol")
+            obj = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # truncated zip, wrong format, disallowed globals
         raise CheckpointError(_unreadable(path, exc)) from None
     if not isinstance(obj, dict) or not isinstance(obj.get("model"), dict):

@@ -280,3 +280,30 @@ def test_disk_full_in_the_logger_is_one_error_naming_the_file(tmp_path, capfd):
     assert str(err.value) == f"{run / 'log.jsonl'}: cannot write the file: no space left on the device"
     captured = capfd.readouterr()
     assert "Exception in thread" not in captured.err and "Traceback" not in captured.err, captured.err[-2000:]
+
+
+# ---------------------------------------------------------------------------------------- refused pickles
+class _MakeDir:
+    """Unpickling this runs ``os.mkdir(marker)``: proof that the payload ran."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        import os
+
+        return os.mkdir, (str(self.marker),)
+
+
+def test_refused_raw_pickle_gives_no_unsafe_advice(engine_data, tmp_path, capsys):
+    import pickle
+
+    for protocol in (2, 4):
+        marker = tmp_path / f"ran{protocol}"
+        evil = tmp_path / f"evil_raw{protocol}.pkl"
+        evil.write_bytes(pickle.dumps({"model": _MakeDir(marker)}, protocol=protocol))
+        rc, stdout, err = _cli(capsys, ["eval", "--checkpoint", str(evil), "--data", str(engine_data), "--no-progress"])
+        line = one_line(err)
+        assert rc == 1 and not marker.exists() and str(evil) in line and "refused to load the checkpoint" in line
+        for unsafe in ("weights_only", "Re-running", "allow_pickle", "Warning"):
+            assert unsafe not in line, line
