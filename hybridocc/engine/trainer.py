@@ -2,8 +2,9 @@
 
 Run folder: .lock (an exclusive fcntl.flock held by rank 0 while a train runs: a second train there, with
 --resume or --force, is refused), config.yaml (resolved config, written once the run really starts: after
-the model, the datasets and the start-up data check are ready; a folder holding another config is refused
-without --force), checkpoints/step_NNNNNNNN.pt (model, AdamW, RNG states of every rank,
+the model, the datasets and the start-up data check are ready; a folder holding a checkpoint of another
+config is refused without --force; a config.yaml without any checkpoint is not a run yet: any train
+command starts afresh there), checkpoints/step_NNNNNNNN.pt (model, AdamW, RNG states of every rank,
 step/epoch/position in the epoch, counters; written atomically, the newest ``train.keep_last`` kept),
 log.jsonl (kind = train | val | resume), tb/ (TensorBoard). A start that fails leaves a folder it created
 removed. ``--resume`` takes the newest checkpoint that reads and fits; a corrupt newer one is reported on
@@ -125,11 +126,14 @@ class TrainState:
 
 # ------------------------------------------------------------------------------------------ run folder
 def _run_dir_decision(cfg: Config, run_dir: Path, opts: TrainOptions) -> tuple[str, str]:
-    """Read-only look at the run folder -> ("fresh" | "force" | "resume" | "error", error message)."""
+    """Read-only look at the run folder -> ("fresh" | "restart" | "force" | "resume" | "error", message).
+
+    "restart": the folder holds files of a start that wrote no checkpoint (they are removed, then it
+    starts as a fresh run, whatever the command and config)."""
     cfg_path = run_dir / "config.yaml"
     has_ckpt = latest_checkpoint(run_dir) is not None
-    if not (cfg_path.is_file() or has_ckpt):
-        return "fresh", ""
+    if not has_ckpt:  # a config.yaml alone (a start that failed before its first checkpoint) is not a run yet
+        return ("restart" if _run_leftovers(run_dir) else "fresh"), ""
     if opts.force:
         return "force", ""
     try:
@@ -144,7 +148,25 @@ def _run_dir_decision(cfg: Config, run_dir: Path, opts: TrainOptions) -> tuple[s
                          "use another --out, or --force to start over there")
     if not opts.resume:
         return "error", f"{run_dir}: already holds this run; pass --resume to continue it or --force to restart"
-    return ("resume" if has_ckpt else "fresh"), ""
+    return "resume", ""
+
+
+def _run_leftovers(run_dir: Path) -> list[Path]:
+    """The files a run leaves in its folder (config, log, TensorBoard events, checkpoints, temp files of
+    an interrupted checkpoint write); the lock file and renamed ``*.corrupt`` checkpoints are not among
+    them."""
+    found = [run_dir / name for name in ("config.yaml", "log.jsonl") if (run_dir / name).is_file()]
+    for folder, patterns in ((run_dir / "checkpoints", ("step_*.pt", ".*.tmp")),
+                             (run_dir / "tb", ("events.out.tfevents.*",))):
+        if folder.is_dir():
+            found += [p for pattern in patterns for p in folder.glob(pattern) if p.is_file()]
+    return found
+
+
+def _clear_run(run_dir: Path) -> None:
+    """Remove :func:`_run_leftovers` (a start over: nothing of the previous run's log or files stays)."""
+    for path in _run_leftovers(run_dir):
+        path.unlink(missing_ok=True)
 
 
 class RunLock:
@@ -220,13 +242,8 @@ def _prepare_run_dir(cfg: Config, run_dir: Path, opts: TrainOptions, info: DistI
     kind, message = decision
     if kind == "error":
         raise RunFolderError(message)
-    if kind == "force" and info.is_main:
-        for p in (run_dir / "checkpoints").glob("*.pt"):
-            p.unlink()
-        for p in (run_dir / "checkpoints").glob(".*.tmp"):
-            p.unlink()
-        for name in ("log.jsonl", "config.yaml"):
-            (run_dir / name).unlink(missing_ok=True)
+    if kind in ("force", "restart") and info.is_main:
+        _clear_run(run_dir)
     return kind == "resume"
 
 

@@ -143,6 +143,8 @@ def test_demo_refuses_a_run_folder_of_another_config_in_one_line(tmp_path, capsy
     (tmp_path / "run").mkdir()
     other = demo.demo_config(tmp_path / "data", 5, ["loss.scal=false"])
     save_config(other, tmp_path / "run" / "config.yaml")
+    (tmp_path / "run" / "checkpoints").mkdir()
+    (tmp_path / "run" / "checkpoints" / "step_00000001.pt").write_bytes(b"")  # a run, not a failed start
     rc = demo.main(["--out", str(tmp_path), "--num-train", "2", "--num-val", "1", "--steps", "5", "--procs", "1"])
     err = capsys.readouterr().err
     assert rc == 1

@@ -307,3 +307,27 @@ def test_refused_raw_pickle_gives_no_unsafe_advice(engine_data, tmp_path, capsys
         assert rc == 1 and not marker.exists() and str(evil) in line and "refused to load the checkpoint" in line
         for unsafe in ("weights_only", "Re-running", "allow_pickle", "Warning"):
             assert unsafe not in line, line
+
+
+# ----------------------------------------------------------------------------------------- run folders
+def test_a_run_that_failed_before_its_first_checkpoint_does_not_block_its_rerun(engine_data, tmp_path, capsys,
+                                                                                monkeypatch):
+    from hybridocc.engine import trainer as trainer_mod
+
+    original = trainer_mod.Trainer.train_step
+
+    def out_of_memory(self):
+        raise RuntimeError("DefaultCPUAllocator: can't allocate memory: you tried to allocate 19327352832 bytes")
+
+    for rerun in (("train.max_steps=1",), ("train.max_steps=1", "train.lr=5e-4")):  # the same, a corrected one
+        run = tmp_path / f"run{len(rerun)}"
+        monkeypatch.setattr(trainer_mod.Trainer, "train_step", out_of_memory)
+        rc, _, err = _train(capsys, engine_data, run, "train.max_steps=1")
+        assert rc == 1 and "can't allocate memory" in one_line(err)
+        assert (run / "config.yaml").is_file() and list_checkpoints(run) == []
+        monkeypatch.setattr(trainer_mod.Trainer, "train_step", original)
+        rc, stdout, err = _train(capsys, engine_data, run, *rerun)
+        assert rc == 0 and stdout.startswith("train: finished at step 1"), err
+        kinds = [(r["kind"], r["step"]) for r in read_log(run / "log.jsonl")]
+        assert kinds == [("train", 1), ("val", 1)], kinds
+        assert len(list((run / "tb").iterdir())) == 1  # the failed start's events are gone
