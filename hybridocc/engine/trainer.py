@@ -42,7 +42,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from hybridocc.config import Config, ConfigError, config_hash, load_resolved, save_config, to_dict
+from hybridocc.config import Config, ConfigError, load_resolved, save_config, to_dict
 from hybridocc.data.batch import OccBatch
 from hybridocc.data.datasets import build_dataset, count_empty_lidar
 from hybridocc.engine.checkpoint import (
@@ -137,18 +137,53 @@ def _run_dir_decision(cfg: Config, run_dir: Path, opts: TrainOptions) -> tuple[s
     if opts.force:
         return "force", ""
     try:
-        same = cfg_path.is_file() and config_hash(load_resolved(cfg_path)) == config_hash(cfg)
+        stored = load_resolved(cfg_path) if cfg_path.is_file() else None
     except Exception as exc:  # an unreadable / outdated config.yaml is "a different config"
-        same = False
-        why = f" ({exc})"
+        stored, why = None, f" ({exc})"
     else:
-        why = ""
-    if not same:
-        return "error", (f"{run_dir}: holds a run with a different config ({cfg_path}){why}; "
-                         "use another --out, or --force to start over there")
-    if not opts.resume:
-        return "error", f"{run_dir}: already holds this run; pass --resume to continue it or --force to restart"
-    return "resume", ""
+        why = "" if cfg_path.is_file() else f" (no {cfg_path.name} beside its checkpoints)"
+    if stored is not None:
+        diff = config_difference(stored, cfg, ignore=BOOKKEEPING_KEYS if opts.resume else ())
+        if diff is None and not opts.resume:
+            return "error", f"{run_dir}: already holds this run; pass --resume to continue it or --force to restart"
+        if diff is None:
+            return "resume", ""
+        why = f": {diff}"
+        if opts.resume:
+            why += " (on --resume only " + ", ".join(".".join(k) for k in BOOKKEEPING_KEYS) + " may change)"
+    return "error", (f"{run_dir}: holds a run with a different config ({cfg_path}){why}; "
+                     "use another --out, or --force to start over there")
+
+
+BOOKKEEPING_KEYS: tuple[tuple[str, ...], ...] = (
+    ("train", "max_steps"), ("train", "epochs"), ("train", "log_every"), ("train", "val_every"),
+    ("train", "ckpt_every"), ("train", "keep_last"), ("train", "max_nonfinite"), ("train", "threads"),
+    ("train", "check_samples"), ("data", "num_workers"), ("eval", "max_samples"),
+)
+"""Config keys that ``--resume`` may change: how long the run goes on, how often it logs, validates and
+checkpoints, how many checkpoints it keeps, its threads and loader workers, the start-up check and the
+validation subset. Every other key is the recipe of the run and must stay as stored."""
+
+
+def config_difference(stored: Config, wanted: Config, ignore: tuple[tuple[str, ...], ...] = ()) -> str | None:
+    """The first key (in config order) whose value differs between ``stored`` and ``wanted``, as
+    "KEY = A in the run, B now", or None if they agree on every key not in ``ignore``."""
+    from hybridocc.limits import short_repr
+
+    skip = {".".join(k) for k in ignore}
+
+    def walk(a, b, prefix: str) -> str | None:
+        if isinstance(a, dict) and isinstance(b, dict):
+            for key in list(a) + [k for k in b if k not in a]:
+                found = walk(a.get(key), b.get(key), f"{prefix}.{key}" if prefix else str(key))
+                if found:
+                    return found
+            return None
+        if prefix in skip or a == b:
+            return None
+        return f"{prefix} = {short_repr(a, 60)} in the run, {short_repr(b, 60)} now"
+
+    return walk(to_dict(stored), to_dict(wanted), "")
 
 
 def _run_leftovers(run_dir: Path) -> list[Path]:
@@ -244,6 +279,9 @@ def _prepare_run_dir(cfg: Config, run_dir: Path, opts: TrainOptions, info: DistI
         raise RunFolderError(message)
     if kind in ("force", "restart") and info.is_main:
         _clear_run(run_dir)
+    if kind == "resume" and info.is_main:  # a checkpoint write cut off by a kill: its temp file
+        for tmp in (run_dir / "checkpoints").glob(".*.tmp"):
+            tmp.unlink(missing_ok=True)
     return kind == "resume"
 
 
@@ -378,6 +416,8 @@ class Trainer:
         self.total_steps = t.max_steps if t.max_steps > 0 else t.epochs * steps_per_epoch
 
         self.state = TrainState()
+        self.restored_finished = False
+        """The checkpoint resumed from is a finished run's final one."""
         self.start_step = 0
         self.last_ckpt = ""
         self.ddp_model = self.model
@@ -433,6 +473,7 @@ class Trainer:
                                   f"{first_line(exc)})") from None
         st.step, st.epoch, st.batch_in_epoch, st.consecutive_nonfinite, st.skipped_steps = counters
         st.val_metrics = dict(ckpt.get("val_metrics", {}))
+        self.restored_finished = bool(ckpt.get("finished", False))
         st.empty_lidar_samples = int(ckpt.get("empty_lidar_samples", 0))
         saved_world = int(ckpt.get("world_size", info.world_size))
         if saved_world != info.world_size and info.is_main:
@@ -459,6 +500,9 @@ class Trainer:
                 print(f"warning: {exc}; resuming from the previous checkpoint {ckpt_file} instead "
                       f"({path.name} renamed to {path.name}.corrupt)", file=sys.stderr)
                 os.replace(path, path.with_name(path.name + ".corrupt"))
+        self.last_ckpt = str(ckpt_file)
+        if self.restored_finished and st.step >= self.total_steps:
+            return  # the run is complete (final validation and checkpoint done): nothing to redo or log
         # An epoch-end checkpoint is written before that epoch's validation, which runs again on resume.
         self.logger.truncate_after(st.step, drop_at_step=("val",) if st.batch_in_epoch >= self.batches_per_epoch else ())
         self.logger.log("resume", st.step, epoch=st.epoch, batch_in_epoch=st.batch_in_epoch, checkpoint=str(ckpt_file),
@@ -554,8 +598,9 @@ class Trainer:
                 f"(step {st.step}); the last good checkpoint is {self.last_ckpt or 'none'}")
         return gnorm
 
-    def save_checkpoint(self) -> str:
-        """Checkpoint of the current state (rank 0 writes, every rank's RNG states in it); keep_last pruning."""
+    def save_checkpoint(self, finished: bool = False) -> str:
+        """Checkpoint of the current state (rank 0 writes, every rank's RNG states in it); keep_last pruning.
+        ``finished``: the final checkpoint, after the final validation (a resume of it does nothing)."""
         info, st = self.info, self.state
         rngs = _gather_rng(info)
         path = checkpoint_path(self.run_dir, st.step)
@@ -567,6 +612,7 @@ class Trainer:
                 "consecutive_nonfinite": st.consecutive_nonfinite, "skipped_steps": st.skipped_steps,
                 "empty_lidar_samples": st.empty_lidar_samples,
                 "config": to_dict(self.cfg), "val_metrics": st.val_metrics, "world_size": info.world_size,
+                "finished": finished,
             }, path)
             prune_checkpoints(self.run_dir, self.cfg.train.keep_last)
         self.last_ckpt = str(path)  # on every rank (rank 0 wrote it; the barrier makes it visible)
@@ -657,6 +703,9 @@ class Trainer:
         try:
             if self.resuming:
                 self.resume()
+                if self.restored_finished and st.step >= self.total_steps:
+                    self.start_step = st.step
+                    return self.result("finished")
             if info.is_main:  # the run really starts: only now the folder is marked as holding it
                 save_config(self.cfg, self.run_dir / "config.yaml")
             self.start_step = st.step
@@ -683,7 +732,7 @@ class Trainer:
                     if not t.ckpt_every and st.step < self.total_steps:  # the final save follows
                         self.save_checkpoint()
             self.validate()
-            self.save_checkpoint()
+            self.save_checkpoint(finished=True)
             if st.empty_lidar_samples and info.is_main:
                 print(f"warning: {st.empty_lidar_samples} training sample(s) had an empty LiDAR sweep (no depth "
                       "supervision for them; counted as empty_lidar in log.jsonl)", file=sys.stderr)

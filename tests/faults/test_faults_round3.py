@@ -331,3 +331,58 @@ def test_a_run_that_failed_before_its_first_checkpoint_does_not_block_its_rerun(
         kinds = [(r["kind"], r["step"]) for r in read_log(run / "log.jsonl")]
         assert kinds == [("train", 1), ("val", 1)], kinds
         assert len(list((run / "tb").iterdir())) == 1  # the failed start's events are gone
+
+
+def test_resume_may_change_bookkeeping_keys_and_names_a_changed_recipe_key(engine_data, tmp_path, capsys):
+    run = tmp_path / "run"
+    rc, stdout, err = _train(capsys, engine_data, run, "train.max_steps=1")
+    assert rc == 0, err
+    base = ("train.max_steps=1",)
+    rc, stdout, err = _train(capsys, engine_data, run, *base, "train.lr=5e-4", flags=("--resume",))
+    line = one_line(err)
+    assert rc == 1 and "train.lr = 0.001 in the run, 0.0005 now" in line and "may change" in line, line
+    rc, stdout, err = _train(capsys, engine_data, run, *base, "model.transformer.dropout=0.1")
+    line = one_line(err)
+    assert rc == 1 and "model.transformer.dropout = 0.0 in the run, 0.1 now" in line, line
+    before = list_checkpoints(run)
+    rc, stdout, err = _train(capsys, engine_data, run, "train.max_steps=2", "data.num_workers=1", "train.keep_last=2",
+                             "train.log_every=2", "train.ckpt_every=1", flags=("--resume",))
+    assert rc == 0 and stdout.startswith("train: finished at step 2"), err
+    assert [p.name for p in list_checkpoints(run)] == [before[0].name, "step_00000002.pt"]
+    resumed = [r for r in read_log(run / "log.jsonl") if r["kind"] == "resume"]
+    assert [r["step"] for r in resumed] == [1]
+    assert "max_steps: 2" in (run / "config.yaml").read_text()
+
+
+def test_resume_of_a_finished_run_redoes_nothing(engine_data, tmp_path, capsys):
+    run = tmp_path / "run"
+    rc, _, err = _train(capsys, engine_data, run, "train.max_steps=1")
+    assert rc == 0, err
+    ckpt = list_checkpoints(run)[-1]
+    files = {p: (p.stat().st_mtime_ns, p.read_bytes()) for p in (ckpt, run / "log.jsonl", run / "config.yaml")}
+    rc, stdout, err = _train(capsys, engine_data, run, "train.max_steps=1", flags=("--resume",))
+    assert rc == 0 and stdout.startswith("train: finished at step 1") and str(ckpt) in stdout, err
+    assert {p: (p.stat().st_mtime_ns, p.read_bytes()) for p in files} == files  # no validation, no rewrite
+    assert [r["kind"] for r in read_log(run / "log.jsonl")].count("val") == 1
+
+
+def test_resume_removes_stale_temp_files_and_a_fresh_start_keeps_no_old_log(engine_data, tmp_path, capsys):
+    from hybridocc.engine.trainer import TrainOptions, train
+
+    run = tmp_path / "run"
+    res = train(engine_config("train.max_steps=2", "train.ckpt_every=1"), run, str(engine_data),
+                TrainOptions(progress=False, stop_after_steps=1))
+    assert res.status == "interrupted"
+    stale = run / "checkpoints" / ".step_00000002.pt.0a1b2c3d.tmp"  # a kill -9 during a checkpoint write
+    stale.write_bytes(b"\0" * 4096)
+    rc, stdout, err = _train(capsys, engine_data, run, "train.max_steps=2", "train.ckpt_every=1", flags=("--resume",))
+    assert rc == 0 and stdout.startswith("train: finished at step 2") and not stale.exists(), err
+
+    run = tmp_path / "killed"  # killed during its first checkpoint write: a log, a temp file, no checkpoint
+    res = train(engine_config("train.max_steps=1"), run, str(engine_data), TrainOptions(progress=False))
+    ckpt = list_checkpoints(run)[0]
+    ckpt.rename(run / "checkpoints" / f".{ckpt.name}.9f8e7d6c.tmp")
+    rc, stdout, err = _train(capsys, engine_data, run, "train.max_steps=1", flags=("--resume",))
+    assert rc == 0 and stdout.startswith("train: finished at step 1"), err
+    assert [(r["kind"], r["step"]) for r in read_log(run / "log.jsonl")] == [("train", 1), ("val", 1)]
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == [ckpt.name]
