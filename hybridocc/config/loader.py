@@ -33,7 +33,28 @@ class _YamlLoader(yaml.SafeLoader):
 
     PyYAML implements YAML 1.1, whose float pattern needs a '.', so ``lr: 1e-4`` would be the string
     '1e-4' and be rejected as "wrong type" (YAML 1.2 and every other tool read it as 0.0001).
+
+    A key given twice in one mapping is refused, naming the key and both lines (YAML would keep the last
+    one silently: a second ``train:`` section would replace the first).
     """
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict:
+        first: dict = {}
+        for key_node, _ in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":
+                continue
+            key = self.construct_object(key_node, deep=True)
+            try:
+                seen = first.get(key)
+            except TypeError:  # an unhashable key: the base constructor says so
+                continue
+            line = key_node.start_mark.line + 1
+            if seen is not None:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"duplicate key {short_repr(key, 60)} at line {line}, first given at line {seen}",
+                    key_node.start_mark)
+            first[key] = line
+        return super().construct_mapping(node, deep=deep)
 
 
 _YamlLoader.add_implicit_resolver(

@@ -386,3 +386,18 @@ def test_resume_removes_stale_temp_files_and_a_fresh_start_keeps_no_old_log(engi
     assert rc == 0 and stdout.startswith("train: finished at step 1"), err
     assert [(r["kind"], r["step"]) for r in read_log(run / "log.jsonl")] == [("train", 1), ("val", 1)]
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == [ckpt.name]
+
+
+# ------------------------------------------------------------------------------------ duplicate YAML keys
+def test_duplicate_yaml_keys_are_refused_naming_key_and_line(engine_data, tmp_path, capsys):
+    cases = {
+        "inline.yaml": ("train: {max_steps: 5, max_steps: 1}\n", "duplicate key 'max_steps' at line 1"),
+        "sections.yaml": ("train:\n  max_steps: 5\ndata:\n  num_workers: 0\ntrain:\n  lr: 0.1\n",
+                          "duplicate key 'train' at line 5, first given at line 1"),
+    }
+    for name, (text, expected) in cases.items():
+        path = tmp_path / name
+        path.write_text(text)
+        rc, stdout, err = _cli(capsys, ["check-data", "--config", str(path), "--data", str(engine_data)])
+        line = one_line(err)
+        assert rc == 2 and str(path) in line and expected in line, line
