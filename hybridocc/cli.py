@@ -228,7 +228,39 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line_warning(message, category, filename, lineno, line=None) -> str:
+    """``warnings`` output of the CLI: "warning: MESSAGE" on one line (no source file, no code line)."""
+    text = " ".join(str(message).split())
+    return f"warning: {text}\n"
+
+
+_INPUT_FLAGS = ("checkpoint", "info", "pred", "gt", "config", "bench_json")
+"""Arguments naming an input file: a FIFO or device there is refused (reading it would wait forever)."""
+
+
+def _check_inputs(args) -> None:
+    """Refuse (one line) an input path that exists but is a FIFO, socket or device, before any work."""
+    import stat
+
+    for name in _INPUT_FLAGS:
+        value = getattr(args, name, None)
+        if not value:
+            continue
+        try:
+            mode = os.stat(value).st_mode
+        except OSError:
+            continue  # missing: the reader names it
+        if not (stat.S_ISREG(mode) or stat.S_ISDIR(mode)):
+            kind = "a FIFO" if stat.S_ISFIFO(mode) else "a socket" if stat.S_ISSOCK(mode) else "a device"
+            raise ValueError(f"--{name.replace('_', '-')} {value}: is {kind}, not a regular file")
+
+
 def main(argv: list[str] | None = None) -> int:
+    import warnings
+
+    from hybridocc.engine.signals import record_interrupts
+
+    record_interrupts()
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.verb is None:
@@ -237,9 +269,12 @@ def main(argv: list[str] | None = None) -> int:
     from contextlib import nullcontext
 
     from hybridocc.config import ConfigError
-    from hybridocc.engine.signals import Interrupted, interrupt_on_signals
+    from hybridocc.engine.signals import Interrupted, interrupt_on_signals, received
 
+    previous_format = warnings.formatwarning
+    warnings.formatwarning = _one_line_warning
     try:
+        _check_inputs(args)
         _check_outputs(args)
         # eval / predict stop at once on SIGTERM / SIGINT (start-up included), removing any temp file
         with interrupt_on_signals() if args.verb in ("eval", "predict") else nullcontext():
@@ -256,8 +291,16 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:  # every other failure: one line (HYBRIDOCC_TRACEBACK=1 shows the traceback)
         if os.environ.get("HYBRIDOCC_TRACEBACK"):
             raise
+        signum = received()
+        if signum is not None:  # an error that follows a Ctrl-C / SIGTERM (a half-done import): the interruption
+            import signal
+
+            print(f"hybridocc {args.verb}: interrupted by {signal.Signals(signum).name}", file=sys.stderr)
+            return 3 if args.verb in ("eval", "predict", "train") else 130
         print(f"hybridocc {args.verb}: error: {error_line(exc)}", file=sys.stderr)
         return 1
+    finally:
+        warnings.formatwarning = previous_format
 
 
 def _dispatch(args) -> int:
@@ -282,11 +325,14 @@ def _dispatch(args) -> int:
 
         if not args.preset and not args.config:
             raise ValueError("train needs --preset NAME or --config FILE")
-        cfg = load_config(args.preset, args.config, args.overrides)  # config errors surface before heavy imports
-        from hybridocc.engine.distributed import cleanup, init_distributed
-        from hybridocc.engine.trainer import TrainOptions, train
+        from hybridocc.engine.signals import interrupt_on_signals
 
-        info = init_distributed()
+        with interrupt_on_signals():  # start-up: a stop signal is one line (the trainer guards its own start)
+            cfg = load_config(args.preset, args.config, args.overrides)  # config errors before heavy imports
+            from hybridocc.engine.distributed import cleanup, init_distributed
+            from hybridocc.engine.trainer import TrainOptions, train
+
+            info = init_distributed()
         try:
             res = train(cfg, args.out, args.data, TrainOptions(resume=args.resume, force=args.force,
                                                                 progress=not args.no_progress), info)

@@ -240,6 +240,8 @@ def load_config(
     if config_file is not None:
         path = Path(config_file)
         cfg = _merge(cfg, _read_yaml(path), "", str(path))
+    if not overrides:
+        check_consistent(cfg, str(config_file) if config_file is not None else f"preset {preset}")
     return apply_overrides(cfg, overrides)
 
 
@@ -248,7 +250,19 @@ def apply_overrides(cfg: Config, overrides: list[str] | tuple = ()) -> Config:
     for text in overrides:
         parts, value = parse_override(text)
         cfg = _merge(cfg, _nest(parts, value), "", f"--set {text}")
+    if overrides:
+        check_consistent(cfg, "the config with " + " ".join(f"--set {t}" for t in overrides))
     return cfg
+
+
+def check_consistent(cfg: Config, source: str) -> None:
+    """Rules between keys that no single key's check sees: the grid's lower corner below its upper one on
+    every axis."""
+    lo, hi = cfg.data.grid.lo, cfg.data.grid.hi
+    bad = [axis for axis, a, b in zip("xyz", lo, hi) if not a < b]
+    if bad:
+        raise ConfigError(f"{source}: 'data.grid.lo' = {list(lo)} must be below 'data.grid.hi' = {list(hi)} on "
+                          f"every axis (not on {', '.join(bad)})")
 
 
 def to_dict(cfg) -> dict:
@@ -266,7 +280,9 @@ def to_dict(cfg) -> dict:
 def from_dict(data: dict, source: str = "<dict>") -> Config:
     """Inverse of :func:`to_dict` (strict)."""
     _check_structure(data, source)
-    return _merge(Config(), data, "", source)
+    cfg = _merge(Config(), data, "", source)
+    check_consistent(cfg, source)
+    return cfg
 
 
 # Keys added to the schema after configs were stored, with the value the code had before them: a stored

@@ -350,7 +350,7 @@ class TrainConfig:
     bf16: bool = False
     """bfloat16 autocast for the forward pass (with a channels_last backbone). On GPUs the usual choice; on
     CPUs a step is about as fast as in fp32 (the backbone's conv weight gradients run in fp32, README)."""
-    seed: int = 0
+    seed: int = F(0, ge=0, le=2**32 - 1)
     """Seed of every RNG (python, numpy, torch, sampler)."""
     log_every: int = F(10, ge=1)
     """Steps between log records."""

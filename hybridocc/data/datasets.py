@@ -60,6 +60,9 @@ KITTI_LIDAR_DIMS = 4
 
 _EMPTY_LIDAR_WARNED = False
 
+_NO_GT_HINT = "inference-only data use check-data --no-gt, or predict (eval and train need the ground truth)"
+"""What a missing ground truth message suggests (the CLI's ways to read data without GT)."""
+
 
 def _warn_empty_lidar(message: str) -> None:
     """Warn about an empty LiDAR sweep once per process (the count travels in SampleMeta.num_lidar_points)."""
@@ -360,7 +363,7 @@ class NuScenesOccDataset(_CameraDataset):
         if not path:
             raise FileNotFoundError(
                 f"{self.info_path}: sample {rec.token} has no ground-truth path (occ_path is empty and occ_root "
-                "is not set); set occ_root or pass load_gt=False for inference"
+                f"is not set); set data.occ_root, or for {_NO_GT_HINT}"
             )
         if not os.path.isfile(path):
             raise FileNotFoundError(f"{self.info_path}: sample {rec.token}: ground-truth file not found: {path}")
@@ -501,7 +504,7 @@ class Occ3DDataset(NuScenesOccDataset):
         if not path:
             raise FileNotFoundError(
                 f"{self.info_path}: sample {rec.token} has no Occ3D ground-truth path (occ_gt_path); "
-                "pass load_gt=False for inference"
+                f"for {_NO_GT_HINT}"
             )
         if not os.path.isfile(path):
             raise FileNotFoundError(f"{self.info_path}: sample {rec.token}: Occ3D labels file not found: {path}")
@@ -618,7 +621,7 @@ class SemanticKittiDataset(_CameraDataset):
         token = f"{seq}/{frame}"
         if not label.is_file():
             raise FileNotFoundError(
-                f"sample {token}: SemanticKITTI label volume not found: {label} (pass load_gt=False for inference)"
+                f"sample {token}: SemanticKITTI label volume not found: {label} (for {_NO_GT_HINT})"
             )
         invalid = folder / f"{frame}.invalid"
         if not invalid.is_file():

@@ -9,6 +9,39 @@ from contextlib import contextmanager
 
 SIGNALS = (signal.SIGTERM, signal.SIGINT)
 
+_RECEIVED: list[int] = []
+"""Stop signals this process received (any handler of this module, and :func:`record_interrupts`)."""
+
+
+def received() -> int | None:
+    """The first SIGTERM / SIGINT this process received, or None: an error raised after it (a module left
+    half-imported by a Ctrl-C during start-up) is reported as the interruption it follows from."""
+    return _RECEIVED[0] if _RECEIVED else None
+
+
+def received_since(count: int) -> int | None:
+    """The first stop signal received after :func:`received_count` returned ``count``, or None."""
+    return _RECEIVED[count] if len(_RECEIVED) > count else None
+
+
+def received_count() -> int:
+    """How many stop signals this process has received so far."""
+    return len(_RECEIVED)
+
+
+def record_interrupts() -> None:
+    """SIGINT keeps Python's behaviour (KeyboardInterrupt) and is remembered for :func:`received`."""
+
+    def handler(signum, frame):
+        _RECEIVED.append(signum)
+        signal.default_int_handler(signum, frame)
+
+    try:
+        if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+            signal.signal(signal.SIGINT, handler)
+    except ValueError:  # not the main thread
+        pass
+
 
 class Interrupted(KeyboardInterrupt):
     """SIGTERM / SIGINT during eval / predict (a KeyboardInterrupt, so ``except Exception`` does not eat it)."""
@@ -34,6 +67,7 @@ class StopFlag:
                 pass
 
     def _handler(self, signum, frame):
+        _RECEIVED.append(signum)
         if self.requested:
             self.restore()
             signal.raise_signal(signum)
@@ -53,6 +87,7 @@ def interrupt_on_signals():
     old = {}
 
     def handler(signum, frame):
+        _RECEIVED.append(signum)
         for sig, prev in old.items():
             signal.signal(sig, prev)
         raise Interrupted(signum)

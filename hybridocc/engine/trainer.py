@@ -22,7 +22,8 @@ Failures: a step whose loss or gradient norm is not finite (on any rank) is skip
 counted in ``skipped_steps``); ``train.max_nonfinite`` consecutive ones raise :class:`NonFiniteError`.
 SIGTERM / SIGINT stop after the current step with a checkpoint (status "interrupted"), or, between the
 micro-batches of an accumulated step, at once with the state after the last optimizer step (the group is
-redone on resume); a second signal stops at once. A ``train.accumulate`` larger than the micro-batches of
+redone on resume); a second signal stops at once. A signal during start-up (before the loop) ends it with
+:class:`~hybridocc.engine.signals.Interrupted` (exit code 3, a folder it created removed). A ``train.accumulate`` larger than the micro-batches of
 an epoch is refused at start (no step could happen). ``hybridocc train`` exit codes: 0 finished, 3 interrupted (resume with --resume), 1 error
 (NonFiniteError, RunFolderError, CheckpointError, DataCheckError, bad data), 2 config error, 130 a second
 Ctrl-C (a second SIGTERM ends the process by the signal).
@@ -54,7 +55,7 @@ from hybridocc.engine.evaluate import evaluate_model
 from hybridocc.engine.loader import make_loader
 from hybridocc.engine.logging import RunLogger
 from hybridocc.engine.schedule import lr_factor
-from hybridocc.engine.signals import StopFlag
+from hybridocc.engine.signals import Interrupted, StopFlag, interrupt_on_signals, received_count, received_since
 from hybridocc.model.build import build_criterion, build_model
 from hybridocc.ops.precision import warn_if_slow_bf16
 
@@ -371,6 +372,8 @@ class Trainer:
         self.cfg, self.opts, self.info, self.run_dir = cfg, opts, info, Path(run_dir)
         self.lock = RunLock(self.run_dir) if info.is_main else None
         created = info.is_main and not self.run_dir.exists()
+        self.created = created
+        """This call created the run folder (a start that fails removes it)."""
         try:
             self._build(data_root)
         except BaseException:
@@ -701,6 +704,7 @@ class Trainer:
         if t.threads > 0:
             torch.set_num_threads(t.threads)
         try:
+            self.stop.install()  # from here a stop signal ends the run at the next safe point
             if self.resuming:
                 self.resume()
                 if self.restored_finished and st.step >= self.total_steps:
@@ -713,7 +717,6 @@ class Trainer:
                 self.ddp_model = torch.nn.parallel.DistributedDataParallel(
                     self.model, device_ids=[info.device.index] if info.device.type == "cuda" else None,
                     find_unused_parameters=True)
-            self.stop.install()
             self.last_ckpt = str(latest_checkpoint(self.run_dir) or "")
             if self.opts.progress and info.is_main:
                 from tqdm import tqdm
@@ -721,6 +724,8 @@ class Trainer:
                 self.bar = tqdm(total=self.total_steps, initial=st.step, desc="train", dynamic_ncols=True, smoothing=0.1)
             self.t0, self.samples_seen, self.invocation_steps = time.time(), 0, 0
             self.model.train()
+            if self._stop_requested():  # a signal during the resume or the first writes
+                return self.result("interrupted")
             while st.step < self.total_steps:
                 if self._run_epoch():
                     return self.result("interrupted")
@@ -753,4 +758,11 @@ def train(cfg: Config, run_dir: str | os.PathLike, data_root: str | None = None,
     """Train ``cfg`` into ``run_dir`` (config.yaml, checkpoints/, log.jsonl, tb/, val metrics)."""
     opts = opts or TrainOptions()
     info = info or init_distributed()
-    return Trainer(cfg, run_dir, data_root, opts, info).fit()
+    seen = received_count()
+    with interrupt_on_signals():  # a stop during start-up: Interrupted, and a folder it created is removed
+        trainer = Trainer(cfg, run_dir, data_root, opts, info)
+        signum = received_since(seen)
+        if signum is not None:  # the signal's exception was swallowed inside a library call
+            trainer._abandon(trainer.created)
+            raise Interrupted(signum)
+    return trainer.fit()

@@ -401,3 +401,138 @@ def test_duplicate_yaml_keys_are_refused_naming_key_and_line(engine_data, tmp_pa
         rc, stdout, err = _cli(capsys, ["check-data", "--config", str(path), "--data", str(engine_data)])
         line = one_line(err)
         assert rc == 2 and str(path) in line and expected in line, line
+
+
+# --------------------------------------------------------------------------------------------- messages
+def _occ3d_annotations(path: Path, timestamp, intrinsic) -> Path:
+    import json
+
+    cam = {"img_path": "a.jpg", "intrinsic": intrinsic,
+           "extrinsic": {"translation": [0, 0, 0], "rotation": [1, 0, 0, 0]}}
+    frame = {"timestamp": timestamp, "camera_sensor": {"CAM_FRONT": cam}, "prev": "", "next": ""}
+    path.write_text(json.dumps({"train_split": ["s1"], "val_split": [], "scene_infos": {"s1": {"t1": frame}}}))
+    return path
+
+
+def test_bad_timestamps_and_intrinsics_name_the_file_and_field(data_copy, tmp_path, capsys):
+    import pickle
+
+    import pytest
+
+    from hybridocc.data.formats import FormatError
+    from hybridocc.data.formats.occ3d import read_occ3d_annotations
+
+    good_k = [[100, 0, 50], [0, 100, 50], [0, 0, 1]]
+    ann = _occ3d_annotations(tmp_path / "a.json", "yesterday", good_k)
+    with pytest.raises(FormatError, match=rf"^{ann}: scene s1, frame t1 timestamp: expected a number, got 'yesterday'$"):
+        read_occ3d_annotations(ann, "train")
+    ann = _occ3d_annotations(tmp_path / "b.json", 1_000_000, [[0, 0, 0], [0, 0, 0], [0, 0, 1]])
+    with pytest.raises(FormatError, match=rf"^{ann}: scene s1, frame t1, camera CAM_FRONT intrinsic: focal lengths"):
+        read_occ3d_annotations(ann, "train")
+
+    pkl = data_copy / "infos_train.pkl"
+    data = pickle.loads(pkl.read_bytes())
+    data["infos"][1]["timestamp"] = "yesterday"
+    pkl.write_bytes(pickle.dumps(data, protocol=4))
+    rc, stdout, err = _cli(capsys, ["check-data", "--preset", "synthetic", "--data", str(data_copy), *set_args(),
+                                    "--quick"])
+    assert rc == 1 and f"{pkl}: infos[1].timestamp: expected a number, got 'yesterday'" in stdout, stdout + err
+
+
+def test_config_and_checkpoint_messages_name_the_field(engine_data, tmp_path, capsys):
+    rc, _, err = _cli(capsys, ["check-data", "--preset", "synthetic", "--data", str(engine_data),
+                               "--set", "train.seed=100000000000000000000000"])
+    line = one_line(err)
+    assert rc == 2 and "'train.seed' = 100000000000000000000000 is out of range: expected <= 4294967295" in line
+    rc, _, err = _cli(capsys, ["check-data", "--preset", "synthetic", "--data", str(engine_data), *set_args(),
+                               "--set", "data.grid.lo=[60,-1,-1]"])
+    line = one_line(err)
+    assert rc == 2 and "'data.grid.lo' = [60.0, -1.0, -1.0] must be below 'data.grid.hi'" in line and "x" in line
+    ckpt = tmp_path / "tensor.pt"
+    torch.save({"model": torch.zeros(3), "config": {}}, ckpt)
+    rc, _, err = _cli(capsys, ["eval", "--checkpoint", str(ckpt), "--data", str(engine_data), "--no-progress"])
+    line = one_line(err)
+    assert rc == 1 and f"{ckpt}: not a hybridocc checkpoint (its 'model' is a Tensor, not a state dict)" in line
+
+
+def test_missing_ground_truth_suggests_the_cli_flag(data_copy):
+    import pickle
+
+    import pytest
+
+    from hybridocc.data.datasets import build_dataset
+
+    pkl = data_copy / "infos_train.pkl"
+    data = pickle.loads(pkl.read_bytes())
+    data["infos"][0]["occ_path"] = ""
+    pkl.write_bytes(pickle.dumps(data, protocol=4))
+    ds = build_dataset(engine_config(), "train", str(data_copy))
+    with pytest.raises(FileNotFoundError) as err:
+        ds[0]
+    assert "check-data --no-gt" in str(err.value) and "load_gt" not in str(err.value)
+
+
+def test_cli_warnings_are_one_line(faults_ckpt, data_copy):
+    import pickle
+
+    from faults_util import set_args as engine_sets
+
+    infos = pickle.loads((data_copy / "infos_val.pkl").read_bytes())
+    token = infos["infos"][0]["token"]
+    masks = [p for p in data_copy.rglob("labels.npz") if token in str(p)]
+    assert masks, "the synthetic val samples carry camera masks"
+    for p in masks:
+        p.unlink()
+    proc = run_cli(["eval", "--checkpoint", str(faults_ckpt), "--data", str(data_copy), "--no-progress",
+                    *engine_sets("eval.max_samples=1")], timeout=120)
+    warn = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert proc.returncode == 0 and warn and all(ln.startswith("warning: ") for ln in warn), proc.stderr[-2000:]
+    assert any("no camera mask" in ln for ln in warn)
+
+
+def test_an_error_after_a_ctrl_c_is_reported_as_the_interruption(capsys, monkeypatch):
+    import signal
+
+    from hybridocc import cli
+    from hybridocc.engine import signals
+
+    def half_imported(args):
+        signals._RECEIVED.append(signal.SIGINT)  # a Ctrl-C that left numpy half-imported
+        raise AttributeError("module 'numpy' has no attribute 'logical_and'")
+
+    monkeypatch.setattr(cli, "_dispatch", half_imported)
+    monkeypatch.setattr(signals, "_RECEIVED", [])
+    rc, _, err = _cli(capsys, ["presets"])
+    assert rc == 130 and one_line(err) == "hybridocc presets: interrupted by SIGINT"
+
+
+def test_sigterm_during_train_start_up_is_one_line_and_leaves_no_stub(engine_data, tmp_path):
+    import signal
+    import subprocess
+
+    from faults_util import kill_all, start_cli, wait_for
+
+    run = tmp_path / "run"
+    log = tmp_path / "child.out"
+    child = start_cli(train_args(engine_data, run, "train.max_steps=3", "train.check_samples=6"), log)
+    try:
+        wait_for(lambda: (run / ".lock").exists(), child, 120, "the run folder's lock")
+        child.send_signal(signal.SIGTERM)
+        rc = child.wait(120)
+    except subprocess.TimeoutExpired:
+        rc = None
+    finally:
+        kill_all([child])
+    text = log.read_text()
+    assert rc == 3 and "Traceback" not in text and "interrupted" in text, (rc, text[-2000:])
+    assert not run.exists() or (run / "config.yaml").is_file(), sorted(p.name for p in run.iterdir())
+
+
+def test_viz_of_a_fifo_is_refused_at_once(tmp_path):
+    import os
+
+    fifo = tmp_path / "pred.npy"
+    os.mkfifo(fifo)
+    proc = run_cli(["viz", "--pred", str(fifo), "--out", str(tmp_path / "v.png")], timeout=60)
+    assert proc.returncode == 1
+    assert one_line(proc.stderr) == f"hybridocc viz: error: --pred {fifo}: is a FIFO, not a regular file"

@@ -49,12 +49,23 @@ PATH_BASE_KEY = "path_base"
 PATH_BASE_PKL_DIR = "pkl_dir"
 
 
+def timestamp_seconds(value: Any, scale: float, name: str) -> float:
+    """A timestamp field (a number; ``scale`` = its units per second, e.g. 1e6 for microseconds) in
+    seconds; anything else is a FormatError naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise FormatError(f"{name}: expected a number, got {short_repr(value)}")
+    seconds = float(value) / scale
+    if not np.isfinite(seconds):
+        raise FormatError(f"{name}: expected a finite number, got {short_repr(value)}")
+    return seconds
+
+
 # ------------------------------------------------------------------------------------ poses
 def _matrix(value: Any, shape: tuple[int, ...], name: str) -> np.ndarray:
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as err:
-        raise FormatError(f"{name}: expected a numeric array of shape {shape} ({err})") from None
+        raise FormatError(f"{name}: expected a numeric array of shape {shape} ({short_repr(str(err))[1:-1]})") from None
     if arr.shape != shape:
         raise FormatError(f"{name}: expected shape {shape}, got {arr.shape}")
     if not np.all(np.isfinite(arr)):
@@ -262,7 +273,7 @@ def _legacy_sample(
         occ_path=occ_res.legacy(occ, f"{where}.occ_path"),
         cameras=cameras,
         lidar2ego=l2e,
-        timestamp=float(ts) / 1e6,
+        timestamp=timestamp_seconds(ts, 1e6, f"{where}.timestamp"),
     )
 
 
@@ -337,7 +348,7 @@ def _v1_sample(
         occ_path=occ_res.legacy(occ, f"{where}.occ_path"),
         cameras=cameras,
         lidar2ego=l2e,
-        timestamp=float(entry.get("timestamp", 0.0)),
+        timestamp=timestamp_seconds(entry.get("timestamp", 0.0), 1.0, f"{where}.timestamp"),
         lidar_dims=_lidar_dims(lidar.get("num_pts_feats"), f"{where}.lidar_points.num_pts_feats"),
     )
 

@@ -19,6 +19,7 @@ import numpy as np
 import numpy.lib.format as npy_format
 
 from hybridocc.data.formats._io import FormatError, atomic_write, require_file
+from hybridocc.data.formats.calib import check_intrinsics
 from hybridocc.limits import short_repr
 
 OCC3D_GRID_SHAPE = (200, 200, 16)
@@ -203,7 +204,7 @@ def read_occ3d_annotations(path: str | os.PathLike, split: str, data_root: str |
     """
     import json
 
-    from hybridocc.data.formats.nuscenes_infos import CameraRecord, SampleRecord, pose_matrix
+    from hybridocc.data.formats.nuscenes_infos import CameraRecord, SampleRecord, pose_matrix, timestamp_seconds
 
     p = require_file(path, "Occ3D annotations.json")
     try:
@@ -246,8 +247,10 @@ def read_occ3d_annotations(path: str | os.PathLike, split: str, data_root: str |
                     k = np.asarray(cam["intrinsic"], dtype=np.float64)
                 except (KeyError, TypeError, ValueError) as err:
                     raise FormatError(
-                        f"{cw}: needs 'intrinsic' (3x3) and 'extrinsic' {{translation, rotation}} ({err})"
+                        f"{cw}: needs 'intrinsic' (3x3) and 'extrinsic' {{translation, rotation}} "
+                        f"({short_repr(str(err), 80)[1:-1]})"
                     ) from None
+                k = check_intrinsics(k, f"{cw} intrinsic")
                 ego2cam = np.linalg.inv(cam2ego)
                 key_pose, cam_pose = frame.get("ego_pose"), cam.get("ego_pose")
                 if _has_pose(key_pose) and _has_pose(cam_pose):
@@ -257,5 +260,7 @@ def read_occ3d_annotations(path: str | os.PathLike, split: str, data_root: str |
                 cams.append(CameraRecord(name, _ann_path(cam.get("img_path"), bases, f"{cw} img_path"), k, ego2cam))
             gt = _ann_path(frame.get("gt_path") or f"gts/{scene}/{token}/labels.npz", bases, f"{where} gt_path")
             records.append(SampleRecord(token=str(token), lidar_path="", occ_path=gt, cameras=cams,
-                                        lidar2ego=np.eye(4), timestamp=float(frame.get("timestamp", 0)) / 1e6))
+                                        lidar2ego=np.eye(4),
+                                        timestamp=timestamp_seconds(frame.get("timestamp", 0), 1e6,
+                                                                    f"{where} timestamp")))
     return records
