@@ -759,10 +759,15 @@ def train(cfg: Config, run_dir: str | os.PathLike, data_root: str | None = None,
     opts = opts or TrainOptions()
     info = info or init_distributed()
     seen = received_count()
-    with interrupt_on_signals():  # a stop during start-up: Interrupted, and a folder it created is removed
-        trainer = Trainer(cfg, run_dir, data_root, opts, info)
-        signum = received_since(seen)
-        if signum is not None:  # the signal's exception was swallowed inside a library call
+    trainer: Trainer | None = None
+    try:
+        with interrupt_on_signals():  # a stop during start-up: Interrupted, and a folder it created is removed
+            trainer = Trainer(cfg, run_dir, data_root, opts, info)
+            signum = received_since(seen)
+            if signum is not None:  # the signal's exception was swallowed inside a library call
+                raise Interrupted(signum)
+    except Interrupted:
+        if trainer is not None:  # built, then stopped before training: undo the start as a failed build does
             trainer._abandon(trainer.created)
-            raise Interrupted(signum)
+        raise
     return trainer.fit()
