@@ -258,9 +258,10 @@ def _check_inputs(args) -> None:
 def main(argv: list[str] | None = None) -> int:
     import warnings
 
-    from hybridocc.engine.signals import record_interrupts
+    from hybridocc.engine.signals import received_count, record_interrupts
 
     record_interrupts()
+    signals_before = received_count()
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.verb is None:
@@ -269,7 +270,7 @@ def main(argv: list[str] | None = None) -> int:
     from contextlib import nullcontext
 
     from hybridocc.config import ConfigError
-    from hybridocc.engine.signals import Interrupted, interrupt_on_signals, received
+    from hybridocc.engine.signals import Interrupted, interrupt_on_signals, received_since
 
     previous_format = warnings.formatwarning
     warnings.formatwarning = _one_line_warning
@@ -291,7 +292,7 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:  # every other failure: one line (HYBRIDOCC_TRACEBACK=1 shows the traceback)
         if os.environ.get("HYBRIDOCC_TRACEBACK"):
             raise
-        signum = received()
+        signum = received_since(signals_before)
         if signum is not None:  # an error that follows a Ctrl-C / SIGTERM (a half-done import): the interruption
             import signal
 

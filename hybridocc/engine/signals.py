@@ -10,13 +10,9 @@ from contextlib import contextmanager
 SIGNALS = (signal.SIGTERM, signal.SIGINT)
 
 _RECEIVED: list[int] = []
-"""Stop signals this process received (any handler of this module, and :func:`record_interrupts`)."""
-
-
-def received() -> int | None:
-    """The first SIGTERM / SIGINT this process received, or None: an error raised after it (a module left
-    half-imported by a Ctrl-C during start-up) is reported as the interruption it follows from."""
-    return _RECEIVED[0] if _RECEIVED else None
+"""Stop signals this process received (any handler of this module, and :func:`record_interrupts`): an
+error raised after one (a module left half-imported by a Ctrl-C during start-up) is reported as the
+interruption it follows from."""
 
 
 def received_since(count: int) -> int | None:
@@ -30,7 +26,7 @@ def received_count() -> int:
 
 
 def record_interrupts() -> None:
-    """SIGINT keeps Python's behaviour (KeyboardInterrupt) and is remembered for :func:`received`."""
+    """SIGINT keeps Python's behaviour (KeyboardInterrupt) and is remembered for :func:`received_since`."""
 
     def handler(signum, frame):
         _RECEIVED.append(signum)
