@@ -698,13 +698,20 @@ class Trainer:
     def fit(self) -> TrainResult:
         """Resume if asked, train to the end (or a stop request), validate and checkpoint."""
         t, info, st = self.cfg.train, self.info, self.state
-        self.logger = RunLogger(self.run_dir, enabled=info.is_main)
+        self.stop.install()  # from here a stop signal ends the run at the next safe point
+        try:
+            self.logger = RunLogger(self.run_dir, enabled=info.is_main)
+        except BaseException:
+            self.stop.restore()
+            if self.lock is not None:
+                self.lock.release()
+            raise
         prev_deterministic = _set_deterministic(t.deterministic, info.device)
         prev_threads = torch.get_num_threads()
         if t.threads > 0:
             torch.set_num_threads(t.threads)
+        discard = False
         try:
-            self.stop.install()  # from here a stop signal ends the run at the next safe point
             if self.resuming:
                 self.resume()
                 if self.restored_finished and st.step >= self.total_steps:
@@ -725,6 +732,7 @@ class Trainer:
             self.t0, self.samples_seen, self.invocation_steps = time.time(), 0, 0
             self.model.train()
             if self._stop_requested():  # a signal during the resume or the first writes
+                discard = not self.resuming  # nothing was trained: the folder holds no run
                 return self.result("interrupted")
             while st.step < self.total_steps:
                 if self._run_epoch():
@@ -751,6 +759,24 @@ class Trainer:
             torch.set_num_threads(prev_threads)
             if self.lock is not None:
                 self.lock.release()
+            if discard and info.is_main:
+                self._discard_start()
+
+    def _discard_start(self) -> None:
+        """A fresh start stopped before its first step: its files go (config, log, events), and the folder
+        too if this call created it, so the folder is as before the command."""
+        _clear_run(self.run_dir)
+        if self.created:
+            for path in (self.run_dir / "tb", self.run_dir / "checkpoints"):
+                try:
+                    path.rmdir()
+                except OSError:
+                    pass
+            (self.run_dir / ".lock").unlink(missing_ok=True)
+            try:
+                self.run_dir.rmdir()
+            except OSError:
+                pass
 
 
 def train(cfg: Config, run_dir: str | os.PathLike, data_root: str | None = None,

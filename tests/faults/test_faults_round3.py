@@ -525,7 +525,17 @@ def test_sigterm_during_train_start_up_is_one_line_and_leaves_no_stub(engine_dat
         kill_all([child])
     text = log.read_text()
     assert rc == 3 and "Traceback" not in text and "interrupted" in text, (rc, text[-2000:])
-    assert not run.exists() or (run / "config.yaml").is_file(), sorted(p.name for p in run.iterdir())
+    assert not run.exists() or list_checkpoints(run), sorted(p.name for p in run.rglob("*"))
+
+
+def test_a_stop_before_the_first_step_leaves_no_folder(engine_data, tmp_path, monkeypatch):
+    from hybridocc.engine import trainer as trainer_mod
+    from hybridocc.engine.trainer import TrainOptions, train
+
+    monkeypatch.setattr(trainer_mod.Trainer, "_stop_requested", lambda self: True)  # SIGTERM while starting
+    run = tmp_path / "run"
+    res = train(engine_config("train.max_steps=2"), run, str(engine_data), TrainOptions(progress=False))
+    assert res.status == "interrupted" and res.step == 0 and not run.exists()
 
 
 def test_viz_of_a_fifo_is_refused_at_once(tmp_path):
