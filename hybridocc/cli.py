@@ -55,7 +55,15 @@ def _first_existing(path: Path) -> Path:
 
 def _check_writable(path: Path, flag: str, want_dir: bool) -> None:
     """Refuse (one line) an output path that cannot be written, before any work: a file where a folder is
-    wanted (or the reverse), a parent that is a file, a read-only folder."""
+    wanted (or the reverse), a parent that is a file, a read-only folder. A special file (``/dev/stdout``,
+    a FIFO) is checked for writing itself; a symbolic link for the file it points to."""
+    from hybridocc.fileio import is_special, resolve_link
+
+    if not want_dir and is_special(path):
+        if not os.access(path, os.W_OK):
+            raise ValueError(f"{flag} {path}: is not writable (no permission)")
+        return
+    path = resolve_link(path)
     if path.exists():
         if want_dir and not path.is_dir():
             raise ValueError(f"{flag} {path}: exists and is not a folder")
@@ -93,9 +101,23 @@ def _worker_error(text: str) -> str | None:
     return match.group(1).strip() if match else last
 
 
+MAX_ERROR_LINE = 1000
+"""Longest error line printed (a message quoting user data is cut there)."""
+
+
+def _cut(line: str) -> str:
+    return line if len(line) <= MAX_ERROR_LINE else line[: MAX_ERROR_LINE - 3] + "..."
+
+
 def error_line(exc: BaseException) -> str:
-    """One line for ``exc``: the message of our errors, the file and reason of an OSError, the original
-    message of an exception re-raised from a DataLoader worker, else "Type: first line"."""
+    """One line for ``exc`` (at most :data:`MAX_ERROR_LINE` characters; a report: one such line per
+    problem)."""
+    return "\n".join(_cut(line) for line in _error_text(exc).splitlines()) or type(exc).__name__
+
+
+def _error_text(exc: BaseException) -> str:
+    """The message of our errors, the file and reason of an OSError, the original message of an exception
+    re-raised from a DataLoader worker, else "Type: first line"."""
     text = str(exc)
     if getattr(exc, "multiline", False):  # a report: one line per problem
         return text
@@ -217,7 +239,40 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line_warning(message, category, filename, lineno, line=None) -> str:
+    """``warnings`` output of the CLI: "warning: MESSAGE" on one line (no source file, no code line)."""
+    text = " ".join(str(message).split())
+    return f"warning: {text}\n"
+
+
+_INPUT_FLAGS = ("checkpoint", "info", "pred", "gt", "config", "bench_json")
+"""Arguments naming an input file: a FIFO or device there is refused (reading it would wait forever)."""
+
+
+def _check_inputs(args) -> None:
+    """Refuse (one line) an input path that exists but is a FIFO, socket or device, before any work."""
+    import stat
+
+    for name in _INPUT_FLAGS:
+        value = getattr(args, name, None)
+        if not value:
+            continue
+        try:
+            mode = os.stat(value).st_mode
+        except OSError:
+            continue  # missing: the reader names it
+        if not (stat.S_ISREG(mode) or stat.S_ISDIR(mode)):
+            kind = "a FIFO" if stat.S_ISFIFO(mode) else "a socket" if stat.S_ISSOCK(mode) else "a device"
+            raise ValueError(f"--{name.replace('_', '-')} {value}: is {kind}, not a regular file")
+
+
 def main(argv: list[str] | None = None) -> int:
+    import warnings
+
+    from hybridocc.engine.signals import received_count, record_interrupts
+
+    record_interrupts()
+    signals_before = received_count()
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.verb is None:
@@ -226,9 +281,12 @@ def main(argv: list[str] | None = None) -> int:
     from contextlib import nullcontext
 
     from hybridocc.config import ConfigError
-    from hybridocc.engine.signals import Interrupted, interrupt_on_signals
+    from hybridocc.engine.signals import Interrupted, interrupt_on_signals, received_since
 
+    previous_format = warnings.formatwarning
+    warnings.formatwarning = _one_line_warning
     try:
+        _check_inputs(args)
         _check_outputs(args)
         # eval / predict stop at once on SIGTERM / SIGINT (start-up included), removing any temp file
         with interrupt_on_signals() if args.verb in ("eval", "predict") else nullcontext():
@@ -245,8 +303,16 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:  # every other failure: one line (HYBRIDOCC_TRACEBACK=1 shows the traceback)
         if os.environ.get("HYBRIDOCC_TRACEBACK"):
             raise
+        signum = received_since(signals_before)
+        if signum is not None:  # an error that follows a Ctrl-C / SIGTERM (a half-done import): the interruption
+            import signal
+
+            print(f"hybridocc {args.verb}: interrupted by {signal.Signals(signum).name}", file=sys.stderr)
+            return 3 if args.verb in ("eval", "predict", "train") else 130
         print(f"hybridocc {args.verb}: error: {error_line(exc)}", file=sys.stderr)
         return 1
+    finally:
+        warnings.formatwarning = previous_format
 
 
 def _dispatch(args) -> int:
@@ -271,11 +337,14 @@ def _dispatch(args) -> int:
 
         if not args.preset and not args.config:
             raise ValueError("train needs --preset NAME or --config FILE")
-        cfg = load_config(args.preset, args.config, args.overrides)  # config errors surface before heavy imports
-        from hybridocc.engine.distributed import cleanup, init_distributed
-        from hybridocc.engine.trainer import TrainOptions, train
+        from hybridocc.engine.signals import interrupt_on_signals
 
-        info = init_distributed()
+        with interrupt_on_signals():  # start-up: a stop signal is one line (the trainer guards its own start)
+            cfg = load_config(args.preset, args.config, args.overrides)  # config errors before heavy imports
+            from hybridocc.engine.distributed import cleanup, init_distributed
+            from hybridocc.engine.trainer import TrainOptions, train
+
+            info = init_distributed()
         try:
             res = train(cfg, args.out, args.data, TrainOptions(resume=args.resume, force=args.force,
                                                                 progress=not args.no_progress), info)

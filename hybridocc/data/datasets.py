@@ -45,6 +45,7 @@ from hybridocc.data.formats import (
     velo2cam2_matrix,
 )
 from hybridocc.data.lidar_depth import lidar_depth_maps
+from hybridocc.limits import short_repr
 
 IGNORE_LABEL = 255
 KITTI_TRAIN_SEQUENCES = ("00", "01", "02", "03", "04", "05", "06", "07", "09", "10")
@@ -58,6 +59,9 @@ KITTI_LIDAR_DIMS = 4
 """float32 features per point of a KITTI ``velodyne/*.bin``: x, y, z, remission."""
 
 _EMPTY_LIDAR_WARNED = False
+
+_NO_GT_HINT = "inference-only data use check-data --no-gt, or predict (eval and train need the ground truth)"
+"""What a missing ground truth message suggests (the CLI's ways to read data without GT)."""
 
 
 def _warn_empty_lidar(message: str) -> None:
@@ -314,7 +318,7 @@ class NuScenesOccDataset(_CameraDataset):
             hi = tuple(float(v) for v in meta.get("hi", ()))
         except (TypeError, ValueError):
             raise FormatError(
-                f"{self.info_path}: metadata 'grid' must hold numeric lo, hi, shape, got {meta!r}"
+                f"{self.info_path}: metadata 'grid' must hold numeric lo, hi, shape, got {short_repr(meta)}"
             ) from None
         wrong = shape != self.grid_shape
         if grid_range is not None and len(lo) == 3 and len(hi) == 3:
@@ -359,7 +363,7 @@ class NuScenesOccDataset(_CameraDataset):
         if not path:
             raise FileNotFoundError(
                 f"{self.info_path}: sample {rec.token} has no ground-truth path (occ_path is empty and occ_root "
-                "is not set); set occ_root or pass load_gt=False for inference"
+                f"is not set); set data.occ_root, or for {_NO_GT_HINT}"
             )
         if not os.path.isfile(path):
             raise FileNotFoundError(f"{self.info_path}: sample {rec.token}: ground-truth file not found: {path}")
@@ -378,7 +382,7 @@ class NuScenesOccDataset(_CameraDataset):
                 except (ValueError, OSError) as exc:
                     _warn_camera_mask_once(f"{mask_path}: {exc}; visible / occluded metrics skipped")
             else:
-                _warn_camera_mask_once(f"{self.info_path}: sample {rec.token!r}: no camera mask at {mask_path}; "
+                _warn_camera_mask_once(f"{self.info_path}: sample {short_repr(rec.token)}: no camera mask at {mask_path}; "
                                        "visible / occluded metrics skipped")
         return self._check_labels(dense, rec.token, path), mask_camera, path
 
@@ -500,7 +504,7 @@ class Occ3DDataset(NuScenesOccDataset):
         if not path:
             raise FileNotFoundError(
                 f"{self.info_path}: sample {rec.token} has no Occ3D ground-truth path (occ_gt_path); "
-                "pass load_gt=False for inference"
+                f"for {_NO_GT_HINT}"
             )
         if not os.path.isfile(path):
             raise FileNotFoundError(f"{self.info_path}: sample {rec.token}: Occ3D labels file not found: {path}")
@@ -679,7 +683,7 @@ class SemanticKittiDataset(_CameraDataset):
         token = f"{seq}/{frame}"
         if not label.is_file():
             raise FileNotFoundError(
-                f"sample {token}: SemanticKITTI label volume not found: {label} (pass load_gt=False for inference)"
+                f"sample {token}: SemanticKITTI label volume not found: {label} (for {_NO_GT_HINT})"
             )
         invalid = folder / f"{frame}.invalid"
         if not invalid.is_file():

@@ -2,8 +2,9 @@
 
 Run folder: .lock (an exclusive fcntl.flock held by rank 0 while a train runs: a second train there, with
 --resume or --force, is refused), config.yaml (resolved config, written once the run really starts: after
-the model, the datasets and the start-up data check are ready; a folder holding another config is refused
-without --force), checkpoints/step_NNNNNNNN.pt (model, AdamW, RNG states of every rank,
+the model, the datasets and the start-up data check are ready; a folder holding a checkpoint of another
+config is refused without --force; a config.yaml without any checkpoint is not a run yet: any train
+command starts afresh there), checkpoints/step_NNNNNNNN.pt (model, AdamW, RNG states of every rank,
 step/epoch/position in the epoch, counters; written atomically, the newest ``train.keep_last`` kept),
 log.jsonl (kind = train | val | resume), tb/ (TensorBoard). A start that fails leaves a folder it created
 removed. ``--resume`` takes the newest checkpoint that reads and fits; a corrupt newer one is reported on
@@ -19,8 +20,11 @@ train.deterministic, same threads) ends bit-identical to an uninterrupted one (t
 
 Failures: a step whose loss or gradient norm is not finite (on any rank) is skipped (no optimizer update,
 counted in ``skipped_steps``); ``train.max_nonfinite`` consecutive ones raise :class:`NonFiniteError`.
-SIGTERM / SIGINT stop after the current step with a checkpoint (status "interrupted"); a second signal
-stops at once. ``hybridocc train`` exit codes: 0 finished, 3 interrupted (resume with --resume), 1 error
+SIGTERM / SIGINT stop after the current step with a checkpoint (status "interrupted"), or, between the
+micro-batches of an accumulated step, at once with the state after the last optimizer step (the group is
+redone on resume); a second signal stops at once. A signal during start-up (before the loop) ends it with
+:class:`~hybridocc.engine.signals.Interrupted` (exit code 3, a folder it created removed). A ``train.accumulate`` larger than the micro-batches of
+an epoch is refused at start (no step could happen). ``hybridocc train`` exit codes: 0 finished, 3 interrupted (resume with --resume), 1 error
 (NonFiniteError, RunFolderError, CheckpointError, DataCheckError, bad data), 2 config error, 130 a second
 Ctrl-C (a second SIGTERM ends the process by the signal).
 """
@@ -39,7 +43,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from hybridocc.config import Config, config_hash, load_resolved, save_config, to_dict
+from hybridocc.config import Config, ConfigError, load_resolved, save_config, to_dict
 from hybridocc.data.batch import OccBatch
 from hybridocc.data.datasets import build_dataset, count_empty_lidar
 from hybridocc.engine.checkpoint import (
@@ -51,7 +55,7 @@ from hybridocc.engine.evaluate import evaluate_model
 from hybridocc.engine.loader import make_loader
 from hybridocc.engine.logging import RunLogger
 from hybridocc.engine.schedule import lr_factor
-from hybridocc.engine.signals import StopFlag
+from hybridocc.engine.signals import Interrupted, StopFlag, interrupt_on_signals, received_count, received_since
 from hybridocc.model.build import build_criterion, build_model
 from hybridocc.ops.precision import warn_if_slow_bf16
 
@@ -123,26 +127,82 @@ class TrainState:
 
 # ------------------------------------------------------------------------------------------ run folder
 def _run_dir_decision(cfg: Config, run_dir: Path, opts: TrainOptions) -> tuple[str, str]:
-    """Read-only look at the run folder -> ("fresh" | "force" | "resume" | "error", error message)."""
+    """Read-only look at the run folder -> ("fresh" | "restart" | "force" | "resume" | "error", message).
+
+    "restart": the folder holds files of a start that wrote no checkpoint (they are removed, then it
+    starts as a fresh run, whatever the command and config)."""
     cfg_path = run_dir / "config.yaml"
     has_ckpt = latest_checkpoint(run_dir) is not None
-    if not (cfg_path.is_file() or has_ckpt):
-        return "fresh", ""
+    if not has_ckpt:  # a config.yaml alone (a start that failed before its first checkpoint) is not a run yet
+        return ("restart" if _run_leftovers(run_dir) else "fresh"), ""
     if opts.force:
         return "force", ""
     try:
-        same = cfg_path.is_file() and config_hash(load_resolved(cfg_path)) == config_hash(cfg)
+        stored = load_resolved(cfg_path) if cfg_path.is_file() else None
     except Exception as exc:  # an unreadable / outdated config.yaml is "a different config"
-        same = False
-        why = f" ({exc})"
+        stored, why = None, f" ({exc})"
     else:
-        why = ""
-    if not same:
-        return "error", (f"{run_dir}: holds a run with a different config ({cfg_path}){why}; "
-                         "use another --out, or --force to start over there")
-    if not opts.resume:
-        return "error", f"{run_dir}: already holds this run; pass --resume to continue it or --force to restart"
-    return ("resume" if has_ckpt else "fresh"), ""
+        why = "" if cfg_path.is_file() else f" (no {cfg_path.name} beside its checkpoints)"
+    if stored is not None:
+        diff = config_difference(stored, cfg, ignore=BOOKKEEPING_KEYS if opts.resume else ())
+        if diff is None and not opts.resume:
+            return "error", f"{run_dir}: already holds this run; pass --resume to continue it or --force to restart"
+        if diff is None:
+            return "resume", ""
+        why = f": {diff}"
+        if opts.resume:
+            why += " (on --resume only " + ", ".join(".".join(k) for k in BOOKKEEPING_KEYS) + " may change)"
+    return "error", (f"{run_dir}: holds a run with a different config ({cfg_path}){why}; "
+                     "use another --out, or --force to start over there")
+
+
+BOOKKEEPING_KEYS: tuple[tuple[str, ...], ...] = (
+    ("train", "max_steps"), ("train", "epochs"), ("train", "log_every"), ("train", "val_every"),
+    ("train", "ckpt_every"), ("train", "keep_last"), ("train", "max_nonfinite"), ("train", "threads"),
+    ("train", "check_samples"), ("data", "num_workers"), ("eval", "max_samples"),
+)
+"""Config keys that ``--resume`` may change: how long the run goes on, how often it logs, validates and
+checkpoints, how many checkpoints it keeps, its threads and loader workers, the start-up check and the
+validation subset. Every other key is the recipe of the run and must stay as stored."""
+
+
+def config_difference(stored: Config, wanted: Config, ignore: tuple[tuple[str, ...], ...] = ()) -> str | None:
+    """The first key (in config order) whose value differs between ``stored`` and ``wanted``, as
+    "KEY = A in the run, B now", or None if they agree on every key not in ``ignore``."""
+    from hybridocc.limits import short_repr
+
+    skip = {".".join(k) for k in ignore}
+
+    def walk(a, b, prefix: str) -> str | None:
+        if isinstance(a, dict) and isinstance(b, dict):
+            for key in list(a) + [k for k in b if k not in a]:
+                found = walk(a.get(key), b.get(key), f"{prefix}.{key}" if prefix else str(key))
+                if found:
+                    return found
+            return None
+        if prefix in skip or a == b:
+            return None
+        return f"{prefix} = {short_repr(a, 60)} in the run, {short_repr(b, 60)} now"
+
+    return walk(to_dict(stored), to_dict(wanted), "")
+
+
+def _run_leftovers(run_dir: Path) -> list[Path]:
+    """The files a run leaves in its folder (config, log, TensorBoard events, checkpoints, temp files of
+    an interrupted checkpoint write); the lock file and renamed ``*.corrupt`` checkpoints are not among
+    them."""
+    found = [run_dir / name for name in ("config.yaml", "log.jsonl") if (run_dir / name).is_file()]
+    for folder, patterns in ((run_dir / "checkpoints", ("step_*.pt", ".*.tmp")),
+                             (run_dir / "tb", ("events.out.tfevents.*",))):
+        if folder.is_dir():
+            found += [p for pattern in patterns for p in folder.glob(pattern) if p.is_file()]
+    return found
+
+
+def _clear_run(run_dir: Path) -> None:
+    """Remove :func:`_run_leftovers` (a start over: nothing of the previous run's log or files stays)."""
+    for path in _run_leftovers(run_dir):
+        path.unlink(missing_ok=True)
 
 
 class RunLock:
@@ -218,13 +278,11 @@ def _prepare_run_dir(cfg: Config, run_dir: Path, opts: TrainOptions, info: DistI
     kind, message = decision
     if kind == "error":
         raise RunFolderError(message)
-    if kind == "force" and info.is_main:
-        for p in (run_dir / "checkpoints").glob("*.pt"):
-            p.unlink()
-        for p in (run_dir / "checkpoints").glob(".*.tmp"):
-            p.unlink()
-        for name in ("log.jsonl", "config.yaml"):
-            (run_dir / name).unlink(missing_ok=True)
+    if kind in ("force", "restart") and info.is_main:
+        _clear_run(run_dir)
+    if kind == "resume" and info.is_main:  # a checkpoint write cut off by a kill: its temp file
+        for tmp in (run_dir / "checkpoints").glob(".*.tmp"):
+            tmp.unlink(missing_ok=True)
     return kind == "resume"
 
 
@@ -314,6 +372,8 @@ class Trainer:
         self.cfg, self.opts, self.info, self.run_dir = cfg, opts, info, Path(run_dir)
         self.lock = RunLock(self.run_dir) if info.is_main else None
         created = info.is_main and not self.run_dir.exists()
+        self.created = created
+        """This call created the run folder (a start that fails removes it)."""
         try:
             self._build(data_root)
         except BaseException:
@@ -349,10 +409,18 @@ class Trainer:
         self._check_data(data_root)
         self.sampler = ResumableSampler(len(self.train_set), info.rank, info.world_size, shuffle=True, seed=t.seed)
         self.batches_per_epoch = math.ceil(self.sampler.per_epoch() / t.batch_size)
-        steps_per_epoch = max(1, self.batches_per_epoch // t.accumulate)
+        if t.accumulate > self.batches_per_epoch:
+            raise ConfigError(
+                f"train.accumulate = {t.accumulate} exceeds the {self.batches_per_epoch} micro-batch(es) of an epoch "
+                f"({self.sampler.per_epoch()} training sample(s) per process / train.batch_size = {t.batch_size}): "
+                f"no optimizer step could ever happen; set train.accumulate <= {self.batches_per_epoch} "
+                "or lower train.batch_size")
+        steps_per_epoch = self.batches_per_epoch // t.accumulate
         self.total_steps = t.max_steps if t.max_steps > 0 else t.epochs * steps_per_epoch
 
         self.state = TrainState()
+        self.restored_finished = False
+        """The checkpoint resumed from is a finished run's final one."""
         self.start_step = 0
         self.last_ckpt = ""
         self.ddp_model = self.model
@@ -408,6 +476,7 @@ class Trainer:
                                   f"{first_line(exc)})") from None
         st.step, st.epoch, st.batch_in_epoch, st.consecutive_nonfinite, st.skipped_steps = counters
         st.val_metrics = dict(ckpt.get("val_metrics", {}))
+        self.restored_finished = bool(ckpt.get("finished", False))
         st.empty_lidar_samples = int(ckpt.get("empty_lidar_samples", 0))
         saved_world = int(ckpt.get("world_size", info.world_size))
         if saved_world != info.world_size and info.is_main:
@@ -434,6 +503,9 @@ class Trainer:
                 print(f"warning: {exc}; resuming from the previous checkpoint {ckpt_file} instead "
                       f"({path.name} renamed to {path.name}.corrupt)", file=sys.stderr)
                 os.replace(path, path.with_name(path.name + ".corrupt"))
+        self.last_ckpt = str(ckpt_file)
+        if self.restored_finished and st.step >= self.total_steps:
+            return  # the run is complete (final validation and checkpoint done): nothing to redo or log
         # An epoch-end checkpoint is written before that epoch's validation, which runs again on resume.
         self.logger.truncate_after(st.step, drop_at_step=("val",) if st.batch_in_epoch >= self.batches_per_epoch else ())
         self.logger.log("resume", st.step, epoch=st.epoch, batch_in_epoch=st.batch_in_epoch, checkpoint=str(ckpt_file),
@@ -529,8 +601,9 @@ class Trainer:
                 f"(step {st.step}); the last good checkpoint is {self.last_ckpt or 'none'}")
         return gnorm
 
-    def save_checkpoint(self) -> str:
-        """Checkpoint of the current state (rank 0 writes, every rank's RNG states in it); keep_last pruning."""
+    def save_checkpoint(self, finished: bool = False) -> str:
+        """Checkpoint of the current state (rank 0 writes, every rank's RNG states in it); keep_last pruning.
+        ``finished``: the final checkpoint, after the final validation (a resume of it does nothing)."""
         info, st = self.info, self.state
         rngs = _gather_rng(info)
         path = checkpoint_path(self.run_dir, st.step)
@@ -542,6 +615,7 @@ class Trainer:
                 "consecutive_nonfinite": st.consecutive_nonfinite, "skipped_steps": st.skipped_steps,
                 "empty_lidar_samples": st.empty_lidar_samples,
                 "config": to_dict(self.cfg), "val_metrics": st.val_metrics, "world_size": info.world_size,
+                "finished": finished,
             }, path)
             prune_checkpoints(self.run_dir, self.cfg.train.keep_last)
         self.last_ckpt = str(path)  # on every rank (rank 0 wrote it; the barrier makes it visible)
@@ -580,15 +654,21 @@ class Trainer:
             self.train_set.set_epoch(st.epoch)
         self.sampler.set_start(st.batch_in_epoch * t.batch_size)
         micro = 0
+        group_start: tuple[int, dict] | None = None
         self._reset_step()
         self.optimizer.zero_grad(set_to_none=True)
         for batch in make_loader(self.train_set, self.sampler, t.batch_size, self.cfg.data.num_workers,
                                  t.seed * 1000 + st.epoch):
+            if micro == 0 and t.accumulate > 1:  # where a stop inside this accumulation group rewinds to
+                group_start = (st.batch_in_epoch, rng_state())
             st.batch_in_epoch += 1
             micro += 1
             sync = micro == t.accumulate
             self._forward_backward(batch.to(self.info.device), sync)
             if not sync:
+                if self._stop_requested():
+                    self._stop_inside_group(group_start)
+                    return True
                 continue
             micro = 0
             self.train_step()
@@ -603,17 +683,40 @@ class Trainer:
                 break
         return False
 
+    def _stop_inside_group(self, group_start: tuple[int, dict] | None) -> None:
+        """A stop between two micro-batches of one optimizer step: the partial gradients are dropped and the
+        position and RNG states go back to the start of the accumulation group, so the checkpoint is the state
+        after the last optimizer step and a resume redoes the group exactly."""
+        st = self.state
+        if group_start is not None:
+            st.batch_in_epoch = group_start[0]
+            set_rng_state(group_start[1])
+        self._reset_step()
+        self.optimizer.zero_grad(set_to_none=True)
+        self.save_checkpoint()
+
     def fit(self) -> TrainResult:
         """Resume if asked, train to the end (or a stop request), validate and checkpoint."""
         t, info, st = self.cfg.train, self.info, self.state
-        self.logger = RunLogger(self.run_dir, enabled=info.is_main)
+        self.stop.install()  # from here a stop signal ends the run at the next safe point
+        try:
+            self.logger = RunLogger(self.run_dir, enabled=info.is_main)
+        except BaseException:
+            self.stop.restore()
+            if self.lock is not None:
+                self.lock.release()
+            raise
         prev_deterministic = _set_deterministic(t.deterministic, info.device)
         prev_threads = torch.get_num_threads()
         if t.threads > 0:
             torch.set_num_threads(t.threads)
+        discard = False
         try:
             if self.resuming:
                 self.resume()
+                if self.restored_finished and st.step >= self.total_steps:
+                    self.start_step = st.step
+                    return self.result("finished")
             if info.is_main:  # the run really starts: only now the folder is marked as holding it
                 save_config(self.cfg, self.run_dir / "config.yaml")
             self.start_step = st.step
@@ -621,7 +724,6 @@ class Trainer:
                 self.ddp_model = torch.nn.parallel.DistributedDataParallel(
                     self.model, device_ids=[info.device.index] if info.device.type == "cuda" else None,
                     find_unused_parameters=True)
-            self.stop.install()
             self.last_ckpt = str(latest_checkpoint(self.run_dir) or "")
             if self.opts.progress and info.is_main:
                 from tqdm import tqdm
@@ -629,6 +731,9 @@ class Trainer:
                 self.bar = tqdm(total=self.total_steps, initial=st.step, desc="train", dynamic_ncols=True, smoothing=0.1)
             self.t0, self.samples_seen, self.invocation_steps = time.time(), 0, 0
             self.model.train()
+            if self._stop_requested():  # a signal during the resume or the first writes
+                discard = not self.resuming  # nothing was trained: the folder holds no run
+                return self.result("interrupted")
             while st.step < self.total_steps:
                 if self._run_epoch():
                     return self.result("interrupted")
@@ -640,7 +745,7 @@ class Trainer:
                     if not t.ckpt_every and st.step < self.total_steps:  # the final save follows
                         self.save_checkpoint()
             self.validate()
-            self.save_checkpoint()
+            self.save_checkpoint(finished=True)
             if st.empty_lidar_samples and info.is_main:
                 print(f"warning: {st.empty_lidar_samples} training sample(s) had an empty LiDAR sweep (no depth "
                       "supervision for them; counted as empty_lidar in log.jsonl)", file=sys.stderr)
@@ -654,6 +759,24 @@ class Trainer:
             torch.set_num_threads(prev_threads)
             if self.lock is not None:
                 self.lock.release()
+            if discard and info.is_main:
+                self._discard_start()
+
+    def _discard_start(self) -> None:
+        """A fresh start stopped before its first step: its files go (config, log, events), and the folder
+        too if this call created it, so the folder is as before the command."""
+        _clear_run(self.run_dir)
+        if self.created:
+            for path in (self.run_dir / "tb", self.run_dir / "checkpoints"):
+                try:
+                    path.rmdir()
+                except OSError:
+                    pass
+            (self.run_dir / ".lock").unlink(missing_ok=True)
+            try:
+                self.run_dir.rmdir()
+            except OSError:
+                pass
 
 
 def train(cfg: Config, run_dir: str | os.PathLike, data_root: str | None = None,
@@ -661,4 +784,16 @@ def train(cfg: Config, run_dir: str | os.PathLike, data_root: str | None = None,
     """Train ``cfg`` into ``run_dir`` (config.yaml, checkpoints/, log.jsonl, tb/, val metrics)."""
     opts = opts or TrainOptions()
     info = info or init_distributed()
-    return Trainer(cfg, run_dir, data_root, opts, info).fit()
+    seen = received_count()
+    trainer: Trainer | None = None
+    try:
+        with interrupt_on_signals():  # a stop during start-up: Interrupted, and a folder it created is removed
+            trainer = Trainer(cfg, run_dir, data_root, opts, info)
+            signum = received_since(seen)
+            if signum is not None:  # the signal's exception was swallowed inside a library call
+                raise Interrupted(signum)
+    except Interrupted:
+        if trainer is not None:  # built, then stopped before training: undo the start as a failed build does
+            trainer._abandon(trainer.created)
+        raise
+    return trainer.fit()

@@ -43,9 +43,21 @@ from hybridocc.data.formats._io import FormatError, atomic_write, as_path
 from hybridocc.data.formats.calib import check_intrinsics, check_rigid, check_rotation
 from hybridocc.data.formats.safe_pickle import safe_load_pickle
 from hybridocc.geometry import intrinsic_4x4, lidar2cam_from_sensor2lidar, lidar2img_from_v1
+from hybridocc.limits import short_repr
 
 PATH_BASE_KEY = "path_base"
 PATH_BASE_PKL_DIR = "pkl_dir"
+
+
+def timestamp_seconds(value: Any, scale: float, name: str) -> float:
+    """A timestamp field (a number; ``scale`` = its units per second, e.g. 1e6 for microseconds) in
+    seconds; anything else is a FormatError naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise FormatError(f"{name}: expected a number, got {short_repr(value)}")
+    seconds = float(value) / scale
+    if not np.isfinite(seconds):
+        raise FormatError(f"{name}: expected a finite number, got {short_repr(value)}")
+    return seconds
 
 
 # ------------------------------------------------------------------------------------ poses
@@ -53,7 +65,7 @@ def _matrix(value: Any, shape: tuple[int, ...], name: str) -> np.ndarray:
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as err:
-        raise FormatError(f"{name}: expected a numeric array of shape {shape} ({err})") from None
+        raise FormatError(f"{name}: expected a numeric array of shape {shape} ({short_repr(str(err))[1:-1]})") from None
     if arr.shape != shape:
         raise FormatError(f"{name}: expected shape {shape}, got {arr.shape}")
     if not np.all(np.isfinite(arr)):
@@ -272,7 +284,7 @@ def _legacy_sample(
         occ_path=occ_res.legacy(occ, f"{where}.occ_path"),
         cameras=cameras,
         lidar2ego=l2e,
-        timestamp=float(ts) / 1e6,
+        timestamp=timestamp_seconds(ts, 1e6, f"{where}.timestamp"),
         ego2global=e2g,
         scene=_scene(info, occ),
     )
@@ -370,7 +382,7 @@ def _v1_sample(
         occ_path=occ_res.legacy(occ, f"{where}.occ_path"),
         cameras=cameras,
         lidar2ego=l2e,
-        timestamp=float(entry.get("timestamp", 0.0)),
+        timestamp=timestamp_seconds(entry.get("timestamp", 0.0), 1.0, f"{where}.timestamp"),
         lidar_dims=_lidar_dims(lidar.get("num_pts_feats"), f"{where}.lidar_points.num_pts_feats"),
         ego2global=None if entry.get("ego2global") is None else _optional_pose(
             lambda: check_rigid(_matrix(entry["ego2global"], (4, 4), "ego2global"), "ego2global")),
@@ -383,7 +395,7 @@ def _lidar_dims(value: Any, name: str) -> int:
     if value is None:
         return 0
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not 3 <= int(value) <= 64:
-        raise FormatError(f"{name}: expected an integer number of float32 features per point (3..64), got {value!r}")
+        raise FormatError(f"{name}: expected an integer number of float32 features per point (3..64), got {short_repr(value)}")
     return int(value)
 
 
@@ -432,7 +444,7 @@ def load_infos_with_metadata(
         found = sorted(map(str, data)) if isinstance(data, dict) else f"a {type(data).__name__}"
         raise FormatError(
             f"{p}: not a nuScenes info pkl: expected {{'infos', 'metadata'}} (legacy), a list of infos with "
-            f"'cams', or {{'metainfo', 'data_list'}} (mmdet3d v1); top-level keys found: {found}"
+            f"'cams', or {{'metainfo', 'data_list'}} (mmdet3d v1); top-level keys found: {found if isinstance(found, str) else short_repr(found)}"
         )
     if not isinstance(entries, list):
         raise FormatError(f"{p}: '{prefix}' must be a list, got {type(entries).__name__}")

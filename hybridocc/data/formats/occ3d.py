@@ -19,6 +19,8 @@ import numpy as np
 import numpy.lib.format as npy_format
 
 from hybridocc.data.formats._io import FormatError, atomic_write, require_file
+from hybridocc.data.formats.calib import check_intrinsics
+from hybridocc.limits import short_repr
 
 OCC3D_GRID_SHAPE = (200, 200, 16)
 OCC3D_FREE = 17
@@ -190,7 +192,7 @@ OCC3D_SPLITS = ("train", "val", "test", "mini_train", "mini_val")
 
 def _ann_path(value, base_dirs: list[Path], where: str) -> str:
     if not isinstance(value, str) or not value:
-        raise FormatError(f"{where}: expected a non-empty path string, got {value!r}")
+        raise FormatError(f"{where}: expected a non-empty path string, got {short_repr(value)}")
     p = Path(value)
     if p.is_absolute():
         return str(p)
@@ -220,7 +222,7 @@ def read_occ3d_annotations(path: str | os.PathLike, split: str, data_root: str |
     """
     import json
 
-    from hybridocc.data.formats.nuscenes_infos import CameraRecord, SampleRecord, pose_matrix
+    from hybridocc.data.formats.nuscenes_infos import CameraRecord, SampleRecord, pose_matrix, timestamp_seconds
 
     p = require_file(path, "Occ3D annotations.json")
     try:
@@ -233,13 +235,13 @@ def read_occ3d_annotations(path: str | os.PathLike, split: str, data_root: str |
     key = f"{split}_split"
     if split not in OCC3D_SPLITS or not isinstance(data.get(key), list):
         have = sorted(k for k in data if k.endswith("_split"))
-        raise FormatError(f"{p}: no scene list {key!r} (split must be one of {OCC3D_SPLITS}; the file has {have})")
+        raise FormatError(f"{p}: no scene list {key!r} (split must be one of {OCC3D_SPLITS}; the file has {short_repr(have)})")
     bases = [p.parent] + ([Path(data_root)] if data_root else [])
     records = []
     for scene in data[key]:
         frames = data["scene_infos"].get(scene)
         if not isinstance(frames, dict):
-            raise FormatError(f"{p}: scene {scene!r} of {key} has no entry in scene_infos")
+            raise FormatError(f"{p}: scene {short_repr(scene)} of {key} has no entry in scene_infos")
         order = list(frames)
         first = [t for t, f in frames.items() if isinstance(f, dict) and not f.get("prev")]
         if len(first) == 1:
@@ -263,8 +265,10 @@ def read_occ3d_annotations(path: str | os.PathLike, split: str, data_root: str |
                     k = np.asarray(cam["intrinsic"], dtype=np.float64)
                 except (KeyError, TypeError, ValueError) as err:
                     raise FormatError(
-                        f"{cw}: needs 'intrinsic' (3x3) and 'extrinsic' {{translation, rotation}} ({err})"
+                        f"{cw}: needs 'intrinsic' (3x3) and 'extrinsic' {{translation, rotation}} "
+                        f"({short_repr(str(err), 80)[1:-1]})"
                     ) from None
+                k = check_intrinsics(k, f"{cw} intrinsic")
                 ego2cam = np.linalg.inv(cam2ego)
                 key_pose, cam_pose = frame.get("ego_pose"), cam.get("ego_pose")
                 if _has_pose(key_pose) and _has_pose(cam_pose):
@@ -276,6 +280,8 @@ def read_occ3d_annotations(path: str | os.PathLike, split: str, data_root: str |
             ego = frame.get("ego_pose")
             e2g = pose_matrix(ego["translation"], ego["rotation"], f"{where} ego_pose") if _has_pose(ego) else None
             records.append(SampleRecord(token=str(token), lidar_path="", occ_path=gt, cameras=cams,
-                                        lidar2ego=np.eye(4), timestamp=float(frame.get("timestamp", 0)) / 1e6,
+                                        lidar2ego=np.eye(4),
+                                        timestamp=timestamp_seconds(frame.get("timestamp", 0), 1e6,
+                                                                    f"{where} timestamp"),
                                         ego2global=e2g, scene=str(scene)))
     return records
