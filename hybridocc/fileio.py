@@ -215,3 +215,17 @@ def dumps_json(payload: Any, indent: int | None = 2) -> str:
 def write_json(path: str | os.PathLike, payload: Any, fsync: bool = True) -> Path:
     """Write ``payload`` as strict JSON (null for NaN / inf), atomically."""
     return write_text(path, dumps_json(payload) + "\n", fsync=fsync)
+
+
+def weights_only_reason(text: str) -> str:
+    """The reason torch's tensors-only unpickler (``torch.load(weights_only=True)``) gives in its error message
+    ``text`` (the line after "WeightsUnpickler error:"), without torch's advice to load the file unrestricted."""
+    lines = [ln.strip() for ln in text.splitlines()]
+    for i, line in enumerate(lines):
+        if "WeightsUnpickler error:" in line:
+            rest = line.split("WeightsUnpickler error:", 1)[1].strip()
+            following = [ln for ln in lines[i + 1:] if ln]
+            reason = rest or (following[0] if following else "")
+            if reason:
+                return reason[:160]
+    return "not a tensors-and-plain-values pickle"

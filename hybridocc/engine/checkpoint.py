@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from hybridocc.fileio import atomic_open, write_failure
+from hybridocc.fileio import atomic_open, weights_only_reason, write_failure
 from hybridocc.limits import DATA_MAX_DEPTH, DATA_SHARED_RATIO, DATA_SHARED_SLACK, structure_problem
 
 CKPT_RE = re.compile(r"^step_(\d{8})\.pt$")
@@ -82,26 +82,12 @@ def _unreadable(path: Path, exc: Exception) -> str:
         return (f"{path}: refused to load the checkpoint: it asks to run the Python global '{refused.group(1)}' "
                 "(a hybridocc checkpoint holds only tensors and plain values; the file may be malicious)")
     if "Weights only load failed" in text or "WeightsUnpickler" in text:
-        detail = _weights_only_detail(text)
+        detail = weights_only_reason(text)
         return (f"{path}: refused to load the checkpoint: the tensors-only loader rejected it ({detail}); a "
                 "hybridocc checkpoint holds only tensors and plain values (the file may be malicious, or a "
                 "pickle that is not a checkpoint)")
     return (f"{path}: cannot read checkpoint ({type(exc).__name__}: {first_line(exc)}); "
             "the file is truncated or not a hybridocc checkpoint")
-
-
-def _weights_only_detail(text: str) -> str:
-    """The reason torch's tensors-only unpickler gives (the line after "WeightsUnpickler error:"), without
-    its advice to load the file unrestricted."""
-    lines = [ln.strip() for ln in text.splitlines()]
-    for i, line in enumerate(lines):
-        if "WeightsUnpickler error:" in line:
-            rest = line.split("WeightsUnpickler error:", 1)[1].strip()
-            following = [ln for ln in lines[i + 1:] if ln]
-            reason = rest or (following[0] if following else "")
-            if reason:
-                return reason[:160]
-    return "not a tensors-and-plain-values pickle"
 
 
 def load_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict:

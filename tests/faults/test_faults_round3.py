@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
 import torch
 
 from faults_util import engine_config, one_line, run_cli, set_args, train_args
@@ -307,6 +308,22 @@ def test_refused_raw_pickle_gives_no_unsafe_advice(engine_data, tmp_path, capsys
         assert rc == 1 and not marker.exists() and str(evil) in line and "refused to load the checkpoint" in line
         for unsafe in ("weights_only", "Re-running", "allow_pickle", "Warning"):
             assert unsafe not in line, line
+
+
+def test_refused_pickle_as_pretrained_weights_gives_no_unsafe_advice(tmp_path):
+    import pickle
+
+    from hybridocc.model.backbone.checkpoint import CheckpointError, read_state_dict
+
+    marker = tmp_path / "ran"
+    evil = tmp_path / "evil_weights.pth"
+    evil.write_bytes(pickle.dumps({"state_dict": _MakeDir(marker)}, protocol=2))
+    with pytest.raises(CheckpointError) as info:
+        read_state_dict(evil)
+    line = str(info.value)
+    assert not marker.exists() and "\n" not in line and "re-save only its state_dict" in line
+    for unsafe in ("weights_only", "Re-running", "allow_pickle", "if you trust"):
+        assert unsafe not in line, line
 
 
 # ----------------------------------------------------------------------------------------- run folders

@@ -127,11 +127,12 @@ def read_state_dict(path: str | Path, allow_pickle: bool = False) -> dict[str, T
         try:
             obj = torch.load(path, map_location="cpu", weights_only=not allow_pickle)
         except pickle.UnpicklingError as err:
+            from hybridocc.fileio import weights_only_reason
+
             raise CheckpointError(
-                f"{str(path)!r} holds objects other than tensors and torch.load(weights_only=True) refused "
-                f"it ({str(err).splitlines()[0]}); re-save only its state_dict, or pass allow_pickle=True "
-                "if you trust the file"
-            ) from err
+                f"{str(path)!r} holds objects other than tensors and the tensors-only loader refused it "
+                f"({weights_only_reason(str(err))}); re-save only its state_dict (torch.save(model.state_dict()))"
+            ) from None
         except (RuntimeError, EOFError, OSError) as err:
             raise CheckpointError(f"{str(path)!r} is not a readable torch checkpoint: {err}") from err
     return _unwrap(obj, path)
