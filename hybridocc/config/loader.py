@@ -294,6 +294,7 @@ STORED_BEFORE: dict[tuple[str, ...], object] = {
     ("model", "nerf", "field_init"): "kaiming",
     ("model", "nerf", "depth_outside"): "keep",
     ("model", "nerf", "proposal_precision"): 0.0,
+    ("model", "nerf", "grad_warmup"): 0,
 }
 
 

@@ -277,16 +277,21 @@ class NerfConfig:
     levels: tuple[int, ...] = F((2, 3, 4), ge=2, le=4)
     """Model levels (2 = V2 .. 4 = V4) the NeRF branch serves, coarse to fine (the paper: V2, V3, V4). A level
     left out gets no implicit proposals and no L_imp term."""
-    bce_target: str = F("fraction", choices=("any", "fraction"))
+    bce_target: str = F("any", choices=("any", "fraction"))
     """Target of the occupancy BCE at a sampled voxel of level l: any = the level's own label (occupied when any
     finest-level voxel inside it is: the label pyramid, as the paper's multi-scale supervision); fraction = the
     fraction of the finest-level voxels inside it that are occupied (ignored ones left out). At coarse levels
     any calls most of the free space on LiDAR rays occupied, against what the depth loss teaches there."""
-    field_init: str = F("small", choices=("kaiming", "small"))
+    field_init: str = F("kaiming", choices=("kaiming", "small"))
     """Initialisation of the density field's output layer: kaiming (as its hidden layers) or small (weights
     scaled by 1e-2: the field starts near its constant density, so L_imp's gradient into the image encoder
     starts small instead of several times L_exp's)."""
-    depth_outside: str = F("drop", choices=("keep", "drop"))
+    grad_warmup: int = F(0, ge=0)
+    """0 = L_imp's full gradient reaches the image encoder from the first step (the paper). N > 0: the gradient
+    that flows from the NeRF branch back into the image features is scaled by min(1, t / N) at training step t
+    (0 at the first step), the field's own parameters getting the full gradient: a fresh field's large random
+    densities do not pull the encoder at several times the semantic loss's strength."""
+    depth_outside: str = F("keep", choices=("keep", "drop"))
     """LiDAR rays whose hit lies outside the voxel grid: keep = supervised like the others (the grid has no
     occupancy beyond its bounds, so rendering teaches a surface at its edge); drop = left out of SILog."""
     proposal_precision: float = F(0.0, ge=0.0, le=0.99)

@@ -139,7 +139,7 @@ def build_model(cfg: Config) -> nn.Module:
             candidate_dilation=n.candidate_dilation, skip_explicit=n.skip_explicit, proposal_views=n.proposal_views,
             sphere_unet_width=n.sphere_unet_width or None, sphere_unet_stride=n.sphere_unet_stride,
             bce_target=n.bce_target, field_init=n.field_init, depth_outside=n.depth_outside,
-            proposal_precision=n.proposal_precision, threshold=t.threshold,
+            proposal_precision=n.proposal_precision, threshold=t.threshold, grad_warmup=n.grad_warmup,
         )
     head = None if t.enabled else ProjectedFeatureHead(c_in, t.embed_dims[-1], cfg.data.num_classes)
     return HybridOcc(encoder, grids, transformer, branch, cfg.data.num_classes, t.threshold, t.max_queries, head,

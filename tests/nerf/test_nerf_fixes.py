@@ -24,6 +24,7 @@ from hybridocc.model.nerf.branch import (
     precision_threshold,
 )
 from hybridocc.model.nerf.loss import NerfLoss
+from hybridocc.model.outputs import LevelTargets
 from tests.nerf.test_nerf_branch import GRID, small_branch, toy_batch
 
 sys.path.insert(0, str(Path(__file__).parents[1] / "model"))
@@ -223,3 +224,32 @@ def test_levels_switch_leaves_a_level_without_the_branch():
             build_model(tiny_config(f"model.nerf.levels={bad}"))
     with pytest.raises(ValueError, match="no-Transformer"):
         build_model(tiny_config("model.nerf.levels=[4]", "model.transformer.enabled=false"))
+
+
+def test_grad_warmup_scales_only_the_gradient_into_the_features():
+    """t-th training forward of grad_warmup=N: the features get (t - 1) / N of L_imp's gradient (0 at the
+    first), the field's parameters all of it; the forward values are those without the warm-up."""
+    batch = toy_batch()
+    level = 1
+    grads = {}
+    for warmup in (0, 4):
+        torch.manual_seed(0)
+        branch = small_branch("uniform", grad_warmup=warmup, level_ids=(0, 1)).train()
+        for t in range(1, 4):
+            feats = batch["feats"].clone().requires_grad_(True)
+            targets = LevelTargets(batch["bce_labels"], batch["depth"])
+            branch(0, batch["feats"], batch["views"], GRID, None, targets)  # a forward starts at its first level
+            out = branch(level, feats, batch["views"], GRID, None, targets)
+            branch.zero_grad()
+            out.loss.value.backward()
+            grads[(warmup, t)] = (feats.grad.clone(), branch.fields[1].output_layer().weight.grad.clone(),
+                                  out.loss.value.detach())
+    for t in range(1, 4):
+        (f0, w0, l0), (f4, w4, l4) = grads[(0, t)], grads[(4, t)]
+        assert torch.equal(l0, l4) and torch.allclose(w0, w4)  # same forward, same field gradient
+        assert torch.allclose(f4, f0 * (t - 1) / 4, atol=1e-7)
+    assert grads[(4, 1)][0].abs().max() == 0 and grads[(0, 1)][0].abs().max() > 0
+    assert small_branch("uniform", grad_warmup=4).steps_seen is not None
+    assert small_branch("uniform").steps_seen is None
+    with pytest.raises(ValueError, match="grad_warmup"):
+        small_branch("uniform", grad_warmup=-1)

@@ -154,6 +154,24 @@ def calibrated_occupancy(density: Tensor, voxel_size: float, shift: float | Tens
                        torch.sigmoid(occupancy_logit(density, voxel_size) + shift))
 
 
+class _GradScale(torch.autograd.Function):
+    """Identity forward; the backward multiplies the gradient by ``scale`` (a float)."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, scale: float) -> Tensor:
+        ctx.scale = scale
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        return grad * ctx.scale, None
+
+
+def scale_gradient(x: Tensor, scale: float) -> Tensor:
+    """x unchanged, with its gradient multiplied by ``scale`` in the backward pass (1: x itself)."""
+    return x if scale == 1.0 else _GradScale.apply(x, float(scale))
+
+
 def implicit_only_stats(occupancy: Tensor, explicit: Tensor | None, labels: Tensor,
                         threshold: float | Tensor) -> dict[str, Tensor]:
     """The implicit-only proposals of a training step (occupancy >= threshold, outside O_exp): their number
@@ -394,6 +412,7 @@ class NerfBranch(nn.Module):
         depth_outside: str = "keep",
         proposal_precision: float = 0.0,
         threshold: float = 0.5,
+        grad_warmup: int = 0,
     ) -> None:
         super().__init__()
         if field not in FIELDS:
@@ -428,7 +447,10 @@ class NerfBranch(nn.Module):
             raise ValueError(f"NerfBranch: depth_outside must be one of {DEPTH_OUTSIDE}, got {depth_outside!r}")
         if not 0.0 <= float(proposal_precision) < 1.0:
             raise ValueError(f"NerfBranch: proposal_precision must be in [0, 1), got {proposal_precision}")
+        if int(grad_warmup) < 0:
+            raise ValueError(f"NerfBranch: grad_warmup must be >= 0 training steps, got {grad_warmup}")
         self.bce_target, self.field_init, self.depth_outside = bce_target, field_init, depth_outside
+        self.grad_warmup = int(grad_warmup)
         self.proposal_precision, self.threshold = float(proposal_precision), float(threshold)
         self.candidates, self.skip_explicit = candidates, bool(skip_explicit)
         self.proposal_views = proposal_views
@@ -453,6 +475,8 @@ class NerfBranch(nn.Module):
         # behind the precision-controlled threshold; only with proposal_precision > 0 (older checkpoints load).
         self.register_buffer("proposal_counts", torch.zeros(self.num_levels, PROPOSAL_BINS, 2)
                              if self.proposal_precision > 0 else None)
+        # training forwards seen, behind the encoder-gradient warm-up; only with grad_warmup > 0
+        self.register_buffer("steps_seen", torch.zeros((), dtype=torch.int64) if self.grad_warmup > 0 else None)
 
         self.pe = PositionalEncoding(pe_freqs, include_input=True, scale=float(pe_scale) if pe_scale else self.far)
         feat_dim, in_dim = self.feat_channels + 1, self.pe.out_dim  # +1: the sphere validity channel
@@ -542,7 +566,7 @@ class NerfBranch(nn.Module):
         # Checkpoints from before the calibration buffers load as "no shift known yet" (NaN).
         super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
                                       error_msgs)
-        for key in (prefix + "occ_fraction", prefix + "proposal_counts"):
+        for key in (prefix + "occ_fraction", prefix + "proposal_counts", prefix + "steps_seen"):
             if key in missing_keys:
                 missing_keys.remove(key)
 
@@ -864,6 +888,9 @@ class NerfBranch(nn.Module):
         idx = self.level_ids.index(level)
         if idx == 0:  # a new forward: its cameras' geometry is made once, here, for every level
             self.geometry_cache.clear()
+            if self.training and self.steps_seen is not None:
+                self.steps_seen += 1
+        features = scale_gradient(features, self.encoder_gradient_scale())
         sphere = self.build_sphere(features, views, idx)
         diagnostics = loss = None
         if targets is not None:
@@ -890,6 +917,14 @@ class NerfBranch(nn.Module):
                     loss.terms.update(implicit_only_stats(occupancy, explicit, labels,
                                                           self.threshold if threshold is None else threshold))
         return BranchOutput(occupancy, loss, diagnostics, threshold, measured)
+
+    def encoder_gradient_scale(self) -> float:
+        """The factor on the gradient L_imp sends back into the image features: min(1, t / grad_warmup) at
+        the t-th training forward (so 0 before the first), 1 without a warm-up or outside training. The
+        field's own parameters always get the full gradient. One host read of the step count per forward."""
+        if not self.training or self.steps_seen is None:
+            return 1.0
+        return min(1.0, max(0.0, float(self.steps_seen - 1) / self.grad_warmup))
 
     def proposal_threshold(self, level_idx: int) -> Tensor | None:
         """This level's threshold on the proposal occupancy (a 0-d tensor) with ``proposal_precision`` > 0
