@@ -291,7 +291,7 @@ class NerfConfig:
     that flows from the NeRF branch back into the image features is scaled by min(1, t / N) at training step t
     (0 at the first step), the field's own parameters getting the full gradient: a fresh field's large random
     densities do not pull the encoder at several times the semantic loss's strength."""
-    depth_outside: str = F("keep", choices=("keep", "drop"))
+    depth_outside: str = F("drop", choices=("keep", "drop"))
     """LiDAR rays whose hit lies outside the voxel grid: keep = supervised like the others (the grid has no
     occupancy beyond its bounds, so rendering teaches a surface at its edge); drop = left out of SILog."""
     proposal_precision: float = F(0.0, ge=0.0, le=0.99)

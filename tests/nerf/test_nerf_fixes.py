@@ -107,20 +107,23 @@ def test_field_init_small_starts_near_the_constant_density():
         small_branch("uniform", field_init="zero")
 
 
-def test_default_field_keeps_the_encoder_gradient_ratio_at_init_bounded():
-    """‖β ∇L_imp‖ / ‖∇L_exp‖ on the image encoder at initialisation, 3 seeds: at most 2 with the shipped
-    default field; the Kaiming output layer is the one that is not bounded (it is checked to exceed the
-    default's, so the measurement can tell the two apart)."""
+@pytest.mark.parametrize("bounded", ["model.nerf.field_init=small", "model.nerf.grad_warmup=50"])
+def test_bounded_inits_keep_the_encoder_gradient_ratio_at_init_bounded(bounded):
+    """‖β ∇L_imp‖ / ‖∇L_exp‖ on the image encoder at initialisation, 3 seeds: at most 2 with a small output layer
+    or the encoder-gradient warm-up; the paper's Kaiming field (the default: bounding it cost rendered-depth
+    accuracy on paired seeds, docs/performance.md) is checked to exceed them, so the measurement can tell the
+    two apart."""
     ratios = {}
-    for name, extra in (("default", ()), ("kaiming", ("model.nerf.field_init=kaiming",))):
+    for name, extra in (("bounded", (bounded,)), ("kaiming", ("model.nerf.field_init=kaiming",))):
         ratios[name] = []
         for seed in range(3):
             torch.manual_seed(seed)
             cfg = tiny_config(*extra)
             model, crit = build_model(cfg), build_criterion(cfg)
             ratios[name].append(branch_gradient_ratio(model, crit, tiny_batch(seed=seed))["ratio"])
-    assert max(ratios["default"]) <= 2.0, ratios
-    assert min(ratios["kaiming"]) > 5 * max(ratios["default"]), ratios
+    assert max(ratios["bounded"]) <= 2.0, ratios
+    assert min(ratios["kaiming"]) > 5 * max(ratios["bounded"]), ratios
+    assert max(ratios["kaiming"]) > 2.0, ratios
 
 
 def test_depth_outside_drop_masks_rays_whose_hit_leaves_the_grid():
