@@ -214,7 +214,7 @@ def _metric_dict(m: dict, names: list[str]) -> dict:
     out = {"iou": m["iou"], "miou": m["miou"], "per_class_iou": m["per_class_iou"],
            "per_class": {n: v for n, v in zip(names[1:], m["per_class_iou"])},
            "precision": m.get("precision"), "recall": m.get("recall")}
-    for key in ("above_ground", "non_ground", "by_height", "depth", "nerf_proposals", "proposals"):
+    for key in ("above_ground", "non_ground", "by_height", "depth", "nerf_proposals", "proposals", "rayiou"):
         if m.get(key) is not None:
             out[key] = m[key]
     return out
@@ -405,6 +405,9 @@ def write_report(report_dir: Path, results: dict, panels: list, cfg, run_dir: Pa
         f"HybridOcc ({recipe}) trained for {results['step']} steps on the embedded synthetic surround "
         f"benchmark and evaluated on {results['num_val_samples']} held-out val scenes (never seen in training).", "",
         "## Results (val split, %)", "", *rows, "", verdict, "",
+        *([f"RayIoU {_pct(h['rayiou']['rayiou'])} (@1 {_pct(h['rayiou']['rayiou@1'])}, @2 "
+           f"{_pct(h['rayiou']['rayiou@2'])}, @4 {_pct(h['rayiou']['rayiou@4'])}; rays from the "
+           f"{h['rayiou'].get('origins', 'current frame')})", ""] if h.get("rayiou") else []),
         "## Geometry above the ground (val split)", "", *geometry, "",
         *(["## NeRF branch (val split)", "", *nerf, ""] if nerf else []),
         "## Timing", "",
