@@ -392,8 +392,9 @@ def test_checkpoint_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="nowhere"):
         load_pretrained(bb, missing)
     torch.save({"state_dict": {"conv1.weight": torch.zeros(1)}, "meta": _NotATensor()}, tmp_path / "pickled.pth")
-    with pytest.raises(CheckpointError, match="weights_only"):
+    with pytest.raises(CheckpointError, match="tensors-only loader refused it") as refused:
         load_pretrained(bb, tmp_path / "pickled.pth")
+    assert "allow_pickle" not in str(refused.value) and "weights_only" not in str(refused.value)
     torch.save({"conv1.weight": torch.zeros(1), "step": 3}, tmp_path / "mixed.pth")
     with pytest.raises(CheckpointError, match="step"):
         load_pretrained(bb, tmp_path / "mixed.pth")
