@@ -254,7 +254,7 @@ def occupied_fraction(fine_labels: Tensor, grid: VoxelGrid) -> tuple[Tensor, Ten
                          f"multiple (the same on every axis) of the level grid {grid.shape}")
     occ = ((fine_labels >= 1) & (fine_labels <= 254)).float().unsqueeze(1)  # (B, 1, Xf, Yf, Zf)
     known = (fine_labels != 255).float().unsqueeze(1)
-    if factor > 1:  # sums over each f^3 block of children (avg_pool * f^3 would round)
+    if factor > 1:  # counts over each f^3 block of children (the block mean times f^3)
         occ = F.avg_pool3d(occ, factor) * factor ** 3
         known = F.avg_pool3d(known, factor) * factor ** 3
     occ, known = occ.squeeze(1), known.squeeze(1)
