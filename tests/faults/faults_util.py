@@ -12,6 +12,22 @@ from engine_cli import REPO, cli_env, kill_all, run_cli, set_args, start_cli, tr
 from engine_data import engine_config, engine_dataset, finished_run_in, one_thread  # noqa: E402,F401
 
 
+# ----------------------------------------------------------------------------------------- in-process CLI
+def cli_capture(capsys, args: list[str]) -> tuple[int, str, str]:
+    """``hybridocc <args>`` in this process -> (exit code, its stdout, its stderr) from pytest's capsys."""
+    from hybridocc.cli import main as cli_main
+
+    capsys.readouterr()
+    rc = cli_main(args)
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def train_capture(capsys, data: Path, run: Path, *extra: str, flags: tuple[str, ...] = ()) -> tuple[int, str, str]:
+    """``hybridocc train`` of the tiny engine config on ``data`` into ``run`` (``--set`` extras, more flags)."""
+    return cli_capture(capsys, [*train_args(data, run, *extra), *flags])
+
+
 # ----------------------------------------------------------------------------------------- assertions
 def one_line(stderr: str) -> str:
     """The single non-empty stderr line (fails with the whole stderr otherwise, or on a traceback)."""

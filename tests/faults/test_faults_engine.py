@@ -13,23 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from faults_util import engine_config, one_line, start_cli, temp_files, train_args, tree, wait_for
+from faults_util import cli_capture as _cli, train_capture as _train, engine_config, one_line, start_cli, temp_files, train_args, tree, wait_for
 
-from hybridocc.cli import main as cli_main
 from hybridocc.data.formats import load_infos
 from hybridocc.engine.checkpoint import list_checkpoints, load_checkpoint
 from hybridocc.engine.logging import read_log
-
-
-def _cli(capsys, args: list[str]) -> tuple[int, str, str]:
-    capsys.readouterr()
-    rc = cli_main(args)
-    out = capsys.readouterr()
-    return rc, out.out, out.err
-
-
-def _train(capsys, data: Path, run: Path, *extra: str, flags: tuple[str, ...] = ()) -> tuple[int, str, str]:
-    return _cli(capsys, [*train_args(data, run, *extra), *flags])
 
 
 # ---------------------------------------------------------------------------------------- #4 disks
