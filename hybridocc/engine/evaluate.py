@@ -38,11 +38,10 @@ def make_metric(cfg: Config):
     ground = ground_classes(cfg)
     if cfg.eval.metric == "occ3d":
         return Occ3DMetric(ground_classes=ground)
-    from hybridocc.geometry import VoxelGrid
+    from hybridocc.model.build import build_grid
 
-    g = cfg.data.grid  # range bands (0-20 / 20-35 / 35+ or 35-50 m) from the grid's voxel centres
-    return SSCMetric(cfg.data.num_classes, grid=VoxelGrid(tuple(g.lo), tuple(g.hi), tuple(g.shape)),
-                     ground_classes=ground)
+    # range bands (0-20 / 20-35 / 35+ or 35-50 m) from the grid's voxel centres
+    return SSCMetric(cfg.data.num_classes, grid=build_grid(cfg), ground_classes=ground)
 
 
 @contextmanager
@@ -69,11 +68,10 @@ def make_rayiou(cfg: Config, dataset):
     """
     if cfg.eval.metric != "occ3d" and cfg.data.dataset != "synthetic":
         return None
-    from hybridocc.geometry import VoxelGrid
     from hybridocc.metrics.rayiou import OCC3D_CLASS_NAMES, RayIoUMetric, current_frame_origin, scene_ray_origins
+    from hybridocc.model.build import build_grid
 
-    g = cfg.data.grid
-    grid = VoxelGrid(tuple(g.lo), tuple(g.hi), tuple(g.shape))
+    grid = build_grid(cfg)
     if cfg.eval.metric == "occ3d":  # Occ3D's own indices (to_metric_labels): 17 = free
         metric = RayIoUMetric(grid, 18, free_index=17, class_names=OCC3D_CLASS_NAMES)
     else:

@@ -73,6 +73,7 @@ class _ConfusionMetric:
             m = as_bool_tensor(mask, "mask", p.device)
             check_same_shape(m, t, "mask", "target")
             keep &= m
+        volume = (p, t)  # full shape, for the per-layer counts
         t = t[keep]
         p = p[keep]
         c = self.num_classes
@@ -84,7 +85,7 @@ class _ConfusionMetric:
             raise ValueError(f"pred holds label {bad} at a scored voxel; expected classes in [0, {c})")
         counts = torch.bincount(t * c + p, minlength=c * c).reshape(c, c)
         self.confusion += counts.cpu()
-        self._add_layers(as_long_tensor(pred, "pred"), as_long_tensor(target, "target").to(p.device), keep)
+        self._add_layers(*volume, keep)
 
     def _add_layers(self, pred: Tensor, target: Tensor, keep: Tensor) -> None:
         """Add the (Z, 3) [TP, GT, Pred] occupied counts per z-layer (last dim) over the ``keep`` voxels of a

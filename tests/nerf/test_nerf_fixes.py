@@ -256,3 +256,32 @@ def test_grad_warmup_scales_only_the_gradient_into_the_features():
     assert small_branch("uniform").steps_seen is None
     with pytest.raises(ValueError, match="grad_warmup"):
         small_branch("uniform", grad_warmup=-1)
+
+
+@pytest.mark.parametrize("paper", [True, False])
+def test_measuring_everywhere_evaluates_the_field_once_where_the_proposal_already_does(paper, monkeypatch):
+    """With the paper's proposal switches the eval-time measurement is the proposal itself (one ``propose``
+    per level); with the speed switches it is a second, everywhere evaluation that includes the first's voxels."""
+    extra = (("model.nerf.candidates=all", "model.nerf.skip_explicit=false", "model.nerf.proposal_views=all")
+             if paper else ())
+    torch.manual_seed(0)
+    model = build_model(tiny_config("model.nerf.field_init=kaiming", *extra)).eval()
+    calls = []
+    original = type(model.branch).propose
+
+    def counting(self, *args, **kwargs):
+        calls.append(kwargs.get("everywhere", False))
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(type(model.branch), "propose", counting)
+    model.branch.measure_everywhere = True
+    with torch.no_grad():
+        out = model(tiny_batch())
+    assert calls == ([False] * 3 if paper else [False, True] * 3)
+    for l in model.branch.level_ids:
+        lv = out.levels[l]
+        assert lv.implicit_measured is not None
+        if paper:
+            assert torch.equal(lv.implicit_measured, lv.implicit_mask)
+        else:
+            assert (lv.implicit_measured | ~lv.implicit_mask).all()  # O_imp at candidates ⊂ O_imp everywhere

@@ -820,6 +820,12 @@ class NerfBranch(nn.Module):
                 out.scatter_reduce_(0, bi[sl] * num + flat[pi[sl]], occ, reduce="amax", include_self=True)
         return out.reshape(b, *grid.shape)  # (B·V,) -> (B, X, Y, Z)
 
+    def _proposes_everywhere(self, guide: OccupancyGuide | None) -> bool:
+        """Whether ``propose`` with these switches and this guide is the paper's evaluation (every voxel, every
+        camera that sees it), the same as ``propose(..., everywhere=True)``."""
+        every_voxel = guide is None or (self.candidates == "all" and not (self.skip_explicit and guide.explicit is not None))
+        return every_voxel and self.proposal_views == "all"
+
     def _candidate_voxels(self, guide: OccupancyGuide | None, grid: VoxelGrid, b: int) -> Tensor | None:
         """The (B, X, Y, Z) bool voxels ``propose`` evaluates, None = every voxel ("all" without
         skip_explicit, or no guide)."""
@@ -906,8 +912,11 @@ class NerfBranch(nn.Module):
             threshold = self.proposal_threshold(idx)
             measured = None
             if self.measure_everywhere and not self.training:
-                measured = self.propose(idx, features, views, grid, sphere=sphere, everywhere=True).float()
-                measured = measured >= (self.threshold if threshold is None else threshold)
+                if not self._proposes_everywhere(guide):  # else the proposal above is that evaluation already
+                    occupancy_all = self.propose(idx, features, views, grid, sphere=sphere, everywhere=True).float()
+                else:
+                    occupancy_all = occupancy
+                measured = occupancy_all >= (self.threshold if threshold is None else threshold)
             labels = None if targets is None else targets.labels
             if self.training and labels is not None:
                 explicit = None if guide is None else guide.explicit
@@ -921,7 +930,8 @@ class NerfBranch(nn.Module):
     def encoder_gradient_scale(self) -> float:
         """The factor on the gradient L_imp sends back into the image features: min(1, t / grad_warmup) at
         the t-th training forward (so 0 before the first), 1 without a warm-up or outside training. The
-        field's own parameters always get the full gradient. One host read of the step count per forward."""
+        field's own parameters always get the full gradient. With a warm-up, one host read of the step count
+        per level."""
         if not self.training or self.steps_seen is None:
             return 1.0
         return min(1.0, max(0.0, float(self.steps_seen - 1) / self.grad_warmup))
