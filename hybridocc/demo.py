@@ -427,10 +427,8 @@ def training_proposals(records: list[dict], share: float = 0.25) -> list[dict]:
     train = [r for r in records if r.get("kind") == "train"]
     train = train[int(len(train) * (1 - share)):]
     out = []
-    for level in range(1, 10):
+    for level in sorted({int(k[len("imp_n_"):]) for r in train for k in r if k.startswith("imp_n_")}):
         n = [r[f"imp_n_{level}"] for r in train if f"imp_n_{level}" in r]
-        if not n:
-            continue
         tp = sum(r.get(f"imp_tp_{level}", 0.0) for r in train if f"imp_n_{level}" in r)
         out.append({"level": level, "per_sample": sum(n) / len(n), "precision": tp / sum(n) if sum(n) else None})
     return out

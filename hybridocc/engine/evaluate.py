@@ -27,10 +27,8 @@ def ground_classes(cfg: Config) -> tuple[int, ...]:
     """Ids (in the metric's labels) of the dataset's ground classes, by name (``GROUND_CLASS_NAMES``)."""
     from hybridocc.viz.colors import palette
 
-    if cfg.eval.metric == "occ3d":  # Occ3D's own indices: 1..16 are the nuScenes classes (0 others, 17 free)
-        names = list(palette("nuscenes")[0])
-    else:
-        names = list(palette(cfg.data.dataset)[0])
+    # Occ3D's own indices: 1..16 are the nuScenes classes (0 others, 17 free)
+    names = palette("nuscenes" if cfg.eval.metric == "occ3d" else cfg.data.dataset)[0]
     return tuple(i for i, n in enumerate(names) if n in GROUND_CLASS_NAMES)
 
 
