@@ -295,6 +295,9 @@ STORED_BEFORE: dict[tuple[str, ...], object] = {
     ("model", "nerf", "depth_outside"): "keep",
     ("model", "nerf", "proposal_precision"): 0.0,
     ("model", "nerf", "grad_warmup"): 0,
+    ("model", "nerf", "oracle"): "none",
+    ("model", "nerf", "encoder_grad"): True,
+    ("model", "nerf", "train_proposals"): True,
 }
 
 

@@ -298,6 +298,26 @@ class NerfConfig:
     """0 = O_imp = occupancy >= θ (the paper). p > 0: each level's implicit threshold is the lowest of 20 bins in
     [0, 1] at which the implicit-only proposals (those not already in O_exp) had precision >= p against the
     level's labels over training (EMAs of per-bin counts, kept in the checkpoint; θ until counts exist)."""
+    oracle: str = F("none", choices=("none", "gt", "degraded"))
+    """What O_imp enters the query union as, at the levels the branch serves (the branch still runs and trains
+    its loss as usual; only the union's mask and its cap score change): none = the branch's own proposal (the
+    paper); gt = the level's GT occupancy (labels 1..254 of the batch's label pyramid): the upper bound of what
+    the implicit proposals can add; degraded = that GT occupancy with misses and false positives drawn so that
+    its expected recall / precision are oracle_recall / oracle_precision (seeded: repeatable in eval). Needs
+    the Transformer branch and batches with labels, in eval too."""
+    oracle_recall: tuple[float, float, float] = F((0.86, 0.80, 0.56), gt=0.0, le=1.0, length=3)
+    """oracle=degraded: the expected recall of the degraded GT at V2, V3, V4 (each GT-occupied voxel is kept
+    with this probability)."""
+    oracle_precision: tuple[float, float, float] = F((0.89, 0.80, 0.80), gt=0.0, le=1.0, length=3)
+    """oracle=degraded: its expected precision at V2, V3, V4: round(kept * (1 - p) / p) false positives are
+    drawn uniformly among the GT-empty voxels of the sample's level (all of them if fewer)."""
+    encoder_grad: bool = True
+    """True = L_imp's gradient reaches the image encoder (the paper). False = the branch reads the image
+    features detached: L_imp trains the field (and the sphere U-Net) only, never the encoder."""
+    train_proposals: bool = True
+    """True = the implicit proposals join the query set in training as in eval (the paper). False = in training
+    only the explicit proposals (children of occupied coarse voxels) are queries; eval adds O_imp as usual. The
+    branch's loss trains either way."""
 
 
 @dataclass(frozen=True)

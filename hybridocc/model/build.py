@@ -140,10 +140,16 @@ def build_model(cfg: Config) -> nn.Module:
             sphere_unet_width=n.sphere_unet_width or None, sphere_unet_stride=n.sphere_unet_stride,
             bce_target=n.bce_target, field_init=n.field_init, depth_outside=n.depth_outside,
             proposal_precision=n.proposal_precision, threshold=t.threshold, grad_warmup=n.grad_warmup,
+            encoder_grad=n.encoder_grad,
         )
     head = None if t.enabled else ProjectedFeatureHead(c_in, t.embed_dims[-1], cfg.data.num_classes)
+    if n.oracle != "none" and not (t.enabled and n.enabled):
+        raise ValueError(f"model.nerf.oracle={n.oracle} replaces the implicit proposals of the hybrid union: it needs "
+                         "model.transformer.enabled=true and model.nerf.enabled=true (or model.nerf.oracle=none)")
     return HybridOcc(encoder, grids, transformer, branch, cfg.data.num_classes, t.threshold, t.max_queries, head,
-                     cap_explicit_first=t.cap_explicit_first)
+                     cap_explicit_first=t.cap_explicit_first, oracle=n.oracle, oracle_recall=n.oracle_recall,
+                     oracle_precision=n.oracle_precision, oracle_seed=cfg.train.seed,
+                     train_proposals=n.train_proposals)
 
 
 def check_far_covers_grid(far: float, grid: VoxelGrid) -> None:

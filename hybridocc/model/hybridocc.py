@@ -19,9 +19,16 @@ Data flow for one batch (levels l = 0..3 are V1..V4, coarse -> fine; level l att
 Ablations (config switches): no NeRF (O_imp = ∅, no L_imp), no Transformer (NeRF-only volume: V4
 queries = O_imp,4, semantic features = image features of X_4 bilinearly sampled at the projected voxel
 centre, averaged over the cameras that see it), no sparse conv, sampler, points per ray, field.
+Diagnostics of the union (``model.nerf.oracle``, ``model.nerf.train_proposals``): O_imp replaced by the GT
+occupancy of the level, exact or degraded to a given recall / precision (``oracle_occupancy``); O_imp left out
+of the training queries.
 """
 
 from __future__ import annotations
+
+import hashlib
+import math
+from typing import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -58,6 +65,58 @@ def union_proposals(explicit: Tensor, implicit: Tensor, score: Tensor, cap: int,
     if explicit_first:
         score = score + 2.0 * explicit.to(score.dtype)
     return cap_mask(explicit | implicit, score, cap)
+
+
+ORACLES = ("none", "gt", "degraded")
+"""``model.nerf.oracle``: O_imp of the union from the branch (none), the GT occupancy (gt) or a degraded GT."""
+ORACLE_SEED = 20240517
+"""Base seed of the degraded oracle's draws when the model is given none."""
+
+
+def gt_occupancy(labels: Tensor) -> Tensor:
+    """labels (..., X, Y, Z) int (0 empty, 1..254 occupied, 255 ignore) -> (..., X, Y, Z) bool occupied."""
+    return (labels > 0) & (labels != 255)
+
+
+def oracle_seed(*parts) -> int:
+    """A 63-bit generator seed from ``parts`` (ints / strings), the same in every process and Python run."""
+    digest = hashlib.sha256(repr(tuple(parts)).encode()).digest()
+    return int.from_bytes(digest[:8], "little") & ((1 << 63) - 1)
+
+
+def degrade_occupancy(labels: Tensor, recall: float, precision: float, generator: torch.Generator) -> Tensor:
+    """One sample's GT occupancy with misses and false positives: labels (X, Y, Z) int -> (X, Y, Z) bool.
+
+    Every GT-occupied voxel is kept with probability ``recall`` (independently); then round(kept · (1 - p) / p)
+    false positives (p = ``precision``) are drawn uniformly without replacement among the GT-empty voxels
+    (label 0; all of them if fewer), so the expected recall is ``recall`` and the precision ``precision``.
+    Ignored voxels (255) are never proposed. Draws on the CPU from ``generator`` (a CPU generator)."""
+    if not (0.0 < float(recall) <= 1.0 and 0.0 < float(precision) <= 1.0):
+        raise ValueError(f"degrade_occupancy: recall and precision must be in (0, 1], got {recall}, {precision}")
+    occupied = gt_occupancy(labels).cpu()
+    empty = (labels == 0).cpu()
+    keep = occupied & (torch.rand(occupied.shape, generator=generator) < float(recall))
+    kept = int(keep.sum())
+    free = empty.reshape(-1).nonzero(as_tuple=True)[0]
+    num_fp = min(int(math.floor(kept * (1.0 - float(precision)) / float(precision) + 0.5)), int(free.numel()))
+    out = keep.reshape(-1)
+    if num_fp > 0:
+        out[free[torch.randperm(int(free.numel()), generator=generator)[:num_fp]]] = True
+    return out.reshape(labels.shape).to(labels.device)
+
+
+def oracle_occupancy(labels: Tensor, mode: str, recall: float = 1.0, precision: float = 1.0,
+                     seeds: Sequence[int] = ()) -> Tensor:
+    """The oracle's O_imp of one level: labels (B, X, Y, Z) int -> (B, X, Y, Z) bool. ``gt``: the GT occupancy;
+    ``degraded``: :func:`degrade_occupancy` per sample, sample b drawn from a generator seeded with seeds[b]."""
+    if mode == "gt":
+        return gt_occupancy(labels)
+    if mode != "degraded":
+        raise ValueError(f"oracle_occupancy: mode must be 'gt' or 'degraded', got {mode!r}")
+    if len(seeds) != labels.shape[0]:
+        raise ValueError(f"oracle_occupancy: one seed per sample needed, got {len(seeds)} for {labels.shape[0]}")
+    return torch.stack([degrade_occupancy(labels[b], recall, precision, torch.Generator().manual_seed(int(s)))
+                        for b, s in enumerate(seeds)])
 
 
 class ProjectedFeatureHead(nn.Module):
@@ -97,21 +156,46 @@ class HybridOcc(nn.Module):
     transformer: 4 TransformerLevel modules (V1 dense) or None (no-Transformer ablation).
     branch: an ``ImplicitBranch`` (a NerfBranch) for the levels in its ``level_ids``, or None (no-NeRF).
     grids: the 4 level grids, coarse -> fine. cap_explicit_first: see ``union_proposals``.
+    oracle: "none" | "gt" | "degraded" (``model.nerf.oracle``): at the levels the branch serves, the O_imp
+    that enters the union (and its cap score) is the branch's own, the level's GT occupancy, or that GT degraded
+    to ``oracle_recall`` / ``oracle_precision`` (one value per sparse level V2..V4; draws seeded from
+    ``oracle_seed``, the sample's position, the level and a training-forward counter in training, the sample's
+    token in eval). train_proposals: False = O_imp joins the union in eval only (``model.nerf.train_proposals``).
     """
 
     def __init__(self, encoder: nn.Module, grids: list[VoxelGrid], transformer: nn.ModuleList | None,
                  branch: ImplicitBranch | None, num_classes: int, threshold: float = 0.5,
                  max_queries: tuple[int, ...] = (0, 0, 0, 0), nerf_only_head: nn.Module | None = None,
-                 cap_explicit_first: bool = True):
+                 cap_explicit_first: bool = True, oracle: str = "none",
+                 oracle_recall: Sequence[float] = (1.0, 1.0, 1.0), oracle_precision: Sequence[float] = (1.0, 1.0, 1.0),
+                 oracle_seed: int | None = None, train_proposals: bool = True):
         super().__init__()
         if transformer is None and branch is None:
             raise ValueError("HybridOcc needs the Transformer branch, an implicit branch, or both")
         if transformer is None and nerf_only_head is None:
             raise ValueError("the no-Transformer ablation needs a nerf_only_head")
+        if oracle not in ORACLES:
+            raise ValueError(f"model.nerf.oracle: expected one of {ORACLES}, got {oracle!r}")
+        if oracle != "none" and (transformer is None or branch is None):
+            raise ValueError(f"model.nerf.oracle={oracle} replaces the implicit proposals of the hybrid union: it "
+                             "needs the Transformer branch and the NeRF branch (model.transformer.enabled=true, "
+                             "model.nerf.enabled=true)")
+        for name, values in (("oracle_recall", oracle_recall), ("oracle_precision", oracle_precision)):
+            values = tuple(float(v) for v in values)
+            if oracle == "degraded" and (len(values) != len(grids) - 1 or not all(0.0 < v <= 1.0 for v in values)):
+                raise ValueError(f"model.nerf.{name}={list(values)}: expected {len(grids) - 1} values in (0, 1], one "
+                                 f"per sparse level (V2 .. V{len(grids)})")
         self.encoder, self.transformer, self.branch, self.nerf_only_head = encoder, transformer, branch, nerf_only_head
         self.grids, self.num_classes, self.threshold = list(grids), num_classes, threshold
         self.max_queries = tuple(max_queries)
         self.cap_explicit_first = bool(cap_explicit_first)
+        self.oracle = oracle
+        self.oracle_recall = tuple(float(v) for v in oracle_recall)
+        self.oracle_precision = tuple(float(v) for v in oracle_precision)
+        self.oracle_seed = ORACLE_SEED if oracle_seed is None else int(oracle_seed)
+        self.oracle_calls = 0
+        """Training forwards seen by the degraded oracle (each draws anew)."""
+        self.train_proposals = bool(train_proposals)
 
     def backbone_param_names(self) -> set[str]:
         return backbone_param_names(self.encoder)
@@ -141,6 +225,14 @@ class HybridOcc(nn.Module):
         def run_branch(l: int, guide: OccupancyGuide | None):
             return self._run_branch(l, feats[l], batch, guide, diagnose, ray_budget)
 
+        if self.oracle != "none":
+            if batch.labels is None:
+                raise ValueError(f"model.nerf.oracle={self.oracle}: the implicit proposals are the batch's GT "
+                                 "occupancy, but the batch has no labels (OccBatch.labels, the label pyramid); "
+                                 "evaluate with ground truth or set model.nerf.oracle=none")
+            if self.training:
+                self.oracle_calls += 1
+
         if self.transformer is None:
             return HybridOccOutput(self._branch_only_levels(feats, batch, run_branch))
         return HybridOccOutput(self._hybrid_levels(feats, batch, run_branch))
@@ -164,12 +256,20 @@ class HybridOcc(nn.Module):
                 # first, its skip_explicit the second
                 branch = run_branch(l, OccupancyGuide(occupied, self.grids[l - 1], coarse, level.explicit))
                 implicit = torch.zeros_like(level.explicit)
+                offered, offered_score = implicit, score
                 if branch is not None:
                     implicit = branch.occupancy >= self.implicit_threshold(branch)
-                    score = torch.maximum(score, branch.occupancy)
+                    proposal_score = branch.occupancy
                     self._add_branch(level, branch)
+                    if self.oracle != "none":
+                        if level.implicit_measured is None:  # the branch's own O_imp stays measurable
+                            level.implicit_measured = implicit
+                        implicit = self._oracle_mask(l, batch)
+                        proposal_score = implicit.to(score.dtype)
                     level.implicit_mask = implicit
-                selected = union_proposals(level.explicit, implicit, score, self.max_queries[l],
+                    if self.train_proposals or not self.training:
+                        offered, offered_score = implicit, torch.maximum(score, proposal_score)
+                selected = union_proposals(level.explicit, offered, offered_score, self.max_queries[l],
                                            self.cap_explicit_first)
                 qs = QuerySet.from_mask(selected, grid)
                 # counts stay 0-d device tensors (no GPU -> CPU sync per level); readers convert
@@ -202,6 +302,24 @@ class HybridOcc(nn.Module):
                 selected = qs.size
             level.stats = ProposalStats(0, implicit.sum(), selected, implicit.numel())
         return levels
+
+    def _oracle_mask(self, l: int, batch: OccBatch) -> Tensor:
+        """The oracle's O_imp at model level l (one the branch serves) from the batch's label pyramid."""
+        labels = batch.labels[l]
+        if self.oracle == "gt":
+            return oracle_occupancy(labels, "gt")
+        k = l - 1  # the values are V2, V3, V4's
+        if self.training:
+            import torch.distributed as dist
+
+            rank = dist.get_rank() if dist.is_available() and dist.is_initialized() else 0
+            seeds = [oracle_seed(self.oracle_seed, "train", rank, self.oracle_calls, b, l)
+                     for b in range(labels.shape[0])]
+        else:  # per sample: its token (its position without one), so that evaluations repeat
+            metas = list(batch.meta or [])
+            seeds = [oracle_seed(self.oracle_seed, "eval", metas[b].token if b < len(metas) and metas[b].token
+                                 else b, l) for b in range(labels.shape[0])]
+        return oracle_occupancy(labels, "degraded", self.oracle_recall[k], self.oracle_precision[k], seeds)
 
     def implicit_threshold(self, branch) -> float | Tensor:
         """The threshold of O_imp on ``branch.occupancy``: the branch's own (a 0-d tensor) when it gives one,

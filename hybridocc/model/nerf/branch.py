@@ -370,7 +370,8 @@ class NerfBranch(nn.Module):
     proposal_views: which cameras ``propose`` evaluates a voxel in, "all" (every camera whose extended
     field of view, image + margin, holds it: the paper's max over cameras) or "image_first" (the cameras
     whose image holds its projection; the margin cameras only for a voxel that no image sees), see
-    :func:`proposal_pairs`.
+    :func:`proposal_pairs`; encoder_grad: False = the branch reads its image features detached (L_imp trains
+    the fields and sphere U-Nets only, never the encoder).
     """
 
     def __init__(
@@ -413,6 +414,7 @@ class NerfBranch(nn.Module):
         proposal_precision: float = 0.0,
         threshold: float = 0.5,
         grad_warmup: int = 0,
+        encoder_grad: bool = True,
     ) -> None:
         super().__init__()
         if field not in FIELDS:
@@ -451,6 +453,7 @@ class NerfBranch(nn.Module):
             raise ValueError(f"NerfBranch: grad_warmup must be >= 0 training steps, got {grad_warmup}")
         self.bce_target, self.field_init, self.depth_outside = bce_target, field_init, depth_outside
         self.grad_warmup = int(grad_warmup)
+        self.encoder_grad = bool(encoder_grad)
         self.proposal_precision, self.threshold = float(proposal_precision), float(threshold)
         self.candidates, self.skip_explicit = candidates, bool(skip_explicit)
         self.proposal_views = proposal_views
@@ -896,7 +899,9 @@ class NerfBranch(nn.Module):
             self.geometry_cache.clear()
             if self.training and self.steps_seen is not None:
                 self.steps_seen += 1
-        features = scale_gradient(features, self.encoder_gradient_scale())
+        # encoder_grad=False: the features detached (no graph back into the encoder is kept at all)
+        features = features.detach() if not self.encoder_grad else scale_gradient(features,
+                                                                                  self.encoder_gradient_scale())
         sphere = self.build_sphere(features, views, idx)
         diagnostics = loss = None
         if targets is not None:
@@ -928,10 +933,12 @@ class NerfBranch(nn.Module):
         return BranchOutput(occupancy, loss, diagnostics, threshold, measured)
 
     def encoder_gradient_scale(self) -> float:
-        """The factor on the gradient L_imp sends back into the image features: min(1, t / grad_warmup) at
-        the t-th training forward (so 0 before the first), 1 without a warm-up or outside training. The
-        field's own parameters always get the full gradient. With a warm-up, one host read of the step count
-        per level."""
+        """The factor on the gradient L_imp sends back into the image features: 0 with ``encoder_grad=False``
+        (always: the features are detached), else min(1, t / grad_warmup) at the t-th training forward (so 0
+        before the first), 1 without a warm-up or outside training. The field's own parameters always get the
+        full gradient. With a warm-up, one host read of the step count per level."""
+        if not self.encoder_grad:
+            return 0.0
         if not self.training or self.steps_seen is None:
             return 1.0
         return min(1.0, max(0.0, float(self.steps_seen - 1) / self.grad_warmup))
