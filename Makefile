@@ -10,7 +10,7 @@ STAMP   := $(VENV)/.installed
 DEMO    ?= runs/demo
 TABLES  ?= runs/tables
 
-.PHONY: test demo install clean bench tables tables-quick gpu-check
+.PHONY: test demo install clean bench tables tables-iv tables-v tables-vi tables-decide tables-quick gpu-check
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -28,12 +28,13 @@ test: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/python -m hybridocc.demo --out $(DEMO)
 
-# The paper's ablation tables IV-VI on the synthetic benchmark (README: "The paper's tables"); resumable.
+# The paper's ablation tables IV-VI and the decide table on the synthetic benchmark (README: "The paper's
+# tables"); resumable, finished runs of the same code are reused. `tables` = all four.
 tables: $(STAMP)
 	$(BIN)/python -m hybridocc ablate --table all --out $(TABLES)
 
-tables-quick: $(STAMP)
-	$(BIN)/python -m hybridocc ablate --table quick --out $(TABLES)
+tables-iv tables-v tables-vi tables-decide tables-quick: tables-%: $(STAMP)
+	$(BIN)/python -m hybridocc ablate --table $* --out $(TABLES)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/run_all.py

@@ -17,7 +17,8 @@ VERBS = {
     "bench": "benchmarks that print ratios (HybridOcc vs SurroundOcc, ops)",
     "presets": "list the config presets",
     "check-data": "check a dataset's files (images vs K, calibration, LiDAR layout, GT grid) before training",
-    "ablate": "re-run the paper's ablation tables IV-VI on the synthetic benchmark (resumable; make tables)",
+    "ablate": "re-run the paper's ablation tables IV-VI and the decide table on the synthetic benchmark "
+              "(resumable; make tables)",
 }
 
 
@@ -224,11 +225,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json")
 
     p = sub.add_parser("ablate", help=VERBS["ablate"])
-    p.add_argument("--table", required=True, choices=("iv", "v", "vi", "quick", "all"),
-                   help="paper table IV / V / VI, quick (full, no-nerf, surroundocc; 2 seeds) or all")
+    p.add_argument("--table", required=True, choices=("iv", "v", "vi", "decide", "quick", "all"),
+                   help="paper table IV / V / VI, decide (oracle proposals, encoder gradient x training proposals), "
+                        "quick (full, no-nerf, surroundocc; 3 seeds) or all (iv, v, vi, decide)")
     p.add_argument("--out", default="runs/tables", help="results.json, tables.md, table_*.png, runs/, data/")
     p.add_argument("--steps", type=int, default=None, help="optimizer steps per run (default: the make-tables budget)")
-    p.add_argument("--seeds", type=int, default=None, help="paired seeds 0..N-1 per row (default 3; quick 2)")
+    p.add_argument("--seeds", type=int, default=None,
+                   help="paired seeds 0..N-1 for every row (default 3, full and no-nerf 5; quick 3)")
     p.add_argument("--num-train", type=int, default=None, help="training scenes of the benchmark")
     p.add_argument("--num-val", type=int, default=None, help="val scenes of the benchmark")
     p.add_argument("--bench-json", default=None,

@@ -160,11 +160,12 @@ def _wait_ranks(ranks: list, grace_s: float = 10.0) -> list[int]:
 
 
 def train_ddp(overrides: list[str], data_dir: Path, run_dir: Path, procs: int, resume: bool,
-              force: bool = False) -> dict:
+              force: bool = False, progress: bool = True) -> dict:
     """Train preset ``synthetic`` + ``overrides`` with ``procs`` gloo ranks on this machine: ``procs`` processes
     of the same ``hybridocc train`` a user runs, with torchrun's environment (RANK, WORLD_SIZE, MASTER_ADDR /
     PORT on 127.0.0.1). Returns rank 0's TrainResult as a dict ({"status": "interrupted"} after a Ctrl-C).
-    The ranks print to this terminal (rank 0 the progress bar); a failure raises :class:`DemoError`."""
+    The ranks print to this terminal (rank 0 the progress bar unless ``progress`` is false); a failure raises
+    :class:`DemoError`."""
     import subprocess
     import tempfile
 
@@ -172,7 +173,7 @@ def train_ddp(overrides: list[str], data_dir: Path, run_dir: Path, procs: int, r
         result_path = Path(tmp) / "train.json"
         cmd = [sys.executable, "-m", "hybridocc", "train", "--preset", "synthetic", "--data", str(data_dir),
                "--out", str(run_dir), "--json", str(result_path), *(["--resume"] if resume else []),
-               *(["--force"] if force else [])]
+               *(["--force"] if force else []), *([] if progress else ["--no-progress"])]
         for o in overrides:
             cmd += ["--set", o]
         port = _free_port()
