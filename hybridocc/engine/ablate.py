@@ -676,14 +676,18 @@ def _decide_lines(summ: dict) -> list[str]:
             for props in (True, False):
                 row = DECIDE_GRID[(grad, props)]
                 e = summ.get(row)
-                diff = "reference" if row == e["reference"] else _diff(e[key], False) if e else ""
-                cells.append("—" if e is None else f"{_pm(e[key])} ({diff}, `{row}`)")
+                if e is None:  # not among the rows run (--rows)
+                    cells.append("—")
+                    continue
+                diff = "reference" if row == e["reference"] else _diff(e[key], False)
+                cells.append(f"{_pm(e[key])} ({diff}, `{row}`)")
             lines.append(f"| {'on' if grad else 'off'} | " + " | ".join(cells) + " |")
     for row, what in (("oracle-proposals", "Oracle bound"), ("oracle-degraded", "Degraded oracle")):
         e = summ.get(row)
         if e is None or e["reference"] == row:
             continue
-        lines += ["", f"{what} (`{row}` − `{e['reference']}`, {e['iou']['diff']['n']} paired seeds): SC IoU "
+        n = e["iou"]["diff"]["n"]
+        lines += ["", f"{what} (`{row}` − `{e['reference']}`, {n} paired seed{'s' * (n != 1)}): SC IoU "
                       f"{_diff(e['iou'], False)}, SSC mIoU {_diff(e['miou'], False)}."]
     lines += ["", "`oracle-proposals`: the implicit proposals of the union are the GT occupancy of each NeRF level "
                   "(the branch still trains): what the hybrid union could add at most. `oracle-degraded`: that GT "

@@ -284,6 +284,11 @@ def test_decide_tables_md_has_the_2x2_the_oracle_bound_and_the_z_layers(tmp_path
     assert "`full` 5" in md and "`no-nerf` 5" in md
     png = ablate.plot_table("decide", summ)
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    # a subset of the rows (--rows): the 2x2's missing cells and the missing bound stay empty
+    some = ablate.make_settings("decide", tmp_path, only=("full", "oracle-degraded"))
+    md = ablate.tables_markdown(some, ablate.collect(some, some.rows(), results))
+    assert "Degraded oracle" in md and "Oracle bound" not in md
+    assert [line.count("| — ") for line in md.splitlines() if line.startswith(("| on |", "| off |"))] == [1, 2, 1, 2]
 
 
 def test_bad_arguments(tmp_path):
