@@ -20,8 +20,9 @@ import torch
 from hybridocc.fileio import write_json
 from hybridocc.fileio import write_text as _write_text
 
-# Sized for a 2-core CPU: about 20 minutes from a fresh clone, set-up included (README has the measured figure).
-DEFAULTS = dict(num_train=240, num_val=40, steps=360, seed=0)
+# The regime where the model learns geometry above the ground (docs/performance.md: the validation curve at
+# 25 / 50 / 75 / 100 % of the budget); `make tables` trains every row in it too (hybridocc.engine.ablate).
+DEFAULTS = dict(num_train=480, num_val=40, steps=1080, seed=0)
 
 
 def _stage(msg: str) -> None:
@@ -77,18 +78,25 @@ def ensure_dataset(data_dir: Path, num_train: int, num_val: int, seed: int) -> d
 # model.transformer.conv_depth=[2,2,2,1]: one submanifold conv (not two) in each sparse conv block of the
 # finest level V4, whose two convs over ~9k queries were the largest sparse cost of the step: a step at trained
 # weights ~6 % shorter (paired per sample), SC IoU higher on 3 of 3 paired seeds, mIoU equal within the spread.
-DEMO_OVERRIDES = ("train.ckpt_every=60", "train.val_every=180", "loss.scal=true", "model.backbone.name=resnet10t",
+# loss.empty_weight=0.5 and train.lr=2e-3: the model predicts a third to a half as many voxels above the ground
+# as there are, at every level; halving the CE weight of "empty" and doubling the learning rate raised the
+# above-ground SC IoU of the demo's regime (docs/performance.md).
+# train.val_every: validation at 25 / 50 / 75 % of the default budget (and the final one): the report's curve.
+DEMO_OVERRIDES = ("train.ckpt_every=60", f"train.val_every={DEFAULTS['steps'] // 4}", "loss.scal=true", "model.backbone.name=resnet10t",
                   "model.backbone.out_indices=[1,2,3]", "model.backbone.stem=plain", "model.nerf.rays_per_camera=64",
-                  "model.transformer.conv_depth=[2,2,2,1]")
+                  "model.transformer.conv_depth=[2,2,2,1]", "loss.empty_weight=0.5", "train.lr=2e-3")
+
+BOOKKEEPING = ("train.ckpt_every", "train.val_every", "train.log_every", "train.keep_last")
+"""Keys of :data:`DEMO_OVERRIDES` that do not change what is trained (checkpoint and validation cadence)."""
 
 
 def recipe_keys() -> tuple[str, ...]:
-    """The config keys of :data:`DEMO_OVERRIDES` that change the model or its loss (the ``train.*`` ones
-    are bookkeeping: checkpoint and validation cadence), read with the ``--set`` parser."""
+    """The config keys of :data:`DEMO_OVERRIDES` that change what is trained: the model, its loss and its
+    optimisation (not the :data:`BOOKKEEPING` ones), read with the ``--set`` parser."""
     from hybridocc.config.loader import parse_override
 
     keys = (".".join(parse_override(o)[0]) for o in DEMO_OVERRIDES)
-    return tuple(k for k in keys if not k.startswith("train."))
+    return tuple(k for k in keys if k not in BOOKKEEPING)
 
 
 def demo_overrides(data_dir: Path, steps: int, extra=()) -> list[str]:
@@ -353,8 +361,12 @@ def write_report(report_dir: Path, results: dict, panels: list, cfg, run_dir: Pa
     report_dir.mkdir(parents=True, exist_ok=True)
     records = [r for r in read_log(run_dir / "log.jsonl")]
     train_props = training_proposals(records)
+    validation = [{k: r.get(k) for k in ("step", "iou", "miou", "above_ground_iou", "non_ground_iou")}
+                  for r in records if r.get("kind") == "val"]
     write_json(report_dir / "metrics.json", {**results, "timings": timings,
-                                             **({"training_proposals": train_props} if train_props else {})})
+                                             **({"training_proposals": train_props} if train_props else {}),
+                                             **({"validation": validation} if validation else {}),
+                                             "geometry_targets": geometry_targets(results)})
     grid = cfg.data.grid
     from hybridocc.geometry import VoxelGrid
 
@@ -399,6 +411,12 @@ def write_report(report_dir: Path, results: dict, panels: list, cfg, run_dir: Pa
     verdict = (f"SC IoU {100 * h['iou']:.1f} vs prior {100 * p['iou']:.1f} (needs ≥ +10 points: "
                f"{'yes' if h['iou'] >= p['iou'] + 0.10 else 'NO'}); SSC mIoU {100 * h['miou']:.1f} vs prior "
                f"{100 * p['miou']:.1f} (needs ≥ 1.5×: {'yes' if h['miou'] >= 1.5 * p['miou'] else 'NO'})")
+    targets = geometry_targets(results)
+    if targets:
+        verdict += "\n\nGeometry targets: " + "; ".join(
+            f"{t['name']} {t['value']:.1f} (needs ≥ {t['needs']:g}{t['unit']}: {'yes' if t['met'] else 'NO'})"
+            for t in targets)
+    val_rows = validation_rows(records, results["step"])
     procs = timings.get("train_processes", 1)
     recipe = recipe_text(cfg, procs)
     md = [
@@ -410,6 +428,7 @@ def write_report(report_dir: Path, results: dict, panels: list, cfg, run_dir: Pa
            f"{_pct(h['rayiou']['rayiou@2'])}, @4 {_pct(h['rayiou']['rayiou@4'])}; rays from the "
            f"{h['rayiou'].get('origins', 'current frame')})", ""] if h.get("rayiou") else []),
         "## Geometry above the ground (val split)", "", *geometry, "",
+        *(["## Validation during training", "", *val_rows, ""] if val_rows else []),
         *(["## NeRF branch (val split)", "", *nerf, ""] if nerf else []),
         "## Timing", "",
         *[_timing_line(k, v) for k, v in timings.items()], "",
@@ -433,6 +452,44 @@ def training_proposals(records: list[dict], share: float = 0.25) -> list[dict]:
         tp = sum(r.get(f"imp_tp_{level}", 0.0) for r in train if f"imp_n_{level}" in r)
         out.append({"level": level, "per_sample": sum(n) / len(n), "precision": tp / sum(n) if sum(n) else None})
     return out
+
+
+GEOMETRY_TARGETS = (("above-ground SC IoU", ("above_ground", "iou"), 25.0, " %"),
+                    ("non-ground SC IoU", ("non_ground", "iou"), 45.0, " %"))
+"""The report's geometry targets: (name, key path in the metrics, needed value in %, unit); and SSC mIoU at
+:data:`MIOU_PRIOR_TARGET` × the per-voxel prior's."""
+MIOU_PRIOR_TARGET = 4.0
+
+
+def geometry_targets(results: dict) -> list[dict]:
+    """[{"name", "value", "needs", "unit", "met"}] of the trained model against the report's targets (values
+    in %; the mIoU one as a multiple of the prior's mIoU); metrics it lacks are left out."""
+    h, p = results["hybridocc"], results.get("prior") or {}
+    out = []
+    for name, (key, sub), needs, unit in GEOMETRY_TARGETS:
+        v = (h.get(key) or {}).get(sub)
+        if isinstance(v, (int, float)) and v == v:
+            out.append({"name": name, "value": 100 * v, "needs": needs, "unit": unit, "met": 100 * v >= needs})
+    if isinstance(p.get("miou"), (int, float)) and p["miou"] > 0:
+        ratio = h["miou"] / p["miou"]
+        out.append({"name": "SSC mIoU / prior", "value": ratio, "needs": MIOU_PRIOR_TARGET, "unit": "×",
+                    "met": ratio >= MIOU_PRIOR_TARGET})
+    return out
+
+
+def validation_rows(records: list[dict], total_steps: int) -> list[str]:
+    """Markdown: the trainer's validations (log records of kind "val") as step, share of the budget, SC IoU,
+    SSC mIoU, above-ground and non-ground SC IoU (%); [] without validations."""
+    val = [r for r in records if r.get("kind") == "val"]
+    if not val:
+        return []
+    rows = ["| step | budget | SC IoU | SSC mIoU | above-ground SC IoU | non-ground SC IoU |",
+            "|---|---|---|---|---|---|"]
+    for r in val:
+        share = f"{100 * r['step'] / total_steps:.0f} %" if total_steps else "–"
+        rows.append(f"| {r['step']} | {share} | {_pct(r.get('iou'))} | {_pct(r.get('miou'))} | "
+                    f"{_pct(r.get('above_ground_iou'))} | {_pct(r.get('non_ground_iou'))} |")
+    return rows
 
 
 def _pct(v) -> str:

@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from hybridocc.fileio import write_bytes, write_json, write_text
+from hybridocc.demo import DEFAULTS as _DEMO_DEFAULTS
 
 PRESET = "synthetic"
 FULL = ("model.nerf.field=resnet", "model.nerf.points_per_ray=32", "model.nerf.num_candidates=128")
@@ -50,12 +51,13 @@ SURROUNDOCC = (
 )
 """The SurroundOcc baseline at the synthetic preset's widths (its queries as wide as HybridOcc's levels)."""
 
-ORACLE_PRECISION = (0.89, 0.80, 0.80)
-"""The real branch's measured NeRF-proposal precision per level (V2, V3, V4), demo recipe: the degraded
-oracle's target (``model.nerf.oracle_precision``)."""
-ORACLE_RECALL = (0.86, 0.80, 0.56)
-"""The real branch's measured NeRF-proposal recall per level (V2, V3, V4), demo recipe
-(``model.nerf.oracle_recall``)."""
+ORACLE_PRECISION = (0.89, 0.93, 0.89)
+"""The real branch's measured NeRF-proposal precision per level (V2, V3, V4): O_imp of the demo recipe's
+field against the level's GT on the val split (``hybridocc eval``'s ``nerf_proposals``, docs/performance.md);
+the degraded oracle's target (``model.nerf.oracle_precision``)."""
+ORACLE_RECALL = (0.88, 0.67, 0.61)
+"""The real branch's measured NeRF-proposal recall per level (V2, V3, V4), measured like
+:data:`ORACLE_PRECISION` (``model.nerf.oracle_recall``)."""
 
 
 def _values(v: Sequence[float]) -> str:
@@ -132,16 +134,17 @@ DECIDE_LABELS = {
 BENCH_NAMES = {"full": "hybridocc-resnet", "tiny-field": "hybridocc-tiny", "surroundocc": "surroundocc"}
 """Table VI row -> config name in ``benchmarks/bench_model.py --json`` output."""
 
-# budget of `make tables` (see README: measured throughput and the reasoning)
-DEFAULT_STEPS = 1440
+# budget of `make tables`: the demo's regime (steps and scenes, hybridocc.demo.DEFAULTS; docs/performance.md
+# has the validation curve it was chosen from)
+DEFAULT_STEPS = _DEMO_DEFAULTS["steps"]
 DEFAULT_SEEDS = 3
-QUICK_STEPS = 1440
+QUICK_STEPS = _DEMO_DEFAULTS["steps"]
 QUICK_SEEDS = 3
 ROW_SEEDS = {"full": 5, "no-nerf": 5}
 """Seeds of these rows in the full tables (not ``quick``, not with ``--seeds``): the rows most differences are
 taken against or about."""
-DEFAULT_NUM_TRAIN = 240
-DEFAULT_NUM_VAL = 40
+DEFAULT_NUM_TRAIN = _DEMO_DEFAULTS["num_train"]
+DEFAULT_NUM_VAL = _DEMO_DEFAULTS["num_val"]
 """The demo's scene counts."""
 DATA_SEED = 14
 """Seed of the benchmark scenes (fixed: every row and seed trains and evaluates on the same scenes)."""

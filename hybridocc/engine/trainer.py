@@ -626,7 +626,12 @@ class Trainer:
         """Evaluate on the val split (sharded over ranks), log it, back to train mode."""
         st = self.state
         st.val_metrics = evaluate_model(self.model, self.val_set, self.cfg, self.info, progress=False)
-        self.logger.log("val", st.step, **{k: v for k, v in st.val_metrics.items() if isinstance(v, (int, float))})
+        scalars = {k: v for k, v in st.val_metrics.items() if isinstance(v, (int, float))}
+        for key in ("above_ground", "non_ground"):  # the geometry above the ground, as <key>_iou
+            part = st.val_metrics.get(key)
+            if isinstance(part, dict) and isinstance(part.get("iou"), (int, float)):
+                scalars[f"{key}_iou"] = part["iou"]
+        self.logger.log("val", st.step, **scalars)
         self.model.train()
         return st.val_metrics
 

@@ -9,6 +9,7 @@ import math
 
 import pytest
 
+from hybridocc import demo
 from hybridocc.engine import ablate
 from hybridocc.engine.ablate import ROWS, TABLES, mean_std, paired_ci, run_name, t975
 
@@ -60,13 +61,13 @@ def test_rows_and_tables_are_the_papers():
 
 def test_decide_rows_and_the_demo_recipe():
     from hybridocc.config import load_config
-    from hybridocc.demo import DEMO_OVERRIDES
+    from hybridocc.demo import BOOKKEEPING, DEMO_OVERRIDES
 
     assert TABLES["decide"] == DECIDE and ablate.REFERENCE_ROW["decide"] == "full"
     assert ablate.ALL == ("iv", "v", "vi", "decide")
     assert len({run_name(r) for r in DECIDE}) == len(DECIDE)  # seven distinct runs
     settings = ablate.make_settings("decide", "unused", steps=7, extra=("model.nerf.width=16",))
-    recipe = [o for o in DEMO_OVERRIDES if not o.startswith("train.")]
+    recipe = [o for o in DEMO_OVERRIDES if o.split("=")[0] not in BOOKKEEPING]
     assert list(ablate.recipe()) == recipe and recipe  # the demo's model / loss entries, not its bookkeeping
     nerf = {}
     for row in DECIDE:
@@ -88,8 +89,10 @@ def test_decide_rows_and_the_demo_recipe():
     assert (nerf["no-train-proposals"].encoder_grad, nerf["no-train-proposals"].train_proposals) == (True, False)
     both = nerf["no-encoder-grad-no-train-proposals"]
     assert (both.encoder_grad, both.train_proposals) == (False, False)
-    assert ablate.DEFAULT_STEPS == ablate.QUICK_STEPS == 1440 and ablate.DEFAULT_SEEDS == ablate.QUICK_SEEDS == 3
-    assert ablate.DEFAULT_NUM_TRAIN == 240 and ablate.DEFAULT_NUM_VAL == 40
+    # the demo's regime: its steps and scenes
+    assert ablate.DEFAULT_STEPS == ablate.QUICK_STEPS == demo.DEFAULTS["steps"]
+    assert ablate.DEFAULT_SEEDS == ablate.QUICK_SEEDS == 3
+    assert (ablate.DEFAULT_NUM_TRAIN, ablate.DEFAULT_NUM_VAL) == (demo.DEFAULTS["num_train"], demo.DEFAULTS["num_val"])
 
 
 def test_per_row_seeds():

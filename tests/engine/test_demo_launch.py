@@ -30,7 +30,7 @@ def test_demo_config_is_preset_synthetic_with_scal(tmp_path):
     assert preset.model.backbone.stem == "model" and preset.model.nerf.rays_per_camera == 96
     assert preset.model.transformer.conv_depth == (2, 2, 2, 2)
     assert (cfg.train.max_steps, cfg.train.seed, cfg.data.root) == (12, 3, str(tmp_path))
-    assert cfg.train.batch_size == 2 and cfg.train.ckpt_every == 60 and cfg.train.val_every == 180
+    assert cfg.train.batch_size == 2 and cfg.train.ckpt_every == 60 and cfg.train.val_every == demo.DEFAULTS["steps"] // 4
 
 
 def test_demo_encoder_is_three_backbone_levels_and_an_fpn_level(tmp_path):
@@ -51,18 +51,20 @@ def test_demo_encoder_is_three_backbone_levels_and_an_fpn_level(tmp_path):
 
 def test_recipe_keys_are_the_model_and_loss_overrides():
     assert demo.recipe_keys() == ("loss.scal", "model.backbone.name", "model.backbone.out_indices",
-                                  "model.backbone.stem", "model.nerf.rays_per_camera", "model.transformer.conv_depth")
+                                  "model.backbone.stem", "model.nerf.rays_per_camera", "model.transformer.conv_depth",
+                                  "loss.empty_weight", "train.lr")
 
 
 def test_recipe_text_names_what_the_demo_changes(tmp_path):
     cfg = demo.demo_config(tmp_path, 12)
     assert demo.recipe_text(cfg, 2) == ("preset `synthetic` + `loss.scal=true` + `model.backbone.name=resnet10t` + "
                                         "`model.backbone.out_indices=[1,2,3]` + `model.backbone.stem=plain` + "
-                                        "`model.nerf.rays_per_camera=64` + `model.transformer.conv_depth=[2,2,2,1]`, "
-                                        "2 data-parallel training processes")
+                                        "`model.nerf.rays_per_camera=64` + `model.transformer.conv_depth=[2,2,2,1]` + "
+                                        "`loss.empty_weight=0.5` + `train.lr=0.002`, 2 data-parallel training processes")
     plain = demo.demo_config(tmp_path, 12, ["loss.scal=false", "model.backbone.name=resnet18",
                                             "model.backbone.out_indices=[1,2,3,4]", "model.backbone.stem=model",
-                                            "model.nerf.rays_per_camera=96", "model.transformer.conv_depth=[2,2,2,2]"])
+                                            "model.nerf.rays_per_camera=96", "model.transformer.conv_depth=[2,2,2,2]",
+                                            "loss.empty_weight=1.0", "train.lr=1e-3"])
     assert demo.recipe_text(plain, 1) == "preset `synthetic`"
 
 

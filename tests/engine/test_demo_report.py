@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from hybridocc.demo import _geometry_rows, _nerf_rows, training_proposals
+from hybridocc.demo import _geometry_rows, _nerf_rows, geometry_targets, training_proposals, validation_rows
 
 
 def test_training_proposals_pool_the_last_quarter_of_the_steps():
@@ -29,3 +29,23 @@ def test_geometry_and_nerf_rows_show_the_numbers():
     nerf = _nerf_rows(m)
     assert "| V4 | 0.200 | 3.00 | 0.700 | 99 | 50.0 % | 25.0 % | 12 |" in nerf
     assert _nerf_rows({}) == []
+
+
+def test_geometry_targets_say_met_or_not():
+    h = {"above_ground": {"iou": 0.30}, "non_ground": {"iou": 0.20}, "miou": 0.25}
+    targets = {t["name"]: t for t in geometry_targets({"hybridocc": h, "prior": {"miou": 0.05}})}
+    assert targets["above-ground SC IoU"]["value"] == pytest.approx(30.0) and targets["above-ground SC IoU"]["met"]
+    assert targets["non-ground SC IoU"]["needs"] == 45.0 and not targets["non-ground SC IoU"]["met"]
+    assert targets["SSC mIoU / prior"]["value"] == pytest.approx(5.0) and targets["SSC mIoU / prior"]["met"]
+    # metrics a run lacks (no geometry keys, no prior) are left out, not reported as failed
+    assert geometry_targets({"hybridocc": {"miou": 0.2}}) == []
+
+
+def test_validation_rows_read_the_trainers_val_records():
+    records = [{"kind": "train", "step": 1, "total": 3.0},
+               {"kind": "val", "step": 270, "iou": 0.6, "miou": 0.2, "above_ground_iou": 0.15, "non_ground_iou": 0.18},
+               {"kind": "val", "step": 1080, "iou": 0.625, "miou": 0.3}]
+    rows = validation_rows(records, 1080)
+    assert rows[2] == "| 270 | 25 % | 60.0 | 20.0 | 15.0 | 18.0 |"
+    assert rows[3] == "| 1080 | 100 % | 62.5 | 30.0 | – | – |"  # a log without the geometry keys
+    assert validation_rows(records[:1], 1080) == []

@@ -51,7 +51,11 @@ def test_logged_lr_and_param_groups_follow_the_config(engine_data, tmp_path):
     # the run folder: the resolved config (round-trips to the same Config), the log, TensorBoard events
     assert load_resolved(tmp_path / "run" / "config.yaml") == cfg
     assert any((tmp_path / "run" / "tb").iterdir())
-    assert [r["kind"] for r in read_log(tmp_path / "run" / "log.jsonl")][-1] == "val"
+    last = read_log(tmp_path / "run" / "log.jsonl")[-1]
+    assert last["kind"] == "val"
+    # the validation logs the geometry above the ground beside SC IoU / mIoU (the demo report's curve)
+    assert last["above_ground_iou"] == pytest.approx(res.val_metrics["above_ground"]["iou"])
+    assert last["non_ground_iou"] == pytest.approx(res.val_metrics["non_ground"]["iou"])
 
 
 def test_bf16_autocast_trains(engine_data, tmp_path):
