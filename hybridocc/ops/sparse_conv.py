@@ -39,36 +39,9 @@ Backends:
     ``fill * (1 + c (Cin + Cout) / (Cin * Cout)) >= 1`` (fill = active taps / (M * K); c = 24 at 1 CPU
     thread and on accelerators, 64 with more CPU threads); else rulebook.
 
-  Measured (``OMP_NUM_THREADS=1 nice -n 10 python benchmarks/bench_ops.py --only subm_paths``, CPU AVX2,
-  1 thread, with another job loading the 2-core machine, which moves the memory-bound rulebook path
-  most: ranges over 5 runs, 4 of them medians of 3, plus one on the real Occ3D fixture's sites
-  (``--labels``); old = rulebook / new = gather_gemm, 3x3x3, C -> C float32):
-
-  ============================================  ====  ==============  ===============  ================
-  sites                                         C     fwd old / new   fwd+bwd old/new  fwd+bwd new (ms)
-  ============================================  ====  ==============  ===============  ================
-  demo V4 64x64x8, all 32,768 (fill 0.90)       32    1.4 - 3.2x      1.4 - 2.9x       92 - 147
-  demo V4 64x64x8, all 32,768                   128   1.4 - 2.6x      1.1 - 1.8x       1115 - 1826
-  nuScenes V4 ~89k (Occ3D-like, fill 0.69)      32    1.5 - 3.1x      1.4 - 2.6x       250 - 295
-  nuScenes V4 ~89k                              128   1.05 - 1.7x     1.0 - 1.5x       3037 - 3784
-  isolated 2x2x2 blocks, 20k (fill 0.32)        32    0.6 - 0.9x      0.5 - 0.65x      56 - 66
-  isolated 2x2x2 blocks, 20k                    128   0.4 - 0.6x      0.4 - 0.5x       679 - 856
-  ============================================  ====  ==============  ===============  ================
-
-  At the model's own sparse levels (fwd+bwd): nuScenes V2 (6.6k sites, C 256) 0.64 - 0.68x and V3 (25k,
-  C 128) 0.89 - 0.92x (auto: rulebook), V4 (89k, C 64) 1.06 - 1.23x (auto: gather_gemm); demo V2 / V3
-  (512 / 4,096 sites, C 64 / 48; a few ms each) 0.9 - 2.0x / 0.8 - 1.0x (auto: rulebook, below
-  the then minimum of 16,384 sites), demo V4 as above (auto: gather_gemm).
-  The demo's training step (``benchmarks/profile_train_step.py --threads 1``, 3 steps) went from
-  2,622 to 2,246 ms (0.76 -> 0.89 samples/s; backward 1,383 -> 1,096 ms, V4 sparse conv 315 -> 231 ms).
-  2026-12-20 (2-core AVX-512 VM, 2 threads, nothing else running; ``profile_train_step.py --steps 4
-  --checkpoint`` the trained demo checkpoint, whose batches of 2 hold ~1k / ~4.7k / ~15-17k sites at V2 /
-  V3 / V4 with fill 0.61 / 0.67 / 0.65 and C 64 / 48 / 32; the settings in turn, 3 rounds): the minimum
-  lowered from 16,384 to 512 sites (the fill criterion then picks gather_gemm at every demo level) took the
-  step from 2,395 / 2,715 / 2,594 ms to 2,183 / 2,353 / 2,282 ms (0.88x median) and the forward sparse convs
-  from 275-335 ms to 118-154 ms. The nuScenes levels keep their choice (V2: fill below the 0.84 that C 256
-  needs; V3 / V4 were above the old minimum already).
-  bf16 / fp16 on a CPU without a native GEMM for them (oneDNN probe; this AVX2 machine) multiply float32
+  The thresholds are fitted to per-level timings of both algorithms at the demo's and nuScenes' sparse
+  levels (``benchmarks/bench_ops.py --only subm_paths``; docs/performance.md, docs/measurements.md).
+  bf16 / fp16 on a CPU without a native GEMM for them (oneDNN probe; AVX2-only CPUs) multiply float32
   copies of each chunk in the gather path (a bf16 matmul there is a scalar loop: 12.5 s vs 0.21 s);
   the rulebook path keeps bf16 matmuls (demo V4 C 32 fwd+bwd in bf16: 1.6 s vs 0.13 s gather_gemm).
 - ``"spconv"``: ``spconv.pytorch`` (via :func:`hybridocc.compat.import_spconv`). Pitfalls of spconv
@@ -109,9 +82,8 @@ TORCH_ALGORITHM = "auto"
 # fill = active taps / (M * K): gather-GEMM multiplies the inactive taps by zero rows, the rulebook path
 # skips them but pays per pair for an index_select of Cin and an index_add_ of Cout values, worth about
 # GATHER_GEMM_INDEX_COST multiply-adds each once M is past the cache (CPU, 1 thread; fitted to the
-# measurements in the module docstring). Below GATHER_GEMM_MIN_SITES both are a few ms; the rulebook is kept
-# there. (16,384 until 2026-12-20: on the 2-core AVX-512 VM the demo's levels of ~1k-17k sites ran faster
-# with gather_gemm, module docstring.)
+# measurements in docs/measurements.md). Below GATHER_GEMM_MIN_SITES both are a few ms; the rulebook is kept
+# there. The demo's levels (~1k-17k sites) are above it: gather_gemm is faster there.
 GATHER_GEMM_MIN_SITES = 512
 GATHER_GEMM_INDEX_COST = 24.0
 # byte budget of one (rows, K * C) gathered block of the gather-GEMM path (bounds its temporaries). On CPU a
@@ -133,7 +105,7 @@ GATHER_CHUNK_MIN_ROWS_THREADED = 1024
 GATHER_CHUNK_BYTES_THREADED = 32 * 1024 * 1024
 GATHER_GEMM_INDEX_COST_THREADED = 64.0
 # float32 GEMM of the gather path on CPU: "onednn" (a 1x1 convolution, :class:`_ChunkGemm`) or "mm" (torch.mm,
-# MKL). oneDNN was 1.2-1.5x faster on the 2-core AVX-512 VM (class docstring); "mm" is kept as the reference.
+# MKL). oneDNN is 1.2-1.5x faster on CPU (class docstring); "mm" is kept as the reference.
 CPU_FP32_GEMM = "onednn"
 _SPCONV_CPU_DTYPES = (torch.float32,)
 _SPCONV_CUDA_DTYPES = (torch.float32, torch.float16)
