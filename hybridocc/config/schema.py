@@ -225,17 +225,18 @@ class NerfConfig:
     = zero features and a validity channel there."""
     sphere_unet_width: int = F(64, ge=0)
     """Width w of the sphere U-Net's first stage (2w in the two stride-2 stages); 0 = max(8, C) with C the
-    FPN width (the U-Net's own default, 256 on nuScenes). Default 64 by cost (issue 13): at nuScenes scale
-    (6 sphere maps of 166x324 at V4) w = 256 took 42 s of a 142 s CPU forward, w = 64 5.2 s; the paper gives
+    FPN width (the U-Net's own default, 256 on nuScenes). Default 64 by cost: at nuScenes scale
+    (6 sphere maps of 166x324 at V4) w = 256 takes 42 s of a 142 s CPU forward, w = 64 5.2 s; the paper gives
     no width (SceneRF's decoder is a MonoScene U-Net on EfficientNet taps). Presets whose FPN is 64 wide
     (synthetic) get the same U-Net either way."""
     sphere_unet_stride: int = F(2, choices=(1, 2))
     """1: the sphere U-Net runs on the full-resolution sphere maps; 2: on half-resolution maps (its first
     conv has stride 2), its output upsampled bilinearly and added to the full-resolution maps. Default 2 by
-    cost (issue 13): at nuScenes scale (6 maps of 166x324 at V4, width 64) the V4 U-Net 3.6 s -> 1.2 s fp32,
+    cost: at nuScenes scale (6 maps of 166x324 at V4, width 64) the V4 U-Net 3.6 s -> 1.2 s fp32,
     2.2 s -> 0.8 s bf16 (CPU, README); the margin it fills is ~60 map columns wide, so the coarser U-Net
     still reaches across it. Not quality-checked at nuScenes scale (no data here; the synthetic preset runs
-    without the U-Net). A checkpoint or run folder from before this switch loads with 1, its architecture."""
+    without the U-Net). A checkpoint or run folder whose stored config lacks this key loads with 1, its
+    architecture."""
     candidates: str = F("coarse", choices=("all", "coarse"))
     """Where the implicit proposal evaluates the field at V2..V4 (its largest inference cost): all = every
     voxel centre in every camera that sees it (the paper); coarse = only the children of V_{l-1} voxels
@@ -252,11 +253,11 @@ class NerfConfig:
     the proposal θ, so the uncertain coarse voxels are searched too); 0 = every voxel."""
     candidate_dilation: int = F(0, ge=0)
     """candidates=coarse: the candidate mask grows by this many fine voxels (a (2k+1)^3 max-pool), so that
-    surfaces just outside the coarse support are evaluated as well. Default 0 by measurement (issue 13,
-    benchmarks/bench_candidates.py, the 3 demo seeds, 40 val scenes, with skip_explicit): SC IoU / mIoU
+    surfaces just outside the coarse support are evaluated as well. Default 0 by measurement
+    (benchmarks/bench_candidates.py, the 3 demo seeds, 40 val scenes, with skip_explicit): SC IoU / mIoU
     within 3e-4 / 1e-4 of 1 at 0.41-0.45x the field evaluations; at nuScenes scale (bench_model.py, the
-    Occ3D frame with a trained head's uncertain band) the V4 field evaluations 170k -> 30k. 1 was the
-    default until 2026-12-20 (stored configs carry their value)."""
+    Occ3D frame with a trained head's uncertain band) the V4 field evaluations 170k -> 30k. Stored configs
+    keep the value they were written with."""
     skip_explicit: bool = True
     """Never evaluate the field at the explicit proposals O_exp (the children of the coarse voxels >= θ):
     they are queries whatever the field says, so Q_l,s = O_exp ∪ O_imp is the same, and the field is
@@ -269,10 +270,10 @@ class NerfConfig:
     view (image + the sphere margin) holds it, fused by max (the paper); image_first = only the cameras
     whose image holds its projection, and the margin cameras only for a voxel that no image sees. On the
     nuScenes rig the ±20° horizontal margins overlap the neighbouring images, so all evaluates most
-    voxels twice. Default image_first by measurement (issue 13, benchmarks/bench_candidates.py on 3
+    voxels twice. Default image_first by measurement (benchmarks/bench_candidates.py on 3
     trained synthetic seeds, 40 val scenes each): SC IoU / mIoU equal to all within 1e-4 on every seed at
     0.63x the field evaluations (nuScenes V4: 0.64x, the V4 proposal 0.57x the time). It changes the
-    fusion (a margin's hallucinated feature no longer competes with an image's real one);
+    fusion (a margin's hallucinated feature does not compete with an image's real one);
     candidates=all skip_explicit=false proposal_views=all is the paper's evaluation."""
     levels: tuple[int, ...] = F((2, 3, 4), ge=2, le=4)
     """Model levels (2 = V2 .. 4 = V4) the NeRF branch serves, coarse to fine (the paper: V2, V3, V4). A level

@@ -2,7 +2,7 @@
 
 On CPU, torch's bf16 convolutions and matmuls are oneDNN kernels only where oneDNN has bf16 code for the CPU
 (``torch.ops.mkldnn._is_mkldnn_bf16_supported()``: AVX-512 at least, native with AVX512-BF16 / AMX). Elsewhere
-(AVX2-only CPUs) they fall back to scalar loops. Measured on a 2-core AVX2 AMD EPYC VM (2026-12-23), 1 thread:
+(AVX2-only CPUs) they fall back to scalar loops. Measured on a 2-core AVX2 AMD EPYC VM, 1 thread:
 a 9216x64 @ 64x104 bf16 matmul 66 ms (float32: 0.1 ms), a 6x64x24x40 3x3 conv 52 ms, and the demo's whole
 training step under ``train.bf16=true`` 6.2 s against 0.94 s in float32 (6.6x slower). bf16 is then no
 speed-up but a large slow-down, so asking for it there gets a warning that names the setting. Nothing is
@@ -87,7 +87,7 @@ def machine_info(cpuinfo: str | os.PathLike = "/proc/cpuinfo") -> dict:
 
     ``isa``: the :data:`ISA_FLAGS` the CPU reports (Linux ``/proc/cpuinfo``; empty where it cannot be read);
     ``bf16_native``: :func:`native_reduced_precision` for bf16 on CPU; ``cuda``: the first GPU's name or None.
-    Benchmarks write it beside their numbers: the same code's ratios moved with the CPU (README, 2026-12-23)."""
+    Benchmarks write it beside their numbers: the same code's ratios move with the CPU (README)."""
     model, flags = platform.processor() or platform.machine(), set()
     try:
         for line in Path(cpuinfo).read_text().splitlines():

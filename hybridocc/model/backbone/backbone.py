@@ -189,7 +189,7 @@ class _CheckpointedSequential(nn.Sequential):
     one block (residual unit) at a time: the stage keeps each block's input, and backward recomputes one
     block's activations at once, never the whole stage's. Checkpointing the stage as one piece recomputes
     all its blocks together (ResNet-101's stage 3 has 23): at paper scale (6 x 960x1600, fp32) that
-    training step passed 21.8 GiB, one block at a time it peaks at 18.4 GiB (issue 13, measured)."""
+    training step passes 21.8 GiB, one block at a time it peaks at 18.4 GiB (measured)."""
 
     def forward(self, x: Tensor) -> Tensor:
         if self.training and torch.is_grad_enabled():

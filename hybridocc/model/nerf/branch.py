@@ -23,14 +23,14 @@ Grid-frame voxel centres go to each camera's frame with grid2cam (``geometry.tra
 Voxel size s_l in 1 - exp(-sigma * s_l): the mean of the three edge lengths (all three datasets have
 cubic voxels, where it is simply the edge).
 
-Switches (issue 11, DESIGN_NOTES "NeRF branch"): ``intervals`` (render_depth's delta convention, the
+Switches (DESIGN_NOTES "NeRF branch"): ``intervals`` (render_depth's delta convention, the
 paper's "previous" by default); ``pe_scale`` (1 = SceneRF's PE on metric camera-frame coordinates,
 None = divided by far); ``calibrate`` (log-odds prior shift of the proposal occupancy from the 50/50
 BCE sample to the level's true occupied fraction, tracked as persistent buffers); ``sphere_unet`` (a
 small U-Net over each level's sphere maps that fills the margins beyond the image). Voxels beyond
 ``far`` (camera z-depth) are never proposed by a camera: the field was never trained there.
-``candidates`` (issue 13): where ``propose`` evaluates the field, "all" or "coarse" (``candidate_mask``);
-``skip_explicit`` (issue 13): not at O_exp either. ``sphere_unet_width``: the U-Net's first-stage width.
+``candidates``: where ``propose`` evaluates the field, "all" or "coarse" (``candidate_mask``);
+``skip_explicit``: not at O_exp either. ``sphere_unet_width``: the U-Net's first-stage width.
 
 Host syncs: the per-step path reads no tensor into Python where it can be avoided (the calibration shift
 and its EMA stay tensor ops); what remains are the sphere-map size, read once per forward (the camera

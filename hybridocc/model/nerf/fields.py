@@ -73,7 +73,7 @@ class ResnetMLP(nn.Module):
         return self.lin_out(F.relu(x))
 
     def _forward_no_grad(self, features: Tensor, encoded: Tensor) -> Tensor:
-        """The same function without autograd (the proposals' field evaluations, issue 13): the residual
+        """The same function without autograd (the proposals' field evaluations): the residual
         stream is updated in place (``addmm_``; the input, fc0 and output biases go into their GEMMs, the
         feature and fc1 biases are added in place), the ReLUs are in place, and
         the points go through in row blocks of :data:`NO_GRAD_BLOCK_ROWS`, so that a block's (rows, width)
