@@ -1,4 +1,4 @@
-"""NeRF proposal candidates (issue 13 item 2): quality and cost of ``model.nerf.candidates=coarse`` against
+"""NeRF proposal candidates: quality and cost of ``model.nerf.candidates=coarse`` against
 the paper's ``all`` on trained checkpoints, on a dataset split.
 
 For each checkpoint, the model is rebuilt from its stored config with ``--set model.nerf.candidates=all``

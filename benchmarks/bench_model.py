@@ -24,8 +24,8 @@ model on a nuScenes frame:
   V3 / V4), 73-100 % of them next to an occupied one: :data:`UNCERTAIN_RATIO`. So at level l that many
   times the occupied count of free voxels next to the occupied set (26-neighbourhood, a seeded pick)
   get occupancy 0.3 (the empty logit set to log(7/3) above the log-sum-exp of the class logits). The
-  explicit proposals stay those of the frame. ``gt-binary`` (the calibration of the JSONs up to
-  docs/bench_model_2026-12-20c_*) leaves the band out: a coarse-candidate proposal then searches only the
+  explicit proposals stay those of the frame. ``gt-binary`` (a binary head's query counts) leaves the
+  band out: a coarse-candidate proposal then searches only the
   ring its dilation adds.
 - Implicit proposals: the density shift of each level's NeRF field (sigma = softplus(raw - shift)) is
   set from the warm-up forward so that as many voxels as the frame has occupied at that level (2,970 /
@@ -641,7 +641,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "forward always runs first)")
     ap.add_argument("--calibrate", choices=CALIBRATIONS, default="gt",
                     help="gt: query counts of a trained model on the Occ3D frame, with its uncertain band "
-                         "(default); gt-binary: without the band (the JSONs up to docs/bench_model_2026-12-20c_*); "
+                         "(default); gt-binary: without the band (a binary head's query counts); "
                          "none: random weights")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="extra config override for every config (e.g. model.backbone.checkpoint=true)")

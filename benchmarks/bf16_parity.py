@@ -4,7 +4,7 @@ autocast + channels_last backbone) on the same samples, print both metric sets a
     python benchmarks/bf16_parity.py --checkpoint runs/demo/checkpoints/step_XXXXXXXX.pt --data runs/demo/data
     python benchmarks/bf16_parity.py --checkpoint CKPT --data DATA --max-samples 10 --json parity.json
 
-Issue 13's bar: the bf16 mIoU within 0.5 points of the fp32 one. Prints, never asserts (exit 0).
+The bar: the bf16 mIoU within 0.5 points of the fp32 one. Prints, never asserts (exit 0).
 """
 
 from __future__ import annotations
