@@ -52,7 +52,7 @@ def _targets_from_fixture(path: Path) -> list[int]:
 def test_quick_bench_writes_the_json_with_calibrated_queries(fixtures_dir, tmp_path):
     labels = fixtures_dir / "occ3d_cvpr2023" / "data" / "29796060110c4163b07f06eff4af0753" / "labels.npz"
     targets = _targets_from_fixture(labels)
-    assert targets == [5632, 23760, 88784]  # the numbers issue 13 quotes
+    assert targets == [5632, 23760, 88784]  # the real Occ3D frame's explicit query counts
     out = tmp_path / "bench.json"
     cmd = [sys.executable, str(SCRIPT), "--quick", "--repeats", "1", "--threads", "1", "--only", "no-nerf",
            "--json", str(out)] + [a for o in SMALL for a in ("--set", o)]

@@ -1,8 +1,8 @@
-"""hybridocc check-data (hybridocc/data/check.py) and the data-side reliability fixes of issue 12.
+"""hybridocc check-data (hybridocc/data/check.py) and the data-side checks it guards.
 
-Regression tests for: #1 K vs image size and the bounded spherical grid, #3 grid mismatch (infos
-metadata, GT extent, viz), #4 Occ3D labels.npz that is really a .npy, #6 rotation / intrinsics sanity,
-empty LiDAR counted, LiDAR layout from config / infos, #7 data.fix_v1_lidar2cam.
+Regression tests for: K vs image size and the bounded spherical grid, grid mismatch (infos
+metadata, GT extent, viz), an Occ3D labels.npz that is really a .npy, rotation / intrinsics sanity,
+empty LiDAR counted, LiDAR layout from config / infos, data.fix_v1_lidar2cam.
 """
 
 from __future__ import annotations
@@ -137,7 +137,7 @@ def test_synthetic_clean_via_cli_with_json(synth_root: Path, tmp_path: Path, cap
     assert rc == 0 and "1 of 1 samples" in out
 
 
-# ------------------------------------------------------------------------ #1 K vs image, bound
+# ---------------------------------------------------------------------------- K vs image, bound
 def _set_k(payload, **entries) -> None:
     for cam in payload["infos"][0]["cams"].values():
         k = np.array(cam["cam_intrinsic"], dtype=np.float64)
@@ -187,7 +187,7 @@ def test_spherical_grid_size_is_bounded() -> None:
         SphericalFeatures.build(feats, torch.stack([k4(120.0), k4(3000.0)])[None], (96, 160))
 
 
-# ------------------------------------------------------------------------------ #3 grid mismatch
+# ---------------------------------------------------------------------------------- grid mismatch
 def test_grid_mismatch_with_synthetic_metadata_is_refused(synth_copy: Path, capsys) -> None:
     cfg = _cfg("synthetic", "data.grid.shape=[128,128,16]")
     with pytest.raises(FormatError, match=r"infos_train.pkl: .*grid is shape \[64, 64, 8\].*data.grid"):
@@ -240,7 +240,7 @@ def test_viz_refuses_small_grid_rows_on_default_grid(tmp_path: Path, capsys) -> 
     assert '"voxelSize":[0.8' in (tmp_path / "d.html").read_text()
 
 
-# --------------------------------------------------------------------------- #4 npz that is npy
+# ------------------------------------------------------------------------------- npz that is npy
 def test_occ3d_labels_npz_that_is_a_npy(tmp_path: Path) -> None:
     path = tmp_path / "labels.npz"
     with open(path, "wb") as fh:
@@ -257,7 +257,7 @@ def test_occ3d_npz_shape_checked_before_decompressing(tmp_path: Path) -> None:
         read_occ3d_npz(path)
 
 
-# ------------------------------------------------------------------------ #6 calibration sanity
+# ---------------------------------------------------------------------------- calibration sanity
 def _legacy_cam(payload) -> dict:
     return payload["infos"][0]["cams"]["CAM_FRONT"]
 
@@ -349,7 +349,7 @@ def test_lidar_dims_config_key_reaches_the_dataset(synth_copy: Path) -> None:
         build_dataset(_cfg("synthetic", "data.lidar_dims=4"), "val", str(synth_copy))[0]
 
 
-# ------------------------------------------------------------------------- #7 fix_v1_lidar2cam
+# ----------------------------------------------------------------------------- fix_v1_lidar2cam
 def test_fix_v1_lidar2cam_is_a_config_key(fixtures_dir: Path, tmp_path: Path) -> None:
     root = fixtures_dir / "mmdetection3d/tests/data/nuscenes"
     cfg = _cfg("nuscenes", "data.val_info=nus_info.pkl")

@@ -1,4 +1,4 @@
-"""Occ3D as FB-Occ does it, on the real fixtures (issue 11 item 4): aspect-preserving resize + crop to
+"""Occ3D as FB-Occ does it, on the real fixtures: aspect-preserving resize + crop to
 256x704 with the matrices following, mask_camera in the training target (no loss outside it), and the
 Occ3D release's own annotations.json index."""
 

@@ -1,4 +1,4 @@
-"""AdamW state restored from a checkpoint keeps the running optimizer's kernel (issue 13: fused AdamW)."""
+"""AdamW state restored from a checkpoint keeps the running optimizer's kernel (fused AdamW)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Fault-injection suite (issue 12): every test here is marked ``faults`` (``pytest -m faults`` runs only
+"""Fault-injection suite: every test here is marked ``faults`` (``pytest -m faults`` runs only
 them; ``make test`` runs them with the rest). Each case asserts the exit code, ONE stderr line naming the
 file and the problem, no traceback, no partial output, and that a correct run afterwards works.
 

@@ -1,4 +1,4 @@
-"""Fault injection, the command line (issue 12 #2, #4, #7): unsafe / duplicate / empty tokens in predict,
+"""Fault injection, the command line: unsafe / duplicate / empty tokens in predict,
 output paths that cannot be written (checked before the work), read-only disks, DataLoader worker errors,
 zero-byte and exploit checkpoints, negative --max-samples, strict JSON, SIGTERM during predict / eval,
 preset paths, --set that changes the model's shapes against a checkpoint."""
@@ -47,7 +47,7 @@ def _eval(ckpt: Path, data: Path, *extra: str) -> list[str]:
     return ["eval", "--checkpoint", str(ckpt), "--data", str(data), "--no-progress", *extra]
 
 
-# ------------------------------------------------------------------------------------ #2 predict tokens
+# ---------------------------------------------------------------------------------------- predict tokens
 @pytest.mark.parametrize("bad", ["../../escape", "/abs/escape", "", ".hidden", "a/b"])
 def test_predict_refuses_unsafe_tokens_before_writing(bad, faults_ckpt, engine_data, tmp_path, capsys):
     info = _infos_with_tokens(engine_data, tmp_path / "infos.pkl", ["ok0", bad])
@@ -73,7 +73,7 @@ def test_predict_refuses_duplicate_tokens_then_a_correct_predict_works(faults_ck
     assert sorted(p.name for p in out.iterdir()) == ["tokA.npy", "tokB.npy"]
 
 
-# ---------------------------------------------------------------------------- #4 outputs, before the work
+# -------------------------------------------------------------------------------- outputs, before the work
 def test_out_that_is_a_file_is_refused_in_one_line(faults_ckpt, engine_data, tmp_path, capsys):
     blocker = tmp_path / "a_file"
     blocker.write_text("keep me")
@@ -165,7 +165,7 @@ def test_exploit_checkpoint_refusal_names_the_global(engine_data, faults_ckpt, t
     assert rc == 0 and stdout.startswith("eval: 1 samples")
 
 
-# -------------------------------------------------------------------------------- #7 eval arguments, JSON
+# ------------------------------------------------------------------------------------ eval arguments, JSON
 def test_negative_max_samples_is_rejected(faults_ckpt, engine_data, tmp_path, capsys):
     out = tmp_path / "e.json"
     with pytest.raises(SystemExit) as info:
@@ -195,7 +195,7 @@ def test_eval_json_is_strict_with_null_for_undefined_classes(faults_ckpt, engine
     assert all(v is None or 0.0 <= v <= 1.0 for v in res["per_class_iou"])
 
 
-# ------------------------------------------------------------------------------------ #7 SIGTERM
+# ---------------------------------------------------------------------------------------- SIGTERM
 def test_sigterm_during_predict_and_eval_ends_cleanly(faults_ckpt, data_copy, tmp_path):
     """Each child gets SIGTERM while it works (predict: once it wrote a file; eval: once its progress bar
     shows), and ends with rc 3, one message line, complete files only, no temp file, no JSON."""
@@ -242,7 +242,7 @@ def test_sigterm_during_predict_and_eval_ends_cleanly(faults_ckpt, data_copy, tm
         assert np.load(f, allow_pickle=False).shape[1] == 4
 
 
-# -------------------------------------------------------------------------------------------- #7 presets
+# ------------------------------------------------------------------------------------------------ presets
 def test_preset_must_be_a_name_not_a_path(tmp_path, capsys):
     from hybridocc.config.loader import PRESET_DIR
 
@@ -258,7 +258,7 @@ def test_preset_must_be_a_name_not_a_path(tmp_path, capsys):
     assert load_config("synthetic").data.dataset == "synthetic"  # names still work
 
 
-# ------------------------------------------------------------------------------ #7 --set vs a checkpoint
+# ---------------------------------------------------------------------------------- --set vs a checkpoint
 def test_set_that_changes_shapes_names_the_key(faults_ckpt, engine_data, capsys):
     rc, stdout, err = _cli(capsys, _eval(faults_ckpt, engine_data, "--set", "model.backbone.fpn_channels=24"))
     line = one_line(err)

@@ -1,4 +1,4 @@
-"""Fault injection on data files of every kind, through ``hybridocc check-data`` (issue 12).
+"""Fault injection on data files of every kind, through ``hybridocc check-data``.
 
 Each case corrupts ONE file of a tmp copy (synthetic benchmark, or a layout built from the real
 fixtures), runs the CLI and asserts: exit code, an ``error:`` (or ``warning:``) line naming the file and

@@ -1,4 +1,4 @@
-"""Fault injection, training and its files (issue 12 #4, #5, #7): disk full during a checkpoint save,
+"""Fault injection, training and its files: disk full during a checkpoint save,
 read-only disk, two trainings on one run folder (lock; --force cannot delete a live run), a failed start
 leaves no stub config, a corrupt newest checkpoint falls back to the previous one, bad data refused at
 start by the quick data check, files written with the user's umask."""
@@ -20,7 +20,7 @@ from hybridocc.engine.checkpoint import list_checkpoints, load_checkpoint
 from hybridocc.engine.logging import read_log
 
 
-# ---------------------------------------------------------------------------------------- #4 disks
+# -------------------------------------------------------------------------------------------- disks
 def test_disk_full_during_checkpoint_save_names_the_file(engine_data, tiny_tmpfs, tmp_path, capsys):
     disk = tiny_tmpfs(1024)  # config, log and TensorBoard fit; a 60 MB checkpoint does not
     run = disk / "run"
@@ -40,7 +40,7 @@ def test_read_only_disk_is_refused_before_training(engine_data, tiny_tmpfs, caps
     assert rc == 1 and str(ro) in line and "not writable" in line and not any(ro.iterdir())
 
 
-# ------------------------------------------------------------------------------------ #5 run folders
+# ---------------------------------------------------------------------------------------- run folders
 def test_second_train_on_a_live_run_folder_is_refused_and_force_deletes_nothing(engine_data, tmp_path, capsys):
     run = tmp_path / "run"
     extra = ("train.max_steps=200", "train.ckpt_every=1", "train.log_every=1")
@@ -127,7 +127,7 @@ def test_empty_lidar_is_warned_and_counted_in_the_log(data_copy, tmp_path, capsy
     assert load_checkpoint(list_checkpoints(run)[-1])["empty_lidar_samples"] == 1
 
 
-# -------------------------------------------------------------------------------------------- #7 umask
+# ------------------------------------------------------------------------------------------------ umask
 def test_outputs_follow_the_umask(tmp_path):
     import matplotlib
 

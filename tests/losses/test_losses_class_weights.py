@@ -1,4 +1,4 @@
-"""Issue 11 item 6: SemanticKITTI class-frequency CE weights (MonoScene's 1 / ln(f + 0.001)) as a switch."""
+"""SemanticKITTI class-frequency CE weights (MonoScene's 1 / ln(f + 0.001)) as a switch."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Issue 11 item 7: per-level recall of the query set and the implicit-only share, from LevelOutput."""
+"""Per-level recall of the query set and the implicit-only share, from LevelOutput."""
 
 from __future__ import annotations
 

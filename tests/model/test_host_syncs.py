@@ -1,4 +1,4 @@
-"""Host syncs of one training step (issue 13 item 4): counted on CPU and bounded.
+"""Host syncs of one training step: counted on CPU and bounded.
 
 A host sync is a call that needs a tensor's value on the host: ``Tensor.item``, ``bool(t)``, ``int(t)``,
 ``float(t)``, ``t.__index__``, ``t.tolist()``, ``t.cpu()``, ``t.numpy()``. On a GPU each one waits for the
@@ -9,8 +9,8 @@ on, batch 1). It counts the calls made directly from hybridocc's code (the immed
 ``hybridocc/``); torch's own internals are not counted (e.g. AdamW's ``.item()`` on its CPU step counters,
 which is no device sync).
 
-Counted at HEAD before issue 13 item 4: 122 per step (plain and log steps alike). After: 13, then 11 with
-the sphere geometry shared by the NeRF levels; all of them one per level or per step by design: the longest
+Counted: 11 per step (plain and log steps alike), with the sphere geometry shared by the NeRF levels;
+all of them one per level or per step by design: the longest
 camera group of each level's re-batching (4, it sizes the padded tensor), the sphere-map size (1 per step,
 a shape: the cameras' ``SphereGeometry`` is worked out once per forward for the 3 NeRF levels), the
 per-offset pair counts of each sparse level's rulebook (3; they replace 26 masked selections per
@@ -39,13 +39,13 @@ from engine_data import GRID_HI, GRID_LO, GRID_SHAPE, IMAGE_HW, engine_config  #
 from sync_counter import PACKAGE_DIR, SYNC_METHODS, count_host_syncs  # noqa: E402
 
 MAX_SYNCS_PLAIN_STEP = 13
-"""Bound on the counted syncs of a step that writes no log record (122 before issue 13 item 4, 13 after,
-11 with one sphere geometry per forward; bound = 11 + 2)."""
+"""Bound on the counted syncs of a step that writes no log record (11 with one sphere geometry per forward;
+bound = 11 + 2)."""
 MAX_SYNCS_LOG_STEP = 13
 """Bound on the counted syncs of a step that writes its log record (the loss terms ride on the step's read)."""
 MAX_CUDA_SYNCS_STEP = 120
 """Bound on what ``torch.cuda.set_sync_debug_mode`` reports for one step (nonzero-type syncs included).
-Not yet measured on a GPU: the tasks that wrote it had none; the first GPU run should tighten it."""
+Not measured on a GPU: a GPU run should tighten it."""
 
 
 def test_the_counter_sees_each_kind_of_sync():

@@ -164,7 +164,7 @@ def test_degenerate_every_voxel_selected():
     assert out.levels[-1].queries.size == 32 * 32 * 8
 
 
-# ------------------------------------------------------------------ per-level plans (issue 13 item 4)
+# ------------------------------------------------------------------ per-level plans (one re-batching plan per level)
 def test_sca_with_the_level_plan_equals_sca_building_its_own():
     from hybridocc.model.transformer import RebatchPlan
 

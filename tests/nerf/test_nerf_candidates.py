@@ -1,4 +1,4 @@
-"""NerfBranch ``candidates`` (issue 13 item 2) and the host-sync-free calibration (item 4).
+"""NerfBranch ``candidates`` and the host-sync-free calibration.
 
 - ``candidate_mask`` against a slow loop over every fine voxel;
 - ``candidates="coarse"``: at the candidate voxels the occupancy of ``candidates="all"`` (same weights),

@@ -1,5 +1,5 @@
 """SphereGeometry (the camera-only part of a sphere-map build) and its reuse across the NeRF levels of one
-forward (issue 13 item 1 leftover): same maps bit for bit, one host read per forward instead of one per level,
+forward: same maps bit for bit, one host read per forward instead of one per level,
 and a cache that never serves the geometry of other or modified cameras."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Issue 11 item 5: each NeRF-branch switch changes what it should (δ convention, PE space, proposal
+"""Each NeRF-branch switch changes what it should (δ convention, PE space, proposal
 calibration, far, sphere U-Net); explicit proposals first under a binding cap."""
 
 from __future__ import annotations
@@ -162,7 +162,7 @@ def _reference_unet(net: SphereUNet, maps: torch.Tensor) -> torch.Tensor:
 
 
 def test_sphere_unet_stride_2_runs_at_half_resolution():
-    """Issue 13: sphere_unet_stride=2 runs the U-Net on (Hs/2, Ws/2) (its first conv strided) and adds its
+    """sphere_unet_stride=2 runs the U-Net on (Hs/2, Ws/2) (its first conv strided) and adds its
     upsampled output to the full-resolution maps; same parameters as stride 1, identity at initialisation,
     equal to its NCHW reference, also in place; odd map sizes included."""
     torch.manual_seed(0)
@@ -192,7 +192,7 @@ def test_sphere_unet_stride_2_runs_at_half_resolution():
 
 
 def test_sphere_maps_are_channels_last_and_the_unet_can_add_in_place():
-    """Issue 13: SphericalFeatures.build stores the maps channels-last (their table is a view, no copy);
+    """SphericalFeatures.build stores the maps channels-last (their table is a view, no copy);
     the U-Net runs channels-last, equals its NCHW reference, and without autograd adds into the maps."""
     batch = toy_batch()
     torch.manual_seed(0)
