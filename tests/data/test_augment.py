@@ -192,7 +192,7 @@ def test_width_crop_keeps_aspect_and_moves_the_point_with_the_content(flip: bool
     assert torch.equal(out.image, torch.from_numpy(np.ascontiguousarray(ref.transpose(2, 0, 1))).float())
     stretched = prepare_image(img, kk, resize_hw=(256, 704))
     ms = stretched.cam2img @ np.linalg.inv(k4)
-    assert ms[1, 1] == pytest.approx(256 / 900) and ms[0, 0] == pytest.approx(0.44)  # the old squash
+    assert ms[1, 1] == pytest.approx(256 / 900) and ms[0, 0] == pytest.approx(0.44)  # the plain resize squashes
     with pytest.raises(ValueError, match="width_crop"):
         prepare_image(img, kk, resize_hw=(500, 704), resize_mode="width_crop")
     with pytest.raises(ValueError, match="resize_mode"):

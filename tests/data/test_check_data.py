@@ -180,7 +180,7 @@ def test_spherical_grid_size_is_bounded() -> None:
         m[0, 2], m[1, 2] = 80.0, 48.0
         return m
 
-    feats = torch.zeros(1, 2, 3, 1, 1)  # tiny maps: even unbounded, the old code would allocate little here
+    feats = torch.zeros(1, 2, 3, 1, 1)  # tiny maps: even an unbounded grid would allocate little here
     ok = SphericalFeatures.build(feats, torch.stack([k4(120.0), k4(130.0)])[None], (96, 160))
     assert ok.maps.shape[:3] == (1, 2, 4)
     with pytest.raises(ValueError, match=r"camera 1 of sample 0 .*fx = 3000.*wrong units"):
@@ -327,7 +327,8 @@ def _v1_with_lidar(fixtures_dir: Path, tmp_path: Path, points: np.ndarray, num_p
 def test_lidar_layout_comes_from_infos_or_config(fixtures_dir: Path, tmp_path: Path) -> None:
     raw = np.fromfile(fixtures_dir / DEMO / pickle.loads((fixtures_dir / DEMO_PKL).read_bytes())["data_list"][0]
                       ["lidar_points"]["lidar_path"], dtype=np.float32).reshape(-1, 5)
-    pts4 = raw[:20000, :4]  # 20000 x 16 B = 320000 B, a multiple of 20: the old reader parsed it as 5 features
+    # 20000 x 16 B = 320000 B, a multiple of 20: a reader guessing the layout from the size parses it as 5 features
+    pts4 = raw[:20000, :4]
     kw = dict(cameras=("CAM_FRONT",), image_hw=(90, 160), load_gt=False)
     ref = NuScenesOccDataset(_v1_with_lidar(fixtures_dir, tmp_path / "a", raw[:20000], 5), **kw)[0].depth
     got = NuScenesOccDataset(_v1_with_lidar(fixtures_dir, tmp_path / "b", pts4, 4), **kw)[0].depth

@@ -777,7 +777,7 @@ def test_channels_last_under_bf16_matches_fp32():
 # ------------------------------------------------------------------ feature / projection registration
 def test_input_padding_registers_every_fpn_level():
     """A 3D point lands on the same relative spot of every FPN level's map once the input is padded to the
-    encoder's largest stride (64 with an extra level); with the old 32 the stride-64 map is misregistered."""
+    encoder's largest stride (64 with an extra level); padded to 32 only, the stride-64 map would be misregistered."""
     import numpy as np
 
     from hybridocc.config import load_config

@@ -194,7 +194,7 @@ def test_sca_when_no_camera_sees_any_query_adds_only_the_projection_bias():
 
 def test_deform_offsets_are_normalised_per_level_as_with_a_shape_tensor():
     """MSDeformableAttention3D divides the pixel offsets by (W_l, H_l) with Python divisors; the locations
-    it samples equal the old (L, 2) shape-tensor formula, also for 2 levels of different sizes."""
+    it samples equal those of the (L, 2) shape-tensor formula, also for 2 levels of different sizes."""
     from hybridocc.model.transformer.attention import MSDeformableAttention3D
 
     torch.manual_seed(0)

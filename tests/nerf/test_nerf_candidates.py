@@ -4,9 +4,9 @@
 - ``candidates="coarse"``: at the candidate voxels the occupancy of ``candidates="all"`` (same weights),
   0 elsewhere; θ_cand = 0 with a large dilation gives "all" (up to float rounding of the field's
   batched matmuls: the two evaluate different point batches; the proposed voxels are the same exactly);
-- ``candidates="all"`` is the pre-change ``propose`` (a verbatim copy of the old code below), bit for bit,
+- ``candidates="all"`` is the reference ``propose`` below (every voxel, Python-float calibration), bit for bit,
   with and without calibration;
-- the calibration shift and its EMA are tensor ops (no Tensor -> Python read), with the old numerics.
+- the calibration shift and its EMA are tensor ops (no Tensor -> Python read), with the reference numerics.
 """
 
 from __future__ import annotations
@@ -27,9 +27,9 @@ from tests.nerf.test_nerf_branch import GRID, small_branch, toy_batch
 pytestmark = pytest.mark.usefixtures("single_thread")  # tests/nerf/conftest.py
 
 
-# ------------------------------------------------------------------------------ pre-change reference
-def _old_prior_shift(branch, level_idx: int) -> float:
-    """The pre-issue-13 ``prior_shift`` (Python floats)."""
+# ------------------------------------------------------------------------------ reference implementation
+def _reference_prior_shift(branch, level_idx: int) -> float:
+    """A reference ``prior_shift`` in Python floats."""
     if not branch.calibrate or branch.occ_fraction is None:
         return 0.0
     true_f, sampled_f = (float(v) for v in branch.occ_fraction[level_idx])
@@ -40,7 +40,7 @@ def _old_prior_shift(branch, level_idx: int) -> float:
     return math.log(true_f / (1 - true_f)) - math.log(sampled_f / (1 - sampled_f))
 
 
-def _old_calibrated_occupancy(density, voxel_size, shift: float):
+def _reference_calibrated_occupancy(density, voxel_size, shift: float):
     from hybridocc.model.nerf.branch import occupancy_logit
 
     if shift == 0.0:
@@ -49,8 +49,8 @@ def _old_calibrated_occupancy(density, voxel_size, shift: float):
 
 
 @torch.no_grad()
-def pre_change_propose(branch, level_idx, feats, views, grid, sphere=None):
-    """The pre-issue-13 ``NerfBranch.propose`` body, verbatim but for the two helpers above."""
+def reference_propose(branch, level_idx, feats, views, grid, sphere=None):
+    """A reference ``NerfBranch.propose``: every voxel in every camera, with the two helpers above."""
     from hybridocc.model.nerf.branch import _voxel_size
 
     b, n = branch._validate(feats, views)
@@ -59,7 +59,7 @@ def pre_change_propose(branch, level_idx, feats, views, grid, sphere=None):
     sphere = branch._sphere(sphere, feats, views, level_idx)
     g2c = views.grid2cam.to(dtype)
     s = _voxel_size(grid)
-    shift = _old_prior_shift(branch, level_idx)
+    shift = _reference_prior_shift(branch, level_idx)
     num = grid.num_voxels
     out = torch.zeros(b * num, dtype=dtype, device=feats.device)
     chunk = branch.proposal_chunk
@@ -73,13 +73,13 @@ def pre_change_propose(branch, level_idx, feats, views, grid, sphere=None):
         for s0 in range(0, int(bi.shape[0]), chunk):
             sl = slice(s0, s0 + chunk)
             sigma = branch._evaluate(field, sphere, bi[sl] * n + ni[sl], p_cam[bi[sl], ni[sl], pi[sl]])
-            occ = _old_calibrated_occupancy(sigma, s, shift).to(dtype)
+            occ = _reference_calibrated_occupancy(sigma, s, shift).to(dtype)
             out.scatter_reduce_(0, bi[sl] * num + flat[pi[sl]], occ, reduce="amax", include_self=True)
     return out.reshape(b, *grid.shape)
 
 
-def _old_track_fractions(occ_fraction, level_idx, labels, bce_target):
-    """The pre-issue-13 ``_track_fractions`` (single process), on a copy of the buffer."""
+def _reference_track_fractions(occ_fraction, level_idx, labels, bce_target):
+    """A reference ``_track_fractions`` (single process), on a copy of the buffer."""
     occ = ((labels >= 1) & (labels <= 254)).sum()
     counts = torch.stack([occ, occ + (labels == 0).sum()]).double()
     counts = torch.cat([counts, torch.stack([bce_target.double().sum(), torch.tensor(float(bce_target.numel()),
@@ -222,33 +222,33 @@ def test_forward_passes_the_guide_to_the_proposal():
 # ------------------------------------------------------------------------------ "all" is unchanged
 @pytest.mark.parametrize("calibrated", [True, False])
 @pytest.mark.parametrize("field,chunk", [("tiny", 65536), ("resnet", 97)])
-def test_all_is_the_pre_change_propose_bit_for_bit(calibrated, field, chunk):
+def test_all_is_the_reference_propose_bit_for_bit(calibrated, field, chunk):
     batch = toy_batch(4)
     torch.manual_seed(0)
     branch = small_branch("uniform", field=field, proposal_chunk=chunk, calibrate=calibrated).eval()
     if calibrated:
         branch.occ_fraction[1] = torch.tensor([0.07, 0.45])
-        assert _old_prior_shift(branch, 1) != 0.0
+        assert _reference_prior_shift(branch, 1) != 0.0
     new = branch.propose(1, batch["feats"], batch["views"], GRID)
-    old = pre_change_propose(branch, 1, batch["feats"], batch["views"], GRID)
-    assert torch.equal(new, old) and (new > 0).any()
-    if calibrated:  # fractions not known yet (NaN): no shift, the plain occupancy, as before
+    ref = reference_propose(branch, 1, batch["feats"], batch["views"], GRID)
+    assert torch.equal(new, ref) and (new > 0).any()
+    if calibrated:  # fractions not known yet (NaN): no shift, the plain occupancy
         branch.occ_fraction.fill_(float("nan"))
         assert torch.equal(branch.propose(1, batch["feats"], batch["views"], GRID),
-                           pre_change_propose(branch, 1, batch["feats"], batch["views"], GRID))
+                           reference_propose(branch, 1, batch["feats"], batch["views"], GRID))
 
 
-def test_prior_shift_is_a_tensor_with_the_old_value():
+def test_prior_shift_is_a_tensor_with_the_reference_value():
     branch = small_branch("uniform")
     for fr in ([0.06, 0.5], [0.3, 0.3], [0.0, 1.0], [float("nan"), 0.5], [0.2, float("inf")]):
         branch.occ_fraction[0] = torch.tensor(fr)
         shift = branch.prior_shift(0)
         assert isinstance(shift, torch.Tensor) and shift.ndim == 0
-        assert float(shift) == _old_prior_shift(branch, 0)
+        assert float(shift) == _reference_prior_shift(branch, 0)
     density = torch.tensor([0.0, 0.01, 0.3, 2.0, 40.0])
     for shift in (0.0, -2.5, 1.25):
         assert torch.equal(calibrated_occupancy(density, 0.8, torch.tensor(shift, dtype=torch.float64)),
-                           _old_calibrated_occupancy(density, 0.8, shift))
+                           _reference_calibrated_occupancy(density, 0.8, shift))
     assert torch.equal(calibrated_occupancy(density, 0.8, None), density_to_occupancy(density, 0.8))
     with pytest.raises(ValueError, match="shift"):
         calibrated_occupancy(density, 0.8, torch.zeros(2))
@@ -256,7 +256,7 @@ def test_prior_shift_is_a_tensor_with_the_old_value():
     assert float(off.prior_shift(0)) == 0.0
 
 
-def test_track_fractions_matches_the_old_update():
+def test_track_fractions_matches_the_reference_update():
     g = torch.Generator().manual_seed(0)
     branch = small_branch("uniform").train()
     ref = branch.occ_fraction.clone()
@@ -265,7 +265,7 @@ def test_track_fractions_matches_the_old_update():
         labels[torch.rand(2, *GRID.shape, generator=g) < 0.1] = 255
         target = (torch.rand(40, generator=g) < 0.5).float()
         branch._track_fractions(1, labels, target)
-        ref = _old_track_fractions(ref, 1, labels, target)
+        ref = _reference_track_fractions(ref, 1, labels, target)
         assert torch.equal(torch.nan_to_num(branch.occ_fraction, 7.0), torch.nan_to_num(ref, 7.0))
     # nothing known (all ignore / no BCE sample): unchanged
     before = branch.occ_fraction.clone()

@@ -561,7 +561,7 @@ class NerfBranch(nn.Module):
         new = torch.stack([occ_n / known, bce_sum / bce_n]).to(self.occ_fraction)  # one float64 -> float32 rounding
         old = self.occ_fraction[level_idx]
         updated = torch.where(torch.isfinite(old), old + PRIOR_MOMENTUM * (new - old), new)
-        # nothing known (no labelled voxel or no BCE sample): keep the old fractions
+        # nothing known (no labelled voxel or no BCE sample): keep the tracked fractions
         self.occ_fraction[level_idx] = torch.where((known > 0) & (bce_n > 0), updated, old)
 
     def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
