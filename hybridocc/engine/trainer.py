@@ -726,6 +726,12 @@ class Trainer:
                 save_config(self.cfg, self.run_dir / "config.yaml")
             self.start_step = st.step
             if info.distributed:
+                # find_unused_parameters=True in every configuration, the demo's included: a sparse level whose
+                # query set comes out empty on a rank (no coarse voxel over θ and no implicit proposal) skips
+                # its value projection, camera embeddings and layers (TransformerLevel.forward), so any
+                # hybrid config can leave parameters without a gradient in some step, which DDP without the
+                # search stops on at the next forward. torch's "did not find any unused parameters" warning
+                # on the first step is that search reporting a step without an empty level.
                 self.ddp_model = torch.nn.parallel.DistributedDataParallel(
                     self.model, device_ids=[info.device.index] if info.device.type == "cuda" else None,
                     find_unused_parameters=True)
