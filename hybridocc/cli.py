@@ -318,157 +318,191 @@ def main(argv: list[str] | None = None) -> int:
         warnings.formatwarning = previous_format
 
 
-def _dispatch(args) -> int:
-    if args.verb == "presets":
-        from hybridocc.config import presets
+def _presets(args) -> int:
+    from hybridocc.config import presets
 
-        print(" ".join(presets()))
-        return 0
-    if args.verb == "synth":
-        from hybridocc.geometry import grid_by_name
-        from hybridocc.synth import generate_dataset
+    print(" ".join(presets()))
+    return 0
 
-        summary = generate_dataset(args.out, args.num_train, args.num_val, args.seed, grid_by_name(args.grid),
-                                   image_hw=tuple(args.image_hw), workers=args.workers)
-        payload = summary.to_dict() if hasattr(summary, "to_dict") else vars(summary)
-        print(f"synth: {args.num_train}+{args.num_val} scenes -> {args.out} "
-              f"({payload.get('scenes_per_second', 0):.2f} scenes/s)")
-        _write_json(args.json, payload)
-        return 0
-    if args.verb == "train":
-        from hybridocc.config import load_config
 
-        if not args.preset and not args.config:
-            raise ValueError("train needs --preset NAME or --config FILE")
-        from hybridocc.engine.signals import interrupt_on_signals
+def _synth(args) -> int:
+    from hybridocc.geometry import grid_by_name
+    from hybridocc.synth import generate_dataset
 
-        with interrupt_on_signals():  # start-up: a stop signal is one line (the trainer guards its own start)
-            cfg = load_config(args.preset, args.config, args.overrides)  # config errors before heavy imports
-            from hybridocc.engine.distributed import cleanup, init_distributed
-            from hybridocc.engine.trainer import TrainOptions, train
+    summary = generate_dataset(args.out, args.num_train, args.num_val, args.seed, grid_by_name(args.grid),
+                               image_hw=tuple(args.image_hw), workers=args.workers)
+    payload = summary.to_dict() if hasattr(summary, "to_dict") else vars(summary)
+    print(f"synth: {args.num_train}+{args.num_val} scenes -> {args.out} "
+          f"({payload.get('scenes_per_second', 0):.2f} scenes/s)")
+    _write_json(args.json, payload)
+    return 0
 
-            info = init_distributed()
-        try:
-            res = train(cfg, args.out, args.data, TrainOptions(resume=args.resume, force=args.force,
-                                                                progress=not args.no_progress), info)
-        finally:
-            cleanup()
-        if info.is_main:
-            m = res.val_metrics
-            print(f"train: {res.status} at step {res.step} (epoch {res.epoch}), {res.samples_per_second:.2f} samples/s, "
-                  f"skipped {res.skipped_steps}; val iou={m.get('iou', float('nan')):.4f} "
-                  f"miou={m.get('miou', float('nan')):.4f}; checkpoint {res.last_checkpoint}")
-            _write_json(args.json, vars(res))
-        return 0 if res.status == "finished" else 3
-    if args.verb == "eval":
+
+def _train(args) -> int:
+    from hybridocc.config import load_config
+
+    if not args.preset and not args.config:
+        raise ValueError("train needs --preset NAME or --config FILE")
+    from hybridocc.engine.signals import interrupt_on_signals
+
+    with interrupt_on_signals():  # start-up: a stop signal is one line (the trainer guards its own start)
+        cfg = load_config(args.preset, args.config, args.overrides)  # config errors before heavy imports
         from hybridocc.engine.distributed import cleanup, init_distributed
-        from hybridocc.engine.inference import evaluate_checkpoint
+        from hybridocc.engine.trainer import TrainOptions, train
 
         info = init_distributed()
-        try:
-            result = evaluate_checkpoint(args.checkpoint, args.data, args.split, info, args.max_samples,
-                                         args.overrides, progress=not args.no_progress)
-        finally:
-            cleanup()
-        if info.is_main:
-            if "iou" in result and result.get("metric") != "occ3d":
-                print(f"eval: {result['num_samples']} samples, SC IoU {result['iou']:.4f}, SSC mIoU {result['miou']:.4f}")
-            else:
-                print(f"eval: {result['num_samples']} samples, Occ3D mIoU {result['miou']:.4f}")
-            def _f(x):  # strict JSON holds null for an undefined value
-                return "n/a" if x is None else f"{x:.4f}"
+    try:
+        res = train(cfg, args.out, args.data, TrainOptions(resume=args.resume, force=args.force,
+                                                            progress=not args.no_progress), info)
+    finally:
+        cleanup()
+    if info.is_main:
+        m = res.val_metrics
+        print(f"train: {res.status} at step {res.step} (epoch {res.epoch}), {res.samples_per_second:.2f} samples/s, "
+              f"skipped {res.skipped_steps}; val iou={m.get('iou', float('nan')):.4f} "
+              f"miou={m.get('miou', float('nan')):.4f}; checkpoint {res.last_checkpoint}")
+        _write_json(args.json, vars(res))
+    return 0 if res.status == "finished" else 3
 
-            if result.get("visible") and result.get("occluded"):  # a camera-visibility mask (synthetic data)
-                v, o = result["visible"], result["occluded"]
-                print(f"visibility: visible SC IoU {_f(v['iou'])} / mIoU {_f(v['miou'])}, "
-                      f"occluded SC IoU {_f(o['iou'])} / mIoU {_f(o['miou'])}")
-            if result.get("range"):
-                print("range: " + ", ".join(f"{k} m SC IoU {_f(b['iou'])} / mIoU {_f(b['miou'])}"
-                                            for k, b in result["range"].items()))
-            if result.get("rayiou"):
-                r = result["rayiou"]
-                print(f"rayiou: RayIoU {_f(r['rayiou'])} (@1 {_f(r['rayiou@1'])}, @2 {_f(r['rayiou@2'])}, "
-                      f"@4 {_f(r['rayiou@4'])}) over {r['num_rays']} rays; origins: {r['origins']}")
-            if result.get("above_ground") or result.get("non_ground"):
-                a, g = result.get("above_ground") or {}, result.get("non_ground") or {}
-                print(f"geometry: above-ground SC IoU {_f(a.get('iou'))} ({a.get('pred', 0)} predicted / "
-                      f"{a.get('gt', 0)} GT voxels in z-layers >= 1), non-ground SC IoU {_f(g.get('iou'))}")
-            if result.get("by_height"):
-                print("by height: " + ", ".join(f"z{r['z']} {_f(r['iou'])}" for r in result["by_height"]))
-            if result.get("proposals"):
-                from hybridocc.metrics.proposals import format_proposals
 
-                print(format_proposals(result["proposals"]))
-            if result.get("nerf_proposals"):
-                from hybridocc.metrics.proposals import format_nerf_proposals
+def _eval(args) -> int:
+    from hybridocc.engine.distributed import cleanup, init_distributed
+    from hybridocc.engine.inference import evaluate_checkpoint
 
-                print(format_nerf_proposals(result["nerf_proposals"]))
-            for r in result.get("depth") or ():
-                print(f"rendered depth V{r['level']}: AbsRel {_f(r['abs_rel'])}, RMSE {_f(r['rmse'])} m, "
-                      f"delta1 {_f(r['delta1'])} over {r['rays']} LiDAR rays inside the grid")
-            _write_json(args.json, result)
-        return 0
-    if args.verb == "predict":
-        from hybridocc.engine.inference import predict_cameras, predict_infos
-
-        if args.cameras:
-            if args.data:
-                raise ValueError("--data: image paths of --cameras resolve against the JSON's folder; drop --data")
-            result = predict_cameras(args.checkpoint, args.cameras, args.out, png=not args.no_png,
-                                     html=not args.no_html, progress=not args.no_progress, overrides=args.overrides)
-            n = len(result["cameras"])
-            print(f"predict: wrote {result['num_samples']} prediction{'s' * (result['num_samples'] != 1)} "
-                  f"({n} camera{'s' * (n != 1)}: {', '.join(result['cameras'])}) to {args.out} "
-                  f"({FORMAT_NAMES[result['format']]})")
-        else:
-            result = predict_infos(args.checkpoint, args.info, args.out, args.data or None, png=not args.no_png,
-                                   progress=not args.no_progress, overrides=args.overrides)
-            print(f"predict: wrote {result['num_samples']} predictions to {args.out} ({FORMAT_NAMES[result['format']]})")
+    info = init_distributed()
+    try:
+        result = evaluate_checkpoint(args.checkpoint, args.data, args.split, info, args.max_samples,
+                                     args.overrides, progress=not args.no_progress)
+    finally:
+        cleanup()
+    if info.is_main:
+        _print_eval(result)
         _write_json(args.json, result)
-        return 0
-    if args.verb == "viz":
-        from hybridocc.geometry import NAMED_GRIDS, OCC3D_GRID, SEMANTICKITTI_GRID
-        from hybridocc.viz import viz_main
+    return 0
 
-        grids = {**NAMED_GRIDS, "occ3d": OCC3D_GRID, "semantickitti": SEMANTICKITTI_GRID}
-        out = viz_main(args.pred, args.gt, args.out, dataset=args.dataset,
-                       grid=grids[args.grid] if args.grid else None)
-        print(f"viz: wrote {out or args.out}")
-        _write_json(args.json, {"out": str(out or args.out)})
-        return 0
-    if args.verb == "check-data":
-        from hybridocc.config import load_config
-        from hybridocc.data.check import check_dataset
 
-        if not args.preset and not args.config:
-            raise ValueError("check-data needs --preset NAME or --config FILE")
-        if args.max_samples < 0:
-            raise ValueError(f"--max-samples: expected >= 0, got {args.max_samples}")
-        cfg = load_config(args.preset, args.config, args.overrides)
-        report = check_dataset(cfg, args.data, args.split, args.max_samples, quick=args.quick, load_gt=not args.no_gt)
-        print(report.format())
-        _write_json(args.json, report.to_dict())
-        return 0 if report.ok else 1
-    if args.verb == "ablate":
-        from hybridocc.engine import ablate
+def _print_eval(result: dict) -> None:
+    """The lines ``hybridocc eval`` prints for an evaluation result."""
+    if "iou" in result and result.get("metric") != "occ3d":
+        print(f"eval: {result['num_samples']} samples, SC IoU {result['iou']:.4f}, SSC mIoU {result['miou']:.4f}")
+    else:
+        print(f"eval: {result['num_samples']} samples, Occ3D mIoU {result['miou']:.4f}")
 
-        kw = {k: v for k, v in (("num_train", args.num_train), ("num_val", args.num_val)) if v is not None}
-        ablate.main(args.table, args.out, args.steps, args.seeds, extra=args.overrides, bench_json=args.bench_json,
-                    only=tuple(r for r in args.rows.split(",") if r), **kw)
-        return 0
-    if args.verb == "bench":
-        import runpy
+    def _f(x):  # strict JSON holds null for an undefined value
+        return "n/a" if x is None else f"{x:.4f}"
 
-        script = Path(__file__).resolve().parents[1] / "benchmarks" / ("bench_model.py" if args.name == "model" else "bench_ops.py")
-        if not script.is_file():
-            raise FileNotFoundError(f"{script}: benchmark scripts live in the source checkout's benchmarks/")
-        if args.json and args.name != "model":
-            raise ValueError("bench ops prints its ratios only (no --json)")
-        sys.argv = [str(script), *args.args, *(["--json", args.json] if args.json else [])]
-        runpy.run_path(str(script), run_name="__main__")
-        return 0
-    raise ValueError(f"unknown verb {args.verb}")
+    if result.get("visible") and result.get("occluded"):  # a camera-visibility mask (synthetic data)
+        v, o = result["visible"], result["occluded"]
+        print(f"visibility: visible SC IoU {_f(v['iou'])} / mIoU {_f(v['miou'])}, "
+              f"occluded SC IoU {_f(o['iou'])} / mIoU {_f(o['miou'])}")
+    if result.get("range"):
+        print("range: " + ", ".join(f"{k} m SC IoU {_f(b['iou'])} / mIoU {_f(b['miou'])}"
+                                    for k, b in result["range"].items()))
+    if result.get("rayiou"):
+        r = result["rayiou"]
+        print(f"rayiou: RayIoU {_f(r['rayiou'])} (@1 {_f(r['rayiou@1'])}, @2 {_f(r['rayiou@2'])}, "
+              f"@4 {_f(r['rayiou@4'])}) over {r['num_rays']} rays; origins: {r['origins']}")
+    if result.get("above_ground") or result.get("non_ground"):
+        a, g = result.get("above_ground") or {}, result.get("non_ground") or {}
+        print(f"geometry: above-ground SC IoU {_f(a.get('iou'))} ({a.get('pred', 0)} predicted / "
+              f"{a.get('gt', 0)} GT voxels in z-layers >= 1), non-ground SC IoU {_f(g.get('iou'))}")
+    if result.get("by_height"):
+        print("by height: " + ", ".join(f"z{r['z']} {_f(r['iou'])}" for r in result["by_height"]))
+    if result.get("proposals"):
+        from hybridocc.metrics.proposals import format_proposals
 
+        print(format_proposals(result["proposals"]))
+    if result.get("nerf_proposals"):
+        from hybridocc.metrics.proposals import format_nerf_proposals
+
+        print(format_nerf_proposals(result["nerf_proposals"]))
+    for r in result.get("depth") or ():
+        print(f"rendered depth V{r['level']}: AbsRel {_f(r['abs_rel'])}, RMSE {_f(r['rmse'])} m, "
+              f"delta1 {_f(r['delta1'])} over {r['rays']} LiDAR rays inside the grid")
+
+
+def _predict(args) -> int:
+    from hybridocc.engine.inference import predict_cameras, predict_infos
+
+    if args.cameras:
+        if args.data:
+            raise ValueError("--data: image paths of --cameras resolve against the JSON's folder; drop --data")
+        result = predict_cameras(args.checkpoint, args.cameras, args.out, png=not args.no_png,
+                                 html=not args.no_html, progress=not args.no_progress, overrides=args.overrides)
+        n = len(result["cameras"])
+        print(f"predict: wrote {result['num_samples']} prediction{'s' * (result['num_samples'] != 1)} "
+              f"({n} camera{'s' * (n != 1)}: {', '.join(result['cameras'])}) to {args.out} "
+              f"({FORMAT_NAMES[result['format']]})")
+    else:
+        result = predict_infos(args.checkpoint, args.info, args.out, args.data or None, png=not args.no_png,
+                               progress=not args.no_progress, overrides=args.overrides)
+        print(f"predict: wrote {result['num_samples']} predictions to {args.out} ({FORMAT_NAMES[result['format']]})")
+    _write_json(args.json, result)
+    return 0
+
+
+def _viz(args) -> int:
+    from hybridocc.geometry import NAMED_GRIDS, OCC3D_GRID, SEMANTICKITTI_GRID
+    from hybridocc.viz import viz_main
+
+    grids = {**NAMED_GRIDS, "occ3d": OCC3D_GRID, "semantickitti": SEMANTICKITTI_GRID}
+    out = viz_main(args.pred, args.gt, args.out, dataset=args.dataset,
+                   grid=grids[args.grid] if args.grid else None)
+    print(f"viz: wrote {out or args.out}")
+    _write_json(args.json, {"out": str(out or args.out)})
+    return 0
+
+
+def _check_data(args) -> int:
+    from hybridocc.config import load_config
+    from hybridocc.data.check import check_dataset
+
+    if not args.preset and not args.config:
+        raise ValueError("check-data needs --preset NAME or --config FILE")
+    if args.max_samples < 0:
+        raise ValueError(f"--max-samples: expected >= 0, got {args.max_samples}")
+    cfg = load_config(args.preset, args.config, args.overrides)
+    report = check_dataset(cfg, args.data, args.split, args.max_samples, quick=args.quick, load_gt=not args.no_gt)
+    print(report.format())
+    _write_json(args.json, report.to_dict())
+    return 0 if report.ok else 1
+
+
+def _ablate(args) -> int:
+    from hybridocc.engine import ablate
+
+    kw = {k: v for k, v in (("num_train", args.num_train), ("num_val", args.num_val)) if v is not None}
+    ablate.main(args.table, args.out, args.steps, args.seeds, extra=args.overrides, bench_json=args.bench_json,
+                only=tuple(r for r in args.rows.split(",") if r), **kw)
+    return 0
+
+
+def _bench(args) -> int:
+    import runpy
+
+    name = "bench_model.py" if args.name == "model" else "bench_ops.py"
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / name
+    if not script.is_file():
+        raise FileNotFoundError(f"{script}: benchmark scripts live in the source checkout's benchmarks/")
+    if args.json and args.name != "model":
+        raise ValueError("bench ops prints its ratios only (no --json)")
+    sys.argv = [str(script), *args.args, *(["--json", args.json] if args.json else [])]
+    runpy.run_path(str(script), run_name="__main__")
+    return 0
+
+
+HANDLERS = {
+    "presets": _presets, "synth": _synth, "train": _train, "eval": _eval, "predict": _predict, "viz": _viz,
+    "check-data": _check_data, "ablate": _ablate, "bench": _bench,
+}
+"""Verb -> the function that runs it (``args`` -> exit code)."""
+
+
+def _dispatch(args) -> int:
+    handler = HANDLERS.get(args.verb)
+    if handler is None:
+        raise ValueError(f"unknown verb {args.verb}")
+    return handler(args)
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -99,3 +99,11 @@ def test_argument_errors_come_from_argparse(runs: dict) -> None:
     assert rc == 2 and "not allowed with argument" in stderr  # --preset and --config are exclusive
     rc, _, stderr = runs["bad_verb"]
     assert rc == 2 and "invalid choice: 'trian'" in stderr
+
+
+def test_every_verb_has_a_handler() -> None:
+    from hybridocc import cli
+
+    assert set(cli.HANDLERS) == set(cli.VERBS)
+    with pytest.raises(ValueError, match="unknown verb"):
+        cli._dispatch(type("Args", (), {"verb": "nope"})())
