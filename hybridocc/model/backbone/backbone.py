@@ -306,6 +306,10 @@ class ImageBackbone(nn.Module):
     forward(images (B*N, 3, H, W)) -> list of (B*N, channels[i], ~H/strides[i], ~W/strides[i]).
     """
 
+    pretrained_role = "ImageBackbone"
+    """How ``hybridocc.model.backbone.checkpoint`` recognises this module (its ``IMAGE_BACKBONE``) without
+    importing this file."""
+
     def __init__(
         self,
         name: str,

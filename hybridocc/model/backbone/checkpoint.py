@@ -40,7 +40,6 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-from hybridocc.model.backbone.backbone import ImageBackbone
 from hybridocc.model.backbone.fpn import FPN
 
 KEY_MAPS = ("auto", "native", "timm", "mmdet")
@@ -159,11 +158,22 @@ def _unwrap(obj: object, path: Path) -> dict[str, Tensor]:
     return dict(obj)
 
 
-def _find_unique(module: nn.Module, cls: type) -> str | None:
-    """Prefix ('' or 'a.b.') of the only ``cls`` instance inside ``module``; None when there is none."""
-    hits = [name for name, m in module.named_modules() if isinstance(m, cls)]
+IMAGE_BACKBONE = "ImageBackbone"
+"""The ``pretrained_role`` of :class:`~hybridocc.model.backbone.backbone.ImageBackbone`: this module finds the
+backbone by that class attribute, so that it does not import backbone.py (which imports this module)."""
+
+
+def _find_unique(module: nn.Module, cls: type | str) -> str | None:
+    """Prefix ('' or 'a.b.') of the only ``cls`` instance inside ``module`` (a class, or a ``pretrained_role``
+    name); None when there is none."""
+    if isinstance(cls, str):
+        role, label = cls, cls
+        hits = [name for name, m in module.named_modules() if getattr(type(m), "pretrained_role", None) == role]
+    else:
+        label = cls.__name__
+        hits = [name for name, m in module.named_modules() if isinstance(m, cls)]
     if len(hits) > 1:
-        raise CheckpointError(f"load_pretrained: {len(hits)} {cls.__name__} modules found ({hits}); pass one of them")
+        raise CheckpointError(f"load_pretrained: {len(hits)} {label} modules found ({hits}); pass one of them")
     if not hits:
         return None
     return f"{hits[0]}." if hits[0] else ""
@@ -227,7 +237,7 @@ def load_pretrained(
     state = read_state_dict(path, allow_pickle=allow_pickle)
     target = module.state_dict()
     resolved = _resolve_auto(list(state), set(target)) if key_map == "auto" else key_map
-    backbone_prefix = _find_unique(module, ImageBackbone)
+    backbone_prefix = _find_unique(module, IMAGE_BACKBONE)
     fpn_prefix = _find_unique(module, FPN)
     fpn_inputs = 0 if fpn_prefix is None else len(module.get_submodule(fpn_prefix.rstrip(".")).in_channels)
 
@@ -261,7 +271,7 @@ def load_pretrained(
 
 def backbone_problems(module: nn.Module, report: LoadReport) -> tuple[list[str], list[ShapeMismatch]]:
     """(missing, shape-mismatched) entries of ``report`` that belong to the ImageBackbone inside ``module``."""
-    prefix = _find_unique(module, ImageBackbone)
+    prefix = _find_unique(module, IMAGE_BACKBONE)
     if prefix is None:
         return [], []
     missing = [k for k in report.missing if k.startswith(prefix)]
