@@ -576,7 +576,7 @@ def _run(args) -> int:
 
     _stage(f"2/4 train HybridOcc (preset synthetic, {args.steps} steps) -> {run_dir}")
     from hybridocc.engine.checkpoint import latest_checkpoint
-    from hybridocc.engine.trainer import TrainOptions, _run_dir_decision, train
+    from hybridocc.engine.trainer import TrainOptions, run_dir_decision, train
 
     cfg = demo_config(data_dir, args.steps, args.overrides)
     procs = auto_procs(cfg) if args.procs == "auto" else args.procs
@@ -586,7 +586,7 @@ def _run(args) -> int:
     t0 = time.time()
     # the run folder's verdict here, in one line, before any rank starts (the trainer checks it again)
     ranked = demo_config(data_dir, args.steps, [*args.overrides, *per_rank])
-    verdict, why = _run_dir_decision(ranked, run_dir, TrainOptions(resume=resume, force=args.force))
+    verdict, why = run_dir_decision(ranked, run_dir, TrainOptions(resume=resume, force=args.force))
     if verdict == "error":
         raise DemoError(why.replace("use another --out, or --force to start over there",
                                     f"use another --out, the demo's --force, or delete {run_dir} to start over"))

@@ -126,11 +126,15 @@ class TrainState:
 
 
 # ------------------------------------------------------------------------------------------ run folder
-def _run_dir_decision(cfg: Config, run_dir: Path, opts: TrainOptions) -> tuple[str, str]:
+def run_dir_decision(cfg: Config, run_dir: Path, opts: TrainOptions) -> tuple[str, str]:
     """Read-only look at the run folder -> ("fresh" | "restart" | "force" | "resume" | "error", message).
 
-    "restart": the folder holds files of a start that wrote no checkpoint (they are removed, then it
-    starts as a fresh run, whatever the command and config)."""
+    What a training of ``cfg`` with ``opts`` would do with ``run_dir``: start there ("fresh"), remove a
+    start's leftovers and start ("restart": files of a start that wrote no checkpoint, whatever the command
+    and config), start over (``opts.force``), continue the run (``opts.resume`` and the same config up to
+    :data:`BOOKKEEPING_KEYS`), or refuse ("error", with the one-line reason as message). The trainer decides
+    with it at start-up; a launcher (the demo) calls it first to refuse in one line before any rank starts.
+    Writes nothing."""
     cfg_path = run_dir / "config.yaml"
     has_ckpt = latest_checkpoint(run_dir) is not None
     if not has_ckpt:  # a config.yaml alone (a start that failed before its first checkpoint) is not a run yet
@@ -272,7 +276,7 @@ def _prepare_run_dir(cfg: Config, run_dir: Path, opts: TrainOptions, info: DistI
     decision: list = [None, None]
     if info.is_main:
         refused = lock.acquire() if lock is not None else ""
-        decision = ["error", refused] if refused else list(_run_dir_decision(cfg, run_dir, opts))
+        decision = ["error", refused] if refused else list(run_dir_decision(cfg, run_dir, opts))
     if info.distributed:
         dist.broadcast_object_list(decision, src=0)
     kind, message = decision
