@@ -8,7 +8,7 @@ import torch
 from torch import Tensor
 
 from hybridocc.geometry import CameraViews
-from hybridocc.losses import label_pyramid
+from hybridocc.geometry.labels import label_pyramid
 
 CAMERA_ORDER = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
 NUM_LEVELS = 4
@@ -50,7 +50,7 @@ class OccBatch:
     voxels: Tensor | None = None
     """(B, X, Y, Z) int64 labels, 0 = empty, 255 = ignore; None at pure inference."""
     labels: list[Tensor] | None = None
-    """Label pyramid V1..V4 (coarse -> fine), ``losses.label_pyramid(voxels)``: built once in ``collate``
+    """Label pyramid V1..V4 (coarse -> fine), ``geometry.labels.label_pyramid(voxels)``: built once in ``collate``
     (or by whoever builds the batch), read by the model (branch targets) and the criterion; labels[-1]
     equals voxels. None without voxels (or on a grid 2^(L-1) does not divide)."""
     mask_camera: Tensor | None = None
