@@ -82,8 +82,8 @@ def ensure_dataset(data_dir: Path, num_train: int, num_val: int, seed: int) -> d
 # as there are, at every level; halving the CE weight of "empty" and doubling the learning rate raised the
 # above-ground SC IoU of the demo's regime (docs/performance.md).
 # train.val_every: validation at 25 / 50 / 75 % of the default budget (and the final one): the report's curve.
-DEMO_OVERRIDES = ("train.ckpt_every=60", f"train.val_every={DEFAULTS['steps'] // 4}", "loss.scal=true", "model.backbone.name=resnet10t",
-                  "model.backbone.out_indices=[1,2,3]", "model.backbone.stem=plain", "model.nerf.rays_per_camera=64",
+DEMO_OVERRIDES = ("train.ckpt_every=60", f"train.val_every={DEFAULTS['steps'] // 4}", "loss.scal=true",
+                  "model.backbone.name=resnet10t", "model.backbone.out_indices=[1,2,3]", "model.backbone.stem=plain", "model.nerf.rays_per_camera=64",
                   "model.transformer.conv_depth=[2,2,2,1]", "loss.empty_weight=0.5", "train.lr=2e-3")
 
 BOOKKEEPING = ("train.ckpt_every", "train.val_every", "train.log_every", "train.keep_last")
@@ -361,12 +361,13 @@ def write_report(report_dir: Path, results: dict, panels: list, cfg, run_dir: Pa
     report_dir.mkdir(parents=True, exist_ok=True)
     records = [r for r in read_log(run_dir / "log.jsonl")]
     train_props = training_proposals(records)
+    targets = geometry_targets(results)
     validation = [{k: r.get(k) for k in ("step", "iou", "miou", "above_ground_iou", "non_ground_iou")}
                   for r in records if r.get("kind") == "val"]
     write_json(report_dir / "metrics.json", {**results, "timings": timings,
                                              **({"training_proposals": train_props} if train_props else {}),
                                              **({"validation": validation} if validation else {}),
-                                             "geometry_targets": geometry_targets(results)})
+                                             "geometry_targets": targets})
     grid = cfg.data.grid
     from hybridocc.geometry import VoxelGrid
 
@@ -411,7 +412,6 @@ def write_report(report_dir: Path, results: dict, panels: list, cfg, run_dir: Pa
     verdict = (f"SC IoU {100 * h['iou']:.1f} vs prior {100 * p['iou']:.1f} (needs ≥ +10 points: "
                f"{'yes' if h['iou'] >= p['iou'] + 0.10 else 'NO'}); SSC mIoU {100 * h['miou']:.1f} vs prior "
                f"{100 * p['miou']:.1f} (needs ≥ 1.5×: {'yes' if h['miou'] >= 1.5 * p['miou'] else 'NO'})")
-    targets = geometry_targets(results)
     if targets:
         verdict += "\n\nGeometry targets: " + "; ".join(
             f"{t['name']} {t['value']:.1f} (needs ≥ {t['needs']:g}{t['unit']}: {'yes' if t['met'] else 'NO'})"
