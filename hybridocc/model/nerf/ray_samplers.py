@@ -68,6 +68,8 @@ class RaySamples:
     """(R, G) probabilistic sampler's Gaussian means, None for the others."""
     gaussian_stds: Tensor | None = None
     """(R, G) their standard deviations."""
+    delta: Tensor | None = None
+    """(R, S) z-depth length each sample stands for (samplers in ``STRATA_SAMPLERS``), None for the others."""
 
 
 @dataclass(frozen=True)
@@ -96,7 +98,8 @@ class UniformRaySampler(nn.Module):
     def forward(self, rays: RayBatch) -> RaySamples:
         dtype, device = rays.cam.directions.dtype, rays.cam.directions.device
         t = uniform_depths(rays.num_rays, self.num_samples, rays.near, rays.far, rays.jitter, rays.generator, device, dtype)
-        return RaySamples(t, rays.density(t))
+        delta = torch.full_like(t, (rays.far - rays.near) / self.num_samples)  # one stratum each
+        return RaySamples(t, rays.density(t), delta=delta)
 
 
 class OccupancyAwareRaySampler(nn.Module):
@@ -108,8 +111,9 @@ class OccupancyAwareRaySampler(nn.Module):
         self.rule = OccupancyAwareSampler(spec.num_candidates, spec.points_per_ray)
 
     def forward(self, rays: RayBatch) -> RaySamples:
-        t = self.rule(rays.grid, rays.near, rays.far, rays.guide, rays.guide_grid, rays.batch, rays.jitter, rays.generator)
-        return RaySamples(t, rays.density(t))
+        t, delta = self.rule.sample(rays.grid, rays.near, rays.far, rays.guide, rays.guide_grid, rays.batch,
+                                    rays.jitter, rays.generator)
+        return RaySamples(t, rays.density(t), delta=delta)
 
 
 class HierarchicalRaySampler(nn.Module):
@@ -166,3 +170,5 @@ SAMPLERS: dict[str, type[nn.Module]] = {
     "uniform": UniformRaySampler,
 }
 """Sampler name (``model.nerf.sampler``) -> class built from a ``SamplerSpec``."""
+STRATA_SAMPLERS = ("occupancy_aware", "uniform")
+"""Samplers whose samples stand for strata of the ray (``RaySamples.delta``): ``intervals="strata"``."""

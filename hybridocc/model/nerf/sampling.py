@@ -54,6 +54,23 @@ def occupancy_aware_indices(occupied: Tensor, num_samples: int, generator: torch
     return chosen.sort(dim=1).values
 
 
+def strata_intervals(occupied: Tensor, chosen: Tensor, width: float) -> Tensor:
+    """The length of ray each kept candidate stands for (``render_depth(intervals="strata")``).
+
+    occupied (R, K) bool guide occupancy of the candidates (one per stratum of ``width``); chosen (R, S)
+    sorted distinct indices of the kept ones -> delta (R, S) = width x (1 + the occupied candidates dropped
+    between the previous kept one and this one). A dropped guide-empty stratum stands for free space
+    (density 0: no length), a dropped guide-occupied one for the density of the next kept sample.
+    """
+    if occupied.ndim != 2 or chosen.ndim != 2 or chosen.shape[0] != occupied.shape[0]:
+        raise ValueError(f"strata_intervals: need occupied (R, K) and chosen (R, S), got {tuple(occupied.shape)}, "
+                         f"{tuple(chosen.shape)}")
+    kept = torch.zeros_like(occupied).scatter_(1, chosen, True)
+    dropped = torch.cumsum((occupied & ~kept).to(torch.int64), dim=1).gather(1, chosen)  # (R, S), up to each kept one
+    since = dropped - torch.cat([torch.zeros_like(dropped[:, :1]), dropped[:, :-1]], dim=1)
+    return width * (1 + since).to(torch.get_default_dtype())
+
+
 # ------------------------------------------------------------------------------------- uniform
 def uniform_depths(
     num_rays: int,
@@ -143,6 +160,21 @@ class OccupancyAwareSampler:
         guide: (B, X, Y, Z) / (X, Y, Z) bool volume on ``guide_grid``, or a lookup callable, or None
         (no guide: every candidate is empty, so a random subset is kept); ray_batch (R,) long, the batch
         element of each ray (default all 0). Returns t (R, num_samples) sorted."""
+        return self.sample(rays, near, far, guide, guide_grid, ray_batch, jitter, generator)[0]
+
+    def sample(
+        self,
+        rays: Rays,
+        near: float,
+        far: float,
+        guide: Tensor | GuideLookup | None,
+        guide_grid: VoxelGrid | None = None,
+        ray_batch: Tensor | None = None,
+        jitter: bool = False,
+        generator: torch.Generator | None = None,
+    ) -> tuple[Tensor, Tensor]:
+        """As ``__call__`` -> (t (R, num_samples) sorted, delta (R, num_samples) in z-depth: the length each
+        sample stands for, ``strata_intervals``)."""
         if rays.origins.ndim != 2 or rays.origins.shape != rays.directions.shape or rays.origins.shape[-1] != 3:
             raise ValueError(
                 f"OccupancyAwareSampler: rays must hold (R, 3) origins and directions, got "
@@ -165,7 +197,8 @@ class OccupancyAwareSampler:
         if occupied.shape != cand.shape or occupied.dtype != torch.bool:
             raise ValueError(f"OccupancyAwareSampler: guide lookup must return {tuple(cand.shape)} bool")
         idx = occupancy_aware_indices(occupied, self.num_samples, generator)
-        return cand.gather(1, idx).detach()
+        width = (float(far) - float(near)) / self.num_candidates
+        return cand.gather(1, idx).detach(), strata_intervals(occupied, idx, width).to(cand.dtype)
 
 
 # ---------------------------------------------------------------------------------- hierarchical
