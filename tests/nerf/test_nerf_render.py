@@ -143,3 +143,30 @@ def test_bad_shapes_raise():
 def test_density_to_occupancy():
     occ = density_to_occupancy(torch.tensor([0.0, math.log(2) / 0.5]), 0.5)
     torch.testing.assert_close(occ, torch.tensor([0.0, 0.5]))
+
+
+def test_strata_renders_with_the_given_delta():
+    g = torch.Generator().manual_seed(1)
+    density = torch.rand(5, 6, generator=g, dtype=torch.float64)
+    t = torch.sort(torch.rand(5, 6, generator=g, dtype=torch.float64) * 20 + 1, dim=1).values
+    delta = torch.rand(5, 6, generator=g, dtype=torch.float64) + 0.1
+    d, w = render_depth(density, t, intervals="strata", delta=delta)
+    for i in range(5):  # the textbook quadrature with the given lengths
+        trans, depth = 1.0, 0.0
+        for j in range(6):
+            alpha = 1.0 - math.exp(-float(density[i, j] * delta[i, j]))
+            assert float(w[i, j]) == pytest.approx(trans * alpha, abs=1e-12)
+            depth += trans * alpha * float(t[i, j])
+            trans *= 1.0 - alpha
+        assert float(d[i]) == pytest.approx(depth, abs=1e-10)
+    # uniform strata of the sample spacing: "previous" but for the first sample's stretch from the origin
+    t_u = torch.linspace(1.5, 6.5, 6, dtype=torch.float64).repeat(5, 1)
+    d_s, _ = render_depth(density, t_u, intervals="strata", delta=torch.ones_like(t_u))
+    dens_p = density.clone()
+    dens_p[:, 0] = density[:, 0] / 1.5  # previous: delta_1 = t_1 = 1.5
+    d_p, _ = render_depth(dens_p, t_u, intervals="previous")
+    torch.testing.assert_close(d_s, d_p)
+    with pytest.raises(ValueError, match="delta"):
+        render_depth(density, t, intervals="strata")
+    with pytest.raises(ValueError, match="delta"):
+        render_depth(density, t, intervals="strata", delta=delta[:, :3])

@@ -15,6 +15,7 @@ from hybridocc.model.nerf import (
     lookup_occupancy,
     occupancy_aware_indices,
     sample_pdf,
+    strata_intervals,
     uniform_depths,
 )
 
@@ -195,3 +196,46 @@ def test_hierarchical_jittered_stays_in_range():
     weights[:100, 0], weights[:100, -1] = 0.0, 1.0  # or in the last one
     t = hs.fine(t_c, weights, jitter=True, generator=g, near=0.5, far=12.0)
     assert (t >= 0.5).all() and (t <= 12.0).all() and (t[:, 1:] >= t[:, :-1]).all()
+
+
+def reference_strata(occupied: torch.Tensor, chosen: torch.Tensor, width: float) -> torch.Tensor:
+    """Loop: walk the candidates; a dropped occupied one adds its width to the next kept sample."""
+    out = torch.zeros(chosen.shape, dtype=torch.float64)
+    for r in range(occupied.shape[0]):
+        kept = set(int(c) for c in chosen[r])
+        pending, col = 0.0, 0
+        for k in range(occupied.shape[1]):
+            if k in kept:
+                out[r, col] = width + pending
+                pending, col = 0.0, col + 1
+            elif occupied[r, k]:
+                pending += width
+    return out
+
+
+def test_strata_intervals_against_a_loop():
+    g = torch.Generator().manual_seed(3)
+    for s in (1, 4, 9, 16):
+        occupied = torch.rand(20, 16, generator=g) < 0.5
+        idx = occupancy_aware_indices(occupied, s, generator=g)
+        got = strata_intervals(occupied, idx, 0.25)
+        torch.testing.assert_close(got.double(), reference_strata(occupied, idx, 0.25))
+    # every kept sample stands for at least its own stratum; the lengths never exceed the occupied + kept ones
+    assert (got >= 0.25).all()
+    assert torch.all(got.sum(1) <= 0.25 * (occupied.sum(1) + s) + 1e-6)
+
+
+def test_occupancy_aware_sample_returns_the_strata():
+    rays = Rays(torch.zeros(3, 3), torch.tensor([[1.0, 0.0, 0.0]]).repeat(3, 1))
+    grid = VoxelGrid((0.0, -1.0, -1.0), (8.0, 1.0, 1.0), (4, 1, 1))  # 2 m voxels along x
+    guide = torch.tensor([False, True, False, False]).view(1, 4, 1, 1)  # x in [2, 4) occupied
+    sampler = OccupancyAwareSampler(num_candidates=16, num_samples=4)
+    t, delta = sampler.sample(rays, 0.0, 8.0, guide, grid, generator=torch.Generator().manual_seed(0))
+    # the 4 candidates in [2, 4) are the 4 kept: each stands for its own 0.5 m stratum, the rest is free
+    assert torch.all((t >= 2.0) & (t < 4.0)) and torch.allclose(delta, torch.full_like(delta, 0.5))
+    t2, delta2 = OccupancyAwareSampler(16, 2).sample(rays, 0.0, 8.0, guide, grid, generator=torch.Generator().manual_seed(0))
+    # 2 kept of the 4 occupied: each also stands for the occupied strata dropped just before it
+    centres = torch.arange(16, dtype=torch.float32) * 0.5 + 0.25
+    occupied = ((centres >= 2.0) & (centres < 4.0)).repeat(3, 1)
+    idx = ((t2 - 0.25) / 0.5).round().long()
+    torch.testing.assert_close(delta2.double(), reference_strata(occupied, idx, 0.5))

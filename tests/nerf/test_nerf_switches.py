@@ -45,6 +45,48 @@ def test_intervals_switch_is_what_forward_level_renders_with():
         small_branch("uniform", intervals="middle")
 
 
+def test_strata_intervals_render_the_guide_empty_strata_as_free_space():
+    outs = {}
+    for intervals in ("previous", "strata"):
+        torch.manual_seed(0)
+        branch = small_branch("occupancy_aware", intervals=intervals).train()
+        outs[intervals] = _forward(branch)
+    a, b = outs["previous"], outs["strata"]
+    assert torch.equal(a.t, b.t) and torch.allclose(a.sigma, b.sigma)  # same samples, same field
+    # strata: re-draw the sampler's choice and render with its lengths (candidates 48 over [0.5, 12] m)
+    batch = toy_batch()
+    torch.manual_seed(0)
+    branch = small_branch("occupancy_aware", intervals="strata").train()
+    captured = {}
+    rule = branch.sampler.rule
+    original = rule.sample
+
+    def spy(*args, **kw):
+        captured["t"], captured["delta"] = original(*args, **kw)
+        return captured["t"], captured["delta"]
+
+    rule.sample = spy
+    out = branch.forward_level(1, **batch, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(out.t, captured["t"])
+    width = (12.0 - 0.5) / 48
+    assert (captured["delta"] >= width - 1e-6).all()
+    # the rendered optical depth of each sample is sigma x delta x (metres per unit z-depth, one per ray)
+    w = out.weights.detach().double()
+    trans = 1.0 - torch.cat([torch.zeros_like(w[:, :1]), w.cumsum(1)[:, :-1]], 1)
+    ok = (trans > 1e-2) & (out.sigma.detach().double() > 1e-3) & (w / trans.clamp_min(1e-12) < 0.99)
+    metres = -torch.log1p(-(w / trans.clamp_min(1e-12)).clamp(max=0.99)) / out.sigma.detach().double() / captured["delta"].double()
+    per_ray = torch.where(ok, metres, torch.nan)
+    assert int(ok.sum()) > 50
+    spread = per_ray.nanmean(1, keepdim=True)
+    assert torch.allclose(per_ray[ok], spread.expand_as(per_ray)[ok], rtol=1e-3)
+    assert float(spread[~spread.isnan()].min()) >= 1.0 - 1e-4  # |direction| >= 1 per unit of z-depth
+    assert not torch.allclose(a.weights, b.weights)  # the skipped empty strata no longer lengthen a sample
+    with pytest.raises(ValueError, match="strata"):
+        small_branch("hierarchical", intervals="strata")
+    with pytest.raises(ValueError, match="strata"):
+        small_branch("probabilistic", intervals="strata")
+
+
 def test_pe_space_switch_metric_vs_far():
     metric = build_model(load_config("synthetic"))
     far = build_model(load_config("synthetic", overrides=["model.nerf.pe_space=far"]))

@@ -16,6 +16,7 @@ from hybridocc.model.nerf.sampling import (
     lookup_occupancy,
     occupancy_aware_indices,
     sample_pdf,
+    strata_intervals,
     uniform_depths,
 )
 from hybridocc.model.nerf.spherical import SphereGeometry, SphericalFeatures
@@ -24,5 +25,5 @@ __all__ = [
     "NerfBranch", "NerfLevelOutput", "NerfLoss", "SAMPLERS", "RayBatch", "RaySamples", "PositionalEncoding", "GaussianHead", "ResnetField", "ResnetMLP", "TinyField",
     "TinyMLP", "density_to_occupancy", "render_depth", "HierarchicalSampler", "OccupancyAwareSampler",
     "ProbabilisticSampler", "UniformSampler", "closest_mean_distance", "lookup_occupancy", "occupancy_aware_indices",
-    "sample_pdf", "uniform_depths", "SphereGeometry", "SphericalFeatures",
+    "sample_pdf", "strata_intervals", "uniform_depths", "SphereGeometry", "SphericalFeatures",
 ]
