@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from tests.bench_scripts import load_benchmark
+from tests.helpers.bench_scripts import load_benchmark
 
 
 def _log(path, rows):

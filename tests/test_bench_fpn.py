@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from tests.bench_scripts import load_benchmark
+from tests.helpers.bench_scripts import load_benchmark
 
 
 def test_bench_fpn_times_both_presets_on_small_features(capsys):

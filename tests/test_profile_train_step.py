@@ -5,14 +5,12 @@ override reaches the config, the patches are removed)."""
 from __future__ import annotations
 
 import json
-import sys
-from pathlib import Path
 
 import pytest
 import torch
-from bench_scripts import load_benchmark
 
 import hybridocc  # noqa: F401  (compat shim)
+from tests.helpers.bench_scripts import load_benchmark
 
 
 def _script():
@@ -81,8 +79,7 @@ def test_bad_arguments():
 
 
 def test_checkpoint_weights_are_loaded_and_a_wrong_one_is_refused(tmp_path):
-    sys.path.insert(0, str(Path(__file__).resolve().parent / "engine"))
-    from engine_data import GRID_HI, GRID_LO, GRID_SHAPE, IMAGE_HW, engine_config
+    from tests.helpers.engine_data import GRID_HI, GRID_LO, GRID_SHAPE, IMAGE_HW, engine_config
 
     from hybridocc.engine.distributed import init_distributed
     from hybridocc.engine.trainer import Trainer, TrainOptions

@@ -2,18 +2,16 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from engine_data import engine_dataset, finished_run_in, one_thread  # noqa: E402,F401 (one_thread: autouse)
+from tests.helpers.engine_data import engine_dataset, finished_run_in, one_thread  # noqa: F401 (one_thread: autouse)
 
 
 @pytest.fixture(scope="session")
 def engine_data(tmp_path_factory) -> Path:
-    """6 train + 3 val samples on the 32 x 32 x 8 grid, 64 x 96 images (engine_data.engine_dataset)."""
+    """6 train + 3 val samples on the 32 x 32 x 8 grid, 64 x 96 images (tests.helpers.engine_data.engine_dataset)."""
     return engine_dataset(tmp_path_factory.mktemp("engine_data"))
 
 

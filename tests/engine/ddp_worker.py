@@ -1,7 +1,8 @@
 """torchrun worker of the DDP test: train with the engine, then evaluate the result sharded over the ranks.
 
-Usage: python -m torch.distributed.run --standalone --nproc_per_node 2 ddp_worker.py DATA RUN OUT.json
-       [--inject STEP,STEP] [OVERRIDE ...]
+Usage, from the repository root (``tests`` is imported from there):
+    python -m torch.distributed.run --standalone --nproc_per_node 2 -m tests.engine.ddp_worker DATA RUN OUT.json
+        [--inject STEP,STEP] [OVERRIDE ...]
 Rank 0 writes OUT.json: the TrainResult, the sharded evaluation of the final weights (every val sample),
 and each rank's evaluated sample count and peak RSS.
 """
@@ -15,14 +16,13 @@ from pathlib import Path
 
 import torch.distributed as dist
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from engine_data import engine_config  # noqa: E402
+from tests.helpers.engine_data import engine_config
 
-from hybridocc.data.datasets import build_dataset  # noqa: E402
-from hybridocc.engine.distributed import cleanup, init_distributed  # noqa: E402
-from hybridocc.engine.evaluate import evaluate_model  # noqa: E402
-from hybridocc.engine.inference import load_model  # noqa: E402
-from hybridocc.engine.trainer import TrainOptions, train  # noqa: E402
+from hybridocc.data.datasets import build_dataset
+from hybridocc.engine.distributed import cleanup, init_distributed
+from hybridocc.engine.evaluate import evaluate_model
+from hybridocc.engine.inference import load_model
+from hybridocc.engine.trainer import TrainOptions, train
 
 
 def main(argv: list[str]) -> int:

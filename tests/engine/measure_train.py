@@ -1,12 +1,13 @@
 """Measure training throughput and peak RSS of one config (not a test; run it by hand).
 
-    python tests/engine/measure_train.py --data DIR [--preset synthetic] [--tiny] [--steps 10] [--set k=v ...]
+    python -m tests.engine.measure_train --data DIR [--preset synthetic] [--tiny] [--steps 10] [--set k=v ...]
 
 Trains ``--steps`` optimizer steps into a temporary run folder in THIS process and prints one JSON line:
 steady-state samples/s (steps 2..N from the log's wall-clock times, so start-up and the first step's warm-up
 are left out), the TrainResult's overall samples/s (includes the final validation + checkpoint), peak RSS
 (resource.getrusage of this process, and of its DataLoader workers), and the time to import + build.
-``--tiny`` applies the engine tests' tiny config (tests/engine/engine_data.py).
+``--tiny`` applies the engine tests' tiny config (tests/helpers/engine_data.py). Run it from the repository
+root (``tests`` is imported from there).
 """
 
 from __future__ import annotations
@@ -20,7 +21,6 @@ import time
 from pathlib import Path
 
 T0 = time.time()
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 def main() -> int:
@@ -38,7 +38,7 @@ def main() -> int:
 
     overrides = []
     if args.tiny:
-        from engine_data import engine_overrides
+        from tests.helpers.engine_data import engine_overrides
 
         overrides = engine_overrides()
     overrides += [f"train.max_steps={args.steps}", "train.ckpt_every=0", "eval.max_samples=1", *args.overrides]

@@ -5,8 +5,9 @@ from __future__ import annotations
 import json
 
 import pytest
-from bench_scripts import load_benchmark
-from engine_data import finished_run_in
+
+from tests.helpers.bench_scripts import load_benchmark
+from tests.helpers.engine_data import finished_run_in
 
 
 def _bench():

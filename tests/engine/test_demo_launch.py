@@ -10,7 +10,7 @@ import os
 import pytest
 import torch
 
-from engine_data import engine_overrides
+from tests.helpers.engine_data import engine_overrides
 
 from hybridocc import demo
 from hybridocc.engine.checkpoint import load_checkpoint

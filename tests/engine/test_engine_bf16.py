@@ -9,7 +9,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from engine_data import engine_config
+from tests.helpers.engine_data import engine_config
 
 from hybridocc.data.datasets import build_dataset
 from hybridocc.engine.checkpoint import checkpoint_path

@@ -20,13 +20,12 @@ import json
 import math
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 import torch
 
-from engine_cli import REPO, cli_env
-from engine_data import engine_config
+from tests.helpers.engine_cli import REPO, cli_env
+from tests.helpers.engine_data import engine_config
 
 from hybridocc.data.datasets import build_dataset
 from hybridocc.engine.checkpoint import load_checkpoint
@@ -47,7 +46,7 @@ def _float_state(sd: dict) -> dict:
 def test_ddp_matches_single_process(engine_data, tmp_path):
     out = tmp_path / "ddp.json"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-           str(Path(__file__).with_name("ddp_worker.py")), str(engine_data), str(tmp_path / "ddp"), str(out),
+           "-m", "tests.engine.ddp_worker", str(engine_data), str(tmp_path / "ddp"), str(out),
            "--inject", ",".join(map(str, sorted(INJECT))), *DDP_EXTRA]
     proc = subprocess.Popen(cmd, cwd=REPO, env=cli_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:

@@ -13,7 +13,7 @@ import pytest
 import torch
 from torch import nn
 
-from engine_data import GRID_SHAPE, engine_config
+from tests.helpers.engine_data import GRID_SHAPE, engine_config
 
 from hybridocc.cli import main as cli_main
 from hybridocc.data.batch import collate
@@ -182,7 +182,7 @@ def test_eval_cli_writes_json(finished_run, engine_data, tmp_path, capsys):
 def test_eval_measures_the_nerf_branch(engine_data, tmp_path, capsys):
     """With the NeRF branch: rendered depth per level and the implicit proposals alone, in the JSON and printed;
     the prediction is the one of the plain forward (measuring changes nothing)."""
-    from engine_data import finished_run_in
+    from tests.helpers.engine_data import finished_run_in
 
     run = finished_run_in(tmp_path / "nerf", engine_data, 1, "model.nerf.enabled=true")
     ckpt = checkpoint_path(run, 1)

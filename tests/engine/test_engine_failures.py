@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from engine_cli import run_cli, train_args
-from engine_data import engine_config
+from tests.helpers.engine_cli import run_cli, train_args
+from tests.helpers.engine_data import engine_config
 
 from hybridocc.cli import main as cli_main
 from hybridocc.engine.checkpoint import CheckpointError, checkpoint_path, list_checkpoints, load_checkpoint

@@ -18,8 +18,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from engine_cli import kill_all, start_cli, train_args, wait_for
-from engine_data import engine_config
+from tests.helpers.engine_cli import kill_all, start_cli, train_args, wait_for
+from tests.helpers.engine_data import engine_config
 
 from hybridocc.cli import main as cli_main
 from hybridocc.engine.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint

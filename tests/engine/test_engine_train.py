@@ -7,7 +7,7 @@ import signal
 
 import pytest
 
-from engine_data import engine_config
+from tests.helpers.engine_data import engine_config
 
 from hybridocc.config import load_resolved
 from hybridocc.engine.checkpoint import load_checkpoint

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -19,9 +18,7 @@ from hybridocc.data.formats import read_surroundocc_npy
 from hybridocc.data.batch import CAMERA_ORDER, Sample, collate
 from hybridocc.data.formats.camera_rig import write_camera_rig
 from hybridocc.engine.inference import infos_dataset, load_model
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from predict_util import KEYFRAME_PKL, keyframe_cameras, rig_rows, tiny_checkpoint  # noqa: E402
+from tests.helpers.predict import KEYFRAME_PKL, keyframe_cameras, rig_rows, tiny_checkpoint
 
 GRID = (32, 32, 8)
 CAMERAS_3 = ["CAM_FRONT", "CAM_FRONT_LEFT", "CAM_BACK"]

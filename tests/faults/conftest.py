@@ -18,8 +18,7 @@ from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from faults_util import engine_dataset, finished_run_in, one_thread  # noqa: E402,F401 (one_thread: autouse)
+from tests.helpers.engine_data import engine_dataset, finished_run_in, one_thread  # noqa: F401 (one_thread: autouse)
 
 
 def pytest_collection_modifyitems(config, items):
@@ -31,7 +30,7 @@ def pytest_collection_modifyitems(config, items):
 
 @pytest.fixture(scope="session")
 def engine_data(tmp_path_factory) -> Path:
-    """6 train + 3 val samples on the 32 x 32 x 8 grid (tests/engine's engine_dataset)."""
+    """6 train + 3 val samples on the 32 x 32 x 8 grid (tests.helpers.engine_data.engine_dataset)."""
     return engine_dataset(tmp_path_factory.mktemp("faults_data"))
 
 

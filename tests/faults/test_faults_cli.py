@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from faults_util import REPO, cli_env, kill_all, one_line, temp_files, tree
+from tests.helpers.engine_cli import REPO, cli_env, kill_all
+from tests.helpers.faults import one_line, temp_files, tree
 
 from hybridocc.cli import main as cli_main
 from hybridocc.config import ConfigError, load_config

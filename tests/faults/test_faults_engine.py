@@ -13,7 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from faults_util import cli_capture as _cli, train_capture as _train, engine_config, one_line, start_cli, temp_files, train_args, tree, wait_for
+from tests.helpers.engine_cli import start_cli, train_args, wait_for
+from tests.helpers.engine_data import engine_config
+from tests.helpers.faults import one_line, temp_files, train_capture as _train, tree
 
 from hybridocc.data.formats import load_infos
 from hybridocc.engine.checkpoint import list_checkpoints, load_checkpoint

@@ -12,7 +12,6 @@ from __future__ import annotations
 import hashlib
 import os
 import shutil
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -36,9 +35,8 @@ from hybridocc.data.formats import (
 from hybridocc.data.formats.camera_rig import write_camera_rig
 from hybridocc.engine.inference import _kitti_datasets, infos_dataset, load_model
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "engine"))
-from faults_util import one_line, temp_files  # noqa: E402
-from predict_util import (  # noqa: E402
+from tests.helpers.faults import one_line, temp_files
+from tests.helpers.predict import (
     KEYFRAME_DIR,
     KEYFRAME_PKL,
     KITTI_CALIB_TR,

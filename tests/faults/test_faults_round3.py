@@ -10,7 +10,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from faults_util import cli_capture as _cli, train_capture as _train, engine_config, one_line, run_cli, set_args, train_args
+from tests.helpers.engine_cli import run_cli, set_args, train_args
+from tests.helpers.engine_data import engine_config
+from tests.helpers.faults import cli_capture as _cli, one_line, train_capture as _train
 
 from hybridocc.engine.checkpoint import list_checkpoints, load_checkpoint
 from hybridocc.engine.logging import read_log
@@ -166,7 +168,7 @@ def test_json_into_special_files_is_written_directly(tmp_path):
 
     import pytest
 
-    from faults_util import REPO, cli_env
+    from tests.helpers.engine_cli import REPO, cli_env
     from hybridocc.fileio import write_json
 
     fifo = tmp_path / "fifo"
@@ -480,7 +482,7 @@ def test_missing_ground_truth_suggests_the_cli_flag(data_copy):
 def test_cli_warnings_are_one_line(faults_ckpt, data_copy):
     import pickle
 
-    from faults_util import set_args as engine_sets
+    from tests.helpers.engine_cli import set_args as engine_sets
 
     infos = pickle.loads((data_copy / "infos_val.pkl").read_bytes())
     token = infos["infos"][0]["token"]
@@ -515,7 +517,7 @@ def test_sigterm_during_train_start_up_is_one_line_and_leaves_no_stub(engine_dat
     import signal
     import subprocess
 
-    from faults_util import kill_all, start_cli, wait_for
+    from tests.helpers.engine_cli import kill_all, start_cli, wait_for
 
     run = tmp_path / "run"
     log = tmp_path / "child.out"

@@ -3,16 +3,11 @@ of the builder: same loss and gradients as without checkpointing, switched on wh
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import torch
 
-sys.path.insert(0, str(Path(__file__).parent))
-from tiny import tiny_batch, tiny_config  # noqa: E402
-
-from hybridocc.model.build import build_criterion, build_encoder, build_model  # noqa: E402
-from hybridocc.model.transformer import TransformerLevel  # noqa: E402
+from hybridocc.model.build import build_criterion, build_encoder, build_model
+from hybridocc.model.transformer import TransformerLevel
+from tests.helpers.tiny import tiny_batch, tiny_config
 
 
 def _grads(*extra: str, preset: str = "synthetic"):

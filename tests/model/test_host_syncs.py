@@ -27,16 +27,13 @@ rulebook, boolean-mask indexing, ``repeat_interleave`` without ``output_size``).
 from __future__ import annotations
 
 import collections
-import sys
 from pathlib import Path
 
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "engine"))
-from engine_data import GRID_HI, GRID_LO, GRID_SHAPE, IMAGE_HW, engine_config  # noqa: E402
-
-from sync_counter import PACKAGE_DIR, SYNC_METHODS, count_host_syncs  # noqa: E402
+from tests.helpers.engine_data import GRID_HI, GRID_LO, GRID_SHAPE, IMAGE_HW, engine_config
+from tests.helpers.sync_counter import PACKAGE_DIR, SYNC_METHODS, count_host_syncs
 
 MAX_SYNCS_PLAIN_STEP = 13
 """Bound on the counted syncs of a step that writes no log record (11 with one sphere geometry per forward;

@@ -2,20 +2,15 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).parent))
-from tiny import tiny_batch, tiny_config  # noqa: E402
-
-from hybridocc.config import load_config, presets  # noqa: E402
-from hybridocc.losses import label_pyramid  # noqa: E402
-from hybridocc.model.build import build_criterion, build_model  # noqa: E402
-from hybridocc.model.hybridocc import HybridOcc, SurroundOccModel  # noqa: E402
-from hybridocc.model.outputs import BranchLoss, BranchOutput  # noqa: E402
+from hybridocc.config import load_config, presets
+from hybridocc.losses import label_pyramid
+from hybridocc.model.build import build_criterion, build_model
+from hybridocc.model.hybridocc import HybridOcc, SurroundOccModel
+from hybridocc.model.outputs import BranchLoss, BranchOutput
+from tests.helpers.tiny import tiny_batch, tiny_config
 
 
 def _nparams(m, prefix: str) -> int:

@@ -2,21 +2,16 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).parent))
-from tiny import tiny_batch, tiny_config  # noqa: E402
-
-from hybridocc.geometry import NUSCENES_GRID, SEMANTICKITTI_GRID, VoxelGrid  # noqa: E402
-from hybridocc.model.build import build_criterion, build_model  # noqa: E402
-from hybridocc.model.transformer import (  # noqa: E402
+from hybridocc.geometry import NUSCENES_GRID, SEMANTICKITTI_GRID, VoxelGrid
+from hybridocc.model.build import build_criterion, build_model
+from hybridocc.model.transformer import (
     QuerySet, RebatchPlan, SpatialCrossAttention, cap_mask, rebatch_visible, select_children,
 )
-from hybridocc.model.transformer.attention import project_queries  # noqa: E402
+from hybridocc.model.transformer.attention import project_queries
+from tests.helpers.tiny import tiny_batch, tiny_config
 
 
 def _identity_sca(dim: int) -> SpatialCrossAttention:

@@ -5,9 +5,7 @@ occupancy, exact or degraded (model.nerf.oracle), the NeRF branch without gradie
 
 from __future__ import annotations
 
-import sys
 from dataclasses import replace
-from pathlib import Path
 
 import pytest
 import torch
@@ -16,9 +14,7 @@ from hybridocc.config import from_dict, from_stored, to_dict
 from hybridocc.config.loader import STORED_BEFORE
 from hybridocc.model.build import build_model
 from hybridocc.model.hybridocc import degrade_occupancy, gt_occupancy, oracle_occupancy
-
-sys.path.insert(0, str(Path(__file__).parents[1] / "model"))
-from tiny import tiny_batch, tiny_config  # noqa: E402
+from tests.helpers.tiny import tiny_batch, tiny_config
 
 pytestmark = pytest.mark.usefixtures("single_thread")  # tests/nerf/conftest.py
 

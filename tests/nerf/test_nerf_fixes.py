@@ -5,9 +5,6 @@ LiDAR hits outside the grid (depth_outside), the precision-controlled implicit t
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
@@ -26,9 +23,7 @@ from hybridocc.model.nerf.branch import (
 from hybridocc.model.nerf.loss import NerfLoss
 from hybridocc.model.outputs import LevelTargets
 from tests.nerf.test_nerf_branch import GRID, small_branch, toy_batch
-
-sys.path.insert(0, str(Path(__file__).parents[1] / "model"))
-from tiny import tiny_batch, tiny_config  # noqa: E402
+from tests.helpers.tiny import tiny_batch, tiny_config
 
 pytestmark = pytest.mark.usefixtures("single_thread")  # tests/nerf/conftest.py
 

@@ -8,12 +8,11 @@ from __future__ import annotations
 import pytest
 import torch
 
-from sync_counter import SYNC_METHODS, count_host_syncs
-
 from hybridocc.losses import density_bce_loss, per_sample_mean, silog_loss
 from hybridocc.model.nerf import NerfLevelOutput, NerfLoss
 from hybridocc.model.nerf.loss import density_bce_per_sample, mean_per_sample, silog_per_sample
 from hybridocc.model.outputs import BranchLoss
+from tests.helpers.sync_counter import SYNC_METHODS, count_host_syncs
 
 VOXEL = 0.4
 

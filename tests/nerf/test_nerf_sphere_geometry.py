@@ -11,10 +11,10 @@ import pickle
 import pytest
 import torch
 
-from sync_counter import PACKAGE_DIR, count_host_syncs
-
 from hybridocc.model.nerf import NerfBranch, SphereGeometry, SphericalFeatures
 from hybridocc.model.nerf.branch import SphereGeometryCache
+
+from tests.helpers.sync_counter import PACKAGE_DIR, count_host_syncs
 
 from test_nerf_branch import GRID, toy_batch, views_of  # tests/nerf is on sys.path (pytest's rootdir import)
 

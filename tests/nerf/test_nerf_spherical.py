@@ -7,10 +7,9 @@ import math
 import pytest
 import torch
 
-from sync_counter import count_host_syncs, kinds
-
 from hybridocc.geometry import SphericalMapping
 from hybridocc.model.nerf import SphericalFeatures
+from tests.helpers.sync_counter import count_host_syncs, kinds
 
 IMAGE_HW = (64, 96)
 FEAT_HW = (16, 24)

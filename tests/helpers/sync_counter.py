@@ -1,8 +1,7 @@
 """Counting host syncs in tests: patch the ``torch.Tensor`` methods that read a value back to the host.
 
 Shared by the host-sync bound of a training step (tests/model/test_host_syncs.py) and the no-sync checks of
-single components (NeRF loss, sphere geometry, spherical maps). Importable from any test module: pytest puts
-this folder (the one of the root conftest.py) on sys.path.
+single components (NeRF loss, sphere geometry, spherical maps).
 """
 
 from __future__ import annotations

@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "model"))
-from tiny import TINY_OVERRIDES  # noqa: E402
+from tests.helpers.tiny import TINY_OVERRIDES
 
 KEYFRAME_DIR = "mmdetection3d/demo/data/nuscenes"
 KEYFRAME_PKL = f"{KEYFRAME_DIR}/n015-2018-07-24-11-22-45+0800.pkl"

@@ -1,15 +1,12 @@
-"""Helpers of the fault-injection tests (a module of its own: ``conftest`` is not importable by name when
-several test folders have one)."""
+"""Helpers of the fault-injection tests: ``hybridocc`` in this process with its output captured, and the
+assertions every case makes (one stderr line, no temp files left, nothing touched). The tiny engine dataset,
+configs and CLI subprocesses they run on are :mod:`tests.helpers.engine_data` / :mod:`tests.helpers.engine_cli`."""
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
-ENGINE_TESTS = Path(__file__).resolve().parents[1] / "engine"
-sys.path.insert(0, str(ENGINE_TESTS))
-from engine_cli import REPO, cli_env, kill_all, run_cli, set_args, start_cli, train_args, wait_for  # noqa: E402,F401
-from engine_data import engine_config, engine_dataset, finished_run_in, one_thread  # noqa: E402,F401
+from tests.helpers.engine_cli import train_args
 
 
 # ----------------------------------------------------------------------------------------- in-process CLI

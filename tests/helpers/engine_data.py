@@ -9,17 +9,15 @@ Layout under ``root`` (what ``build_dataset`` reads for data.dataset = synthetic
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 from PIL import Image
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "model"))
-from tiny import BACK, FRONT, TINY_OVERRIDES  # noqa: E402
+from tests.helpers.tiny import BACK, FRONT, TINY_OVERRIDES
 
-from hybridocc.data.formats import (  # noqa: E402
+from hybridocc.data.formats import (
     CameraRecord,
     SampleRecord,
     write_legacy_infos,

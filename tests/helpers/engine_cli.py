@@ -8,7 +8,7 @@ import sys
 import time
 from pathlib import Path
 
-from engine_data import engine_overrides
+from tests.helpers.engine_data import engine_overrides
 
 REPO = Path(__file__).resolve().parents[2]
 

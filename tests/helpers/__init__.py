@@ -1,0 +1,10 @@
+"""Helpers shared by the test modules (imported as ``tests.helpers.<module>``; no test module imports another).
+
+- ``tiny``: tiny hand-made model inputs and configs (2 cameras around a 32 x 32 x 8 grid);
+- ``sync_counter``: counting host syncs (patched ``torch.Tensor`` read-backs);
+- ``engine_data``: the engine tests' tiny on-disk dataset, configs and finished runs;
+- ``engine_cli``: ``python -m hybridocc ...`` subprocess helpers with one thread;
+- ``faults``: the fault-injection tests' in-process CLI capture and assertions;
+- ``predict``: tiny untrained checkpoints of every preset and the real key frame, for the predict tests;
+- ``bench_scripts``: loading a script of benchmarks/ as a module.
+"""
