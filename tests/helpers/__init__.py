@@ -1,6 +1,7 @@
 """Helpers shared by the test modules (imported as ``tests.helpers.<module>``; no test module imports another).
 
 - ``tiny``: tiny hand-made model inputs and configs (2 cameras around a 32 x 32 x 8 grid);
+- ``nerf``: the NeRF tests' toy rig, batch and small branch;
 - ``sync_counter``: counting host syncs (patched ``torch.Tensor`` read-backs);
 - ``engine_data``: the engine tests' tiny on-disk dataset, configs and finished runs;
 - ``engine_cli``: ``python -m hybridocc ...`` subprocess helpers with one thread;

@@ -3,15 +3,15 @@ and the real nuScenes camera rig."""
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import pytest
 import torch
 
-from hybridocc.geometry import CameraViews, VoxelGrid, project_points
+from hybridocc.geometry import VoxelGrid, project_points
 from hybridocc.model.nerf import NerfBranch, NerfLevelOutput, density_to_occupancy
 from hybridocc.model.nerf.ray_samplers import SAMPLERS
+from tests.helpers.nerf import FEAT_HW, GRID, IMAGE_HW, intrinsics, looking_along, small_branch, toy_batch, views_of
 
 
 
@@ -23,59 +23,6 @@ def _single_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
-
-
-IMAGE_HW = (64, 96)
-FEAT_HW = (16, 24)
-GRID = VoxelGrid((-8.0, -8.0, -2.0), (8.0, 8.0, 2.0), (16, 16, 4))
-
-
-def intrinsics(fx: float, cx: float, cy: float) -> torch.Tensor:
-    k = torch.eye(4)
-    k[0, 0] = k[1, 1] = fx
-    k[0, 2], k[1, 2] = cx, cy
-    return k
-
-
-def looking_along(yaw_deg: float, origin=(0.0, 0.0, 0.0)) -> torch.Tensor:
-    """grid2cam of a camera at ``origin`` (grid frame, z up) looking horizontally at azimuth yaw."""
-    a = math.radians(yaw_deg)
-    fwd = torch.tensor([math.cos(a), math.sin(a), 0.0])
-    right = torch.tensor([math.sin(a), -math.cos(a), 0.0])
-    down = torch.tensor([0.0, 0.0, -1.0])
-    r = torch.stack([right, down, fwd])  # rows: camera axes in the grid frame
-    m = torch.eye(4)
-    m[:3, :3] = r
-    m[:3, 3] = -r @ torch.tensor(origin)
-    return m
-
-
-def toy_batch(seed: int = 0):
-    g = torch.Generator().manual_seed(seed)
-    b, n = 2, 2
-    cam2img = torch.stack([intrinsics(80.0, 48.0, 32.0), intrinsics(70.0, 47.0, 33.0)]).expand(b, n, 4, 4).clone()
-    grid2cam = torch.stack([looking_along(0.0), looking_along(180.0)]).expand(b, n, 4, 4).clone()
-    feats = torch.randn(b, n, 8, *FEAT_HW, generator=g)
-    depth = torch.rand(b, n, *IMAGE_HW, generator=g) * 7 + 1
-    depth = depth * (torch.rand(b, n, *IMAGE_HW, generator=g) < 0.1)
-    guide_grid = GRID.coarser(2)
-    guide = torch.rand(b, *guide_grid.shape, generator=g) < 0.3
-    labels = torch.randint(0, 6, (b, *GRID.shape), generator=g)
-    labels[torch.rand(b, *GRID.shape, generator=g) < 0.5] = 0
-    labels[torch.rand(b, *GRID.shape, generator=g) < 0.1] = 255
-    return dict(feats=feats, views=views_of(cam2img, grid2cam), depth=depth,
-                guide=guide, guide_grid=guide_grid, grid=GRID, bce_labels=labels)
-
-
-def views_of(cam2img, grid2cam, image_hw=IMAGE_HW) -> CameraViews:
-    return CameraViews(cam2img @ grid2cam, grid2cam, cam2img, image_hw)
-
-
-def small_branch(sampler: str, field: str = "tiny", **kw) -> NerfBranch:
-    args = dict(levels=2, field=field, width=16, num_blocks=2, sampler=sampler, points_per_ray=16,
-                num_candidates=48, rays_per_camera=40, near=0.5, far=12.0, bce_voxels=64)
-    args.update(kw)
-    return NerfBranch(8, **args)
 
 
 def stable_bce(out: NerfLevelOutput) -> torch.Tensor:

@@ -21,7 +21,7 @@ from hybridocc.geometry import VoxelGrid, transform_points
 from hybridocc.model.nerf.branch import PRIOR_MOMENTUM, calibrated_occupancy, candidate_mask
 from hybridocc.model.nerf.render import density_to_occupancy
 from hybridocc.model.outputs import OccupancyGuide, ProposalStats
-from tests.nerf.test_nerf_branch import GRID, small_branch, toy_batch
+from tests.helpers.nerf import GRID, small_branch, toy_batch
 
 
 pytestmark = pytest.mark.usefixtures("single_thread")  # tests/nerf/conftest.py
@@ -372,7 +372,7 @@ def test_proposal_pairs_keeps_image_pairs_and_margins_only_where_no_image_sees()
 
 def _overlapping_batch():
     """toy_batch with the second camera turned to 50 deg: the cameras' margins reach into each other's image."""
-    from tests.nerf.test_nerf_branch import looking_along, views_of
+    from tests.helpers.nerf import looking_along, views_of
 
     data = toy_batch(0)
     v = data["views"]

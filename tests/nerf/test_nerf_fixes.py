@@ -22,7 +22,7 @@ from hybridocc.model.nerf.branch import (
 )
 from hybridocc.model.nerf.loss import NerfLoss
 from hybridocc.model.outputs import LevelTargets
-from tests.nerf.test_nerf_branch import GRID, small_branch, toy_batch
+from tests.helpers.nerf import GRID, small_branch, toy_batch
 from tests.helpers.tiny import tiny_batch, tiny_config
 
 pytestmark = pytest.mark.usefixtures("single_thread")  # tests/nerf/conftest.py

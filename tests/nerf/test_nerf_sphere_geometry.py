@@ -14,9 +14,8 @@ import torch
 from hybridocc.model.nerf import NerfBranch, SphereGeometry, SphericalFeatures
 from hybridocc.model.nerf.branch import SphereGeometryCache
 
+from tests.helpers.nerf import GRID, toy_batch, views_of
 from tests.helpers.sync_counter import PACKAGE_DIR, count_host_syncs
-
-from test_nerf_branch import GRID, toy_batch, views_of  # tests/nerf is on sys.path (pytest's rootdir import)
 
 LEVEL_FEAT_HW = ((16, 24), (8, 12), (16, 24))
 """Feature-map sizes of three levels: two share a size (one cached sampling grid), one differs."""

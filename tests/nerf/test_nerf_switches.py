@@ -15,7 +15,7 @@ from hybridocc.model.hybridocc import union_proposals
 from hybridocc.model.nerf import NerfBranch, render_depth
 from hybridocc.model.nerf.branch import calibrated_occupancy
 from hybridocc.model.nerf.sphere_unet import SphereUNet
-from tests.nerf.test_nerf_branch import GRID, small_branch, toy_batch
+from tests.helpers.nerf import GRID, small_branch, toy_batch
 
 
 pytestmark = pytest.mark.usefixtures("single_thread")  # tests/nerf/conftest.py
