@@ -40,7 +40,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/run_all.py
 
 # On a CUDA machine: its own venv with .[cuda,test], the suite, spconv vs torch training, bench_model fp32 / bf16,
-# one paper-scale step -> runs/gpu_check/gpu_check.json, within 10 minutes. Elsewhere: one line, exit 0.
+# one paper-scale step -> benchmarks/results/gpu_check.json, within 10 minutes. Elsewhere: one line, exit 0.
 gpu-check:
 	$(PY) benchmarks/gpu_check.py
 

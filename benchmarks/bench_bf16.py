@@ -11,8 +11,8 @@ Prints one line per setting and the speed-up over fp32; never asserts.
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
+
+from harness import timeit
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -40,16 +40,14 @@ def main(argv: list[str] | None = None) -> None:
         cfg = load_config(args.preset, overrides=[*args.overrides, f"model.backbone.channels_last={str(cl).lower()}"])
         torch.manual_seed(0)
         enc = build_encoder(cfg).train(args.train)
-        times = []
-        for i in range(args.repeats + 1):
-            t0 = time.perf_counter()
+
+        def step(enc=enc, bf16=bf16):
             with torch.set_grad_enabled(args.train), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                 feats = enc(x)
             if args.train:
                 sum(f.float().sum() for f in feats).backward()
-            if i:
-                times.append(time.perf_counter() - t0)
-        med = statistics.median(times)
+
+        med = float(timeit(step, repeats=args.repeats, warmup=1))
         base = base or med
         print(f"{name:20s} {med:7.3f} s (median of {args.repeats})  speed-up {base / med:.2f}x  "
               f"[{args.images} x {args.hw[0]}x{args.hw[1]}, {args.threads} threads, "

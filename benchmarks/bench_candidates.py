@@ -11,11 +11,12 @@ evaluated on the split exactly as ``hybridocc eval`` does (``engine.evaluate.eva
 per checkpoint and mode: SC IoU, mIoU, the implicit-only proposals per sample and level (queries that
 only the NeRF branch proposed), the proposal recall per level, and the median over the split's samples
 of the wall time that ``NerfBranch.propose`` takes per sample (all levels together) and of the number of
-field evaluations it makes per sample (points x cameras; the machine-independent cost). ``--json PATH``
-writes the numbers. A checkpoint without a NeRF branch is evaluated with ``all`` only.
+field evaluations it makes per sample (points x cameras; the machine-independent cost). The numbers go to
+benchmarks/results/bench_candidates.json (``--json PATH``: there instead), which the next run overwrites. A
+checkpoint without a NeRF branch is evaluated with ``all`` only.
 
     python benchmarks/bench_candidates.py --checkpoint runs/demo/checkpoints/last.pt --data data/synth \\
-        --split val --thresholds 0.05 0.1 0.2 --json candidates.json
+        --split val --thresholds 0.05 0.1 0.2
 
 Timing: one process, ``--threads`` torch threads (default: torch's), the propose calls bracketed by
 ``torch.cuda.synchronize()`` on a GPU. Never asserts; the numbers are for choosing the default.
@@ -28,12 +29,13 @@ import hybridocc  # noqa: F401  (compat shim before timm / torchvision)
 import argparse
 import statistics
 import sys
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
+
+from harness import clock, median, result_path, shown, write_result
 
 MODES_DOC = "all = the paper (every voxel); coarse = children of coarse voxels >= θ_cand, dilated"
 
@@ -53,25 +55,20 @@ class ProposeProbe:
 
     def __post_init__(self) -> None:
         branch, model = self.model.branch, self.model
-        cuda = next(model.parameters()).is_cuda
+        device = next(model.parameters()).device
         levels = len(branch.level_ids)
         state = {"s": 0.0, "p": [0] * levels, "level": None}
         propose, evaluate, forward = branch.propose, branch._evaluate, model.forward
 
-        def sync():
-            if cuda:
-                torch.cuda.synchronize()
-
         def timed_propose(level_idx, *a, **k):
-            sync()
-            t0 = time.perf_counter()
+            t0 = clock(device)
             state["level"] = int(level_idx)
             try:
                 out = propose(level_idx, *a, **k)
-                sync()
+                t1 = clock(device)
             finally:
                 state["level"] = None
-            state["s"] += time.perf_counter() - t0
+            state["s"] += t1 - t0
             return out
 
         def counted_evaluate(fld, sphere, camera, points):
@@ -90,10 +87,6 @@ class ProposeProbe:
             return out
 
         branch.propose, branch._evaluate, model.forward = timed_propose, counted_evaluate, tracked_forward
-
-
-def _median(values: list[float]) -> float | None:
-    return float(statistics.median(values)) if values else None
 
 
 def evaluate_mode(checkpoint: str, data: str, split: str, overrides: list[str], device: torch.device,
@@ -124,8 +117,8 @@ def evaluate_mode(checkpoint: str, data: str, split: str, overrides: list[str], 
     if probe is not None:
         levels = len(probe.implicit[0]) if probe.implicit else 0
         out.update({
-            "propose_s_median": _median(probe.seconds), "propose_points_median": _median(probe.points),
-            "propose_points_per_level": {f"V{lid + 1}": _median([p[i] for p in probe.level_points])
+            "propose_s_median": median(probe.seconds), "propose_points_median": median(probe.points),
+            "propose_points_per_level": {f"V{lid + 1}": median([p[i] for p in probe.level_points])
                                          for i, lid in enumerate(model.branch.level_ids)},
             "propose_s": probe.seconds,
             "implicit_per_sample": [statistics.fmean(s[l] for s in probe.implicit) for l in range(levels)],
@@ -215,7 +208,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (default cpu)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="extra override for every mode (e.g. eval.bf16=true, model.nerf.proposal_views=image_first)")
-    ap.add_argument("--json", help="write {checkpoints: [{checkpoint, split, step, modes: [...]}]}")
+    ap.add_argument("--json", default=str(result_path("bench_candidates")),
+                    help="write {checkpoints: [{checkpoint, split, step, modes: [...]}]} here "
+                         "(default benchmarks/results/bench_candidates.json)")
     return ap
 
 
@@ -243,10 +238,8 @@ def main(argv: list[str] | None = None) -> int:
         for line in format_table(r):
             print(line, flush=True)
         results.append(r)
-    if args.json:
-        from hybridocc.fileio import write_json
-
-        write_json(args.json, {"device": str(device), "threads": torch.get_num_threads(), "checkpoints": results})
+    write_result(args.json, {"device": str(device), "threads": torch.get_num_threads(), "checkpoints": results})
+    print(f"wrote {shown(args.json)}")
     return 0
 
 

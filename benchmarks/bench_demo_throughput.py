@@ -15,12 +15,13 @@ this code's ``hybridocc synth`` or a demo, e.g. runs/demo/data):
 
 Each side's samples/s is read from its run's log.jsonl over steps ``--from-step`` .. the last (the first
 steps warm up; validation and the report after training are not counted). Printed: per round old / new
-samples/s and new ÷ old, then the median ratio; ``--json PATH`` writes them, with the machine, this
-checkout's commit and the demo's overrides (``new_commit``, ``new_demo_overrides``). The machine's speed may drift
+samples/s and new ÷ old, then the median ratio; benchmarks/results/bench_demo_throughput.json (``--json
+PATH``: there instead; the next run overwrites it) gets them, with the machine, this checkout's commit and the
+demo's overrides (``new_commit``, ``new_demo_overrides``). The machine's speed may drift
 between rounds; the ratio within a round is the number to read. Run it alone (it is a timing). The dataset
 is read once before the first round, so that no side reads it cold.
 
-    python benchmarks/bench_demo_throughput.py --data runs/demo/data --rounds 4 --json tp.json
+    python benchmarks/bench_demo_throughput.py --data runs/demo/data --rounds 4
 
 Never asserts. Needs git (for the worktree) and a dataset whose meta.json matches the demo's defaults
 (scenes, seed, generator version), else the demo would generate into the linked folder: refused up front.
@@ -34,12 +35,12 @@ import argparse
 import json
 import os
 import shutil
-import statistics
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
+
+from harness import clock, median, result_path, shown, write_result
 
 ROOT = Path(__file__).resolve().parents[1]
 OLD_REF = "d8099cd"
@@ -126,7 +127,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--from-step", type=int, default=10, help="samples/s from this step on (default 10)")
     ap.add_argument("--rounds", type=int, default=2, help="old/new pairs, in turn (default 2)")
     ap.add_argument("--work", default=None, help="folder for the runs (default: a temporary one, removed)")
-    ap.add_argument("--json", default=None, metavar="PATH", help="write the rounds and the median ratio here")
+    ap.add_argument("--json", default=str(result_path("bench_demo_throughput")), metavar="PATH",
+                    help="write the rounds and the median ratio here "
+                         "(default benchmarks/results/bench_demo_throughput.json)")
     return ap
 
 
@@ -149,9 +152,9 @@ def main(argv: list[str] | None = None) -> int:
     machine = machine_info()
     new_info = new_side()
     print(f"machine: {describe_machine(machine)}", flush=True)
-    t0 = time.perf_counter()
+    t0 = clock()
     size = warm_page_cache(data)
-    print(f"read {data} once ({size / 2**20:.0f} MiB in {time.perf_counter() - t0:.1f} s) so that no round "
+    print(f"read {data} once ({size / 2**20:.0f} MiB in {clock() - t0:.1f} s) so that no round "
           "reads it cold", flush=True)
     env = {**os.environ, "OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "PASSIVE")}
     rounds = []
@@ -176,15 +179,13 @@ def main(argv: list[str] | None = None) -> int:
         if not args.work:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], capture_output=True)
             shutil.rmtree(work, ignore_errors=True)
-    ratio = statistics.median(r["ratio"] for r in rounds)
+    ratio = median(r["ratio"] for r in rounds)
     print(f"median new/old over {len(rounds)} round(s): {ratio:.2f}x (old {args.old_ref}, {args.steps} steps, "
           f"samples/s from step {args.from_step})")
-    if args.json:
-        from hybridocc.fileio import write_json
-
-        write_json(args.json, {"old_ref": args.old_ref, "old_set": list(old_sets), "steps": args.steps,
-                               "from_step": args.from_step, "rounds": rounds, "median_ratio": ratio,
-                               "machine": machine, **new_info})
+    write_result(args.json, {"old_ref": args.old_ref, "old_set": list(old_sets), "steps": args.steps,
+                             "from_step": args.from_step, "rounds": rounds, "median_ratio": ratio,
+                             "machine": machine, **new_info})
+    print(f"wrote {shown(args.json)}")
     return 0
 
 

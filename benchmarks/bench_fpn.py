@@ -17,10 +17,10 @@ from __future__ import annotations
 import hybridocc  # noqa: F401  (compat shim before timm / torchvision)
 
 import argparse
-import statistics
-import time
 
 import torch
+
+from harness import median, timeit_alternating
 
 PRESETS = ("nuscenes", "surroundocc")
 
@@ -41,17 +41,10 @@ def build_fpns() -> tuple[dict[str, torch.nn.Module], list[int], list[int]]:
 def time_fpns(precision: str, hw: tuple[int, int], cams: int, repeats: int) -> dict[str, list[float]]:
     fpns, chans, strides = build_fpns()
     feats = [torch.randn(cams, c, hw[0] // s, hw[1] // s) for c, s in zip(chans, strides)]
-    times: dict[str, list[float]] = {k: [] for k in fpns}
     autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
-    with torch.no_grad(), autocast:
-        for f in fpns.values():
-            f(feats)  # warm-up
-        for _ in range(repeats):
-            for name, f in fpns.items():
-                t0 = time.perf_counter()
-                f(feats)
-                times[name].append(time.perf_counter() - t0)
-    return times
+    with torch.no_grad(), autocast:  # one warm-up each, then the FPNs in turn
+        timings = timeit_alternating([lambda f=f: f(feats) for f in fpns.values()], repeats=repeats, warmup=1)
+    return {name: t.walls for name, t in zip(fpns, timings)}
 
 
 def main(argv=None) -> int:
@@ -64,7 +57,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     times = time_fpns(a.precision, tuple(a.hw), a.cams, a.repeats)
-    med = {k: statistics.median(v) for k, v in times.items()}
+    med = {k: median(v) for k, v in times.items()}
     for k, v in times.items():
         print(f"{a.precision} FPN of preset {k:12s} median {med[k]:.2f} s  ({', '.join(f'{x:.2f}' for x in v)})")
     print(f"surroundocc - nuscenes: {med['surroundocc'] - med['nuscenes']:+.2f} s "

@@ -6,7 +6,8 @@ calibrates the NeRF field, below), then ``--repeats`` timed forwards in the same
 number is the median over those repeats. Components are timed by wrapping the encoder (backbone + FPN),
 each Transformer level and each call of the implicit (NeRF) branch; "other" is the rest of the forward.
 Peak RSS is Linux's VmHWM, reset before each forward (/proc/self/clear_refs = 5): it includes the
-weights and the process itself. Prints ratios side by side, never asserts.
+weights and the process itself. Prints ratios side by side, never asserts; writes the results to
+benchmarks/results/bench_model.json (``--json PATH``: there instead), which the next run overwrites.
 
 Calibration (``--calibrate gt``, the default), so that the sparse levels see the queries of a trained
 model on a nuScenes frame:
@@ -37,7 +38,7 @@ model on a nuScenes frame:
 
 ``--calibrate none``: the random weights as they are (the saturated counts of an untrained model).
 
-    python benchmarks/bench_model.py --json out.json                     # 4 configs, fp32, nuScenes scale
+    python benchmarks/bench_model.py                                     # 4 configs, fp32, nuScenes scale
     python benchmarks/bench_model.py --precision bf16 --json out_bf16.json   # bf16 autocast + channels_last
     python benchmarks/bench_model.py --train --repeats 1                  # one training step per config
     python benchmarks/bench_model.py --quick --repeats 1 --only no-nerf   # a small input (6 x 256 x 704)
@@ -53,12 +54,12 @@ import argparse
 import json
 import math
 import os
-import statistics
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
+
+from harness import clock, median, result_path, shown, write_result
 
 ROOT = Path(__file__).resolve().parents[1]
 FIXTURES = ROOT / ".." / "shared" / "fixtures"
@@ -295,25 +296,16 @@ def _build(name: str, precision: str, quick: bool, extra: list[str], train: bool
     return cfg, model, batch
 
 
-def _sync(device) -> None:
-    """Wait for the device's queued work (CUDA kernels run asynchronously; a no-op on the CPU)."""
-    if getattr(device, "type", str(device)) == "cuda":
-        import torch
-
-        torch.cuda.synchronize(device)
-
-
 def _wrap_timers(model, timings: dict[str, float], device="cpu") -> None:
     def wrap(obj, key_of):
         fn = obj.forward
 
         def timed(*a, **k):
-            _sync(device)
-            t0 = time.perf_counter()
+            t0 = clock(device)
             out = fn(*a, **k)
-            _sync(device)
+            t1 = clock(device)
             key = key_of(*a)
-            timings[key] = timings.get(key, 0.0) + time.perf_counter() - t0
+            timings[key] = timings.get(key, 0.0) + t1 - t0
             return out
 
         obj.forward = timed
@@ -437,19 +429,15 @@ def child(name: str, precision: str, quick: bool, repeats: int, threads: int, ex
             _reset_peak()
             _reset_gpu_peak(dev)
             ticks = cpu_ticks()
-            _sync(dev)
-            t0 = time.perf_counter()
+            t0 = clock(dev)
             with autocast:
                 out = model(batch)
-            _sync(dev)
-            t1 = time.perf_counter()
+            t1 = clock(dev)
             loss = criterion(out, batch)["total"].float()
             loss.backward()
-            _sync(dev)
-            t2 = time.perf_counter()
+            t2 = clock(dev)
             opt.step()
-            _sync(dev)
-            t3 = time.perf_counter()
+            t3 = clock(dev)
             comps = dict(timings, loss_backward=t2 - t1, optimizer=t3 - t2)
             if i >= warmup_steps:
                 runs.append({"step_s": t3 - t0, "forward_s": t1 - t0, "peak": _vm("VmHWM"), "comps": comps,
@@ -461,16 +449,14 @@ def child(name: str, precision: str, quick: bool, repeats: int, threads: int, ex
             _reset_peak()
             _reset_gpu_peak(dev)
             ticks = cpu_ticks()
-            _sync(dev)
-            t0 = time.perf_counter()
+            t0 = clock(dev)
             with torch.no_grad(), autocast:
                 out = model(batch)
-            _sync(dev)
-            total = time.perf_counter() - t0
+            total = clock(dev) - t0
             runs.append({"forward_s": total, "peak": _vm("VmHWM"), "comps": dict(timings), "out": _proposals(out),
                          "steal": steal_share(ticks, cpu_ticks()), "gpu_peak": _gpu_peak(dev)})
 
-    med = statistics.median
+    med = median
     keys = sorted({k for r in runs for k in r["comps"]})
     comps = {k: med([r["comps"].get(k, 0.0) for r in runs]) for k in keys}
     fwd = med([r["forward_s"] for r in runs])
@@ -508,7 +494,7 @@ def merge_rounds(rounds: list[dict]) -> dict:
     ``round_forward_s`` (``round_step_s`` in training) kept for the record."""
     if len(rounds) == 1:
         return rounds[0]
-    med = statistics.median
+    med = median
     out = dict(rounds[-1])
     for key in ROUND_MEDIANS:
         vals = [r[key] for r in rounds if key in r]
@@ -614,17 +600,13 @@ def ratios(result: dict, base: str = "surroundocc") -> list[str]:
     return lines
 
 
-def _atomic_write_json(path: str, payload: dict) -> None:
-    from hybridocc.fileio import write_json
-
-    write_json(path, payload)
-
-
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--json", help="write {precision, configs: {name: {forward_s, nerf_s, peak_rss_gib, params, "
-                                   "queries, components, ...}}} here (medians over the repeats)")
+    ap.add_argument("--json", default=str(result_path("bench_model")),
+                    help="write {precision, configs: {name: {forward_s, nerf_s, peak_rss_gib, params, queries, "
+                         "components, ...}}} here (medians over the repeats; default "
+                         "benchmarks/results/bench_model.json)")
     ap.add_argument("--precision", choices=PRECISIONS, default="fp32",
                     help="bf16 = bfloat16 autocast + channels_last backbone")
     ap.add_argument("--only", nargs="+", choices=list(CONFIGS), default=list(CONFIGS), metavar="CONFIG",
@@ -689,8 +671,8 @@ def main(argv: list[str] | None = None) -> int:
         result["bf16_native"] = slow_bf16 is None
     for line in ratios(result):
         print(line)
-    if args.json:
-        _atomic_write_json(args.json, result)
+    write_result(args.json, result)
+    print(f"wrote {shown(args.json)}")
     return 1 if result.get("failed") else 0
 
 

@@ -36,14 +36,10 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse  # noqa: E402
 import math  # noqa: E402
-import statistics  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
 
 import torch  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from harness import timeit, timeit_alternating  # noqa: E402
 
 from hybridocc.ops import SparseVoxels, SubMConv3d, ms_deform_attn, ms_deform_attn_reference  # noqa: E402
 from hybridocc.ops.sparse_conv import (  # noqa: E402
@@ -52,62 +48,6 @@ from hybridocc.ops.sparse_conv import (  # noqa: E402
     spconv_importable,
     subm_conv3d_torch,
 )
-
-
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-
-
-class Timing(float):
-    """Median wall seconds (the float value), with the median process CPU seconds in ``.cpu``."""
-
-    cpu: float
-
-    def __str__(self) -> str:
-        return f"{self * 1e3:9.1f} ms (cpu {self.cpu * 1e3:8.1f} ms)"
-
-
-def timeit(fn, device: torch.device, repeats: int = 3, warmup: int = 1) -> Timing:
-    """Median wall and process-CPU time of ``fn()``. On a shared CPU machine wall time includes
-    waiting for cores; CPU time (summed over threads) is the steadier figure there."""
-    for _ in range(warmup):
-        fn()
-    _sync(device)
-    walls, cpus = [], []
-    for _ in range(repeats):
-        t0, c0 = time.perf_counter(), time.process_time()
-        fn()
-        _sync(device)
-        walls.append(time.perf_counter() - t0)
-        cpus.append(time.process_time() - c0)
-    out = Timing(statistics.median(walls))
-    out.cpu = statistics.median(cpus)
-    return out
-
-
-def timeit_pair(fn_a, fn_b, device: torch.device, repeats: int = 3, warmup: int = 1) -> tuple[Timing, Timing]:
-    """Medians of ``fn_a()`` and ``fn_b()`` timed alternately (a, b, a, b, ...): on a shared machine a load
-    change then hits both alike, so their ratio is steadier than from two separate runs of :func:`timeit`."""
-    samples: dict[int, tuple[list, list]] = {0: ([], []), 1: ([], [])}
-    for _ in range(warmup):
-        fn_a()
-        fn_b()
-    _sync(device)
-    for _ in range(repeats):
-        for which, fn in ((0, fn_a), (1, fn_b)):
-            t0, c0 = time.perf_counter(), time.process_time()
-            fn()
-            _sync(device)
-            samples[which][0].append(time.perf_counter() - t0)
-            samples[which][1].append(time.process_time() - c0)
-    out = []
-    for which in (0, 1):
-        walls, cpus = samples[which]
-        t = Timing(statistics.median(walls))
-        t.cpu = statistics.median(cpus)
-        out.append(t)
-    return out[0], out[1]
 
 
 def _msda_inputs(bn, q, m, d, shapes, p, device, dtype=torch.float32, grad=False, seed=0):
@@ -150,7 +90,7 @@ def bench_msda(device: torch.device, quick: bool) -> None:
     ]
     results = {}
     for name, fn in rows:
-        results[name] = timeit(fn, device, repeats=1 if quick else 3)
+        results[name] = timeit(fn, device=device, repeats=1 if quick else 3)
         print(f"  {name:32s} {results[name]}")
     fb, f = results["fwd+bwd, default chunks"], results["fwd, default chunks"]
     print(f"  ratio fwd+bwd / fwd (default)    wall {fb / f:.2f}x, cpu {fb.cpu / f.cpu:.2f}x")
@@ -164,10 +104,10 @@ def bench_msda(device: torch.device, quick: bool) -> None:
     def small_bwd(fn, args):
         fn(*args).sum().backward()
 
-    t_fast = timeit(lambda: ms_deform_attn(*s_in), device, repeats=5)
-    t_ref = timeit(lambda: ms_deform_attn_reference(*s_in), device, repeats=5)
-    t_fast_b = timeit(lambda: small_bwd(ms_deform_attn, s_grad), device, repeats=5)
-    t_ref_b = timeit(lambda: small_bwd(ms_deform_attn_reference, ref_in), device, repeats=5)
+    t_fast = timeit(lambda: ms_deform_attn(*s_in), device=device, repeats=5)
+    t_ref = timeit(lambda: ms_deform_attn_reference(*s_in), device=device, repeats=5)
+    t_fast_b = timeit(lambda: small_bwd(ms_deform_attn, s_grad), device=device, repeats=5)
+    t_ref_b = timeit(lambda: small_bwd(ms_deform_attn_reference, ref_in), device=device, repeats=5)
     print(f"  small {small}:")
     print(f"    fwd     fast {t_fast}  reference {t_ref}  ratio ref/fast wall {t_ref / t_fast:.1f}x, "
           f"cpu {t_ref.cpu / t_fast.cpu:.1f}x")
@@ -223,9 +163,9 @@ def bench_subm(device: torch.device, quick: bool) -> None:
                 conv(cached.replace_features(grad_feats)).features.sum().backward()
 
             try:
-                t_fresh = timeit(lambda: fwd(fresh), device, repeats=3)
-                t_cached = timeit(lambda: fwd(lambda: cached), device, repeats=3)
-                t_fb = timeit(fwd_bwd, device, repeats=3)
+                t_fresh = timeit(lambda: fwd(fresh), device=device, repeats=3)
+                t_cached = timeit(lambda: fwd(lambda: cached), device=device, repeats=3)
+                t_fb = timeit(fwd_bwd, device=device, repeats=3)
             except Exception as exc:  # report, keep benchmarking the other backend
                 print(f"    {backend:7s} failed: {type(exc).__name__}: {exc}")
                 continue
@@ -301,9 +241,9 @@ def _compare_algorithms(name: str, mask: torch.Tensor, c: int, device: torch.dev
     feats = torch.randn(len(idx), c, generator=g).to(device, dtype)
     weight = (torch.randn(c, 3, 3, 3, c, generator=g) / math.sqrt(27 * c)).to(device, dtype)
     voxels = SparseVoxels(feats, idx, tuple(mask.shape), 1, check=False)
-    t_book = timeit(lambda: build_subm_rulebook(voxels, 3), device, repeats=repeats)
+    t_book = timeit(lambda: build_subm_rulebook(voxels, 3), device=device, repeats=repeats)
     book = build_subm_rulebook(voxels, 3)
-    t_nbr = timeit(lambda: (setattr(book, "_neighbours", None), book.neighbours()), device, repeats=repeats)
+    t_nbr = timeit(lambda: (setattr(book, "_neighbours", None), book.neighbours()), device=device, repeats=repeats)
     voxels._cache[("torch_rulebook", (3, 3, 3), "auto")] = book
     taps = book.num_pairs / max(1, len(idx)) + 1
     print(f"  {name}: {len(idx)} sites, {taps:.1f} active taps per site (fill {taps / 27:.2f}), C={c}, auto picks "
@@ -322,7 +262,8 @@ def _compare_algorithms(name: str, mask: torch.Tensor, c: int, device: torch.dev
     results = {}
     for mode in modes:
         fn = fwd if mode == "fwd" else fwd_bwd
-        old, new = timeit_pair(lambda: fn("rulebook"), lambda: fn("gather_gemm"), device, repeats=repeats)
+        old, new = timeit_alternating([lambda: fn("rulebook"), lambda: fn("gather_gemm")], repeats=repeats,
+                                      device=device)
         results[mode] = (old, new)
         print(f"    {mode:8s} old {old} | new {new} | old/new wall {old / new:.2f}x, "
               f"cpu {old.cpu / max(new.cpu, 1e-9):.2f}x", flush=True)
@@ -397,7 +338,8 @@ def bench_sca(device: torch.device, quick: bool, dtype: torch.dtype = torch.floa
 
     results = {}
     for mode, backward in (("forward", False), ("forward+backward", True)):
-        padded, packed = timeit_pair(run(False, backward), run(True, backward), device, repeats=3 if quick else 5)
+        padded, packed = timeit_alternating([run(False, backward), run(True, backward)], repeats=3 if quick else 5,
+                                            device=device)
         results[mode] = (padded, packed)
         print(f"  {mode:17s} padded {padded}  packed {packed}  packed/padded {packed / padded:.2f}")
     sca.packed = True
@@ -423,7 +365,7 @@ def bench_rayiou(device: torch.device, quick: bool, labels: str | None = None) -
     origins = torch.tensor([[0.9858 + x, 0.0, 1.8402] for x in np.linspace(-17.5, 17.5, 8)], dtype=torch.float64)
     metric = RayIoUMetric()
     gt, pred = gt.to(device), pred.to(device)
-    t = timeit(lambda: metric.update(pred, gt, origins), device, repeats=1 if quick else 3)
+    t = timeit(lambda: metric.update(pred, gt, origins), device=device, repeats=1 if quick else 3)
     rays = metric.num_rays // (2 if quick else 4)
     print(f"rayiou: Occ3D grid 200x200x16, 8 origins x {metric.dirs.shape[0]} rays ({rays} scored), {source}: "
           f"{t} per sample; RayIoU {metric.compute()['rayiou']:.4f}")

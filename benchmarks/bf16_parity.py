@@ -4,14 +4,17 @@ autocast + channels_last backbone) on the same samples, print both metric sets a
     python benchmarks/bf16_parity.py --checkpoint runs/demo/checkpoints/step_XXXXXXXX.pt --data runs/demo/data
     python benchmarks/bf16_parity.py --checkpoint CKPT --data DATA --max-samples 10 --json parity.json
 
-The bar: the bf16 mIoU within 0.5 points of the fp32 one. Prints, never asserts (exit 0).
+The bar: the bf16 mIoU within 0.5 points of the fp32 one. Prints, never asserts (exit 0); writes both metric
+sets, the differences and the seconds to benchmarks/results/bf16_parity.json (``--json PATH``: there instead),
+which the next run overwrites.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
-import time
+
+from harness import clock, result_path, shown, write_result
 
 
 def parity(checkpoint: str, data: str, split: str = "val", max_samples: int = 0, overrides=()) -> dict:
@@ -21,10 +24,10 @@ def parity(checkpoint: str, data: str, split: str = "val", max_samples: int = 0,
 
     out: dict = {"checkpoint": str(checkpoint), "split": split, "seconds": {}}
     for name, extra in (("fp32", ["eval.bf16=false"]), ("bf16", ["eval.bf16=true"])):
-        t0 = time.perf_counter()
+        t0 = clock()
         out[name] = evaluate_checkpoint(checkpoint, data, split, max_samples=max_samples,
                                         overrides=[*overrides, *extra], progress=False)
-        out["seconds"][name] = time.perf_counter() - t0
+        out["seconds"][name] = clock() - t0
     out["diff"] = {k: out["bf16"][k] - v for k, v in out["fp32"].items()
                    if isinstance(v, (int, float)) and isinstance(out["bf16"].get(k), (int, float))
                    and k not in ("num_samples", "step")}
@@ -43,7 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--split", choices=("train", "val"), default="val")
     ap.add_argument("--max-samples", type=int, default=0, help="first N samples (0 = all)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
-    ap.add_argument("--json")
+    ap.add_argument("--json", default=str(result_path("bf16_parity")),
+                    help="write the result here (default benchmarks/results/bf16_parity.json)")
     args = ap.parse_args(argv)
     res = parity(args.checkpoint, args.data, args.split, args.max_samples, args.overrides)
     n = res["fp32"].get("num_samples")
@@ -53,10 +57,8 @@ def main(argv: list[str] | None = None) -> int:
     for key in [k for k in ("iou", "miou") if k in big]:
         scale = 100 if abs(res["fp32"][key]) <= 1 else 1
         print(f"bf16 - fp32 {key}: {scale * big[key]:+.2f} points")
-    if args.json:
-        from hybridocc.fileio import write_json
-
-        write_json(args.json, res)
+    write_result(args.json, res)
+    print(f"wrote {shown(args.json)}")
     return 0
 
 

@@ -3,8 +3,8 @@
 On a machine where torch sees no CUDA device it prints one line saying so and exits 0. On a CUDA machine it
 runs these stages, each in a subprocess with its own timeout (cut to what is left of the budget, 570 s by
 default, so the whole check ends within 10 minutes), and writes ONE JSON (``--json``, default
-``runs/gpu_check/gpu_check.json``) with every stage's status (ok / failed / timeout / skipped), wall time and
-results:
+``benchmarks/results/gpu_check.json``, which the next check overwrites) with every stage's status (ok / failed /
+timeout / skipped), wall time and results:
 
 1. ``probe``: torch, CUDA and the device (name, capability, memory, bf16 support).
 2. ``venv``: a virtual environment of its own (``--system-site-packages``, so the machine's CUDA torch is
@@ -37,6 +37,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from harness import result_path, write_result
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_BUDGET_S = 570.0
@@ -373,7 +375,8 @@ def run_check(out: Path, budget_s: float, use_venv: bool = True, echo=print,
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default=str(ROOT / "runs" / "gpu_check"), help="work folder (venv, data, runs)")
-    ap.add_argument("--json", default="", help="the report (default <out>/gpu_check.json)")
+    ap.add_argument("--json", default=str(result_path("gpu_check")),
+                    help="the report (default benchmarks/results/gpu_check.json)")
     ap.add_argument("--budget", type=float, default=DEFAULT_BUDGET_S, help="seconds for the whole check (default 570)")
     ap.add_argument("--no-venv", action="store_true", help="run in this interpreter instead of a venv of its own")
     return ap
@@ -394,11 +397,11 @@ def main(argv: list[str] | None = None) -> int:
               "installing one into the check's venv")
     out = Path(args.out)
     report = run_check(out, args.budget, use_venv=not args.no_venv, machine=info)
-    path = Path(args.json) if args.json else out / "gpu_check.json"
+    path = Path(args.json) if args.json else result_path("gpu_check")
+    # make gpu-check runs this under the machine's python3, where hybridocc need not be installed: the writer
+    # (hybridocc.fileio, standard library only) is imported from this checkout
     sys.path.insert(0, str(ROOT))
-    from hybridocc.fileio import write_json
-
-    write_json(path, report)
+    write_result(path, report)
     print(f"gpu-check: {'ok' if report['ok'] else 'PROBLEMS'} in {report['wall_s']:.0f} s; report {path}")
     return 0 if report["ok"] else 1
 

@@ -23,7 +23,8 @@ batch (dataset read + augmentation + collate, in the demo done by a loader worke
 and not part of the step. Also printed: the selected queries per sample of each sparse level and the field
 points per sample that ``propose`` evaluated at each NeRF level (the machine-independent cost that
 ``model.nerf.candidates`` changes; read after each step, outside the timing). ``--profiler N`` also prints
-torch.profiler's N most expensive CPU ops over the measured steps; ``--json PATH`` writes the table.
+torch.profiler's N most expensive CPU ops over the measured steps. The table also goes to
+benchmarks/results/profile_train_step.json (``--json PATH``: there instead), which the next run overwrites.
 
 Freshly initialised weights select every voxel (the level heads and the field start near occupancy 0.5),
 so the query counts, and with them the sparse levels, the NeRF proposals and the backward, are those of
@@ -47,13 +48,14 @@ import contextlib
 import statistics
 import sys
 import tempfile
-import time
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
 import torch
+
+from harness import clock, median, result_path, shown, write_result
 
 LEVEL_NAMES = ("V1", "V2", "V3", "V4")
 
@@ -68,9 +70,7 @@ class StepTimer:
     _stack: list[list] = field(default_factory=list)  # [name, start, inner seconds]
 
     def _now(self) -> float:
-        if self.cuda:
-            torch.cuda.synchronize()
-        return time.perf_counter()
+        return clock("cuda" if self.cuda else None)
 
     @contextlib.contextmanager
     def span(self, name: str):
@@ -283,7 +283,8 @@ def main(argv: list[str] | None = None) -> int:
                                                         "configuration, e.g. the demo's); default: fresh init")
     ap.add_argument("--profiler", type=int, default=0, metavar="N",
                     help="also print torch.profiler's N most expensive CPU ops (self time) over the measured steps")
-    ap.add_argument("--json", default=None, metavar="PATH", help="write the table as JSON")
+    ap.add_argument("--json", default=str(result_path("profile_train_step")), metavar="PATH",
+                    help="write the table as JSON here (default benchmarks/results/profile_train_step.json)")
     args = ap.parse_args(argv)
     if args.steps < 1 or args.warmup < 0 or args.scenes < 1:
         ap.error(f"need --steps >= 1, --warmup >= 0, --scenes >= 1; got {args.steps}, {args.warmup}, {args.scenes}")
@@ -300,9 +301,9 @@ def main(argv: list[str] | None = None) -> int:
         tmp_dir = Path(tmp)
         if args.data is None:
             data_dir = tmp_dir / "data"
-            t0 = time.perf_counter()
+            t0 = clock()
             generate_dataset(data_dir, args.scenes, 1, args.seed, grid_by_name("small"), workers=1, progress=False)
-            print(f"generated {args.scenes}+1 synthetic scenes (grid small) in {time.perf_counter() - t0:.1f} s",
+            print(f"generated {args.scenes}+1 synthetic scenes (grid small) in {clock() - t0:.1f} s",
                   flush=True)
         else:
             data_dir = Path(args.data)
@@ -339,21 +340,19 @@ def main(argv: list[str] | None = None) -> int:
                     prof = torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU])
                     prof.__enter__()
                 micro_batches = []
-                t0 = time.perf_counter()
+                t0 = clock()
                 for _ in range(t.accumulate):
                     idx = [order[(cursor + i) % n_train] for i in range(t.batch_size)]
                     cursor += t.batch_size
                     micro_batches.append(collate([trainer.train_set[i] for i in idx]).to(info.device))
-                load = time.perf_counter() - t0
+                load = clock() - t0
                 timer.take()
                 probe.take()
-                t0 = time.perf_counter()
+                t0 = clock()
                 for m, batch in enumerate(micro_batches):
                     trainer._forward_backward(batch, m + 1 == t.accumulate)
                 trainer.train_step()
-                if timer.cuda:
-                    torch.cuda.synchronize()
-                wall = time.perf_counter() - t0
+                wall = clock("cuda" if timer.cuda else None) - t0
                 parts = timer.take()
                 q, pts = probe.take()
                 if measured:
@@ -387,7 +386,7 @@ def main(argv: list[str] | None = None) -> int:
         print(format_table(ms, title))
         print(f"{'machine':34s} {describe_machine(machine)}")
         wall_ms = 1000 * statistics.fmean(step_wall)
-        print(f"{'wall per step (incl. timers)':34s} {wall_ms:10.1f}   median {1000 * statistics.median(step_wall):.1f}, "
+        print(f"{'wall per step (incl. timers)':34s} {wall_ms:10.1f}   median {1000 * median(step_wall):.1f}, "
               f"min {1000 * min(step_wall):.1f}, max {1000 * max(step_wall):.1f}")
         samples = t.batch_size * t.accumulate
         print(f"{'throughput':34s} {1000 * samples / wall_ms:10.2f} samples/s (step only)")
@@ -402,16 +401,14 @@ def main(argv: list[str] | None = None) -> int:
         if prof is not None:
             print()
             print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=args.profiler))
-        if args.json:
-            from hybridocc.fileio import write_json  # atomic: a temp file, then rename
-
-            write_json(args.json, {
-                "overrides": args.overrides, "resolved": resolved(cfg, args.overrides), "steps": args.steps,
-                "warmup": args.warmup, "threads": threads or prev_threads,
-                "batch_size": t.batch_size, "accumulate": t.accumulate, "device": str(info.device),
-                "components_ms": ms, "step_ms": sum(ms.values()), "wall_ms": [1000 * s for s in step_wall],
-                "load_ms": 1000 * statistics.fmean(load_s), "queries_per_sample": q_mean,
-                "propose_points_per_sample": p_mean, "machine": machine})
+        write_result(args.json, {
+            "overrides": args.overrides, "resolved": resolved(cfg, args.overrides), "steps": args.steps,
+            "warmup": args.warmup, "threads": threads or prev_threads,
+            "batch_size": t.batch_size, "accumulate": t.accumulate, "device": str(info.device),
+            "components_ms": ms, "step_ms": sum(ms.values()), "wall_ms": [1000 * s for s in step_wall],
+            "load_ms": 1000 * statistics.fmean(load_s), "queries_per_sample": q_mean,
+            "propose_points_per_sample": p_mean, "machine": machine})
+        print(f"wrote {shown(args.json)}")
     return 0
 
 

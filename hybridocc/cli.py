@@ -487,7 +487,12 @@ def _bench(args) -> int:
     if args.json and args.name != "model":
         raise ValueError("bench ops prints its ratios only (no --json)")
     sys.argv = [str(script), *args.args, *(["--json", args.json] if args.json else [])]
-    runpy.run_path(str(script), run_name="__main__")
+    # as `python SCRIPT` has it: the script's folder first on sys.path (it imports its sibling benchmarks/harness.py)
+    sys.path.insert(0, str(script.parent))
+    try:
+        runpy.run_path(str(script), run_name="__main__")
+    finally:
+        sys.path.remove(str(script.parent))
     return 0
 
 

@@ -3,7 +3,6 @@ trained model (explicit: the Occ3D fixture's occupancy pyramid; implicit: the fi
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import subprocess
@@ -19,6 +18,7 @@ import hybridocc  # noqa: F401  (compat shim)
 from hybridocc.geometry import VoxelGrid
 from hybridocc.model.nerf.fields import TinyField
 from hybridocc.model.nerf.render import density_to_occupancy
+from tests.helpers.bench_scripts import load_benchmark
 
 REPO = Path(__file__).resolve().parents[1]
 SCRIPT = REPO / "benchmarks" / "bench_model.py"
@@ -30,10 +30,7 @@ SMALL = ["model.backbone.name=resnet18", "model.backbone.dcn_stages=[false,false
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("bench_model", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("bench_model")
 
 
 def _targets_from_fixture(path: Path) -> list[int]:
@@ -170,11 +167,14 @@ def test_cli_bench_model_forwards_its_arguments_and_json(monkeypatch, tmp_path):
     from hybridocc.cli import main as cli_main
 
     seen = {}
-    monkeypatch.setattr(runpy, "run_path", lambda path, run_name: seen.update(path=path, argv=list(sys.argv)))
+    monkeypatch.setattr(runpy, "run_path", lambda path, run_name: seen.update(path=path, argv=list(sys.argv),
+                                                                            first=sys.path[0]))
     monkeypatch.setattr(sys, "argv", list(sys.argv))
+    path_before = list(sys.path)
     out = tmp_path / "b.json"
     assert cli_main(["bench", "--json", str(out), "model", "--precision", "bf16", "--quick"]) == 0
     assert Path(seen["path"]) == SCRIPT
+    assert seen["first"] == str(SCRIPT.parent) and sys.path == path_before  # as `python SCRIPT`, then restored
     assert seen["argv"][1:] == ["--precision", "bf16", "--quick", "--json", str(out)]
     assert cli_main(["bench", "model", "--train", "--json", str(out)]) == 0  # after the name: passed through as is
     assert seen["argv"][1:] == ["--train", "--json", str(out)]

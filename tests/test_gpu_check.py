@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import subprocess
@@ -12,17 +11,15 @@ from pathlib import Path
 
 import pytest
 
+from tests.helpers.bench_scripts import load_benchmark
+
 REPO = Path(__file__).resolve().parents[1]
 SCRIPT = REPO / "benchmarks" / "gpu_check.py"
 
 
 @pytest.fixture(scope="module")
 def gc():
-    spec = importlib.util.spec_from_file_location("gpu_check", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["gpu_check"] = mod  # its dataclasses resolve their annotations through it
-    spec.loader.exec_module(mod)
-    yield mod
+    yield load_benchmark("gpu_check")  # registered in sys.modules: its dataclasses resolve their annotations
     sys.modules.pop("gpu_check", None)
 
 

@@ -3,12 +3,12 @@ checkpoint both ways."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
+import json
 
 import torch
 from torch import nn
 
+from tests.helpers.bench_scripts import load_benchmark
 from tests.helpers.engine_data import engine_config
 
 from hybridocc.data.datasets import build_dataset
@@ -16,8 +16,6 @@ from hybridocc.engine.checkpoint import checkpoint_path
 from hybridocc.engine.evaluate import evaluate_model
 from hybridocc.model.build import build_grid
 from hybridocc.model.outputs import HybridOccOutput, LevelOutput, dense_prediction
-
-PARITY = Path(__file__).resolve().parents[2] / "benchmarks" / "bf16_parity.py"
 
 
 class AutocastProbe(nn.Module):
@@ -44,18 +42,19 @@ def test_eval_bf16_autocasts_the_forward(engine_data):
         assert model.seen and all(s == want for s in model.seen)
 
 
-def test_bf16_parity_script_evaluates_both_ways(finished_run, engine_data, capsys):
-    spec = importlib.util.spec_from_file_location("bf16_parity", PARITY)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+def test_bf16_parity_script_evaluates_both_ways(finished_run, engine_data, tmp_path, capsys):
+    mod = load_benchmark("bf16_parity")
     ckpt = checkpoint_path(finished_run, 4)
     res = mod.parity(str(ckpt), str(engine_data), max_samples=1)
     assert res["fp32"]["num_samples"] == res["bf16"]["num_samples"] == 1
     assert set(res["diff"]) >= {"iou", "miou"}
     assert abs(res["diff"]["iou"]) <= 0.05  # a tiny 4-step model: bf16 labels agree closely with fp32
-    assert mod.main(["--checkpoint", str(ckpt), "--data", str(engine_data), "--max-samples", "1"]) == 0
+    out_json = tmp_path / "parity.json"
+    assert mod.main(["--checkpoint", str(ckpt), "--data", str(engine_data), "--max-samples", "1",
+                     "--json", str(out_json)]) == 0
     out = capsys.readouterr().out
     assert "fp32: iou" in out and "bf16: iou" in out and "bf16 - fp32 miou" in out
+    assert json.loads(out_json.read_text())["fp32"]["num_samples"] == 1
 
 
 def test_eval_bf16_warns_where_the_cpu_has_no_native_bf16(engine_data, monkeypatch):
