@@ -1,8 +1,11 @@
-"""benchmarks/harness.py: the clock, median, call timer and results file every benchmark shares."""
+"""benchmarks/harness.py (the clock, median, call timer and results file every benchmark shares) and
+benchmarks/run_all.py (``make bench``: every benchmark script)."""
 
 from __future__ import annotations
 
 import json
+import subprocess
+from types import SimpleNamespace
 
 import pytest
 
@@ -60,3 +63,35 @@ def test_every_writing_script_defaults_to_its_results_file(harness, script, caps
         assert mod.build_parser().get_default("json") == str(harness.result_path(script))
     assert harness.shown(harness.result_path(script)) == f"benchmarks/results/{script}.json"
 
+
+def test_run_all_plans_every_benchmark_script():
+    run_all = load_benchmark("run_all")
+    scripts = {p.stem for p in BENCHMARKS.glob("*.py")} - set(run_all.NOT_RUN)
+    bare = run_all.plan(run_all.build_parser().parse_args([]))
+    assert {name for name, _, _ in bare} == scripts
+    assert {name for name, a, _ in bare if a is not None} == {"bench_ops", "bench_model", "bench_fpn", "bench_bf16",
+                                                             "profile_train_step"}
+    full = run_all.plan(run_all.build_parser().parse_args(["--quick", "--device", "cpu", "--checkpoint", "c.pt",
+                                                           "--data", "d", "--demo-data", "demo"]))
+    got = {name: a for name, a, _ in full}
+    assert all(a is not None for a in got.values())
+    assert got["bench_model"] == got["bench_ops"] == ["--quick", "--device", "cpu"] and got["bench_fpn"] == []
+    assert got["bf16_parity"] == ["--checkpoint", "c.pt", "--data", "d"]
+    assert got["bench_demo_throughput"] == ["--data", "demo"]
+
+
+def test_run_all_runs_the_scripts_and_reports_failures(monkeypatch, capsys):
+    run_all = load_benchmark("run_all")
+    seen = []
+
+    def fake_run(cmd, check):
+        seen.append(cmd[1:])
+        return SimpleNamespace(returncode=2 if cmd[1].endswith("bench_fpn.py") else 0)
+
+    monkeypatch.setattr(subprocess, "run", fake_run)
+    assert run_all.main(["--only", "bench_ops", "bench_fpn", "bf16_parity"]) == 1
+    assert seen == [[str(BENCHMARKS / "bench_ops.py")], [str(BENCHMARKS / "bench_fpn.py")]]
+    out = capsys.readouterr().out
+    assert "skipped: bf16_parity (needs --checkpoint and --data)" in out and "failed: bench_fpn (exit 2)" in out
+    with pytest.raises(SystemExit, match="no benchmark nope"):
+        run_all.main(["--only", "nope"])
