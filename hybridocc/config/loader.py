@@ -68,6 +68,10 @@ def presets() -> list[str]:
     return sorted(p.stem for p in PRESET_DIR.glob("*.yaml"))
 
 
+BASE_KEY = "base"
+"""Top-level key of a preset YAML naming the preset it is a delta over (without one: the schema defaults)."""
+
+
 # ---------------------------------------------------------------------------------- type checking
 def _check_bounds(value, meta, key: str, source: str) -> None:
     items = value if isinstance(value, (tuple, list)) else [value]
@@ -217,6 +221,60 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     return key.split("."), value
 
 
+def _check_preset_name(preset: str) -> None:
+    if preset not in presets():  # a name, never a path: files go through --config
+        if re.fullmatch(r"[A-Za-z0-9_-]+", preset):
+            raise ConfigError(f"unknown preset '{preset}' (available: {', '.join(presets())})")
+        raise ConfigError(f"--preset {preset!r} is not a preset name (available: {', '.join(presets())}); "
+                          "give a YAML file with --config FILE")
+
+
+def _preset_layers(name: str, below: tuple[str, ...] = ()) -> list[tuple[Path, dict]]:
+    """(path, delta) of preset ``name`` and of the presets under it, the lowest base first; the
+    :data:`BASE_KEY` entries are taken out of the deltas."""
+    path = PRESET_DIR / f"{name}.yaml"
+    data = dict(_read_yaml(path))
+    if BASE_KEY not in data:
+        return [(path, data)]
+    base = data.pop(BASE_KEY)
+    if not isinstance(base, str) or base not in presets():
+        raise ConfigError(f"{path}: '{BASE_KEY}' = {short_repr(base)} is not a preset name (available: "
+                          f"{', '.join(presets())})")
+    if base == name or base in below:
+        raise ConfigError(f"{path}: '{BASE_KEY}' = {base!r} makes the presets a cycle "
+                          f"({' -> '.join((*below, name, base))})")
+    return [*_preset_layers(base, (*below, name)), (path, data)]
+
+
+def preset_base(name: str) -> str | None:
+    """The preset that preset ``name`` is a delta over (its YAML's :data:`BASE_KEY`), or None (the schema
+    defaults)."""
+    _check_preset_name(name)
+    layers = _preset_layers(name)
+    return layers[-2][0].stem if len(layers) > 1 else None
+
+
+def _leaves(node: dict, prefix: tuple[str, ...] = ()):
+    for key, value in node.items():
+        if isinstance(value, dict):
+            yield from _leaves(value, (*prefix, key))
+        else:
+            yield (*prefix, key)
+
+
+def preset_changes(name: str) -> list[tuple[str, Any]]:
+    """What preset ``name``'s own YAML sets over its base (:func:`preset_base`, or the schema defaults):
+    ("section.key", resolved value) for every value it holds, in the file's order."""
+    cfg = load_config(name)
+    out = []
+    for parts in _leaves(_preset_layers(name)[-1][1]):
+        value = cfg
+        for part in parts:
+            value = getattr(value, part)
+        out.append((".".join(parts), value))
+    return out
+
+
 def _nest(parts: list[str], value) -> dict:
     out: dict = value
     for part in reversed(parts):
@@ -227,16 +285,13 @@ def _nest(parts: list[str], value) -> dict:
 def load_config(
     preset: str | None = None, config_file: str | os.PathLike | None = None, overrides: list[str] | tuple = ()
 ) -> Config:
-    """Defaults <- preset YAML <- config file YAML <- ``--set`` overrides, each checked strictly."""
+    """Defaults <- preset YAML (over its :data:`BASE_KEY` preset's) <- config file YAML <- ``--set`` overrides,
+    each checked strictly."""
     cfg = Config()
     if preset is not None:
-        if preset not in presets():  # a name, never a path: files go through --config
-            if re.fullmatch(r"[A-Za-z0-9_-]+", preset):
-                raise ConfigError(f"unknown preset '{preset}' (available: {', '.join(presets())})")
-            raise ConfigError(f"--preset {preset!r} is not a preset name (available: {', '.join(presets())}); "
-                              "give a YAML file with --config FILE")
-        path = PRESET_DIR / f"{preset}.yaml"
-        cfg = _merge(cfg, _read_yaml(path), "", str(path))
+        _check_preset_name(preset)
+        for path, delta in _preset_layers(preset):  # its base presets first
+            cfg = _merge(cfg, delta, "", str(path))
     if config_file is not None:
         path = Path(config_file)
         cfg = _merge(cfg, _read_yaml(path), "", str(path))

@@ -11,7 +11,8 @@ import pytest
 import yaml
 
 import hybridocc.config.schema as schema
-from hybridocc.config import Config, ConfigError, config_hash, from_dict, load_config, load_resolved, presets, save_config, to_dict
+from hybridocc.config import (Config, ConfigError, config_hash, from_dict, load_config, load_resolved, preset_base,
+                              preset_changes, presets, save_config, to_dict)
 from hybridocc.config.loader import PRESET_DIR, parse_override
 from hybridocc.geometry import NUSCENES_GRID, OCC3D_GRID, SEMANTICKITTI_GRID, SYNTHETIC_GRID, VoxelGrid
 
@@ -64,8 +65,8 @@ def _preset_leaves(node, prefix: str = ""):
             yield f"{prefix}{key}", value
 
 
-def _default(path: str):
-    obj = Config()
+def _default(path: str, base: Config | None = None):
+    obj = base if base is not None else Config()
     for part in path.split("."):
         obj = getattr(obj, part)
     return obj
@@ -73,11 +74,42 @@ def _default(path: str):
 
 @pytest.mark.parametrize("name", PRESETS)
 def test_preset_holds_only_deltas(name: str) -> None:
-    """Every value a preset sets must differ from the schema default (DESIGN §1: presets hold deltas only)."""
+    """Every value a preset sets must differ from the schema default, or from its base preset's value when it
+    names one (DESIGN §1: presets hold deltas only)."""
     data = yaml.safe_load((PRESET_DIR / f"{name}.yaml").read_text()) or {}
+    base_name = data.pop("base", None)
+    assert base_name == preset_base(name)
+    base = load_config(base_name) if base_name else None
     canon = lambda v: list(v) if isinstance(v, (list, tuple)) else v  # noqa: E731
-    repeats = [f"{k} = {v!r}" for k, v in _preset_leaves(data) if canon(_default(k)) == canon(v)]
-    assert not repeats, f"{name}.yaml repeats schema defaults: {', '.join(repeats)}"
+    repeats = [f"{k} = {v!r}" for k, v in _preset_leaves(data) if canon(_default(k, base)) == canon(v)]
+    assert not repeats, f"{name}.yaml repeats the values of {base_name or 'the schema defaults'}: {', '.join(repeats)}"
+
+
+def test_a_preset_over_a_base_preset(tmp_path: Path, monkeypatch) -> None:
+    """``base: NAME`` in a preset: the base preset's values under the preset's own, its changes listed in file
+    order; an unknown base and a cycle are one-line errors naming the file."""
+    import hybridocc.config.loader as loader
+
+    monkeypatch.setattr(loader, "PRESET_DIR", tmp_path)
+    write_yaml(tmp_path, "train:\n  lr: 1.0e-3\n  epochs: 3\n", "low.yaml")
+    write_yaml(tmp_path, "base: low\nmodel:\n  nerf:\n    enabled: false\ntrain:\n  epochs: 5\n", "mid.yaml")
+    write_yaml(tmp_path, "base: mid\ntrain:\n  lr: 2.0e-3\n", "top.yaml")
+    top = load_config("top")
+    assert (top.train.lr, top.train.epochs, top.model.nerf.enabled) == (2e-3, 5, False)
+    assert load_config("top", overrides=["train.epochs=7"]).train.epochs == 7  # --set over every layer
+    assert (preset_base("top"), preset_base("mid"), preset_base("low")) == ("mid", "low", None)
+    assert preset_changes("mid") == [("model.nerf.enabled", False), ("train.epochs", 5)]
+    assert preset_changes("top") == [("train.lr", 2e-3)]
+    for text, what in (("base: nowhere\n", r"'base' = 'nowhere' is not a preset name \(available: "),
+                       ("base: 5\n", "'base' = 5 is not a preset name"),
+                       ("base: loop\n", r"'base' = 'loop' makes the presets a cycle \(loop -> loop\)")):
+        path = write_yaml(tmp_path, text, "loop.yaml")
+        with pytest.raises(ConfigError, match=what) as info:
+            load_config("loop")
+        assert str(path) in str(info.value) and "\n" not in str(info.value)
+    write_yaml(tmp_path, "base: top\n", "low.yaml")
+    with pytest.raises(ConfigError, match=r"makes the presets a cycle \(top -> mid -> low -> top\)"):
+        load_config("top")
 
 
 def test_default_config_is_the_paper_setting() -> None:
