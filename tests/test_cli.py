@@ -67,7 +67,7 @@ def test_help_lists_every_verb(runs: dict) -> None:
 def test_presets_verb_lists_the_presets(runs: dict) -> None:
     rc, stdout, stderr = runs["presets"]
     assert rc == 0 and not stderr.strip()
-    assert stdout.split() == presets() == ["nuscenes", "occ3d", "semantickitti", "surroundocc", "synthetic"]
+    assert stdout.split() == presets() == ["demo", "nuscenes", "occ3d", "semantickitti", "surroundocc", "synthetic"]
 
 
 def test_unknown_set_key_is_one_line_naming_the_key(runs: dict) -> None:

@@ -16,7 +16,7 @@ from hybridocc.config import (Config, ConfigError, config_hash, from_dict, load_
 from hybridocc.config.loader import PRESET_DIR, parse_override
 from hybridocc.geometry import NUSCENES_GRID, OCC3D_GRID, SEMANTICKITTI_GRID, SYNTHETIC_GRID, VoxelGrid
 
-PRESETS = ("nuscenes", "occ3d", "semantickitti", "surroundocc", "synthetic")
+PRESETS = ("demo", "nuscenes", "occ3d", "semantickitti", "surroundocc", "synthetic")
 
 
 def grid_of(cfg: Config) -> VoxelGrid:
@@ -182,7 +182,7 @@ def test_file_level_errors(tmp_path: Path) -> None:
         assert str(path) in str(info.value) and "\n" not in str(info.value)
     with pytest.raises(ConfigError, match="not found"):
         load_config(config_file=tmp_path / "missing.yaml")
-    with pytest.raises(ConfigError, match=r"unknown preset 'nuscene' \(available: nuscenes, occ3d"):
+    with pytest.raises(ConfigError, match=r"unknown preset 'nuscene' \(available: demo, nuscenes, occ3d"):
         load_config("nuscene")
     assert load_config(config_file=write_yaml(tmp_path, "# only a comment\n")) == Config()
 

@@ -16,6 +16,44 @@ from hybridocc import demo
 from hybridocc.engine.checkpoint import load_checkpoint
 
 
+GOLDEN_DEMO_SETS = ("train.ckpt_every=60", "train.val_every=270", "loss.scal=true", "model.backbone.name=resnet10t",
+                    "model.backbone.out_indices=[1,2,3]", "model.backbone.stem=plain",
+                    "model.nerf.rays_per_camera=64", "model.transformer.conv_depth=[2,2,2,1]",
+                    "loss.empty_weight=0.5", "train.lr=2e-3")
+"""Golden: the ``--set`` overrides on preset ``synthetic`` that ``make demo`` trained with before it was preset
+``demo`` (with ``data.root`` and ``train.max_steps`` first): the preset must resolve to the same config."""
+
+
+def _leaves(node, prefix=""):
+    if isinstance(node, dict):
+        out = {}
+        for key, value in node.items():
+            out.update(_leaves(value, f"{prefix}{key}."))
+        return out
+    return {prefix[:-1]: node}
+
+
+@pytest.mark.parametrize("steps", [12, 1080])
+def test_preset_demo_resolves_to_synthetic_with_the_golden_overrides(tmp_path, steps):
+    from hybridocc.config import load_config, to_dict
+
+    sets = [f"data.root={tmp_path / 'data'}", f"train.max_steps={steps}"]
+    got = _leaves(to_dict(load_config("demo", overrides=sets)))
+    want = _leaves(to_dict(load_config("synthetic", overrides=[*sets, *GOLDEN_DEMO_SETS])))
+    assert set(got) == set(want) and len(got) > 100
+    assert {k: v for k, v in got.items() if v != want[k]} == {}  # every leaf equal
+
+
+def test_preset_demo_budget_is_the_demos_default_steps():
+    from hybridocc.config import load_config, preset_base
+
+    cfg = load_config("demo")
+    assert preset_base("demo") == "synthetic"
+    assert cfg.train.max_steps == demo.DEFAULTS["steps"]
+    assert cfg.train.val_every == demo.DEFAULTS["steps"] // 4  # validation at 25 / 50 / 75 % of the budget
+    assert cfg.data.root == load_config("synthetic").data.root
+
+
 def test_demo_config_is_preset_synthetic_with_scal(tmp_path):
     cfg = demo.demo_config(tmp_path, 12, ["train.seed=3"])
     assert cfg.loss.scal is True  # the demo's changes of recipe (README: what they buy)

@@ -17,11 +17,11 @@ def _nparams(m, prefix: str) -> int:
     return sum(p.numel() for n, p in m.named_parameters() if n.startswith(prefix))
 
 
-@pytest.mark.parametrize("preset", ["synthetic", "surroundocc", "nuscenes", "occ3d", "semantickitti"])
+@pytest.mark.parametrize("preset", ["synthetic", "demo", "surroundocc", "nuscenes", "occ3d", "semantickitti"])
 def test_every_preset_builds(preset):
     assert preset in presets()
     cfg = load_config(preset, overrides=["model.backbone.name=resnet18", "model.backbone.out_indices=[2, 3, 4]"]
-                      if preset != "synthetic" else [])
+                      if preset not in ("synthetic", "demo") else [])
     model = build_model(cfg)
     if cfg.model.arch == "surroundocc":
         assert isinstance(model, SurroundOccModel)
