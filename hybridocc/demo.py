@@ -99,6 +99,27 @@ def recipe_keys() -> tuple[str, ...]:
     return tuple(k for k in keys if k not in BOOKKEEPING)
 
 
+PRESET = "demo"
+"""The preset the demo trains (hybridocc/config/presets/demo.yaml): preset ``synthetic`` + the demo's recipe."""
+
+
+def recipe(bookkeeping: bool = False) -> tuple[tuple[str, object], ...]:
+    """What preset :data:`PRESET` sets over its base preset ``synthetic``, as (key, value) in its YAML's order:
+    the entries that change what is trained (the model, its loss and its optimisation), and with
+    ``bookkeeping`` also those at the trainer's ``BOOKKEEPING_KEYS`` (budget, validation and checkpoint
+    cadence)."""
+    from hybridocc.config.loader import preset_changes
+    from hybridocc.engine.trainer import BOOKKEEPING_KEYS
+
+    skip = set() if bookkeeping else {".".join(k) for k in BOOKKEEPING_KEYS}
+    return tuple((key, value) for key, value in preset_changes(PRESET) if key not in skip)
+
+
+def recipe_overrides(bookkeeping: bool = False) -> tuple[str, ...]:
+    """:func:`recipe` as ``--set`` overrides on preset ``synthetic``."""
+    return tuple(f"{key}={_override_text(value)}" for key, value in recipe(bookkeeping))
+
+
 def demo_overrides(data_dir: Path, steps: int, extra=()) -> list[str]:
     """The ``--set`` overrides of the demo's training on preset ``synthetic`` (one process)."""
     return [f"data.root={data_dir}", f"train.max_steps={steps}", *DEMO_OVERRIDES, *extra]

@@ -1,9 +1,9 @@
 """``hybridocc ablate --table NAME``: the paper's ablation tables (IV, V, VI) and the ``decide`` table re-run
 on the embedded benchmark.
 
-Every row is a list of ``--set`` overrides on the ``synthetic`` preset, in the demo's recipe: the model and loss
-entries of :data:`hybridocc.demo.DEMO_OVERRIDES` (:func:`recipe`), then the row's own overrides, then the
-invocation's extra ones. Every (row, seed) is trained under the same budget (``steps`` optimizer steps of the
+Every row is a list of ``--set`` overrides on the ``synthetic`` preset, in the demo's recipe: what preset ``demo``
+sets over ``synthetic`` at the model, loss and optimisation keys (:func:`recipe`; not its budget and cadence),
+then the row's own overrides, then the invocation's extra ones. Every (row, seed) is trained under the same budget (``steps`` optimizer steps of the
 preset's ``train.batch_size`` on the same training scenes) into ``<out>/runs/<run>/seed<k>/`` with the ordinary
 trainer: two gloo data-parallel ranks where the demo would start two (:func:`hybridocc.demo.auto_procs`), else
 in this process; ``--resume`` machinery, so a killed run continues from its newest checkpoint. The trainer's
@@ -156,13 +156,12 @@ RUN_MARKER = "ablate_run.json"
 
 
 def recipe() -> tuple[str, ...]:
-    """The demo's recipe: the entries of :data:`hybridocc.demo.DEMO_OVERRIDES` at its
-    :func:`hybridocc.demo.recipe_keys` (model and loss; not its ``train.*`` bookkeeping)."""
-    from hybridocc.config.loader import parse_override
-    from hybridocc.demo import DEMO_OVERRIDES, recipe_keys
+    """The demo's recipe as ``--set`` overrides on :data:`PRESET`: what preset ``demo`` sets over ``synthetic``
+    at the model, loss and optimisation keys, not its budget and cadence (the tables set their own;
+    :func:`hybridocc.demo.recipe_overrides`)."""
+    from hybridocc.demo import recipe_overrides
 
-    keys = set(recipe_keys())
-    return tuple(o for o in DEMO_OVERRIDES if ".".join(parse_override(o)[0]) in keys)
+    return recipe_overrides()
 
 
 def code_version(package: Path | None = None) -> str:
@@ -705,8 +704,8 @@ def tables_markdown(settings: Settings, payload: dict) -> str:
     seeds = " or ".join(str(c) for c in counts)
     more = ", ".join(f"`{r}` {len(v)}" for r, v in s["seeds"].items() if len(v) != settings.seeds)
     lines = [f"# The paper's ablations on the synthetic benchmark (`hybridocc ablate --table {settings.table}`)", "",
-             f"Each row: preset `{PRESET}` + the demo's recipe (`{' '.join(s['recipe'])}`) + the row's overrides, "
-             f"{s['steps']} steps of batch {payload['runs'][0]['batch_size'] if payload['runs'] else '?'} on the same "
+             f"Each row: preset `{PRESET}` + the recipe of preset `demo` (`{' '.join(s['recipe'])}`) + the row's "
+             f"overrides, {s['steps']} steps of batch {payload['runs'][0]['batch_size'] if payload['runs'] else '?'} on the same "
              f"{s['num_train']} training scenes, evaluated on {s['num_val']} val scenes; {seeds} paired seeds per row"
              f"{f' ({more})' if more else ''} "
              "(seed = data order + init). Ours: mean ± std over seeds, in %; Δ: paired difference to the reference "

@@ -59,16 +59,60 @@ def test_rows_and_tables_are_the_papers():
     assert load_config("synthetic", overrides=list(ROWS["no-transformer"])).model.nerf.sampler == "probabilistic"
 
 
+GOLDEN_RECIPE = ("loss.scal=true", "model.backbone.name=resnet10t", "model.backbone.out_indices=[1,2,3]",
+                 "model.backbone.stem=plain", "model.nerf.rays_per_camera=64", "model.transformer.conv_depth=[2,2,2,1]",
+                 "loss.empty_weight=0.5", "train.lr=2e-3")
+"""Golden: the demo's recipe as the tables trained it on preset synthetic before it was read from preset demo."""
+GOLDEN_ROWS = {"full": ("model.nerf.field=resnet", "model.nerf.points_per_ray=32", "model.nerf.num_candidates=128")}
+GOLDEN_ROWS["no-nerf"] = (*GOLDEN_ROWS["full"], "model.nerf.enabled=false")
+
+
+def _golden_overrides(steps: int, seed: int, row: str, extra=()) -> list[str]:
+    """Golden: a row's ``--set`` overrides on preset synthetic, budget and cadence first."""
+    return [f"train.max_steps={steps}", f"train.seed={seed}", f"train.val_every={steps}",
+            f"train.ckpt_every={max(steps // 4, 1)}", "train.log_every=5", *GOLDEN_RECIPE, *GOLDEN_ROWS[row], *extra]
+
+
+@pytest.mark.parametrize("row, seed, steps, extra", [("full", 0, 1080, ()), ("no-nerf", 2, 1080, ()),
+                                                     ("full", 1, 7, ("model.nerf.width=16",))])
+def test_row_configs_are_the_golden_ones(row, seed, steps, extra):
+    """A row trains the same resolved config as the golden overrides give, every leaf."""
+    from hybridocc.config import load_config, to_dict
+
+    settings = ablate.make_settings("iv", "unused", steps=steps, extra=extra)
+    got = to_dict(load_config(ablate.PRESET, overrides=ablate.row_overrides(settings, row, seed)))
+    want = to_dict(load_config("synthetic", overrides=_golden_overrides(steps, seed, row, extra)))
+    assert got == want
+
+
+def test_recipe_is_the_demo_preset_without_its_budget_and_cadence():
+    from hybridocc.config import load_config, to_dict
+    from hybridocc.engine.trainer import BOOKKEEPING_KEYS
+
+    synthetic, preset = load_config("synthetic"), load_config("demo")
+    with_recipe = load_config(ablate.PRESET, overrides=list(ablate.recipe()))
+    assert ablate.PRESET == "synthetic" and ablate.recipe()
+    differs = [k for k in BOOKKEEPING_KEYS if _at(preset, k) != _at(synthetic, k)]
+    assert differs  # the demo preset sets a budget and a cadence ...
+    assert all(_at(with_recipe, k) == _at(synthetic, k) for k in BOOKKEEPING_KEYS)  # ... the recipe does not
+    bookkeeping = [f"{'.'.join(k)}={_at(preset, k)}" for k in differs]
+    assert to_dict(load_config("synthetic", overrides=[*ablate.recipe(), *bookkeeping])) == to_dict(preset)
+
+
+def _at(cfg, key):
+    for part in key:
+        cfg = getattr(cfg, part)
+    return cfg
+
+
 def test_decide_rows_and_the_demo_recipe():
     from hybridocc.config import load_config
-    from hybridocc.demo import BOOKKEEPING, DEMO_OVERRIDES
 
     assert TABLES["decide"] == DECIDE and ablate.REFERENCE_ROW["decide"] == "full"
     assert ablate.ALL == ("iv", "v", "vi", "decide")
     assert len({run_name(r) for r in DECIDE}) == len(DECIDE)  # seven distinct runs
     settings = ablate.make_settings("decide", "unused", steps=7, extra=("model.nerf.width=16",))
-    recipe = [o for o in DEMO_OVERRIDES if o.split("=")[0] not in BOOKKEEPING]
-    assert list(ablate.recipe()) == recipe and recipe  # the demo's model / loss entries, not its bookkeeping
+    recipe = list(ablate.recipe())
     nerf = {}
     for row in DECIDE:
         ov = ablate.row_overrides(settings, row, 1)
