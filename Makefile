@@ -25,6 +25,7 @@ install: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest
 
+# synth -> train preset demo (hybridocc/config/presets/demo.yaml) -> eval -> report; rerunning resumes.
 demo: $(STAMP)
 	$(BIN)/python -m hybridocc.demo --out $(DEMO)
 

@@ -8,16 +8,16 @@ this code's ``hybridocc synth`` or a demo, e.g. runs/demo/data):
   ``hybridocc train --preset synthetic --set data.root=DATA --set train.max_steps=STEPS`` plus
   ``--old-set`` (default: that demo's ``train.ckpt_every=60 train.val_every=180``), one process;
 - new: this checkout's ``python -m hybridocc.demo --out DIR --steps STEPS`` with its defaults (on a CPU-only
-  machine with >= 2 cores: 2 data-parallel ranks, ``hybridocc.demo.DEMO_OVERRIDES``: ``loss.scal``, the
-  ResNet-10-T backbone with a plain 7x7 stem, three backbone levels + an FPN one, 64 NeRF rays per camera,
-  one sparse conv per block at V4),
+  machine with >= 2 cores: 2 data-parallel ranks, preset ``demo``: ``loss.scal``, the ResNet-10-T backbone
+  with a plain 7x7 stem, three backbone levels + an FPN one, 64 NeRF rays per camera, one sparse conv per
+  block at V4, ...),
   ``DIR/data`` a link to DATA.
 
 Each side's samples/s is read from its run's log.jsonl over steps ``--from-step`` .. the last (the first
 steps warm up; validation and the report after training are not counted). Printed: per round old / new
 samples/s and new ÷ old, then the median ratio; benchmarks/results/bench_demo_throughput.json (``--json
-PATH``: there instead; the next run overwrites it) gets them, with the machine, this checkout's commit and the
-demo's overrides (``new_commit``, ``new_demo_overrides``). The machine's speed may drift
+PATH``: there instead; the next run overwrites it) gets them, with the machine, this checkout's commit and what
+preset ``demo`` sets over ``synthetic`` (``new_commit``, ``new_demo_overrides``). The machine's speed may drift
 between rounds; the ratio within a round is the number to read. Run it alone (it is a timing). The dataset
 is read once before the first round, so that no side reads it cold.
 
@@ -87,12 +87,13 @@ def check_dataset(data: Path) -> dict:
 
 
 def new_side() -> dict:
-    """What the new side ran, for the JSON: this checkout's commit ("-dirty" with uncommitted changes) and the
-    demo's overrides of preset ``synthetic`` (a later reader sees which recipe a ratio belongs to)."""
-    from hybridocc.demo import DEMO_OVERRIDES
+    """What the new side ran, for the JSON: this checkout's commit ("-dirty" with uncommitted changes) and what
+    preset ``demo`` sets over preset ``synthetic``, as ``--set`` overrides (a later reader sees which recipe a
+    ratio belongs to)."""
+    from hybridocc.demo import recipe_overrides
     from hybridocc.engine.ablate import git_commit
 
-    return {"new_commit": git_commit(ROOT), "new_demo_overrides": list(DEMO_OVERRIDES)}
+    return {"new_commit": git_commit(ROOT), "new_demo_overrides": list(recipe_overrides(bookkeeping=True))}
 
 
 def warm_page_cache(data: Path, block: int = 1 << 20) -> int:

@@ -1,8 +1,8 @@
 """Where the demo's training step spends its time: a per-component timer over real training steps.
 
 Builds the ``demo`` configuration exactly as ``python -m hybridocc.demo --procs 1`` trains it (``hybridocc.demo.demo_config``:
-preset ``synthetic`` with the demo's overrides, the demo's ``--set`` overrides on top; one process with the whole
-global batch, where the demo's default on a 2-core CPU splits it over 2 data-parallel ranks), on a few synthetic
+preset ``demo``, the demo's ``--set`` overrides on top; one process with the whole global batch, where the
+demo's default on a 2-core CPU splits it over 2 data-parallel ranks), on a few synthetic
 scenes generated into a temporary folder with the project's generator at the demo's size (grid ``small``,
 the generator's image size; or ``--data`` an existing synthetic dataset such as runs/demo/data), and runs
 ``--warmup`` + ``--steps`` optimizer steps of the real :class:`~hybridocc.engine.trainer.Trainer`

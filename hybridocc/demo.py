@@ -1,4 +1,4 @@
-"""``make demo``: synth -> train (preset synthetic) -> eval -> baselines -> report, resumable.
+"""``make demo``: synth -> train (preset demo) -> eval -> baselines -> report, resumable.
 
 Rerunning continues: the dataset is reused when its meta.json matches, training resumes from the newest
 checkpoint, and evaluation + report are recomputed from the final checkpoint (a few seconds).
@@ -22,6 +22,7 @@ from hybridocc.fileio import write_text as _write_text
 
 # The regime where the model learns geometry above the ground (docs/performance.md: the validation curve at
 # 25 / 50 / 75 / 100 % of the budget); `make tables` trains every row in it too (hybridocc.engine.ablate).
+# steps: preset demo's train.max_steps (its val_every is a quarter of it).
 DEFAULTS = dict(num_train=480, num_val=40, steps=1080, seed=0)
 
 
@@ -59,46 +60,6 @@ def ensure_dataset(data_dir: Path, num_train: int, num_val: int, seed: int) -> d
     return d
 
 
-# What the demo sets on top of preset ``synthetic`` (README "What works today" has the measurements):
-# loss.scal adds SurroundOcc's geo/sem scene-class-affinity terms to every level's CE. In the demo's 3-epoch
-# budget the CE-only objective learns the ground and little above it (SC IoU = the per-voxel prior's);
-# with scal the model finds the objects too.
-# model.backbone.name=resnet10t: timm's ResNet-10-T (deep 3-conv stem, one BasicBlock per stage, the same 64 /
-# 128 / 256 / 512 channels into the FPN) instead of the preset's ResNet-18, trained from scratch like it. Its
-# forward + backward over the demo's 6 images is about half ResNet-18's (which was ~45 % of the demo's step);
-# on paired training seeds it scored the same SC IoU within 0.3 and a higher mIoU (README "What works today").
-# model.backbone.out_indices=[1,2,3]: the paper's encoder layout (three backbone levels, the FPN's stride-2
-# conv makes the fourth, the coarsest) instead of the preset's four backbone levels: the last stage (512
-# channels on 3 x 5 maps, whose oneDNN backward is the least efficient conv of the step) is not run.
-# model.backbone.stem=plain: torchvision's 7x7/2 stem conv (3 -> 64) instead of ResNet-10-T's three 3x3 convs
-# (24, 32, 64 channels at stride 2, whose 32 -> 64 conv was the most expensive conv of the step, and needs its
-# input's gradient): encoder forward + backward about a quarter cheaper, the same quality on paired seeds.
-# model.nerf.rays_per_camera=64 instead of the preset's 96: a training step at trained weights ~5 % shorter
-# (paired per sample), SC IoU / mIoU equal within the spread of 3 paired seeds (README).
-# model.transformer.conv_depth=[2,2,2,1]: one submanifold conv (not two) in each sparse conv block of the
-# finest level V4, whose two convs over ~9k queries were the largest sparse cost of the step: a step at trained
-# weights ~6 % shorter (paired per sample), SC IoU higher on 3 of 3 paired seeds, mIoU equal within the spread.
-# loss.empty_weight=0.5 and train.lr=2e-3: the model predicts a third to a half as many voxels above the ground
-# as there are, at every level; halving the CE weight of "empty" and doubling the learning rate raised the
-# above-ground SC IoU of the demo's regime (docs/performance.md).
-# train.val_every: validation at 25 / 50 / 75 % of the default budget (and the final one): the report's curve.
-DEMO_OVERRIDES = ("train.ckpt_every=60", f"train.val_every={DEFAULTS['steps'] // 4}", "loss.scal=true",
-                  "model.backbone.name=resnet10t", "model.backbone.out_indices=[1,2,3]", "model.backbone.stem=plain", "model.nerf.rays_per_camera=64",
-                  "model.transformer.conv_depth=[2,2,2,1]", "loss.empty_weight=0.5", "train.lr=2e-3")
-
-BOOKKEEPING = ("train.ckpt_every", "train.val_every", "train.log_every", "train.keep_last")
-"""Keys of :data:`DEMO_OVERRIDES` that do not change what is trained (checkpoint and validation cadence)."""
-
-
-def recipe_keys() -> tuple[str, ...]:
-    """The config keys of :data:`DEMO_OVERRIDES` that change what is trained: the model, its loss and its
-    optimisation (not the :data:`BOOKKEEPING` ones), read with the ``--set`` parser."""
-    from hybridocc.config.loader import parse_override
-
-    keys = (".".join(parse_override(o)[0]) for o in DEMO_OVERRIDES)
-    return tuple(k for k in keys if k not in BOOKKEEPING)
-
-
 PRESET = "demo"
 """The preset the demo trains (hybridocc/config/presets/demo.yaml): preset ``synthetic`` + the demo's recipe."""
 
@@ -121,14 +82,15 @@ def recipe_overrides(bookkeeping: bool = False) -> tuple[str, ...]:
 
 
 def demo_overrides(data_dir: Path, steps: int, extra=()) -> list[str]:
-    """The ``--set`` overrides of the demo's training on preset ``synthetic`` (one process)."""
-    return [f"data.root={data_dir}", f"train.max_steps={steps}", *DEMO_OVERRIDES, *extra]
+    """The ``--set`` overrides of the demo's training on preset :data:`PRESET` (one process): the data, the
+    budget and the user's ``extra``."""
+    return [f"data.root={data_dir}", f"train.max_steps={steps}", *extra]
 
 
 def demo_config(data_dir: Path, steps: int, extra=()):
     from hybridocc.config import load_config
 
-    return load_config("synthetic", overrides=demo_overrides(data_dir, steps, extra))
+    return load_config(PRESET, overrides=demo_overrides(data_dir, steps, extra))
 
 
 def _cpu_cores() -> int:
@@ -189,8 +151,8 @@ def _wait_ranks(ranks: list, grace_s: float = 10.0) -> list[int]:
 
 
 def train_ddp(overrides: list[str], data_dir: Path, run_dir: Path, procs: int, resume: bool,
-              force: bool = False, progress: bool = True) -> dict:
-    """Train preset ``synthetic`` + ``overrides`` with ``procs`` gloo ranks on this machine: ``procs`` processes
+              force: bool = False, progress: bool = True, *, preset: str = PRESET) -> dict:
+    """Train ``preset`` + ``overrides`` with ``procs`` gloo ranks on this machine: ``procs`` processes
     of the same ``hybridocc train`` a user runs, with torchrun's environment (RANK, WORLD_SIZE, MASTER_ADDR /
     PORT on 127.0.0.1). Returns rank 0's TrainResult as a dict ({"status": "interrupted"} after a Ctrl-C).
     The ranks print to this terminal (rank 0 the progress bar unless ``progress`` is false); a failure raises
@@ -200,7 +162,7 @@ def train_ddp(overrides: list[str], data_dir: Path, run_dir: Path, procs: int, r
 
     with tempfile.TemporaryDirectory(prefix="hybridocc_demo_") as tmp:
         result_path = Path(tmp) / "train.json"
-        cmd = [sys.executable, "-m", "hybridocc", "train", "--preset", "synthetic", "--data", str(data_dir),
+        cmd = [sys.executable, "-m", "hybridocc", "train", "--preset", preset, "--data", str(data_dir),
                "--out", str(run_dir), "--json", str(result_path), *(["--resume"] if resume else []),
                *(["--force"] if force else []), *([] if progress else ["--no-progress"])]
         for o in overrides:
@@ -361,15 +323,18 @@ def _override_text(value) -> str:
 
 
 def recipe_text(cfg, procs: int) -> str:
-    """The report's one-line recipe: the preset and where the demo's config differs from it at the
-    :func:`recipe_keys` (the values ``cfg`` has, so a ``--set`` on top shows too)."""
-    from hybridocc.config import load_config
+    """The report's one-line recipe: preset :data:`PRESET` as its deltas over ``synthetic`` (:func:`recipe`,
+    read from the preset), then where ``cfg`` differs from the preset at those keys (a ``--set`` on top)."""
+    from hybridocc.config import preset_base
 
-    preset = load_config("synthetic")
-    changes = [f"`{key}={_override_text(_config_value(cfg, key))}`" for key in recipe_keys()
-               if _config_value(cfg, key) != _config_value(preset, key)]
-    return " + ".join(["preset `synthetic`", *changes]) + (
-        f", {procs} data-parallel training processes" if procs > 1 else "")
+    deltas = recipe()
+    text = " + ".join([f"preset `{PRESET}` = preset `{preset_base(PRESET)}`",
+                       *(f"`{key}={_override_text(value)}`" for key, value in deltas)])
+    changed = [f"`{key}={_override_text(_config_value(cfg, key))}`" for key, value in deltas
+               if _config_value(cfg, key) != value]
+    if changed:
+        text += "; with " + " + ".join(changed)
+    return text + (f", {procs} data-parallel training processes" if procs > 1 else "")
 
 
 def write_report(report_dir: Path, results: dict, panels: list, cfg, run_dir: Path, timings: dict) -> None:
@@ -439,10 +404,10 @@ def write_report(report_dir: Path, results: dict, panels: list, cfg, run_dir: Pa
             for t in targets)
     val_rows = validation_rows(records, results["step"])
     procs = timings.get("train_processes", 1)
-    recipe = recipe_text(cfg, procs)
+    recipe_line = recipe_text(cfg, procs)
     md = [
         "# hybridocc demo report", "",
-        f"HybridOcc ({recipe}) trained for {results['step']} steps on the embedded synthetic surround "
+        f"HybridOcc ({recipe_line}) trained for {results['step']} steps on the embedded synthetic surround "
         f"benchmark and evaluated on {results['num_val_samples']} held-out val scenes (never seen in training).", "",
         "## Results (val split, %)", "", *rows, "", verdict, "",
         *([f"RayIoU {_pct(h['rayiou']['rayiou'])} (@1 {_pct(h['rayiou']['rayiou@1'])}, @2 "
@@ -595,7 +560,7 @@ def _run(args) -> int:
     meta = ensure_dataset(data_dir, args.num_train, args.num_val, args.seed)
     timings["synth_seconds"] = time.time() - t0
 
-    _stage(f"2/4 train HybridOcc (preset synthetic, {args.steps} steps) -> {run_dir}")
+    _stage(f"2/4 train HybridOcc (preset {PRESET}, {args.steps} steps) -> {run_dir}")
     from hybridocc.engine.checkpoint import latest_checkpoint
     from hybridocc.engine.trainer import TrainOptions, run_dir_decision, train
 

@@ -56,11 +56,12 @@ def test_warm_page_cache_reads_every_file_once(tmp_path):
 
 
 def test_new_side_names_the_commit_and_the_demo_recipe():
-    from hybridocc.demo import DEMO_OVERRIDES
+    from hybridocc.config import load_config
 
     mod = load_benchmark("bench_demo_throughput")
     info = mod.new_side()
-    assert info["new_demo_overrides"] == list(DEMO_OVERRIDES)
+    # the demo preset's deltas: on preset synthetic they give preset demo
+    assert load_config("synthetic", overrides=info["new_demo_overrides"]) == load_config("demo")
     assert "model.backbone.name=resnet10t" in info["new_demo_overrides"]
     if (mod.ROOT / ".git").exists():  # a git checkout, as CI's clone: HEAD's 40 hex digits (+ "-dirty")
         head = info["new_commit"].split("-")[0]

@@ -368,7 +368,7 @@ def _train(settings: Settings, cfg, overrides: list[str], run_dir: Path, resume:
     if procs > 1:
         try:
             return train_ddp([*overrides, *rank_overrides(cfg, procs)], settings.data, run_dir, procs, resume,
-                             progress=False)
+                             progress=False, preset=PRESET)
         except DemoError as exc:
             raise RuntimeError(f"{run_dir}: {exc}") from None
     return vars(train(cfg, run_dir, str(settings.data), TrainOptions(resume=resume, progress=False)))

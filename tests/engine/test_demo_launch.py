@@ -1,4 +1,5 @@
-"""The demo's training launch: its overrides on preset synthetic, the data-parallel split of its global batch
+"""The demo's training launch: preset demo (= preset synthetic + the demo's recipe, against golden overrides),
+the report's recipe line read from the preset, the data-parallel split of its global batch
 over ``--procs`` gloo ranks, and ``train_ddp`` (torchrun + ``hybridocc train``) end to end on the tiny engine
 dataset."""
 
@@ -54,8 +55,11 @@ def test_preset_demo_budget_is_the_demos_default_steps():
     assert cfg.data.root == load_config("synthetic").data.root
 
 
-def test_demo_config_is_preset_synthetic_with_scal(tmp_path):
+def test_demo_config_is_preset_demo_with_the_data_the_steps_and_the_extras(tmp_path):
+    from hybridocc.config import load_config
+
     cfg = demo.demo_config(tmp_path, 12, ["train.seed=3"])
+    assert cfg == load_config("demo", overrides=[f"data.root={tmp_path}", "train.max_steps=12", "train.seed=3"])
     assert cfg.loss.scal is True  # the demo's changes of recipe (README: what they buy)
     assert cfg.model.backbone.name == "resnet10t"
     assert cfg.model.backbone.out_indices == (1, 2, 3) and cfg.model.backbone.num_levels == 4
@@ -87,23 +91,44 @@ def test_demo_encoder_is_three_backbone_levels_and_an_fpn_level(tmp_path):
     assert [tuple(f.shape[-2:]) for f in feats] == [(3, 5), (6, 10), (12, 20), (24, 40)]  # X1 coarsest first
 
 
-def test_recipe_keys_are_the_model_and_loss_overrides():
-    assert demo.recipe_keys() == ("loss.scal", "model.backbone.name", "model.backbone.out_indices",
-                                  "model.backbone.stem", "model.nerf.rays_per_camera", "model.transformer.conv_depth",
-                                  "loss.empty_weight", "train.lr")
+def _recipe_items(text: str) -> dict:
+    """The `KEY=VALUE` items of a recipe line, parsed as ``--set`` parses them."""
+    import re
+
+    from hybridocc.config.loader import parse_override
+
+    items = [m for m in re.findall(r"`([^`]*)`", text) if "=" in m]
+    return {".".join(k): v for k, v in map(parse_override, items)}
 
 
-def test_recipe_text_names_what_the_demo_changes(tmp_path):
-    cfg = demo.demo_config(tmp_path, 12)
-    assert demo.recipe_text(cfg, 2) == ("preset `synthetic` + `loss.scal=true` + `model.backbone.name=resnet10t` + "
-                                        "`model.backbone.out_indices=[1,2,3]` + `model.backbone.stem=plain` + "
-                                        "`model.nerf.rays_per_camera=64` + `model.transformer.conv_depth=[2,2,2,1]` + "
-                                        "`loss.empty_weight=0.5` + `train.lr=0.002`, 2 data-parallel training processes")
-    plain = demo.demo_config(tmp_path, 12, ["loss.scal=false", "model.backbone.name=resnet18",
-                                            "model.backbone.out_indices=[1,2,3,4]", "model.backbone.stem=model",
-                                            "model.nerf.rays_per_camera=96", "model.transformer.conv_depth=[2,2,2,2]",
-                                            "loss.empty_weight=1.0", "train.lr=1e-3"])
-    assert demo.recipe_text(plain, 1) == "preset `synthetic`"
+def test_recipe_text_names_the_presets_deltas(tmp_path):
+    from hybridocc.config.loader import parse_override
+
+    golden = {".".join(k): v for k, v in map(parse_override, GOLDEN_DEMO_SETS) if k[0] != "train" or k[1] == "lr"}
+    text = demo.recipe_text(demo.demo_config(tmp_path, 12), 2)
+    assert text.startswith("preset `demo` = preset `synthetic` + ")
+    assert text.endswith(", 2 data-parallel training processes") and "; with" not in text
+    assert _recipe_items(text) == golden  # the model, loss and lr deltas; not the budget and cadence
+    assert "data-parallel" not in demo.recipe_text(demo.demo_config(tmp_path, 12), 1)
+    # a --set on top of the preset at one of those keys shows after the preset's deltas
+    mine = demo.recipe_text(demo.demo_config(tmp_path, 12, ["loss.scal=false", "train.lr=1e-3", "train.seed=4"]), 1)
+    head, tail = mine.split("; with ")
+    assert _recipe_items(head) == golden
+    assert _recipe_items(tail) == {"loss.scal": False, "train.lr": 0.001}
+
+
+def test_recipe_text_is_read_from_the_preset_yaml(tmp_path, monkeypatch):
+    import shutil
+
+    import hybridocc.config.loader as loader
+
+    presets = tmp_path / "presets"
+    presets.mkdir()
+    shutil.copy(loader.PRESET_DIR / "synthetic.yaml", presets)
+    (presets / "demo.yaml").write_text("base: synthetic\nloss:\n  scal: true\ntrain:\n  ckpt_every: 60\n")
+    monkeypatch.setattr(loader, "PRESET_DIR", presets)
+    assert demo.recipe() == (("loss.scal", True),) and demo.recipe(bookkeeping=True)[1] == ("train.ckpt_every", 60)
+    assert demo.recipe_text(demo.demo_config(tmp_path, 12), 1) == "preset `demo` = preset `synthetic` + `loss.scal=true`"
 
 
 def test_rank_overrides_keep_the_global_batch(tmp_path, monkeypatch):
@@ -147,20 +172,20 @@ def test_train_ddp_runs_two_ranks_and_reports_rank0(engine_data, tmp_path, monke
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
     overrides = engine_overrides("train.max_steps=2", "train.ckpt_every=0", "train.val_every=0",
                                  "train.batch_size=1", "train.threads=1", "train.log_every=1")
-    res = demo.train_ddp(overrides, engine_data, tmp_path / "run", 2, resume=False)
+    res = demo.train_ddp(overrides, engine_data, tmp_path / "run", 2, resume=False, preset="synthetic")
     assert res["status"] == "finished" and res["step"] == 2
     assert res["samples_per_second"] > 0
     ckpt = load_checkpoint(res["last_checkpoint"])
     assert ckpt["world_size"] == 2 and len(ckpt["rng"]) == 2
     # a second call continues the same run (the demo's rerun): nothing left to train, the same step
-    again = demo.train_ddp(overrides, engine_data, tmp_path / "run", 2, resume=True)
+    again = demo.train_ddp(overrides, engine_data, tmp_path / "run", 2, resume=True, preset="synthetic")
     assert again["status"] == "finished" and again["step"] == 2
 
 
 def test_train_ddp_failure_names_the_exit_code(engine_data, tmp_path, monkeypatch):
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
     with pytest.raises(demo.DemoError, match=r"training with 2 processes failed \(exit codes \[[^]]*[1-9].*--procs 1"):
-        demo.train_ddp(["train.no_such_key=1"], engine_data, tmp_path / "run", 2, resume=False)
+        demo.train_ddp(["train.no_such_key=1"], engine_data, tmp_path / "run", 2, resume=False, preset="synthetic")
     assert not (tmp_path / "run" / "checkpoints").exists() or not os.listdir(tmp_path / "run" / "checkpoints")
 
 
