@@ -18,8 +18,8 @@ data:
     shape: [64, 64, 8]
 model:
   backbone:
-    name: resnet18  # `make demo` trains timm's resnet10t with stem=plain instead (hybridocc.demo.DEMO_OVERRIDES); the tables keep this
-    out_indices: [1, 2, 3, 4]  # `make demo`: [1, 2, 3], the paper's 3 backbone levels + an FPN one (DEMO_OVERRIDES)
+    name: resnet18  # preset demo (`make demo`, the tables) has timm's resnet10t with stem=plain instead
+    out_indices: [1, 2, 3, 4]  # preset demo: [1, 2, 3], the paper's 3 backbone levels + an FPN one
     frozen_stages: -1
     norm_eval: false
     style: pytorch
@@ -27,7 +27,7 @@ model:
     fpn_channels: 64
   transformer:
     embed_dims: [64, 64, 48, 32]
-    num_layers: [2, 1, 1, 1]  # `make demo` also sets conv_depth=[2,2,2,1]: one sparse conv per block at V4 (DEMO_OVERRIDES)
+    num_layers: [2, 1, 1, 1]  # preset demo also sets conv_depth [2, 2, 2, 1]: one sparse conv per block at V4
     num_points: [4, 4, 4, 2]
     num_heads: 4
     dropout: 0.0
@@ -35,7 +35,7 @@ model:
     field: tiny
     width: 64
     num_blocks: 2
-    rays_per_camera: 96  # `make demo`: 64 (hybridocc.demo.DEMO_OVERRIDES)
+    rays_per_camera: 96  # preset demo: 64
     num_candidates: 64
     points_per_ray: 16
     far: 40.0
