@@ -89,11 +89,12 @@ def check_dataset(data: Path) -> dict:
 def new_side() -> dict:
     """What the new side ran, for the JSON: this checkout's commit ("-dirty" with uncommitted changes) and what
     preset ``demo`` sets over preset ``synthetic``, as ``--set`` overrides (a later reader sees which recipe a
-    ratio belongs to)."""
+    ratio belongs to), but its budget: the new side trains ``--steps``."""
     from hybridocc.demo import recipe_overrides
     from hybridocc.engine.ablate import git_commit
 
-    return {"new_commit": git_commit(ROOT), "new_demo_overrides": list(recipe_overrides(bookkeeping=True))}
+    sets = [o for o in recipe_overrides(bookkeeping=True) if not o.startswith("train.max_steps=")]
+    return {"new_commit": git_commit(ROOT), "new_demo_overrides": sets}
 
 
 def warm_page_cache(data: Path, block: int = 1 << 20) -> int:

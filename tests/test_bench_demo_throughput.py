@@ -60,8 +60,10 @@ def test_new_side_names_the_commit_and_the_demo_recipe():
 
     mod = load_benchmark("bench_demo_throughput")
     info = mod.new_side()
-    # the demo preset's deltas: on preset synthetic they give preset demo
-    assert load_config("synthetic", overrides=info["new_demo_overrides"]) == load_config("demo")
+    # the demo preset's deltas but its budget (the new side trains --steps): on preset synthetic they give preset demo
+    assert not any(o.startswith("train.max_steps=") for o in info["new_demo_overrides"])
+    steps = f"train.max_steps={load_config('demo').train.max_steps}"
+    assert load_config("synthetic", overrides=[*info["new_demo_overrides"], steps]) == load_config("demo")
     assert "model.backbone.name=resnet10t" in info["new_demo_overrides"]
     if (mod.ROOT / ".git").exists():  # a git checkout, as CI's clone: HEAD's 40 hex digits (+ "-dirty")
         head = info["new_commit"].split("-")[0]
