@@ -29,7 +29,7 @@ test: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/python -m hybridocc.demo --out $(DEMO)
 
-# The paper's ablation tables IV-VI and the decide table on the synthetic benchmark (README: "The paper's
+# The paper's ablation tables IV-VI and the decide table on the synthetic benchmark (docs/usage.md: "The paper's
 # tables"); resumable, finished runs of the same code are reused. `tables` = all four.
 tables: $(STAMP)
 	$(BIN)/python -m hybridocc ablate --table all --out $(TABLES)
