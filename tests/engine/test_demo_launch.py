@@ -60,7 +60,7 @@ def test_demo_config_is_preset_demo_with_the_data_the_steps_and_the_extras(tmp_p
 
     cfg = demo.demo_config(tmp_path, 12, ["train.seed=3"])
     assert cfg == load_config("demo", overrides=[f"data.root={tmp_path}", "train.max_steps=12", "train.seed=3"])
-    assert cfg.loss.scal is True  # the demo's changes of recipe (README: what they buy)
+    assert cfg.loss.scal is True  # the demo's changes of recipe (docs/DESIGN_NOTES.md: what they buy)
     assert cfg.model.backbone.name == "resnet10t"
     assert cfg.model.backbone.out_indices == (1, 2, 3) and cfg.model.backbone.num_levels == 4
     assert cfg.model.backbone.stem == "plain"
