@@ -234,7 +234,7 @@ class NerfConfig:
     """1: the sphere U-Net runs on the full-resolution sphere maps; 2: on half-resolution maps (its first
     conv has stride 2), its output upsampled bilinearly and added to the full-resolution maps. Default 2 by
     cost: at nuScenes scale (6 maps of 166x324 at V4, width 64) the V4 U-Net 3.6 s -> 1.2 s fp32,
-    2.2 s -> 0.8 s bf16 (CPU, README); the margin it fills is ~60 map columns wide, so the coarser U-Net
+    2.2 s -> 0.8 s bf16 (CPU, docs/performance.md); the margin it fills is ~60 map columns wide, so the coarser U-Net
     still reaches across it. Not quality-checked at nuScenes scale (no data here; the synthetic preset runs
     without the U-Net). A checkpoint or run folder whose stored config lacks this key loads with 1, its
     architecture."""
@@ -395,7 +395,7 @@ class TrainConfig:
     """Max L2 gradient norm (0 = no clipping)."""
     bf16: bool = False
     """bfloat16 autocast for the forward pass (with a channels_last backbone). On GPUs the usual choice; on
-    CPUs a step is about as fast as in fp32 (the backbone's conv weight gradients run in fp32, README)."""
+    CPUs a step is about as fast as in fp32 (the backbone's conv weight gradients run in fp32, docs/performance.md)."""
     seed: int = F(0, ge=0, le=2**32 - 1)
     """Seed of every RNG (python, numpy, torch, sampler)."""
     log_every: int = F(10, ge=1)

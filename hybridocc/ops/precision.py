@@ -87,7 +87,7 @@ def machine_info(cpuinfo: str | os.PathLike = "/proc/cpuinfo") -> dict:
 
     ``isa``: the :data:`ISA_FLAGS` the CPU reports (Linux ``/proc/cpuinfo``; empty where it cannot be read);
     ``bf16_native``: :func:`native_reduced_precision` for bf16 on CPU; ``cuda``: the first GPU's name or None.
-    Benchmarks write it beside their numbers: the same code's ratios move with the CPU (README)."""
+    Benchmarks write it beside their numbers: the same code's ratios move with the CPU (docs/performance.md)."""
     model, flags = platform.processor() or platform.machine(), set()
     try:
         for line in Path(cpuinfo).read_text().splitlines():

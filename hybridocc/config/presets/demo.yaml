@@ -1,7 +1,7 @@
 # What `make demo` trains (python -m hybridocc.demo): preset `synthetic` + the recipe below, the regime where
 # the model learns geometry above the ground in a CPU budget (docs/performance.md). `make tables` trains every
 # row in this recipe too (hybridocc.engine.ablate: the model, loss and lr entries; the tables set their own
-# budget and cadence). Measurements of each model change: docs/DESIGN_NOTES.md and README "What works today".
+# budget and cadence). Measurements of each model change: docs/DESIGN_NOTES.md and docs/performance.md.
 base: synthetic
 model:
   backbone:
