@@ -33,6 +33,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint as _checkpoint
 
+from hybridocc.ops.graph import attach
+
 # Budget for the sampled intermediate (B*M, D, Q_chunk, L*P) of one chunk, in bytes.
 CHUNK_BYTES = 256 * 1024 * 1024
 
@@ -208,8 +210,8 @@ def ms_deform_attn(
     elif int(chunk_size) < 1:
         raise ValueError(f"chunk_size: expected a positive number of queries, got {chunk_size}")
     chunk_size = int(chunk_size)
-    if q == 0:
-        return value.new_zeros(b, 0, m * d, dtype=dtype)
+    if q == 0:  # nothing to sample; the empty result keeps the inputs' graph (zero gradients, ops.graph)
+        return attach(value.new_zeros(b, 0, m * d, dtype=dtype), value, sampling_locations, attention_weights)
 
     maps = _split_levels(value.to(dtype), shapes)
     locations = sampling_locations.to(dtype)
