@@ -50,6 +50,7 @@ from hybridocc.model.transformer import QuerySet, TransformerLevel, cap_mask, pr
 from hybridocc.model.transformer.level import OccupancyHead
 from hybridocc.model.transformer.queries import select_children
 from hybridocc.ops import scatter_mean
+from hybridocc.ops.graph import attach
 
 
 def backbone_param_names(encoder: nn.Module, prefix: str = "encoder") -> set[str]:
@@ -146,6 +147,8 @@ class ProjectedFeatureHead(nn.Module):
             sampled = F.grid_sample(x, grid.unsqueeze(2) * 2 - 1, align_corners=False)  # (G, L, 1, 2) -> (G, D, L, 1)
             # (G, D, L) -> (G, L, D) -> one row per visible (query, camera) pair -> mean over cameras (M, D)
             out = scatter_mean(sampled[..., 0].permute(0, 2, 1)[group, slot].to(out.dtype), q_idx, qs.size)  # (M, D)
+        else:  # no voxel: the empty features keep the maps' graph (transfer, encoder: zero gradients, ops.graph)
+            out = attach(out, x)
         return self.head(out + self.pos(qs.normalized()))
 
 

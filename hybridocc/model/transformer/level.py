@@ -10,6 +10,7 @@ from hybridocc.geometry import CameraViews, VoxelGrid
 from hybridocc.model.transformer.attention import RebatchPlan, flatten_levels, project_queries
 from hybridocc.model.transformer.layers import VoxelEncoderLayer
 from hybridocc.model.transformer.queries import QuerySet
+from hybridocc.ops.graph import attach
 
 
 class OccupancyHead(nn.Module):
@@ -88,7 +89,12 @@ class TransformerLevel(nn.Module):
             query = self.up_proj(parent) + self.pos(qs.normalized())
             skip = self.skip_proj(parent)
         if qs.size == 0:
-            empty = feats.new_zeros(0, self.dim)
+            # no query (no coarse voxel over θ and no implicit proposal): nothing to attend. The empty output
+            # stays in the graph of what the level uses otherwise (its input maps and every parameter: value
+            # projection, camera embeddings, query embeddings, layers, head) through an exact zero, so that
+            # each of them gets a gradient (0) in every step whatever the data: DDP needs no search for
+            # unused parameters, and which parameters have a gradient does not depend on the proposals.
+            empty = attach(feats.new_zeros(0, self.dim), feats, self)
             return empty, (self.head(empty) if self.head is not None else None)
         value, shapes = self.value(feats, views.camera_ids)
         ref_uv, visible = project_queries(qs.centers(), qs.batch, views)
