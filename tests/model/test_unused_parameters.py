@@ -1,4 +1,5 @@
-"""Every trainable parameter gets a gradient in every training step, whatever the data (ops.graph).
+"""Every trainable parameter gets a gradient in every training step, whatever the data (ops.graph), and the
+probe that tells DDP whether to search for unused parameters leaves no trace (model.diagnostics).
 
 The data-dependent shortcuts (a sparse level without any query, a deformable attention without any visible
 (query, camera) pair, the projected-feature head without voxels) keep their parameters in the graph through
@@ -10,11 +11,14 @@ shortcut skips get zeros. Compared against the same step with the zero terms swi
 from __future__ import annotations
 
 import contextlib
+import random
 
+import numpy as np
 import pytest
 import torch
 
 from hybridocc.model.build import build_criterion, build_model
+from hybridocc.model.diagnostics import unused_parameters
 from hybridocc.ops import graph
 from tests.helpers.tiny import tiny_batch, tiny_config
 
@@ -124,3 +128,62 @@ def test_no_transformer_ablation_without_voxels_keeps_its_head_in_the_graph():
     # what the configuration itself leaves unused: the FPN's finest map (level V1), which no part reads
     missing = [n for n, g in grads.items() if g is None]
     assert len(missing) == 2 and all(n.startswith("encoder.fpn.output_convs.") for n in missing)
+    torch.manual_seed(0)
+    model, crit = build_model(cfg), build_criterion(cfg)
+    assert unused_parameters(model, crit, tiny_batch(1)) == missing
+
+
+# ------------------------------------------------------------------------------------------------- probe
+PROBE_CFG = (*FAST, "model.nerf.grad_warmup=5", "model.nerf.oracle=degraded", "model.transformer.dropout=0.1")
+"""Probe state to restore: BatchNorm statistics (norm_eval false), the NeRF calibration EMAs and its step
+counter (grad_warmup), the degraded oracle's forward counter (a Python int), dropout and ray draws (RNG)."""
+
+
+def _rng_snapshot():
+    return random.getstate(), np.random.get_state()[1].copy(), torch.get_rng_state()
+
+
+def test_probe_finds_nothing_in_the_hybrid_config_and_leaves_no_trace():
+    cfg = tiny_config(*PROBE_CFG)
+    torch.manual_seed(0)
+    model, crit = build_model(cfg), build_criterion(cfg)
+    model.train()
+    model.encoder.backbone.eval()  # a submodule in another mode: kept as it is
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    modes = [m.training for m in model.modules()]
+    first = next(model.parameters())
+    first.grad = held = torch.ones_like(first)  # a gradient already there (e.g. mid-accumulation): kept
+    calls, rng = model.oracle_calls, _rng_snapshot()
+    assert unused_parameters(model, crit, tiny_batch(2)) == []
+    after = model.state_dict()
+    assert before.keys() == after.keys() and all(torch.equal(_bits(before[k]), _bits(after[k])) for k in before)
+    assert model.oracle_calls == calls and [m.training for m in model.modules()] == modes
+    now = _rng_snapshot()
+    assert now[0] == rng[0] and np.array_equal(now[1], rng[1]) and torch.equal(now[2], rng[2])
+    assert first.grad is held and torch.equal(held, torch.ones_like(first))
+    assert all(p.grad is None for p in model.parameters() if p is not first)
+
+
+def _train(cfg, steps: int, probe: bool) -> dict:
+    torch.manual_seed(0)
+    model, crit = build_model(cfg), build_criterion(cfg)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=0.01)
+    model.train()
+    torch.manual_seed(7)
+    for step in range(steps):
+        batch = tiny_batch(1, seed=step)
+        if probe and step in (0, 1):
+            assert unused_parameters(model, crit, batch) == []
+        crit(model(batch), batch)["total"].backward()
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+    return {k: v.clone() for k, v in model.state_dict().items()} | {"oracle_calls": torch.tensor(model.oracle_calls)}
+
+
+def test_training_with_the_probe_is_bit_identical_to_training_without():
+    cfg = tiny_config(*PROBE_CFG)
+    plain, probed = _train(cfg, 3, probe=False), _train(cfg, 3, probe=True)
+    assert plain.keys() == probed.keys()
+    for k in plain:
+        assert torch.equal(_bits(plain[k]), _bits(probed[k])), k
+    assert int(plain["oracle_calls"]) == 3 and torch.isfinite(plain["branch.occ_fraction"]).all()
