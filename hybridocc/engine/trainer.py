@@ -515,6 +515,44 @@ class Trainer:
         self.logger.log("resume", st.step, epoch=st.epoch, batch_in_epoch=st.batch_in_epoch, checkpoint=str(ckpt_file),
                         world_size=info.world_size, **({"skipped_corrupt": [str(p) for p, _ in bad]} if bad else {}))
 
+    def _needs_unused_search(self) -> bool:
+        """DDP's ``find_unused_parameters`` for this run, decided by a probe rather than a rule over the
+        config switches: True where one training step leaves a trainable parameter without a gradient on
+        some rank (the names printed once, by rank 0), else False (no graph search per step, no torch warning).
+
+        One step shows it: the model's data-dependent shortcuts (a sparse level without queries, an attention
+        without a visible (query, camera) pair, the projected-feature head without voxels) keep their
+        parameters in the graph with zero gradients (:mod:`hybridocc.ops.graph`), so what stays unused comes
+        from the configuration (e.g. the no-Transformer ablation never reads the FPN's finest map). The
+        probe is one forward + backward of the bare model on this rank's first batch of the epoch
+        (:func:`~hybridocc.model.diagnostics.unused_parameters`); it restores RNG states, buffers, counters
+        and gradients, so the training that follows is bit-identical to one without it."""
+        from itertools import islice
+
+        from hybridocc.data.batch import collate
+        from hybridocc.model.diagnostics import unused_parameters
+
+        t, st, info = self.cfg.train, self.state, self.info
+        rngs = rng_state()  # the samples' loading must not shift the training's random streams either
+        try:
+            self.sampler.set_epoch(st.epoch)  # _run_epoch sets the epoch, position and dataset epoch again
+            self.sampler.set_start(0)
+            if hasattr(self.train_set, "set_epoch"):
+                self.train_set.set_epoch(st.epoch)
+            first = list(islice(iter(self.sampler), t.batch_size))
+            batch = collate([self.train_set[i] for i in first]).to(info.device)
+            missing = unused_parameters(self.model, self.criterion, batch, bf16=t.bf16)
+        finally:
+            set_rng_state(rngs)
+        every: list = [None] * info.world_size
+        dist.all_gather_object(every, missing)
+        names = sorted(set().union(*every))
+        if names and info.is_main:
+            shown = ", ".join(names[:8]) + (f", ... ({len(names) - 8} more)" if len(names) > 8 else "")
+            print(f"DDP: find_unused_parameters=True: this configuration leaves {len(names)} trainable "
+                  f"parameter(s) without a gradient in a training step: {shown}", flush=True)
+        return bool(names)
+
     def _forward_backward(self, batch: OccBatch, sync: bool) -> None:
         """One micro-batch: forward (bf16 autocast if asked), loss, backward of loss / accumulate; the loss
         terms and a non-finite flag are accumulated as device tensors for the step (no host read here).
@@ -729,16 +767,10 @@ class Trainer:
             if info.is_main:  # the run really starts: only now the folder is marked as holding it
                 save_config(self.cfg, self.run_dir / "config.yaml")
             self.start_step = st.step
-            if info.distributed:
-                # find_unused_parameters=True in every configuration, the demo's included: a sparse level whose
-                # query set comes out empty on a rank (no coarse voxel over θ and no implicit proposal) skips
-                # its value projection, camera embeddings and layers (TransformerLevel.forward), so any
-                # hybrid config can leave parameters without a gradient in some step, which DDP without the
-                # search stops on at the next forward. torch's "did not find any unused parameters" warning
-                # on the first step is that search reporting a step without an empty level.
+            if info.distributed:  # the unused-parameter search only where the configuration needs it
                 self.ddp_model = torch.nn.parallel.DistributedDataParallel(
                     self.model, device_ids=[info.device.index] if info.device.type == "cuda" else None,
-                    find_unused_parameters=True)
+                    find_unused_parameters=self._needs_unused_search())
             self.last_ckpt = str(latest_checkpoint(self.run_dir) or "")
             if self.opts.progress and info.is_main:
                 from tqdm import tqdm

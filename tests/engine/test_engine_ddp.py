@@ -99,3 +99,46 @@ def test_ddp_matches_single_process(engine_data, tmp_path):
     assert len(ddp_eval["per_class_iou"]) == len(single["per_class_iou"])
     for a, b in zip(ddp_eval["per_class_iou"], single["per_class_iou"]):
         assert (math.isnan(a) and math.isnan(b)) or a == pytest.approx(b, abs=1e-12)
+
+
+TORCH_UNUSED_WARNING = "find_unused_parameters=True was specified in DDP constructor"
+
+
+def _ddp_run(engine_data, tmp_path, name: str, *args: str) -> tuple[dict, str, str]:
+    """torchrun 2 gloo ranks of ddp_worker (no evaluation) -> (OUT.json, stdout, stderr)."""
+    out = tmp_path / f"{name}.json"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           "-m", "tests.engine.ddp_worker", str(engine_data), str(tmp_path / name), str(out), "--no-eval", *args]
+    proc = subprocess.run(cmd, cwd=REPO, env=cli_env(), capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, (proc.stdout + proc.stderr)[-4000:]
+    return json.loads(out.read_text()), proc.stdout, proc.stderr
+
+
+def test_ddp_without_unused_search_survives_an_empty_level_on_one_rank(engine_data, tmp_path):
+    """The hybrid config (NeRF on) leaves no parameter unused, so DDP is built without the search (no torch
+    warning about it); rank 1 runs every other training forward with θ = 1 (no query at V2..V4), the start-up
+    probe's and step 2's included, while rank 0's levels are not empty: the zero-gradient terms keep every
+    parameter in the graph, so DDP's reduction completes in every step."""
+    result, stdout, stderr = _ddp_run(engine_data, tmp_path, "empty", "--empty-rank", "1",
+                                      "model.nerf.enabled=true", "train.max_steps=3", "train.ckpt_every=0")
+    assert result["train"]["step"] == 3 and result["train"]["status"] == "finished"
+    ranks = result["ranks"]
+    assert [r["find_unused_parameters"] for r in ranks] == [[False], [False]]
+    assert TORCH_UNUSED_WARNING not in stderr and TORCH_UNUSED_WARNING not in stdout
+    assert "DDP: find_unused_parameters=True" not in stdout
+    probe0, *steps0 = ranks[0]["train_queries"]
+    probe1, *steps1 = ranks[1]["train_queries"]
+    assert len(steps0) == len(steps1) == 3
+    assert probe1[1:] == [0, 0, 0] and steps1[1][1:] == [0, 0, 0]  # the probe and step 2 of rank 1: empty levels
+    assert all(min(s[1:]) > 0 for s in (probe0, *steps0)) and min(steps1[0][1:]) > 0
+
+
+def test_ddp_searches_for_unused_parameters_only_where_the_config_leaves_some(engine_data, tmp_path):
+    """The no-Transformer ablation leaves the FPN's finest map unread: the probe finds it, rank 0 names it,
+    DDP is built with the search on both ranks and trains."""
+    result, stdout, _ = _ddp_run(engine_data, tmp_path, "ablation", "model.nerf.enabled=true",
+                                 "model.transformer.enabled=false", "train.max_steps=2", "train.ckpt_every=0")
+    assert result["train"]["step"] == 2
+    assert [r["find_unused_parameters"] for r in result["ranks"]] == [[True], [True]]
+    line = next(l for l in stdout.splitlines() if l.startswith("DDP: find_unused_parameters=True"))
+    assert "2 trainable parameter(s)" in line and "encoder.fpn.output_convs." in line
