@@ -57,8 +57,9 @@ def main(argv: list[str]) -> int:
             metrics = evaluate_model(model, build_dataset(cfg2, "val", data), cfg2, info, progress=False, max_samples=0,
                                      on_batch=lambda batch, output: seen.extend(m.token for m in batch.meta))
         per_rank = [None] * info.world_size
-        dist.all_gather_object(per_rank, {"tokens": seen, "max_rss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
-                                          "find_unused_parameters": find_unused, "train_queries": sizes})
+        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        dist.all_gather_object(per_rank, {"tokens": seen, "max_rss_kb": rss, "find_unused_parameters": find_unused,
+                                          "train_queries": sizes})
     finally:
         cleanup()
     if info.is_main:
