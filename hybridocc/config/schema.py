@@ -212,10 +212,12 @@ class NerfConfig:
     """Points per chunk when evaluating implicit proposals at voxel centres."""
     shared_field: bool = False
     """One field for all levels instead of one per level."""
-    intervals: str = F("previous", choices=("previous", "next", "strata"))
-    """Rendering δ_i: previous = t_i - t_{i-1}, δ_1 from the ray origin (the paper, SceneRF); next = NeRF's
-    forward difference with a 1e10 last interval; strata = the length of ray the sample stands for (its
-    candidate's stratum, the guide-empty strata skipped as free space; occupancy_aware / uniform samplers)."""
+    intervals: str = F("strata", choices=("previous", "next", "strata"))
+    """Rendering δ_i: strata = the length of ray the sample stands for (its candidate's stratum, the
+    guide-empty strata the occupancy-aware choice skipped count as free space; samplers that skip none
+    render with previous); previous = t_i - t_{i-1}, δ_1 from the ray origin (the paper, SceneRF); next =
+    NeRF's forward difference with a 1e10 last interval. The default is chosen on paired seeds
+    (docs/performance.md); the paper's is previous."""
     pe_space: str = F("metric", choices=("metric", "far"))
     """Positional encoding on camera-frame metres (SceneRF: periods 2 m .. 6.25 cm) or on metres / far."""
     calibrate: bool = True

@@ -81,10 +81,22 @@ def test_strata_intervals_render_the_guide_empty_strata_as_free_space():
     assert torch.allclose(per_ray[ok], spread.expand_as(per_ray)[ok], rtol=1e-3)
     assert float(spread[~spread.isnan()].min()) >= 1.0 - 1e-4  # |direction| >= 1 per unit of z-depth
     assert not torch.allclose(a.weights, b.weights)  # the skipped empty strata no longer lengthen a sample
-    with pytest.raises(ValueError, match="strata"):
-        small_branch("hierarchical", intervals="strata")
-    with pytest.raises(ValueError, match="strata"):
-        small_branch("probabilistic", intervals="strata")
+    # samplers that skip no strata render with "previous" under "strata"
+    for sampler in ("hierarchical", "probabilistic"):
+        outs = {}
+        for intervals in ("previous", "strata"):
+            torch.manual_seed(0)
+            outs[intervals] = _forward(small_branch(sampler, intervals=intervals).train())
+        assert torch.equal(outs["previous"].t, outs["strata"].t)
+        torch.testing.assert_close(outs["previous"].depth_pred, outs["strata"].depth_pred)
+        torch.testing.assert_close(outs["previous"].weights, outs["strata"].weights)
+
+
+def test_config_default_intervals_is_strata_and_the_paper_one_set_away():
+    assert load_config("synthetic").model.nerf.intervals == "strata"
+    assert build_model(load_config("synthetic")).branch.intervals == "strata"
+    paper = load_config("synthetic", overrides=["model.nerf.intervals=previous"])
+    assert build_model(paper).branch.intervals == "previous"
 
 
 def test_pe_space_switch_metric_vs_far():

@@ -52,7 +52,7 @@ from hybridocc.model.nerf import rng
 from hybridocc.model.nerf.encoding import PositionalEncoding
 from hybridocc.model.nerf.fields import ResnetField, TinyField
 from hybridocc.model.nerf.loss import NerfLoss
-from hybridocc.model.nerf.ray_samplers import SAMPLERS, STRATA_SAMPLERS, RayBatch, SamplerSpec
+from hybridocc.model.nerf.ray_samplers import SAMPLERS, RayBatch, SamplerSpec, rendered_intervals
 from hybridocc.model.nerf.render import INTERVALS, density_to_occupancy, render_depth
 from hybridocc.model.nerf.sampling import closest_mean_distance
 from hybridocc.model.nerf.sphere_unet import SphereUNet
@@ -430,8 +430,6 @@ class NerfBranch(nn.Module):
             raise ValueError(f"NerfBranch: need 0 <= near < far, got near={near}, far={far}")
         if intervals not in INTERVALS:
             raise ValueError(f"NerfBranch: intervals must be one of {INTERVALS}, got {intervals!r}")
-        if intervals == "strata" and sampler not in STRATA_SAMPLERS:
-            raise ValueError(f"NerfBranch: intervals='strata' needs a sampler of {STRATA_SAMPLERS}, got {sampler!r}")
         if proposal_chunk < 1 or bce_voxels < 0:
             raise ValueError(f"NerfBranch: need proposal_chunk >= 1 and bce_voxels >= 0, got {proposal_chunk}, {bce_voxels}")
         if candidates not in CANDIDATES:
@@ -721,7 +719,7 @@ class NerfBranch(nn.Module):
         scale = dirs.norm(dim=-1, keepdim=True)  # metres per unit of z-depth along each ray
         dist = t * scale  # metres along the ray
         delta = None if samples.delta is None else samples.delta * scale
-        depth_pred, weights = render_depth(sigma, dist, z=t, intervals=self.intervals, delta=delta)
+        depth_pred, weights = render_depth(sigma, dist, z=t, intervals=rendered_intervals(self.intervals, delta), delta=delta)
 
         fraction = None
         if self.bce_target == "fraction" and bce_labels is not None and self.bce_voxels > 0:

@@ -130,7 +130,7 @@ class HierarchicalRaySampler(nn.Module):
         t_c = hs.coarse(rays.num_rays, rays.near, rays.far, rays.jitter, rays.generator, dirs.device).to(dirs.dtype)
         sig_c = rays.density(t_c)
         _, w_c = render_depth(sig_c.detach(), t_c * dirs.norm(dim=-1, keepdim=True), z=t_c,
-                              intervals=rays.intervals)
+                              intervals=rendered_intervals(rays.intervals, None))
         t_f = hs.sample_fine(t_c, w_c, rays.jitter, rays.generator, rays.near, rays.far)
         sig_f = rays.density(t_f)
         t, order = torch.cat([t_c, t_f], dim=1).sort(dim=1)  # (R, S_c + S_f)
@@ -171,4 +171,11 @@ SAMPLERS: dict[str, type[nn.Module]] = {
 }
 """Sampler name (``model.nerf.sampler``) -> class built from a ``SamplerSpec``."""
 STRATA_SAMPLERS = ("occupancy_aware", "uniform")
-"""Samplers whose samples stand for strata of the ray (``RaySamples.delta``): ``intervals="strata"``."""
+"""Samplers whose samples stand for strata of the ray (``RaySamples.delta``)."""
+
+
+def rendered_intervals(intervals: str, delta: Tensor | None) -> str:
+    """The δ convention a level renders with: "strata" where the sampler gives its lengths; for samplers
+    that skip no strata (hierarchical, probabilistic) a sample stands for the stretch since the previous
+    one, i.e. "previous"; the other conventions as configured."""
+    return "previous" if intervals == "strata" and delta is None else intervals
