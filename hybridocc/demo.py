@@ -284,7 +284,8 @@ def _render_camera_depth(model, batch, cfg, camera: int = 0, stride: int = 2):
     n = cfg.model.nerf
     depth = torch.zeros_like(batch.depth)
     depth[0, camera, stride // 2::stride, stride // 2::stride] = (n.near + n.far) / 2  # "every pixel is a ray"
-    probe = replace(batch, depth=depth, voxels=None, labels=None)
+    # pure inference but for an oracle model, whose proposals are the GT occupancy of the label pyramid
+    probe = replace(batch, depth=depth, voxels=None, labels=None if cfg.model.nerf.oracle == "none" else batch.labels)
     finest = len(model.grids) - 1
     out = model(probe, diagnose=(finest,), ray_budget=int(depth[0, camera].count_nonzero()))
     diag = out.levels[-1].diagnostics

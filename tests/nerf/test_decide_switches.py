@@ -60,6 +60,18 @@ def test_oracle_needs_labels_and_the_hybrid_model():
             build_model(tiny_config("model.nerf.oracle=degraded", bad))
 
 
+@pytest.mark.parametrize("oracle", ["none", "gt"])
+def test_the_demo_depth_panel_renders_for_an_oracle_model(oracle):
+    from hybridocc.demo import _render_camera_depth
+
+    torch.manual_seed(0)
+    cfg = tiny_config(f"model.nerf.oracle={oracle}")
+    model = build_model(cfg).eval()
+    with torch.no_grad():
+        img = _render_camera_depth(model, tiny_batch(), cfg, camera=0)
+    assert img is not None and img.shape[0] > 0 and (img > 0).any()
+
+
 def test_degraded_oracle_hits_the_requested_recall_and_precision():
     g = torch.Generator().manual_seed(0)
     labels = torch.randint(1, 17, (96, 96, 32), generator=g)
