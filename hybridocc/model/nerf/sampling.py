@@ -145,22 +145,9 @@ class OccupancyAwareSampler:
         self.num_candidates = int(num_candidates)
         self.num_samples = int(num_samples)
 
-    def __call__(
-        self,
-        rays: Rays,
-        near: float,
-        far: float,
-        guide: Tensor | GuideLookup | None,
-        guide_grid: VoxelGrid | None = None,
-        ray_batch: Tensor | None = None,
-        jitter: bool = False,
-        generator: torch.Generator | None = None,
-    ) -> Tensor:
-        """rays: origins/directions (R, 3) in the guide's frame, t = camera z-depth;
-        guide: (B, X, Y, Z) / (X, Y, Z) bool volume on ``guide_grid``, or a lookup callable, or None
-        (no guide: every candidate is empty, so a random subset is kept); ray_batch (R,) long, the batch
-        element of each ray (default all 0). Returns t (R, num_samples) sorted."""
-        return self.sample(rays, near, far, guide, guide_grid, ray_batch, jitter, generator)[0]
+    def __call__(self, *args, **kwargs) -> Tensor:
+        """The sample depths alone: ``sample(...)[0]``, t (R, num_samples) sorted."""
+        return self.sample(*args, **kwargs)[0]
 
     def sample(
         self,
@@ -173,8 +160,11 @@ class OccupancyAwareSampler:
         jitter: bool = False,
         generator: torch.Generator | None = None,
     ) -> tuple[Tensor, Tensor]:
-        """As ``__call__`` -> (t (R, num_samples) sorted, delta (R, num_samples) in z-depth: the length each
-        sample stands for, ``strata_intervals``)."""
+        """rays: origins/directions (R, 3) in the guide's frame, t = camera z-depth;
+        guide: (B, X, Y, Z) / (X, Y, Z) bool volume on ``guide_grid``, or a lookup callable, or None
+        (no guide: every candidate is empty, so a random subset is kept); ray_batch (R,) long, the batch
+        element of each ray (default all 0). Returns (t (R, num_samples) sorted, delta (R, num_samples) in
+        z-depth: the length each sample stands for, ``strata_intervals``)."""
         if rays.origins.ndim != 2 or rays.origins.shape != rays.directions.shape or rays.origins.shape[-1] != 3:
             raise ValueError(
                 f"OccupancyAwareSampler: rays must hold (R, 3) origins and directions, got "
