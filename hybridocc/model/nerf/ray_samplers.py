@@ -69,7 +69,7 @@ class RaySamples:
     gaussian_stds: Tensor | None = None
     """(R, G) their standard deviations."""
     delta: Tensor | None = None
-    """(R, S) z-depth length each sample stands for (samplers in ``STRATA_SAMPLERS``), None for the others."""
+    """(R, S) z-depth length each sample stands for (occupancy-aware and uniform samplers), None for the others."""
 
 
 @dataclass(frozen=True)
@@ -170,8 +170,6 @@ SAMPLERS: dict[str, type[nn.Module]] = {
     "uniform": UniformRaySampler,
 }
 """Sampler name (``model.nerf.sampler``) -> class built from a ``SamplerSpec``."""
-STRATA_SAMPLERS = ("occupancy_aware", "uniform")
-"""Samplers whose samples stand for strata of the ray (``RaySamples.delta``)."""
 
 
 def rendered_intervals(intervals: str, delta: Tensor | None) -> str:
