@@ -286,10 +286,11 @@ class NerfConfig:
     finest-level voxel inside it is: the label pyramid, as the paper's multi-scale supervision); fraction = the
     fraction of the finest-level voxels inside it that are occupied (ignored ones left out). At coarse levels
     any calls most of the free space on LiDAR rays occupied, against what the depth loss teaches there."""
-    field_init: str = F("kaiming", choices=("kaiming", "small"))
-    """Initialisation of the density field's output layer: kaiming (as its hidden layers) or small (weights
-    scaled by 1e-2: the field starts near its constant density, so L_imp's gradient into the image encoder
-    starts small instead of several times L_exp's)."""
+    field_init: str = F("kaiming", choices=("kaiming", "half", "small"))
+    """Initialisation of the density field's output layer: kaiming (as its hidden layers), half (its weights
+    scaled by 0.5) or small (scaled by 1e-2: the field starts near its constant density). The scale bounds
+    L_imp's gradient into the image encoder at the first step: with kaiming it is up to several times L_exp's,
+    with half about as large (docs/performance.md)."""
     grad_warmup: int = F(0, ge=0)
     """0 = L_imp's full gradient reaches the image encoder from the first step (the paper). N > 0: the gradient
     that flows from the NeRF branch back into the image features is scaled by min(1, t / N) at training step t

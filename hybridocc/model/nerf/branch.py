@@ -230,7 +230,7 @@ class SphereGeometryCache:
 
 BCE_TARGETS = ("any", "fraction")
 """``model.nerf.bce_target``: the level's own label, or the fraction of occupied finest-level voxels in it."""
-FIELD_INITS = {"kaiming": 1.0, "small": 1e-2}
+FIELD_INITS = {"kaiming": 1.0, "half": 0.5, "small": 1e-2}
 """``model.nerf.field_init`` -> factor on the Kaiming-initialised output layer's weights."""
 DEPTH_OUTSIDE = ("keep", "drop")
 """``model.nerf.depth_outside``: what the depth loss does with LiDAR hits outside the grid."""
