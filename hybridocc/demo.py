@@ -276,26 +276,29 @@ def _panel_data(model, batch, output, cfg) -> dict:
 
 
 def _render_camera_depth(model, batch, cfg, camera: int = 0, stride: int = 2):
-    """Rendered depth of the finest implicit level for every ``stride``-th pixel of one camera, from the
-    model's diagnostics (None when the model has no ray-rendering branch)."""
-    if getattr(model, "branch", None) is None:
+    """Rendered depth of the finest implicit level for every ``stride``-th pixel of one camera: each such
+    pixel is given a depth target inside the branch's ``depth_range``, so that it is one of the rays the
+    branch renders, and the picture is the level's ``rendered`` depth. None when the model has no implicit
+    branch or one that renders no depth (``depth_range`` None)."""
+    branch = getattr(model, "branch", None)
+    if branch is None or branch.depth_range is None:
         return None
     h, w = batch.image_hw
-    n = cfg.model.nerf
+    near, far = branch.depth_range
     depth = torch.zeros_like(batch.depth)
-    depth[0, camera, stride // 2::stride, stride // 2::stride] = (n.near + n.far) / 2  # "every pixel is a ray"
+    depth[0, camera, stride // 2::stride, stride // 2::stride] = (near + far) / 2  # "every pixel is a ray"
     # pure inference but for an oracle model, whose proposals are the GT occupancy of the label pyramid
-    probe = replace(batch, depth=depth, voxels=None, labels=None if cfg.model.nerf.oracle == "none" else batch.labels)
+    probe = replace(batch, depth=depth, voxels=None, labels=None if model.oracle == "none" else batch.labels)
     finest = len(model.grids) - 1
     out = model(probe, diagnose=(finest,), ray_budget=int(depth[0, camera].count_nonzero()))
-    diag = out.levels[-1].diagnostics
-    if diag is None or not hasattr(diag, "ray_pixel"):
+    rays = out.levels[-1].rendered
+    if rays is None:
         return None
     img = np.zeros(((h + stride - 1) // stride, (w + stride - 1) // stride), dtype=np.float32)
-    sel = (diag.ray_camera == camera) & (diag.ray_batch == 0)
-    px = diag.ray_pixel[sel].cpu().numpy()
+    sel = (rays.ray_camera == camera) & (rays.ray_batch == 0)
+    px = rays.ray_pixel[sel].cpu().numpy()
     cols, rows = (px[:, 0] // stride).astype(int), (px[:, 1] // stride).astype(int)
-    img[rows, cols] = diag.depth_pred[sel].cpu().numpy()
+    img[rows, cols] = rays.depth_pred[sel].cpu().numpy()
     return img
 
 

@@ -180,9 +180,20 @@ class TransformerConfig:
 
 
 @dataclass(frozen=True)
+class ImplicitConfig:
+    kind: str = "nerf"
+    """Which implicit branch proposes queries and adds L_imp: a name of ``hybridocc.model.build.IMPLICIT_BRANCHES``
+    (nerf: the NeRF branch, set up by ``model.nerf``) or none (no implicit branch). Checked against that table
+    when the model is built, so a branch added to it needs no schema change; such a branch takes its settings
+    from the config in its own ``from_config``. ``model.nerf.enabled=false`` is the same as none; with a kind
+    other than nerf or none it is refused as contradictory."""
+
+
+@dataclass(frozen=True)
 class NerfConfig:
     enabled: bool = True
-    """Ablation switch: False = no NeRF branch (no implicit proposals, no L_imp)."""
+    """Ablation switch: False = no NeRF branch (no implicit proposals, no L_imp), the same as
+    ``model.implicit.kind=none`` (refused with another kind than nerf or none)."""
     field: str = F("resnet", choices=("resnet", "tiny"))
     """Density field: SceneRF ResnetFC (512 wide, 3 blocks) or Instant-NGP-style tiny MLP."""
     width: int = F(512, ge=8)
@@ -344,8 +355,11 @@ class ModelConfig:
     """Image backbone + FPN."""
     transformer: TransformerConfig = field(default_factory=TransformerConfig)
     """Transformer branch (coarse-to-fine SCA over dense / sparse voxel queries)."""
+    implicit: ImplicitConfig = field(default_factory=ImplicitConfig)
+    """Which implicit branch the model has (nerf or none)."""
     nerf: NerfConfig = field(default_factory=NerfConfig)
-    """NeRF branch (depth rendering, occupancy-aware sampling, implicit proposals)."""
+    """NeRF branch (depth rendering, occupancy-aware sampling, implicit proposals); its oracle / oracle_recall
+    / oracle_precision / train_proposals keys set the hybrid union, whichever implicit branch it has."""
     surroundocc: SurroundOccConfig = field(default_factory=SurroundOccConfig)
     """Settings of the SurroundOcc baseline (used when arch = surroundocc)."""
 

@@ -475,7 +475,7 @@ class Occ3DDataset(NuScenesOccDataset):
             raise ValueError(
                 f"{info_path}: the Occ3D annotations.json index has no LiDAR sweeps, which depth supervision needs; "
                 "use a BEVDet-style infos pkl (lidar_path + lidar2ego) or train without the NeRF branch "
-                "(--set model.nerf.enabled=false)"
+                "(--set model.nerf.enabled=false, or an implicit branch that needs no depth)"
             )
         for rec in self.records:
             if rec.lidar2ego is None:
@@ -770,8 +770,10 @@ def build_dataset(cfg, split: str, root: str | None = None, load_gt: bool = True
     if d.dataset == "occ3d":
         common["train_mask_camera"] = bool(d.train_mask_camera)
         common["split"] = split
-        if info.endswith(".json"):  # the Occ3D release index has no LiDAR: depth only feeds the NeRF branch
-            common["load_lidar"] = bool(cfg.model.nerf.enabled)
+        if info.endswith(".json"):  # the Occ3D release index has no LiDAR: loaded only for a branch that needs it
+            from hybridocc.model.build import branch_needs_depth
+
+            common["load_lidar"] = branch_needs_depth(cfg)
     common["resize_mode"] = d.image_resize
     if d.dataset == "synthetic" and not train and os.path.isdir(os.path.join(base, "occ3d")):
         common["camera_mask_root"] = os.path.join(base, "occ3d")  # visible / occluded metrics in eval

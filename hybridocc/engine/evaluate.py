@@ -114,8 +114,9 @@ def evaluate_model(model, dataset, cfg: Config, info: DistInfo | None = None, pr
     proposals = ProposalRecall(num_levels)  # per-level query-set recall
     nerf_props = NerfProposalMetric(num_levels)
     branch = getattr(model, "branch", None)
-    depth_levels = tuple(getattr(branch, "level_ids", ())) if branch is not None else ()
-    depth = RenderedDepthMetric(depth_levels, max_depth=cfg.model.nerf.far) if depth_levels else None
+    depth_range = None if branch is None else branch.depth_range  # None: a branch that renders no depth
+    depth_levels = tuple(branch.level_ids) if depth_range is not None else ()
+    depth = RenderedDepthMetric(depth_levels, max_depth=depth_range[1]) if depth_levels else None
     rayiou = make_rayiou(cfg, dataset)
     bar = None
     if progress and info.is_main:
@@ -144,8 +145,8 @@ def evaluate_model(model, dataset, cfg: Config, info: DistInfo | None = None, pr
                 nerf_props.update(output.levels, batch.labels)
             if depth is not None:
                 for l in depth_levels:
-                    if output.levels[l].diagnostics is not None:
-                        depth.update(l, output.levels[l].diagnostics)
+                    if output.levels[l].rendered is not None:
+                        depth.update(l, output.levels[l].rendered)
             if on_batch is not None:
                 on_batch(batch, output)
             if bar is not None:

@@ -121,7 +121,8 @@ class RenderedDepthMetric:
     per level over the rays whose LiDAR hit lies inside the voxel grid (where the rendering can reach it),
     plus the count of all rays and of the inside ones.
 
-    ``update(diagnostics)`` takes the per-level ``NerfLevelOutput``s of one forward (None entries skipped);
+    ``update(level, rays)`` takes one level's rendered rays of a forward (``LevelOutput.rendered``, a
+    ``RenderedDepth``, or a ``NerfLevelOutput``: the same depth_pred / depth_target / depth_inside);
     ``compute()`` -> [{"level" (2 = V2), "abs_rel", "rmse", "delta1", "rays", "inside_share"}]."""
 
     def __init__(self, levels: tuple[int, ...], max_depth: float = 80.0) -> None:
@@ -130,7 +131,7 @@ class RenderedDepthMetric:
         self.rays = torch.zeros(len(self.levels), 2, dtype=torch.float64)  # [all rays, inside rays]
 
     def update(self, level: int, diagnostics) -> None:
-        """level: the model level (0-based, V1 = 0) of ``diagnostics`` (a NerfLevelOutput)."""
+        """level: the model level (0-based, V1 = 0) of ``diagnostics`` (a RenderedDepth or NerfLevelOutput)."""
         if level not in self.levels:
             raise ValueError(f"RenderedDepthMetric: level {level} is not one of {self.levels}")
         k = self.levels.index(level)

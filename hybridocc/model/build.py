@@ -17,8 +17,18 @@ from hybridocc.model.backbone import (
 )
 from hybridocc.model.criterion import HybridOccCriterion
 from hybridocc.model.hybridocc import HybridOcc, ProjectedFeatureHead, SurroundOccModel
+from hybridocc.model.nerf import NerfBranch
+from hybridocc.model.nerf.branch import check_far_covers_grid  # noqa: F401  (build.check_far_covers_grid)
 from hybridocc.model.transformer import TransformerLevel
 from hybridocc.model.transformer.surroundocc import SurroundOccVolume
+
+NO_IMPLICIT_BRANCH = "none"
+"""``model.implicit.kind`` of a model without an implicit branch."""
+
+IMPLICIT_BRANCHES: dict[str, type] = {"nerf": NerfBranch}
+"""``model.implicit.kind`` -> the implicit branch class (an ``ImplicitBranch``: ``from_config``, ``needs_depth``);
+``none`` (:data:`NO_IMPLICIT_BRANCH`) = no branch. A branch added here needs no other edit to be built, trained
+and evaluated."""
 
 
 def build_grid(cfg: Config) -> VoxelGrid:
@@ -113,57 +123,50 @@ def build_model(cfg: Config) -> nn.Module:
         )
     if transformer is not None:
         _set_checkpoint(transformer, t.checkpoint)
-    branch = None
-    if n.enabled:
-        from hybridocc.model.nerf import NerfBranch, NerfLoss
-
-        l = cfg.loss
-        check_far_covers_grid(n.far, grid)
-        levels = tuple(int(v) for v in n.levels)
-        if not levels or list(levels) != sorted(set(levels)):
-            raise ValueError(f"model.nerf.levels={list(levels)}: expected distinct model levels from 2 (V2) to "
-                             f"{NUM_LEVELS} (V{NUM_LEVELS}) in increasing order")
-        if not t.enabled and levels != tuple(range(2, NUM_LEVELS + 1)):
-            raise ValueError(f"model.nerf.levels={list(levels)}: the no-Transformer ablation needs the NeRF branch "
-                             f"at every level from V2 to V{NUM_LEVELS}")
-        branch = NerfBranch(
-            feat_channels=c_in, levels=len(levels), level_ids=tuple(v - 1 for v in levels), field=n.field,
-            width=n.width, num_blocks=n.num_blocks,
-            pe_freqs=n.pe_freqs, pe_scale=1.0 if n.pe_space == "metric" else n.far, sampler=n.sampler,
-            points_per_ray=n.points_per_ray,
-            num_candidates=n.num_candidates, rays_per_camera=n.rays_per_camera, near=n.near, far=n.far,
-            margin_deg=n.margin_deg, proposal_chunk=n.proposal_chunk, bce_voxels=n.bce_voxels,
-            shared_field=n.shared_field, loss=NerfLoss(l.silog_lambda, l.depth_weight, l.bce_weight),
-            intervals=n.intervals, calibrate=n.calibrate, sphere_unet=n.sphere_unet,
-            candidates=n.candidates, candidate_threshold=n.candidate_threshold,
-            candidate_dilation=n.candidate_dilation, skip_explicit=n.skip_explicit, proposal_views=n.proposal_views,
-            sphere_unet_width=n.sphere_unet_width or None, sphere_unet_stride=n.sphere_unet_stride,
-            bce_target=n.bce_target, field_init=n.field_init, depth_outside=n.depth_outside,
-            proposal_precision=n.proposal_precision, threshold=t.threshold, grad_warmup=n.grad_warmup,
-            encoder_grad=n.encoder_grad,
-        )
+    branch_cls = implicit_branch_class(cfg)
+    branch = None if branch_cls is None else branch_cls.from_config(cfg, c_in, grid)
     head = None if t.enabled else ProjectedFeatureHead(c_in, t.embed_dims[-1], cfg.data.num_classes)
-    if n.oracle != "none" and not (t.enabled and n.enabled):
+    if n.oracle != "none" and not (t.enabled and branch is not None):
         raise ValueError(f"model.nerf.oracle={n.oracle} replaces the implicit proposals of the hybrid union: it needs "
-                         "model.transformer.enabled=true and model.nerf.enabled=true (or model.nerf.oracle=none)")
+                         "model.transformer.enabled=true and an implicit branch (model.nerf.enabled=true, "
+                         f"model.implicit.kind other than {NO_IMPLICIT_BRANCH}; or model.nerf.oracle=none)")
     return HybridOcc(encoder, grids, transformer, branch, cfg.data.num_classes, t.threshold, t.max_queries, head,
                      cap_explicit_first=t.cap_explicit_first, oracle=n.oracle, oracle_recall=n.oracle_recall,
                      oracle_precision=n.oracle_precision, oracle_seed=cfg.train.seed,
                      train_proposals=n.train_proposals)
 
 
-def check_far_covers_grid(far: float, grid: VoxelGrid) -> None:
-    """``model.nerf.far`` must reach the grid's farthest corner from the grid-frame origin (where the rig
-    is): beyond far the field is never trained, so the branch would propose from encodings it never saw.
-    Refused with the value to use rather than raised silently: far also sets the training rays' range."""
-    import itertools
-    import math
+def implicit_kind(cfg: Config) -> str:
+    """The implicit branch ``cfg`` asks for: ``model.implicit.kind``, or none when ``model.nerf.enabled`` is
+    false (the NeRF ablation switch: the same as kind none). Refused: a kind that is not in
+    :data:`IMPLICIT_BRANCHES` (nor none), and ``model.nerf.enabled=false`` with a kind other than nerf / none."""
+    kind = cfg.model.implicit.kind
+    known = (NO_IMPLICIT_BRANCH, *IMPLICIT_BRANCHES)
+    if kind not in known:
+        raise ValueError(f"model.implicit.kind={kind!r}: expected one of {', '.join(known)} (the names of "
+                         "hybridocc.model.build.IMPLICIT_BRANCHES, or none)")
+    if not cfg.model.nerf.enabled:
+        if kind not in ("nerf", NO_IMPLICIT_BRANCH):
+            raise ValueError(f"model.nerf.enabled=false (no implicit branch) contradicts model.implicit.kind={kind}: "
+                             f"set model.nerf.enabled=true to use the {kind} branch, or model.implicit.kind=none")
+        return NO_IMPLICIT_BRANCH
+    return kind
 
-    corner = max(math.sqrt(sum(c * c for c in p)) for p in itertools.product(*zip(grid.lo, grid.hi)))
-    if far < corner:
-        raise ValueError(f"model.nerf.far={far:g} does not reach the grid's farthest corner ({corner:.1f} m from the "
-                         f"grid-frame origin, grid lo {list(grid.lo)} hi {list(grid.hi)}): set model.nerf.far >= "
-                         f"{math.ceil(corner)}")
+
+def implicit_branch_class(cfg: Config) -> type | None:
+    """The class of the implicit branch the model built from ``cfg`` has (:func:`implicit_kind` in
+    :data:`IMPLICIT_BRANCHES`), None without one (also for the SurroundOcc baseline)."""
+    if cfg.model.arch != "hybridocc":
+        return None
+    kind = implicit_kind(cfg)
+    return None if kind == NO_IMPLICIT_BRANCH else IMPLICIT_BRANCHES[kind]
+
+
+def branch_needs_depth(cfg: Config) -> bool:
+    """Whether the model built from ``cfg`` trains on LiDAR depth: its implicit branch's ``needs_depth``
+    (False without one). Nothing is built; the datasets read it where loading LiDAR is optional."""
+    cls = implicit_branch_class(cfg)
+    return cls is not None and bool(cls.needs_depth)
 
 
 def _set_checkpoint(module: nn.Module, on: bool) -> None:

@@ -157,7 +157,8 @@ class HybridOcc(nn.Module):
 
     encoder: images (B, N, 3, H, W) -> list of L maps (B, N, C, h_l, w_l), coarsest first.
     transformer: 4 TransformerLevel modules (V1 dense) or None (no-Transformer ablation).
-    branch: an ``ImplicitBranch`` (a NerfBranch) for the levels in its ``level_ids``, or None (no-NeRF).
+    branch: an ``ImplicitBranch`` (``model.implicit.kind``, e.g. a NerfBranch) for the levels in its
+    ``level_ids``, or None (no implicit branch).
     grids: the 4 level grids, coarse -> fine. cap_explicit_first: see ``union_proposals``.
     oracle: "none" | "gt" | "degraded" (``model.nerf.oracle``): at the levels the branch serves, the O_imp
     that enters the union (and its cap score) is the branch's own, the level's GT occupancy, or that GT degraded
@@ -181,8 +182,8 @@ class HybridOcc(nn.Module):
             raise ValueError(f"model.nerf.oracle: expected one of {ORACLES}, got {oracle!r}")
         if oracle != "none" and (transformer is None or branch is None):
             raise ValueError(f"model.nerf.oracle={oracle} replaces the implicit proposals of the hybrid union: it "
-                             "needs the Transformer branch and the NeRF branch (model.transformer.enabled=true, "
-                             "model.nerf.enabled=true)")
+                             "needs the Transformer branch and an implicit branch (model.transformer.enabled=true, "
+                             "model.nerf.enabled=true, model.implicit.kind other than none)")
         for name, values in (("oracle_recall", oracle_recall), ("oracle_precision", oracle_precision)):
             values = tuple(float(v) for v in values)
             if oracle == "degraded" and (len(values) != len(grids) - 1 or not all(0.0 < v <= 1.0 for v in values)):
@@ -218,7 +219,7 @@ class HybridOcc(nn.Module):
     def forward(self, batch: OccBatch, diagnose: tuple[int, ...] = (), ray_budget: int | None = None) -> HybridOccOutput:
         """batch -> 4 LevelOutput. ``diagnose``: levels at which, also in eval mode, the implicit branch gets
         the batch's depth and renders rays through its valid pixels (``ray_budget`` per camera); e.g. the
-        demo's depth panel reads ``levels[-1].diagnostics``."""
+        demo's depth panel reads ``levels[-1].rendered``."""
         feats = self.encoder(batch.images)
         if len(feats) < len(self.grids):
             raise ValueError(f"encoder gave {len(feats)} feature levels, the model needs {len(self.grids)}")
@@ -333,7 +334,7 @@ class HybridOcc(nn.Module):
     def _add_branch(level: LevelOutput, branch) -> None:
         if branch is not None:
             level.implicit, level.branch_loss, level.diagnostics = branch.occupancy, branch.loss, branch.diagnostics
-            level.implicit_measured = branch.measured
+            level.implicit_measured, level.rendered = branch.measured, branch.rendered
 
 
 class SurroundOccModel(nn.Module):

@@ -9,7 +9,7 @@ no-Transformer ablation predicts V4 only).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, ClassVar, Protocol
 
 import torch
 from torch import Tensor
@@ -146,6 +146,25 @@ class BranchLoss:
 
 
 @dataclass
+class RenderedDepth:
+    """Depth an implicit branch rendered along R rays through input-image pixels (the rays it was given
+    depth targets for), against the LiDAR depth at those pixels."""
+
+    ray_batch: Tensor
+    """(R,) long batch element of each ray."""
+    ray_camera: Tensor
+    """(R,) long camera index of each ray."""
+    ray_pixel: Tensor
+    """(R, 2) float pixel centre (u, v) of each ray in the input (padded) image."""
+    depth_pred: Tensor
+    """(R,) float rendered camera z-depth (metres)."""
+    depth_target: Tensor
+    """(R,) float LiDAR z-depth at the ray's pixel (metres)."""
+    depth_inside: Tensor | None = None
+    """(R,) bool: the ray's LiDAR hit lies inside the voxel grid; None = not known."""
+
+
+@dataclass
 class BranchOutput:
     """What an implicit branch returns for one level."""
 
@@ -160,6 +179,8 @@ class BranchOutput:
     measured: Tensor | None = None
     """(B, X, Y, Z) bool: O_imp of the branch evaluated at every voxel whatever its speed switches (to measure
     the implicit proposals alone; evaluation only), None unless the branch was asked for it."""
+    rendered: RenderedDepth | None = None
+    """The depth the branch rendered at this level (a ray-rendering branch given depth targets), else None."""
 
 
 class ImplicitBranch(Protocol):
@@ -171,10 +192,25 @@ class ImplicitBranch(Protocol):
     grid the level's VoxelGrid, guide the coarser level's OccupancyGuide (None at the first implicit
     level or when there is none), targets the level's LevelTargets when training (or when the caller
     asks for diagnostics), else None. Loss terms only in training mode.
-    ``level_ids``: the model levels it serves.
+
+    ``level_ids``: the model levels it serves. ``needs_depth``: whether it reads ``LevelTargets.depth``
+    (LiDAR depth): the datasets load LiDAR for it where loading is optional (a class attribute, read before
+    anything is built, ``hybridocc.model.build.branch_needs_depth``). ``depth_range``: (near, far) camera
+    z-depth in metres of the rays it renders through the pixels with a depth target in that range (it then
+    returns ``BranchOutput.rendered``), None for a branch that renders no depth.
+
+    ``from_config(cfg, feat_channels, grid)``: the branch built from the Config (its own section, the
+    training losses' weights, ...), feat_channels the C of the FPN maps, grid the finest VoxelGrid; bad
+    settings are refused with a ValueError naming the config key. ``hybridocc.model.build`` calls it for the
+    class that ``model.implicit.kind`` names in ``IMPLICIT_BRANCHES``.
     """
 
     level_ids: tuple[int, ...]
+    needs_depth: ClassVar[bool]
+    depth_range: tuple[float, float] | None
+
+    @classmethod
+    def from_config(cls, cfg: Any, feat_channels: int, grid: VoxelGrid) -> "ImplicitBranch": ...
 
     def __call__(self, level: int, features: Tensor, views: CameraViews, grid: VoxelGrid,
                  guide: OccupancyGuide | None, targets: LevelTargets | None) -> BranchOutput: ...
@@ -201,6 +237,8 @@ class LevelOutput:
     """The implicit branch's diagnostics at this level (e.g. ``NerfLevelOutput``), None otherwise."""
     implicit_measured: Tensor | None = None
     """(B, X, Y, Z) bool ``BranchOutput.measured`` (the implicit proposals alone, at every voxel), or None."""
+    rendered: RenderedDepth | None = None
+    """``BranchOutput.rendered``: the depth the implicit branch rendered at this level, or None."""
 
     @property
     def queries(self) -> QuerySet | None:

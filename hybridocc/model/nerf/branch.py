@@ -47,6 +47,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from hybridocc.data.batch import NUM_LEVELS
 from hybridocc.geometry import CameraViews, Rays, VoxelGrid, pixel_rays, project_points, transform_points
 from hybridocc.model.nerf import rng
 from hybridocc.model.nerf.encoding import PositionalEncoding
@@ -57,7 +58,7 @@ from hybridocc.model.nerf.render import INTERVALS, density_to_occupancy, render_
 from hybridocc.model.nerf.sampling import closest_mean_distance
 from hybridocc.model.nerf.sphere_unet import SphereUNet
 from hybridocc.model.nerf.spherical import SphereGeometry, SphericalFeatures
-from hybridocc.model.outputs import BranchOutput, LevelTargets, OccupancyGuide
+from hybridocc.model.outputs import BranchOutput, LevelTargets, OccupancyGuide, RenderedDepth
 
 FIELDS: dict[str, tuple[type[nn.Module], int, int]] = {"resnet": (ResnetField, 512, 3), "tiny": (TinyField, 64, 2)}
 """Field name (``model.nerf.field``) -> (class, default width, default blocks)."""
@@ -339,6 +340,20 @@ def proposal_pairs(inside: Tensor, in_image: Tensor) -> Tensor:
     return seen | (inside & ~seen.any(dim=0, keepdim=True))
 
 
+def check_far_covers_grid(far: float, grid: VoxelGrid) -> None:
+    """``model.nerf.far`` must reach the grid's farthest corner from the grid-frame origin (where the rig
+    is): beyond far the field is never trained, so the branch would propose from encodings it never saw.
+    Refused with the value to use rather than raised silently: far also sets the training rays' range."""
+    import itertools
+    import math
+
+    corner = max(math.sqrt(sum(c * c for c in p)) for p in itertools.product(*zip(grid.lo, grid.hi)))
+    if far < corner:
+        raise ValueError(f"model.nerf.far={far:g} does not reach the grid's farthest corner ({corner:.1f} m from the "
+                         f"grid-frame origin, grid lo {list(grid.lo)} hi {list(grid.hi)}): set model.nerf.far >= "
+                         f"{math.ceil(corner)}")
+
+
 class NerfBranch(nn.Module):
     """Per-level NeRF branch; one density field per level (one shared if ``shared_field``).
 
@@ -372,7 +387,44 @@ class NerfBranch(nn.Module):
     whose image holds its projection; the margin cameras only for a voxel that no image sees), see
     :func:`proposal_pairs`; encoder_grad: False = the branch reads its image features detached (L_imp trains
     the fields and sphere U-Nets only, never the encoder).
+
+    Built from the config by :meth:`from_config` (``model.nerf`` and the loss weights of ``loss``).
     """
+
+    needs_depth = True
+    """It trains on LiDAR depth (``LevelTargets.depth``): the rays' targets."""
+
+    @classmethod
+    def from_config(cls, cfg, feat_channels: int, grid: VoxelGrid) -> "NerfBranch":
+        """The branch of ``model.nerf`` (+ ``loss.silog_lambda`` / ``depth_weight`` / ``bce_weight`` and
+        ``model.transformer``'s threshold) for FPN maps of ``feat_channels`` channels over the finest grid
+        ``grid``. Refuses a far that does not reach the grid's corners (:func:`check_far_covers_grid`) and
+        levels that are not distinct, increasing model levels V2..V4 (all of them without the Transformer)."""
+        n, t, l = cfg.model.nerf, cfg.model.transformer, cfg.loss
+        check_far_covers_grid(n.far, grid)
+        levels = tuple(int(v) for v in n.levels)
+        if not levels or list(levels) != sorted(set(levels)):
+            raise ValueError(f"model.nerf.levels={list(levels)}: expected distinct model levels from 2 (V2) to "
+                             f"{NUM_LEVELS} (V{NUM_LEVELS}) in increasing order")
+        if not t.enabled and levels != tuple(range(2, NUM_LEVELS + 1)):
+            raise ValueError(f"model.nerf.levels={list(levels)}: the no-Transformer ablation needs the NeRF branch "
+                             f"at every level from V2 to V{NUM_LEVELS}")
+        return cls(
+            feat_channels=feat_channels, levels=len(levels), level_ids=tuple(v - 1 for v in levels), field=n.field,
+            width=n.width, num_blocks=n.num_blocks,
+            pe_freqs=n.pe_freqs, pe_scale=1.0 if n.pe_space == "metric" else n.far, sampler=n.sampler,
+            points_per_ray=n.points_per_ray,
+            num_candidates=n.num_candidates, rays_per_camera=n.rays_per_camera, near=n.near, far=n.far,
+            margin_deg=n.margin_deg, proposal_chunk=n.proposal_chunk, bce_voxels=n.bce_voxels,
+            shared_field=n.shared_field, loss=NerfLoss(l.silog_lambda, l.depth_weight, l.bce_weight),
+            intervals=n.intervals, calibrate=n.calibrate, sphere_unet=n.sphere_unet,
+            candidates=n.candidates, candidate_threshold=n.candidate_threshold,
+            candidate_dilation=n.candidate_dilation, skip_explicit=n.skip_explicit, proposal_views=n.proposal_views,
+            sphere_unet_width=n.sphere_unet_width or None, sphere_unet_stride=n.sphere_unet_stride,
+            bce_target=n.bce_target, field_init=n.field_init, depth_outside=n.depth_outside,
+            proposal_precision=n.proposal_precision, threshold=t.threshold, grad_warmup=n.grad_warmup,
+            encoder_grad=n.encoder_grad,
+        )
 
     def __init__(
         self,
@@ -500,6 +552,11 @@ class NerfBranch(nn.Module):
         self.geometry_cache = SphereGeometryCache()  # the cameras' sphere geometry, shared by the levels
         self.measure_everywhere = False
         """Evaluation only: also give O_imp of the field evaluated at every voxel (``BranchOutput.measured``)."""
+
+    @property
+    def depth_range(self) -> tuple[float, float]:
+        """(near, far) camera z-depth in metres of the rays it renders (LiDAR targets outside are not drawn)."""
+        return self.near, self.far
 
     # ------------------------------------------------------------------------------ helpers
     def build_sphere(self, feats: Tensor, views: CameraViews, level_idx: int = 0) -> SphericalFeatures:
@@ -932,7 +989,10 @@ class NerfBranch(nn.Module):
                 if loss is not None:  # the training proposals' count and precision, in the logs
                     loss.terms.update(implicit_only_stats(occupancy, explicit, labels,
                                                           self.threshold if threshold is None else threshold))
-        return BranchOutput(occupancy, loss, diagnostics, threshold, measured)
+        rendered = None if diagnostics is None else RenderedDepth(
+            diagnostics.ray_batch, diagnostics.ray_camera, diagnostics.ray_pixel, diagnostics.depth_pred,
+            diagnostics.depth_target, diagnostics.depth_inside)
+        return BranchOutput(occupancy, loss, diagnostics, threshold, measured, rendered)
 
     def encoder_gradient_scale(self) -> float:
         """The factor on the gradient L_imp sends back into the image features: 0 with ``encoder_grad=False``
