@@ -30,7 +30,8 @@ def branch_gradient_ratio(model: nn.Module, criterion, batch: OccBatch) -> dict[
     finally:
         model.train(was)
     if l_imp is None:
-        raise ValueError("branch_gradient_ratio: the model gave no implicit branch loss (model.nerf.enabled=false?)")
+        raise ValueError("branch_gradient_ratio: the model gave no implicit branch loss (model.nerf.enabled=false "
+                         "or model.implicit.kind=none?)")
     g_exp = _grad_norm(l_exp, params)
     g_imp = _grad_norm(criterion.beta * l_imp, params)
     return {"ratio": g_imp / max(g_exp, 1e-30), "grad_imp": g_imp, "grad_exp": g_exp,
