@@ -181,3 +181,21 @@ def test_annotations_json_index_reads_like_the_infos_pkl(tmp_path: Path, fixture
                                           "model.nerf.enabled=false"])
     built = build_dataset(cfg, "train", str(tmp_path))
     assert len(built) == 2 and not built.load_lidar
+
+
+def test_annotations_json_loads_lidar_only_for_a_branch_that_needs_depth(tmp_path: Path, fixtures_dir: Path,
+                                                                         monkeypatch) -> None:
+    """The json index has no LiDAR: it builds for no implicit branch or one whose ``needs_depth`` is false (a
+    branch added to the name table at run time), and is refused for the NeRF branch."""
+    from hybridocc.model import build
+
+    class NoDepth:
+        needs_depth = False
+
+    monkeypatch.setitem(build.IMPLICIT_BRANCHES, "nodepth", NoDepth)
+    path, _, _ = _write_annotations(tmp_path, fixtures_dir)
+    base = [f"data.train_info={path}", f"data.cameras=[{', '.join(CAMS)}]"]
+    for extra in ("model.implicit.kind=none", "model.implicit.kind=nodepth"):
+        assert not build_dataset(load_config("occ3d", overrides=[*base, extra]), "train", str(tmp_path)).load_lidar
+    with pytest.raises(ValueError, match="no LiDAR"):
+        build_dataset(load_config("occ3d", overrides=base), "train", str(tmp_path))
