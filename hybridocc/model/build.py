@@ -96,7 +96,8 @@ def _check_levels(cfg: Config, encoder: BackboneFPN, needed: int) -> None:
 
 
 def build_model(cfg: Config) -> nn.Module:
-    """Config -> HybridOcc or SurroundOccModel (random init unless backbone.pretrained is set)."""
+    """Config -> HybridOcc or SurroundOccModel (random init unless backbone.pretrained is set). The implicit
+    branch is the ``from_config`` of the class :func:`implicit_branch_class` finds for ``model.implicit.kind``."""
     grid = build_grid(cfg)
     grids = grid.pyramid(NUM_LEVELS)
     encoder = build_encoder(cfg)
