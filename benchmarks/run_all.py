@@ -8,7 +8,8 @@ write results write ``benchmarks/results/<script>.json`` (benchmarks/harness.py)
     python benchmarks/run_all.py --only bench_fpn bench_bf16
 
 Without inputs: bench_ops, bench_model (the real nuScenes keyframe and Occ3D frame of ../shared/fixtures),
-bench_fpn, bench_bf16 and profile_train_step. ``--checkpoint`` and ``--data`` (a trained checkpoint and its
+bench_fpn, bench_bf16, profile_train_step and depth_floor (the rendered-depth floor of voxel occupancy, on
+generated demo scenes). ``--checkpoint`` and ``--data`` (a trained checkpoint and its
 dataset) add bench_candidates and bf16_parity; ``--demo-data`` (the demo's synthetic dataset) adds
 bench_demo_throughput. gpu_check.py is ``make gpu-check``, not run here. ``--quick`` and ``--device`` go to
 the scripts that have them. Exit status 1 when a script failed (the others still run).
@@ -37,6 +38,7 @@ def plan(args: argparse.Namespace) -> list[tuple[str, list[str] | None, str]]:
         ("bench_fpn", [], ""),
         ("bench_bf16", [], ""),
         ("profile_train_step", device, ""),
+        ("depth_floor", [], ""),
         ("bench_candidates", None if trained is None else [*trained, *device], "needs --checkpoint and --data"),
         ("bf16_parity", trained, "needs --checkpoint and --data"),
         ("bench_demo_throughput", ["--data", args.demo_data] if args.demo_data else None,

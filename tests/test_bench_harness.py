@@ -12,7 +12,7 @@ import pytest
 from tests.helpers.bench_scripts import BENCHMARKS, load_benchmark
 
 WRITERS = ("bench_model", "bench_candidates", "bench_demo_throughput", "bf16_parity", "profile_train_step",
-           "gpu_check")
+           "gpu_check", "depth_floor")
 """The scripts that write a result (each to benchmarks/results/<script>.json unless given --json PATH)."""
 
 
@@ -70,7 +70,7 @@ def test_run_all_plans_every_benchmark_script():
     bare = run_all.plan(run_all.build_parser().parse_args([]))
     assert {name for name, _, _ in bare} == scripts
     assert {name for name, a, _ in bare if a is not None} == {"bench_ops", "bench_model", "bench_fpn", "bench_bf16",
-                                                             "profile_train_step"}
+                                                             "profile_train_step", "depth_floor"}
     full = run_all.plan(run_all.build_parser().parse_args(["--quick", "--device", "cpu", "--checkpoint", "c.pt",
                                                            "--data", "d", "--demo-data", "demo"]))
     got = {name: a for name, a, _ in full}
