@@ -154,6 +154,9 @@ def _merge(obj, delta: dict, prefix: str, source: str):
         shown = name if isinstance(name, str) and len(name) <= 60 else short_repr(name, 60)
         key = f"{prefix}.{shown}" if prefix else shown
         if name not in fields:
+            replaced = replacement(key)
+            if replaced:
+                raise ConfigError(f"{source}: '{key}' {replaced}")
             near = ", ".join(sorted(fields))
             raise ConfigError(f"{source}: unknown key '{key}' (known here: {near})")
         current = getattr(obj, name)
@@ -294,7 +297,7 @@ def load_config(
             cfg = _merge(cfg, delta, "", str(path))
     if config_file is not None:
         path = Path(config_file)
-        cfg = _merge(cfg, _read_yaml(path), "", str(path))
+        cfg = _merge(cfg, migrate_keys(_read_yaml(path), str(path)), "", str(path))
     if not overrides:
         check_consistent(cfg, str(config_file) if config_file is not None else f"preset {preset}")
     return apply_overrides(cfg, overrides)
@@ -356,12 +359,118 @@ STORED_BEFORE: dict[tuple[str, ...], object] = {
 }
 
 
-def upgrade_stored(data: dict) -> dict:
-    """A stored resolved config (checkpoint or run folder config.yaml) -> the same with every key of
-    :data:`STORED_BEFORE` it lacks filled with its old value (a copy; other keys untouched)."""
+MOVED: dict[tuple[str, ...], tuple[str, ...]] = {
+    ("model", "backbone", "infer_chunk_mpix"): ("runtime", "infer_chunk_mpix"),
+    ("model", "backbone", "channels_last"): ("runtime", "channels_last"),
+    ("model", "backbone", "checkpoint"): ("runtime", "checkpoint_backbone"),
+    ("model", "transformer", "conv_backend"): ("runtime", "conv_backend"),
+    ("model", "transformer", "query_chunk"): ("runtime", "query_chunk"),
+    ("model", "transformer", "checkpoint"): ("runtime", "checkpoint_transformer"),
+    ("model", "nerf", "proposal_chunk"): ("runtime", "proposal_chunk"),
+}
+"""Keys that stored configs written before the ``runtime`` section hold -> the key of the same setting now
+(:func:`migrate_keys` moves the value; ``--set`` with such a key is refused naming the new one)."""
+
+PROPOSAL_SWITCHES: tuple[str, ...] = ("candidates", "candidate_threshold", "candidate_dilation", "skip_explicit",
+                                      "proposal_views")
+"""``model.nerf`` keys that stored configs written before ``model.nerf.proposals`` hold instead of it."""
+
+STORED_PROPOSALS: dict[str, dict[str, object]] = {
+    "paper": {"candidates": "all", "skip_explicit": False, "proposal_views": "all"},
+    "fast": {"candidates": "coarse", "candidate_threshold": 0.1, "candidate_dilation": 0, "skip_explicit": True,
+             "proposal_views": "image_first"},
+}
+"""Each ``model.nerf.proposals`` mode in the :data:`PROPOSAL_SWITCHES` (paper reads no threshold or dilation):
+the values of ``hybridocc.model.nerf.branch.PROPOSAL_MODES``. fast's are also what a config that lacks a switch
+had: the schema's defaults of those keys."""
+
+
+def _modes_text() -> str:
+    return "; ".join(f"{name} = " + " ".join(f"{k}={_yaml_scalar(v)}" for k, v in want.items())
+                     for name, want in STORED_PROPOSALS.items())
+
+
+def _yaml_scalar(value) -> str:
+    return str(value).lower() if isinstance(value, bool) else str(value)
+
+
+def replacement(key: str) -> str:
+    """What replaced the dotted config ``key`` ('' if nothing did): 'was replaced by ...' for the keys of
+    :data:`MOVED` and the :data:`PROPOSAL_SWITCHES`."""
+    parts = tuple(key.split("."))
+    if parts in MOVED:
+        return f"was replaced by '{'.'.join(MOVED[parts])}' (the same setting)"
+    if parts[:2] == ("model", "nerf") and len(parts) == 3 and parts[2] in PROPOSAL_SWITCHES:
+        return (f"was replaced by 'model.nerf.proposals' (paper | fast): {_modes_text()} (paper: the paper's "
+                "evaluation at every voxel in every camera; fast: the default)")
+    return ""
+
+
+def _same(a, b) -> bool:
+    return isinstance(a, bool) == isinstance(b, bool) and type(a) in (bool, int, float, str) and a == b
+
+
+def stored_proposals(switches: dict, source: str) -> str:
+    """The ``model.nerf.proposals`` mode that a stored config's :data:`PROPOSAL_SWITCHES` (a dict of those it
+    holds) describe: each one it lacks taken as fast's, then the mode whose every value they equal. Refused,
+    naming the keys and the modes, when they equal neither."""
+    full = {k: switches.get(k, STORED_PROPOSALS["fast"][k]) for k in PROPOSAL_SWITCHES}
+    for name, want in STORED_PROPOSALS.items():
+        if all(_same(full[k], v) for k, v in want.items()):
+            return name
+    given = ", ".join(f"model.nerf.{k}={_yaml_scalar(v)}" for k, v in full.items())
+    raise ConfigError(f"{source}: {given} match neither model.nerf.proposals mode ({_modes_text()}); these keys were "
+                      "replaced by model.nerf.proposals: set it to paper or fast in place of them")
+
+
+def _pop_path(data: dict, path: tuple[str, ...]):
+    """Remove and return ``data[path]`` (nested dicts); (False, None) where a section on the way is absent."""
+    node = data
+    for key in path[:-1]:
+        node = node.get(key) if isinstance(node, dict) else None
+    if not isinstance(node, dict) or path[-1] not in node:
+        return False, None
+    return True, node.pop(path[-1])
+
+
+def migrate_keys(data: dict, source: str = "<dict>") -> dict:
+    """A config (a YAML file's or a stored one's mapping) with the keys of :data:`MOVED` under their new
+    names and the :data:`PROPOSAL_SWITCHES` as ``model.nerf.proposals`` (:func:`stored_proposals`); a copy,
+    every other key untouched. A key given both ways with different values is refused."""
     import copy
 
+    if not isinstance(data, dict):
+        return data
     out = copy.deepcopy(data)
+    for old, new in MOVED.items():
+        found, value = _pop_path(out, old)
+        if not found:
+            continue
+        node = out
+        for key in new[:-1]:
+            node = node.setdefault(key, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"{source}: '{key}' must be a mapping, got {type(node).__name__}")
+        if new[-1] in node and not _same(node[new[-1]], value):
+            raise ConfigError(f"{source}: '{'.'.join(old)}' = {short_repr(value)} and '{'.'.join(new)}' = "
+                              f"{short_repr(node[new[-1]])} disagree (the same setting; keep '{'.'.join(new)}')")
+        node[new[-1]] = value
+    nerf = out.get("model", {}).get("nerf") if isinstance(out.get("model"), dict) else None
+    if isinstance(nerf, dict) and any(k in nerf for k in PROPOSAL_SWITCHES):
+        switches = {k: nerf.pop(k) for k in PROPOSAL_SWITCHES if k in nerf}
+        mode = stored_proposals(switches, source)
+        if "proposals" in nerf and nerf["proposals"] != mode:
+            raise ConfigError(f"{source}: 'model.nerf.proposals' = {short_repr(nerf['proposals'])} disagrees with "
+                              f"its {', '.join(f'model.nerf.{k}' for k in switches)} ({mode}); keep only proposals")
+        nerf["proposals"] = mode
+    return out
+
+
+def upgrade_stored(data: dict, source: str = "<dict>") -> dict:
+    """A stored resolved config (checkpoint or run folder config.yaml) -> the same with its keys under the
+    names the schema has (:func:`migrate_keys`) and every key of :data:`STORED_BEFORE` it lacks filled with
+    its old value (a copy; other keys untouched)."""
+    out = migrate_keys(data, source)
     for path, old in STORED_BEFORE.items():
         node = out
         for key in path[:-1]:
@@ -376,7 +485,7 @@ def upgrade_stored(data: dict) -> dict:
 def from_stored(data: dict, source: str = "<dict>") -> Config:
     """A config stored by an earlier run (see :func:`upgrade_stored`), strict otherwise."""
     _check_structure(data, source)
-    return from_dict(upgrade_stored(data), source)
+    return from_dict(upgrade_stored(data, source), source)
 
 
 def dump_yaml(cfg: Config) -> str:

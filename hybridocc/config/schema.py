@@ -121,19 +121,6 @@ class BackboneConfig:
     dcn_stages: tuple[bool, ...] = F((False, False, True, True), length=4)
     """DCNv2 (modulated deformable conv, mmcv semantics) in the 3x3 convs of ResNet stages 1..4
     (SurroundOcc/FCOS3D stage_with_dcn = F, F, T, T); all false for non-ResNet backbones."""
-    channels_last: bool = True
-    """Run the backbone in channels_last memory format: oneDNN's and cuDNN's fast layout, in float32 too (the
-    nuScenes R101-DCN forward at 928x1600 on this project's 2-core CPU: 8.0 s -> 6.3 s per image; the demo's
-    ResNet-18 level). false = contiguous NCHW; train.bf16 / eval.bf16 switch it on in any case."""
-    checkpoint: bool = False
-    """Activation checkpointing of the backbone stages in training: only each block's (residual unit's)
-    input is kept and its activations are recomputed in backward, one block at a time (less memory at
-    paper scale, ~1 extra backbone forward per step)."""
-    infer_chunk_mpix: float = F(2.0, ge=0)
-    """Inference (eval mode, no autograd): images go through backbone + FPN in chunks of at most this many
-    megapixels (at least one image), into preallocated outputs: the same values with one chunk's
-    intermediate maps in memory (nuScenes 6 x 928x1600: one camera at a time, peak RSS of the encoder
-    2.90 -> 1.92 GiB, no slower; the demo's 96x160 cameras stay in one batch). 0 = all at once."""
     fpn_channels: int = F(256, ge=8)
     """FPN width (256 in the paper)."""
     num_levels: int = F(4, ge=1, le=4)
@@ -156,11 +143,11 @@ class TransformerConfig:
     """Attention heads."""
     sparse_conv: bool = True
     """Ablation switch: submanifold sparse 3D conv after each attention layer of the sparse levels."""
-    conv_backend: str = F("auto", choices=("auto", "spconv", "torch"))
-    """Sparse conv implementation: spconv when importable (auto), or the pure-PyTorch reference."""
     conv_depth: tuple[int, ...] = F((2, 2, 2, 2), ge=1, le=2, length=4)
     """3x3x3 convs in each layer's conv block per level V1..V4 (dense at V1, submanifold sparse at V2..V4),
-    each conv -> norm -> ReLU, one residual around the block: 2 = SurroundOcc's block, 1 = its first half."""
+    each conv -> norm -> ReLU, one residual around the block: 2 = SurroundOcc's block, 1 = its first half.
+    An architecture choice, not a speed setting: it changes the model's parameters (the demo preset has
+    [2, 2, 2, 1])."""
     threshold: float = F(0.5, gt=0.0, le=1.0)
     """θ: a voxel is occupied when 1 - p_empty >= θ; children of occupied voxels become queries."""
     max_queries: tuple[int, ...] = F((0, 0, 60000, 200000), ge=0, length=4)
@@ -170,11 +157,6 @@ class TransformerConfig:
     cap_explicit_first: bool = True
     """When a max_queries cap binds: keep the explicit proposals first, then implicit-only voxels by score
     (False: one ranking by max(coarse occupancy, NeRF occupancy), so NeRF voxels can push explicit ones out)."""
-    query_chunk: int = F(32768, ge=256)
-    """Queries per deformable-attention chunk (bounds memory)."""
-    checkpoint: bool = False
-    """Activation checkpointing of every SCA layer (attention + sparse conv + FFN) in training, also in the
-    surroundocc baseline's levels: recomputed in backward instead of kept (same gradients, less memory)."""
     dropout: float = F(0.1, ge=0.0, le=1.0)
     """Dropout in attention output and FFN."""
 
@@ -219,8 +201,6 @@ class NerfConfig:
     """Spherical-grid FOV extension (vertical, horizontal) in degrees on each side (SceneRF)."""
     bce_voxels: int = F(4096, ge=2)
     """Voxels per sample and level for the occupancy BCE (half occupied, half empty)."""
-    proposal_chunk: int = F(65536, ge=256)
-    """Points per chunk when evaluating implicit proposals at voxel centres."""
     shared_field: bool = False
     """One field for all levels instead of one per level."""
     intervals: str = F("strata", choices=("previous", "next", "strata"))
@@ -251,44 +231,21 @@ class NerfConfig:
     still reaches across it. Not quality-checked at nuScenes scale (no data here; the synthetic preset runs
     without the U-Net). A checkpoint or run folder whose stored config lacks this key loads with 1, its
     architecture."""
-    candidates: str = F("coarse", choices=("all", "coarse"))
-    """Where the implicit proposal evaluates the field at V2..V4 (its largest inference cost): all = every
-    voxel centre in every camera that sees it (the paper); coarse = only the children of V_{l-1} voxels
-    with coarse occupancy 1 - p_empty >= candidate_threshold, dilated by candidate_dilation fine voxels
-    (still in some camera's view and within far), occupancy 0 elsewhere. The NeRF branch then only adds
-    voxels near where the coarse level sees something (it cannot recover an object the coarse level
-    misses entirely); the voxels it evaluates get the same values as with all. Default coarse, by
-    measurement (benchmarks/bench_candidates.py on the 3 seeds of the `full` table run, 40 val scenes):
-    SC IoU / mIoU equal to all within 1e-4 at 0.5-0.7x the proposal time; on the real Occ3D frame's
-    occupancy about 1/3 of the field evaluations. all (with skip_explicit=false, proposal_views=all) keeps the
-    paper's behaviour."""
-    candidate_threshold: float = F(0.1, ge=0.0, le=1.0)
-    """θ_cand of candidates=coarse: coarse occupancy from which a voxel's children are evaluated (well below
-    the proposal θ, so the uncertain coarse voxels are searched too); 0 = every voxel."""
-    candidate_dilation: int = F(0, ge=0)
-    """candidates=coarse: the candidate mask grows by this many fine voxels (a (2k+1)^3 max-pool), so that
-    surfaces just outside the coarse support are evaluated as well. Default 0 by measurement
-    (benchmarks/bench_candidates.py, the 3 demo seeds, 40 val scenes, with skip_explicit): SC IoU / mIoU
-    within 3e-4 / 1e-4 of 1 at 0.41-0.45x the field evaluations; at nuScenes scale (bench_model.py, the
-    Occ3D frame with a trained head's uncertain band) the V4 field evaluations 170k -> 30k. Stored configs
-    keep the value they were written with."""
-    skip_explicit: bool = True
-    """Never evaluate the field at the explicit proposals O_exp (the children of the coarse voxels >= θ):
-    they are queries whatever the field says, so Q_l,s = O_exp ∪ O_imp is the same, and the field is
-    evaluated only where it can add a query (on the real Occ3D frame's occupancy about half of the
-    coarse candidates at V4). The proposal volume is 0 at O_exp then, which only matters for the ranking
-    among explicit voxels when a max_queries cap binds on them alone. False (with candidates=all,
-    proposal_views=all) is the paper's evaluation at every voxel."""
-    proposal_views: str = F("image_first", choices=("all", "image_first"))
-    """Which cameras the implicit proposal evaluates a voxel in: all = every camera whose extended field of
-    view (image + the sphere margin) holds it, fused by max (the paper); image_first = only the cameras
-    whose image holds its projection, and the margin cameras only for a voxel that no image sees. On the
-    nuScenes rig the ±20° horizontal margins overlap the neighbouring images, so all evaluates most
-    voxels twice. Default image_first by measurement (benchmarks/bench_candidates.py on 3
-    trained synthetic seeds, 40 val scenes each): SC IoU / mIoU equal to all within 1e-4 on every seed at
-    0.63x the field evaluations (nuScenes V4: 0.64x, the V4 proposal 0.57x the time). It changes the
-    fusion (a margin's hallucinated feature does not compete with an image's real one);
-    candidates=all skip_explicit=false proposal_views=all is the paper's evaluation."""
+    proposals: str = F("fast", choices=("paper", "fast"))
+    """Where and in which cameras the implicit proposal evaluates the density field at V2..V4 (its largest
+    inference cost). paper = every voxel centre in every camera whose extended field of view (image + the
+    sphere margin) holds it, fused by max over the cameras (the paper's evaluation). fast = only the children
+    of V_{l-1} voxels with coarse occupancy 1 - p_empty >= 0.1 (well below θ, so the uncertain coarse voxels
+    are searched too), minus the explicit proposals O_exp (queries whatever the field says), each in the
+    cameras whose image holds its projection (the margin cameras only for a voxel that no image sees);
+    occupancy 0 at the voxels left out. fast cannot recover an object the coarse level misses entirely, and
+    the proposal volume is 0 at O_exp, which only matters for the ranking among explicit voxels when a
+    max_queries cap binds on them alone. Default fast by measurement, part by part
+    (benchmarks/bench_candidates.py, 3 trained synthetic seeds, 40 val scenes each; docs/DESIGN_NOTES.md):
+    the coarse candidates against every voxel (SC IoU / mIoU within 1e-4, 0.5-0.7x the proposal time), no
+    dilation of them against one voxel (within 3e-4 / 1e-4, 0.41-0.45x the field evaluations) and the image
+    cameras against every camera (within 1e-4, 0.63x the field evaluations; nuScenes V4 0.64x). What each
+    name sets: ``hybridocc.model.nerf.branch.PROPOSAL_MODES``."""
     levels: tuple[int, ...] = F((2, 3, 4), ge=2, le=4)
     """Model levels (2 = V2 .. 4 = V4) the NeRF branch serves, coarse to fine (the paper: V2, V3, V4). A level
     left out gets no implicit proposals and no L_imp term."""
@@ -446,6 +403,39 @@ class EvalConfig:
 
 
 @dataclass(frozen=True)
+class RuntimeConfig:
+    """How the model is computed, never what: memory chunking, kernels, memory layout and activation
+    checkpointing. Each setting keeps the model and its parameters and gives the same values up to
+    floating-point rounding; set them for the machine (memory, GPU)."""
+
+    conv_backend: str = F("auto", choices=("auto", "spconv", "torch"))
+    """Sparse 3D conv implementation of the Transformer branch: auto = spconv for CUDA float32 / float16
+    tensors when a CUDA build of spconv is installed, the pure-PyTorch rulebook everywhere else (CPU, bf16,
+    no spconv); spconv / torch force one of them (torch e.g. on a GPU the spconv wheel has no kernels for)."""
+    query_chunk: int = F(32768, ge=256)
+    """Voxel queries per deformable-attention chunk (bounds the attention's memory)."""
+    proposal_chunk: int = F(65536, ge=256)
+    """Voxel centres (and field points) per density-field call when the NeRF branch evaluates its implicit
+    proposals (bounds that evaluation's memory)."""
+    infer_chunk_mpix: float = F(2.0, ge=0)
+    """Inference (eval mode, no autograd): images go through backbone + FPN in chunks of at most this many
+    megapixels (at least one image), into preallocated outputs: the same values with one chunk's
+    intermediate maps in memory (nuScenes 6 x 928x1600: one camera at a time, peak RSS of the encoder
+    2.90 -> 1.92 GiB, no slower; the demo's 96x160 cameras stay in one batch). 0 = all at once."""
+    channels_last: bool = True
+    """Run the backbone in channels_last memory format: oneDNN's and cuDNN's fast layout, in float32 too (the
+    nuScenes R101-DCN forward at 928x1600 on this project's 2-core CPU: 8.0 s -> 6.3 s per image; the demo's
+    ResNet-18 level). false = contiguous NCHW; train.bf16 / eval.bf16 switch it on in any case."""
+    checkpoint_backbone: bool = False
+    """Activation checkpointing of the backbone stages in training: only each block's (residual unit's)
+    input is kept and its activations are recomputed in backward, one block at a time (less memory at
+    paper scale, ~1 extra backbone forward per step)."""
+    checkpoint_transformer: bool = False
+    """Activation checkpointing of every SCA layer (attention + sparse conv + FFN) in training, also in the
+    surroundocc baseline's levels: recomputed in backward instead of kept (same gradients, less memory)."""
+
+
+@dataclass(frozen=True)
 class Config:
     data: DataConfig = field(default_factory=DataConfig)
     """Dataset, image pipeline and occupancy grid."""
@@ -457,3 +447,5 @@ class Config:
     """Optimisation, schedule, checkpoints."""
     eval: EvalConfig = field(default_factory=EvalConfig)
     """Evaluation protocol."""
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+    """How the model is computed on this machine (chunking, kernels, memory layout, activation checkpointing)."""

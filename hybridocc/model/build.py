@@ -37,13 +37,13 @@ def build_grid(cfg: Config) -> VoxelGrid:
 
 
 def build_encoder(cfg: Config) -> BackboneFPN:
-    """Backbone (style, DCN stages, channels_last) + FPN + training GridMask. ``model.backbone.pretrained``:
-    a file is loaded into backbone + FPN (mmdet/timm/native layouts), refusing missing or mismatched
-    BACKBONE tensors unless ``strict_load=false``; its LoadReport summary is printed (rank 0) and kept in
-    ``encoder.load_report``. 'timm' = timm's own weights."""
+    """Backbone (style, DCN stages; ``runtime.channels_last`` / ``checkpoint_backbone``) + FPN + training
+    GridMask. ``model.backbone.pretrained``: a file is loaded into backbone + FPN (mmdet/timm/native layouts),
+    refusing missing or mismatched BACKBONE tensors unless ``strict_load=false``; its LoadReport summary is
+    printed (rank 0) and kept in ``encoder.load_report``. 'timm' = timm's own weights."""
     from hybridocc.data.augment import GridMask
 
-    b, d = cfg.model.backbone, cfg.data
+    b, d, r = cfg.model.backbone, cfg.data, cfg.runtime
     from_timm = b.pretrained == TIMM_PRETRAINED
     if from_timm and b.style == "caffe":
         raise ValueError("model.backbone.pretrained=timm gives pytorch-style ImageNet weights (RGB, ImageNet mean/std) "
@@ -51,11 +51,11 @@ def build_encoder(cfg: Config) -> BackboneFPN:
                          "to ImageNet's (as the occ3d preset does), or pass a caffe-style file such as FCOS3D's")
     backbone = ImageBackbone(b.name, b.out_indices, b.frozen_stages, b.norm_eval,
                              TIMM_PRETRAINED if from_timm else None, style=b.style, dcn_stages=b.dcn_stages,
-                             channels_last=b.channels_last or cfg.train.bf16 or cfg.eval.bf16,
-                             checkpoint=b.checkpoint, stem=b.stem)
+                             channels_last=r.channels_last or cfg.train.bf16 or cfg.eval.bf16,
+                             checkpoint=r.checkpoint_backbone, stem=b.stem)
     fpn = FPN(backbone.channels, backbone.strides, b.fpn_channels, max(b.num_levels, len(backbone.channels)))
     grid_mask = GridMask(prob=d.grid_mask_prob) if d.grid_mask else None
-    encoder = BackboneFPN(backbone, fpn, grid_mask, infer_chunk_mpix=b.infer_chunk_mpix)
+    encoder = BackboneFPN(backbone, fpn, grid_mask, infer_chunk_mpix=r.infer_chunk_mpix)
     if b.pretrained and not from_timm:
         encoder.load_report = load_encoder_pretrained(encoder, b.pretrained, strict=b.strict_load)
         _print_main(f"model.backbone.pretrained: {encoder.load_report.summary()}")
@@ -107,23 +107,24 @@ def build_model(cfg: Config) -> nn.Module:
         s, t = cfg.model.surroundocc, cfg.model.transformer
         _check_levels(cfg, encoder, 3)
         volume = SurroundOccVolume(grids, c_in, s.embed_dims, s.num_layers, s.num_points, s.decoder_dims,
-                                   t.num_heads, t.ffn_ratio, t.dropout, cfg.data.num_classes, num_cams, t.query_chunk)
-        _set_checkpoint(volume, t.checkpoint)
+                                   t.num_heads, t.ffn_ratio, t.dropout, cfg.data.num_classes, num_cams,
+                                   cfg.runtime.query_chunk)
+        _set_checkpoint(volume, cfg.runtime.checkpoint_transformer)
         return SurroundOccModel(encoder, volume, grids, cfg.data.num_classes)
 
     _check_levels(cfg, encoder, NUM_LEVELS)
-    t, n = cfg.model.transformer, cfg.model.nerf
+    t, n, r = cfg.model.transformer, cfg.model.nerf, cfg.runtime
     transformer = None
     if t.enabled:
         transformer = nn.ModuleList(
             TransformerLevel(grids[l], c_in, t.embed_dims[l], None if l == 0 else t.embed_dims[l - 1],
                              t.num_layers[l], t.num_heads, t.num_points[l], t.ffn_ratio, t.dropout,
-                             cfg.data.num_classes, num_cams, t.sparse_conv, t.conv_backend, t.query_chunk,
+                             cfg.data.num_classes, num_cams, t.sparse_conv, r.conv_backend, r.query_chunk,
                              t.conv_depth[l])
             for l in range(NUM_LEVELS)
         )
     if transformer is not None:
-        _set_checkpoint(transformer, t.checkpoint)
+        _set_checkpoint(transformer, r.checkpoint_transformer)
     branch_cls = implicit_branch_class(cfg)
     branch = None if branch_cls is None else branch_cls.from_config(cfg, c_in, grid)
     head = None if t.enabled else ProjectedFeatureHead(c_in, t.embed_dims[-1], cfg.data.num_classes)
@@ -171,7 +172,7 @@ def branch_needs_depth(cfg: Config) -> bool:
 
 
 def _set_checkpoint(module: nn.Module, on: bool) -> None:
-    """``model.transformer.checkpoint`` on every TransformerLevel inside ``module``."""
+    """``runtime.checkpoint_transformer`` on every TransformerLevel inside ``module``."""
     for m in module.modules():
         if isinstance(m, TransformerLevel):
             m.checkpoint = bool(on)

@@ -40,7 +40,6 @@ model:
     points_per_ray: 16
     far: 40.0
     bce_voxels: 1024
-    proposal_chunk: 32768
     sphere_unet: false  # +50 % CPU step time for no measured gain here (docs/DESIGN_NOTES.md, NeRF branch)
 train:
   epochs: 40
@@ -50,3 +49,5 @@ train:
   warmup_steps: 30
   log_every: 5
   threads: 2
+runtime:
+  proposal_chunk: 32768

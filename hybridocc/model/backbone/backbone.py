@@ -172,14 +172,14 @@ def checkpoint_stages(body: nn.Module, model_name: str) -> list[str]:
     activations in backward (``torch.utils.checkpoint``, non-reentrant, RNG state preserved). Returns the stage names."""
     family = detect_family(body)
     if family is None:
-        raise ValueError(f"model.backbone.checkpoint: stages of timm model {model_name!r} are not known "
-                         f"(supported families: {sorted(_FAMILIES)}); use checkpoint=false")
+        raise ValueError(f"runtime.checkpoint_backbone: stages of timm model {model_name!r} are not known "
+                         f"(supported families: {sorted(_FAMILIES)}); use runtime.checkpoint_backbone=false")
     _, stages = stage_module_names(body, family)
     for name in stages:
         stage = body.get_submodule(name)
         if type(stage) is not nn.Sequential:
-            raise ValueError(f"model.backbone.checkpoint: stage {name!r} of {model_name!r} is a "
-                             f"{type(stage).__name__}, not an nn.Sequential; use checkpoint=false")
+            raise ValueError(f"runtime.checkpoint_backbone: stage {name!r} of {model_name!r} is a "
+                             f"{type(stage).__name__}, not an nn.Sequential; use runtime.checkpoint_backbone=false")
         stage.__class__ = _CheckpointedSequential  # same modules and state_dict, another forward
     return stages
 

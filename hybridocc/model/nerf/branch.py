@@ -30,7 +30,9 @@ BCE sample to the level's true occupied fraction, tracked as persistent buffers)
 small U-Net over each level's sphere maps that fills the margins beyond the image). Voxels beyond
 ``far`` (camera z-depth) are never proposed by a camera: the field was never trained there.
 ``candidates``: where ``propose`` evaluates the field, "all" or "coarse" (``candidate_mask``);
-``skip_explicit``: not at O_exp either. ``sphere_unet_width``: the U-Net's first-stage width.
+``skip_explicit``: not at O_exp either; ``proposal_views``: in which cameras. The config names one
+combination of these (``model.nerf.proposals``, :data:`PROPOSAL_MODES`: paper or fast); the constructor
+takes them one by one. ``sphere_unet_width``: the U-Net's first-stage width.
 
 Host syncs: the per-step path reads no tensor into Python where it can be avoided (the calibration shift
 and its EMA stay tensor ops); what remains are the sphere-map size, read once per forward (the camera
@@ -40,6 +42,7 @@ calls that size the evaluated point sets.
 
 from __future__ import annotations
 
+import dataclasses
 import weakref
 from dataclasses import dataclass
 
@@ -286,7 +289,7 @@ def precision_threshold(hist: Tensor, precision: float, default: float) -> Tenso
 
 
 CANDIDATES = ("all", "coarse")
-"""Where ``NerfBranch.propose`` evaluates the field (``model.nerf.candidates``)."""
+"""Where ``NerfBranch.propose`` evaluates the field (its ``candidates``; :data:`PROPOSAL_MODES`)."""
 
 
 def candidate_mask(probability: Tensor, coarse_grid: VoxelGrid, grid: VoxelGrid, threshold: float,
@@ -340,6 +343,31 @@ def proposal_pairs(inside: Tensor, in_image: Tensor) -> Tensor:
     return seen | (inside & ~seen.any(dim=0, keepdim=True))
 
 
+@dataclass(frozen=True)
+class ProposalMode:
+    """Where and in which cameras ``NerfBranch.propose`` evaluates the density field: the constructor's
+    ``candidates``, ``candidate_threshold``, ``candidate_dilation``, ``skip_explicit`` and ``proposal_views``
+    (threshold and dilation are read with candidates="coarse" only)."""
+
+    candidates: str
+    candidate_threshold: float
+    candidate_dilation: int
+    skip_explicit: bool
+    proposal_views: str
+
+
+PROPOSAL_MODES: dict[str, ProposalMode] = {
+    "paper": ProposalMode(candidates="all", candidate_threshold=0.1, candidate_dilation=0, skip_explicit=False,
+                          proposal_views="all"),
+    "fast": ProposalMode(candidates="coarse", candidate_threshold=0.1, candidate_dilation=0, skip_explicit=True,
+                         proposal_views="image_first"),
+}
+"""``model.nerf.proposals`` -> what ``propose`` does. paper: the field at every voxel centre in every camera whose
+extended view holds it, fused by max (the paper's evaluation). fast: only at the children of coarse voxels with
+occupancy >= θ_cand = 0.1, not dilated, never at O_exp, in the image cameras first (see ``candidate_mask``,
+``proposal_pairs`` and the config key's docstring for what each part costs and gives up)."""
+
+
 def check_far_covers_grid(far: float, grid: VoxelGrid) -> None:
     """``model.nerf.far`` must reach the grid's farthest corner from the grid-frame origin (where the rig
     is): beyond far the field is never trained, so the branch would propose from encodings it never saw.
@@ -385,7 +413,7 @@ class NerfBranch(nn.Module):
     proposal_views: which cameras ``propose`` evaluates a voxel in, "all" (every camera whose extended
     field of view, image + margin, holds it: the paper's max over cameras) or "image_first" (the cameras
     whose image holds its projection; the margin cameras only for a voxel that no image sees), see
-    :func:`proposal_pairs`; encoder_grad: False = the branch reads its image features detached (L_imp trains
+    :func:`proposal_pairs` (the config sets these five together, :data:`PROPOSAL_MODES`); encoder_grad: False = the branch reads its image features detached (L_imp trains
     the fields and sphere U-Nets only, never the encoder).
 
     Built from the config by :meth:`from_config` (``model.nerf`` and the loss weights of ``loss``).
@@ -396,11 +424,14 @@ class NerfBranch(nn.Module):
 
     @classmethod
     def from_config(cls, cfg, feat_channels: int, grid: VoxelGrid) -> "NerfBranch":
-        """The branch of ``model.nerf`` (+ ``loss.silog_lambda`` / ``depth_weight`` / ``bce_weight`` and
-        ``model.transformer``'s threshold) for FPN maps of ``feat_channels`` channels over the finest grid
+        """The branch of ``model.nerf`` (its ``proposals`` mode from :data:`PROPOSAL_MODES`; + ``loss.silog_lambda``
+        / ``depth_weight`` / ``bce_weight``, ``model.transformer``'s threshold and ``runtime.proposal_chunk``) for
+        FPN maps of ``feat_channels`` channels over the finest grid
         ``grid``. Refuses a far that does not reach the grid's corners (:func:`check_far_covers_grid`) and
         levels that are not distinct, increasing model levels V2..V4 (all of them without the Transformer)."""
         n, t, l = cfg.model.nerf, cfg.model.transformer, cfg.loss
+        if n.proposals not in PROPOSAL_MODES:
+            raise ValueError(f"model.nerf.proposals={n.proposals!r}: expected one of {', '.join(PROPOSAL_MODES)}")
         check_far_covers_grid(n.far, grid)
         levels = tuple(int(v) for v in n.levels)
         if not levels or list(levels) != sorted(set(levels)):
@@ -415,11 +446,10 @@ class NerfBranch(nn.Module):
             pe_freqs=n.pe_freqs, pe_scale=1.0 if n.pe_space == "metric" else n.far, sampler=n.sampler,
             points_per_ray=n.points_per_ray,
             num_candidates=n.num_candidates, rays_per_camera=n.rays_per_camera, near=n.near, far=n.far,
-            margin_deg=n.margin_deg, proposal_chunk=n.proposal_chunk, bce_voxels=n.bce_voxels,
+            margin_deg=n.margin_deg, proposal_chunk=cfg.runtime.proposal_chunk, bce_voxels=n.bce_voxels,
             shared_field=n.shared_field, loss=NerfLoss(l.silog_lambda, l.depth_weight, l.bce_weight),
             intervals=n.intervals, calibrate=n.calibrate, sphere_unet=n.sphere_unet,
-            candidates=n.candidates, candidate_threshold=n.candidate_threshold,
-            candidate_dilation=n.candidate_dilation, skip_explicit=n.skip_explicit, proposal_views=n.proposal_views,
+            **dataclasses.asdict(PROPOSAL_MODES[n.proposals]),
             sphere_unet_width=n.sphere_unet_width or None, sphere_unet_stride=n.sphere_unet_stride,
             bce_target=n.bce_target, field_init=n.field_init, depth_outside=n.depth_outside,
             proposal_precision=n.proposal_precision, threshold=t.threshold, grad_warmup=n.grad_warmup,

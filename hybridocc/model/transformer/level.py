@@ -57,7 +57,7 @@ class TransformerLevel(nn.Module):
         self.dim = dim
         self.head = OccupancyHead(dim, num_classes) if num_classes > 0 else None
         self.checkpoint = False
-        """Activation checkpointing of each SCA layer in training (``model.transformer.checkpoint``)."""
+        """Activation checkpointing of each SCA layer in training (``runtime.checkpoint_transformer``)."""
 
     def value(self, feats: Tensor, camera_ids: Tensor | None = None) -> tuple[Tensor, tuple[tuple[int, int], ...]]:
         """feats (B, N, C_in, h, w) -> value (B, N, h*w, dim) with camera embeddings, spatial_shapes ((h, w),).
