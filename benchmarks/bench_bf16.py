@@ -37,7 +37,7 @@ def main(argv: list[str] | None = None) -> None:
     base = None
     for name, bf16, cl in (("fp32", False, False), ("bf16", True, False), ("bf16+channels_last", True, True),
                            ("fp32+channels_last", False, True)):
-        cfg = load_config(args.preset, overrides=[*args.overrides, f"model.backbone.channels_last={str(cl).lower()}"])
+        cfg = load_config(args.preset, overrides=[*args.overrides, f"runtime.channels_last={str(cl).lower()}"])
         torch.manual_seed(0)
         enc = build_encoder(cfg).train(args.train)
 

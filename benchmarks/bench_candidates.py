@@ -1,19 +1,20 @@
-"""NeRF proposal candidates: quality and cost of ``model.nerf.candidates=coarse`` against
-the paper's ``all`` on trained checkpoints, on a dataset split.
+"""NeRF proposal candidates: quality and cost of the coarse candidates (``model.nerf.proposals=fast``'s)
+against the paper's evaluation at every voxel, on trained checkpoints, on a dataset split.
 
-For each checkpoint, the model is rebuilt from its stored config with ``--set model.nerf.candidates=all``
-and ``skip_explicit=false`` (the evaluation at every voxel; the paper's with ``--set
-model.nerf.proposal_views=all``, else the checkpoint's proposal cameras), then once per ``--thresholds`` value
-with ``candidates=coarse`` and that ``candidate_threshold`` (and ``--dilation``, default the config's;
-``skip_explicit=false`` too, unless ``--skip-explicit``: then also without the explicit voxels, the
-default model), the same weights each time (the switch changes no weight), and
-evaluated on the split exactly as ``hybridocc eval`` does (``engine.evaluate.evaluate_model``). Printed
-per checkpoint and mode: SC IoU, mIoU, the implicit-only proposals per sample and level (queries that
-only the NeRF branch proposed), the proposal recall per level, and the median over the split's samples
-of the wall time that ``NerfBranch.propose`` takes per sample (all levels together) and of the number of
-field evaluations it makes per sample (points x cameras; the machine-independent cost). The numbers go to
-benchmarks/results/bench_candidates.json (``--json PATH``: there instead), which the next run overwrites. A
-checkpoint without a NeRF branch is evaluated with ``all`` only.
+For each checkpoint, the model is rebuilt from its stored config (with the ``--set`` overrides) and its NeRF
+branch's proposal settings (``NerfBranch``'s constructor arguments, which ``model.nerf.proposals`` sets
+together, ``branch.PROPOSAL_MODES``) are switched on the built branch: first ``candidates="all"`` and
+``skip_explicit=False`` (the evaluation at every voxel; the paper's with ``--set model.nerf.proposals=paper``,
+else in the cameras of the checkpoint's mode), then once per ``--thresholds`` value ``candidates="coarse"``
+with that ``candidate_threshold`` (and ``--dilation``, default the mode's; ``skip_explicit=False`` too, unless
+``--skip-explicit``: then also without the explicit voxels, as fast), the same weights each time (the settings
+change no weight), and evaluated on the split exactly as ``hybridocc eval`` does
+(``engine.evaluate.evaluate_model``). Printed per checkpoint and mode: SC IoU, mIoU, the implicit-only
+proposals per sample and level (queries that only the NeRF branch proposed), the proposal recall per level, and
+the median over the split's samples of the wall time that ``NerfBranch.propose`` takes per sample (all levels
+together) and of the number of field evaluations it makes per sample (points x cameras; the
+machine-independent cost). The numbers go to benchmarks/results/bench_candidates.json (``--json PATH``: there
+instead), which the next run overwrites. A checkpoint without a NeRF branch is evaluated with ``all`` only.
 
     python benchmarks/bench_candidates.py --checkpoint runs/demo/checkpoints/last.pt --data data/synth \\
         --split val --thresholds 0.05 0.1 0.2
@@ -27,9 +28,11 @@ from __future__ import annotations
 import hybridocc  # noqa: F401  (compat shim before timm / torchvision)
 
 import argparse
+import dataclasses
 import statistics
 import sys
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 from pathlib import Path
 from typing import Any
 
@@ -89,19 +92,37 @@ class ProposeProbe:
         branch.propose, branch._evaluate, model.forward = timed_propose, counted_evaluate, tracked_forward
 
 
+PROPOSAL_SETTINGS = ("candidates", "candidate_threshold", "candidate_dilation", "skip_explicit", "proposal_views")
+"""The NeRF branch's proposal settings (constructor arguments and attributes) that a mode sets."""
+
+
 def evaluate_mode(checkpoint: str, data: str, split: str, overrides: list[str], device: torch.device,
-                  max_samples: int) -> dict[str, Any]:
-    """One checkpoint, one candidates setting -> metrics, proposal rows and propose cost."""
+                  max_samples: int, settings: dict[str, Any]) -> dict[str, Any]:
+    """One checkpoint, one candidates setting (``settings``: :data:`PROPOSAL_SETTINGS` to set on the built
+    NeRF branch; those not given keep the config's mode) -> metrics, proposal rows and propose cost."""
     from hybridocc.data.datasets import build_dataset
     from hybridocc.engine.distributed import DistInfo
     from hybridocc.engine.evaluate import evaluate_model
     from hybridocc.engine.inference import load_model
 
+    unknown = [k for k in settings if k not in PROPOSAL_SETTINGS]
+    if unknown:
+        raise ValueError(f"evaluate_mode: {unknown} are not among {PROPOSAL_SETTINGS}")
     model, cfg, ckpt = load_model(checkpoint, overrides, device)
-    probe = ProposeProbe(model) if getattr(model, "branch", None) is not None else None
+    branch = getattr(model, "branch", None)
+    probe = None
+    if branch is not None:
+        for key, value in settings.items():
+            setattr(branch, key, value)
+        probe = ProposeProbe(model)
     dataset = build_dataset(cfg, split, data)
     res = evaluate_model(model, dataset, cfg, DistInfo(device=device), progress=False, max_samples=max_samples)
-    n = cfg.model.nerf
+    if branch is not None:
+        n = branch
+    else:  # no NeRF branch: what the config's mode with these settings would be (the record's fields)
+        from hybridocc.model.nerf.branch import PROPOSAL_MODES
+
+        n = SimpleNamespace(**{**dataclasses.asdict(PROPOSAL_MODES[cfg.model.nerf.proposals]), **settings})
     rows = []
     for r in res.get("proposals", []):
         share, q = r.get("implicit_only_share"), r.get("queries_per_sample")
@@ -129,16 +150,15 @@ def evaluate_mode(checkpoint: str, data: str, split: str, overrides: list[str], 
 def bench_checkpoint(checkpoint: str, data: str, split: str, thresholds: list[float], dilation: int | None,
                      extra: list[str], device: torch.device, max_samples: int,
                      skip_explicit: bool = False) -> dict[str, Any]:
-    base = [*extra, "model.nerf.candidates=all", "model.nerf.skip_explicit=false"]
-    first = evaluate_mode(checkpoint, data, split, base, device, max_samples)
+    base = {"candidates": "all", "skip_explicit": False}
+    first = evaluate_mode(checkpoint, data, split, extra, device, max_samples, base)
     modes = [first]
     if "propose_s_median" in first:  # a NeRF branch: the coarse settings
         for theta in thresholds:
-            sets = [*extra, "model.nerf.candidates=coarse", f"model.nerf.candidate_threshold={theta}",
-                    f"model.nerf.skip_explicit={'true' if skip_explicit else 'false'}"]
+            settings = {"candidates": "coarse", "candidate_threshold": float(theta), "skip_explicit": skip_explicit}
             if dilation is not None:
-                sets.append(f"model.nerf.candidate_dilation={dilation}")
-            modes.append(evaluate_mode(checkpoint, data, split, sets, device, max_samples))
+                settings["candidate_dilation"] = int(dilation)
+            modes.append(evaluate_mode(checkpoint, data, split, extra, device, max_samples, settings))
     add_relative(modes)
     return {"checkpoint": str(checkpoint), "split": split, "step": first["step"], "modes": modes}
 
@@ -200,14 +220,14 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--thresholds", nargs="+", type=float, default=[0.05, 0.1, 0.2], metavar="THETA",
                     help="θ_cand values of candidates=coarse (default 0.05 0.1 0.2)")
     ap.add_argument("--dilation", type=int, default=None,
-                    help="model.nerf.candidate_dilation for coarse (default: the checkpoint config's)")
+                    help="candidate_dilation of coarse (default: that of the checkpoint's model.nerf.proposals mode)")
     ap.add_argument("--skip-explicit", action="store_true",
-                    help="coarse modes also skip the explicit voxels (model.nerf.skip_explicit, the default model)")
+                    help="coarse modes also skip the explicit voxels (as model.nerf.proposals=fast, the default)")
     ap.add_argument("--max-samples", type=int, default=0, help="evaluate the first N samples only (0 = all)")
     ap.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0 = torch's default)")
     ap.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (default cpu)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                    help="extra override for every mode (e.g. eval.bf16=true, model.nerf.proposal_views=image_first)")
+                    help="extra override for every mode (e.g. eval.bf16=true; model.nerf.proposals=paper: in every camera)")
     ap.add_argument("--json", default=str(result_path("bench_candidates")),
                     help="write {checkpoints: [{checkpoint, split, step, modes: [...]}]} here "
                          "(default benchmarks/results/bench_candidates.json)")

@@ -20,7 +20,7 @@ model on a nuScenes frame:
   the keyframe itself has no occupancy ground truth).
 - Uncertain band (``gt``, not ``gt-binary``): a trained head is not binary. Next to its occupied voxels it
   leaves some at an occupancy between θ_cand and θ (queries of neither branch unless the field proposes
-  them, but candidates of ``model.nerf.candidates=coarse``). The demo's trained checkpoints (3 seeds, 40
+  them, but candidates of ``model.nerf.proposals=fast``). The demo's trained checkpoints (3 seeds, 40
   val scenes) have, per occupied voxel, 0.07 / 0.20 / 0.48 such voxels at V1 / V2 / V3 (the guides of V2 /
   V3 / V4), 73-100 % of them next to an occupied one: :data:`UNCERTAIN_RATIO`. So at level l that many
   times the occupied count of free voxels next to the occupied set (26-neighbourhood, a seeded pick)
@@ -33,8 +33,9 @@ model on a nuScenes frame:
   11,098 / 39,092 at V2 / V3 / V4) reach occupancy >= θ: a field trained by the voxel BCE proposes about
   as many voxels as are occupied. Its random weights put them anywhere, so the implicit-only count
   (proposals outside the explicit set) is an upper bound of a trained field's. The warm-up counts them
-  over every voxel (``skip_explicit`` off); the timed forwards use the config's switch, which leaves the
-  implicit-only proposals as they are and only skips the evaluations at O_exp.
+  over every voxel (the branch's ``skip_explicit`` off); the timed forwards use the config's
+  ``model.nerf.proposals`` (fast skips O_exp), which leaves the implicit-only proposals as they are and only
+  skips the evaluations at O_exp.
 
 ``--calibrate none``: the random weights as they are (the saturated counts of an untrained model).
 
@@ -271,7 +272,7 @@ def _build(name: str, precision: str, quick: bool, extra: list[str], train: bool
     if quick:
         overrides.append(f"data.image_hw=[{QUICK_HW[0]}, {QUICK_HW[1]}]")
     if precision == "bf16":
-        overrides.append("model.backbone.channels_last=true")
+        overrides.append("runtime.channels_last=true")
     overrides += extra
     cfg = load_config(preset, overrides=overrides)
     pkl = next(KEYFRAME.glob("*.pkl"))
@@ -626,7 +627,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "(default); gt-binary: without the band (a binary head's query counts); "
                          "none: random weights")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                    help="extra config override for every config (e.g. model.backbone.checkpoint=true)")
+                    help="extra config override for every config (e.g. runtime.checkpoint_backbone=true)")
     ap.add_argument("--device", default="cpu", help="cpu (default) or cuda / cuda:N: model and batch there; "
                                                     "CUDA results add peak_gpu_gib")
     ap.add_argument("--child", choices=list(CONFIGS), help=argparse.SUPPRESS)

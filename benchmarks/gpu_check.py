@@ -11,7 +11,7 @@ timeout / skipped), wall time and results:
    reused) with ``pip install -e .[cuda,test]`` (spconv's CUDA wheel); offline, hybridocc alone is installed
    (``--no-deps``) and the checks run on without spconv, which the JSON says.
 3. ``train_spconv``, ``train_torch``: 20 steps of the ``synthetic`` preset on the GPU (a fresh ``hybridocc
-   synth`` benchmark, same seed) with ``model.transformer.conv_backend=spconv`` and ``=torch``; their losses
+   synth`` benchmark, same seed) with ``runtime.conv_backend=spconv`` and ``=torch``; their losses
    must agree: step 1 within :data:`FIRST_STEP_RTOL` (same weights and batch: only the sparse-conv kernels
    differ) and every step within :data:`STEP_RTOL` (20 AdamW steps of float32 rounding apart).
 4. ``bench_fp32``, ``bench_bf16``: ``benchmarks/bench_model.py --device cuda`` (HybridOcc and the SurroundOcc
@@ -241,7 +241,7 @@ def make_venv(out: Path, budget: Budget, echo, system_site: bool = True) -> tupl
 def train_stage(py: str, data: Path, run: Path, backend: str, budget: Budget) -> StageResult:
     cmd = [py, "-m", "hybridocc", "train", "--preset", "synthetic", "--data", str(data), "--out", str(run), "--force",
            "--no-progress", "--set", f"train.max_steps={TRAIN_STEPS}", "--set", "train.log_every=1",
-           "--set", f"model.transformer.conv_backend={backend}", "--set", "train.val_every=100000",
+           "--set", f"runtime.conv_backend={backend}", "--set", "train.val_every=100000",
            "--set", "train.ckpt_every=100000", "--set", "data.num_workers=2", "--set", "train.seed=0",
            "--set", "train.threads=4"]
     res = run_stage(cmd, budget.timeout(f"train_{backend}"), env=_env())

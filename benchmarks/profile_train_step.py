@@ -22,7 +22,7 @@ Printed: a table of component, ms per step (mean over the measured steps), share
 batch (dataset read + augmentation + collate, in the demo done by a loader worker alongside) is timed apart
 and not part of the step. Also printed: the selected queries per sample of each sparse level and the field
 points per sample that ``propose`` evaluated at each NeRF level (the machine-independent cost that
-``model.nerf.candidates`` changes; read after each step, outside the timing). ``--profiler N`` also prints
+``model.nerf.proposals`` changes; read after each step, outside the timing). ``--profiler N`` also prints
 torch.profiler's N most expensive CPU ops over the measured steps. The table also goes to
 benchmarks/results/profile_train_step.json (``--json PATH``: there instead), which the next run overwrites.
 
@@ -32,7 +32,7 @@ a saturated model; ``--checkpoint PATH`` (e.g. the demo's runs/demo/run/checkpoi
 weights instead (model and AdamW state; the architecture must be the one the overrides give).
 
     python benchmarks/profile_train_step.py                                  # 8 steps after 2 warm-up steps
-    python benchmarks/profile_train_step.py --set model.nerf.candidates=coarse --steps 4
+    python benchmarks/profile_train_step.py --set model.nerf.proposals=paper --steps 4
     OMP_NUM_THREADS=1 nice -n 5 python benchmarks/profile_train_step.py --threads 1   # on a busy machine
 
 Timing is wall clock in one process (``torch.cuda.synchronize`` around each component on a GPU, which
@@ -273,7 +273,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=8, help="measured optimizer steps (default 8)")
     ap.add_argument("--warmup", type=int, default=2, help="unmeasured optimizer steps first (default 2)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                    help="config override on top of the demo's (repeatable), e.g. model.nerf.candidates=coarse")
+                    help="config override on top of the demo's (repeatable), e.g. model.nerf.proposals=paper")
     ap.add_argument("--data", default=None, help="an existing synthetic dataset (default: generate --scenes)")
     ap.add_argument("--scenes", type=int, default=4, help="training scenes to generate (default 4; +1 val)")
     ap.add_argument("--seed", type=int, default=0)

@@ -100,7 +100,7 @@ def _fake_stages(gc, monkeypatch, spconv_scale: float = 1.0):
         if "train" in cmd:
             run = Path(cmd[cmd.index("--out") + 1])
             run.mkdir(parents=True, exist_ok=True)
-            scale = spconv_scale if "model.transformer.conv_backend=spconv" in cmd else 1.0
+            scale = spconv_scale if "runtime.conv_backend=spconv" in cmd else 1.0
             run.joinpath("log.jsonl").write_text("\n".join(
                 json.dumps({"kind": "train", "step": s, "total": (5.0 - 0.1 * s) * scale}) for s in range(1, 21)))
             text = "train: finished at step 20 (epoch 0), 12.50 samples/s, skipped 0; val ..."
@@ -128,7 +128,7 @@ def test_cuda_path_wiring_with_stand_in_commands(gc, monkeypatch, tmp_path):
                                       "paper_step", "cuda_tests", "suite"]
     trains = [c for c in calls if "train" in c]
     assert [next(a for a in c if "conv_backend" in a) for c in trains] == [
-        "model.transformer.conv_backend=spconv", "model.transformer.conv_backend=torch"]
+        "runtime.conv_backend=spconv", "runtime.conv_backend=torch"]
     assert all("train.max_steps=20" in c for c in trains)
     benches = [c for c in calls if len(c) > 1 and c[1].endswith("bench_model.py")]
     assert len(benches) == 3 and all(c[c.index("--device") + 1] == "cuda" for c in benches)

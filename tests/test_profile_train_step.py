@@ -50,11 +50,11 @@ def test_one_demo_step_end_to_end(tmp_path, capsys):
     backward = torch.Tensor.backward
     out = tmp_path / "profile.json"
     assert mod.main(["--steps", "1", "--warmup", "0", "--scenes", "1", "--threads", "1",
-                     "--set", "model.nerf.candidates=coarse", "--json", str(out)]) == 0
+                     "--set", "model.nerf.proposals=fast", "--json", str(out)]) == 0
     assert torch.Tensor.backward is backward  # patches removed
     payload = json.loads(out.read_text())
     comps = payload["components_ms"]
-    assert payload["resolved"] == {"model.nerf.candidates": "'coarse'"}
+    assert payload["resolved"] == {"model.nerf.proposals": "'fast'"}
     expected = {"encoder", "forward other", "criterion", "backward", "optimizer", "step other",
                 *(f"V{l} SCA" for l in (1, 2, 3, 4)), *(f"V{l} transformer other" for l in (1, 2, 3, 4)),
                 "V1 conv (dense)", *(f"V{l} conv (sparse)" for l in (2, 3, 4)),
@@ -69,7 +69,7 @@ def test_one_demo_step_end_to_end(tmp_path, capsys):
     assert {"cpu", "isa", "bf16_native"} <= set(payload["machine"])
     assert all(v > 0 for v in payload["queries_per_sample"].values())
     printed = capsys.readouterr().out
-    assert "step total" in printed and "model.nerf.candidates='coarse'" in printed and "propose field points" in printed
+    assert "step total" in printed and "model.nerf.proposals='fast'" in printed and "propose field points" in printed
 
 
 def test_bad_arguments():

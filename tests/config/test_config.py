@@ -337,13 +337,14 @@ def test_schema_choices_match_the_tables_the_modules_dispatch_on() -> None:
     accepts fails (or a module's option cannot be reached) only at build time."""
     from hybridocc.model.backbone import backbone
     from hybridocc.model.nerf import SAMPLERS
-    from hybridocc.model.nerf.branch import FIELDS
+    from hybridocc.model.nerf.branch import FIELDS, PROPOSAL_MODES
     from hybridocc.ops import sparse_conv
 
     pairs = {
         "model.backbone.stem": (_choices(schema.BackboneConfig, "stem"), tuple(backbone._STEMS)),
         "model.backbone.style": (_choices(schema.BackboneConfig, "style"), backbone._STYLES),
-        "model.transformer.conv_backend": (_choices(schema.TransformerConfig, "conv_backend"), sparse_conv.BACKENDS),
+        "runtime.conv_backend": (_choices(schema.RuntimeConfig, "conv_backend"), sparse_conv.BACKENDS),
+        "model.nerf.proposals": (_choices(schema.NerfConfig, "proposals"), tuple(PROPOSAL_MODES)),
         "model.nerf.field": (_choices(schema.NerfConfig, "field"), tuple(FIELDS)),
         "model.nerf.sampler": (_choices(schema.NerfConfig, "sampler"), tuple(SAMPLERS)),
     }

@@ -54,7 +54,7 @@ def test_bench_candidates_names_the_proposal_views(engine_data, tmp_path, capsys
     ckpt = next((run / "checkpoints").glob("*.pt"))
     out = tmp_path / "views.json"
     assert _bench().main(["--checkpoint", str(ckpt), "--data", str(engine_data), "--thresholds", "0.1",
-                          "--max-samples", "1", "--threads", "1", "--set", "model.nerf.proposal_views=all",
+                          "--max-samples", "1", "--threads", "1", "--set", "model.nerf.proposals=paper",
                           "--json", str(out)]) == 0
     modes = json.loads(out.read_text())["checkpoints"][0]["modes"]
     assert [m["proposal_views"] for m in modes] == ["all", "all"]

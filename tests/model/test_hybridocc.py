@@ -246,10 +246,14 @@ def test_proposal_recall_from_the_model_outputs():
         assert r["queries_per_sample"] == lv.queries.size
 
 
-def _twin(model, *extra: str):
-    """A second model of tiny_config(*extra) with ``model``'s weights, in eval mode."""
+def _twin(model, *extra: str, **proposal):
+    """A second model of tiny_config(*extra) with ``model``'s weights, in eval mode; ``proposal``: NeRF branch
+    proposal settings (its constructor's candidates, candidate_threshold, ...) set on it."""
     other = build_model(tiny_config(*extra))
     other.load_state_dict(model.state_dict())
+    for key, value in proposal.items():
+        assert hasattr(other.branch, key)
+        setattr(other.branch, key, value)
     return other.eval()
 
 
@@ -265,8 +269,7 @@ def test_nerf_candidates_coarse_reads_the_coarse_occupancy():
     with torch.no_grad():
         full = model(batch)
     theta = float(full.levels[0].prediction.occupancy_dense().quantile(0.5))  # half of V1 is a candidate parent
-    sparse_model = _twin(model, "model.nerf.candidates=coarse", "model.nerf.candidate_dilation=1")
-    sparse_model.branch.candidate_threshold = theta
+    sparse_model = _twin(model, candidates="coarse", candidate_dilation=1, candidate_threshold=theta)
     assert sparse_model.branch.candidates == "coarse" and sparse_model.branch.candidate_dilation == 1
     with torch.no_grad():
         sparse = sparse_model(batch)
@@ -277,7 +280,7 @@ def test_nerf_candidates_coarse_reads_the_coarse_occupancy():
     mask = candidate_mask(full.levels[0].prediction.occupancy_dense(), model.grids[0], model.grids[1], theta, 1)
     assert 0.05 < mask.float().mean() < 0.95
     torch.testing.assert_close(sparse.levels[1].implicit[mask], full.levels[1].implicit[mask], rtol=0, atol=1e-6)
-    everywhere = _twin(model, "model.nerf.candidates=coarse", "model.nerf.candidate_threshold=0.0")
+    everywhere = _twin(model, candidates="coarse", candidate_threshold=0.0)
     with torch.no_grad():
         same = everywhere(batch)
     for a, b in zip(full.levels[1:], same.levels[1:]):
@@ -296,9 +299,8 @@ def test_nerf_candidates_coarse_in_the_branch_only_ablation():
     with torch.no_grad():
         full = model(batch)
     theta = float(full.levels[1].implicit.quantile(0.7))
-    sparse_model = _twin(model, "model.transformer.enabled=false", "model.nerf.candidates=coarse",
-                         "model.nerf.candidate_dilation=0")
-    sparse_model.branch.candidate_threshold = theta
+    sparse_model = _twin(model, "model.transformer.enabled=false", candidates="coarse", candidate_dilation=0,
+                         candidate_threshold=theta)
     with torch.no_grad():
         sparse = sparse_model(batch)
     torch.testing.assert_close(sparse.levels[1].implicit, full.levels[1].implicit, rtol=0, atol=0)  # no guide
@@ -324,12 +326,14 @@ def test_proposal_stats_stay_on_the_device_until_read():
 
 @pytest.mark.parametrize("train", [False, True])
 def test_skip_explicit_keeps_the_query_sets_and_the_loss(train):
-    """model.nerf.skip_explicit: the NeRF proposal is not evaluated at O_exp (0 there), elsewhere it is
-    the full evaluation's; the query set of every level, and so the training loss, is the same."""
+    """The NeRF branch's skip_explicit (on in model.nerf.proposals=fast): the NeRF proposal is not evaluated at
+    O_exp (0 there), elsewhere it is the full evaluation's; the query set of every level, and so the training
+    loss, is the same."""
     torch.manual_seed(0)
-    cfg = tiny_config("model.nerf.skip_explicit=false", "model.nerf.candidates=all")
+    cfg = tiny_config()
     model = build_model(cfg)
-    skip = _twin(model, "model.nerf.skip_explicit=true", "model.nerf.candidates=all")
+    model.branch.skip_explicit, model.branch.candidates = False, "all"
+    skip = _twin(model, skip_explicit=True, candidates="all")
     assert skip.branch.skip_explicit and not model.branch.skip_explicit
     batch = tiny_batch(batch_size=2)
     with torch.no_grad():  # θ at the median V1 occupancy: a fresh model would make every voxel explicit

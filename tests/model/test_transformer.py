@@ -238,7 +238,7 @@ def test_a_level_rebatches_once_and_builds_one_rulebook_for_all_its_layers(monke
     monkeypatch.setattr(sc, "build_subm_rulebook", counted("rulebook", sc.build_subm_rulebook))
     torch.manual_seed(0)
     cfg = tiny_config("model.nerf.enabled=false", "model.transformer.num_layers=[1, 1, 1, 3]",
-                      "model.transformer.conv_backend=torch")
+                      "runtime.conv_backend=torch")
     model = build_model(cfg)
     batch = tiny_batch()
     feats = model.encoder(batch.images)
