@@ -1,4 +1,4 @@
-"""Activation checkpointing (model.backbone.checkpoint, model.transformer.checkpoint) and the bf16 switches
+"""Activation checkpointing (runtime.checkpoint_backbone, runtime.checkpoint_transformer) and the bf16 switches
 of the builder: same loss and gradients as without checkpointing, switched on where asked."""
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ def _assert_same(a, b):
 
 def test_checkpointing_gives_the_same_gradients():
     plain = _grads()
-    ckpt = _grads("model.backbone.checkpoint=true", "model.transformer.checkpoint=true")
+    ckpt = _grads("runtime.checkpoint_backbone=true", "runtime.checkpoint_transformer=true")
     model = ckpt[0]
     assert model.encoder.backbone.checkpointed == ["layer1", "layer2", "layer3", "layer4"]
     assert all(m.checkpoint for m in model.modules() if isinstance(m, TransformerLevel))
@@ -45,13 +45,13 @@ def test_checkpointing_the_surroundocc_levels_gives_the_same_gradients():
     extra = ("model.surroundocc.embed_dims=[16,16,16]", "model.surroundocc.num_layers=[1,1,1]",
              "model.surroundocc.decoder_dims=[16,16,16,16]", "model.backbone.num_levels=3")
     plain = _grads(*extra, "model.arch=surroundocc", "model.nerf.enabled=false")
-    ckpt = _grads(*extra, "model.arch=surroundocc", "model.nerf.enabled=false", "model.transformer.checkpoint=true")
+    ckpt = _grads(*extra, "model.arch=surroundocc", "model.nerf.enabled=false", "runtime.checkpoint_transformer=true")
     assert sum(m.checkpoint for m in ckpt[0].modules() if isinstance(m, TransformerLevel)) == 3
     _assert_same(plain, ckpt)
 
 
 def test_checkpointing_is_off_in_eval_and_without_grad():
-    cfg = tiny_config("model.backbone.checkpoint=true", "model.transformer.checkpoint=true")
+    cfg = tiny_config("runtime.checkpoint_backbone=true", "runtime.checkpoint_transformer=true")
     torch.manual_seed(0)
     model = build_model(cfg).eval()
     calls = []
@@ -67,7 +67,7 @@ def test_checkpointing_is_off_in_eval_and_without_grad():
 
 def test_bf16_switches_channels_last_on():
     assert build_encoder(tiny_config()).backbone.channels_last  # the default
-    off = "model.backbone.channels_last=false"
+    off = "runtime.channels_last=false"
     assert not build_encoder(tiny_config(off)).backbone.channels_last
     assert build_encoder(tiny_config(off, "train.bf16=true")).backbone.channels_last
     assert build_encoder(tiny_config(off, "eval.bf16=true")).backbone.channels_last
@@ -104,7 +104,7 @@ def test_switched_backbones_deep_copy_with_their_own_weights():
     its own weights (no reference to the original module survives)."""
     import copy
 
-    enc = build_encoder(tiny_config("model.backbone.checkpoint=true")).train()
+    enc = build_encoder(tiny_config("runtime.checkpoint_backbone=true")).train()
     twin = copy.deepcopy(enc)
     with torch.no_grad():
         for p in twin.parameters():
@@ -118,7 +118,7 @@ def test_switched_backbones_deep_copy_with_their_own_weights():
 def test_backbone_checkpointing_recomputes_one_block_at_a_time():
     """Each residual block of a checkpointed stage is its own checkpoint (the recompute peak is one
     block's activations, not a whole stage's), in training with gradients only."""
-    enc = build_encoder(tiny_config("model.backbone.checkpoint=true")).train()
+    enc = build_encoder(tiny_config("runtime.checkpoint_backbone=true")).train()
     body = enc.backbone.body
     stage_blocks = [block for name in enc.backbone.checkpointed for block in body.get_submodule(name)]
     assert len(stage_blocks) > len(enc.backbone.checkpointed)  # the tiny ResNet's stages hold several blocks

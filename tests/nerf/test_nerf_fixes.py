@@ -259,10 +259,9 @@ def test_grad_warmup_scales_only_the_gradient_into_the_features():
 
 @pytest.mark.parametrize("paper", [True, False])
 def test_measuring_everywhere_evaluates_the_field_once_where_the_proposal_already_does(paper, monkeypatch):
-    """With the paper's proposal switches the eval-time measurement is the proposal itself (one ``propose``
-    per level); with the speed switches it is a second, everywhere evaluation that includes the first's voxels."""
-    extra = (("model.nerf.candidates=all", "model.nerf.skip_explicit=false", "model.nerf.proposal_views=all")
-             if paper else ())
+    """With the paper's proposals (model.nerf.proposals=paper) the eval-time measurement is the proposal itself
+    (one ``propose`` per level); with fast it is a second, everywhere evaluation that includes the first's voxels."""
+    extra = ("model.nerf.proposals=paper",) if paper else ()
     torch.manual_seed(0)
     model = build_model(tiny_config("model.nerf.field_init=kaiming", *extra)).eval()
     calls = []
