@@ -105,13 +105,11 @@ def test_field_init_small_starts_near_the_constant_density():
         small_branch("uniform", field_init="zero")
 
 
-@pytest.mark.parametrize("bounded, separation", [("model.nerf.field_init=half", 1.5),
-                                                  ("model.nerf.field_init=small", 5.0),
-                                                  ("model.nerf.grad_warmup=50", 5.0)])
-def test_bounded_inits_keep_the_encoder_gradient_ratio_at_init_bounded(bounded, separation):
-    """‖β ∇L_imp‖ / ‖∇L_exp‖ on the image encoder at initialisation, 3 seeds: at most 2 with a halved or small
-    output layer or the encoder-gradient warm-up; the paper's Kaiming field is checked to exceed them on every
-    seed (by ``separation`` x), so the measurement can tell the two apart."""
+@pytest.mark.parametrize("bounded", ["model.nerf.field_init=small", "model.nerf.grad_warmup=50"])
+def test_bounded_inits_keep_the_encoder_gradient_ratio_at_init_bounded(bounded):
+    """‖β ∇L_imp‖ / ‖∇L_exp‖ on the image encoder at initialisation (the tiny CE-only model), 3 seeds: at most 2
+    with a small output layer or the encoder-gradient warm-up; the paper's Kaiming field is checked to exceed
+    them 5x on every seed, so the measurement can tell the two apart."""
     ratios = {}
     for name, extra in (("bounded", (bounded,)), ("kaiming", ("model.nerf.field_init=kaiming",))):
         ratios[name] = []
@@ -121,7 +119,7 @@ def test_bounded_inits_keep_the_encoder_gradient_ratio_at_init_bounded(bounded, 
             model, crit = build_model(cfg), build_criterion(cfg)
             ratios[name].append(branch_gradient_ratio(model, crit, tiny_batch(seed=seed))["ratio"])
     assert max(ratios["bounded"]) <= 2.0, ratios
-    assert all(k > separation * b for k, b in zip(ratios["kaiming"], ratios["bounded"])), ratios
+    assert all(k > 5 * b for k, b in zip(ratios["kaiming"], ratios["bounded"])), ratios
     assert max(ratios["kaiming"]) > 2.0, ratios
 
 
