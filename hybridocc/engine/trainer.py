@@ -357,6 +357,21 @@ def _seed_all(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+def _all_reduce_named(values: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Sum named scalar tensors over the ranks in one all-reduce: the same names back, each the sum."""
+    packed = torch.stack(list(values.values()))
+    all_reduce_sum(packed)
+    return dict(zip(values, packed.unbind()))
+
+
+def _host_read(*groups: dict[str, torch.Tensor]) -> list[dict[str, float]]:
+    """Named scalar tensors as Python floats in one device-to-host read (as float64): one name -> float
+    dict per group, in the order given."""
+    flat = [v.double() for group in groups for v in group.values()]
+    values = iter(torch.stack(flat).tolist() if flat else [])
+    return [{k: next(values) for k in group} for group in groups]
+
+
 class _null:
     def __enter__(self):
         return self
@@ -572,7 +587,7 @@ class Trainer:
         bad = (~torch.isfinite(loss.detach())).to(torch.float32)
         self._nonfinite = bad if self._nonfinite is None else self._nonfinite + bad
         self._empty_lidar += count_empty_lidar(batch.meta)
-        for k, v in terms.items():  # float64 sums of v / accumulate: the values Python floats gave before
+        for k, v in terms.items():  # float64 sums of v / accumulate, as summing Python floats would give
             part = v.detach().double() / t.accumulate
             self._accum[k] = part if k not in self._accum else self._accum[k] + part
         self.samples_seen += batch.batch_size * info.world_size
@@ -583,9 +598,7 @@ class Trainer:
 
     def _read_terms(self) -> dict[str, float]:
         """The step's accumulated loss terms as Python floats (one host read)."""
-        if not self._accum:
-            return {}
-        return dict(zip(self._accum, torch.stack(list(self._accum.values())).tolist()))
+        return _host_read(self._accum)[0]
 
     def train_step(self) -> float:
         """The optimizer step after ``train.accumulate`` micro-batches: scheduled lr, clipping, AdamW unless
@@ -602,21 +615,17 @@ class Trainer:
             norm = torch.nn.utils.clip_grad_norm_(params, t.grad_clip if t.grad_clip > 0 else float("inf"))
         else:
             norm = torch.zeros((), device=info.device)
-        nonfinite = self._nonfinite if self._nonfinite is not None else torch.zeros((), device=info.device)
-        if info.distributed:  # [non-finite micro-batches, empty LiDAR sweeps], summed over the ranks
-            flags = torch.stack([nonfinite, torch.full((), float(self._empty_lidar), device=info.device)])
-            all_reduce_sum(flags)
-            nonfinite, empty = flags[0], flags[1]
+        stats = {"grad_norm": norm.detach(),
+                 "nonfinite": self._nonfinite if self._nonfinite is not None else torch.zeros((), device=info.device)}
+        if info.distributed:  # non-finite micro-batches and empty LiDAR sweeps, summed over the ranks
+            stats.update(_all_reduce_named({
+                "nonfinite": stats["nonfinite"],
+                "empty_lidar": torch.full((), float(self._empty_lidar), device=info.device)}))
         will_log = (st.step + 1) % t.log_every == 0 or st.step + 1 == 1
-        reads = [norm.detach().double(), nonfinite.double()]
-        if info.distributed:
-            reads.append(empty.double())
         keys = list(self._accum) if will_log else (["total"] if self.bar is not None and "total" in self._accum else [])
-        reads += [self._accum[k] for k in keys]
-        values = torch.stack(reads).tolist()  # the step's one host read
-        gnorm = values[0] if values[1] == 0 else float("nan")
-        st.empty_lidar_samples += int(values[2]) if info.distributed else self._empty_lidar
-        read = dict(zip(keys, values[3 if info.distributed else 2:]))
+        stat, read = _host_read(stats, {k: self._accum[k] for k in keys})  # the step's one host read
+        gnorm = stat["grad_norm"] if stat["nonfinite"] == 0 else float("nan")
+        st.empty_lidar_samples += int(stat["empty_lidar"]) if info.distributed else self._empty_lidar
         if math.isfinite(gnorm):
             self.optimizer.step()
             st.consecutive_nonfinite = 0
@@ -631,7 +640,7 @@ class Trainer:
             self.bar.set_postfix(loss=f"{read.get('total', float('nan')):.3f}", ep=st.epoch, skip=st.skipped_steps)
         if will_log or not math.isfinite(gnorm):
             terms = read if will_log else self._read_terms()  # a non-finite step off the log schedule: read now
-            if values[1] != 0:
+            if stat["nonfinite"] != 0:
                 terms = {"nonfinite": 1.0, **terms}
             self.logger.log("train", st.step, epoch=st.epoch, lr=t.lr * factor, grad_norm=gnorm, skipped=st.skipped_steps,
                             empty_lidar=st.empty_lidar_samples,
