@@ -6,7 +6,7 @@ demo's default on a 2-core CPU splits it over 2 data-parallel ranks), on a few s
 scenes generated into a temporary folder with the project's generator at the demo's size (grid ``small``,
 the generator's image size; or ``--data`` an existing synthetic dataset such as runs/demo/data), and runs
 ``--warmup`` + ``--steps`` optimizer steps of the real :class:`~hybridocc.engine.trainer.Trainer`
-(``_forward_backward`` + ``train_step``, batch size, accumulation, bf16 and threads from the config). The
+(``forward_backward`` + ``train_step``, batch size, accumulation, bf16 and threads from the config). The
 first ``--warmup`` steps are not measured. Each measured step is split into disjoint components:
 
 - encoder: backbone + FPN forward;
@@ -16,7 +16,7 @@ first ``--warmup`` steps are not measured. Each measured step is split into disj
   field, rendering, BCE samples), loss (``NerfLoss``) and propose (``propose``);
 - forward other: the rest of the model's forward (proposal union, query sets, bookkeeping);
 - criterion, backward (``Tensor.backward`` of the step's loss), optimizer (``train_step``: lr, clipping,
-  the step's host read, AdamW, zero_grad, logging), and step other (the rest of ``_forward_backward``).
+  the step's host read, AdamW, zero_grad, logging), and step other (the rest of ``forward_backward``).
 
 Printed: a table of component, ms per step (mean over the measured steps), share of the step. Loading the
 batch (dataset read + augmentation + collate, in the demo done by a loader worker alongside) is timed apart
@@ -208,7 +208,7 @@ def instrument(trainer, timer: StepTimer, probe: Probe | None = None) -> Callabl
     torch.Tensor.backward = timer.wrap("backward", backward)
     undo.append(lambda: setattr(torch.Tensor, "backward", backward))
     patch(trainer, "train_step", "optimizer")
-    patch(trainer, "_forward_backward", "step other")
+    patch(trainer, "forward_backward", "step other")
 
     def remove() -> None:
         for fn in reversed(undo):
@@ -293,7 +293,7 @@ def main(argv: list[str] | None = None) -> int:
     from hybridocc.demo import demo_config
     from hybridocc.engine.distributed import init_distributed
     from hybridocc.engine.logging import RunLogger
-    from hybridocc.engine.trainer import Trainer, TrainOptions, _set_deterministic
+    from hybridocc.engine.trainer import Trainer, TrainOptions, set_deterministic
     from hybridocc.geometry import grid_by_name
     from hybridocc.synth import generate_dataset
 
@@ -319,7 +319,7 @@ def main(argv: list[str] | None = None) -> int:
         prev_threads = torch.get_num_threads()
         if threads > 0:
             torch.set_num_threads(threads)
-        prev_det = _set_deterministic(t.deterministic, info.device)
+        prev_det = set_deterministic(t.deterministic, info.device)
         timer = StepTimer(cuda=info.device.type == "cuda")
         probe = Probe()
         remove = instrument(trainer, timer, probe)
@@ -350,7 +350,7 @@ def main(argv: list[str] | None = None) -> int:
                 probe.take()
                 t0 = clock()
                 for m, batch in enumerate(micro_batches):
-                    trainer._forward_backward(batch, m + 1 == t.accumulate)
+                    trainer.forward_backward(batch, m + 1 == t.accumulate)
                 trainer.train_step()
                 wall = clock("cuda" if timer.cuda else None) - t0
                 parts = timer.take()

@@ -178,7 +178,7 @@ def _views(ds, limit: int) -> list[_SampleView]:
             out.append(_SampleView(
                 token=rec.token, where=ds.info_path, cameras=cams, lidar_path=rec.lidar_path,
                 lidar_dims=ds.lidar_dims_of(rec), gt_path=ds.gt_path(rec),
-                load_gt=lambda rec=rec: ds._load_voxels(rec)[0].numpy(),
+                load_gt=lambda rec=rec: ds.load_voxels(rec)[0].numpy(),
             ))
     elif isinstance(ds, SemanticKittiDataset):
         for seq, frame in ds.items[:limit]:
@@ -189,7 +189,7 @@ def _views(ds, limit: int) -> list[_SampleView]:
                 cameras=[_CameraView("CAM2", str(folder / "image_2" / f"{frame}.png"), k, velo2cam)],
                 lidar_path=str(folder / "velodyne" / f"{frame}.bin"), lidar_dims=ds.lidar_dims,
                 gt_path=str(folder / "voxels" / f"{frame}.label"),
-                load_gt=lambda seq=seq, frame=frame: ds._load_voxels(seq, frame)[0].numpy(),
+                load_gt=lambda seq=seq, frame=frame: ds.load_voxels(seq, frame)[0].numpy(),
             ))
     else:
         raise TypeError(f"check_dataset: unsupported dataset class {type(ds).__name__}")

@@ -356,7 +356,8 @@ class NuScenesOccDataset(_CameraDataset):
         by_name = {c.name: c for c in rec.cameras}
         return [by_name[n] for n in self.cameras]
 
-    def _load_voxels(self, rec: SampleRecord) -> tuple[torch.Tensor | None, torch.Tensor | None, str]:
+    def load_voxels(self, rec: SampleRecord) -> tuple[torch.Tensor | None, torch.Tensor | None, str]:
+        """A sample's GT -> (voxel labels, camera mask or None, GT path); (None, None, path) without load_gt."""
         path = self.gt_path(rec)
         if not self.load_gt:
             return None, None, path
@@ -394,7 +395,7 @@ class NuScenesOccDataset(_CameraDataset):
         if not 0 <= index < len(self.records):
             raise IndexError(f"index {index} out of range for {len(self.records)} samples")
         rec = self.records[index]
-        voxels, mask_camera, occ_path = self._load_voxels(rec)  # first: a missing GT fails before decoding
+        voxels, mask_camera, occ_path = self.load_voxels(rec)  # first: a missing GT fails before decoding
         rng = self.rng(index)
         cams = self._record_cameras(rec)
         images, cam2img, input_hw, content_hw, original_hw = self._views(
@@ -497,7 +498,8 @@ class Occ3DDataset(NuScenesOccDataset):
         """(4, 4) ego -> LiDAR."""
         return ego2lidar_from_lidar2ego(rec.lidar2ego)
 
-    def _load_voxels(self, rec: SampleRecord) -> tuple[torch.Tensor | None, torch.Tensor | None, str]:
+    def load_voxels(self, rec: SampleRecord) -> tuple[torch.Tensor | None, torch.Tensor | None, str]:
+        """A sample's Occ3D GT -> (voxel labels, camera mask, GT path); (None, None, path) without load_gt."""
         path = rec.occ_path
         if not self.load_gt:
             return None, None, path
@@ -579,7 +581,8 @@ class CameraRigDataset(NuScenesOccDataset):
 
 
 # -------------------------------------------------------------------------------- SemanticKITTI
-def _frame_ids(folder: Path, suffixes: Sequence[str]) -> set[str]:
+def frame_ids(folder: Path, suffixes: Sequence[str]) -> set[str]:
+    """The 6-digit frame ids of the files ``NNNNNN<suffix>`` in folder (one of suffixes); none if no folder."""
     if not folder.is_dir():
         return set()
     out = set()
@@ -662,8 +665,8 @@ class SemanticKittiDataset(_CameraDataset):
             if frames is not None:
                 ids = [f"{int(f):06d}" for f in frames]
             else:
-                found = _frame_ids(folder / "voxels", (".label", ".invalid", ".bin"))
-                ids = sorted(found or _frame_ids(folder / "image_2", (".png",)))
+                found = frame_ids(folder / "voxels", (".label", ".invalid", ".bin"))
+                ids = sorted(found or frame_ids(folder / "image_2", (".png",)))
             self.items.extend((seq, f) for f in ids)
         if max_samples < 0:
             raise ValueError(f"max_samples: expected >= 0, got {max_samples}")
@@ -675,7 +678,8 @@ class SemanticKittiDataset(_CameraDataset):
     def __len__(self) -> int:
         return len(self.items)
 
-    def _load_voxels(self, seq: str, frame: str) -> tuple[torch.Tensor | None, str]:
+    def load_voxels(self, seq: str, frame: str) -> tuple[torch.Tensor | None, str]:
+        """A frame's GT -> (voxel labels, label path); (None, path or "") without load_gt."""
         folder = self.root / seq / "voxels"
         label = folder / f"{frame}.label"
         if not self.load_gt:
@@ -696,7 +700,7 @@ class SemanticKittiDataset(_CameraDataset):
             raise IndexError(f"index {index} out of range for {len(self.items)} samples")
         seq, frame = self.items[index]
         token = f"{seq}/{frame}"
-        voxels, occ_path = self._load_voxels(seq, frame)
+        voxels, occ_path = self.load_voxels(seq, frame)
         k, velo2cam = self.calib[seq]
         image_path = str(self.root / seq / "image_2" / f"{frame}.png")
         lidar_path = str(self.root / seq / "velodyne" / f"{frame}.bin")
@@ -727,7 +731,8 @@ class SemanticKittiDataset(_CameraDataset):
 
 
 # ------------------------------------------------------------------------------------- builders
-def _under(root: str, path: str) -> str:
+def under_root(root: str, path: str) -> str:
+    """A config path under the data root: "" stays "", an absolute path stays as it is, else root/path."""
     if not path:
         return ""
     return path if os.path.isabs(path) else os.path.join(root, path)
@@ -761,7 +766,7 @@ def build_dataset(cfg, split: str, root: str | None = None, load_gt: bool = True
     if d.dataset == "semantickitti":
         seqs = KITTI_TRAIN_SEQUENCES if train else KITTI_VAL_SEQUENCES
         return SemanticKittiDataset(base, seqs, lidar_dims=lidar_dims, **common)
-    info = _under(base, d.train_info if train else d.val_info)
+    info = under_root(base, d.train_info if train else d.val_info)
     if not info:
         raise ValueError(f"build_dataset: data.{split}_info is empty for dataset {d.dataset!r}")
     cls = Occ3DDataset if d.dataset == "occ3d" else NuScenesOccDataset
@@ -777,6 +782,6 @@ def build_dataset(cfg, split: str, root: str | None = None, load_gt: bool = True
     common["resize_mode"] = d.image_resize
     if d.dataset == "synthetic" and not train and os.path.isdir(os.path.join(base, "occ3d")):
         common["camera_mask_root"] = os.path.join(base, "occ3d")  # visible / occluded metrics in eval
-    return cls(info, base, cameras=tuple(d.cameras), occ_root=_under(base, d.occ_root), lidar_dims=lidar_dims,
+    return cls(info, base, cameras=tuple(d.cameras), occ_root=under_root(base, d.occ_root), lidar_dims=lidar_dims,
                fix_v1_lidar2cam=bool(getattr(d, "fix_v1_lidar2cam", False)),
                grid_range=(tuple(d.grid.lo), tuple(d.grid.hi)), **common)

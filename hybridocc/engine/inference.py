@@ -199,7 +199,7 @@ def infos_dataset(cfg: Config, info_path: str | os.PathLike, data_root: str | os
     """The inference dataset of an infos pkl (Occ3D: also ``annotations.json``) for ``cfg``'s model: no GT, no
     LiDAR read; images prepared as in evaluation. GT paths (``data.occ_root`` under ``data_root``, else the
     pkl's folder) are resolved only to be named as inputs."""
-    from hybridocc.data.datasets import NuScenesOccDataset, Occ3DDataset, _under
+    from hybridocc.data.datasets import NuScenesOccDataset, Occ3DDataset, under_root
 
     d = cfg.data
     cls = Occ3DDataset if d.dataset == "occ3d" else NuScenesOccDataset
@@ -207,14 +207,14 @@ def infos_dataset(cfg: Config, info_path: str | os.PathLike, data_root: str | os
     extra = {"split": "val"} if d.dataset == "occ3d" else {}
     return cls(info_path, data_root or "", tuple(d.grid.shape), d.num_classes, tuple(d.cameras), d.image_hw,
                input_pad_divisor(cfg), tuple(d.mean), tuple(d.std), d.to_rgb, False, d.depth_max,
-               train=False, occ_root=_under(base, d.occ_root), load_gt=False, load_lidar=False,
+               train=False, occ_root=under_root(base, d.occ_root), load_gt=False, load_lidar=False,
                resize_mode=d.image_resize, fix_v1_lidar2cam=d.fix_v1_lidar2cam, **extra)
 
 
 def _kitti_datasets(info_path: str | os.PathLike, cfg: Config) -> list:
     """SemanticKITTI inputs for predict: a sequence folder (``image_2/``, ``calib.txt``) or a folder holding
     such sequences (directly or under ``sequences/``) -> one dataset per sequence (its image_2 frames)."""
-    from hybridocc.data.datasets import SemanticKittiDataset, _frame_ids
+    from hybridocc.data.datasets import SemanticKittiDataset, frame_ids
 
     base = Path(info_path)
     if not base.is_dir():
@@ -232,7 +232,7 @@ def _kitti_datasets(info_path: str | os.PathLike, cfg: Config) -> list:
     for root, seq in seqs:
         if not _SAFE_NAME.match(seq):
             raise ValueError(f"--info {base}: the sequence folder name {seq!r} is not a safe file name")
-        frames = sorted(_frame_ids(root / seq / "image_2", (".png",)))
+        frames = sorted(frame_ids(root / seq / "image_2", (".png",)))
         if not frames:
             raise ValueError(f"--info {root / seq / 'image_2'}: no NNNNNN.png frames")
         out.append(SemanticKittiDataset(

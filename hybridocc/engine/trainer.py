@@ -338,7 +338,7 @@ def _gather_rng(info: DistInfo) -> list[dict]:
     return out
 
 
-def _set_deterministic(enabled: bool, device: torch.device) -> tuple[bool, bool]:
+def set_deterministic(enabled: bool, device: torch.device) -> tuple[bool, bool]:
     """train.deterministic -> torch.use_deterministic_algorithms for this call of train(); returns the previous
     (mode, warn_only) to restore. CPU: strict. CUDA: warn_only (some CUDA kernels, e.g. index_add_, have no
     deterministic version) and cuBLAS' fixed workspace (CUBLAS_WORKSPACE_CONFIG) unless already set."""
@@ -568,7 +568,7 @@ class Trainer:
                   f"parameter(s) without a gradient in a training step: {shown}", flush=True)
         return bool(names)
 
-    def _forward_backward(self, batch: OccBatch, sync: bool) -> None:
+    def forward_backward(self, batch: OccBatch, sync: bool) -> None:
         """One micro-batch: forward (bf16 autocast if asked), loss, backward of loss / accumulate; the loss
         terms and a non-finite flag are accumulated as device tensors for the step (no host read here).
 
@@ -720,7 +720,7 @@ class Trainer:
             st.batch_in_epoch += 1
             micro += 1
             sync = micro == t.accumulate
-            self._forward_backward(batch.to(self.info.device), sync)
+            self.forward_backward(batch.to(self.info.device), sync)
             if not sync:
                 if self._stop_requested():
                     self._stop_inside_group(group_start)
@@ -762,7 +762,7 @@ class Trainer:
             if self.lock is not None:
                 self.lock.release()
             raise
-        prev_deterministic = _set_deterministic(t.deterministic, info.device)
+        prev_deterministic = set_deterministic(t.deterministic, info.device)
         prev_threads = torch.get_num_threads()
         if t.threads > 0:
             torch.set_num_threads(t.threads)

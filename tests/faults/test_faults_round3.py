@@ -35,7 +35,7 @@ def test_stop_between_micro_batches_is_honoured_and_resumes_exactly(engine_data,
     plain = train(engine_config(*extra), tmp_path / "plain", str(engine_data), TrainOptions(progress=False))
     assert plain.status == "finished"
 
-    original = trainer_mod.Trainer._forward_backward
+    original = trainer_mod.Trainer.forward_backward
     calls = {"n": 0}
 
     def signal_on_third_micro_batch(self, batch, sync):
@@ -44,13 +44,13 @@ def test_stop_between_micro_batches_is_honoured_and_resumes_exactly(engine_data,
         if calls["n"] == 3:  # the first micro-batch of step 2: a SIGTERM arrives here
             self.stop.requested = True
 
-    monkeypatch.setattr(trainer_mod.Trainer, "_forward_backward", signal_on_third_micro_batch)
+    monkeypatch.setattr(trainer_mod.Trainer, "forward_backward", signal_on_third_micro_batch)
     run = tmp_path / "run"
     res = train(engine_config(*extra), run, str(engine_data), TrainOptions(progress=False))
     assert res.status == "interrupted" and res.step == 1 and calls["n"] == 3
     ckpt = load_checkpoint(list_checkpoints(run)[-1])
     assert ckpt["step"] == 1 and ckpt["batch_in_epoch"] == 2  # back at the start of the unfinished group
-    monkeypatch.setattr(trainer_mod.Trainer, "_forward_backward", original)
+    monkeypatch.setattr(trainer_mod.Trainer, "forward_backward", original)
     res = train(engine_config(*extra), run, str(engine_data), TrainOptions(progress=False, resume=True))
     assert res.status == "finished" and res.step == 3
     a = load_checkpoint(list_checkpoints(tmp_path / "plain")[-1])["model"]

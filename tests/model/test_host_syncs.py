@@ -97,13 +97,13 @@ def test_one_training_step_has_few_host_syncs(tmp_path, one_thread):
     trainer = _trainer(tmp_path)
     batch = collate([trainer.train_set[0]])
     assert trainer.info.device.type == "cpu" and trainer.cfg.train.log_every == 3
-    trainer._forward_backward(batch, True)  # step 1: warm-up (lazy caches) and always a log step
+    trainer.forward_backward(batch, True)  # step 1: warm-up (lazy caches) and always a log step
     trainer.train_step()
     with count_host_syncs() as plain:  # step 2: no log record (log_every = 3)
-        trainer._forward_backward(batch, True)
+        trainer.forward_backward(batch, True)
         trainer.train_step()
     with count_host_syncs() as logged:  # step 3: writes its log record
-        trainer._forward_backward(batch, True)
+        trainer.forward_backward(batch, True)
         trainer.train_step()
     trainer.logger.close()
     print("plain step:", _summary(plain))
@@ -121,14 +121,14 @@ def test_one_training_step_on_cuda_syncs_little(tmp_path):
 
     trainer = _trainer(tmp_path, "cuda")
     batch = collate([trainer.train_set[0]]).to(trainer.info.device)
-    trainer._forward_backward(batch, True)  # step 1 (warm-up, log step)
+    trainer.forward_backward(batch, True)  # step 1 (warm-up, log step)
     trainer.train_step()
     torch.cuda.synchronize()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         torch.cuda.set_sync_debug_mode("warn")
         try:
-            trainer._forward_backward(batch, True)
+            trainer.forward_backward(batch, True)
             trainer.train_step()
         finally:
             torch.cuda.set_sync_debug_mode("default")
