@@ -32,8 +32,8 @@ from hybridocc.data.formats import (
 )
 from hybridocc.synth import generate_dataset
 
-DEMO = "mmdetection3d/demo/data/nuscenes"
-DEMO_PKL = f"{DEMO}/n015-2018-07-24-11-22-45+0800.pkl"
+from tests.helpers.fixtures import KEYFRAME_DIR, KEYFRAME_PKL
+
 OCC3D_NPZ = "occ3d_cvpr2023/data/29796060110c4163b07f06eff4af0753/labels.npz"
 KITTI_SEQ = "mini_kitti_dataset/dataset/sequences/08"
 KITTI_CALIB_TR = "VoxFormer/preprocess/data_odometry_calib/sequences/08/calib.txt"
@@ -83,14 +83,14 @@ def _error_lines(out: str) -> list[str]:
 
 # ----------------------------------------------------------------------------- clean datasets
 def test_real_keyframe_is_clean_and_58_percent_projects(fixtures_dir: Path) -> None:
-    cfg = _cfg("nuscenes", f"data.val_info={Path(DEMO_PKL).name}")
-    rep = check_dataset(cfg, fixtures_dir / DEMO, "val", load_gt=False)
+    cfg = _cfg("nuscenes", f"data.val_info={Path(KEYFRAME_PKL).name}")
+    rep = check_dataset(cfg, fixtures_dir / KEYFRAME_DIR, "val", load_gt=False)
     assert rep.ok, rep.format()
     assert not rep.warnings, rep.warnings
     assert (rep.checked, rep.images, rep.lidar_sweeps, rep.lidar_dims) == (1, 6, 1, 5)
     assert rep.image_sizes == [[900, 1600]]
     # independent count: every point with camera depth > 0 landing inside some 1600x900 image
-    (rec,) = load_infos(fixtures_dir / DEMO_PKL, fixtures_dir / DEMO)
+    (rec,) = load_infos(fixtures_dir / KEYFRAME_PKL, fixtures_dir / KEYFRAME_DIR)
     pts = np.fromfile(rec.lidar_path, dtype=np.float32).reshape(-1, 5)[:, :3].astype(np.float64)
     hit = np.zeros(len(pts), bool)
     for cam in rec.cameras:
@@ -105,7 +105,7 @@ def test_real_keyframe_is_clean_and_58_percent_projects(fixtures_dir: Path) -> N
 
 
 def test_real_occ3d_and_kitti_are_clean(fixtures_dir: Path, tmp_path: Path) -> None:
-    (rec,) = load_infos(fixtures_dir / DEMO_PKL, fixtures_dir / DEMO)
+    (rec,) = load_infos(fixtures_dir / KEYFRAME_PKL, fixtures_dir / KEYFRAME_DIR)
     rec.occ_path = str(fixtures_dir / OCC3D_NPZ)
     occ = tmp_path / "occ3d"
     write_legacy_infos(occ / "occ3d_infos_val.pkl", [rec])
@@ -279,13 +279,13 @@ def test_bad_calibration_is_refused_at_load(synth_copy: Path, name: str, edit, e
 
 
 def test_v1_rotations_are_checked(fixtures_dir: Path, tmp_path: Path) -> None:
-    payload = pickle.loads((fixtures_dir / DEMO_PKL).read_bytes())
+    payload = pickle.loads((fixtures_dir / KEYFRAME_PKL).read_bytes())
     m = np.array(payload["data_list"][0]["images"]["CAM_BACK"]["lidar2cam"])
     m[:3, :3] *= -1.0  # det -1
     payload["data_list"][0]["images"]["CAM_BACK"]["lidar2cam"] = m.tolist()
     (tmp_path / "v1.pkl").write_bytes(pickle.dumps(payload))
     with pytest.raises(FormatError, match=r"v1.pkl: .*images\[CAM_BACK\].lidar2cam rotation: not a rotation"):
-        load_infos(tmp_path / "v1.pkl", fixtures_dir / DEMO)
+        load_infos(tmp_path / "v1.pkl", fixtures_dir / KEYFRAME_DIR)
 
 
 def test_empty_lidar_in_training_warns_once_and_is_counted(synth_copy: Path) -> None:
@@ -308,7 +308,7 @@ def test_empty_lidar_in_training_warns_once_and_is_counted(synth_copy: Path) -> 
 
 def _v1_with_lidar(fixtures_dir: Path, tmp_path: Path, points: np.ndarray, num_pts_feats) -> Path:
     tmp_path.mkdir(parents=True, exist_ok=True)
-    payload = pickle.loads((fixtures_dir / DEMO_PKL).read_bytes())
+    payload = pickle.loads((fixtures_dir / KEYFRAME_PKL).read_bytes())
     lidar = tmp_path / "sweep.bin"
     points.astype("<f4").tofile(lidar)
     entry = payload["data_list"][0]
@@ -318,14 +318,14 @@ def _v1_with_lidar(fixtures_dir: Path, tmp_path: Path, points: np.ndarray, num_p
     else:
         entry["lidar_points"]["num_pts_feats"] = num_pts_feats
     for img in entry["images"].values():
-        img["img_path"] = str(fixtures_dir / DEMO / img["img_path"])
+        img["img_path"] = str(fixtures_dir / KEYFRAME_DIR / img["img_path"])
     path = tmp_path / "v1.pkl"
     path.write_bytes(pickle.dumps(payload))
     return path
 
 
 def test_lidar_layout_comes_from_infos_or_config(fixtures_dir: Path, tmp_path: Path) -> None:
-    raw = np.fromfile(fixtures_dir / DEMO / pickle.loads((fixtures_dir / DEMO_PKL).read_bytes())["data_list"][0]
+    raw = np.fromfile(fixtures_dir / KEYFRAME_DIR / pickle.loads((fixtures_dir / KEYFRAME_PKL).read_bytes())["data_list"][0]
                       ["lidar_points"]["lidar_path"], dtype=np.float32).reshape(-1, 5)
     # 20000 x 16 B = 320000 B, a multiple of 20: a reader guessing the layout from the size parses it as 5 features
     pts4 = raw[:20000, :4]

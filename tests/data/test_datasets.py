@@ -34,8 +34,8 @@ from hybridocc.data.formats import (
 from hybridocc.engine.distributed import ResumableSampler
 from hybridocc.engine.loader import make_loader
 
-DEMO = "mmdetection3d/demo/data/nuscenes"
-DEMO_PKL = f"{DEMO}/n015-2018-07-24-11-22-45+0800.pkl"
+from tests.helpers.fixtures import KEYFRAME_DIR, KEYFRAME_LIDAR_NAME, KEYFRAME_PKL
+
 LEGACY_PKL = "mmdetection3d_010cd4ba8/tests/data/nuscenes/nus_info.pkl"
 OCC3D_NPZ = "occ3d_cvpr2023/data/29796060110c4163b07f06eff4af0753/labels.npz"
 KITTI_ROOT = "mini_kitti_dataset/dataset"
@@ -68,15 +68,15 @@ def _pixels_of(depth: torch.Tensor) -> dict:
 @pytest.fixture(scope="module")
 def demo_raw(fixtures_dir: Path) -> dict:
     """Raw pkl entry + points, read with plain pickle / numpy (independent of our readers)."""
-    with open(fixtures_dir / DEMO_PKL, "rb") as fh:
+    with open(fixtures_dir / KEYFRAME_PKL, "rb") as fh:
         entry = pickle.load(fh)["data_list"][0]
-    pts = np.fromfile(fixtures_dir / DEMO / entry["lidar_points"]["lidar_path"], dtype=np.float32).reshape(-1, 5)
+    pts = np.fromfile(fixtures_dir / KEYFRAME_DIR / entry["lidar_points"]["lidar_path"], dtype=np.float32).reshape(-1, 5)
     return {"entry": entry, "points": pts}
 
 
 # ----------------------------------------------------------------------------- real key-frame
 def test_real_keyframe_native_size(fixtures_dir: Path, demo_raw) -> None:
-    ds = NuScenesOccDataset(fixtures_dir / DEMO_PKL, fixtures_dir / DEMO, cameras=CAMS, depth_max=60.0,
+    ds = NuScenesOccDataset(fixtures_dir / KEYFRAME_PKL, fixtures_dir / KEYFRAME_DIR, cameras=CAMS, depth_max=60.0,
                             load_gt=False, **CAFFE)
     assert len(ds) == 1
     s = ds[0]
@@ -87,7 +87,7 @@ def test_real_keyframe_native_size(fixtures_dir: Path, demo_raw) -> None:
     assert torch.all(s.images[:, :, 900:] == 0) and torch.all(s.depth[:, 900:] == 0)  # padding
     # image content: caffe BGR minus mean, straight from the jpg
     entry = demo_raw["entry"]
-    jpg = np.asarray(Image.open(fixtures_dir / DEMO / entry["images"]["CAM_BACK"]["img_path"]).convert("RGB"))
+    jpg = np.asarray(Image.open(fixtures_dir / KEYFRAME_DIR / entry["images"]["CAM_BACK"]["img_path"]).convert("RGB"))
     want = jpg[::97, ::113, ::-1].astype(np.float32) - np.array(CAFFE["mean"], dtype=np.float32)
     np.testing.assert_allclose(s.images[3, :, :900:97, ::113].permute(1, 2, 0).numpy(), want, atol=1e-4)
     # lidar2img = K @ lidar2cam of the pkl
@@ -98,7 +98,7 @@ def test_real_keyframe_native_size(fixtures_dir: Path, demo_raw) -> None:
 
 
 def test_real_keyframe_resized_depth_matches_manual_projection(fixtures_dir: Path, demo_raw) -> None:
-    ds = NuScenesOccDataset(fixtures_dir / DEMO_PKL, fixtures_dir / DEMO, cameras=CAMS, image_hw=(256, 704),
+    ds = NuScenesOccDataset(fixtures_dir / KEYFRAME_PKL, fixtures_dir / KEYFRAME_DIR, cameras=CAMS, image_hw=(256, 704),
                             depth_max=60.0, load_gt=False, **CAFFE)
     s = ds[0]
     assert s.images.shape == (6, 3, 256, 704) and s.depth.shape == (6, 256, 704)
@@ -127,13 +127,13 @@ def test_legacy_pkl_loads_and_names_missing_image(fixtures_dir: Path) -> None:
 
 
 def test_missing_gt_is_a_clear_error(fixtures_dir: Path, tmp_path: Path) -> None:
-    ds = NuScenesOccDataset(fixtures_dir / DEMO_PKL, fixtures_dir / DEMO, cameras=("CAM_FRONT",), image_hw=(90, 160),
+    ds = NuScenesOccDataset(fixtures_dir / KEYFRAME_PKL, fixtures_dir / KEYFRAME_DIR, cameras=("CAM_FRONT",), image_hw=(90, 160),
                             load_gt=True)
     with pytest.raises(FileNotFoundError, match="ca9a282c9e77460f8360f564131a8af5.*occ_root"):
         ds[0]
-    ds = NuScenesOccDataset(fixtures_dir / DEMO_PKL, fixtures_dir / DEMO, cameras=("CAM_FRONT",), image_hw=(90, 160),
+    ds = NuScenesOccDataset(fixtures_dir / KEYFRAME_PKL, fixtures_dir / KEYFRAME_DIR, cameras=("CAM_FRONT",), image_hw=(90, 160),
                             occ_root=tmp_path, load_gt=True)
-    expected = tmp_path / "n015-2018-07-24-11-22-45+0800__LIDAR_TOP__1532402927647951.pcd.bin.npy"
+    expected = tmp_path / f"{KEYFRAME_LIDAR_NAME}.npy"
     assert ds.gt_path(ds.records[0]) == str(expected)
     with pytest.raises(FileNotFoundError, match=r"ca9a282c9e77460f8360f564131a8af5.*LIDAR_TOP__1532402927647951\.pcd\.bin\.npy"):
         ds[0]
@@ -258,7 +258,7 @@ def _seeded(info: Path, seed: int, epoch: int) -> NuScenesOccDataset:
 def occ3d_info(fixtures_dir: Path, tmp_path_factory) -> Path:
     """The real key-frame's records with occ_path -> the real Occ3D labels.npz (another frame's GT: only
     the format matters here), written as a legacy pkl."""
-    (rec,) = load_infos(fixtures_dir / DEMO_PKL, fixtures_dir / DEMO)
+    (rec,) = load_infos(fixtures_dir / KEYFRAME_PKL, fixtures_dir / KEYFRAME_DIR)
     rec.occ_path = str(fixtures_dir / OCC3D_NPZ)
     path = tmp_path_factory.mktemp("occ3d") / "occ3d_infos_val.pkl"
     write_legacy_infos(path, [rec])

@@ -21,19 +21,18 @@ from hybridocc.data.formats import (
     write_lidar_bin,
 )
 
-DEMO = "mmdetection3d/demo/data/nuscenes"
-DEMO_LIDAR = f"{DEMO}/n015-2018-07-24-11-22-45+0800__LIDAR_TOP__1532402927647951.pcd.bin"
-DEMO_JPG = f"{DEMO}/n015-2018-07-24-11-22-45+0800__CAM_FRONT__1532402927612460.jpg"
+from tests.helpers.fixtures import KEYFRAME_JPG, KEYFRAME_LIDAR, SAMPLES_LOG
+
 KITTI = "mini_kitti_dataset/dataset/sequences/08"
 
 
 # ------------------------------------------------------------------------------------- LiDAR
 def test_lidar_real_files(fixtures_dir: Path) -> None:
-    pts = read_lidar_bin(fixtures_dir / DEMO_LIDAR)
+    pts = read_lidar_bin(fixtures_dir / KEYFRAME_LIDAR)
     assert pts.shape == (34688, 5) and pts.dtype == np.float32
     assert np.isfinite(pts).all() and np.abs(pts[:, :2]).max() < 150
     trunc = read_lidar_bin(fixtures_dir / "mmdetection3d/tests/data/nuscenes/samples/LIDAR_TOP/"
-                           "n015-2018-08-02-17-16-37+0800__LIDAR_TOP__1533201470948018.pcd.bin")
+                           f"{SAMPLES_LOG}__LIDAR_TOP__1533201470948018.pcd.bin")
     assert trunc.shape == (100, 5)
     kitti = read_lidar_bin(fixtures_dir / KITTI / "velodyne/000000.bin", num_features=4)
     assert kitti.shape == (123389, 4) and 0 <= kitti[:, 3].min() and kitti[:, 3].max() < 1.0
@@ -41,8 +40,8 @@ def test_lidar_real_files(fixtures_dir: Path) -> None:
 
 def test_lidar_bad_size_and_missing(fixtures_dir: Path, tmp_path: Path) -> None:
     with pytest.raises(FormatError) as err:
-        read_lidar_bin(fixtures_dir / DEMO_LIDAR, num_features=3)
-    assert str(fixtures_dir / DEMO_LIDAR) in str(err.value) and "not a multiple of 12 B" in str(err.value)
+        read_lidar_bin(fixtures_dir / KEYFRAME_LIDAR, num_features=3)
+    assert str(fixtures_dir / KEYFRAME_LIDAR) in str(err.value) and "not a multiple of 12 B" in str(err.value)
     with pytest.raises(FileNotFoundError, match=r"LiDAR file not found: .*gone.pcd.bin"):
         read_lidar_bin(tmp_path / "gone.pcd.bin")
 
@@ -61,7 +60,7 @@ def test_lidar_write_round_trip(tmp_path: Path) -> None:
 
 # ------------------------------------------------------------------------------------ images
 def test_images_real(fixtures_dir: Path) -> None:
-    img = read_image_rgb(fixtures_dir / DEMO_JPG)
+    img = read_image_rgb(fixtures_dir / KEYFRAME_JPG)
     assert img.shape == (900, 1600, 3) and img.dtype == np.uint8 and img.std() > 10
     png = read_image_rgb(fixtures_dir / KITTI / "image_2/000000.png")
     assert png.shape == (370, 1226, 3)
@@ -70,7 +69,7 @@ def test_images_real(fixtures_dir: Path) -> None:
 def test_images_missing_truncated_garbage(fixtures_dir: Path, tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match=r"image file not found: .*CAM_X.jpg"):
         read_image_rgb(tmp_path / "CAM_X.jpg")
-    data = (fixtures_dir / DEMO_JPG).read_bytes()
+    data = (fixtures_dir / KEYFRAME_JPG).read_bytes()
     (tmp_path / "trunc.jpg").write_bytes(data[: len(data) // 2])
     with pytest.raises(FormatError) as err:
         read_image_rgb(tmp_path / "trunc.jpg")

@@ -24,15 +24,15 @@ from hybridocc.data.formats import (
     write_legacy_infos,
 )
 
-DEMO = "mmdetection3d/demo/data/nuscenes"
-DEMO_PKL = f"{DEMO}/n015-2018-07-24-11-22-45+0800.pkl"
+from tests.helpers.fixtures import KEYFRAME_DIR, KEYFRAME_PKL, SAMPLES_LOG
+
 LEGACY_PKL = "mmdetection3d_010cd4ba8/tests/data/nuscenes/nus_info.pkl"
 V1_TEST_PKL = "mmdetection3d/tests/data/nuscenes/nus_info.pkl"
 
 
 @pytest.fixture(scope="module")
 def demo(fixtures_dir: Path) -> SampleRecord:
-    (rec,) = load_infos(fixtures_dir / DEMO_PKL)
+    (rec,) = load_infos(fixtures_dir / KEYFRAME_PKL)
     return rec
 
 
@@ -49,7 +49,7 @@ def test_v1_demo_cameras_intrinsics_and_paths(demo: SampleRecord, fixtures_dir: 
     k = demo.cameras[0].cam_intrinsic
     assert k.dtype == np.float64 and k.shape == (3, 3)
     np.testing.assert_allclose([k[0, 0], k[1, 1], k[0, 2], k[1, 2]], [1266.4172, 1266.4172, 816.2670, 491.5071], atol=1e-4)
-    jpgs = sorted((fixtures_dir / DEMO).glob("*.jpg"))
+    jpgs = sorted((fixtures_dir / KEYFRAME_DIR).glob("*.jpg"))
     assert len(jpgs) == 6
     assert sorted(Path(c.image_path).resolve() for c in demo.cameras) == [p.resolve() for p in jpgs]
     for cam in demo.cameras:
@@ -171,7 +171,7 @@ def test_legacy_paths_with_data_root(fixtures_dir: Path) -> None:
     assert read_lidar_bin(recs[0].lidar_path).shape == (100, 5)
     # './data/nuscenes/samples/CAM_FRONT/x.jpg' -> <data_root>/samples/CAM_FRONT/x.jpg (prefix stripped)
     assert recs[0].cameras[0].image_path == str(
-        fixtures_dir / "mmdetection3d/samples/CAM_FRONT/n015-2018-08-02-17-16-37+0800__CAM_FRONT__1533201470412460.jpg"
+        fixtures_dir / f"mmdetection3d/samples/CAM_FRONT/{SAMPLES_LOG}__CAM_FRONT__1533201470412460.jpg"
     )
 
 

@@ -13,8 +13,8 @@ import torch
 from hybridocc.data.augment import prepare_image
 from hybridocc.data.lidar_depth import lidar_depth_maps, transform_point_cloud
 
-DEMO = "mmdetection3d/demo/data/nuscenes"
-DEMO_PKL = f"{DEMO}/n015-2018-07-24-11-22-45+0800.pkl"
+from tests.helpers.fixtures import KEYFRAME_DIR, KEYFRAME_PKL
+
 CAMS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
 MAX_DEPTH = 80.0
 
@@ -22,9 +22,9 @@ MAX_DEPTH = 80.0
 @pytest.fixture(scope="module")
 def keyframe(fixtures_dir: Path) -> dict:
     """The raw pkl entry (plain pickle of a trusted fixture, independent of our readers) + the points."""
-    with open(fixtures_dir / DEMO_PKL, "rb") as fh:
+    with open(fixtures_dir / KEYFRAME_PKL, "rb") as fh:
         entry = pickle.load(fh)["data_list"][0]
-    lidar_file = fixtures_dir / DEMO / entry["lidar_points"]["lidar_path"]
+    lidar_file = fixtures_dir / KEYFRAME_DIR / entry["lidar_points"]["lidar_path"]
     points = np.fromfile(lidar_file, dtype=np.float32).reshape(-1, 5)
     k = {c: np.array(entry["images"][c]["cam2img"], dtype=np.float64) for c in CAMS}
     l2c = {c: np.array(entry["images"][c]["lidar2cam"], dtype=np.float64) for c in CAMS}

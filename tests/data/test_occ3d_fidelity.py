@@ -28,8 +28,8 @@ from hybridocc.geometry import OCC3D_GRID
 from hybridocc.losses.semantic import ce_loss, geo_scal_loss, sem_scal_loss
 from hybridocc.metrics.rayiou import NUSCENES_LIDAR_IN_EGO, scene_ray_origins
 
-DEMO = "mmdetection3d/demo/data/nuscenes"
-DEMO_PKL = f"{DEMO}/n015-2018-07-24-11-22-45+0800.pkl"
+from tests.helpers.fixtures import KEYFRAME_DIR, KEYFRAME_PKL
+
 OCC3D_NPZ = "occ3d_cvpr2023/data/29796060110c4163b07f06eff4af0753/labels.npz"
 CAMS = ("CAM_FRONT", "CAM_BACK_LEFT")
 
@@ -38,7 +38,7 @@ CAMS = ("CAM_FRONT", "CAM_BACK_LEFT")
 def occ3d_info(fixtures_dir: Path, tmp_path_factory) -> Path:
     """The real key-frame's cameras/LiDAR with occ_path -> the real labels.npz (another frame's GT: the
     format and the masks are what matter here), as a legacy infos pkl."""
-    (rec,) = load_infos(fixtures_dir / DEMO_PKL, fixtures_dir / DEMO)
+    (rec,) = load_infos(fixtures_dir / KEYFRAME_PKL, fixtures_dir / KEYFRAME_DIR)
     rec.occ_path = str(fixtures_dir / OCC3D_NPZ)
     path = tmp_path_factory.mktemp("occ3d_fid") / "occ3d_infos_train.pkl"
     write_legacy_infos(path, [rec])
@@ -112,7 +112,7 @@ def _pose(m: np.ndarray) -> dict:
 def _write_annotations(root: Path, fixtures_dir: Path) -> tuple[Path, str, dict]:
     """A small annotations.json in the Occ3D release layout, built from the real key-frame: one train
     scene with two frames (listed next-first, so the prev/next chain decides the order), one val scene."""
-    with open(fixtures_dir / DEMO_PKL, "rb") as fh:
+    with open(fixtures_dir / KEYFRAME_PKL, "rb") as fh:
         entry = pickle.load(fh)["data_list"][0]
     token = entry["token"]
     key2global = np.asarray(entry["ego2global"], dtype=np.float64)
@@ -125,7 +125,7 @@ def _write_annotations(root: Path, fixtures_dir: Path) -> tuple[Path, str, dict]
         # between the LiDAR and this camera's exposure): lidar2cam = inv(cam2ego) inv(E_cam) E_key lidar2ego
         e_cam = key2global @ lidar2ego @ np.linalg.inv(np.asarray(c["lidar2cam"], dtype=np.float64)) @ np.linalg.inv(m)
         cams[name] = {
-            "img_path": str(fixtures_dir / DEMO / c["img_path"]),
+            "img_path": str(fixtures_dir / KEYFRAME_DIR / c["img_path"]),
             "intrinsic": c["cam2img"],
             "extrinsic": {"translation": m[:3, 3].tolist(), "rotation": rotation_to_quaternion(m[:3, :3]).tolist()},
             "ego_pose": _pose(e_cam),

@@ -18,7 +18,8 @@ from hybridocc.data.formats import read_surroundocc_npy
 from hybridocc.data.batch import CAMERA_ORDER, Sample, collate
 from hybridocc.data.formats.camera_rig import write_camera_rig
 from hybridocc.engine.inference import infos_dataset, load_model
-from tests.helpers.predict import KEYFRAME_PKL, keyframe_cameras, rig_rows, tiny_checkpoint
+from tests.helpers.fixtures import KEYFRAME_PKL
+from tests.helpers.predict import keyframe_cameras, rig_rows, tiny_checkpoint
 
 GRID = (32, 32, 8)
 CAMERAS_3 = ["CAM_FRONT", "CAM_FRONT_LEFT", "CAM_BACK"]

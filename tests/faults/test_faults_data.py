@@ -21,10 +21,10 @@ from hybridocc import cli
 from hybridocc.data.formats import load_infos, write_legacy_infos
 from hybridocc.synth import generate_dataset
 
+from tests.helpers.fixtures import KEYFRAME_DIR, KEYFRAME_PKL
+
 pytestmark = pytest.mark.faults
 
-DEMO = "mmdetection3d/demo/data/nuscenes"
-DEMO_PKL = f"{DEMO}/n015-2018-07-24-11-22-45+0800.pkl"
 OCC3D_NPZ = "occ3d_cvpr2023/data/29796060110c4163b07f06eff4af0753/labels.npz"
 KITTI_SEQ = "mini_kitti_dataset/dataset/sequences/08"
 KITTI_CALIB_TR = "VoxFormer/preprocess/data_odometry_calib/sequences/08/calib.txt"
@@ -59,7 +59,7 @@ def synth(tmp_path_factory) -> Path:
 def occ3d(tmp_path_factory, fixtures_dir: Path) -> Path:
     root = tmp_path_factory.mktemp("occ3d")
     shutil.copy(fixtures_dir / OCC3D_NPZ, root / "labels.npz")
-    (rec,) = load_infos(fixtures_dir / DEMO_PKL, fixtures_dir / DEMO)
+    (rec,) = load_infos(fixtures_dir / KEYFRAME_PKL, fixtures_dir / KEYFRAME_DIR)
     rec.occ_path = str(root / "labels.npz")
     write_legacy_infos(root / "occ3d_infos_val.pkl", [rec])
     return root

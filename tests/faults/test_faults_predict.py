@@ -36,9 +36,8 @@ from hybridocc.data.formats.camera_rig import write_camera_rig
 from hybridocc.engine.inference import _kitti_datasets, infos_dataset, load_model
 
 from tests.helpers.faults import one_line, temp_files
+from tests.helpers.fixtures import KEYFRAME_DIR, KEYFRAME_PKL
 from tests.helpers.predict import (
-    KEYFRAME_DIR,
-    KEYFRAME_PKL,
     KITTI_CALIB_TR,
     KITTI_SEQ,
     OCC3D_NPZ,

@@ -14,8 +14,8 @@ import torch
 from hybridocc.data.formats import load_infos, read_image_rgb, read_lidar_bin
 from hybridocc.geometry import lidar2img_from_legacy, lidar2img_from_v1, project_points, unproject_pixels
 
-DEMO = "mmdetection3d/demo/data/nuscenes"
-DEMO_PKL = f"{DEMO}/n015-2018-07-24-11-22-45+0800.pkl"
+from tests.helpers.fixtures import KEYFRAME_PKL
+
 LEGACY_PKL = "mmdetection3d_010cd4ba8/tests/data/nuscenes/nus_info.pkl"
 CAMS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
 HW = (900, 1600)  # native nuScenes image size (H, W)
@@ -24,8 +24,8 @@ HW = (900, 1600)  # native nuScenes image size (H, W)
 @pytest.fixture(scope="module")
 def frame(fixtures_dir: Path) -> dict:
     """The key-frame read through hybridocc's readers, plus the raw pkl entry (plain pickle, trusted fixture)."""
-    rec = load_infos(fixtures_dir / DEMO_PKL)[0]
-    with open(fixtures_dir / DEMO_PKL, "rb") as fh:
+    rec = load_infos(fixtures_dir / KEYFRAME_PKL)[0]
+    with open(fixtures_dir / KEYFRAME_PKL, "rb") as fh:
         raw = pickle.load(fh)["data_list"][0]
     points = read_lidar_bin(rec.lidar_path)
     l2i = np.stack([lidar2img_from_v1(c.lidar2cam, c.cam_intrinsic) for c in rec.cameras])

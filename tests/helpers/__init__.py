@@ -7,5 +7,6 @@
 - ``engine_cli``: ``python -m hybridocc ...`` subprocess helpers with one thread;
 - ``faults``: the fault-injection tests' in-process CLI capture and assertions;
 - ``predict``: tiny untrained checkpoints of every preset and the real key frame, for the predict tests;
+- ``fixtures``: paths of the fixture files (the nuScenes key frame's log and files);
 - ``bench_scripts``: loading a script of benchmarks/ as a module.
 """

@@ -6,10 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
+from tests.helpers.fixtures import KEYFRAME_DIR, KEYFRAME_PKL
 from tests.helpers.tiny import TINY_OVERRIDES
 
-KEYFRAME_DIR = "mmdetection3d/demo/data/nuscenes"
-KEYFRAME_PKL = f"{KEYFRAME_DIR}/n015-2018-07-24-11-22-45+0800.pkl"
 OCC3D_NPZ = "occ3d_cvpr2023/data/29796060110c4163b07f06eff4af0753/labels.npz"
 KITTI_SEQ = "mini_kitti_dataset/dataset/sequences/08"
 KITTI_CALIB_TR = "VoxFormer/preprocess/data_odometry_calib/sequences/08/calib.txt"

@@ -22,6 +22,8 @@ from hybridocc.metrics.rayiou import (
     select_origins,
 )
 
+from tests.helpers.fixtures import KEYFRAME_DIR, KEYFRAME_PKL
+
 OCC3D_LABELS = "occ3d_cvpr2023/data/29796060110c4163b07f06eff4af0753/labels.npz"
 """The real Occ3D-nuScenes GT under the fixtures folder (tests/conftest.py ``fixtures_dir``)."""
 FOUR_RAYS = dict(pitch=torch.zeros(1), azimuth_step_deg=90.0)
@@ -454,8 +456,7 @@ def test_eval_on_a_real_occ3d_frame_casts_from_the_scene_poses(fixtures_dir, tmp
     from hybridocc.engine.evaluate import evaluate_model
     from hybridocc.model.outputs import HybridOccOutput, LevelOutput, dense_prediction
 
-    demo = fixtures_dir / "mmdetection3d/demo/data/nuscenes"
-    (rec,) = load_infos(demo / "n015-2018-07-24-11-22-45+0800.pkl", demo)
+    (rec,) = load_infos(fixtures_dir / KEYFRAME_PKL, fixtures_dir / KEYFRAME_DIR)
     rec.occ_path, rec.scene = str(fixtures_dir / OCC3D_LABELS), "scene-0061"
     write_legacy_infos(tmp_path / "occ3d_infos_val.pkl", [rec])
     cams = ("CAM_FRONT", "CAM_BACK")

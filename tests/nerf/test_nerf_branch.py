@@ -13,6 +13,8 @@ from hybridocc.model.nerf import NerfBranch, NerfLevelOutput, density_to_occupan
 from hybridocc.model.nerf.ray_samplers import SAMPLERS
 from tests.helpers.nerf import FEAT_HW, GRID, IMAGE_HW, intrinsics, looking_along, small_branch, toy_batch, views_of
 
+from tests.helpers.fixtures import KEYFRAME_PKL
+
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -220,7 +222,7 @@ def test_real_nuscenes_rig_coverage(fixtures_dir: Path):
     from hybridocc.data.formats.nuscenes_infos import load_infos
     from hybridocc.geometry import NUSCENES_GRID
 
-    rec = load_infos(fixtures_dir / "mmdetection3d/demo/data/nuscenes/n015-2018-07-24-11-22-45+0800.pkl")[0]
+    rec = load_infos(fixtures_dir / KEYFRAME_PKL)[0]
     scale = 0.1
     k = []
     for c in rec.cameras:

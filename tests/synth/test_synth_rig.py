@@ -9,12 +9,13 @@ from hybridocc.data.batch import CAMERA_ORDER
 from hybridocc.geometry import lidar2img_from_v1
 from hybridocc.synth.rig import nuscenes_rig, rig_from_v1_infos
 
-V1_PKL = "mmdetection3d/demo/data/nuscenes/n015-2018-07-24-11-22-45+0800.pkl"
+from tests.helpers.fixtures import KEYFRAME_PKL
+
 
 
 @pytest.fixture(scope="module")
 def fixture_rig(fixtures_dir):
-    return rig_from_v1_infos(fixtures_dir / V1_PKL)
+    return rig_from_v1_infos(fixtures_dir / KEYFRAME_PKL)
 
 
 def test_committed_rig_equals_fixture(fixture_rig):
@@ -46,7 +47,7 @@ def test_camera_heights_and_fields_of_view_are_the_real_rigs(fixture_rig, fixtur
 
     rig = nuscenes_rig()
     height = rig.camera_centres()[:, 2] - rig.ground_z
-    images = safe_load_pickle(fixtures_dir / V1_PKL)["data_list"][0]["images"]
+    images = safe_load_pickle(fixtures_dir / KEYFRAME_PKL)["data_list"][0]["images"]
     real = np.array([images[n]["cam2ego"][2][3] for n in CAMERA_ORDER])
     np.testing.assert_allclose(height, real, atol=0.03)
     assert np.all((height > 1.4) & (height < 1.7))
