@@ -14,7 +14,7 @@
    plausible scene (ground + objects, tuned to the real Occ3D fixture: 88,784 sites, 18.6 active taps
    per site; ``--labels PATH`` uses a real Occ3D ``labels.npz`` instead), and at the sparse end 2,500
    isolated 2x2x2 blocks (20k sites, where ``algorithm="auto"`` keeps the rulebook); C 32 and 128;
-   forward and forward+backward (features and weight gradients), median of 3 (old and new timed
+   forward and forward+backward (features and weight gradients), median of 3 (the two timed
    alternately, so load changes on a shared machine hit both), ratios from the same run. Then each
    sparse level of the model (demo V2-V4, nuScenes V2-V4) at its width, forward+backward, with the
    algorithm ``"auto"`` picks for it.
@@ -234,7 +234,7 @@ def _down(mask: torch.Tensor) -> torch.Tensor:
 
 def _compare_algorithms(name: str, mask: torch.Tensor, c: int, device: torch.device, dtype: torch.dtype,
                         repeats: int, modes=("fwd", "fwd+bwd")) -> dict:
-    """Times old (rulebook) vs new (gather_gemm) on the sites of ``mask`` (batch 1), C -> C; prints a block."""
+    """Times rulebook vs gather_gemm on the sites of ``mask`` (batch 1), C -> C; prints a block."""
     xyz = mask.nonzero()
     idx = torch.cat([torch.zeros(len(xyz), 1, dtype=torch.long), xyz], 1).to(device)
     g = torch.Generator().manual_seed(0)
@@ -262,17 +262,17 @@ def _compare_algorithms(name: str, mask: torch.Tensor, c: int, device: torch.dev
     results = {}
     for mode in modes:
         fn = fwd if mode == "fwd" else fwd_bwd
-        old, new = timeit_alternating([lambda: fn("rulebook"), lambda: fn("gather_gemm")], repeats=repeats,
-                                      device=device)
-        results[mode] = (old, new)
-        print(f"    {mode:8s} old {old} | new {new} | old/new wall {old / new:.2f}x, "
-              f"cpu {old.cpu / max(new.cpu, 1e-9):.2f}x", flush=True)
+        book_t, gemm_t = timeit_alternating([lambda: fn("rulebook"), lambda: fn("gather_gemm")], repeats=repeats,
+                                            device=device)
+        results[mode] = (book_t, gemm_t)
+        print(f"    {mode:8s} rulebook {book_t} | gather_gemm {gemm_t} | rulebook/gather_gemm wall "
+              f"{book_t / gemm_t:.2f}x, cpu {book_t.cpu / max(gemm_t.cpu, 1e-9):.2f}x", flush=True)
     return results
 
 
 def bench_subm_paths(device: torch.device, quick: bool, labels: str | None = None,
                      dtype: torch.dtype = torch.float32) -> dict:
-    """Rulebook vs gather-GEMM torch algorithms; returns {(case, C, mode): (old, new)} Timings."""
+    """Rulebook vs gather-GEMM torch algorithms; returns {(case, C, mode): (rulebook, gather_gemm)} Timings."""
     repeats = 1 if quick else 3
     nus = occ3d_v4_occupancy(labels) if labels else plausible_v4_occupancy()
     source = "Occ3D labels" if labels else "plausible scene"
@@ -280,7 +280,7 @@ def bench_subm_paths(device: torch.device, quick: bool, labels: str | None = Non
              (f"nuScenes V4 200x200x16 ({source})", nus),
              ("sparse end: 2,500 isolated 2x2x2 blocks in 200x200x16", isolated_blocks(2500))]
     print(f"\n[SubMConv3d torch algorithms] 3x3x3, C -> C, {str(dtype).replace('torch.', '')}, {device}, "
-          f"threads={torch.get_num_threads()}, median of {repeats}; old = rulebook, new = gather_gemm")
+          f"threads={torch.get_num_threads()}, median of {repeats}")
     results = {}
     for name, mask in cases:
         for c in (32, 128):

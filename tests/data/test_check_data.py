@@ -1,6 +1,6 @@
 """hybridocc check-data (hybridocc/data/check.py) and the data-side checks it guards.
 
-Regression tests for: K vs image size and the bounded spherical grid, grid mismatch (infos
+Covered: K vs image size and the bounded spherical grid, grid mismatch (infos
 metadata, GT extent, viz), an Occ3D labels.npz that is really a .npy, rotation / intrinsics sanity,
 empty LiDAR counted, LiDAR layout from config / infos, data.fix_v1_lidar2cam.
 """

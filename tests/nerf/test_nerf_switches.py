@@ -80,7 +80,7 @@ def test_strata_intervals_render_the_guide_empty_strata_as_free_space():
     spread = per_ray.nanmean(1, keepdim=True)
     assert torch.allclose(per_ray[ok], spread.expand_as(per_ray)[ok], rtol=1e-3)
     assert float(spread[~spread.isnan()].min()) >= 1.0 - 1e-4  # |direction| >= 1 per unit of z-depth
-    assert not torch.allclose(a.weights, b.weights)  # the skipped empty strata no longer lengthen a sample
+    assert not torch.allclose(a.weights, b.weights)  # under "strata" the skipped empty strata do not lengthen a sample
     # samplers that skip no strata render with "previous" under "strata"
     for sampler in ("hierarchical", "probabilistic"):
         outs = {}
@@ -140,7 +140,7 @@ def test_calibration_shift_and_its_effect_on_proposals():
     assert calibrated_occupancy(torch.tensor([0.0, 1e4]), 0.5, -2.0).tolist() == pytest.approx([0.0, 1.0])
 
 
-def test_old_checkpoints_without_calibration_buffers_load():
+def test_checkpoints_without_calibration_buffers_load():
     branch = small_branch("uniform")
     state = {k: v for k, v in branch.state_dict().items() if k != "occ_fraction"}
     fresh = small_branch("uniform")
@@ -298,8 +298,8 @@ def test_binding_cap_keeps_explicit_voxels_first():
     score = torch.tensor([0.5, 0.6, 0.99, 0.98]).reshape(1, 4, 1, 1)  # NeRF is more confident
     kept = union_proposals(explicit, implicit, score, cap=2, explicit_first=True)
     assert torch.equal(kept, explicit)
-    old = union_proposals(explicit, implicit, score, cap=2, explicit_first=False)
-    assert torch.equal(old, implicit)  # one ranking: the implicit voxels push the explicit ones out
+    one_ranking = union_proposals(explicit, implicit, score, cap=2, explicit_first=False)
+    assert torch.equal(one_ranking, implicit)  # one ranking: the implicit voxels push the explicit ones out
     kept3 = union_proposals(explicit, implicit, score, cap=3, explicit_first=True)
     assert kept3.reshape(-1).tolist() == [True, True, True, False]  # then implicit-only by score
     assert torch.equal(union_proposals(explicit, implicit, score, cap=0), explicit | implicit)
