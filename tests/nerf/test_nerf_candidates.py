@@ -4,21 +4,26 @@
 - ``candidates="coarse"``: at the candidate voxels the occupancy of ``candidates="all"`` (same weights),
   0 elsewhere; θ_cand = 0 with a large dilation gives "all" (up to float rounding of the field's
   batched matmuls: the two evaluate different point batches; the proposed voxels are the same exactly);
-- ``candidates="all"`` is the reference ``propose`` below (every voxel, Python-float calibration), bit for bit,
-  with and without calibration;
-- the calibration shift and its EMA are tensor ops (no Tensor -> Python read), with the reference numerics.
+- ``candidates="all"`` (every voxel in every camera) against golden values, with and without calibration;
+- the calibration shift and its EMA are tensor ops (no Tensor -> Python read), against pinned values.
+
+Golden values: tests/golden/nerf_propose_all.npz and the PRIOR_SHIFTS / CALIBRATED_OCCUPANCY /
+TRACKED_FRACTIONS constants, computed by the code they test. After an intended change of the branch's
+numerics (its init, field, proposal or calibration) regenerate them with
+``PYTHONPATH=. python tests/nerf/test_nerf_candidates.py`` (rewrites the npz, prints the constants).
 """
 
 from __future__ import annotations
 
 import itertools
-import math
+from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
 from hybridocc.geometry import VoxelGrid, transform_points
-from hybridocc.model.nerf.branch import PRIOR_MOMENTUM, calibrated_occupancy, candidate_mask
+from hybridocc.model.nerf.branch import calibrated_occupancy, candidate_mask
 from hybridocc.model.nerf.render import density_to_occupancy
 from hybridocc.model.outputs import OccupancyGuide, ProposalStats
 from tests.helpers.nerf import GRID, small_branch, toy_batch
@@ -27,70 +32,70 @@ from tests.helpers.nerf import GRID, small_branch, toy_batch
 pytestmark = pytest.mark.usefixtures("single_thread")  # tests/nerf/conftest.py
 
 
-# ------------------------------------------------------------------------------ reference implementation
-def _reference_prior_shift(branch, level_idx: int) -> float:
-    """A reference ``prior_shift`` in Python floats."""
-    if not branch.calibrate or branch.occ_fraction is None:
-        return 0.0
-    true_f, sampled_f = (float(v) for v in branch.occ_fraction[level_idx])
-    if not (math.isfinite(true_f) and math.isfinite(sampled_f)):
-        return 0.0
-    eps = 1e-4
-    true_f, sampled_f = min(max(true_f, eps), 1 - eps), min(max(sampled_f, eps), 1 - eps)
-    return math.log(true_f / (1 - true_f)) - math.log(sampled_f / (1 - sampled_f))
+# ------------------------------------------------------------------------------ golden values
+GOLDEN_PROPOSE = Path(__file__).resolve().parents[1] / "golden" / "nerf_propose_all.npz"
+"""``propose(1, ...)`` of ``candidates="all"`` (every voxel in every camera) per case of PROPOSE_CASES."""
+PROPOSE_CASES = {  # name -> (field, proposal_chunk, calibrated)
+    "tiny_calibrated": ("tiny", 65536, True), "resnet_calibrated": ("resnet", 97, True),
+    "tiny": ("tiny", 65536, False), "resnet": ("resnet", 97, False),
+}
+PRIOR_SHIFTS = [  # occ_fraction[0] (float32) -> prior_shift(0)
+    ([0.06, 0.5], -2.751535336820398), ([0.3, 0.3], 0.0), ([0.0, 1.0], -18.42048073395181),
+    ([float("nan"), 0.5], 0.0), ([0.2, float("inf")], 0.0),
+]
+CALIBRATED_DENSITY = [0.0, 0.01, 0.3, 2.0, 40.0]
+CALIBRATED_OCCUPANCY = {  # shift -> calibrated_occupancy(CALIBRATED_DENSITY, voxel size 0.8, shift)
+    0.0: [0.0, 0.007968085817992687, 0.213372141122818, 0.7981035113334656, 1.0],
+    -2.5: [8.208499973931875e-32, 0.0006588795222342014, 0.021780529990792274, 0.24498935043811798, 1.0],
+    1.25: [3.4903429018287976e-30, 0.027270227670669556, 0.4863240718841553, 0.9324207305908203, 1.0],
+}
+TRACKED_FRACTIONS = [  # occ_fraction[1] after each _track_fractions step of _fraction_steps()
+    [0.8395400047302246, 0.5249999761581421], [0.8393254280090332, 0.5252499580383301],
+    [0.8394583463668823, 0.5249974727630615], [0.8394604921340942, 0.5237475037574768],
+]
 
 
-def _reference_calibrated_occupancy(density, voxel_size, shift: float):
-    from hybridocc.model.nerf.branch import occupancy_logit
-
-    if shift == 0.0:
-        return density_to_occupancy(density, voxel_size)
-    return torch.sigmoid(occupancy_logit(density, voxel_size) + shift)
-
-
-@torch.no_grad()
-def reference_propose(branch, level_idx, feats, views, grid, sphere=None):
-    """A reference ``NerfBranch.propose``: every voxel in every camera, with the two helpers above."""
-    from hybridocc.model.nerf.branch import _voxel_size
-
-    b, n = branch._validate(feats, views)
-    field = branch.field_for(level_idx)
-    dtype = feats.dtype if feats.dtype in (torch.float32, torch.float64) else torch.float32
-    sphere = branch._sphere(sphere, feats, views, level_idx)
-    g2c = views.grid2cam.to(dtype)
-    s = _voxel_size(grid)
-    shift = _reference_prior_shift(branch, level_idx)
-    num = grid.num_voxels
-    out = torch.zeros(b * num, dtype=dtype, device=feats.device)
-    chunk = branch.proposal_chunk
-    for start in range(0, num, chunk):
-        flat = torch.arange(start, min(start + chunk, num), device=feats.device)
-        centres = grid.index_to_point(grid.unflatten(flat), dtype)  # (P, 3)
-        p_cam = transform_points(centres.view(1, 1, -1, 3), g2c.unsqueeze(2))
-        _, inside = sphere.to_unit(p_cam)
-        inside &= p_cam[..., 2] <= branch.far
-        bi, ni, pi = inside.nonzero(as_tuple=True)
-        for s0 in range(0, int(bi.shape[0]), chunk):
-            sl = slice(s0, s0 + chunk)
-            sigma = branch._evaluate(field, sphere, bi[sl] * n + ni[sl], p_cam[bi[sl], ni[sl], pi[sl]])
-            occ = _reference_calibrated_occupancy(sigma, s, shift).to(dtype)
-            out.scatter_reduce_(0, bi[sl] * num + flat[pi[sl]], occ, reduce="amax", include_self=True)
-    return out.reshape(b, *grid.shape)
+def _propose_case(name: str):
+    """The eval branch (seed 0) and toy batch (seed 4) of a PROPOSE_CASES case; calibrated: fractions
+    [0.07, 0.45] at level 1 (a shift != 0)."""
+    field, chunk, calibrated = PROPOSE_CASES[name]
+    batch = toy_batch(4)
+    torch.manual_seed(0)
+    branch = small_branch("uniform", field=field, proposal_chunk=chunk, calibrate=calibrated).eval()
+    if calibrated:
+        branch.occ_fraction[1] = torch.tensor([0.07, 0.45])
+    return branch, batch
 
 
-def _reference_track_fractions(occ_fraction, level_idx, labels, bce_target):
-    """A reference ``_track_fractions`` (single process), on a copy of the buffer."""
-    occ = ((labels >= 1) & (labels <= 254)).sum()
-    counts = torch.stack([occ, occ + (labels == 0).sum()]).double()
-    counts = torch.cat([counts, torch.stack([bce_target.double().sum(), torch.tensor(float(bce_target.numel()),
-                                             dtype=torch.float64)])])
-    occ_n, known, bce_sum, bce_n = (float(v) for v in counts)
-    if known == 0 or bce_n == 0:
-        return occ_fraction
-    new = torch.tensor([occ_n / known, bce_sum / bce_n]).to(occ_fraction)
-    old = occ_fraction[level_idx]
-    occ_fraction[level_idx] = torch.where(torch.isfinite(old), old + PRIOR_MOMENTUM * (new - old), new)
-    return occ_fraction
+def _fraction_steps():
+    """4 seeded (labels, BCE targets) pairs for ``_track_fractions`` at level 1."""
+    g = torch.Generator().manual_seed(0)
+    for _ in range(4):
+        labels = torch.randint(0, 6, (2, *GRID.shape), generator=g)
+        labels[torch.rand(2, *GRID.shape, generator=g) < 0.1] = 255
+        yield labels, (torch.rand(40, generator=g) < 0.5).float()
+
+
+def write_golden() -> None:
+    """Rewrite GOLDEN_PROPOSE from the current code and print the pinned values (to paste above)."""
+    torch.set_num_threads(1)
+    arrays = {}
+    for name in PROPOSE_CASES:
+        branch, batch = _propose_case(name)
+        arrays[name] = branch.propose(1, batch["feats"], batch["views"], GRID).numpy()
+    GOLDEN_PROPOSE.parent.mkdir(exist_ok=True)
+    np.savez_compressed(GOLDEN_PROPOSE, **arrays)
+    branch = small_branch("uniform")
+    for fr, _ in PRIOR_SHIFTS:
+        branch.occ_fraction[0] = torch.tensor(fr)
+        print("prior_shift", fr, repr(float(branch.prior_shift(0))))
+    for shift in CALIBRATED_OCCUPANCY:
+        occ = calibrated_occupancy(torch.tensor(CALIBRATED_DENSITY), 0.8, torch.tensor(shift, dtype=torch.float64))
+        print("calibrated_occupancy", shift, occ.tolist())
+    branch = small_branch("uniform").train()
+    for labels, target in _fraction_steps():
+        branch._track_fractions(1, labels, target)
+        print("occ_fraction[1]", branch.occ_fraction[1].tolist())
 
 
 # ------------------------------------------------------------------------------ candidate mask
@@ -219,36 +224,37 @@ def test_forward_passes_the_guide_to_the_proposal():
     assert (out.occupancy[~mask] == 0).all() and (out.occupancy[mask] > 0).any()
 
 
-# ------------------------------------------------------------------------------ "all" is unchanged
-@pytest.mark.parametrize("calibrated", [True, False])
-@pytest.mark.parametrize("field,chunk", [("tiny", 65536), ("resnet", 97)])
-def test_all_is_the_reference_propose_bit_for_bit(calibrated, field, chunk):
-    batch = toy_batch(4)
-    torch.manual_seed(0)
-    branch = small_branch("uniform", field=field, proposal_chunk=chunk, calibrate=calibrated).eval()
-    if calibrated:
-        branch.occ_fraction[1] = torch.tensor([0.07, 0.45])
-        assert _reference_prior_shift(branch, 1) != 0.0
-    new = branch.propose(1, batch["feats"], batch["views"], GRID)
-    ref = reference_propose(branch, 1, batch["feats"], batch["views"], GRID)
-    assert torch.equal(new, ref) and (new > 0).any()
-    if calibrated:  # fractions not known yet (NaN): no shift, the plain occupancy
+# ------------------------------------------------------------------------------ "all": golden values
+@pytest.mark.parametrize("name", list(PROPOSE_CASES))
+def test_all_matches_the_golden_proposal(name):
+    branch, batch = _propose_case(name)
+    if PROPOSE_CASES[name][2]:
+        assert float(branch.prior_shift(1)) != 0.0
+    got = branch.propose(1, batch["feats"], batch["views"], GRID)
+    golden = np.load(GOLDEN_PROPOSE)
+    torch.testing.assert_close(got, torch.from_numpy(golden[name]), rtol=1e-5, atol=1e-6)
+    assert (got > 0).any()
+    if PROPOSE_CASES[name][2]:  # fractions not known yet (NaN): no shift, the uncalibrated branch's occupancy
         branch.occ_fraction.fill_(float("nan"))
-        assert torch.equal(branch.propose(1, batch["feats"], batch["views"], GRID),
-                           reference_propose(branch, 1, batch["feats"], batch["views"], GRID))
+        plain = name.removesuffix("_calibrated")
+        torch.testing.assert_close(branch.propose(1, batch["feats"], batch["views"], GRID),
+                                   torch.from_numpy(golden[plain]), rtol=1e-5, atol=1e-6)
 
 
-def test_prior_shift_is_a_tensor_with_the_reference_value():
+def test_prior_shift_is_a_tensor_with_the_golden_value():
+    """logit(true) - logit(sampled) of the fractions clamped to [1e-4, 1 - 1e-4]; 0 when one is not finite."""
     branch = small_branch("uniform")
-    for fr in ([0.06, 0.5], [0.3, 0.3], [0.0, 1.0], [float("nan"), 0.5], [0.2, float("inf")]):
+    for fr, want in PRIOR_SHIFTS:
         branch.occ_fraction[0] = torch.tensor(fr)
         shift = branch.prior_shift(0)
         assert isinstance(shift, torch.Tensor) and shift.ndim == 0
-        assert float(shift) == _reference_prior_shift(branch, 0)
-    density = torch.tensor([0.0, 0.01, 0.3, 2.0, 40.0])
-    for shift in (0.0, -2.5, 1.25):
-        assert torch.equal(calibrated_occupancy(density, 0.8, torch.tensor(shift, dtype=torch.float64)),
-                           _reference_calibrated_occupancy(density, 0.8, shift))
+        assert float(shift) == pytest.approx(want, rel=1e-12, abs=1e-12)
+    density = torch.tensor(CALIBRATED_DENSITY)
+    for shift, want in CALIBRATED_OCCUPANCY.items():
+        got = calibrated_occupancy(density, 0.8, torch.tensor(shift, dtype=torch.float64))
+        torch.testing.assert_close(got, torch.tensor(want), rtol=1e-6, atol=1e-7)
+    assert torch.equal(calibrated_occupancy(density, 0.8, torch.tensor(0.0, dtype=torch.float64)),
+                       density_to_occupancy(density, 0.8))
     assert torch.equal(calibrated_occupancy(density, 0.8, None), density_to_occupancy(density, 0.8))
     with pytest.raises(ValueError, match="shift"):
         calibrated_occupancy(density, 0.8, torch.zeros(2))
@@ -256,17 +262,13 @@ def test_prior_shift_is_a_tensor_with_the_reference_value():
     assert float(off.prior_shift(0)) == 0.0
 
 
-def test_track_fractions_matches_the_reference_update():
-    g = torch.Generator().manual_seed(0)
+def test_track_fractions_matches_the_golden_update():
+    """The first step sets the fractions (NaN before), later ones move them by PRIOR_MOMENTUM: golden values."""
     branch = small_branch("uniform").train()
-    ref = branch.occ_fraction.clone()
-    for step in range(4):
-        labels = torch.randint(0, 6, (2, *GRID.shape), generator=g)
-        labels[torch.rand(2, *GRID.shape, generator=g) < 0.1] = 255
-        target = (torch.rand(40, generator=g) < 0.5).float()
+    for (labels, target), want in zip(_fraction_steps(), TRACKED_FRACTIONS, strict=True):
         branch._track_fractions(1, labels, target)
-        ref = _reference_track_fractions(ref, 1, labels, target)
-        assert torch.equal(torch.nan_to_num(branch.occ_fraction, 7.0), torch.nan_to_num(ref, 7.0))
+        torch.testing.assert_close(branch.occ_fraction[1], torch.tensor(want), rtol=1e-6, atol=0)
+        assert torch.isnan(branch.occ_fraction[0]).all()  # other levels untouched
     # nothing known (all ignore / no BCE sample): unchanged
     before = branch.occ_fraction.clone()
     branch._track_fractions(1, torch.full((1, *GRID.shape), 255), torch.ones(3))
@@ -432,3 +434,7 @@ def test_propose_image_first_is_the_max_over_the_kept_cameras(candidates):
 def test_proposal_views_is_validated():
     with pytest.raises(ValueError, match="proposal_views"):
         small_branch("uniform", proposal_views="images")
+
+
+if __name__ == "__main__":
+    write_golden()

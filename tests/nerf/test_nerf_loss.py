@@ -18,7 +18,7 @@ VOXEL = 0.4
 
 
 def reference_loss(loss: NerfLoss, o: NerfLevelOutput, b: int) -> BranchLoss:
-    """The loop form NerfLoss had before: one boolean selection per sample and term."""
+    """NerfLoss as a loop: one boolean selection per sample and term (per_sample_mean)."""
     depth = per_sample_mean(lambda p, t: silog_loss(p, t, lam=loss.silog_lambda), o.ray_batch, b,
                             o.depth_pred, o.depth_target)
     bce = per_sample_mean(lambda s_, t: density_bce_loss(s_, o.voxel_size, t), o.bce_batch, b,

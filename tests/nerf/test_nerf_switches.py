@@ -199,7 +199,7 @@ def test_sphere_unet_starts_as_identity_and_fills_the_margins():
 
 
 def _reference_unet(net: SphereUNet, maps: torch.Tensor) -> torch.Tensor:
-    """The U-Net written out in NCHW (contiguous weights and maps), as before the channels-last layout."""
+    """The U-Net written out in NCHW (contiguous weights and maps), whatever layout ``net`` runs in."""
     import copy
 
     ref = copy.deepcopy(net).to(memory_format=torch.contiguous_format)
