@@ -261,13 +261,19 @@ def _legacy_camera(cam: dict, name: str, where: str, res: _Resolver) -> CameraRe
     return CameraRecord(name=name, image_path=path, cam_intrinsic=k, lidar2cam=l2c)
 
 
+def _cameras_dict(d: Any, key: str, where: str) -> dict:
+    """d[key], the dict of a sample's cameras by name (FormatError naming where.key otherwise)."""
+    cams = _get(d, key, where)
+    if not isinstance(cams, dict):
+        raise FormatError(f"{where}.{key}: expected a dict of cameras, got {type(cams).__name__}")
+    return cams
+
+
 def _legacy_sample(
     info: Any, where: str, res: _Resolver, occ_res: _Resolver, fix_v1_lidar2cam: bool = False
 ) -> SampleRecord:
     """Legacy info dict -> SampleRecord (fix_v1_lidar2cam is unused: legacy infos store sensor2lidar)."""
-    cams = _get(info, "cams", where)
-    if not isinstance(cams, dict):
-        raise FormatError(f"{where}.cams: expected a dict of cameras, got {type(cams).__name__}")
+    cams = _cameras_dict(info, "cams", where)
     cameras = [_legacy_camera(cams[n], n, f"{where}.cams[{n}]", res) for n in order_cameras(list(cams))]
     l2e = None
     if "lidar2ego_translation" in info and "lidar2ego_rotation" in info:
@@ -350,9 +356,7 @@ def _has_pre_2110_lidar2cam(l2cs: list[np.ndarray], c2es: list[np.ndarray], l2e:
 def _v1_sample(
     entry: Any, where: str, res: _Resolver, occ_res: _Resolver, fix_v1_lidar2cam: bool = False
 ) -> SampleRecord:
-    images = _get(entry, "images", where)
-    if not isinstance(images, dict):
-        raise FormatError(f"{where}.images: expected a dict of cameras, got {type(images).__name__}")
+    images = _cameras_dict(entry, "images", where)
     names = [n for n in order_cameras(list(images)) if isinstance(images[n], dict) and images[n].get("img_path")]
     lidar = entry.get("lidar_points") or {}
     l2e = lidar.get("lidar2ego")
