@@ -502,6 +502,21 @@ def _s_range(road: Road, extent, pad: float = 15.0) -> tuple[float, float] | Non
     return float(s[m].min()), float(s[m].max())
 
 
+def _roads_in(roads, extent, pad: float = 15.0):
+    """(road, arc-length interval) for each road whose centreline enters the (padded) extent, in order."""
+    for road in roads:
+        rs = _s_range(road, extent, pad)
+        if rs is not None:
+            yield road, rs
+
+
+def _road_sides(roads, extent, pad: float = 15.0):
+    """(road, arc-length interval, side) for side -1.0 then +1.0 of each road of :func:`_roads_in`."""
+    for road, rs in _roads_in(roads, extent, pad):
+        for side in (-1.0, 1.0):
+            yield road, rs, side
+
+
 # ------------------------------------------------------------------------------------------ layout
 def _sample_layout(rng: np.random.Generator, extent, style: str) -> GroundLayout:
     half = 0.5 * min(extent[2] - extent[0], extent[3] - extent[1])
@@ -553,20 +568,16 @@ def _sample_layout(rng: np.random.Generator, extent, style: str) -> GroundLayout
 def _sample_patches(rng: np.random.Generator, roads: list[Road], extent, st: "_Style") -> tuple[Patch, ...]:
     """Parking lots (driveable) opening onto a road, plazas (other_flat) behind a sidewalk."""
     out = []
-    for road in roads:
-        rs = _s_range(road, extent, pad=0.0)
-        if rs is None:
-            continue
-        for side in (-1.0, 1.0):
-            for cls, p in ((DRIVEABLE_SURFACE, st.parking_p), (OTHER_FLAT, st.plaza_p)):
-                if rng.random() >= p:
-                    continue
-                length = float(rng.uniform(14.0, 32.0))
-                depth = float(rng.uniform(12.0, 24.0) if cls == DRIVEABLE_SURFACE else rng.uniform(6.0, 16.0))
-                s0 = float(rng.uniform(rs[0], rs[1]))
-                inner = road.half_width if cls == DRIVEABLE_SURFACE else road.half_width + road.sidewalk_width
-                cx, cy = road.point(s0, side * (inner + 0.5 * depth))
-                out.append(Patch((float(cx), float(cy)), (0.5 * length, 0.5 * depth), float(road.heading_at(s0)), cls))
+    for road, rs, side in _road_sides(roads, extent, pad=0.0):
+        for cls, p in ((DRIVEABLE_SURFACE, st.parking_p), (OTHER_FLAT, st.plaza_p)):
+            if rng.random() >= p:
+                continue
+            length = float(rng.uniform(14.0, 32.0))
+            depth = float(rng.uniform(12.0, 24.0) if cls == DRIVEABLE_SURFACE else rng.uniform(6.0, 16.0))
+            s0 = float(rng.uniform(rs[0], rs[1]))
+            inner = road.half_width if cls == DRIVEABLE_SURFACE else road.half_width + road.sidewalk_width
+            cx, cy = road.point(s0, side * (inner + 0.5 * depth))
+            out.append(Patch((float(cx), float(cy)), (0.5 * length, 0.5 * depth), float(road.heading_at(s0)), cls))
     return tuple(out)
 
 
@@ -574,27 +585,23 @@ def _sample_patches(rng: np.random.Generator, roads: list[Road], extent, st: "_S
 def _place_buildings(b: _Builder, st: _Style) -> None:
     rng = b.rng
     allowed = (TERRAIN,)
-    for road in b.layout.roads:
-        rs = _s_range(road, b.extent)
-        if rs is None:
-            continue
-        for side in (-1.0, 1.0):
-            s = rs[0] + float(rng.uniform(0.0, 6.0))
-            while s < rs[1]:
-                length = _uniform(rng, st.building_len)
-                if rng.random() < st.block_skip:
-                    s += length + _uniform(rng, st.building_gap)
-                    continue
-                depth = _uniform(rng, st.building_depth)
-                height = _uniform(rng, st.building_height)
-                lat = side * (road.half_width + road.sidewalk_width + _uniform(rng, st.setback) + 0.5 * depth)
-                sc = s + 0.5 * length
-                cx, cy = road.point(sc, lat)
-                yaw = float(road.heading_at(sc))
-                if b.try_rect(float(cx), float(cy), 0.5 * length, 0.5 * depth, yaw, allowed, margin=0.5):
-                    b.building(float(cx), float(cy), height, length, depth, yaw,
-                               TEXTURE_WINDOWS if height > 3.0 else TEXTURE_PLAIN)
+    for road, rs, side in _road_sides(b.layout.roads, b.extent):
+        s = rs[0] + float(rng.uniform(0.0, 6.0))
+        while s < rs[1]:
+            length = _uniform(rng, st.building_len)
+            if rng.random() < st.block_skip:
                 s += length + _uniform(rng, st.building_gap)
+                continue
+            depth = _uniform(rng, st.building_depth)
+            height = _uniform(rng, st.building_height)
+            lat = side * (road.half_width + road.sidewalk_width + _uniform(rng, st.setback) + 0.5 * depth)
+            sc = s + 0.5 * length
+            cx, cy = road.point(sc, lat)
+            yaw = float(road.heading_at(sc))
+            if b.try_rect(float(cx), float(cy), 0.5 * length, 0.5 * depth, yaw, allowed, margin=0.5):
+                b.building(float(cx), float(cy), height, length, depth, yaw,
+                           TEXTURE_WINDOWS if height > 3.0 else TEXTURE_PLAIN)
+            s += length + _uniform(rng, st.building_gap)
     # second-row buildings anywhere on free terrain
     e = b.extent
     area = (e[2] - e[0]) * (e[3] - e[1])
@@ -611,27 +618,23 @@ def _place_buildings(b: _Builder, st: _Style) -> None:
 def _place_boundaries(b: _Builder, st: _Style) -> None:
     """Walls (manmade) and hedges (vegetation) along property lines, beside the sidewalks."""
     rng = b.rng
-    for road in b.layout.roads:
-        rs = _s_range(road, b.extent)
-        if rs is None:
-            continue
-        for side in (-1.0, 1.0):
-            s = rs[0]
-            while s < rs[1]:
-                seg = float(rng.uniform(5.0, 20.0))
-                u = rng.random()
-                sc = s + 0.5 * seg
-                if u < st.wall_p + st.hedge_p:
-                    wall = u < st.wall_p
-                    thick = 0.3 if wall else float(rng.uniform(0.7, 1.1))
-                    height = float(rng.uniform(0.8, 2.2)) if wall else float(rng.uniform(0.8, 1.6))
-                    lat = side * (road.half_width + road.sidewalk_width + 0.3 + 0.5 * thick)
-                    cx, cy = road.point(sc, lat)
-                    yaw = float(road.heading_at(sc))
-                    if b.try_rect(float(cx), float(cy), 0.5 * seg, 0.5 * thick, yaw, (TERRAIN,), margin=0.2):
-                        b.box(MANMADE if wall else VEGETATION, float(cx), float(cy), b.g, b.g + height, seg, thick,
-                              yaw, b.jitter(), TEXTURE_PLAIN if wall else TEXTURE_LEAVES)
-                s += seg + float(rng.uniform(2.0, 15.0))
+    for road, rs, side in _road_sides(b.layout.roads, b.extent):
+        s = rs[0]
+        while s < rs[1]:
+            seg = float(rng.uniform(5.0, 20.0))
+            u = rng.random()
+            sc = s + 0.5 * seg
+            if u < st.wall_p + st.hedge_p:
+                wall = u < st.wall_p
+                thick = 0.3 if wall else float(rng.uniform(0.7, 1.1))
+                height = float(rng.uniform(0.8, 2.2)) if wall else float(rng.uniform(0.8, 1.6))
+                lat = side * (road.half_width + road.sidewalk_width + 0.3 + 0.5 * thick)
+                cx, cy = road.point(sc, lat)
+                yaw = float(road.heading_at(sc))
+                if b.try_rect(float(cx), float(cy), 0.5 * seg, 0.5 * thick, yaw, (TERRAIN,), margin=0.2):
+                    b.box(MANMADE if wall else VEGETATION, float(cx), float(cy), b.g, b.g + height, seg, thick,
+                          yaw, b.jitter(), TEXTURE_PLAIN if wall else TEXTURE_LEAVES)
+            s += seg + float(rng.uniform(2.0, 15.0))
 
 
 def _tree(b: _Builder, x: float, y: float, allowed, scale: float = 1.0) -> bool:
@@ -652,35 +655,31 @@ def _tree(b: _Builder, x: float, y: float, allowed, scale: float = 1.0) -> bool:
 def _place_street_furniture(b: _Builder, st: _Style) -> None:
     """Street lamps / sign poles (manmade) on the sidewalks and street trees along them."""
     rng = b.rng
-    for road in b.layout.roads:
-        rs = _s_range(road, b.extent)
-        if rs is None:
+    for road, rs, side in _road_sides(b.layout.roads, b.extent):
+        s = rs[0] + float(rng.uniform(0, 10))
+        while s < rs[1]:
+            lat = side * (road.half_width + 0.45)
+            x, y = road.point(s, lat)
+            if b.try_circle(float(x), float(y), 0.16, (SIDEWALK,), margin=0.3):
+                tall = rng.random() < 0.6
+                b.cylinder(MANMADE, float(x), float(y), b.g, b.g + (rng.uniform(5.0, 8.0) if tall else 2.6),
+                           0.16, b.jitter())
+            s += float(rng.uniform(15.0, 35.0))
+        if rng.random() > st.street_tree_p:
             continue
-        for side in (-1.0, 1.0):
-            s = rs[0] + float(rng.uniform(0, 10))
-            while s < rs[1]:
-                lat = side * (road.half_width + 0.45)
-                x, y = road.point(s, lat)
-                if b.try_circle(float(x), float(y), 0.16, (SIDEWALK,), margin=0.3):
-                    tall = rng.random() < 0.6
-                    b.cylinder(MANMADE, float(x), float(y), b.g, b.g + (rng.uniform(5.0, 8.0) if tall else 2.6),
-                               0.16, b.jitter())
-                s += float(rng.uniform(15.0, 35.0))
-            if rng.random() > st.street_tree_p:
-                continue
-            s = rs[0] + float(rng.uniform(0, 8))
-            spacing = float(rng.uniform(7.0, 14.0))
-            on_terrain = road.sidewalk_width < 2.5
-            while s < rs[1]:
-                if on_terrain:
-                    lat = side * (road.half_width + road.sidewalk_width + 1.8)
-                    allowed = (TERRAIN,)
-                else:
-                    lat = side * (road.half_width + road.sidewalk_width - 0.9)
-                    allowed = (SIDEWALK,)
-                x, y = road.point(s, lat)
-                _tree(b, float(x), float(y), allowed)
-                s += spacing * float(rng.uniform(0.8, 1.25))
+        s = rs[0] + float(rng.uniform(0, 8))
+        spacing = float(rng.uniform(7.0, 14.0))
+        on_terrain = road.sidewalk_width < 2.5
+        while s < rs[1]:
+            if on_terrain:
+                lat = side * (road.half_width + road.sidewalk_width + 1.8)
+                allowed = (TERRAIN,)
+            else:
+                lat = side * (road.half_width + road.sidewalk_width - 0.9)
+                allowed = (SIDEWALK,)
+            x, y = road.point(s, lat)
+            _tree(b, float(x), float(y), allowed)
+            s += spacing * float(rng.uniform(0.8, 1.25))
 
 
 def _place_vegetation(b: _Builder, st: _Style) -> None:
@@ -747,10 +746,7 @@ def _draw_vehicle_type(rng: np.random.Generator) -> int:
 def _place_vehicles(b: _Builder, st: _Style) -> None:
     rng = b.rng
     road_only = (DRIVEABLE_SURFACE, OTHER_FLAT)
-    for road in b.layout.roads:
-        rs = _s_range(road, b.extent, pad=0.0)
-        if rs is None:
-            continue
+    for road, rs in _roads_in(b.layout.roads, b.extent, pad=0.0):
         hw, lw = road.half_width, road.lane_width
         parked = {side: rng.random() < st.parked_p for side in (-1.0, 1.0)}
         for lane in range(road.lanes):
@@ -812,20 +808,16 @@ def _pedestrian(b: _Builder, x: float, y: float, allowed) -> bool:
 
 def _place_pedestrians(b: _Builder, st: _Style) -> None:
     rng = b.rng
-    for road in b.layout.roads:
-        rs = _s_range(road, b.extent, pad=0.0)
-        if rs is None:
-            continue
+    for road, rs, side in _road_sides(b.layout.roads, b.extent, pad=0.0):
         length = rs[1] - rs[0]
-        for side in (-1.0, 1.0):
-            for _ in range(int(rng.poisson(st.ped_per_m * length))):
-                s = float(rng.uniform(*rs))
-                lat = side * (road.half_width + float(rng.uniform(0.4, road.sidewalk_width - 0.4)))
-                x, y = road.point(s, lat)
-                n = 1 if rng.random() < 0.7 else int(rng.integers(2, 4))
-                for k in range(n):
-                    _pedestrian(b, float(x) + 0.8 * k * float(rng.normal()), float(y) + 0.8 * k * float(rng.normal()),
-                                (SIDEWALK, TERRAIN))
+        for _ in range(int(rng.poisson(st.ped_per_m * length))):
+            s = float(rng.uniform(*rs))
+            lat = side * (road.half_width + float(rng.uniform(0.4, road.sidewalk_width - 0.4)))
+            x, y = road.point(s, lat)
+            n = 1 if rng.random() < 0.7 else int(rng.integers(2, 4))
+            for k in range(n):
+                _pedestrian(b, float(x) + 0.8 * k * float(rng.normal()), float(y) + 0.8 * k * float(rng.normal()),
+                            (SIDEWALK, TERRAIN))
     # people crossing the road at a crossing (near the cross road's start point)
     for road in b.layout.roads[1:]:
         if rng.random() < 0.35:
