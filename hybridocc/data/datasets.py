@@ -57,6 +57,9 @@ NUSCENES_LIDAR_DIMS = 5
 """float32 features per point of a nuScenes ``.pcd.bin``: x, y, z, intensity, ring."""
 KITTI_LIDAR_DIMS = 4
 """float32 features per point of a KITTI ``velodyne/*.bin``: x, y, z, remission."""
+IMAGENET_MEAN = (123.675, 116.28, 103.53)
+IMAGENET_STD = (58.395, 57.12, 57.375)
+"""RGB 0..255 normalisation of the ImageNet-trained encoders (the Occ3D and SemanticKITTI defaults)."""
 
 _EMPTY_LIDAR_WARNED = False
 
@@ -83,7 +86,10 @@ def sample_rng(seed: int, epoch: int, index: int) -> np.random.Generator:
 
 
 class _CameraDataset(Dataset):
-    """Shared image/depth pipeline. Subclasses implement ``__len__`` and ``__getitem__``."""
+    """Shared image/depth pipeline. Subclasses implement ``__len__`` and ``__getitem__``.
+
+    The constructor takes the options of every camera dataset: those without a default here differ by dataset;
+    the others default alike for all, and a subclass passes them on (``**options``)."""
 
     resize_mode = "stretch"
     """How images reach image_hw (:func:`hybridocc.data.augment.prepare_image`): stretch | width_crop."""
@@ -99,14 +105,14 @@ class _CameraDataset(Dataset):
         mean: Sequence[float],
         std: Sequence[float],
         to_rgb: bool,
-        photometric_aug: bool,
-        flip_prob: float,
+        photometric_aug: bool = False,
+        flip_prob: float = 0.0,
         depth_max: float,
-        depth_min: float,
-        train: bool,
-        seed: int,
-        load_gt: bool,
-        load_lidar: bool,
+        depth_min: float = 0.1,
+        train: bool = False,
+        seed: int = 0,
+        load_gt: bool = True,
+        load_lidar: bool = True,
     ) -> None:
         if len(grid_shape) != 3 or any(int(s) < 1 for s in grid_shape):
             raise ValueError(f"grid_shape: expected 3 positive ints (X, Y, Z), got {tuple(grid_shape)}")
@@ -205,6 +211,21 @@ class _CameraDataset(Dataset):
             )
         return torch.from_numpy(labels.astype(np.int64))
 
+    @staticmethod
+    def _sample(images: torch.Tensor, cam2img: np.ndarray, grid2cam: np.ndarray, depth: torch.Tensor,
+                voxels: torch.Tensor | None, mask_camera: torch.Tensor | None, meta: SampleMeta) -> Sample:
+        """The Sample of prepared views: cam2img, grid2cam (N, 4, 4) float64 -> float32, grid2img = cam2img @ grid2cam."""
+        return Sample(
+            images=images,
+            grid2img=torch.from_numpy(cam2img @ grid2cam).float(),
+            cam2img=torch.from_numpy(cam2img).float(),
+            grid2cam=torch.from_numpy(grid2cam).float(),
+            depth=depth,
+            voxels=voxels,
+            mask_camera=mask_camera,
+            meta=meta,
+        )
+
 
 # ------------------------------------------------------------------------------------- nuScenes
 _CAMERA_MASK_WARNED = False
@@ -215,7 +236,7 @@ def _warn_camera_mask_once(message: str) -> None:
     global _CAMERA_MASK_WARNED
     if not _CAMERA_MASK_WARNED:
         _CAMERA_MASK_WARNED = True
-        warnings.warn(message, stacklevel=3)
+        warnings.warn(message, stacklevel=5)  # the caller of load_voxels (via _eval_camera_mask, _read_gt)
 
 
 class NuScenesOccDataset(_CameraDataset):
@@ -225,7 +246,8 @@ class NuScenesOccDataset(_CameraDataset):
     pkl's folder rules of ``load_infos``); cameras: names in the order wanted (each sample must have
     them); image_hw: resize target (None = native); occ_root: folder of the GT files; when a record has
     no occ_path, the GT is ``<occ_root>/<lidar file name>.npy`` (or ``<occ_root>/samples/...``, the
-    SurroundOcc release layout). load_gt=False: voxels None (inference on any infos).
+    SurroundOcc release layout). load_gt=False: voxels None (inference on any infos). options: the other
+    :class:`_CameraDataset` options (flip_prob, depth_min, load_lidar).
     """
 
     grid_frame = "lidar"
@@ -250,19 +272,17 @@ class NuScenesOccDataset(_CameraDataset):
         seed: int = 0,
         load_gt: bool = True,
         *,
-        flip_prob: float = 0.0,
-        depth_min: float = 0.1,
-        load_lidar: bool = True,
         lidar_dims: int = 0,
         fix_v1_lidar2cam: bool = False,
         grid_range: tuple[Sequence[float], Sequence[float]] | None = None,
         resize_mode: str = "stretch",
         camera_mask_root: str | os.PathLike = "",
+        **options,
     ) -> None:
         super().__init__(
             grid_shape=grid_shape, num_classes=num_classes, image_hw=image_hw, crop=None, pad_divisor=pad_divisor,
-            mean=mean, std=std, to_rgb=to_rgb, photometric_aug=photometric_aug, flip_prob=flip_prob,
-            depth_max=depth_max, depth_min=depth_min, train=train, seed=seed, load_gt=load_gt, load_lidar=load_lidar,
+            mean=mean, std=std, to_rgb=to_rgb, photometric_aug=photometric_aug, depth_max=depth_max, train=train,
+            seed=seed, load_gt=load_gt, **options,
         )
         if resize_mode not in ("stretch", "width_crop"):
             raise ValueError(f"resize_mode: expected 'stretch' or 'width_crop', got {resize_mode!r}")
@@ -356,23 +376,35 @@ class NuScenesOccDataset(_CameraDataset):
         by_name = {c.name: c for c in rec.cameras}
         return [by_name[n] for n in self.cameras]
 
+    _GT_NO_PATH = "ground-truth path (occ_path is empty and occ_root is not set); set data.occ_root, or"
+    """What a record without a GT path lacks, and the fix (``... has no <this> for <how to go without GT>``)."""
+    _GT_FILE = "ground-truth file"
+    """The GT file's kind, in ``<kind> not found``."""
+
     def load_voxels(self, rec: SampleRecord) -> tuple[torch.Tensor | None, torch.Tensor | None, str]:
-        """A sample's GT -> (voxel labels, camera mask or None, GT path); (None, None, path) without load_gt."""
+        """A sample's GT -> (voxel labels, camera mask or None, GT path); (None, None, path) without load_gt.
+        The path checks are shared; subclasses read their format in :meth:`_read_gt`."""
         path = self.gt_path(rec)
         if not self.load_gt:
             return None, None, path
         if not path:
-            raise FileNotFoundError(
-                f"{self.info_path}: sample {rec.token} has no ground-truth path (occ_path is empty and occ_root "
-                f"is not set); set data.occ_root, or for {_NO_GT_HINT}"
-            )
+            raise FileNotFoundError(f"{self.info_path}: sample {rec.token} has no {self._GT_NO_PATH} for {_NO_GT_HINT}")
         if not os.path.isfile(path):
-            raise FileNotFoundError(f"{self.info_path}: sample {rec.token}: ground-truth file not found: {path}")
+            raise FileNotFoundError(f"{self.info_path}: sample {rec.token}: {self._GT_FILE} not found: {path}")
+        voxels, mask_camera = self._read_gt(rec, path)
+        return voxels, mask_camera, path
+
+    def _read_gt(self, rec: SampleRecord, path: str) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The existing GT file of a record -> (voxel labels, camera mask or None): SurroundOcc ``.npy``, and in
+        evaluation the camera mask of ``camera_mask_root`` when set."""
         dense = read_surroundocc_npy(path, self.grid_shape, self.num_classes)
+        mask_camera = self._eval_camera_mask(rec)
+        return self._check_labels(dense, rec.token, path), mask_camera
+
+    def _eval_camera_mask(self, rec: SampleRecord) -> torch.Tensor | None:
+        """Evaluation only: the record's ``mask_camera`` from ``camera_mask_root`` (None, warned once, when absent)."""
         mask_camera = None
         if self.camera_mask_root and not self.train:
-            from hybridocc.data.formats import read_occ3d_npz
-
             mask_path = Path(self.camera_mask_root) / rec.token / "labels.npz" if rec.token else None
             # The camera mask only adds the visible / occluded metrics: a missing one (or one on another grid,
             # which check-data reports against the GT) leaves them undefined instead of failing the evaluation.
@@ -385,7 +417,7 @@ class NuScenesOccDataset(_CameraDataset):
             else:
                 _warn_camera_mask_once(f"{self.info_path}: sample {short_repr(rec.token)}: no camera mask at {mask_path}; "
                                        "visible / occluded metrics skipped")
-        return self._check_labels(dense, rec.token, path), mask_camera, path
+        return mask_camera
 
     def _grid_from_lidar(self, rec: SampleRecord) -> np.ndarray:
         """(4, 4) grid frame -> LiDAR frame (identity: SurroundOcc grids are in the LiDAR frame)."""
@@ -406,24 +438,10 @@ class NuScenesOccDataset(_CameraDataset):
         depth, num_points = self._depth(rec.token, rec.lidar_path, self.lidar_dims_of(rec), lidar2img_lidar,
                                         input_hw, content_hw)
         grid2cam = lidar2cam @ self._grid_from_lidar(rec)
-        return Sample(
-            images=images,
-            grid2img=torch.from_numpy(cam2img @ grid2cam).float(),
-            cam2img=torch.from_numpy(cam2img).float(),
-            grid2cam=torch.from_numpy(grid2cam).float(),
-            depth=depth,
-            voxels=voxels,
-            mask_camera=mask_camera,
-            meta=SampleMeta(
-                token=rec.token,
-                image_paths=[c.image_path for c in cams],
-                lidar_path=rec.lidar_path,
-                occ_path=occ_path,
-                camera_names=list(self.cameras),
-                original_hw=original_hw,
-                num_lidar_points=num_points,
-            ),
-        )
+        meta = SampleMeta(token=rec.token, image_paths=[c.image_path for c in cams], lidar_path=rec.lidar_path,
+                          occ_path=occ_path, camera_names=list(self.cameras), original_hw=original_hw,
+                          num_lidar_points=num_points)
+        return self._sample(images, cam2img, grid2cam, depth, voxels, mask_camera, meta)
 
 
 class Occ3DDataset(NuScenesOccDataset):
@@ -439,6 +457,8 @@ class Occ3DDataset(NuScenesOccDataset):
     train_mask_camera (training only): voxels outside ``mask_camera`` get the ignore label 255 in
     ``voxels``, so no loss is taken there (FB-Occ ``LoadOccupancy(ignore_nonvisible=True)``); evaluation
     targets keep every label and the metric applies the mask.
+    The other arguments are :class:`NuScenesOccDataset`'s, by keyword; those listed here have Occ3D's defaults
+    (18 classes, 256 x 704 ImageNet-normalised RGB, 50 m depth).
     """
 
     grid_frame = "ego"
@@ -447,30 +467,21 @@ class Occ3DDataset(NuScenesOccDataset):
         self,
         info_path: str | os.PathLike,
         data_root: str | os.PathLike = "",
-        grid_shape: Sequence[int] = (200, 200, 16),
+        *,
         num_classes: int = 18,
-        cameras: Sequence[str] = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT"),
         image_hw: tuple[int, int] | None = (256, 704),
-        pad_divisor: int = 32,
-        mean: Sequence[float] = (123.675, 116.28, 103.53),
-        std: Sequence[float] = (58.395, 57.12, 57.375),
+        mean: Sequence[float] = IMAGENET_MEAN,
+        std: Sequence[float] = IMAGENET_STD,
         to_rgb: bool = True,
-        photometric_aug: bool = False,
         depth_max: float = 50.0,
         train: bool = False,
-        occ_root: str | os.PathLike = "",
-        max_samples: int = 0,
-        seed: int = 0,
-        load_gt: bool = True,
         train_mask_camera: bool = True,
         split: str = "",
         **kwargs,
     ) -> None:
         self.split = split or ("train" if train else "val")
-        super().__init__(
-            info_path, data_root, grid_shape, num_classes, cameras, image_hw, pad_divisor, mean, std, to_rgb,
-            photometric_aug, depth_max, train, occ_root, max_samples, seed, load_gt, **kwargs,
-        )
+        super().__init__(info_path, data_root, num_classes=num_classes, image_hw=image_hw, mean=mean, std=std,
+                         to_rgb=to_rgb, depth_max=depth_max, train=train, **kwargs)
         self.train_mask_camera = bool(train_mask_camera)
         if self.load_lidar and any(not rec.lidar_path for rec in self.records):
             raise ValueError(
@@ -498,24 +509,18 @@ class Occ3DDataset(NuScenesOccDataset):
         """(4, 4) ego -> LiDAR."""
         return ego2lidar_from_lidar2ego(rec.lidar2ego)
 
-    def load_voxels(self, rec: SampleRecord) -> tuple[torch.Tensor | None, torch.Tensor | None, str]:
-        """A sample's Occ3D GT -> (voxel labels, camera mask, GT path); (None, None, path) without load_gt."""
-        path = rec.occ_path
-        if not self.load_gt:
-            return None, None, path
-        if not path:
-            raise FileNotFoundError(
-                f"{self.info_path}: sample {rec.token} has no Occ3D ground-truth path (occ_gt_path); "
-                f"for {_NO_GT_HINT}"
-            )
-        if not os.path.isfile(path):
-            raise FileNotFoundError(f"{self.info_path}: sample {rec.token}: Occ3D labels file not found: {path}")
+    _GT_NO_PATH = "Occ3D ground-truth path (occ_gt_path);"
+    _GT_FILE = "Occ3D labels file"
+
+    def _read_gt(self, rec: SampleRecord, path: str) -> tuple[torch.Tensor, torch.Tensor]:
+        """An Occ3D ``labels.npz`` -> (voxel labels in the model's classes, mask_camera); in training with
+        train_mask_camera, the voxels outside the mask are ignored (255)."""
         labels = read_occ3d_npz(path, self.grid_shape)
         voxels = self._check_labels(occ3d_to_model(labels.semantics), rec.token, path)
         mask_camera = torch.from_numpy(labels.mask_camera.astype(bool))
         if self.train and self.train_mask_camera:
             voxels = voxels.masked_fill(~mask_camera, IGNORE_LABEL)
-        return voxels, mask_camera, path
+        return voxels, mask_camera
 
 
 class CameraRigDataset(NuScenesOccDataset):
@@ -601,7 +606,8 @@ class SemanticKittiDataset(_CameraDataset):
     voxel files (``voxels/NNNNNN.{label,invalid,bin}``), or every image_2 frame if there is no voxels
     folder. calib_path: one calib.txt for all sequences, or a mapping sequence -> path; default
     ``<seq>/calib.txt`` (needs a ``Tr`` line). GT: ``voxels/NNNNNN.label`` mapped to 20 classes, 255
-    where ``.invalid``; load_gt=False gives voxels None.
+    where ``.invalid``; load_gt=False gives voxels None. options: the other :class:`_CameraDataset` options
+    (photometric_aug, flip_prob, depth_min, train, seed, load_gt, load_lidar).
     """
 
     grid_frame = "velodyne"
@@ -617,25 +623,18 @@ class SemanticKittiDataset(_CameraDataset):
         image_hw: tuple[int, int] | None = None,
         crop: tuple[int, int, int, int] | None = KITTI_CROP,
         pad_divisor: int = 1,
-        mean: Sequence[float] = (123.675, 116.28, 103.53),
-        std: Sequence[float] = (58.395, 57.12, 57.375),
+        mean: Sequence[float] = IMAGENET_MEAN,
+        std: Sequence[float] = IMAGENET_STD,
         to_rgb: bool = True,
-        photometric_aug: bool = False,
-        flip_prob: float = 0.0,
         depth_max: float = 51.2,
-        depth_min: float = 0.1,
-        train: bool = False,
         max_samples: int = 0,
-        seed: int = 0,
-        load_gt: bool = True,
-        load_lidar: bool = True,
         calib_path: str | os.PathLike | Mapping[str, str | os.PathLike] | None = None,
         lidar_dims: int = 0,
+        **options,
     ) -> None:
         super().__init__(
             grid_shape=grid_shape, num_classes=num_classes, image_hw=image_hw, crop=crop, pad_divisor=pad_divisor,
-            mean=mean, std=std, to_rgb=to_rgb, photometric_aug=photometric_aug, flip_prob=flip_prob,
-            depth_max=depth_max, depth_min=depth_min, train=train, seed=seed, load_gt=load_gt, load_lidar=load_lidar,
+            mean=mean, std=std, to_rgb=to_rgb, depth_max=depth_max, **options,
         )
         if int(lidar_dims) < 0 or 0 < int(lidar_dims) < 3:
             raise ValueError(f"lidar_dims: expected 0 (KITTI's 4) or >= 3, got {lidar_dims}")
@@ -710,24 +709,9 @@ class SemanticKittiDataset(_CameraDataset):
         lidar2cam = velo2cam[None]
         lidar2img = cam2img @ lidar2cam
         depth, num_points = self._depth(token, lidar_path, self.lidar_dims, lidar2img, input_hw, content_hw)
-        return Sample(
-            images=images,
-            grid2img=torch.from_numpy(lidar2img).float(),
-            cam2img=torch.from_numpy(cam2img).float(),
-            grid2cam=torch.from_numpy(lidar2cam).float(),
-            depth=depth,
-            voxels=voxels,
-            mask_camera=None,
-            meta=SampleMeta(
-                token=token,
-                image_paths=[image_path],
-                lidar_path=lidar_path,
-                occ_path=occ_path,
-                camera_names=[KITTI_CAMERA],
-                original_hw=original_hw,
-                num_lidar_points=num_points,
-            ),
-        )
+        meta = SampleMeta(token=token, image_paths=[image_path], lidar_path=lidar_path, occ_path=occ_path,
+                          camera_names=[KITTI_CAMERA], original_hw=original_hw, num_lidar_points=num_points)
+        return self._sample(images, cam2img, lidar2cam, depth, voxels, None, meta)  # grid = velodyne frame
 
 
 # ------------------------------------------------------------------------------------- builders
@@ -738,11 +722,15 @@ def under_root(root: str, path: str) -> str:
     return path if os.path.isabs(path) else os.path.join(root, path)
 
 
-def _pad_divisor(cfg) -> int:
-    """data.pad_divisor, or (0) the encoder's largest output stride (hybridocc.model.build.input_pad_divisor)."""
+def config_image_args(cfg) -> dict:
+    """The camera-dataset constructor arguments a config fixes (keywords): grid shape, classes, and how images
+    are prepared. pad_divisor: data.pad_divisor, or (0) the encoder's largest output stride
+    (hybridocc.model.build.input_pad_divisor)."""
     from hybridocc.model.build import input_pad_divisor
 
-    return input_pad_divisor(cfg)
+    d = cfg.data
+    return dict(grid_shape=tuple(d.grid.shape), num_classes=d.num_classes, image_hw=d.image_hw,
+                pad_divisor=input_pad_divisor(cfg), mean=tuple(d.mean), std=tuple(d.std), to_rgb=d.to_rgb)
 
 
 def build_dataset(cfg, split: str, root: str | None = None, load_gt: bool = True) -> Dataset:
@@ -759,8 +747,7 @@ def build_dataset(cfg, split: str, root: str | None = None, load_gt: bool = True
         raise ValueError("build_dataset: no dataset root (set data.root or pass root / --data)")
     train = split == "train"
     common = dict(
-        grid_shape=tuple(d.grid.shape), num_classes=d.num_classes, image_hw=d.image_hw, pad_divisor=_pad_divisor(cfg),
-        mean=tuple(d.mean), std=tuple(d.std), to_rgb=d.to_rgb, photometric_aug=d.photometric_aug and train,
+        config_image_args(cfg), photometric_aug=d.photometric_aug and train,
         depth_max=d.depth_max, train=train, max_samples=d.max_samples, seed=cfg.train.seed, load_gt=load_gt,
     )
     if d.dataset == "semantickitti":

@@ -16,7 +16,7 @@ from hybridocc.engine.distributed import DistInfo
 from hybridocc.engine.evaluate import evaluate_model
 from hybridocc.data.formats import read_image_rgb
 from hybridocc.engine.signals import Interrupted
-from hybridocc.model.build import build_model, input_pad_divisor
+from hybridocc.model.build import build_model
 
 
 def load_model(checkpoint: str | os.PathLike, overrides=(), device="cpu") -> tuple[torch.nn.Module, Config, dict]:
@@ -199,22 +199,21 @@ def infos_dataset(cfg: Config, info_path: str | os.PathLike, data_root: str | os
     """The inference dataset of an infos pkl (Occ3D: also ``annotations.json``) for ``cfg``'s model: no GT, no
     LiDAR read; images prepared as in evaluation. GT paths (``data.occ_root`` under ``data_root``, else the
     pkl's folder) are resolved only to be named as inputs."""
-    from hybridocc.data.datasets import NuScenesOccDataset, Occ3DDataset, under_root
+    from hybridocc.data.datasets import NuScenesOccDataset, Occ3DDataset, config_image_args, under_root
 
     d = cfg.data
     cls = Occ3DDataset if d.dataset == "occ3d" else NuScenesOccDataset
     base = str(data_root) if data_root else str(Path(info_path).parent)
     extra = {"split": "val"} if d.dataset == "occ3d" else {}
-    return cls(info_path, data_root or "", tuple(d.grid.shape), d.num_classes, tuple(d.cameras), d.image_hw,
-               input_pad_divisor(cfg), tuple(d.mean), tuple(d.std), d.to_rgb, False, d.depth_max,
-               train=False, occ_root=under_root(base, d.occ_root), load_gt=False, load_lidar=False,
-               resize_mode=d.image_resize, fix_v1_lidar2cam=d.fix_v1_lidar2cam, **extra)
+    return cls(info_path, data_root or "", **config_image_args(cfg), cameras=tuple(d.cameras), photometric_aug=False,
+               depth_max=d.depth_max, train=False, occ_root=under_root(base, d.occ_root), load_gt=False,
+               load_lidar=False, resize_mode=d.image_resize, fix_v1_lidar2cam=d.fix_v1_lidar2cam, **extra)
 
 
 def _kitti_datasets(info_path: str | os.PathLike, cfg: Config) -> list:
     """SemanticKITTI inputs for predict: a sequence folder (``image_2/``, ``calib.txt``) or a folder holding
     such sequences (directly or under ``sequences/``) -> one dataset per sequence (its image_2 frames)."""
-    from hybridocc.data.datasets import SemanticKittiDataset, frame_ids
+    from hybridocc.data.datasets import SemanticKittiDataset, config_image_args, frame_ids
 
     base = Path(info_path)
     if not base.is_dir():
@@ -236,9 +235,8 @@ def _kitti_datasets(info_path: str | os.PathLike, cfg: Config) -> list:
         if not frames:
             raise ValueError(f"--info {root / seq / 'image_2'}: no NNNNNN.png frames")
         out.append(SemanticKittiDataset(
-            root, [seq], tuple(d.grid.shape), frames, num_classes=d.num_classes, image_hw=d.image_hw,
-            pad_divisor=input_pad_divisor(cfg), mean=tuple(d.mean), std=tuple(d.std), to_rgb=d.to_rgb,
-            depth_max=d.depth_max, load_gt=False, load_lidar=False, lidar_dims=int(d.lidar_dims)))
+            root, [seq], frames=frames, **config_image_args(cfg), depth_max=d.depth_max, load_gt=False,
+            load_lidar=False, lidar_dims=int(d.lidar_dims)))
     return out
 
 
@@ -344,15 +342,14 @@ def predict_cameras(checkpoint, cameras_path, out_dir, png: bool = True, html: b
     ``"token"``, else its file stem), ``<token>.png`` (the cameras above the predicted BEV map) and
     ``<token>.html`` (the offline 3-D viewer).
     """
-    from hybridocc.data.datasets import KITTI_CROP, CameraRigDataset
+    from hybridocc.data.datasets import KITTI_CROP, CameraRigDataset, config_image_args
     from hybridocc.data.formats.camera_rig import read_camera_rig
 
     rig = read_camera_rig(cameras_path)  # a bad file is refused before the model is built
     check_output_names([rig.token], f"{cameras_path}: token")
     model, cfg, _ = load_model(checkpoint, overrides)
     d = cfg.data
-    dataset = CameraRigDataset(cameras_path, tuple(d.grid.shape), d.num_classes, d.image_hw, input_pad_divisor(cfg),
-                               tuple(d.mean), tuple(d.std), d.to_rgb, camera_order=tuple(d.cameras),
+    dataset = CameraRigDataset(cameras_path, **config_image_args(cfg), camera_order=tuple(d.cameras),
                                resize_mode=d.image_resize,
                                crop=KITTI_CROP if d.dataset == "semantickitti" else None, rig=rig)
     token = rig.token
