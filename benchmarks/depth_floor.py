@@ -30,30 +30,29 @@ import torch
 from hybridocc.data.batch import collate
 from hybridocc.data.datasets import build_dataset
 from hybridocc.demo import demo_config
+from hybridocc.geometry import VoxelGrid
+from hybridocc.geometry.camera import unproject_pixels
 from hybridocc.metrics.depth import DepthMetric
 
 NEAR = 5.0
 """Hits closer than this (metres of z-depth) are reported apart as well."""
 
 
-def voxel_entry_depth(labels: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, origin: torch.Tensor,
+def voxel_entry_depth(labels: torch.Tensor, grid: VoxelGrid, origin: torch.Tensor,
                       hits: torch.Tensor, depth: torch.Tensor, near: float, step: float, beyond: float,
                       chunk: int = 512) -> torch.Tensor:
-    """labels (X, Y, Z) long (1..254 occupied, 255 ignored), lo / hi (3,) the grid's bounds, origin (3,) the
-    camera centre, hits (R, 3) the LiDAR hit points, depth (R,) their z-depths -> (R,) float64: the z-depth at
+    """labels (X, Y, Z) long (1..254 occupied, 255 ignored) on ``grid``, origin (3,) the camera centre, hits (R, 3) the LiDAR hit points, depth (R,) their z-depths -> (R,) float64: the z-depth at
     which the ray first enters an occupied voxel (marched in ``step``s from ``near`` to depth + beyond; ``near``
     itself where the ray starts inside one), NaN where it meets none."""
-    shape = torch.tensor(labels.shape)
-    size = (hi - lo) / shape.double()
+    if tuple(labels.shape) != tuple(grid.shape):
+        raise ValueError(f"voxel_entry_depth: labels {tuple(labels.shape)} do not match the grid {tuple(grid.shape)}")
     out = torch.full_like(depth, float("nan"))
     for k in range(0, len(depth), chunk):
         d, p = depth[k:k + chunk], hits[k:k + chunk]
         t = torch.arange(near, float(d.max()) + beyond + step, step, dtype=torch.float64)
         t = torch.minimum(t[None, :], d[:, None] + beyond)  # (r, S)
         pts = origin + (p - origin)[:, None, :] * (t / d[:, None])[..., None]  # (r, S, 3)
-        idx = ((pts - lo) / size).floor().long()
-        inside = ((idx >= 0) & (idx < shape)).all(-1)
-        idx = torch.minimum(idx.clamp_min(0), shape - 1)
+        idx, inside = grid.point_to_index(pts)
         lab = labels[idx[..., 0], idx[..., 1], idx[..., 2]]
         occ = inside & (lab >= 1) & (lab <= 254)
         first = t.gather(1, occ.float().argmax(1, keepdim=True))[:, 0]
@@ -61,19 +60,18 @@ def voxel_entry_depth(labels: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, 
     return out
 
 
-def camera_rays(batch, cam: int, lo: torch.Tensor, hi: torch.Tensor):
-    """The LiDAR pixels of camera ``cam`` (sample 0) whose hit lies inside the grid -> (camera centre (3,),
-    hit points (R, 3), z-depths (R,)), float64 in the grid frame."""
+def camera_rays(batch, cam: int, grid: VoxelGrid):
+    """The LiDAR pixels of camera ``cam`` (sample 0) whose hit lies inside ``grid`` -> (camera centre (3,),
+    hit points (R, 3), z-depths (R,)), float64 in the grid frame; rays through the pixel centres, as the NeRF
+    branch casts them."""
     dm = batch.depth[0, cam]
     v, u = torch.nonzero(dm > 0, as_tuple=True)
     d = dm[v, u].double()
-    k = batch.views.cam2img[0, cam].double()
-    cam2grid = torch.linalg.inv(batch.views.grid2cam[0, cam].double())
-    x = (u.double() + 0.5 - k[0, 2]) / k[0, 0] * d
-    y = (v.double() + 0.5 - k[1, 2]) / k[1, 1] * d
-    pts = (cam2grid[:3, :3] @ torch.stack([x, y, d])).T + cam2grid[:3, 3]
-    keep = ((pts >= lo) & (pts < hi)).all(1)
-    return cam2grid[:3, 3], pts[keep], d[keep]
+    pixels = torch.stack([u.double() + 0.5, v.double() + 0.5], dim=-1)
+    pts = unproject_pixels(pixels, d, batch.views.grid2img[0, cam].double())
+    keep = grid.point_to_index(pts)[1]
+    origin = torch.linalg.inv(batch.views.grid2cam[0, cam].double())[:3, 3]
+    return origin, pts[keep], d[keep]
 
 
 def measure(data: Path, scenes: int, step: float, beyond: float) -> dict:
@@ -82,17 +80,16 @@ def measure(data: Path, scenes: int, step: float, beyond: float) -> dict:
     if scenes > len(ds):
         raise SystemExit(f"--scenes {scenes}: {data} has {len(ds)} val scenes")
     near = cfg.model.nerf.near  # where the branch's rays start
-    lo = torch.tensor(cfg.data.grid.lo, dtype=torch.float64)
-    hi = torch.tensor(cfg.data.grid.hi, dtype=torch.float64)
+    grids = VoxelGrid(cfg.data.grid.lo, cfg.data.grid.hi, cfg.data.grid.shape).pyramid(4)  # V1..V4
     metrics = [{part: DepthMetric() for part in ("all", "near", "far")} for _ in range(4)]
     missed, rays = [0] * 4, 0
     for i in range(scenes):
         batch = collate([ds[i]])
         for cam in range(batch.depth.shape[1]):
-            origin, hits, depth = camera_rays(batch, cam, lo, hi)
+            origin, hits, depth = camera_rays(batch, cam, grids[-1])
             rays += len(depth)
             for level, labels in enumerate(batch.labels):
-                entry = voxel_entry_depth(labels[0], lo, hi, origin, hits, depth, near, step, beyond)
+                entry = voxel_entry_depth(labels[0], grids[level], origin, hits, depth, near, step, beyond)
                 met = ~torch.isnan(entry)
                 missed[level] += int((~met).sum())
                 for part, keep in (("all", met), ("near", met & (depth < NEAR)), ("far", met & (depth >= NEAR))):

@@ -11,7 +11,10 @@ import torch
 import hybridocc  # noqa: F401  (compat shim)
 from tests.helpers.bench_scripts import load_benchmark
 
-LO, HI = torch.zeros(3, dtype=torch.float64), torch.tensor([8.0, 8.0, 4.0], dtype=torch.float64)
+from hybridocc.geometry import VoxelGrid
+
+GRID = VoxelGrid((0.0, 0.0, 0.0), (8.0, 8.0, 4.0), (8, 8, 4))  # 1 m voxels
+HI = torch.tensor(GRID.hi, dtype=torch.float64)
 
 
 def _labels():
@@ -30,12 +33,12 @@ def test_entry_is_where_the_ray_crosses_into_the_first_occupied_voxel():
                          [7.5, 6.5, 1.5],   # along a row with nothing occupied: no entry
                          [5.5, 2.5, 1.5]], dtype=torch.float64)
     depth = hits[:, 0] - origin[0]
-    got = floor.voxel_entry_depth(_labels(), LO, HI, origin, hits, depth, near=0.5, step=0.01, beyond=0.0)
+    got = floor.voxel_entry_depth(_labels(), GRID, origin, hits, depth, near=0.5, step=0.01, beyond=0.0)
     assert got[0] == pytest.approx(4.5, abs=0.011)
     assert torch.isnan(got[1])
     assert got[2] == pytest.approx(4.5, abs=0.011)
     # a ray starting inside the occupied voxel enters it at its start
-    inside = floor.voxel_entry_depth(_labels(), LO, HI, torch.tensor([5.2, 2.5, 1.5], dtype=torch.float64),
+    inside = floor.voxel_entry_depth(_labels(), GRID, torch.tensor([5.2, 2.5, 1.5], dtype=torch.float64),
                                      hits[:1], hits[:1, 0] - 5.2, near=0.1, step=0.01, beyond=0.0)
     assert inside[0] == pytest.approx(0.1)
 
@@ -45,9 +48,9 @@ def test_entry_matches_a_loop_over_points_on_a_random_grid():
     g = torch.Generator().manual_seed(0)
     lab = torch.where(torch.rand(8, 8, 4, generator=g) < 0.08, 3, 0)
     origin = torch.tensor([4.0, 4.0, 2.0], dtype=torch.float64)
-    hits = torch.rand(40, 3, generator=g, dtype=torch.float64) * (HI - LO)
+    hits = torch.rand(40, 3, generator=g, dtype=torch.float64) * HI
     depth = (hits - origin).norm(dim=1)  # "z-depth" = distance: the step is along the ray
-    got = floor.voxel_entry_depth(lab, LO, HI, origin, hits, depth, near=0.05, step=0.05, beyond=0.5, chunk=7)
+    got = floor.voxel_entry_depth(lab, GRID, origin, hits, depth, near=0.05, step=0.05, beyond=0.5, chunk=7)
     for r in range(len(depth)):
         want = float("nan")
         t = 0.05
