@@ -18,7 +18,6 @@ from hybridocc.model.backbone import (
 from hybridocc.model.criterion import HybridOccCriterion
 from hybridocc.model.hybridocc import HybridOcc, ProjectedFeatureHead, SurroundOccModel
 from hybridocc.model.nerf import NerfBranch
-from hybridocc.model.nerf.branch import check_far_covers_grid  # noqa: F401  (build.check_far_covers_grid)
 from hybridocc.model.transformer import TransformerLevel
 from hybridocc.model.transformer.surroundocc import SurroundOccVolume
 

@@ -10,10 +10,10 @@ import torch
 
 from hybridocc.config import load_config
 from hybridocc.geometry import VoxelGrid
-from hybridocc.model.build import build_model, check_far_covers_grid
+from hybridocc.model.build import build_model
 from hybridocc.model.hybridocc import union_proposals
 from hybridocc.model.nerf import NerfBranch, render_depth
-from hybridocc.model.nerf.branch import calibrated_occupancy
+from hybridocc.model.nerf.branch import calibrated_occupancy, check_far_covers_grid
 from hybridocc.model.nerf.sphere_unet import SphereUNet
 from tests.helpers.nerf import GRID, small_branch, toy_batch
 
