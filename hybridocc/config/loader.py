@@ -356,6 +356,7 @@ STORED_BEFORE: dict[tuple[str, ...], object] = {
     ("model", "nerf", "oracle"): "none",
     ("model", "nerf", "encoder_grad"): True,
     ("model", "nerf", "train_proposals"): True,
+    ("loss", "free_space_weight"): 0.0,
 }
 
 

@@ -336,6 +336,11 @@ class LossConfig:
     """Weight of SILog inside L_imp."""
     bce_weight: float = F(1.0, ge=0.0)
     """Weight of the occupancy BCE inside L_imp."""
+    free_space_weight: float = F(0.0, ge=0.0)
+    """Weight inside L_imp of a BCE that labels the NeRF ray samples in front of the LiDAR hit empty (0 = the
+    paper's L_imp: BCE at voxel centres + SILog only)."""
+    free_space_margin: float = F(0.05, ge=0.0, le=0.95)
+    """Ray samples with z-depth < (1 - margin) x LiDAR depth are the free space of that loss."""
     empty_weight: float = F(1.0, gt=0.0)
     """CE weight of class 0 (empty); others 1. 1.0 = unweighted CE as in SurroundOcc."""
     class_weights: str = F("none", choices=("none", "semantickitti"))

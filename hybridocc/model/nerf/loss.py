@@ -1,6 +1,7 @@
 """The NeRF branch's own loss at one level (paper §III-E, L_imp per level), owned by the branch.
 
 level loss = w_d · SILog(rendered depth, LiDAR depth) + w_b · BCE(1 - exp(-σ s_l), occupied)
+             (+ w_f · free-space BCE on the ray samples in front of the LiDAR hit)
              (+ w_g · |closest Gaussian mean - LiDAR depth| with the probabilistic sampler),
 each term the mean over the batch of its per-sample values (a sample weighs the same whatever its number
 of rays or BCE voxels, as ``losses.per_sample_mean`` defines it). The criterion weighs it by α_l and β.
@@ -70,6 +71,32 @@ def density_bce_per_sample(sigma: Tensor, voxel_size: float, target: Tensor, sam
     return mean_per_sample(per, sample, batch_size)
 
 
+def free_space_per_sample(sigma: Tensor, t: Tensor, target: Tensor, voxel_size: float, ray_sample: Tensor,
+                          batch_size: int, margin: float = 0.05) -> Tensor:
+    """Free-space BCE of each sample: the mean of τ = max(σ, 0)·s over the ray samples in front of the hit.
+
+    sigma, t (R, S) densities and z-depths of the ray samples; target (R,) LiDAR z-depth (0 = no hit);
+    ray_sample (R,) long batch element of each ray -> (B,) float32. A ray sample with t < (1 - margin) · target
+    lies in the free space between the camera and the LiDAR hit, so its occupancy 1 - exp(-σ s) has label 0
+    and its BCE is -log(1 - p) = τ. The gradient does not vanish when the ray already stops early (unlike a
+    penalty on rendering weights). Rays whose hit lies outside the grid count: their free space is still free.
+    0 for a sample without such ray samples."""
+    _check_rows("free_space_per_sample", ray_sample, batch_size, target=target)
+    if sigma.dim() != 2 or sigma.shape != t.shape or sigma.shape[0] != target.shape[0]:
+        raise ValueError(f"free_space_per_sample: sigma and t must be (R, S) with R = {target.shape[0]}, got "
+                         f"{tuple(sigma.shape)} and {tuple(t.shape)}")
+    if not 0.0 <= margin < 1.0:
+        raise ValueError(f"free_space_per_sample: margin must be in [0, 1), got {margin}")
+    if not float(voxel_size) > 0:
+        raise ValueError(f"free_space_per_sample: voxel_size must be > 0, got {voxel_size}")
+    tgt = target.float().unsqueeze(1)  # (R, 1)
+    front = (t.float() < (1.0 - margin) * tgt) & (tgt > 0)  # (R, S)
+    tau = torch.where(front, sigma.float().clamp_min(0.0) * float(voxel_size), sigma.new_zeros((), dtype=torch.float32))
+    rows = torch.stack([tau.sum(1), front.float().sum(1)], 1)  # (R, 2)
+    sums = group_sum(rows, ray_sample.long(), batch_size)  # (B, 2)
+    return sums[:, 0] / sums[:, 1].clamp_min(1.0)
+
+
 def mean_per_sample(values: Tensor, sample: Tensor, batch_size: int) -> Tensor:
     """values (M,), sample (M,) -> (B,) float32: the mean of each sample's rows, 0 for a sample without rows."""
     _check_rows("mean_per_sample", sample, batch_size, values=values)
@@ -79,15 +106,20 @@ def mean_per_sample(values: Tensor, sample: Tensor, batch_size: int) -> Tensor:
 
 
 class NerfLoss:
-    """silog_lambda: SILog λ; depth_weight w_d, bce_weight w_b; gaussian_weight w_g (probabilistic sampler)."""
+    """silog_lambda: SILog λ; depth_weight w_d, bce_weight w_b; free_space_weight w_f and free_space_margin
+    (``free_space_per_sample``; w_f = 0 is the paper's loss); gaussian_weight w_g (probabilistic sampler)."""
 
     def __init__(self, silog_lambda: float = 0.85, depth_weight: float = 1.0, bce_weight: float = 1.0,
-                 gaussian_weight: float = 0.01) -> None:
+                 gaussian_weight: float = 0.01, free_space_weight: float = 0.0, free_space_margin: float = 0.05) -> None:
+        if free_space_weight < 0 or not 0.0 <= free_space_margin < 1.0:
+            raise ValueError(f"NerfLoss: need free_space_weight >= 0 and free_space_margin in [0, 1), got "
+                             f"{free_space_weight}, {free_space_margin}")
         self.silog_lambda, self.depth_weight, self.bce_weight = silog_lambda, depth_weight, bce_weight
         self.gaussian_weight = gaussian_weight
+        self.free_space_weight, self.free_space_margin = float(free_space_weight), float(free_space_margin)
 
     def __call__(self, o, batch_size: int) -> BranchLoss:
-        """o: a ``NerfLevelOutput``; batch_size B -> BranchLoss with terms silog, bce (and gauss), each the
+        """o: a ``NerfLevelOutput``; batch_size B -> BranchLoss with terms silog, bce (free, gauss), each the
         mean over the B samples of the per-sample value."""
         b = batch_size
         target = o.depth_target if o.depth_mask is None else torch.where(o.depth_mask, o.depth_target, 0.0)
@@ -95,6 +127,11 @@ class NerfLoss:
         bce = density_bce_per_sample(o.bce_sigma, o.voxel_size, o.bce_target, o.bce_batch, b).mean()  # (B,) -> ()
         terms = {"silog": depth.detach(), "bce": bce.detach()}
         value = self.depth_weight * depth + self.bce_weight * bce
+        if self.free_space_weight > 0 and o.sigma.numel() > 0:
+            free = free_space_per_sample(o.sigma, o.t, o.depth_target, o.voxel_size, o.ray_batch, b,
+                                         self.free_space_margin).mean()  # (B,) -> ()
+            terms["free"] = free.detach()
+            value = value + self.free_space_weight * free
         dist = o.gaussian_distance()
         if dist is not None:  # probabilistic sampler: pull the closest Gaussian to the LiDAR depth
             extra = self.gaussian_weight * mean_per_sample(dist, o.ray_batch, b).mean()  # (B,) -> ()
