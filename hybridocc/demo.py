@@ -507,17 +507,20 @@ def _nerf_rows(h: dict) -> list[str]:
     props = {r["level"]: r for r in h.get("nerf_proposals") or []}
     if not depth and not props:
         return []
-    rows = ["| level | depth AbsRel | RMSE (m) | δ1 | LiDAR rays | NeRF proposals: precision | recall | per sample |",
-            "|---|---|---|---|---|---|---|---|"]
+    rows = ["| level | depth AbsRel | RMSE (m) | δ1 | LiDAR rays | NeRF proposals: precision | recall | per sample "
+            "| recall where O_exp misses |",
+            "|---|---|---|---|---|---|---|---|---|"]
     for level in sorted(set(depth) | set(props)):
         d, q = depth.get(level, {}), props.get(level, {})
         rows.append(f"| V{level} | {d.get('abs_rel', float('nan')):.3f} | {d.get('rmse', float('nan')):.2f} | "
                     f"{d.get('delta1', float('nan')):.3f} | {d.get('rays', 0)} | {_pct(q.get('precision'))} % | "
-                    f"{_pct(q.get('recall'))} % | {q.get('pred_per_sample') or 0:.0f} |")
+                    f"{_pct(q.get('recall'))} % | {q.get('pred_per_sample') or 0:.0f} | "
+                    f"{_pct(q.get('recall_beyond_explicit'))} % of {q.get('missed_per_sample') or 0:.0f} |")
     from hybridocc.engine.evaluate import EVAL_RAYS_PER_CAMERA
 
     return [*rows, "", f"Depth over the LiDAR rays whose hit lies inside the grid (up to {EVAL_RAYS_PER_CAMERA} per "
-                       "camera and scene, fixed seeds); proposals: O_imp of the field at every voxel."]
+                       "camera and scene, fixed seeds); proposals: O_imp of the field at every voxel; the last column: "
+                       "its recall on the GT voxels per sample outside O_exp, the only ones the union can add."]
 
 
 def _procs_arg(text: str):

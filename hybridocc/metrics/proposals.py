@@ -89,16 +89,19 @@ def format_proposals(rows: list[dict[str, Any]]) -> str:
                      f"{r['queries_per_sample'] or 0:.0f} queries per sample" for r in rows)
 
 
-NERF_FIELDS = ("tp", "pred", "gt", "samples")
+NERF_FIELDS = ("tp", "pred", "gt", "samples", "missed", "recovered")
 """Per-level counts of the implicit proposals alone: O_imp voxels that are GT-occupied, O_imp voxels, GT-occupied
-voxels (labelled voxels only: label 255 is not scored), samples seen."""
+voxels (labelled voxels only: label 255 is not scored), samples seen; GT-occupied voxels outside O_exp (where the
+level has one), and those of them in O_imp: what the hybrid union Q[O_imp] ∪ Q[O_exp] can add."""
 
 
 class NerfProposalMetric(_LevelCounts):
     """Precision and recall of the implicit (NeRF) occupancy O_imp alone against the level's GT occupancy.
 
     Fed with ``LevelOutput.implicit_measured`` (O_imp of the field at every voxel, whatever the proposal's
-    speed switches) where present, else ``LevelOutput.implicit_mask``; levels without either are skipped."""
+    speed switches) where present, else ``LevelOutput.implicit_mask``; levels without either are skipped.
+    ``recall_beyond_explicit`` is the recall of O_imp on the GT-occupied voxels that O_exp (``LevelOutput.explicit``)
+    misses, the only voxels the implicit proposals can add to the query set."""
 
     fields = NERF_FIELDS
 
@@ -116,21 +119,27 @@ class NerfProposalMetric(_LevelCounts):
             known = lab != 255
             occupied = (lab >= 1) & (lab <= 254)
             p = pred & known
+            explicit = getattr(level, "explicit", None)
+            missed = occupied & ~explicit.to(lab.device) if explicit is not None else torch.zeros_like(occupied)
             row = torch.tensor([float((p & occupied).sum()), float(p.sum()), float(occupied.sum()),
-                                float(lab.shape[0])], dtype=torch.float64)
+                                float(lab.shape[0]), float(missed.sum()), float((missed & p).sum())],
+                               dtype=torch.float64)
             self.counts[l] += row
             self.seen[l] = 1.0
 
     def compute(self) -> list[dict[str, Any]]:
-        """[{"level" (2 = V2), "precision", "recall", "pred_per_sample", "gt_per_sample"}] for the levels with
-        implicit proposals; precision / recall None (JSON null) on a zero denominator."""
+        """[{"level" (2 = V2), "precision", "recall", "pred_per_sample", "gt_per_sample", "recall_beyond_explicit",
+        "missed_per_sample"}] for the levels with implicit proposals; ratios None (JSON null) on a zero
+        denominator (``recall_beyond_explicit`` also where O_exp misses nothing or is not known)."""
         out = []
         for l in range(self.num_levels):
             if float(self.seen[l]) == 0:
                 continue
-            tp, pred, gt, n = (float(v) for v in self.counts[l])
+            tp, pred, gt, n, missed, recovered = (float(v) for v in self.counts[l])
             out.append({"level": l + 1, "precision": tp / pred if pred else None, "recall": tp / gt if gt else None,
-                        "pred_per_sample": pred / n if n else None, "gt_per_sample": gt / n if n else None})
+                        "pred_per_sample": pred / n if n else None, "gt_per_sample": gt / n if n else None,
+                        "recall_beyond_explicit": recovered / missed if missed else None,
+                        "missed_per_sample": missed / n if n else None})
         return out
 
 
@@ -140,4 +149,6 @@ def format_nerf_proposals(rows: list[dict[str, Any]]) -> str:
         return "n/a" if v is None else f"{100 * v:.1f}%"
 
     return "\n".join(f"NeRF proposals V{r['level']}: precision {pct(r['precision'])}, recall {pct(r['recall'])}, "
-                     f"{r['pred_per_sample'] or 0:.0f} per sample (GT {r['gt_per_sample'] or 0:.0f})" for r in rows)
+                     f"{r['pred_per_sample'] or 0:.0f} per sample (GT {r['gt_per_sample'] or 0:.0f}); recall "
+                     f"{pct(r.get('recall_beyond_explicit'))} of the {r.get('missed_per_sample') or 0:.0f} GT voxels "
+                     f"per sample that O_exp misses" for r in rows)

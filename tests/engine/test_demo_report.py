@@ -23,11 +23,12 @@ def test_geometry_and_nerf_rows_show_the_numbers():
     layers = [{"z": 0, "iou": 0.9, "gt": 10, "pred": 11}, {"z": 1, "iou": 0.25, "gt": 8, "pred": 2}]
     m = {"above_ground": {"iou": 0.25, "gt": 8, "pred": 2}, "non_ground": {"iou": 0.125}, "by_height": layers,
          "depth": [{"level": 4, "abs_rel": 0.2, "rmse": 3.0, "delta1": 0.7, "rays": 99}],
-         "nerf_proposals": [{"level": 4, "precision": 0.5, "recall": 0.25, "pred_per_sample": 12.0}]}
+         "nerf_proposals": [{"level": 4, "precision": 0.5, "recall": 0.25, "pred_per_sample": 12.0,
+                             "recall_beyond_explicit": 0.03, "missed_per_sample": 40.0}]}
     rows = _geometry_rows({"hybridocc": m, "prior": m, "empty": m})
     assert "| HybridOcc | 25.0 (2/8) | 12.5 | 90.0 (11/10) | 25.0 (2/8) |" in rows
     nerf = _nerf_rows(m)
-    assert "| V4 | 0.200 | 3.00 | 0.700 | 99 | 50.0 % | 25.0 % | 12 |" in nerf
+    assert "| V4 | 0.200 | 3.00 | 0.700 | 99 | 50.0 % | 25.0 % | 12 | 3.0 % of 40 |" in nerf
     assert _nerf_rows({}) == []
 
 

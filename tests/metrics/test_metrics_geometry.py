@@ -103,8 +103,8 @@ def test_layer_counts_merge_state_and_differing_volumes():
     assert d.compute()["by_height"] is None and d.compute()["above_ground"] is None
 
 
-def _level(measured=None, mask=None):
-    return SimpleNamespace(implicit_measured=measured, implicit_mask=mask)
+def _level(measured=None, mask=None, explicit=None):
+    return SimpleNamespace(implicit_measured=measured, implicit_mask=mask, explicit=explicit)
 
 
 def test_nerf_proposal_precision_and_recall_match_a_numpy_count():
@@ -128,6 +128,34 @@ def test_nerf_proposal_precision_and_recall_match_a_numpy_count():
     m2.update([_level(), _level(None, torch.from_numpy(mask))], lab)
     pm = mask & known
     assert m2.compute()[0]["precision"] == pytest.approx((pm & occ).sum() / pm.sum())
+    assert m2.compute()[0]["recall_beyond_explicit"] is None  # no O_exp known at this level
+
+
+def test_nerf_recall_beyond_explicit_counts_what_the_union_can_add():
+    rng = np.random.default_rng(7)
+    labels = rng.integers(0, 5, (3, 4, 4, 2))
+    labels[rng.random(labels.shape) < 0.4] = 0
+    labels[rng.random(labels.shape) < 0.1] = 255
+    measured = rng.random(labels.shape) < 0.5
+    explicit = rng.random(labels.shape) < 0.6
+    lab = [torch.zeros(3, 1, 1, 1, dtype=torch.long), torch.from_numpy(labels)]
+    m = NerfProposalMetric(2)
+    for i in range(3):  # one sample per update: the counts add up
+        m.update([_level(), _level(torch.from_numpy(measured[i:i + 1]), None, torch.from_numpy(explicit[i:i + 1]))],
+                 [lab[0][i:i + 1], lab[1][i:i + 1]])
+    row = m.compute()[0]
+    missed = 0
+    recovered = 0
+    for idx in np.ndindex(*labels.shape):
+        if 1 <= labels[idx] <= 254 and not explicit[idx]:
+            missed += 1
+            recovered += int(measured[idx])
+    assert missed > 0 and 0 < recovered < missed
+    assert row["recall_beyond_explicit"] == pytest.approx(recovered / missed)
+    assert row["missed_per_sample"] == pytest.approx(missed / 3)
+    everything = NerfProposalMetric(2)
+    everything.update([_level(), _level(torch.from_numpy(measured), None, torch.ones(labels.shape, dtype=torch.bool))], lab)
+    assert everything.compute()[0]["recall_beyond_explicit"] is None  # O_exp misses nothing
 
 
 def test_rendered_depth_metric_counts_inside_rays_only():
