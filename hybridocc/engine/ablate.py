@@ -522,9 +522,11 @@ SCALARS: dict[str, Callable[[dict], Any]] = {
     "above_ground": lambda r: (r.get("above_ground") or {}).get("iou"),
     "depth_abs_rel_v4": lambda r: _at_level(r.get("depth"), FINEST, "abs_rel"),
     "nerf_precision_v4": lambda r: _at_level(r.get("nerf_proposals"), FINEST, "precision"),
+    "nerf_beyond_explicit_v4": lambda r: _at_level(r.get("nerf_proposals"), FINEST, "recall_beyond_explicit"),
 }
-"""Summary values per run beside SC IoU / mIoU: non-ground and above-ground SC IoU, V4's rendered-depth AbsRel
-and V4's NeRF-proposal precision (None where the run has none, e.g. no NeRF branch)."""
+"""Summary values per run beside SC IoU / mIoU: non-ground and above-ground SC IoU, V4's rendered-depth AbsRel,
+V4's NeRF-proposal precision and its recall on the GT voxels O_exp misses (None where the run has none, e.g. no
+NeRF branch)."""
 RUN_KEYS = ("non_ground", "above_ground", "by_height", "depth", "nerf_proposals", "proposals")
 """Eval results copied from a run's result.json into its results.json entry."""
 
@@ -645,14 +647,15 @@ def _diff(e: dict, is_ref: bool) -> str:
 
 
 METRIC_HEAD = ("SC IoU (ours)", "Δ SC IoU", "SSC mIoU (ours)", "Δ SSC mIoU", "non-ground SC IoU",
-               "above-ground SC IoU", "depth AbsRel V4", "NeRF-proposal precision V4")
+               "above-ground SC IoU", "depth AbsRel V4", "NeRF-proposal precision V4",
+               "NeRF recall where O_exp misses V4")
 """The columns every table has (ours, in %; AbsRel as a ratio)."""
 
 
 def _metric_cells(e: dict, is_ref: bool) -> list[str]:
     return [_pm(e["iou"]), _diff(e["iou"], is_ref), _pm(e["miou"]), _diff(e["miou"], is_ref),
             _pm(e.get("non_ground")), _pm(e.get("above_ground")), _pm(e.get("depth_abs_rel_v4"), 1.0, 3),
-            _pm(e.get("nerf_precision_v4"))]
+            _pm(e.get("nerf_precision_v4")), _pm(e.get("nerf_beyond_explicit_v4"))]
 
 
 def _head(*cols: str) -> list[str]:

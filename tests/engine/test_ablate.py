@@ -295,7 +295,8 @@ def _fake_result(row: str, seed: int) -> dict:
             "range": None, "loss_curve": [[1, 3.0], [3, 2.0]], "non_ground": {"iou": 0.3},
             "above_ground": {"iou": 0.2, "pred": 280, "gt": 350}, "by_height": heights,
             "depth": [{"level": 3, "abs_rel": 0.3}, {"level": 4, "abs_rel": 0.2}] if nerf else None,
-            "nerf_proposals": [{"level": 4, "precision": 0.8, "recall": 0.5}] if nerf else None, "proposals": []}
+            "nerf_proposals": [{"level": 4, "precision": 0.8, "recall": 0.5, "recall_beyond_explicit": 0.04 + 0.01 * seed}]
+            if nerf else None, "proposals": []}
 
 
 def test_decide_tables_md_has_the_2x2_the_oracle_bound_and_the_z_layers(tmp_path):
@@ -309,6 +310,7 @@ def test_decide_tables_md_has_the_2x2_the_oracle_bound_and_the_z_layers(tmp_path
     assert bound["n"] == 3 and bound["mean"] == pytest.approx(0.06)  # paired over the seeds both rows have
     assert summ["no-nerf"]["depth_abs_rel_v4"]["n"] == 0 and summ["full"]["depth_abs_rel_v4"]["mean"] == pytest.approx(0.2)
     assert summ["full"]["nerf_precision_v4"]["mean"] == pytest.approx(0.8)
+    assert summ["full"]["nerf_beyond_explicit_v4"]["mean"] == pytest.approx(0.06)  # seeds 0..4
     assert summ["full"]["by_height"][0] == {"z": 0, "pred": pytest.approx(120.0), "gt": pytest.approx(50.0)}
     assert [r["row"] for r in payload["runs"]].count("full") == 5
     assert all({"non_ground", "above_ground", "by_height", "depth", "nerf_proposals"} <= set(r)
