@@ -339,8 +339,11 @@ class LossConfig:
     free_space_weight: float = F(0.0, ge=0.0)
     """Weight inside L_imp of a BCE that labels the NeRF ray samples in front of the LiDAR hit empty (0 = the
     paper's L_imp: BCE at voxel centres + SILog only)."""
-    free_space_margin: float = F(0.05, ge=0.0, le=0.95)
-    """Ray samples with z-depth < (1 - margin) x LiDAR depth are the free space of that loss."""
+    surface_weight: float = F(0.0, ge=0.0)
+    """Weight inside L_imp of -log(opacity a NeRF ray has accumulated by (1 + ray_margin) x its LiDAR depth), on
+    the rays whose hit lies inside the grid: the ray must stop at the hit (0 = the paper's L_imp)."""
+    ray_margin: float = F(0.05, ge=0.0, le=0.95)
+    """Relative margin of those two terms: free space before (1 - m) x LiDAR depth, opaque by (1 + m) x."""
     empty_weight: float = F(1.0, gt=0.0)
     """CE weight of class 0 (empty); others 1. 1.0 = unweighted CE as in SurroundOcc."""
     class_weights: str = F("none", choices=("none", "semantickitti"))

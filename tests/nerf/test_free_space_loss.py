@@ -1,16 +1,21 @@
-"""The free-space term of L_imp (``loss.free_space_weight``): the ray samples in front of the LiDAR hit are
-labelled empty. Checked against a per-ray loop, for its gradient (only the densities in front of the hit
-receive one), for being off at the paper's default, and through the config into a trained branch."""
+"""The ray terms of L_imp: free space (``loss.free_space_weight``: the ray samples in front of the LiDAR hit are
+labelled empty) and surface (``loss.surface_weight``: the ray is opaque just behind the hit). Checked against
+per-ray loops, for their gradients, for being off at the paper's default, and through the config into a
+trained branch."""
 
 from __future__ import annotations
+
+import math
 
 import pytest
 import torch
 
 from hybridocc.model.build import build_criterion, build_model
 from hybridocc.model.nerf import NerfLevelOutput
-from hybridocc.model.nerf.loss import NerfLoss, free_space_per_sample
-from tests.helpers.nerf import small_branch, toy_batch
+from hybridocc.model.nerf.loss import NerfLoss, free_space_per_sample, surface_per_sample
+from hybridocc.geometry import VoxelGrid
+from hybridocc.model.nerf import NerfBranch
+from tests.helpers.nerf import FEAT_HW, IMAGE_HW, intrinsics, looking_along, small_branch, toy_batch, views_of
 from tests.helpers.tiny import tiny_batch, tiny_config
 
 pytestmark = pytest.mark.usefixtures("single_thread")  # tests/nerf/conftest.py
@@ -76,15 +81,15 @@ def test_only_the_densities_in_front_of_the_hit_get_a_gradient():
 
 def test_nerf_loss_adds_the_term_only_when_weighted():
     o = level_output(3)
-    paper, weighted = NerfLoss(), NerfLoss(free_space_weight=2.0, free_space_margin=0.1)
+    paper, weighted = NerfLoss(), NerfLoss(free_space_weight=2.0, ray_margin=0.1)
     base = paper(o, 3)
     assert "free" not in base.terms
     out = weighted(o, 3)
     free = free_space_per_sample(o.sigma, o.t, o.depth_target, o.voxel_size, o.ray_batch, 3, 0.1).mean()
     assert torch.allclose(out.terms["free"], free)
     assert torch.allclose(out.value, base.value + 2.0 * free)
-    with pytest.raises(ValueError, match="free_space_margin"):
-        NerfLoss(free_space_margin=1.0)
+    with pytest.raises(ValueError, match="ray_margin"):
+        NerfLoss(ray_margin=1.0)
     with pytest.raises(ValueError, match="margin"):
         free_space_per_sample(o.sigma, o.t, o.depth_target, o.voxel_size, o.ray_batch, 3, -0.1)
     with pytest.raises(ValueError, match=r"\(R, S\)"):
@@ -114,14 +119,98 @@ def test_free_space_lowers_the_density_in_front_of_the_hits_of_a_trained_branch(
 
 
 def test_config_sets_the_branch_loss_and_the_criterion_reports_the_term():
-    cfg = tiny_config("loss.free_space_weight=0.5", "loss.free_space_margin=0.1")
+    cfg = tiny_config("loss.free_space_weight=0.5", "loss.surface_weight=0.25", "loss.ray_margin=0.1")
     torch.manual_seed(0)
     model = build_model(cfg)
     loss = model.branch.loss
-    assert (loss.free_space_weight, loss.free_space_margin) == (0.5, 0.1)
-    assert build_model(tiny_config()).branch.loss.free_space_weight == 0.0  # the paper's L_imp by default
+    assert (loss.free_space_weight, loss.surface_weight, loss.ray_margin) == (0.5, 0.25, 0.1)
+    paper = build_model(tiny_config()).branch.loss
+    assert paper.free_space_weight == 0.0 and paper.surface_weight == 0.0  # the paper's L_imp by default
     model.train()
     batch = tiny_batch()
     terms = build_criterion(cfg)(model(batch), batch)
-    assert {"free_2", "free_3", "free_4"} <= set(terms), sorted(terms)
+    assert {"free_2", "free_3", "free_4", "surface_2", "surface_4"} <= set(terms), sorted(terms)
     assert torch.isfinite(terms["total"])
+
+
+def surface_loop(weights, t, target, inside, ray_sample, b, margin, eps=1e-4):
+    """Per sample b: the mean over its rays with a hit inside the grid of -log(max(Σ w_i [t_i <= (1 + m) d], eps))."""
+    out = []
+    for i in range(b):
+        vals = []
+        for r in range(t.shape[0]):
+            if int(ray_sample[r]) != i or float(target[r]) <= 0 or not bool(inside[r]):
+                continue
+            a = sum(float(weights[r, s]) for s in range(t.shape[1]) if float(t[r, s]) <= (1 + margin) * float(target[r]))
+            vals.append(-math.log(min(max(a, eps), 1.0)))
+        out.append(sum(vals) / len(vals) if vals else 0.0)
+    return torch.tensor(out)
+
+
+def _weights(o, seed=3):
+    g = torch.Generator().manual_seed(seed)
+    w = torch.rand(o.t.shape, generator=g)
+    w = w / w.sum(1, keepdim=True) * torch.rand(o.t.shape[0], 1, generator=g)  # each ray sums to < 1
+    inside = torch.rand(o.t.shape[0], generator=g) < 0.8
+    return w.requires_grad_(), inside
+
+
+@pytest.mark.parametrize("margin", [0.0, 0.05, 0.3])
+def test_surface_matches_the_loop(margin):
+    o = level_output(3)
+    w, inside = _weights(o)
+    got = surface_per_sample(w, o.t, o.depth_target, inside, o.ray_batch, 3, margin).detach()
+    want = surface_loop(w.detach(), o.t, o.depth_target, inside, o.ray_batch, 3, margin)
+    assert torch.allclose(got, want, atol=1e-5)
+    assert float(got[1]) == 0.0 and float(got[0]) > 0
+    everything = surface_per_sample(w, o.t, o.depth_target, None, o.ray_batch, 3, margin).detach()
+    assert torch.allclose(everything, surface_loop(w.detach(), o.t, o.depth_target, torch.ones_like(inside),
+                                                   o.ray_batch, 3, margin), atol=1e-5)
+
+
+def test_surface_gradient_reaches_only_the_weights_up_to_the_bound():
+    o = level_output(2, rays=(12, 9), seed=2)
+    w, inside = _weights(o, seed=4)
+    surface_per_sample(w, o.t, o.depth_target, inside, o.ray_batch, 2, 0.05).sum().backward()
+    used = (o.t <= 1.05 * o.depth_target[:, None]) & (o.depth_target[:, None] > 0) & inside[:, None]
+    assert used.any() and (~used).any()
+    assert bool((w.grad[used] < 0).all())  # more weight up to the hit lowers the loss
+    assert bool((w.grad[~used] == 0).all())
+
+
+def test_the_two_ray_terms_alone_teach_the_surface_of_a_wall():
+    """One camera before a wall at z = 10 m (as tests/nerf/test_nerf_branch.py's overfit): trained with the
+    free-space and surface terms alone (no SILog, no BCE), the rendered depth converges on the wall."""
+    torch.manual_seed(0)
+    grid = VoxelGrid((0.0, -8.0, -4.0), (16.0, 8.0, 4.0), (16, 16, 8))
+    guide = torch.zeros(1, *grid.shape, dtype=torch.bool)
+    guide[0, 9:11] = True
+    depth = torch.zeros(1, 1, *IMAGE_HW)
+    depth[..., ::3, ::3] = 10.0
+    feats = torch.ones(1, 1, 8, *FEAT_HW)
+    views = views_of(intrinsics(80.0, 48.0, 32.0).view(1, 1, 4, 4), looking_along(0.0).view(1, 1, 4, 4))
+    branch = NerfBranch(8, levels=1, field="resnet", width=32, num_blocks=2, sampler="occupancy_aware",
+                        points_per_ray=32, num_candidates=128, rays_per_camera=32, near=1.0, far=20.0,
+                        loss=NerfLoss(depth_weight=0.0, bce_weight=0.0, free_space_weight=1.0, surface_weight=1.0))
+    opt = torch.optim.Adam(branch.parameters(), lr=3e-3)
+    g = torch.Generator().manual_seed(0)
+    args = (feats, views, depth, guide, grid, grid)  # guide_grid and grid (the voxel size of the free-space term)
+
+    def error() -> float:
+        branch.eval()
+        with torch.no_grad():
+            o = branch.forward_level(0, *args, generator=torch.Generator().manual_seed(1))
+        branch.train()
+        return float((o.depth_pred - o.depth_target).abs().mean())
+
+    initial = error()
+    for _ in range(100):
+        out = branch.forward_level(0, *args, generator=g)
+        loss = branch.loss(out, 1)
+        assert set(loss.terms) == {"silog", "bce", "free", "surface"}
+        opt.zero_grad()
+        loss.value.backward()
+        opt.step()
+    final = error()
+    assert initial > 2.0
+    assert final < 0.3 * initial, (initial, final)

@@ -449,7 +449,7 @@ class NerfBranch(nn.Module):
             margin_deg=n.margin_deg, proposal_chunk=cfg.runtime.proposal_chunk, bce_voxels=n.bce_voxels,
             shared_field=n.shared_field, loss=NerfLoss(l.silog_lambda, l.depth_weight, l.bce_weight,
                                                    free_space_weight=l.free_space_weight,
-                                                   free_space_margin=l.free_space_margin),
+                                                   surface_weight=l.surface_weight, ray_margin=l.ray_margin),
             intervals=n.intervals, calibrate=n.calibrate, sphere_unet=n.sphere_unet,
             **dataclasses.asdict(PROPOSAL_MODES[n.proposals]),
             sphere_unet_width=n.sphere_unet_width or None, sphere_unet_stride=n.sphere_unet_stride,

@@ -2,6 +2,7 @@
 
 level loss = w_d · SILog(rendered depth, LiDAR depth) + w_b · BCE(1 - exp(-σ s_l), occupied)
              (+ w_f · free-space BCE on the ray samples in front of the LiDAR hit)
+             (+ w_s · -log(the ray's opacity just behind the LiDAR hit))
              (+ w_g · |closest Gaussian mean - LiDAR depth| with the probabilistic sampler),
 each term the mean over the batch of its per-sample values (a sample weighs the same whatever its number
 of rays or BCE voxels, as ``losses.per_sample_mean`` defines it). The criterion weighs it by α_l and β.
@@ -97,6 +98,31 @@ def free_space_per_sample(sigma: Tensor, t: Tensor, target: Tensor, voxel_size: 
     return sums[:, 0] / sums[:, 1].clamp_min(1.0)
 
 
+def surface_per_sample(weights: Tensor, t: Tensor, target: Tensor, inside: Tensor | None, ray_sample: Tensor,
+                       batch_size: int, margin: float = 0.05, eps: float = 1e-4) -> Tensor:
+    """Surface term of each sample: the mean over its rays of -log(max(A, eps)), A = Σ w_i over the ray samples
+    with t_i <= (1 + margin) · target, the opacity the ray has accumulated just behind its LiDAR hit.
+
+    weights, t (R, S) rendering weights and z-depths of the ray samples; target (R,) LiDAR z-depth (0 = no
+    hit); inside (R,) bool rays whose hit lies inside the grid, or None (every ray): beyond the grid there is
+    no density to stop a ray; ray_sample (R,) long -> (B,) float32. The free-space term alone lets the ray run
+    on past the hit; this one asks it to stop there. Its gradient grows as the ray stays transparent
+    (∂A/∂σ_j = δ_j (1 - A) for the samples before the bound). 0 for a sample without such rays."""
+    _check_rows("surface_per_sample", ray_sample, batch_size, target=target)
+    if weights.dim() != 2 or weights.shape != t.shape or weights.shape[0] != target.shape[0]:
+        raise ValueError(f"surface_per_sample: weights and t must be (R, S) with R = {target.shape[0]}, got "
+                         f"{tuple(weights.shape)} and {tuple(t.shape)}")
+    if not 0.0 <= margin < 1.0:
+        raise ValueError(f"surface_per_sample: margin must be in [0, 1), got {margin}")
+    tgt = target.float()
+    keep = tgt > 0 if inside is None else (tgt > 0) & inside.to(torch.bool)  # (R,)
+    within = t.float() <= (1.0 + margin) * tgt.unsqueeze(1)  # (R, S)
+    opacity = torch.where(within, weights.float(), weights.new_zeros((), dtype=torch.float32)).sum(1)  # (R,)
+    per = torch.where(keep, -torch.log(opacity.clamp(eps, 1.0)), opacity.new_zeros(()))
+    sums = group_sum(torch.stack([per, keep.float()], 1), ray_sample.long(), batch_size)  # (B, 2)
+    return sums[:, 0] / sums[:, 1].clamp_min(1.0)
+
+
 def mean_per_sample(values: Tensor, sample: Tensor, batch_size: int) -> Tensor:
     """values (M,), sample (M,) -> (B,) float32: the mean of each sample's rows, 0 for a sample without rows."""
     _check_rows("mean_per_sample", sample, batch_size, values=values)
@@ -106,20 +132,23 @@ def mean_per_sample(values: Tensor, sample: Tensor, batch_size: int) -> Tensor:
 
 
 class NerfLoss:
-    """silog_lambda: SILog λ; depth_weight w_d, bce_weight w_b; free_space_weight w_f and free_space_margin
-    (``free_space_per_sample``; w_f = 0 is the paper's loss); gaussian_weight w_g (probabilistic sampler)."""
+    """silog_lambda: SILog λ; depth_weight w_d, bce_weight w_b; free_space_weight w_f (``free_space_per_sample``),
+    surface_weight w_s (``surface_per_sample``) and their ray_margin (w_f = w_s = 0 is the paper's loss);
+    gaussian_weight w_g (probabilistic sampler)."""
 
     def __init__(self, silog_lambda: float = 0.85, depth_weight: float = 1.0, bce_weight: float = 1.0,
-                 gaussian_weight: float = 0.01, free_space_weight: float = 0.0, free_space_margin: float = 0.05) -> None:
-        if free_space_weight < 0 or not 0.0 <= free_space_margin < 1.0:
-            raise ValueError(f"NerfLoss: need free_space_weight >= 0 and free_space_margin in [0, 1), got "
-                             f"{free_space_weight}, {free_space_margin}")
+                 gaussian_weight: float = 0.01, free_space_weight: float = 0.0, surface_weight: float = 0.0,
+                 ray_margin: float = 0.05) -> None:
+        if free_space_weight < 0 or surface_weight < 0 or not 0.0 <= ray_margin < 1.0:
+            raise ValueError(f"NerfLoss: need free_space_weight >= 0, surface_weight >= 0 and ray_margin in [0, 1), "
+                             f"got {free_space_weight}, {surface_weight}, {ray_margin}")
         self.silog_lambda, self.depth_weight, self.bce_weight = silog_lambda, depth_weight, bce_weight
         self.gaussian_weight = gaussian_weight
-        self.free_space_weight, self.free_space_margin = float(free_space_weight), float(free_space_margin)
+        self.free_space_weight, self.surface_weight = float(free_space_weight), float(surface_weight)
+        self.ray_margin = float(ray_margin)
 
     def __call__(self, o, batch_size: int) -> BranchLoss:
-        """o: a ``NerfLevelOutput``; batch_size B -> BranchLoss with terms silog, bce (free, gauss), each the
+        """o: a ``NerfLevelOutput``; batch_size B -> BranchLoss with terms silog, bce (free, surface, gauss), each the
         mean over the B samples of the per-sample value."""
         b = batch_size
         target = o.depth_target if o.depth_mask is None else torch.where(o.depth_mask, o.depth_target, 0.0)
@@ -129,9 +158,14 @@ class NerfLoss:
         value = self.depth_weight * depth + self.bce_weight * bce
         if self.free_space_weight > 0 and o.sigma.numel() > 0:
             free = free_space_per_sample(o.sigma, o.t, o.depth_target, o.voxel_size, o.ray_batch, b,
-                                         self.free_space_margin).mean()  # (B,) -> ()
+                                         self.ray_margin).mean()  # (B,) -> ()
             terms["free"] = free.detach()
             value = value + self.free_space_weight * free
+        if self.surface_weight > 0 and o.weights.numel() > 0:
+            surface = surface_per_sample(o.weights, o.t, o.depth_target, o.depth_inside, o.ray_batch, b,
+                                         self.ray_margin).mean()  # (B,) -> ()
+            terms["surface"] = surface.detach()
+            value = value + self.surface_weight * surface
         dist = o.gaussian_distance()
         if dist is not None:  # probabilistic sampler: pull the closest Gaussian to the LiDAR depth
             extra = self.gaussian_weight * mean_per_sample(dist, o.ray_batch, b).mean()  # (B,) -> ()
