@@ -12,6 +12,9 @@ under DDP), backbone BN frozen (norm_eval), dropout 0, NeRF off (its rays are dr
   ||Δ_ddp - Δ_b2|| / ||Δ_b2|| < 0.05 (Δ = final - initial parameters; measured ~1e-2 or less) and reported.
 - Sharded evaluation (no padding, confusion counts all-reduced) equals the 1-process evaluation of the same
   weights exactly, and the ranks saw every val sample exactly once.
+
+The trainings of the three tests run as jobs of one torchrun (tests/engine/ddp_worker.py), in turn: the
+ranks' start-up, most of a 2-rank run's time here, is paid once.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import sys
 import pytest
 import torch
 
+from tests.engine.ddp_worker import JOB_MARKER
 from tests.helpers.engine_cli import REPO, cli_env
 from tests.helpers.engine_data import engine_config
 
@@ -36,34 +40,63 @@ from hybridocc.model.build import build_model
 
 DDP_EXTRA = ("train.max_steps=3", "train.ckpt_every=0", "eval.max_samples=0")
 INJECT = {1}
+TORCH_UNUSED_WARNING = "find_unused_parameters=True was specified in DDP constructor"
+JOBS = {  # name: ddp_worker's job options and overrides, run in this order by one torchrun
+    "ddp": ("--inject", ",".join(map(str, sorted(INJECT))), *DDP_EXTRA),
+    "empty": ("--no-eval", "--empty-rank", "1", "model.nerf.enabled=true", "train.max_steps=3", "train.ckpt_every=0"),
+    "ablation": ("--no-eval", "model.nerf.enabled=true", "model.transformer.enabled=false", "train.max_steps=2",
+                 "train.ckpt_every=0"),
+}
 
 
 def _float_state(sd: dict) -> dict:
     return {k: v.double() for k, v in sd.items() if v.is_floating_point()}
 
 
-@pytest.mark.slow
-def test_ddp_matches_single_process(engine_data, tmp_path):
-    out = tmp_path / "ddp.json"
+def _by_job(text: str) -> dict[str, str]:
+    """Output split at ddp_worker's job lines: {job name: what followed its line}."""
+    parts, name = {}, None
+    for line in text.splitlines(keepends=True):
+        if line.startswith(JOB_MARKER):
+            name = line[len(JOB_MARKER):].strip()
+            parts[name] = ""
+        elif name is not None:
+            parts[name] += line
+    return parts
+
+
+@pytest.fixture(scope="module")
+def ddp_runs(engine_data, tmp_path_factory):
+    """The three trainings of this file as jobs of ONE torchrun of 2 gloo ranks of ddp_worker (one start-up of
+    the ranks for all), while the 1-process references of the first one train in this process."""
+    tmp = tmp_path_factory.mktemp("ddp")
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-           "-m", "tests.engine.ddp_worker", str(engine_data), str(tmp_path / "ddp"), str(out),
-           "--inject", ",".join(map(str, sorted(INJECT))), *DDP_EXTRA]
-    proc = subprocess.Popen(cmd, cwd=REPO, env=cli_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+           "-m", "tests.engine.ddp_worker", str(engine_data)]
+    for i, (name, args) in enumerate(JOBS.items()):
+        cmd += [*(["--then"] if i else []), str(tmp / name), str(tmp / f"{name}.json"), *args]
+    with open(tmp / "stdout.txt", "w") as out, open(tmp / "stderr.txt", "w") as err:  # files: no pipe to fill
+        proc = subprocess.Popen(cmd, cwd=REPO, env=cli_env(), stdout=out, stderr=err, text=True)
     try:
-        # the 1-process references train here while the 2 ranks start up
         refs = {}
         for name, extra in (("acc2", "train.accumulate=2"), ("b2", "train.batch_size=2")):
-            res = train(engine_config(*DDP_EXTRA, extra), tmp_path / name, str(engine_data),
+            res = train(engine_config(*DDP_EXTRA, extra), tmp / name, str(engine_data),
                         TrainOptions(progress=False, inject_nonfinite=set(INJECT)))
             assert res.step == 3 and res.skipped_steps == 1
             refs[name] = load_checkpoint(res.last_checkpoint)
-        log, _ = proc.communicate(timeout=300)
+        proc.wait(timeout=480)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    assert proc.returncode == 0, log[-4000:]
-    result = json.loads(out.read_text())
+    stdout, stderr = (tmp / "stdout.txt").read_text(), (tmp / "stderr.txt").read_text()
+    assert proc.returncode == 0, (stdout[-2000:], stderr[-4000:])
+    results = {name: json.loads((tmp / f"{name}.json").read_text()) for name in JOBS}
+    return {"refs": refs, "results": results, "stdout": stdout, "stderr": stderr, "job_stdout": _by_job(stdout)}
+
+
+@pytest.mark.slow
+def test_ddp_matches_single_process(ddp_runs, engine_data):
+    refs, result = ddp_runs["refs"], ddp_runs["results"]["ddp"]
     assert result["world_size"] == 2
     assert result["train"]["step"] == 3 and result["train"]["skipped_steps"] == 1
     ddp_ckpt = load_checkpoint(result["train"]["last_checkpoint"])
@@ -101,30 +134,17 @@ def test_ddp_matches_single_process(engine_data, tmp_path):
         assert (math.isnan(a) and math.isnan(b)) or a == pytest.approx(b, abs=1e-12)
 
 
-TORCH_UNUSED_WARNING = "find_unused_parameters=True was specified in DDP constructor"
-
-
-def _ddp_run(engine_data, tmp_path, name: str, *args: str) -> tuple[dict, str, str]:
-    """torchrun 2 gloo ranks of ddp_worker (no evaluation) -> (OUT.json, stdout, stderr)."""
-    out = tmp_path / f"{name}.json"
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-           "-m", "tests.engine.ddp_worker", str(engine_data), str(tmp_path / name), str(out), "--no-eval", *args]
-    proc = subprocess.run(cmd, cwd=REPO, env=cli_env(), capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, (proc.stdout + proc.stderr)[-4000:]
-    return json.loads(out.read_text()), proc.stdout, proc.stderr
-
-
-def test_ddp_without_unused_search_survives_an_empty_level_on_one_rank(engine_data, tmp_path):
+def test_ddp_without_unused_search_survives_an_empty_level_on_one_rank(ddp_runs):
     """The hybrid config (NeRF on) leaves no parameter unused, so DDP is built without the search (no torch
     warning about it); rank 1 runs every other training forward with θ = 1 (no query at V2..V4), the start-up
     probe's and step 2's included, while rank 0's levels are not empty: the zero-gradient terms keep every
     parameter in the graph, so DDP's reduction completes in every step."""
-    result, stdout, stderr = _ddp_run(engine_data, tmp_path, "empty", "--empty-rank", "1",
-                                      "model.nerf.enabled=true", "train.max_steps=3", "train.ckpt_every=0")
+    result, stdout = ddp_runs["results"]["empty"], ddp_runs["job_stdout"]["empty"]
     assert result["train"]["step"] == 3 and result["train"]["status"] == "finished"
     ranks = result["ranks"]
     assert [r["find_unused_parameters"] for r in ranks] == [[False], [False]]
-    assert TORCH_UNUSED_WARNING not in stderr and TORCH_UNUSED_WARNING not in stdout
+    # torch warns once per process: looked for in the whole run (no job of it builds DDP with a needless search)
+    assert TORCH_UNUSED_WARNING not in ddp_runs["stderr"] and TORCH_UNUSED_WARNING not in ddp_runs["stdout"]
     assert "DDP: find_unused_parameters=True" not in stdout
     probe0, *steps0 = ranks[0]["train_queries"]
     probe1, *steps1 = ranks[1]["train_queries"]
@@ -133,11 +153,10 @@ def test_ddp_without_unused_search_survives_an_empty_level_on_one_rank(engine_da
     assert all(min(s[1:]) > 0 for s in (probe0, *steps0)) and min(steps1[0][1:]) > 0
 
 
-def test_ddp_searches_for_unused_parameters_only_where_the_config_leaves_some(engine_data, tmp_path):
+def test_ddp_searches_for_unused_parameters_only_where_the_config_leaves_some(ddp_runs):
     """The no-Transformer ablation leaves the FPN's finest map unread: the probe finds it, rank 0 names it,
     DDP is built with the search on both ranks and trains."""
-    result, stdout, _ = _ddp_run(engine_data, tmp_path, "ablation", "model.nerf.enabled=true",
-                                 "model.transformer.enabled=false", "train.max_steps=2", "train.ckpt_every=0")
+    result, stdout = ddp_runs["results"]["ablation"], ddp_runs["job_stdout"]["ablation"]
     assert result["train"]["step"] == 2
     assert [r["find_unused_parameters"] for r in result["ranks"]] == [[True], [True]]
     line = next(l for l in stdout.splitlines() if l.startswith("DDP: find_unused_parameters=True"))
