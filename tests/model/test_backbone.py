@@ -535,11 +535,13 @@ def test_dcn_gradients_and_autocast():
 @pytest.mark.parametrize("deform_groups, groups, stride", [(1, 1, 1), (2, 1, 2), (2, 2, 1)])
 def test_dcn_torch_path_gradients_match_finite_differences(deform_groups, groups, stride):
     """gradcheck (float64) of the pure-PyTorch path w.r.t. the map, the offsets, the mask, the weight and
-    the bias: the gathered bilinear taps and the strided convolution differentiate as the sampling rule."""
+    the bias: the gathered bilinear taps and the strided convolution differentiate as the sampling rule. A
+    4 x 5 map (not square, so a swapped H / W shows; at these offsets some taps fall outside it) and 4 output
+    channels keep the finite differences few: the offsets and the mask are most of them."""
     g = torch.Generator().manual_seed(deform_groups * 10 + groups + stride)
-    c, o, k = 4, 6, 9
-    x = torch.randn(1, c, 5, 6, generator=g, dtype=torch.float64, requires_grad=True)
-    ho, wo = (5 - 1) // stride + 1, (6 - 1) // stride + 1
+    c, o, k, h, wd = 4, 4, 9, 4, 5
+    x = torch.randn(1, c, h, wd, generator=g, dtype=torch.float64, requires_grad=True)
+    ho, wo = (h - 1) // stride + 1, (wd - 1) // stride + 1
     # offsets well off the integer grid (the bilinear weights are not differentiable at whole pixels)
     off = (torch.randn(1, 2 * deform_groups * k, ho, wo, generator=g, dtype=torch.float64) * 1.5 + 0.37)
     off.requires_grad_()

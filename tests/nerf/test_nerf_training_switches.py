@@ -5,6 +5,8 @@ LiDAR hits outside the grid (depth_outside), the precision-controlled implicit t
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 import torch
@@ -105,19 +107,25 @@ def test_field_init_small_starts_near_the_constant_density():
         small_branch("uniform", field_init="zero")
 
 
+@functools.lru_cache(maxsize=None)
+def _init_ratios(override: str) -> tuple[float, ...]:
+    """branch_gradient_ratio at initialisation of the tiny CE-only model with ``override``, seeds 0-2 (each
+    seeds its own init and batch; cached, so the Kaiming reference is measured once for both cases below)."""
+    ratios = []
+    for seed in range(3):
+        torch.manual_seed(seed)
+        cfg = tiny_config(override)
+        model, crit = build_model(cfg), build_criterion(cfg)
+        ratios.append(branch_gradient_ratio(model, crit, tiny_batch(seed=seed))["ratio"])
+    return tuple(ratios)
+
+
 @pytest.mark.parametrize("bounded", ["model.nerf.field_init=small", "model.nerf.grad_warmup=50"])
 def test_bounded_inits_keep_the_encoder_gradient_ratio_at_init_bounded(bounded):
     """‖β ∇L_imp‖ / ‖∇L_exp‖ on the image encoder at initialisation (the tiny CE-only model), 3 seeds: at most 2
     with a small output layer or the encoder-gradient warm-up; the paper's Kaiming field is checked to exceed
     them 5x on every seed, so the measurement can tell the two apart."""
-    ratios = {}
-    for name, extra in (("bounded", (bounded,)), ("kaiming", ("model.nerf.field_init=kaiming",))):
-        ratios[name] = []
-        for seed in range(3):
-            torch.manual_seed(seed)
-            cfg = tiny_config(*extra)
-            model, crit = build_model(cfg), build_criterion(cfg)
-            ratios[name].append(branch_gradient_ratio(model, crit, tiny_batch(seed=seed))["ratio"])
+    ratios = {"bounded": _init_ratios(bounded), "kaiming": _init_ratios("model.nerf.field_init=kaiming")}
     assert max(ratios["bounded"]) <= 2.0, ratios
     assert all(k > 5 * b for k, b in zip(ratios["kaiming"], ratios["bounded"])), ratios
     assert max(ratios["kaiming"]) > 2.0, ratios
