@@ -3,14 +3,11 @@
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-import torch.distributed as dist
-import torch.multiprocessing as mp
 
 from hybridocc.metrics import Occ3DMetric, SSCMetric
 
@@ -248,21 +245,17 @@ def test_occ3d_real_fixture_vs_numpy_bincount():
 
 
 # ---------------------------------------------------------------------------------------- DDP
-def _ddp_worker(rank: int, world: int, init_file: str, out_dir: str) -> None:
-    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
-    try:
-        rng = np.random.default_rng(10 + rank)
-        preds, targets, masks = _random_volumes(rng, 1, (6, 6, 4), 4)
-        m = SSCMetric(4)
-        m.update(preds[0], targets[0], masks[0])
-        torch.save({"local": m.state(), "reduced": m.all_reduce().state()}, os.path.join(out_dir, f"r{rank}.pt"))
-    finally:
-        dist.destroy_process_group()
+def all_reduce_case(rank: int) -> dict:
+    """On each of 2 gloo ranks (tests/metrics/conftest.py): this rank's counts, and the all-reduced ones."""
+    rng = np.random.default_rng(10 + rank)
+    preds, targets, masks = _random_volumes(rng, 1, (6, 6, 4), 4)
+    m = SSCMetric(4)
+    m.update(preds[0], targets[0], masks[0])
+    return {"local": m.state(), "reduced": m.all_reduce().state()}
 
 
-def test_all_reduce_two_gloo_processes(tmp_path):
-    mp.spawn(_ddp_worker, args=(2, str(tmp_path / "init"), str(tmp_path)), nprocs=2, join=True)
-    r0, r1 = (torch.load(tmp_path / f"r{i}.pt") for i in range(2))
+def test_all_reduce_two_gloo_processes(all_reduce_on_two_ranks):
+    r0, r1 = all_reduce_on_two_ranks["ssc"]
     total = r0["local"]["confusion"] + r1["local"]["confusion"]
     assert not torch.equal(r0["local"]["confusion"], r1["local"]["confusion"])
     assert torch.equal(r0["reduced"]["confusion"], total)

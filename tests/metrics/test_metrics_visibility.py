@@ -5,13 +5,10 @@ from __future__ import annotations
 
 import json
 import math
-import os
 
 import numpy as np
 import pytest
 import torch
-import torch.distributed as dist
-import torch.multiprocessing as mp
 
 from hybridocc.fileio import dumps_json
 from hybridocc.geometry import NAMED_GRIDS, VoxelGrid
@@ -168,22 +165,18 @@ def test_bad_inputs_raise_and_leave_the_counts_alone():
         SSCMetric(3, grid=LINE, range_bands=[(20, 10)])
 
 
-def _ddp_worker(rank, world, init, out_dir):
-    dist.init_process_group("gloo", init_method=f"file://{init}", rank=rank, world_size=world)
-    try:
-        rng = np.random.default_rng(10 + rank)
-        m = SSCMetric(3, grid=LINE)
-        m.update(rng.integers(0, 3, size=(2, 4, 1, 1)), rng.integers(0, 3, size=(2, 4, 1, 1)),
-                 visible=rng.random((2, 4, 1, 1)) < 0.5)
-        local = m.state()
-        torch.save({"local": local, "reduced": m.all_reduce().state()}, os.path.join(out_dir, f"r{rank}.pt"))
-    finally:
-        dist.destroy_process_group()
+def all_reduce_case(rank: int) -> dict:
+    """On each of 2 gloo ranks (tests/metrics/conftest.py): this rank's counts, and the all-reduced ones."""
+    rng = np.random.default_rng(10 + rank)
+    m = SSCMetric(3, grid=LINE)
+    m.update(rng.integers(0, 3, size=(2, 4, 1, 1)), rng.integers(0, 3, size=(2, 4, 1, 1)),
+             visible=rng.random((2, 4, 1, 1)) < 0.5)
+    local = m.state()
+    return {"local": local, "reduced": m.all_reduce().state()}
 
 
-def test_all_reduce_sums_the_extra_counts_over_two_gloo_processes(tmp_path):
-    mp.spawn(_ddp_worker, args=(2, str(tmp_path / "init"), str(tmp_path)), nprocs=2, join=True)
-    r0, r1 = (torch.load(tmp_path / f"r{i}.pt") for i in range(2))
+def test_all_reduce_sums_the_extra_counts_over_two_gloo_processes(all_reduce_on_two_ranks):
+    r0, r1 = all_reduce_on_two_ranks["visibility"]
     for key in ("visibility_confusion", "range_confusion"):
         total = r0["local"][key] + r1["local"][key]
         assert torch.equal(r0["reduced"][key], total) and torch.equal(r1["reduced"][key], total)
