@@ -8,8 +8,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from tests.helpers.engine_cli import run_cli, train_args
+from tests.helpers.engine_cli import train_args
 from tests.helpers.engine_data import engine_config
+from tests.helpers.faults import no_printed_warnings
 
 from hybridocc.cli import main as cli_main
 from hybridocc.engine.checkpoint import CheckpointError, checkpoint_path, list_checkpoints, load_checkpoint
@@ -37,13 +38,18 @@ def test_truncated_checkpoint_raises_checkpoint_error_naming_the_file(truncated)
         load_checkpoint(truncated.with_name("missing.pt"))
 
 
-def test_truncated_checkpoint_cli_eval_fails_with_one_line(truncated, engine_data):
-    proc = run_cli(["eval", "--checkpoint", str(truncated), "--data", str(engine_data), "--no-progress"])
-    assert proc.returncode != 0
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1, proc.stderr
+def test_truncated_checkpoint_cli_eval_fails_with_one_line(truncated, engine_data, capsys):
+    """``hybridocc eval`` in this process (its exit code and output; tests/test_cli.py runs the entry point),
+    warnings counted as the stderr lines a fresh process would print."""
+    capsys.readouterr()
+    with no_printed_warnings():
+        rc = cli_main(["eval", "--checkpoint", str(truncated), "--data", str(engine_data), "--no-progress"])
+    out = capsys.readouterr()
+    assert rc != 0
+    lines = out.err.strip().splitlines()
+    assert len(lines) == 1, out.err
     assert lines[0].startswith("hybridocc eval: error:") and str(truncated) in lines[0] and "truncated" in lines[0]
-    assert "Traceback" not in proc.stderr and proc.stdout == ""
+    assert "Traceback" not in out.err and out.out == ""
 
 
 # ------------------------------------------------------------------------------------------- non-finite

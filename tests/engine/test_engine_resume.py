@@ -1,11 +1,16 @@
 """Interrupted training continues exactly: kill -9 mid-run and SIGTERM, then ``--resume``.
 
-Three ``python -m hybridocc train`` children run at once (8 steps over 2 epochs of 6 samples, checkpoint
-every 2 steps, deterministic, 1 thread): two are SIGKILLed as soon as a checkpoint for step >= 2 exists
-(num_workers 0 and 1), one (NeRF on, random rays) gets SIGTERM once it has logged step 3. Meanwhile this
-process trains the uninterrupted references. Each interrupted run is resumed with the CLI's ``--resume``
-and its final checkpoint must equal the reference BIT FOR BIT: weights, AdamW state, RNG states, counters;
-its log must hold every step once with the reference's values.
+Two ``python -m hybridocc train`` children run at once (8 steps over 2 epochs of 6 samples, checkpoint
+every 2 steps, deterministic, 1 thread): one (a DataLoader worker) is SIGKILLed as soon as a checkpoint for
+step >= 2 exists, one (NeRF on, random rays; no loader worker) gets SIGTERM once it has logged step 3.
+Meanwhile this process trains the uninterrupted references. Each interrupted run is resumed with the CLI's
+``--resume`` and its final checkpoint must equal the reference BIT FOR BIT: weights, AdamW state, RNG states,
+counters; its log must hold every step once with the reference's values.
+
+The kill runs with num_workers 1, the harder case: the batches come from a loader worker process that the
+resume starts anew in mid-epoch, on top of the main process's RNG states to restore. With num_workers 0
+(everything in the main process) the SIGTERM run here and the in-process stop below resume, from a
+checkpoint written by the same call as a periodic one.
 """
 
 from __future__ import annotations
@@ -28,7 +33,6 @@ from hybridocc.engine.trainer import TrainOptions, train
 
 BASE = ("train.max_steps=8", "train.ckpt_every=2")
 RUNS = {  # name: (extra overrides, signal, condition)
-    "kill_w0": (("data.num_workers=0",), signal.SIGKILL, "checkpoint"),
     "kill_w1": (("data.num_workers=1",), signal.SIGKILL, "checkpoint"),
     "term_nerf": (("model.nerf.enabled=true",), signal.SIGTERM, "log"),
 }
@@ -126,7 +130,7 @@ def _resume(outcome: dict, name: str, data: Path, tmp_path: Path) -> dict:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["kill_w0", "kill_w1"])
+@pytest.mark.parametrize("name", ["kill_w1"])
 def test_kill9_then_resume_is_bit_exact(interrupted, name, tmp_path):
     outcome = interrupted["runs"][name]
     assert "error" not in outcome, outcome.get("error")

@@ -12,18 +12,19 @@ import torch
 
 from tests.helpers.engine_cli import run_cli, set_args, train_args
 from tests.helpers.engine_data import engine_config
-from tests.helpers.faults import cli_capture as _cli, one_line, train_capture as _train
+from tests.helpers.faults import cli_capture as _cli, no_printed_warnings, one_line, train_capture as _train
 
 from hybridocc.engine.checkpoint import list_checkpoints, load_checkpoint
 from hybridocc.engine.logging import read_log
 
 
 # ------------------------------------------------------------------------------------------ accumulation
-def test_accumulate_larger_than_an_epoch_is_refused_naming_the_numbers(engine_data, tmp_path):
+def test_accumulate_larger_than_an_epoch_is_refused_naming_the_numbers(engine_data, tmp_path, capsys):
     run = tmp_path / "run"
-    proc = run_cli(train_args(engine_data, run, "train.accumulate=7", "train.max_steps=2"), timeout=90)
-    line = one_line(proc.stderr)
-    assert proc.returncode == 2 and proc.stdout == "" and not run.exists(), line
+    with no_printed_warnings():  # in this process; a fresh one would print them as more stderr lines
+        rc, stdout, err = _train(capsys, engine_data, run, "train.accumulate=7", "train.max_steps=2")
+    line = one_line(err)
+    assert rc == 2 and stdout == "" and not run.exists(), line
     assert "train.accumulate = 7" in line and "6 micro-batch(es)" in line and "train.batch_size = 1" in line
 
 

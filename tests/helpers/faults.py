@@ -4,6 +4,8 @@ configs and CLI subprocesses they run on are :mod:`tests.helpers.engine_data` / 
 
 from __future__ import annotations
 
+import contextlib
+import warnings
 from pathlib import Path
 
 from tests.helpers.engine_cli import train_args
@@ -23,6 +25,20 @@ def cli_capture(capsys, args: list[str]) -> tuple[int, str, str]:
 def train_capture(capsys, data: Path, run: Path, *extra: str, flags: tuple[str, ...] = ()) -> tuple[int, str, str]:
     """``hybridocc train`` of the tiny engine config on ``data`` into ``run`` (``--set`` extras, more flags)."""
     return cli_capture(capsys, [*train_args(data, run, *extra), *flags])
+
+
+@contextlib.contextmanager
+def no_printed_warnings():
+    """Fails if the block warns where ``python -m hybridocc`` would print the warning on stderr (Python's
+    default filters: every category but Deprecation-, PendingDeprecation-, Import- and ResourceWarning), which
+    an in-process run cannot show: pytest records warnings instead of printing them."""
+    quiet = (DeprecationWarning, PendingDeprecationWarning, ImportWarning, ResourceWarning)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        yield
+    printed = [f"{w.category.__name__}: {w.message} ({w.filename}:{w.lineno})" for w in caught
+               if not issubclass(w.category, quiet)]
+    assert not printed, f"a fresh process would print these warnings: {printed}"
 
 
 # ----------------------------------------------------------------------------------------- assertions
