@@ -14,9 +14,17 @@ def _bench():
     return load_benchmark("bench_candidates")
 
 
-def test_bench_candidates_all_and_coarse_on_a_trained_checkpoint(engine_data, finished_run, tmp_path, capsys):
-    run = finished_run_in(tmp_path / "run", engine_data, 2, "model.nerf.enabled=true", "model.nerf.sphere_unet=false")
-    ckpt = next((run / "checkpoints").glob("*.pt"))
+@pytest.fixture(scope="module")
+def nerf_ckpt(engine_data, tmp_path_factory):
+    """The checkpoint of a finished 2-step run with the NeRF branch (the tests below only read it)."""
+    run = finished_run_in(tmp_path_factory.mktemp("nerf_run") / "run", engine_data, 2, "model.nerf.enabled=true",
+                          "model.nerf.sphere_unet=false")
+    return next((run / "checkpoints").glob("*.pt"))
+
+
+def test_bench_candidates_all_and_coarse_on_a_trained_checkpoint(engine_data, finished_run, nerf_ckpt, tmp_path,
+                                                                  capsys):
+    ckpt = nerf_ckpt
     no_nerf = next((finished_run / "checkpoints").glob("*.pt"))
     out = tmp_path / "candidates.json"
     bench = _bench()
@@ -49,11 +57,9 @@ def test_bench_candidates_all_and_coarse_on_a_trained_checkpoint(engine_data, fi
     assert all(m["proposal_views"] == "image_first" for m in modes)  # the checkpoint's (the default)
 
 
-def test_bench_candidates_names_the_proposal_views(engine_data, tmp_path, capsys):
-    run = finished_run_in(tmp_path / "run", engine_data, 2, "model.nerf.enabled=true", "model.nerf.sphere_unet=false")
-    ckpt = next((run / "checkpoints").glob("*.pt"))
+def test_bench_candidates_names_the_proposal_views(engine_data, nerf_ckpt, tmp_path, capsys):
     out = tmp_path / "views.json"
-    assert _bench().main(["--checkpoint", str(ckpt), "--data", str(engine_data), "--thresholds", "0.1",
+    assert _bench().main(["--checkpoint", str(nerf_ckpt), "--data", str(engine_data), "--thresholds", "0.1",
                           "--max-samples", "1", "--threads", "1", "--set", "model.nerf.proposals=paper",
                           "--json", str(out)]) == 0
     modes = json.loads(out.read_text())["checkpoints"][0]["modes"]

@@ -8,5 +8,6 @@
 - ``faults``: the fault-injection tests' in-process CLI capture and assertions;
 - ``predict``: tiny untrained checkpoints of every preset and the real key frame, for the predict tests;
 - ``fixtures``: paths of the fixture files (the nuScenes key frame's log and files);
-- ``bench_scripts``: loading a script of benchmarks/ as a module.
+- ``bench_scripts``: loading a script of benchmarks/ as a module;
+- ``gloo``: small functions on 2 gloo processes, one spawn for several of them.
 """
