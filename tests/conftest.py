@@ -1,4 +1,4 @@
-"""Shared test fixtures: where the shared folder (real-data fixtures) lives."""
+"""Shared test fixtures: where the shared folder (real-data fixtures) lives, and the tiny engine dataset."""
 
 from __future__ import annotations
 
@@ -25,3 +25,12 @@ def fixtures_dir(shared_dir: Path) -> Path:
     if not path.is_dir():
         pytest.skip(f"real-data fixtures not found at {path}")
     return path
+
+
+@pytest.fixture(scope="session")
+def engine_data(tmp_path_factory) -> Path:
+    """6 train + 3 val samples on the 32 x 32 x 8 grid, 64 x 96 images (tests.helpers.engine_data.engine_dataset),
+    generated once for the engine and the fault tests; tests read it (the fault tests corrupt copies)."""
+    from tests.helpers.engine_data import engine_dataset
+
+    return engine_dataset(tmp_path_factory.mktemp("engine_data"))

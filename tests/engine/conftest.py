@@ -1,4 +1,4 @@
-"""Engine test fixtures: a tiny synthetic dataset on disk and a finished tiny run."""
+"""Engine test fixtures: a finished tiny run (on ``engine_data``, the tiny dataset of tests/conftest.py)."""
 
 from __future__ import annotations
 
@@ -6,13 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.helpers.engine_data import engine_dataset, finished_run_in, one_thread  # noqa: F401 (one_thread: autouse)
-
-
-@pytest.fixture(scope="session")
-def engine_data(tmp_path_factory) -> Path:
-    """6 train + 3 val samples on the 32 x 32 x 8 grid, 64 x 96 images (tests.helpers.engine_data.engine_dataset)."""
-    return engine_dataset(tmp_path_factory.mktemp("engine_data"))
+from tests.helpers.engine_data import finished_run_in, one_thread  # noqa: F401 (one_thread: autouse)
 
 
 @pytest.fixture(scope="session")

@@ -2,7 +2,7 @@
 them; ``make test`` runs them with the rest). Each case asserts the exit code, ONE stderr line naming the
 file and the problem, no traceback, no partial output, and that a correct run afterwards works.
 
-Fixtures: the tiny engine dataset and config of tests/engine (6 + 3 synthetic samples, ResNet-10t), a
+Fixtures: the tiny engine dataset (tests/conftest.py) and config (6 + 3 synthetic samples, ResNet-10t), a
 finished 1-step run, copies of the dataset to corrupt, and a tiny tmpfs for full / read-only disks (tests
 run as root here, where chmod stops nothing; skipped where mounting is not allowed).
 """
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.helpers.engine_data import engine_dataset, finished_run_in, one_thread  # noqa: F401 (one_thread: autouse)
+from tests.helpers.engine_data import finished_run_in, one_thread  # noqa: F401 (one_thread: autouse)
 
 
 def pytest_collection_modifyitems(config, items):
@@ -26,12 +26,6 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if here in Path(str(item.fspath)).resolve().parents:
             item.add_marker(pytest.mark.faults)
-
-
-@pytest.fixture(scope="session")
-def engine_data(tmp_path_factory) -> Path:
-    """6 train + 3 val samples on the 32 x 32 x 8 grid (tests.helpers.engine_data.engine_dataset)."""
-    return engine_dataset(tmp_path_factory.mktemp("faults_data"))
 
 
 @pytest.fixture(scope="session")

@@ -149,9 +149,8 @@ class ToyBranch(nn.Module):
         return BranchOutput(occupancy, loss)
 
 
-def test_a_toy_branch_added_to_the_table_trains_through_hybridocc_train(monkeypatch, tmp_path):
+def test_a_toy_branch_added_to_the_table_trains_through_hybridocc_train(monkeypatch, tmp_path, engine_data):
     from tests.helpers.engine_cli import train_args
-    from tests.helpers.engine_data import engine_dataset
 
     from hybridocc import cli, demo
     from hybridocc.engine.checkpoint import latest_checkpoint
@@ -166,7 +165,7 @@ def test_a_toy_branch_added_to_the_table_trains_through_hybridocc_train(monkeypa
             return built[-1]
 
     monkeypatch.setitem(build.IMPLICIT_BRANCHES, "toy", Recorded)
-    data, run = engine_dataset(tmp_path / "data"), tmp_path / "run"
+    data, run = engine_data, tmp_path / "run"
     rc = cli.main(train_args(data, run, "model.nerf.enabled=true", "model.implicit.kind=toy", "train.max_steps=2"))
     assert rc == 0
     assert built and built[0].calls > 0
