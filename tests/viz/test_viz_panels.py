@@ -33,8 +33,15 @@ def read_png(path: Path) -> np.ndarray:
         rgb = np.asarray(im.convert("RGB"))
     assert rgb.shape[0] >= 200 and rgb.shape[1] >= 200
     assert rgb.std() > 0
-    assert len(np.unique(rgb.reshape(-1, 3), axis=0)) > 10
+    assert colour_count(rgb) > 10
     return rgb
+
+
+def colour_count(rgb: np.ndarray) -> int:
+    """Distinct colours of an (H, W, 3) uint8 image: each pixel packed into one 24-bit integer (np.unique of
+    the rows with axis=0 sorts them as records, many times slower on a multi-megapixel panel)."""
+    px = rgb.reshape(-1, 3).astype(np.uint32)
+    return len(np.unique((px[:, 0] << 16) | (px[:, 1] << 8) | px[:, 2]))
 
 
 def colour_median(rgb: np.ndarray, colour) -> tuple[float, float]:
