@@ -61,3 +61,35 @@ def small_branch(sampler: str, field: str = "tiny", **kw) -> NerfBranch:
                 num_candidates=48, rays_per_camera=40, near=0.5, far=12.0, bce_voxels=64)
     args.update(kw)
     return NerfBranch(8, **args)
+
+
+def wall_scene():
+    """One camera looking along +x at a fronto-parallel wall at x = 10 m, LiDAR on every third pixel, constant
+    features, the wall's voxels as the occupancy guide -> (grid, forward_level's positional args after the
+    level: feats, views, depth, guide, guide_grid, grid)."""
+    grid = VoxelGrid((0.0, -8.0, -4.0), (16.0, 8.0, 4.0), (16, 16, 8))
+    guide = torch.zeros(1, *grid.shape, dtype=torch.bool)
+    guide[0, 9:11] = True  # voxels with x in [9, 11): the wall at x = 10 m
+    depth = torch.zeros(1, 1, *IMAGE_HW)
+    depth[..., ::3, ::3] = 10.0
+    feats = torch.ones(1, 1, 8, *FEAT_HW)
+    views = views_of(intrinsics(80.0, 48.0, 32.0).view(1, 1, 4, 4), looking_along(0.0).view(1, 1, 4, 4))
+    return grid, (feats, views, depth, guide, grid, grid)
+
+
+def wall_depth_error(branch: NerfBranch, args) -> float:
+    """Mean |rendered - LiDAR| depth of ``branch`` on ``wall_scene``'s args (eval mode, a fixed ray draw)."""
+    was = branch.training
+    branch.eval()
+    with torch.no_grad():
+        o = branch.forward_level(0, *args, generator=torch.Generator().manual_seed(1))
+    branch.train(was)
+    return float((o.depth_pred - o.depth_target).abs().mean())
+
+
+def wall_branch(**kw) -> NerfBranch:
+    """The branch the wall tests train: one level, ResnetFC field, occupancy-aware 32 of 128 samples."""
+    args = dict(levels=1, field="resnet", width=32, num_blocks=2, sampler="occupancy_aware", points_per_ray=32,
+                num_candidates=128, rays_per_camera=32, near=1.0, far=20.0)
+    args.update(kw)
+    return NerfBranch(8, **args)

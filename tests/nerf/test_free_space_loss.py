@@ -13,9 +13,7 @@ import torch
 from hybridocc.model.build import build_criterion, build_model
 from hybridocc.model.nerf import NerfLevelOutput
 from hybridocc.model.nerf.loss import NerfLoss, free_space_per_sample, surface_per_sample
-from hybridocc.geometry import VoxelGrid
-from hybridocc.model.nerf import NerfBranch
-from tests.helpers.nerf import FEAT_HW, IMAGE_HW, intrinsics, looking_along, small_branch, toy_batch, views_of
+from tests.helpers.nerf import small_branch, toy_batch, wall_branch, wall_depth_error, wall_scene
 from tests.helpers.tiny import tiny_batch, tiny_config
 
 pytestmark = pytest.mark.usefixtures("single_thread")  # tests/nerf/conftest.py
@@ -182,28 +180,10 @@ def test_the_two_ray_terms_alone_teach_the_surface_of_a_wall():
     """One camera before a wall at z = 10 m (as tests/nerf/test_nerf_branch.py's overfit): trained with the
     free-space and surface terms alone (no SILog, no BCE), the rendered depth converges on the wall."""
     torch.manual_seed(0)
-    grid = VoxelGrid((0.0, -8.0, -4.0), (16.0, 8.0, 4.0), (16, 16, 8))
-    guide = torch.zeros(1, *grid.shape, dtype=torch.bool)
-    guide[0, 9:11] = True
-    depth = torch.zeros(1, 1, *IMAGE_HW)
-    depth[..., ::3, ::3] = 10.0
-    feats = torch.ones(1, 1, 8, *FEAT_HW)
-    views = views_of(intrinsics(80.0, 48.0, 32.0).view(1, 1, 4, 4), looking_along(0.0).view(1, 1, 4, 4))
-    branch = NerfBranch(8, levels=1, field="resnet", width=32, num_blocks=2, sampler="occupancy_aware",
-                        points_per_ray=32, num_candidates=128, rays_per_camera=32, near=1.0, far=20.0,
-                        loss=NerfLoss(depth_weight=0.0, bce_weight=0.0, free_space_weight=1.0, surface_weight=1.0))
-    opt = torch.optim.Adam(branch.parameters(), lr=3e-3)
-    g = torch.Generator().manual_seed(0)
-    args = (feats, views, depth, guide, grid, grid)  # guide_grid and grid (the voxel size of the free-space term)
-
-    def error() -> float:
-        branch.eval()
-        with torch.no_grad():
-            o = branch.forward_level(0, *args, generator=torch.Generator().manual_seed(1))
-        branch.train()
-        return float((o.depth_pred - o.depth_target).abs().mean())
-
-    initial = error()
+    _, args = wall_scene()  # guide_grid and grid given: the voxel size of the free-space term
+    branch = wall_branch(loss=NerfLoss(depth_weight=0.0, bce_weight=0.0, free_space_weight=1.0, surface_weight=1.0))
+    opt, g = torch.optim.Adam(branch.parameters(), lr=3e-3), torch.Generator().manual_seed(0)
+    initial = wall_depth_error(branch, args)
     for _ in range(100):
         out = branch.forward_level(0, *args, generator=g)
         loss = branch.loss(out, 1)
@@ -211,6 +191,6 @@ def test_the_two_ray_terms_alone_teach_the_surface_of_a_wall():
         opt.zero_grad()
         loss.value.backward()
         opt.step()
-    final = error()
+    final = wall_depth_error(branch, args)
     assert initial > 2.0
     assert final < 0.3 * initial, (initial, final)

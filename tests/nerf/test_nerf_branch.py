@@ -8,10 +8,11 @@ from pathlib import Path
 import pytest
 import torch
 
-from hybridocc.geometry import VoxelGrid, project_points
+from hybridocc.geometry import project_points
 from hybridocc.model.nerf import NerfBranch, NerfLevelOutput, density_to_occupancy
 from hybridocc.model.nerf.ray_samplers import SAMPLERS
-from tests.helpers.nerf import FEAT_HW, GRID, IMAGE_HW, intrinsics, looking_along, small_branch, toy_batch, views_of
+from tests.helpers.nerf import (FEAT_HW, GRID, IMAGE_HW, intrinsics, looking_along, small_branch, toy_batch, views_of,
+                                wall_branch, wall_depth_error, wall_scene)
 
 from tests.helpers.fixtures import KEYFRAME_PKL
 
@@ -119,35 +120,17 @@ def test_toy_wall_overfit():
     the wall voxels. 100 Adam steps must cut the rendered-depth error to < 0.3 x the initial one
     (measured: ~5.6 m -> ~0.45 m after 100 steps, ~0.26 m after 200)."""
     torch.manual_seed(0)
-    grid = VoxelGrid((0.0, -8.0, -4.0), (16.0, 8.0, 4.0), (16, 16, 8))
-    guide = torch.zeros(1, *grid.shape, dtype=torch.bool)
-    guide[0, 9:11] = True  # voxels with x in [9, 11): the wall at x = 10 m
-    depth = torch.zeros(1, 1, *IMAGE_HW)
-    depth[..., ::3, ::3] = 10.0
-    feats = torch.ones(1, 1, 8, *FEAT_HW)
-    cam2img = intrinsics(80.0, 48.0, 32.0).view(1, 1, 4, 4)
-    grid2cam = looking_along(0.0).view(1, 1, 4, 4)
-    branch = NerfBranch(8, levels=1, field="resnet", width=32, num_blocks=2, sampler="occupancy_aware",
-                        points_per_ray=32, num_candidates=128, rays_per_camera=32, near=1.0, far=20.0)
-    opt = torch.optim.Adam(branch.parameters(), lr=3e-3)
-    g = torch.Generator().manual_seed(0)
-    args = (feats, views_of(cam2img, grid2cam), depth, guide, grid)
-
-    def error() -> float:
-        branch.eval()
-        with torch.no_grad():
-            o = branch.forward_level(0, *args, generator=torch.Generator().manual_seed(1))
-        branch.train()
-        return float((o.depth_pred - o.depth_target).abs().mean())
-
-    initial = error()
+    _, args = wall_scene()
+    branch = wall_branch()
+    opt, g = torch.optim.Adam(branch.parameters(), lr=3e-3), torch.Generator().manual_seed(0)
+    initial = wall_depth_error(branch, args)
     for _ in range(100):
         out = branch.forward_level(0, *args, generator=g)
         loss = (out.depth_pred - out.depth_target).abs().mean()
         opt.zero_grad()
         loss.backward()
         opt.step()
-    final = error()
+    final = wall_depth_error(branch, args)
     assert initial > 2.0
     assert final < 0.3 * initial, (initial, final)
 

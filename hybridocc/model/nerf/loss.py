@@ -72,6 +72,17 @@ def density_bce_per_sample(sigma: Tensor, voxel_size: float, target: Tensor, sam
     return mean_per_sample(per, sample, batch_size)
 
 
+def _check_ray_samples(fn: str, name: str, values: Tensor, t: Tensor, target: Tensor, ray_sample: Tensor,
+                       batch_size: int, margin: float) -> None:
+    """values, t (R, S) per ray sample; target, ray_sample (R,); margin in [0, 1)."""
+    _check_rows(fn, ray_sample, batch_size, target=target)
+    if values.dim() != 2 or values.shape != t.shape or values.shape[0] != target.shape[0]:
+        raise ValueError(f"{fn}: {name} and t must be (R, S) with R = {target.shape[0]}, got "
+                         f"{tuple(values.shape)} and {tuple(t.shape)}")
+    if not 0.0 <= margin < 1.0:
+        raise ValueError(f"{fn}: margin must be in [0, 1), got {margin}")
+
+
 def free_space_per_sample(sigma: Tensor, t: Tensor, target: Tensor, voxel_size: float, ray_sample: Tensor,
                           batch_size: int, margin: float = 0.05) -> Tensor:
     """Free-space BCE of each sample: the mean of τ = max(σ, 0)·s over the ray samples in front of the hit.
@@ -82,12 +93,7 @@ def free_space_per_sample(sigma: Tensor, t: Tensor, target: Tensor, voxel_size: 
     and its BCE is -log(1 - p) = τ. The gradient does not vanish when the ray already stops early (unlike a
     penalty on rendering weights). Rays whose hit lies outside the grid count: their free space is still free.
     0 for a sample without such ray samples."""
-    _check_rows("free_space_per_sample", ray_sample, batch_size, target=target)
-    if sigma.dim() != 2 or sigma.shape != t.shape or sigma.shape[0] != target.shape[0]:
-        raise ValueError(f"free_space_per_sample: sigma and t must be (R, S) with R = {target.shape[0]}, got "
-                         f"{tuple(sigma.shape)} and {tuple(t.shape)}")
-    if not 0.0 <= margin < 1.0:
-        raise ValueError(f"free_space_per_sample: margin must be in [0, 1), got {margin}")
+    _check_ray_samples("free_space_per_sample", "sigma", sigma, t, target, ray_sample, batch_size, margin)
     if not float(voxel_size) > 0:
         raise ValueError(f"free_space_per_sample: voxel_size must be > 0, got {voxel_size}")
     tgt = target.float().unsqueeze(1)  # (R, 1)
@@ -108,12 +114,7 @@ def surface_per_sample(weights: Tensor, t: Tensor, target: Tensor, inside: Tenso
     no density to stop a ray; ray_sample (R,) long -> (B,) float32. The free-space term alone lets the ray run
     on past the hit; this one asks it to stop there. Its gradient grows as the ray stays transparent
     (∂A/∂σ_j = δ_j (1 - A) for the samples before the bound). 0 for a sample without such rays."""
-    _check_rows("surface_per_sample", ray_sample, batch_size, target=target)
-    if weights.dim() != 2 or weights.shape != t.shape or weights.shape[0] != target.shape[0]:
-        raise ValueError(f"surface_per_sample: weights and t must be (R, S) with R = {target.shape[0]}, got "
-                         f"{tuple(weights.shape)} and {tuple(t.shape)}")
-    if not 0.0 <= margin < 1.0:
-        raise ValueError(f"surface_per_sample: margin must be in [0, 1), got {margin}")
+    _check_ray_samples("surface_per_sample", "weights", weights, t, target, ray_sample, batch_size, margin)
     tgt = target.float()
     keep = tgt > 0 if inside is None else (tgt > 0) & inside.to(torch.bool)  # (R,)
     within = t.float() <= (1.0 + margin) * tgt.unsqueeze(1)  # (R, S)
