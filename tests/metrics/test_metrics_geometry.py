@@ -107,14 +107,19 @@ def _level(measured=None, mask=None, explicit=None):
     return SimpleNamespace(implicit_measured=measured, implicit_mask=mask, explicit=explicit)
 
 
-def test_nerf_proposal_precision_and_recall_match_a_numpy_count():
-    rng = np.random.default_rng(5)
-    labels = rng.integers(0, 5, (2, 4, 4, 2))
-    labels[rng.random(labels.shape) < 0.5] = 0
+def _proposal_case(seed: int, b: int, empty: float, p_a: float, p_b: float):
+    """Random level labels (B, 4, 4, 2) with a share ``empty`` of 0 and 10 % ignore, two random masks of
+    densities p_a, p_b, and the 2-level label pyramid (V1 a dummy) -> (labels, a, b, pyramid)."""
+    rng = np.random.default_rng(seed)
+    labels = rng.integers(0, 5, (b, 4, 4, 2))
+    labels[rng.random(labels.shape) < empty] = 0
     labels[rng.random(labels.shape) < 0.1] = 255
-    measured = rng.random(labels.shape) < 0.4
-    mask = rng.random(labels.shape) < 0.2
-    lab = [torch.zeros(2, 1, 1, 1, dtype=torch.long), torch.from_numpy(labels)]
+    a, bm = rng.random(labels.shape) < p_a, rng.random(labels.shape) < p_b
+    return labels, a, bm, [torch.zeros(b, 1, 1, 1, dtype=torch.long), torch.from_numpy(labels)]
+
+
+def test_nerf_proposal_precision_and_recall_match_a_numpy_count():
+    labels, measured, mask, lab = _proposal_case(5, 2, 0.5, 0.4, 0.2)
     m = NerfProposalMetric(2)
     m.update([_level(), _level(torch.from_numpy(measured), torch.from_numpy(mask))], lab)
     rows = m.compute()
@@ -132,13 +137,7 @@ def test_nerf_proposal_precision_and_recall_match_a_numpy_count():
 
 
 def test_nerf_recall_beyond_explicit_counts_what_the_union_can_add():
-    rng = np.random.default_rng(7)
-    labels = rng.integers(0, 5, (3, 4, 4, 2))
-    labels[rng.random(labels.shape) < 0.4] = 0
-    labels[rng.random(labels.shape) < 0.1] = 255
-    measured = rng.random(labels.shape) < 0.5
-    explicit = rng.random(labels.shape) < 0.6
-    lab = [torch.zeros(3, 1, 1, 1, dtype=torch.long), torch.from_numpy(labels)]
+    labels, measured, explicit, lab = _proposal_case(7, 3, 0.4, 0.5, 0.6)
     m = NerfProposalMetric(2)
     for i in range(3):  # one sample per update: the counts add up
         m.update([_level(), _level(torch.from_numpy(measured[i:i + 1]), None, torch.from_numpy(explicit[i:i + 1]))],
