@@ -119,7 +119,7 @@ class NerfProposalMetric(_LevelCounts):
             known = lab != 255
             occupied = (lab >= 1) & (lab <= 254)
             p = pred & known
-            explicit = getattr(level, "explicit", None)
+            explicit = level.explicit
             missed = occupied & ~explicit.to(lab.device) if explicit is not None else torch.zeros_like(occupied)
             row = torch.tensor([float((p & occupied).sum()), float(p.sum()), float(occupied.sum()),
                                 float(lab.shape[0]), float(missed.sum()), float((missed & p).sum())],

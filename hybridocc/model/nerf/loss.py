@@ -99,9 +99,7 @@ def free_space_per_sample(sigma: Tensor, t: Tensor, target: Tensor, voxel_size: 
     tgt = target.float().unsqueeze(1)  # (R, 1)
     front = (t.float() < (1.0 - margin) * tgt) & (tgt > 0)  # (R, S)
     tau = torch.where(front, sigma.float().clamp_min(0.0) * float(voxel_size), sigma.new_zeros((), dtype=torch.float32))
-    rows = torch.stack([tau.sum(1), front.float().sum(1)], 1)  # (R, 2)
-    sums = group_sum(rows, ray_sample.long(), batch_size)  # (B, 2)
-    return sums[:, 0] / sums[:, 1].clamp_min(1.0)
+    return mean_per_sample(tau.sum(1), ray_sample, batch_size, counts=front.sum(1))  # (R,) -> (B,)
 
 
 def surface_per_sample(weights: Tensor, t: Tensor, target: Tensor, inside: Tensor | None, ray_sample: Tensor,
@@ -120,15 +118,17 @@ def surface_per_sample(weights: Tensor, t: Tensor, target: Tensor, inside: Tenso
     within = t.float() <= (1.0 + margin) * tgt.unsqueeze(1)  # (R, S)
     opacity = torch.where(within, weights.float(), weights.new_zeros((), dtype=torch.float32)).sum(1)  # (R,)
     per = torch.where(keep, -torch.log(opacity.clamp(eps, 1.0)), opacity.new_zeros(()))
-    sums = group_sum(torch.stack([per, keep.float()], 1), ray_sample.long(), batch_size)  # (B, 2)
-    return sums[:, 0] / sums[:, 1].clamp_min(1.0)
+    return mean_per_sample(per, ray_sample, batch_size, counts=keep)  # (R,) -> (B,)
 
 
-def mean_per_sample(values: Tensor, sample: Tensor, batch_size: int) -> Tensor:
-    """values (M,), sample (M,) -> (B,) float32: the mean of each sample's rows, 0 for a sample without rows."""
+def mean_per_sample(values: Tensor, sample: Tensor, batch_size: int, counts: Tensor | None = None) -> Tensor:
+    """values (M,), sample (M,) -> (B,) float32: the mean of each sample's rows, 0 for a sample without rows.
+    counts (M,) or None (1 each): how many entries a row stands for, its value being their sum (the mean is
+    Σ values / Σ counts over the sample's rows; a row of count 0 adds nothing)."""
     _check_rows("mean_per_sample", sample, batch_size, values=values)
     v = values.float()
-    sums = group_sum(torch.stack([v, torch.ones_like(v)], 1), sample.long(), batch_size)  # (M, 2) -> (B, 2)
+    n = torch.ones_like(v) if counts is None else counts.float()
+    sums = group_sum(torch.stack([v, n], 1), sample.long(), batch_size)  # (M, 2) -> (B, 2)
     return sums[:, 0] / sums[:, 1].clamp_min(1.0)
 
 
