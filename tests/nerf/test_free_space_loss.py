@@ -20,7 +20,7 @@ pytestmark = pytest.mark.usefixtures("single_thread")  # tests/nerf/conftest.py
 
 
 def free_space_loop(sigma, t, target, voxel, ray_sample, b, margin):
-    """Per sample b: the mean of max(σ, 0)·voxel over every (ray, sample) of b with 0 < t < (1 - margin)·target,
+    """Per sample b: the mean of max(σ, 0)·voxel over every (ray, sample) of b with target > 0 and t < (1 - margin)·target,
     by explicit loops; 0 where there is none."""
     out = []
     for i in range(b):
