@@ -153,7 +153,8 @@ def test_nerf_recall_beyond_explicit_counts_what_the_union_can_add():
     assert row["recall_beyond_explicit"] == pytest.approx(recovered / missed)
     assert row["missed_per_sample"] == pytest.approx(missed / 3)
     everything = NerfProposalMetric(2)
-    everything.update([_level(), _level(torch.from_numpy(measured), None, torch.ones(labels.shape, dtype=torch.bool))], lab)
+    all_explicit = torch.ones(labels.shape, dtype=torch.bool)
+    everything.update([_level(), _level(torch.from_numpy(measured), None, all_explicit)], lab)
     assert everything.compute()[0]["recall_beyond_explicit"] is None  # O_exp misses nothing
 
 

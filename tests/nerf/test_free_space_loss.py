@@ -20,8 +20,8 @@ pytestmark = pytest.mark.usefixtures("single_thread")  # tests/nerf/conftest.py
 
 
 def free_space_loop(sigma, t, target, voxel, ray_sample, b, margin):
-    """Per sample b: the mean of max(σ, 0)·voxel over every (ray, sample) of b with target > 0 and t < (1 - margin)·target,
-    by explicit loops; 0 where there is none."""
+    """Per sample b: the mean of max(σ, 0)·voxel over every (ray, sample) of b with target > 0 and
+    t < (1 - margin)·target, by explicit loops; 0 where there is none."""
     out = []
     for i in range(b):
         vals = []
@@ -139,7 +139,8 @@ def surface_loop(weights, t, target, inside, ray_sample, b, margin, eps=1e-4):
         for r in range(t.shape[0]):
             if int(ray_sample[r]) != i or float(target[r]) <= 0 or not bool(inside[r]):
                 continue
-            a = sum(float(weights[r, s]) for s in range(t.shape[1]) if float(t[r, s]) <= (1 + margin) * float(target[r]))
+            bound = (1 + margin) * float(target[r])
+            a = sum(float(weights[r, s]) for s in range(t.shape[1]) if float(t[r, s]) <= bound)
             vals.append(-math.log(min(max(a, eps), 1.0)))
         out.append(sum(vals) / len(vals) if vals else 0.0)
     return torch.tensor(out)
