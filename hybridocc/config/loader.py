@@ -352,6 +352,7 @@ STORED_BEFORE: dict[tuple[str, ...], object] = {
     ("model", "nerf", "field_init"): "kaiming",
     ("model", "nerf", "depth_outside"): "keep",
     ("model", "nerf", "proposal_precision"): 0.0,
+    ("model", "nerf", "proposal_threshold"): 0.0,
     ("model", "nerf", "grad_warmup"): 0,
     ("model", "nerf", "oracle"): "none",
     ("model", "nerf", "encoder_grad"): True,

@@ -271,6 +271,10 @@ class NerfConfig:
     """0 = O_imp = occupancy >= θ (the paper). p > 0: each level's implicit threshold is the lowest of 20 bins in
     [0, 1] at which the implicit-only proposals (those not already in O_exp) had precision >= p against the
     level's labels over training (EMAs of per-bin counts, kept in the checkpoint; θ until counts exist)."""
+    proposal_threshold: float = F(0.0, ge=0.0, le=1.0)
+    """0 = O_imp = occupancy >= θ (the paper). t > 0: O_imp = occupancy >= t at every level the branch serves,
+    in training and evaluation (θ still selects O_exp): a lower t proposes more of the voxels whose coarse parent
+    was predicted empty, at a lower precision. Not with ``proposal_precision`` (which sets its own threshold)."""
     oracle: str = F("none", choices=("none", "gt", "degraded"))
     """What O_imp enters the query union as, at the levels the branch serves (the branch still runs and trains
     its loss as usual; only the union's mask and its cap score change): none = the branch's own proposal (the

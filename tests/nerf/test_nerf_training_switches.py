@@ -1,7 +1,7 @@
 """The NeRF branch's training switches change what they should: BCE targets from the finest labels
 (bce_target), the field's output initialisation (field_init) and the gradient it sends into the encoder,
-LiDAR hits outside the grid (depth_outside), the precision-controlled implicit threshold
-(proposal_precision) and the levels the branch serves (levels)."""
+LiDAR hits outside the grid (depth_outside), the precision-controlled and the fixed implicit threshold
+(proposal_precision, proposal_threshold) and the levels the branch serves (levels)."""
 
 from __future__ import annotations
 
@@ -210,6 +210,33 @@ def test_proposal_precision_tracks_counts_and_the_model_thresholds_with_them():
     # without the switch: θ and no buffer
     plain = build_model(tiny_config())
     assert plain.branch.proposal_counts is None and plain.branch.proposal_threshold(0) is None
+
+
+def test_proposal_threshold_sets_o_imp_at_every_branch_level_in_training_and_eval():
+    torch.manual_seed(0)
+    # a Kaiming field: its random occupancies spread over [0, 1], so 0.3 and θ = 0.5 select different sets;
+    # proposals=paper: the field at every voxel (fast leaves out O_exp and the children of empty coarse voxels)
+    cfg = tiny_config("model.nerf.proposal_threshold=0.3", "model.nerf.field_init=kaiming",
+                      "model.nerf.proposals=paper")
+    model = build_model(cfg)
+    assert model.branch.proposal_counts is None
+    for training in (True, False):
+        model.train(training)
+        with torch.set_grad_enabled(training):
+            out = model(tiny_batch())
+        for l in model.branch.level_ids:
+            lv = out.levels[l]
+            assert torch.equal(lv.implicit_mask, lv.implicit >= 0.3)
+            assert int(lv.implicit_mask.sum()) > int((lv.implicit >= 0.5).sum())  # not θ's set
+            if training:  # the training proposals' stats count with the same threshold
+                assert float(lv.branch_loss.terms["imp_n"]) == float(((lv.implicit >= 0.3) & ~lv.explicit).sum())
+            # O_exp still comes from θ on the coarser level's prediction
+            coarse = out.levels[l - 1].prediction.occupancy_dense() >= 0.5
+            assert int(lv.explicit.sum()) == 8 * int(coarse.sum())
+    with pytest.raises(ValueError, match="proposal_threshold=0.3 and proposal_precision=0.9"):
+        build_model(tiny_config("model.nerf.proposal_threshold=0.3", "model.nerf.proposal_precision=0.9"))
+    with pytest.raises(ValueError, match="proposal_threshold"):
+        tiny_config("model.nerf.proposal_threshold=1.5")
 
 
 def test_implicit_only_stats_counts_by_hand():

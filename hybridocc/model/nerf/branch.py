@@ -454,7 +454,8 @@ class NerfBranch(nn.Module):
             **dataclasses.asdict(PROPOSAL_MODES[n.proposals]),
             sphere_unet_width=n.sphere_unet_width or None, sphere_unet_stride=n.sphere_unet_stride,
             bce_target=n.bce_target, field_init=n.field_init, depth_outside=n.depth_outside,
-            proposal_precision=n.proposal_precision, threshold=t.threshold, grad_warmup=n.grad_warmup,
+            proposal_precision=n.proposal_precision, proposal_threshold=n.proposal_threshold, threshold=t.threshold,
+            grad_warmup=n.grad_warmup,
             encoder_grad=n.encoder_grad,
         )
 
@@ -496,6 +497,7 @@ class NerfBranch(nn.Module):
         field_init: str = "kaiming",
         depth_outside: str = "keep",
         proposal_precision: float = 0.0,
+        proposal_threshold: float = 0.0,
         threshold: float = 0.5,
         grad_warmup: int = 0,
         encoder_grad: bool = True,
@@ -533,12 +535,18 @@ class NerfBranch(nn.Module):
             raise ValueError(f"NerfBranch: depth_outside must be one of {DEPTH_OUTSIDE}, got {depth_outside!r}")
         if not 0.0 <= float(proposal_precision) < 1.0:
             raise ValueError(f"NerfBranch: proposal_precision must be in [0, 1), got {proposal_precision}")
+        if not 0.0 <= float(proposal_threshold) <= 1.0:
+            raise ValueError(f"NerfBranch: proposal_threshold must be in [0, 1] (0 = θ), got {proposal_threshold}")
+        if float(proposal_threshold) > 0 and float(proposal_precision) > 0:
+            raise ValueError(f"NerfBranch: proposal_threshold={proposal_threshold} and proposal_precision="
+                             f"{proposal_precision} both set the implicit threshold; set one of them (the other 0)")
         if int(grad_warmup) < 0:
             raise ValueError(f"NerfBranch: grad_warmup must be >= 0 training steps, got {grad_warmup}")
         self.bce_target, self.field_init, self.depth_outside = bce_target, field_init, depth_outside
         self.grad_warmup = int(grad_warmup)
         self.encoder_grad = bool(encoder_grad)
         self.proposal_precision, self.threshold = float(proposal_precision), float(threshold)
+        self.fixed_threshold = float(proposal_threshold)
         self.candidates, self.skip_explicit = candidates, bool(skip_explicit)
         self.proposal_views = proposal_views
         self.candidate_threshold, self.candidate_dilation = float(candidate_threshold), int(candidate_dilation)
@@ -1038,8 +1046,12 @@ class NerfBranch(nn.Module):
         return min(1.0, max(0.0, float(self.steps_seen - 1) / self.grad_warmup))
 
     def proposal_threshold(self, level_idx: int) -> Tensor | None:
-        """This level's threshold on the proposal occupancy (a 0-d tensor) with ``proposal_precision`` > 0
-        (``precision_threshold`` of the tracked counts; θ until there are counts), else None (the model's θ)."""
+        """This level's threshold on the proposal occupancy (a 0-d tensor): ``proposal_threshold`` when set,
+        with ``proposal_precision`` > 0 ``precision_threshold`` of the tracked counts (θ until there are
+        counts), else None (the model's θ)."""
+        if self.fixed_threshold > 0:
+            self._check_level(level_idx)
+            return torch.tensor(self.fixed_threshold)
         if self.proposal_counts is None:
             return None
         return precision_threshold(self.proposal_counts[self._check_level(level_idx)], self.proposal_precision,
