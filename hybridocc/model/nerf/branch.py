@@ -455,8 +455,7 @@ class NerfBranch(nn.Module):
             sphere_unet_width=n.sphere_unet_width or None, sphere_unet_stride=n.sphere_unet_stride,
             bce_target=n.bce_target, field_init=n.field_init, depth_outside=n.depth_outside,
             proposal_precision=n.proposal_precision, proposal_threshold=n.proposal_threshold, threshold=t.threshold,
-            grad_warmup=n.grad_warmup,
-            encoder_grad=n.encoder_grad,
+            grad_warmup=n.grad_warmup, encoder_grad=n.encoder_grad,
         )
 
     def __init__(
@@ -1046,9 +1045,9 @@ class NerfBranch(nn.Module):
         return min(1.0, max(0.0, float(self.steps_seen - 1) / self.grad_warmup))
 
     def proposal_threshold(self, level_idx: int) -> Tensor | None:
-        """This level's threshold on the proposal occupancy (a 0-d tensor): ``proposal_threshold`` when set,
-        with ``proposal_precision`` > 0 ``precision_threshold`` of the tracked counts (θ until there are
-        counts), else None (the model's θ)."""
+        """This level's threshold on the proposal occupancy (a 0-d tensor): ``proposal_threshold`` where it is
+        > 0; else, with ``proposal_precision`` > 0, ``precision_threshold`` of the tracked counts (θ until there
+        are counts); else None (the model's θ)."""
         if self.fixed_threshold > 0:
             self._check_level(level_idx)
             return torch.tensor(self.fixed_threshold)
