@@ -357,6 +357,7 @@ STORED_BEFORE: dict[tuple[str, ...], object] = {
     ("model", "nerf", "oracle"): "none",
     ("model", "nerf", "encoder_grad"): True,
     ("model", "nerf", "train_proposals"): True,
+    ("model", "nerf", "query_prior"): False,
     ("loss", "free_space_weight"): 0.0,
     ("loss", "surface_weight"): 0.0,
 }

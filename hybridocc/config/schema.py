@@ -291,6 +291,13 @@ class NerfConfig:
     encoder_grad: bool = True
     """True = L_imp's gradient reaches the image encoder (the paper). False = the branch reads the image
     features detached: L_imp trains the field (and the sphere U-Net) only, never the encoder."""
+    query_prior: bool = False
+    """False = the branch's occupancy only selects queries (the paper). True = every query of a level the branch
+    serves also starts from it: its voxel's fused NeRF occupancy (the field's value there, also at the explicit
+    voxels that the fast proposal mode does not evaluate; detached) enters the query's initial embedding through
+    a small MLP, beside the parent feature and the position embedding. The field is trained on LiDAR depth,
+    the Transformer's classifier only on voxel labels: this hands the classifier the field's depth cue along the
+    camera rays. Needs the Transformer branch and an implicit branch."""
     train_proposals: bool = True
     """True = the implicit proposals join the query set in training as in eval (the paper). False = in training
     only the explicit proposals (children of occupied coarse voxels) are queries; eval adds O_imp as usual. The

@@ -114,12 +114,17 @@ def build_model(cfg: Config) -> nn.Module:
     _check_levels(cfg, encoder, NUM_LEVELS)
     t, n, r = cfg.model.transformer, cfg.model.nerf, cfg.runtime
     transformer = None
+    if n.query_prior and not (t.enabled and implicit_branch_class(cfg) is NerfBranch):
+        raise ValueError("model.nerf.query_prior=true feeds the NeRF branch's occupancy into the Transformer's queries: "
+                         "it needs model.transformer.enabled=true and the NeRF branch (model.nerf.enabled=true, "
+                         "model.implicit.kind=nerf); or set model.nerf.query_prior=false")
+    prior_levels = {int(v) - 1 for v in n.levels} if n.query_prior else set()  # model levels the branch serves
     if t.enabled:
         transformer = nn.ModuleList(
             TransformerLevel(grids[l], c_in, t.embed_dims[l], None if l == 0 else t.embed_dims[l - 1],
                              t.num_layers[l], t.num_heads, t.num_points[l], t.ffn_ratio, t.dropout,
                              cfg.data.num_classes, num_cams, t.sparse_conv, r.conv_backend, r.query_chunk,
-                             t.conv_depth[l])
+                             t.conv_depth[l], prior=l in prior_levels)
             for l in range(NUM_LEVELS)
         )
     if transformer is not None:

@@ -12,6 +12,7 @@ Data flow for one batch (levels l = 0..3 are V1..V4, coarse -> fine; level l att
              occupancy = max over cameras of the field's occupancy at V_l voxel centres)
         O_imp,l = occupancy >= θ
         Q_l,s   = Q[O_imp,l] ∪ Q[O_exp,l]  (optional cap: explicit voxels first, then implicit-only by score)
+        (model.nerf.query_prior: each query's initial embedding also reads the branch's occupancy at its voxel)
         SCA + sparse 3D conv over Q_l,s; O_l = h(Q_l,s + up(Q_{l-1,s}))
     -> HybridOccOutput.levels: 4 LevelOutput (prediction, proposals, stats, branch loss, diagnostics)
     criterion: L = Σ_l α_l CE_l + β Σ_l α_l branch_loss_l
@@ -278,7 +279,13 @@ class HybridOcc(nn.Module):
                 qs = QuerySet.from_mask(selected, grid)
                 # counts stay 0-d device tensors (no GPU -> CPU sync per level); readers convert
                 level.stats = ProposalStats(level.explicit.sum(), implicit.sum(), qs.size, b * grid.num_voxels)
-            feat, logits = self.transformer[l](feats[l], qs, batch.views, prev)
+            prior = None
+            if l > 0 and self.transformer[l].prior is not None:
+                if branch is None or branch.prior is None:
+                    raise ValueError(f"level V{l + 1} takes the implicit branch's occupancy as a query prior "
+                                     "(model.nerf.query_prior), but the branch gave none at this level")
+                prior = qs.gather_dense(branch.prior)  # (B, X, Y, Z) -> (M,)
+            feat, logits = self.transformer[l](feats[l], qs, batch.views, prev, prior)
             level.prediction = LevelPrediction(qs, logits)
             levels.append(level)
             prev = (feat, qs)

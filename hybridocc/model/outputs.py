@@ -181,6 +181,9 @@ class BranchOutput:
     the implicit proposals alone; evaluation only), None unless the branch was asked for it."""
     rendered: RenderedDepth | None = None
     """The depth the branch rendered at this level (a ray-rendering branch given depth targets), else None."""
+    prior: Tensor | None = None
+    """(B, X, Y, Z) float in [0, 1], detached: the branch's occupancy at every voxel the level can query (O_exp and
+    every voxel ``occupancy`` covers), the queries' prior feature (``model.nerf.query_prior``); None unless asked."""
 
 
 class ImplicitBranch(Protocol):

@@ -414,7 +414,8 @@ class NerfBranch(nn.Module):
     field of view, image + margin, holds it: the paper's max over cameras) or "image_first" (the cameras
     whose image holds its projection; the margin cameras only for a voxel that no image sees), see
     :func:`proposal_pairs` (the config sets these five together, :data:`PROPOSAL_MODES`); encoder_grad: False = the branch reads its image features detached (L_imp trains
-    the fields and sphere U-Nets only, never the encoder).
+    the fields and sphere U-Nets only, never the encoder); query_prior: also return ``BranchOutput.prior``, the
+    field's occupancy at every voxel the level can query (``model.nerf.query_prior``).
 
     Built from the config by :meth:`from_config` (``model.nerf`` and the loss weights of ``loss``).
     """
@@ -455,7 +456,7 @@ class NerfBranch(nn.Module):
             sphere_unet_width=n.sphere_unet_width or None, sphere_unet_stride=n.sphere_unet_stride,
             bce_target=n.bce_target, field_init=n.field_init, depth_outside=n.depth_outside,
             proposal_precision=n.proposal_precision, proposal_threshold=n.proposal_threshold, threshold=t.threshold,
-            grad_warmup=n.grad_warmup, encoder_grad=n.encoder_grad,
+            grad_warmup=n.grad_warmup, encoder_grad=n.encoder_grad, query_prior=n.query_prior,
         )
 
     def __init__(
@@ -500,6 +501,7 @@ class NerfBranch(nn.Module):
         threshold: float = 0.5,
         grad_warmup: int = 0,
         encoder_grad: bool = True,
+        query_prior: bool = False,
     ) -> None:
         super().__init__()
         if field not in FIELDS:
@@ -544,6 +546,7 @@ class NerfBranch(nn.Module):
         self.bce_target, self.field_init, self.depth_outside = bce_target, field_init, depth_outside
         self.grad_warmup = int(grad_warmup)
         self.encoder_grad = bool(encoder_grad)
+        self.query_prior = bool(query_prior)
         self.proposal_precision, self.threshold = float(proposal_precision), float(threshold)
         self.fixed_threshold = float(proposal_threshold)
         self.candidates, self.skip_explicit = candidates, bool(skip_explicit)
@@ -874,6 +877,7 @@ class NerfBranch(nn.Module):
         sphere: SphericalFeatures | None = None,
         guide: OccupancyGuide | None = None,
         everywhere: bool = False,
+        voxels: Tensor | None = None,
     ) -> Tensor:
         """Occupancy of the voxels of ``grid``: (B, X, Y, Z) float in [0, 1].
 
@@ -889,10 +893,17 @@ class NerfBranch(nn.Module):
         ``guide.explicit`` (0 there). At an evaluated voxel the value is the one "all" gives.
         ``proposal_views="image_first"``: the max over the cameras of :func:`proposal_pairs` only.
         ``everywhere``: the paper's evaluation whatever the switches (every voxel, every camera that sees
-        it): the field's occupancy alone, for measuring it (``measure_everywhere``).
+        it): the field's occupancy alone, for measuring it (``measure_everywhere``). ``voxels`` (B, X, Y, Z) bool:
+        exactly these voxels instead of the switches' candidates (in the cameras ``proposal_views`` gives).
         """
         b, n = self._validate(feats, views)
-        candidates = None if everywhere else self._candidate_voxels(guide, grid, b)  # (B, X, Y, Z) bool, None = all
+        if voxels is not None:
+            if everywhere or tuple(voxels.shape) != (b, *grid.shape):
+                raise ValueError(f"NerfBranch.propose: voxels must be ({b}, {', '.join(map(str, grid.shape))}) bool "
+                                 f"and not with everywhere=True, got {tuple(voxels.shape)}, everywhere={everywhere}")
+            candidates = voxels.bool()
+        else:
+            candidates = None if everywhere else self._candidate_voxels(guide, grid, b)  # (B, X, Y, Z), None = all
         field = self.field_for(level_idx)
         dtype = feats.dtype if feats.dtype in (torch.float32, torch.float64) else torch.float32
         sphere = self._sphere(sphere, feats, views, level_idx)
@@ -1012,6 +1023,7 @@ class NerfBranch(nn.Module):
                 loss = self.loss(diagnostics, features.shape[0])
         with torch.no_grad():
             occupancy = self.propose(idx, features, views, grid, sphere=sphere, guide=guide).float()
+            prior = self._query_prior(idx, features, views, grid, sphere, guide, occupancy) if self.query_prior else None
             threshold = self.proposal_threshold(idx)
             measured = None
             if self.measure_everywhere and not self.training:
@@ -1031,7 +1043,19 @@ class NerfBranch(nn.Module):
         rendered = None if diagnostics is None else RenderedDepth(
             diagnostics.ray_batch, diagnostics.ray_camera, diagnostics.ray_pixel, diagnostics.depth_pred,
             diagnostics.depth_target, diagnostics.depth_inside)
-        return BranchOutput(occupancy, loss, diagnostics, threshold, measured, rendered)
+        return BranchOutput(occupancy, loss, diagnostics, threshold, measured, rendered, prior)
+
+    def _query_prior(self, idx: int, features: Tensor, views: CameraViews, grid: VoxelGrid,
+                     sphere: SphericalFeatures, guide: OccupancyGuide | None, occupancy: Tensor) -> Tensor:
+        """``BranchOutput.prior``: ``occupancy`` (B, X, Y, Z) with the field's value filled in at the explicit
+        voxels ``propose`` left out (skip_explicit, coarse candidates) -> (B, X, Y, Z) float. Every query of the
+        level (O_exp ∪ O_imp, O_imp within the evaluated voxels) then has the field's occupancy."""
+        evaluated = self._candidate_voxels(guide, grid, occupancy.shape[0])  # None = every voxel
+        if evaluated is None or guide is None or guide.explicit is None:
+            return occupancy
+        missing = guide.explicit & ~evaluated
+        extra = self.propose(idx, features, views, grid, sphere=sphere, voxels=missing).float()
+        return torch.maximum(occupancy, extra)
 
     def encoder_gradient_scale(self) -> float:
         """The factor on the gradient L_imp sends back into the image features: 0 with ``encoder_grad=False``

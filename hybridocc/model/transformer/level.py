@@ -29,15 +29,18 @@ class TransformerLevel(nn.Module):
 
     Dense level: learned per-voxel query embeddings. Sparse level: a query is initialised from its parent's
     feature (up(Q_{l-1,s}), a learned "empty parent" vector when the parent was not selected) plus an MLP
-    embedding of its normalised voxel centre. Output O_l = h(Q_l,s + up(Q_{l-1,s})).
+    embedding of its normalised voxel centre (+ with ``prior``, an MLP embedding of a per-query scalar in [0, 1],
+    the implicit branch's occupancy at the voxel). Output O_l = h(Q_l,s + up(Q_{l-1,s})).
     """
 
     def __init__(self, grid: VoxelGrid, in_channels: int, dim: int, prev_dim: int | None, num_layers: int,
                  num_heads: int, num_points: int, ffn_ratio: int, dropout: float, num_classes: int,
                  num_cams: int, sparse_conv: bool = True, conv_backend: str = "auto", chunk_size: int = 32768,
-                 conv_depth: int = 2):
+                 conv_depth: int = 2, prior: bool = False):
         super().__init__()
         self.grid, self.dense = grid, prev_dim is None
+        if prior and self.dense:
+            raise ValueError("TransformerLevel: the dense first level takes no query prior (no implicit branch there)")
         self.transfer = nn.Sequential(nn.Conv2d(in_channels, dim, 1), nn.ReLU(inplace=True))
         self.cams_embed = nn.Parameter(torch.randn(num_cams, dim))
         if self.dense:
@@ -49,6 +52,7 @@ class TransformerLevel(nn.Module):
             self.skip_proj = nn.Linear(prev_dim, dim)
             self.empty_parent = nn.Parameter(torch.zeros(prev_dim))
             conv = "sparse" if sparse_conv else None
+        self.prior = nn.Sequential(nn.Linear(1, dim), nn.ReLU(inplace=True), nn.Linear(dim, dim)) if prior else None
         self.layers = nn.ModuleList(
             VoxelEncoderLayer(dim, dim * ffn_ratio, num_heads, num_points, 1, dropout, conv, conv_backend, chunk_size,
                               conv_depth)
@@ -71,9 +75,16 @@ class TransformerLevel(nn.Module):
         return value + self.cams_embed[camera_ids][:, :, None, :], shapes
 
     def forward(self, feats: Tensor, qs: QuerySet, views: CameraViews,
-                prev: tuple[Tensor, QuerySet] | None = None) -> tuple[Tensor, Tensor]:
-        """feats (B, N, C_in, h, w); qs: this level's queries; views: the batch's cameras -> (features
-        (M, dim), logits (M, classes) or None when built with num_classes=0)."""
+                prev: tuple[Tensor, QuerySet] | None = None, prior: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """feats (B, N, C_in, h, w); qs: this level's queries; views: the batch's cameras; prior (M,) float: the
+        queries' prior, exactly when built with ``prior`` -> (features (M, dim), logits (M, classes) or None when
+        built with num_classes=0)."""
+        if (prior is None) != (self.prior is None):
+            raise ValueError("TransformerLevel: a level built with prior=True needs the queries' prior (M,) and one "
+                             f"built without takes none; built with prior={self.prior is not None}, given "
+                             f"{'none' if prior is None else tuple(prior.shape)}")
+        if prior is not None and tuple(prior.shape) != (qs.size,):
+            raise ValueError(f"TransformerLevel: prior must be ({qs.size},), one value per query, got {tuple(prior.shape)}")
         if self.dense:
             if qs.size != qs.batch_size * self.grid.num_voxels:
                 raise ValueError("dense level expects QuerySet.dense(...) queries")
@@ -87,6 +98,8 @@ class TransformerLevel(nn.Module):
             gathered = prev_feat[rows.clamp_min(0)] if prev_feat.shape[0] else prev_feat.new_zeros(rows.shape[0], prev_feat.shape[1])
             parent = torch.where((rows >= 0).unsqueeze(1), gathered, self.empty_parent.expand_as(gathered))
             query = self.up_proj(parent) + self.pos(qs.normalized())
+            if self.prior is not None:
+                query = query + self.prior(prior.to(query.dtype).unsqueeze(1))  # (M,) -> (M, 1) -> (M, dim)
             skip = self.skip_proj(parent)
         if qs.size == 0:
             # no query (no coarse voxel over θ and no implicit proposal): nothing to attend. The empty output
