@@ -115,9 +115,9 @@ def build_model(cfg: Config) -> nn.Module:
     t, n, r = cfg.model.transformer, cfg.model.nerf, cfg.runtime
     transformer = None
     if n.query_prior and not (t.enabled and implicit_branch_class(cfg) is NerfBranch):
-        raise ValueError("model.nerf.query_prior=true feeds the NeRF branch's occupancy into the Transformer's queries: "
-                         "it needs model.transformer.enabled=true and the NeRF branch (model.nerf.enabled=true, "
-                         "model.implicit.kind=nerf); or set model.nerf.query_prior=false")
+        raise ValueError("model.nerf.query_prior=true feeds the NeRF branch's occupancy into the Transformer's "
+                         "queries: it needs model.transformer.enabled=true and the NeRF branch "
+                         "(model.nerf.enabled=true, model.implicit.kind=nerf); or set model.nerf.query_prior=false")
     prior_levels = {int(v) - 1 for v in n.levels} if n.query_prior else set()  # model levels the branch serves
     if t.enabled:
         transformer = nn.ModuleList(

@@ -1023,7 +1023,9 @@ class NerfBranch(nn.Module):
                 loss = self.loss(diagnostics, features.shape[0])
         with torch.no_grad():
             occupancy = self.propose(idx, features, views, grid, sphere=sphere, guide=guide).float()
-            prior = self._query_prior(idx, features, views, grid, sphere, guide, occupancy) if self.query_prior else None
+            prior = None
+            if self.query_prior:
+                prior = self._query_prior(idx, features, views, grid, sphere, guide, occupancy)
             threshold = self.proposal_threshold(idx)
             measured = None
             if self.measure_everywhere and not self.training:

@@ -84,7 +84,8 @@ class TransformerLevel(nn.Module):
                              f"built without takes none; built with prior={self.prior is not None}, given "
                              f"{'none' if prior is None else tuple(prior.shape)}")
         if prior is not None and tuple(prior.shape) != (qs.size,):
-            raise ValueError(f"TransformerLevel: prior must be ({qs.size},), one value per query, got {tuple(prior.shape)}")
+            raise ValueError(f"TransformerLevel: prior must be ({qs.size},), one value per query, got "
+                             f"{tuple(prior.shape)}")
         if self.dense:
             if qs.size != qs.batch_size * self.grid.num_voxels:
                 raise ValueError("dense level expects QuerySet.dense(...) queries")
