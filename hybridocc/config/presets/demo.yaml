@@ -17,6 +17,9 @@ model:
     # quarter cheaper, the same quality on paired seeds
     stem: plain
   transformer:
+    # two encoder layers (SCA + FFN + sparse conv) at V3 and V4, not one: more spatial context for the fine
+    # classifiers, which call most of the occupied voxels above the ground empty (docs/performance.md)
+    num_layers: [2, 1, 2, 2]
     # one submanifold conv (not two) per sparse conv block at the finest level V4, the largest sparse cost of
     # the step (~9k queries): a step ~6 % shorter, SC IoU higher on 3 of 3 paired seeds, mIoU equal
     conv_depth: [2, 2, 2, 1]

@@ -27,7 +27,7 @@ model:
     fpn_channels: 64
   transformer:
     embed_dims: [64, 64, 48, 32]
-    num_layers: [2, 1, 1, 1]  # preset demo also sets conv_depth [2, 2, 2, 1]: one sparse conv per block at V4
+    num_layers: [2, 1, 1, 1]  # preset demo: [2, 1, 2, 2], and conv_depth [2, 2, 2, 1] (one sparse conv per block at V4)
     num_points: [4, 4, 4, 2]
     num_heads: 4
     dropout: 0.0
