@@ -171,8 +171,8 @@ def gt_head(level_module, occupied, uncertain=None):
     orig = level_module.forward
     unc_logit = math.log((1.0 - UNCERTAIN_OCCUPANCY) / UNCERTAIN_OCCUPANCY)
 
-    def forward(feats, qs, views, prev=None):
-        feat, logits = orig(feats, qs, views, prev)
+    def forward(feats, qs, views, prev=None, **kwargs):
+        feat, logits = orig(feats, qs, views, prev, **kwargs)
         if logits is None or qs.size == 0:
             return feat, logits
 

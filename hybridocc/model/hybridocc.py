@@ -285,7 +285,8 @@ class HybridOcc(nn.Module):
                     raise ValueError(f"level V{l + 1} takes the implicit branch's occupancy as a query prior "
                                      "(model.nerf.query_prior), but the branch gave none at this level")
                 prior = qs.gather_dense(branch.prior)  # (B, X, Y, Z) -> (M,)
-            feat, logits = self.transformer[l](feats[l], qs, batch.views, prev, prior)
+            extra = {} if prior is None else {"prior": prior}
+            feat, logits = self.transformer[l](feats[l], qs, batch.views, prev, **extra)
             level.prediction = LevelPrediction(qs, logits)
             levels.append(level)
             prev = (feat, qs)
