@@ -250,6 +250,7 @@ class HybridOcc(nn.Module):
         prev: tuple[Tensor, QuerySet] | None = None
         for l, grid in enumerate(self.grids):
             level = LevelOutput()
+            prior = None  # (M,) the branch's occupancy at the queries (model.nerf.query_prior), else None
             if l == 0:
                 qs = QuerySet.dense(grid, b, feats[0].device)
             else:
@@ -279,14 +280,10 @@ class HybridOcc(nn.Module):
                 qs = QuerySet.from_mask(selected, grid)
                 # counts stay 0-d device tensors (no GPU -> CPU sync per level); readers convert
                 level.stats = ProposalStats(level.explicit.sum(), implicit.sum(), qs.size, b * grid.num_voxels)
-            prior = None
-            if l > 0 and self.transformer[l].prior is not None:
-                if branch is None or branch.prior is None:
-                    raise ValueError(f"level V{l + 1} takes the implicit branch's occupancy as a query prior "
-                                     "(model.nerf.query_prior), but the branch gave none at this level")
-                prior = qs.gather_dense(branch.prior)  # (B, X, Y, Z) -> (M,)
-            extra = {} if prior is None else {"prior": prior}
-            feat, logits = self.transformer[l](feats[l], qs, batch.views, prev, **extra)
+                if branch is not None and branch.prior is not None:
+                    prior = qs.gather_dense(branch.prior)  # (B, X, Y, Z) -> (M,)
+            # the level refuses a prior it was not built for, and a missing one it needs
+            feat, logits = self.transformer[l](feats[l], qs, batch.views, prev, prior=prior)
             level.prediction = LevelPrediction(qs, logits)
             levels.append(level)
             prev = (feat, qs)

@@ -66,7 +66,7 @@ def test_query_prior_changes_the_predictions_and_trains_its_embedding():
         with torch.no_grad():
             out = model(batch)
         logits[value] = [out.levels[l].prediction.logits for l in (1, 2, 3)]
-        model.branch.forward = type(model.branch).forward.__get__(model.branch)
+        del model.branch.forward  # the class's forward again
     # the same V2 queries (children of V1, which the prior does not touch), other V2 logits
     assert logits[0.0][0].shape == logits[1.0][0].shape
     assert not torch.allclose(logits[0.0][0], logits[1.0][0])

@@ -80,8 +80,9 @@ class TransformerLevel(nn.Module):
         queries' prior, exactly when built with ``prior`` -> (features (M, dim), logits (M, classes) or None when
         built with num_classes=0)."""
         if (prior is None) != (self.prior is None):
-            raise ValueError("TransformerLevel: a level built with prior=True needs the queries' prior (M,) and one "
-                             f"built without takes none; built with prior={self.prior is not None}, given "
+            raise ValueError("TransformerLevel: a level built with prior=True (model.nerf.query_prior) needs the "
+                             "queries' prior (M,) and one built without takes none; built with "
+                             f"prior={self.prior is not None}, given "
                              f"{'none' if prior is None else tuple(prior.shape)}")
         if prior is not None and tuple(prior.shape) != (qs.size,):
             raise ValueError(f"TransformerLevel: prior must be ({qs.size},), one value per query, got "
