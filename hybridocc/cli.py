@@ -387,6 +387,9 @@ def _print_eval(result: dict) -> None:
         print(f"eval: {result['num_samples']} samples, SC IoU {result['iou']:.4f}, SSC mIoU {result['miou']:.4f}")
     else:
         print(f"eval: {result['num_samples']} samples, Occ3D mIoU {result['miou']:.4f}")
+    if result.get("occupancy_threshold") is not None:
+        print(f"labels: occupied where 1 - p_empty >= {result['occupancy_threshold']:g} "
+              "(eval.occupancy_threshold), else empty")
 
     def _f(x):  # strict JSON holds null for an undefined value
         return "n/a" if x is None else f"{x:.4f}"

@@ -266,7 +266,8 @@ def _panel_data(model, batch, output, cfg) -> dict:
     images = [denormalize_for_display(img.cpu(), cfg.data) for img in batch.images[0]]
     rec = {
         "token": batch.meta[0].token, "images": images, "camera_names": list(batch.meta[0].camera_names),
-        "gt": batch.voxels[0].cpu().numpy().astype(np.uint8), "pred": output.labels()[0].cpu().numpy().astype(np.uint8),
+        "gt": batch.voxels[0].cpu().numpy().astype(np.uint8),
+        "pred": output.labels(cfg.eval.occupancy_threshold)[0].cpu().numpy().astype(np.uint8),
         "queries": [(lv.queries.index[lv.queries.batch == 0].cpu().numpy(), lv.prediction.grid.shape)
                     for lv in output.levels if lv.prediction is not None],
         "lidar": batch.depth[0, 0].cpu().numpy(),

@@ -419,6 +419,12 @@ class EvalConfig:
     bf16: bool = False
     """bfloat16 autocast for the inference forward of eval / predict (and channels_last backbone); metrics
     and the argmax labels are read as usual."""
+    occupancy_threshold: Optional[float] = F(None, gt=0.0, le=1.0)
+    """The rule that turns the finest level's logits into labels, in eval, predict and the demo's report.
+    null: the argmax over all classes, empty included (the paper's and SurroundOcc's rule). τ: a voxel is
+    occupied where its occupancy 1 - p_empty is at least τ, and then takes the argmax of the non-empty
+    classes: a lower τ predicts more occupied voxels (recall for precision). The coarse levels' pruning
+    keeps its own threshold, ``model.transformer.threshold`` (θ)."""
 
 
 @dataclass(frozen=True)

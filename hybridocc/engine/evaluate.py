@@ -132,7 +132,7 @@ def evaluate_model(model, dataset, cfg: Config, info: DistInfo | None = None, pr
                 else:
                     output = model(batch)
             if batch.voxels is not None:
-                pred = to_metric_labels(cfg, output.labels())
+                pred = to_metric_labels(cfg, output.labels(cfg.eval.occupancy_threshold))
                 target = to_metric_labels(cfg, batch.voxels)
                 if cfg.eval.metric == "occ3d":
                     metric.update(pred, target, batch.mask_camera)
@@ -158,6 +158,7 @@ def evaluate_model(model, dataset, cfg: Config, info: DistInfo | None = None, pr
     metric.all_reduce()
     result = metric.compute()
     result["num_samples"] = n
+    result["occupancy_threshold"] = cfg.eval.occupancy_threshold  # the labelling rule (None: the argmax)
     if rayiou is not None:
         ray = rayiou[0].all_reduce()
         result["rayiou"] = {**ray.compute(), "origins": rayiou[2], "num_rays": ray.num_rays}

@@ -250,7 +250,7 @@ def _run_predict(model, cfg: Config, datasets: list, stems: dict[str, str], out:
     total = sum(len(ds) for ds in datasets)
 
     def on_batch(batch, output):
-        labels = output.labels().cpu().numpy().astype(np.uint8)
+        labels = output.labels(cfg.eval.occupancy_threshold).cpu().numpy().astype(np.uint8)
         for i, (meta, vol) in enumerate(zip(batch.meta, labels)):
             stem = out / stems[meta.token]
             path = stem.with_name(stem.name + suffix)

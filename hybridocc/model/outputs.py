@@ -38,9 +38,21 @@ class LevelPrediction:
         """(B, X, Y, Z) float, 0 where no query."""
         return self.queries.scatter_dense(self.occupancy().detach().float(), 0.0)
 
-    def labels_dense(self) -> Tensor:
-        """(B, X, Y, Z) int64 argmax labels, 0 (empty) where no query."""
-        return self.queries.scatter_dense(self.logits.detach().argmax(-1), 0)
+    def labels(self, occupancy_threshold: float | None = None) -> Tensor:
+        """(M,) int64 labels at the queries. ``occupancy_threshold`` None: the argmax over all classes (the
+        paper's and SurroundOcc's rule); τ: empty (0) where the occupancy 1 - p_empty is below τ, else the
+        argmax over the non-empty classes 1..C-1."""
+        logits = self.logits.detach()
+        if occupancy_threshold is None:
+            return logits.argmax(-1)
+        if not 0.0 < occupancy_threshold <= 1.0:
+            raise ValueError(f"occupancy_threshold must lie in (0, 1], got {occupancy_threshold}")
+        occupied = self.occupancy().detach() >= occupancy_threshold
+        return torch.where(occupied, logits[:, 1:].argmax(-1) + 1, torch.zeros_like(occupied, dtype=torch.int64))
+
+    def labels_dense(self, occupancy_threshold: float | None = None) -> Tensor:
+        """(B, X, Y, Z) int64 :meth:`labels`, 0 (empty) where no query."""
+        return self.queries.scatter_dense(self.labels(occupancy_threshold), 0)
 
 
 @dataclass
@@ -264,9 +276,10 @@ class HybridOccOutput:
                 return level.prediction
         raise ValueError("HybridOccOutput has no predicted level")
 
-    def labels(self) -> Tensor:
-        """(B, X, Y, Z) int64 prediction on the finest grid."""
-        return self.final().labels_dense()
+    def labels(self, occupancy_threshold: float | None = None) -> Tensor:
+        """(B, X, Y, Z) int64 prediction on the finest grid (``occupancy_threshold``: see
+        :meth:`LevelPrediction.labels`; ``eval.occupancy_threshold``)."""
+        return self.final().labels_dense(occupancy_threshold)
 
 
 def dense_prediction(logits: Tensor, grid: VoxelGrid) -> LevelPrediction:
