@@ -139,6 +139,13 @@ class TransformerConfig:
     """Spatial cross-attention layers per level (paper: 6, 3, 1, 3)."""
     num_points: tuple[int, ...] = F((8, 4, 4, 4), ge=1, length=4)
     """Deformable sampling points per level (paper: 8, 4, 4, 4)."""
+    column_anchors: tuple[float, ...] = ()
+    """Heights (metres, in the grid frame, inside the grid's z range) at which every query of every level also
+    samples the images: the point of its own column (x, y) at each height, projected into each camera that
+    sees the voxel centre, with ``num_points`` deformable points per height (BEVFormer's pillar anchors on
+    SurroundOcc's voxel queries). A height at the ground shows each query where its column meets the ground in
+    the image, a cue to its depth along the ray. Empty: one reference point, the voxel centre (SurroundOcc,
+    the paper)."""
     num_heads: int = F(8, ge=1)
     """Attention heads."""
     sparse_conv: bool = True

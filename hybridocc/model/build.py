@@ -94,11 +94,28 @@ def _check_levels(cfg: Config, encoder: BackboneFPN, needed: int) -> None:
                          f"(raise model.backbone.num_levels)")
 
 
+def _check_column_anchors(cfg: Config) -> None:
+    """``model.transformer.column_anchors``: HybridOcc's Transformer levels only, heights inside the grid."""
+    anchors = cfg.model.transformer.column_anchors
+    if not anchors:
+        return
+    if cfg.model.arch == "surroundocc" or not cfg.model.transformer.enabled:
+        raise ValueError(f"model.transformer.column_anchors={list(anchors)} adds reference points to HybridOcc's "
+                         "Transformer levels; the surroundocc baseline and model.transformer.enabled=false have "
+                         "none: set model.transformer.column_anchors=[]")
+    lo, hi = cfg.data.grid.lo[2], cfg.data.grid.hi[2]
+    outside = [z for z in anchors if not lo <= z <= hi]
+    if outside:
+        raise ValueError(f"model.transformer.column_anchors: heights {outside} lie outside the grid's z range "
+                         f"[{lo:g}, {hi:g}] m (data.grid.lo / hi, the grid frame)")
+
+
 def build_model(cfg: Config) -> nn.Module:
     """Config -> HybridOcc or SurroundOccModel (random init unless backbone.pretrained is set). The implicit
     branch is the ``from_config`` of the class :func:`implicit_branch_class` finds for ``model.implicit.kind``."""
     grid = build_grid(cfg)
     grids = grid.pyramid(NUM_LEVELS)
+    _check_column_anchors(cfg)
     encoder = build_encoder(cfg)
     num_cams = len(cfg.data.cameras)
     c_in = encoder.out_channels
@@ -124,7 +141,7 @@ def build_model(cfg: Config) -> nn.Module:
             TransformerLevel(grids[l], c_in, t.embed_dims[l], None if l == 0 else t.embed_dims[l - 1],
                              t.num_layers[l], t.num_heads, t.num_points[l], t.ffn_ratio, t.dropout,
                              cfg.data.num_classes, num_cams, t.sparse_conv, r.conv_backend, r.query_chunk,
-                             t.conv_depth[l], prior=l in prior_levels)
+                             t.conv_depth[l], prior=l in prior_levels, column_anchors=t.column_anchors)
             for l in range(NUM_LEVELS)
         )
     if transformer is not None:

@@ -1,8 +1,9 @@
 """Spatial cross-attention (SurroundOcc/BEVFormer semantics) over sparse or dense voxel queries.
 
-Every query owns one reference point (its voxel centre), projected into every camera. Each visible
-(query, camera) pair attends to that camera's feature map(s) with multi-scale deformable attention, and
-the results are averaged over the cameras that see the voxel. Invisible queries receive zeros (then the
+Every query owns one reference point (its voxel centre), projected into every camera, and optionally
+A more anchors (``anchors`` = 1 + A: BEVFormer's pillar anchors on SurroundOcc's voxel queries), each with
+its own deformable points. Each visible (query, camera) pair attends to that camera's feature map(s) with
+multi-scale deformable attention, and the results are averaged over the cameras that see the voxel. Invisible queries receive zeros (then the
 residual keeps them unchanged). By default the pairs attend unpadded, on a mosaic of the cameras' maps
 (``MSDeformableAttention3D.forward_packed``); the plain form re-batches the visible queries of each
 (batch, camera) with ONE padded gather (``SpatialCrossAttention.packed = False``; same values).
@@ -30,24 +31,38 @@ class MSDeformableAttention3D(nn.Module):
     """Deformable attention core without output projection / residual (SpatialCrossAttention does them).
 
     dim = num_heads x head_dim. Offsets are in pixels of each level and divided by (W_l, H_l).
+
+    anchors: reference points per query (1: SurroundOcc's). With D anchors every head and level has
+    D x num_points sampling points, the first num_points around anchor 0, the next around anchor 1, ...
+    (BEVFormer's split of the points over its pillar anchors, with num_points per anchor); each anchor's
+    offsets start from the same Deformable-DETR pattern. The softmax runs over all of a head's points.
     """
 
-    def __init__(self, dim: int, num_heads: int = 8, num_levels: int = 1, num_points: int = 4, chunk_size: int = 32768):
+    def __init__(self, dim: int, num_heads: int = 8, num_levels: int = 1, num_points: int = 4, chunk_size: int = 32768,
+                 anchors: int = 1):
         super().__init__()
         if dim % num_heads:
             raise ValueError(f"embed dim {dim} is not divisible by num_heads {num_heads}")
-        self.dim, self.num_heads, self.num_levels, self.num_points = dim, num_heads, num_levels, num_points
+        if anchors < 1:
+            raise ValueError(f"MSDeformableAttention3D: anchors must be >= 1, got {anchors}")
+        self.dim, self.num_heads, self.num_levels, self.num_anchors = dim, num_heads, num_levels, anchors
+        self.num_points = num_points * anchors  # per head and level, over all anchors
         self.chunk_size = chunk_size
         self.value_proj = nn.Linear(dim, dim)
-        self.sampling_offsets = nn.Linear(dim, num_heads * num_levels * num_points * 2)
-        self.attention_weights = nn.Linear(dim, num_heads * num_levels * num_points)
-        deform_attn_init_(self.sampling_offsets, self.attention_weights, num_heads, num_levels, num_points)
+        self.sampling_offsets = nn.Linear(dim, num_heads * num_levels * self.num_points * 2)
+        self.attention_weights = nn.Linear(dim, num_heads * num_levels * self.num_points)
+        deform_attn_init_(self.sampling_offsets, self.attention_weights, num_heads, num_levels, self.num_points)
+        if anchors > 1:  # each anchor's points start where a one-anchor layer's would
+            with torch.no_grad():
+                bias = self.sampling_offsets.bias.view(num_heads, num_levels, anchors, num_points, 2)
+                bias.copy_(bias[:, :, :1].clone().expand_as(bias))
         nn.init.xavier_uniform_(self.value_proj.weight)
         nn.init.zeros_(self.value_proj.bias)
 
     def forward(self, query: Tensor, reference: Tensor, value: Tensor,
                 spatial_shapes: Sequence[tuple[int, int]] | Tensor) -> Tensor:
-        """query (G, L, C); reference (G, L, 2) normalised (x, y); value (G, S, C) flattened levels;
+        """query (G, L, C); reference (G, L, 2) normalised (x, y), or (G, L, D, 2) for D = ``anchors`` > 1;
+        value (G, S, C) flattened levels;
         spatial_shapes: num_levels pairs (h, w) (a (num_levels, 2) tensor is read back once) -> (G, L, C)."""
         shapes = level_shapes(spatial_shapes)
         g = query.shape[0]
@@ -59,7 +74,8 @@ class MSDeformableAttention3D(nn.Module):
     def forward_packed(self, query: Tensor, reference: Tensor, group: Tensor, value: Tensor,
                        spatial_shapes: Sequence[tuple[int, int]] | Tensor) -> Tensor:
         """The same attention for V (query, map group) pairs without padding: query (V, C); reference (V, 2)
-        normalised (x, y) in the pair's group; group (V,) long in [0, G); value (G, S, C) -> (V, C).
+        normalised (x, y) in the pair's group ((V, D, 2) with D = ``anchors`` > 1); group (V,) long in [0, G);
+        value (G, S, C) -> (V, C).
 
         The G groups' maps of each level are stacked into one (G·(h+2), w) mosaic, each map between two
         zero rows, and a pair's sampling rows are moved into its group's band: a row clamped into [-1, h]
@@ -68,8 +84,11 @@ class MSDeformableAttention3D(nn.Module):
         rounding. The work is V pairs instead of G x max-per-group (nuScenes: 25 % less at every level).
         Pairs sorted by group keep each chunk's reads within one map (cache locality)."""
         shapes = level_shapes(spatial_shapes)
-        if query.dim() != 2 or reference.shape != (query.shape[0], 2) or group.shape != query.shape[:1]:
-            raise ValueError(f"MSDeformableAttention3D.forward_packed: need query (V, C), reference (V, 2), group (V,); "
+        d = self.num_anchors
+        pair_ref = (query.shape[0], 2) if d == 1 else (query.shape[0], d, 2)
+        if query.dim() != 2 or tuple(reference.shape) != pair_ref or group.shape != query.shape[:1]:
+            want = "(V, 2)" if d == 1 else f"(V, {d}, 2)"
+            raise ValueError(f"MSDeformableAttention3D.forward_packed: need query (V, C), reference {want}, group (V,); "
                              f"got {tuple(query.shape)}, {tuple(reference.shape)}, {tuple(group.shape)}")
         g = value.shape[0]
         m, md = self.num_heads, self.dim
@@ -105,10 +124,15 @@ class MSDeformableAttention3D(nn.Module):
 
     def _locations_weights(self, query: Tensor, reference: Tensor, shapes: list[tuple[int, int]]
                            ) -> tuple[Tensor, Tensor]:
-        """query (G, Lq, C), reference (G, Lq, 2) -> sampling locations (G, Lq, M, L, P, 2) normalised per
-        level, attention weights (G, Lq, M, L, P) (softmax over levels x points)."""
+        """query (G, Lq, C), reference (G, Lq, 2) or (G, Lq, D, 2) -> sampling locations (G, Lq, M, L, P, 2)
+        normalised per level, attention weights (G, Lq, M, L, P) (softmax over levels x points); P counts the
+        points of all D anchors, anchor-major."""
         g, lq, _ = query.shape
-        m, nl, p = self.num_heads, self.num_levels, self.num_points
+        m, nl, p, d = self.num_heads, self.num_levels, self.num_points, self.num_anchors
+        want = (g, lq, 2) if d == 1 else (g, lq, d, 2)
+        if tuple(reference.shape) != want:
+            raise ValueError(f"MSDeformableAttention3D: built for {d} anchor(s), reference must be {want}, got "
+                             f"{tuple(reference.shape)}")
         offsets = self.sampling_offsets(query).view(g, lq, m, nl, p, 2)  # (G, Lq, M·L·P·2) -> (G, Lq, M, L, P, 2)
         # (G, Lq, M·L·P) -> (G, Lq, M, L·P), softmax over levels x points -> (G, Lq, M, L, P)
         logits = self.attention_weights(query).view(g, lq, m, nl * p)
@@ -121,7 +145,11 @@ class MSDeformableAttention3D(nn.Module):
             raise ValueError(f"MSDeformableAttention3D: built for {nl} feature levels, spatial_shapes has {len(shapes)}")
         # offsets in pixels of level l -> normalised: reference + (x / W_l, y / H_l), one fused op
         scale = self._offset_scale(shapes, reference)  # (L, 1, 2)
-        locations = torch.addcmul(reference[:, :, None, None, None, :], offsets, scale)  # (G, Lq, M, L, P, 2)
+        if d == 1:
+            locations = torch.addcmul(reference[:, :, None, None, None, :], offsets, scale)  # (G, Lq, M, L, P, 2)
+        else:  # anchor a's points (G, Lq, M, L, a, P/D, 2) around reference[:, :, a]
+            locations = torch.addcmul(reference[:, :, None, None, :, None, :], offsets.unflatten(4, (d, p // d)),
+                                      scale.unsqueeze(1)).flatten(4, 5)
         return locations, weights
 
     def _offset_scale(self, shapes: Sequence[tuple[int, int]], like: Tensor) -> Tensor:
@@ -173,9 +201,9 @@ class RebatchPlan:
 
     q_idx, cam, group, slot (V,) long: the V visible (query, camera) pairs, their group b*N + n and
     position in it; padded (G, L) long query rows and pad_mask (G, L) bool (True = real), G = B*N;
-    ref (G, L, 2): each pair's reference point in its camera (0 at padding); num_queries M.
-    The same pairs sorted by group (for the unpadded attention): pair_query, pair_group (V,) long,
-    pair_ref (V, 2).
+    ref (G, L, 2): each pair's reference point in its camera (0 at padding; (G, L, D, 2) with D anchors);
+    num_queries M. The same pairs sorted by group (for the unpadded attention): pair_query, pair_group (V,)
+    long, pair_ref (V, 2) (or (V, D, 2)).
     """
 
     q_idx: Tensor
@@ -192,15 +220,17 @@ class RebatchPlan:
 
     @classmethod
     def build(cls, query_batch: Tensor, ref_uv: Tensor, visible: Tensor, num_cams: int, batch_size: int) -> "RebatchPlan":
-        """query_batch (M,); ref_uv (M, N, 2) normalised; visible (M, N) bool -> the plan (see rebatch_visible)."""
+        """query_batch (M,); ref_uv (M, N, 2) normalised, or (M, N, D, 2) with D anchors; visible (M, N) bool
+        (the pair is visible when anchor 0, the voxel centre, is) -> the plan (see rebatch_visible)."""
         if visible.dim() != 2 or visible.shape[1] != num_cams or query_batch.shape != visible.shape[:1]:
             raise ValueError(f"RebatchPlan: visible must be (M, {num_cams}) with query_batch (M,), got "
                              f"{tuple(visible.shape)} and {tuple(query_batch.shape)}")
-        if ref_uv.shape != (*visible.shape, 2):
-            raise ValueError(f"RebatchPlan: ref_uv must be {(*visible.shape, 2)}, got {tuple(ref_uv.shape)}")
+        if ref_uv.shape[:2] != visible.shape or ref_uv.shape[-1] != 2 or ref_uv.dim() not in (3, 4):
+            raise ValueError(f"RebatchPlan: ref_uv must be {(*visible.shape, 2)} or {(*visible.shape, 'D', 2)}, "
+                             f"got {tuple(ref_uv.shape)}")
         q_idx, cam, group, slot, padded, pad_mask = rebatch_visible(query_batch, visible, num_cams, batch_size)
-        ref = ref_uv.new_zeros(padded.shape + (2,))  # (G, L, 2)
-        pair_ref = ref_uv[q_idx, cam]  # (V, 2)
+        ref = ref_uv.new_zeros(padded.shape + ref_uv.shape[2:])  # (G, L, 2) or (G, L, D, 2)
+        pair_ref = ref_uv[q_idx, cam]  # (V, 2) or (V, D, 2)
         ref[group, slot] = pair_ref
         order = torch.sort(group, stable=True).indices  # group-major, slot order within a group
         return cls(q_idx, cam, group, slot, padded, pad_mask, ref, int(visible.shape[0]),
@@ -211,9 +241,9 @@ class SpatialCrossAttention(nn.Module):
     """SCA: camera-visibility re-batching + deformable attention + camera averaging + out-proj + residual."""
 
     def __init__(self, dim: int, num_heads: int = 8, num_levels: int = 1, num_points: int = 4,
-                 dropout: float = 0.1, chunk_size: int = 32768):
+                 dropout: float = 0.1, chunk_size: int = 32768, anchors: int = 1):
         super().__init__()
-        self.deform = MSDeformableAttention3D(dim, num_heads, num_levels, num_points, chunk_size)
+        self.deform = MSDeformableAttention3D(dim, num_heads, num_levels, num_points, chunk_size, anchors)
         self.packed = True
         """Attend the visible pairs unpadded (``MSDeformableAttention3D.forward_packed``); False: the
         (B·N, max visible) padded batch (same values to rounding; kept as the plain form)."""
@@ -225,7 +255,8 @@ class SpatialCrossAttention(nn.Module):
     def forward(self, query: Tensor, query_batch: Tensor, ref_uv: Tensor | None, visible: Tensor | None,
                 value: Tensor, spatial_shapes: Sequence[tuple[int, int]] | Tensor, batch_size: int,
                 plan: RebatchPlan | None = None) -> Tensor:
-        """query (M, C); query_batch (M,); ref_uv (M, N, 2) normalised; visible (M, N) bool;
+        """query (M, C); query_batch (M,); ref_uv (M, N, 2) normalised ((M, N, D, 2) with D anchors);
+        visible (M, N) bool;
         value (B, N, S, C) per-camera flattened features; spatial_shapes: (h, w) per level -> (M, C).
 
         plan: the level's RebatchPlan (then ref_uv / visible are not read); built here when None.
@@ -252,15 +283,24 @@ class SpatialCrossAttention(nn.Module):
         return self.dropout(self.output_proj(out)) + query
 
 
-def project_queries(centers: Tensor, query_batch: Tensor, views: CameraViews):
+def project_queries(centers: Tensor, query_batch: Tensor, views: CameraViews, anchor_z: Sequence[float] = ()):
     """centers (M, 3) grid-frame metres, query_batch (M,), views (B cameras sets of N) -> (uv (M, N, 2),
     visible (M, N)).
 
     Each query is projected with ITS OWN batch element's cameras (SurroundOcc used element 0 for all).
+    anchor_z: A heights (grid-frame metres); then uv is (M, N, 1 + A, 2): the centre, then the point of the
+    query's column (x, y) at each height. visible is the centre's.
     """
     mats = views.grid2img[query_batch]  # (M, N, 4, 4)
-    uv, _, visible = project_points(centers.unsqueeze(1), mats, views.image_hw)  # (M, 1, 3) -> (M, N, 1, ·)
-    return uv[:, :, 0].to(centers.dtype), visible[:, :, 0]
+    points = centers.unsqueeze(1)  # (M, 1, 3)
+    if len(anchor_z):
+        heights = torch.tensor(list(anchor_z), dtype=centers.dtype, device=centers.device)  # (A,)
+        column = torch.cat([centers[:, None, :2].expand(-1, len(heights), 2),
+                            heights.view(1, -1, 1).expand(centers.shape[0], -1, 1)], dim=2)  # (M, A, 3)
+        points = torch.cat([points, column], dim=1)  # (M, 1 + A, 3)
+    uv, _, visible = project_points(points, mats, views.image_hw)  # (M, K, 3) -> (M, N, K, ·)
+    uv = uv.to(centers.dtype)
+    return (uv[:, :, 0] if not len(anchor_z) else uv), visible[:, :, 0]
 
 
 def flatten_levels(feats: list[Tensor]) -> tuple[Tensor, tuple[tuple[int, int], ...]]:

@@ -80,9 +80,9 @@ class VoxelEncoderLayer(nn.Module):
 
     def __init__(self, dim: int, ffn_dim: int, num_heads: int, num_points: int, num_levels: int = 1,
                  dropout: float = 0.1, conv: str | None = "sparse", conv_backend: str = "auto",
-                 chunk_size: int = 32768, conv_depth: int = 2):
+                 chunk_size: int = 32768, conv_depth: int = 2, anchors: int = 1):
         super().__init__()
-        self.cross_attn = SpatialCrossAttention(dim, num_heads, num_levels, num_points, dropout, chunk_size)
+        self.cross_attn = SpatialCrossAttention(dim, num_heads, num_levels, num_points, dropout, chunk_size, anchors)
         self.norm1, self.norm2 = nn.LayerNorm(dim), nn.LayerNorm(dim)
         self.ffn = FFN(dim, ffn_dim, dropout)
         if conv == "dense":

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
@@ -31,13 +33,18 @@ class TransformerLevel(nn.Module):
     feature (up(Q_{l-1,s}), a learned "empty parent" vector when the parent was not selected) plus an MLP
     embedding of its normalised voxel centre (+ with ``prior``, an MLP embedding of a per-query scalar in [0, 1],
     the implicit branch's occupancy at the voxel). Output O_l = h(Q_l,s + up(Q_{l-1,s})).
+
+    column_anchors: heights (grid-frame metres) at which every query also samples the images, at the point of
+    its own column (x, y), with num_points deformable points per height (``model.transformer.column_anchors``;
+    empty: SurroundOcc's one reference point, the voxel centre).
     """
 
     def __init__(self, grid: VoxelGrid, in_channels: int, dim: int, prev_dim: int | None, num_layers: int,
                  num_heads: int, num_points: int, ffn_ratio: int, dropout: float, num_classes: int,
                  num_cams: int, sparse_conv: bool = True, conv_backend: str = "auto", chunk_size: int = 32768,
-                 conv_depth: int = 2, prior: bool = False):
+                 conv_depth: int = 2, prior: bool = False, column_anchors: Sequence[float] = ()):
         super().__init__()
+        self.column_anchors = tuple(float(z) for z in column_anchors)
         self.grid, self.dense = grid, prev_dim is None
         if prior and self.dense:
             raise ValueError("TransformerLevel: the dense first level takes no query prior (no implicit branch there)")
@@ -55,7 +62,7 @@ class TransformerLevel(nn.Module):
         self.prior = nn.Sequential(nn.Linear(1, dim), nn.ReLU(inplace=True), nn.Linear(dim, dim)) if prior else None
         self.layers = nn.ModuleList(
             VoxelEncoderLayer(dim, dim * ffn_ratio, num_heads, num_points, 1, dropout, conv, conv_backend, chunk_size,
-                              conv_depth)
+                              conv_depth, 1 + len(self.column_anchors))
             for _ in range(num_layers)
         )
         self.dim = dim
@@ -112,7 +119,7 @@ class TransformerLevel(nn.Module):
             empty = attach(feats.new_zeros(0, self.dim), feats, self)
             return empty, (self.head(empty) if self.head is not None else None)
         value, shapes = self.value(feats, views.camera_ids)
-        ref_uv, visible = project_queries(qs.centers(), qs.batch, views)
+        ref_uv, visible = project_queries(qs.centers(), qs.batch, views, self.column_anchors)
         # the camera re-batching is the same for every layer: built once per level (its host syncs included)
         plan = RebatchPlan.build(qs.batch, ref_uv, visible, feats.shape[1], qs.batch_size)
         ckpt = self.checkpoint and self.training and torch.is_grad_enabled()
