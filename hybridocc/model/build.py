@@ -95,14 +95,15 @@ def _check_levels(cfg: Config, encoder: BackboneFPN, needed: int) -> None:
 
 
 def _check_column_anchors(cfg: Config) -> None:
-    """``model.transformer.column_anchors``: HybridOcc's Transformer levels only, heights inside the grid."""
+    """``model.transformer.column_anchors``: HybridOcc's Transformer levels only (without the Transformer, like
+    every ``model.transformer`` key, it is not read), heights inside the grid."""
     anchors = cfg.model.transformer.column_anchors
     if not anchors:
         return
-    if cfg.model.arch == "surroundocc" or not cfg.model.transformer.enabled:
+    if cfg.model.arch == "surroundocc":
         raise ValueError(f"model.transformer.column_anchors={list(anchors)} adds reference points to HybridOcc's "
-                         "Transformer levels; the surroundocc baseline and model.transformer.enabled=false have "
-                         "none: set model.transformer.column_anchors=[]")
+                         "Transformer levels; the surroundocc baseline keeps SurroundOcc's one point per voxel: "
+                         "set model.transformer.column_anchors=[]")
     lo, hi = cfg.data.grid.lo[2], cfg.data.grid.hi[2]
     outside = [z for z in anchors if not lo <= z <= hi]
     if outside:

@@ -128,8 +128,13 @@ def test_model_with_anchors_trains_and_the_default_is_unchanged():
 
 @pytest.mark.parametrize("extra, match", [
     (["model.transformer.column_anchors=[-40.0]"], "outside the grid's z range"),
-    (["model.transformer.column_anchors=[-1.0]", "model.transformer.enabled=false"], "set model.transformer.column_anchors=\\[\\]"),
+    (["model.transformer.column_anchors=[-1.0]", "model.arch=surroundocc"], "set model.transformer.column_anchors=\\[\\]"),
 ])
 def test_column_anchors_refusals(extra, match):
     with pytest.raises(ValueError, match=match):
         build_model(tiny_config(*extra))
+
+
+def test_column_anchors_are_not_read_without_the_transformer():
+    model = build_model(tiny_config("model.transformer.enabled=false", "model.transformer.column_anchors=[-1.0]"))
+    assert model.transformer is None

@@ -23,6 +23,10 @@ model:
     # one submanifold conv (not two) per sparse conv block at the finest level V4, the largest sparse cost of
     # the step (~9k queries): a step ~6 % shorter, SC IoU higher on 3 of 3 paired seeds, mIoU equal
     conv_depth: [2, 2, 2, 1]
+    # every query also samples the images where its column meets the ground (the synthetic rig's ground lies
+    # at -1.84 m in the LiDAR frame): a cue to its depth along the camera ray, which the voxel centre alone
+    # does not give (docs/performance.md, "Column anchors")
+    column_anchors: [-1.8]
   nerf:
     # a step ~5 % shorter than with synthetic's 96, SC IoU / mIoU equal within the spread of 3 paired seeds
     rays_per_camera: 64
