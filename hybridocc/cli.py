@@ -298,14 +298,17 @@ def main(argv: list[str] | None = None) -> int:
         print(f"hybridocc {args.verb}: config error: {exc}", file=sys.stderr)
         return 2
     except Interrupted as exc:
+        _close_progress_bars()
         print(f"hybridocc {args.verb}: {exc}", file=sys.stderr)
         return 3
     except KeyboardInterrupt:
+        _close_progress_bars()
         print(f"hybridocc {args.verb}: interrupted", file=sys.stderr)
         return 130
     except Exception as exc:  # every other failure: one line (HYBRIDOCC_TRACEBACK=1 shows the traceback)
         if os.environ.get("HYBRIDOCC_TRACEBACK"):
             raise
+        _close_progress_bars()
         signum = received_since(signals_before)
         if signum is not None:  # an error that follows a Ctrl-C / SIGTERM (a half-done import): the interruption
             import signal
@@ -316,6 +319,17 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     finally:
         warnings.formatwarning = previous_format
+
+
+def _close_progress_bars() -> None:
+    """Close every tqdm bar still open, so that the one-line message that follows starts its own line. A bar
+    whose code closes it in a ``finally`` is closed already; this catches one that an interruption left open
+    (a signal inside tqdm's constructor, or between it and the ``try`` that would close it)."""
+    module = sys.modules.get("tqdm")
+    if module is None:  # no bar was ever made
+        return
+    for bar in list(getattr(module.tqdm, "_instances", ())):
+        bar.close()
 
 
 def _presets(args) -> int:

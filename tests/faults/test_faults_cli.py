@@ -266,3 +266,26 @@ def test_set_that_changes_shapes_names_the_key(faults_ckpt, engine_data, capsys)
     assert rc == 1 and str(faults_ckpt) in line and "--set model.backbone.fpn_channels=24" in line
     assert "model.backbone.fpn_channels from 16 to 24" in line and "in the checkpoint but" in line
     assert "' is " in line and len(line) < 1000 and stdout == ""
+
+
+def test_an_interruption_closes_a_bar_left_open(capsys, monkeypatch):
+    """A signal that lands between a bar's creation and the try that closes it: the message still gets its own
+    line (the bar is closed first)."""
+    from tqdm import tqdm
+
+    import hybridocc.cli as cli
+    from hybridocc.engine.signals import Interrupted
+
+    left_open = []  # a reference keeps the bar from closing itself when collected
+
+    def dispatch(args):
+        left_open.append(tqdm(total=5, desc="eval", file=sys.stderr))  # as by an interrupted start
+        raise Interrupted(15)
+
+    monkeypatch.setattr(cli, "_dispatch", dispatch)
+    monkeypatch.setattr(cli, "_check_inputs", lambda args: None)
+    monkeypatch.setattr(cli, "_check_outputs", lambda args: None)
+    assert cli.main(["eval", "--checkpoint", "x.pt", "--data", "d"]) == 3
+    err = capsys.readouterr().err
+    assert err.splitlines()[-1] == "hybridocc eval: interrupted by SIGTERM"
+    assert not list(getattr(tqdm, "_instances", ()))
