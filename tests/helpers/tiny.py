@@ -57,3 +57,17 @@ def tiny_batch(batch_size: int = 2, hw=(64, 96), grid_shape=(32, 32, 8), num_cla
         depth=depth, voxels=voxels, labels=label_pyramid(voxels), mask_camera=None,
         meta=[SampleMeta(token=f"tiny{b}") for b in range(batch_size)],
     )
+
+
+def assert_packed_equals_padded(sca, query, qbatch, value, shapes, batch_size: int, plan):
+    """SpatialCrossAttention ``sca`` on ``plan`` in its packed and its padded form: the same values and the same
+    gradients to ``query`` and ``value`` (float64, to 1e-12) -> the padded form's output."""
+    results = []
+    for packed in (True, False):
+        sca.packed = packed
+        out = sca(query, qbatch, None, None, value, shapes, batch_size, plan=plan)
+        weight = torch.linspace(-1, 1, out.shape[1], dtype=out.dtype)
+        results.append((out, *torch.autograd.grad((out * weight).sum(), (query, value))))
+    for got, want in zip(*results):
+        torch.testing.assert_close(got, want, atol=1e-12, rtol=1e-12)
+    return results[1][0]

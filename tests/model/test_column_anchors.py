@@ -11,7 +11,7 @@ from hybridocc.model.build import build_criterion, build_model
 from hybridocc.model.transformer import RebatchPlan, SpatialCrossAttention
 from hybridocc.model.transformer.attention import MSDeformableAttention3D, project_queries
 from hybridocc.ops import ms_deform_attn_reference
-from tests.helpers.tiny import tiny_batch, tiny_config
+from tests.helpers.tiny import assert_packed_equals_padded, tiny_batch, tiny_config
 
 
 def _random_attention(anchors: int, points: int = 3, levels: int = 2) -> MSDeformableAttention3D:
@@ -72,13 +72,8 @@ def test_packed_equals_padded_with_anchors():
     value = torch.randn(b, n, 5 * 7 + 3 * 4, 8, dtype=dt, requires_grad=True)
     plan = RebatchPlan.build(qbatch, ref, visible, n, b)
     assert plan.pair_ref.shape == (int(visible.sum()), d, 2) and plan.ref.shape[2:] == (d, 2)
-    results = []
-    for packed in (True, False):
-        sca.packed = packed
-        out = sca(query, qbatch, None, None, value, ((5, 7), (3, 4)), b, plan=plan)
-        results.append((out, *torch.autograd.grad((out * torch.linspace(-1, 1, 8, dtype=dt)).sum(), (query, value))))
-    for got, want in zip(*results):
-        torch.testing.assert_close(got, want, atol=1e-12, rtol=1e-12)
+    padded = assert_packed_equals_padded(sca, query, qbatch, value, ((5, 7), (3, 4)), b, plan)
+    assert (padded - query).abs().amax() > 0.1  # the attention did something
     with pytest.raises(ValueError, match=r"reference \(V, 2, 2\)"):
         sca.deform.forward_packed(query[:3], ref[:3, 0, 0], torch.zeros(3, dtype=torch.long),
                                   value.reshape(b * n, -1, 8), ((5, 7), (3, 4)))

@@ -11,7 +11,7 @@ from hybridocc.model.transformer import (
     QuerySet, RebatchPlan, SpatialCrossAttention, cap_mask, rebatch_visible, select_children,
 )
 from hybridocc.model.transformer.attention import project_queries
-from tests.helpers.tiny import tiny_batch, tiny_config
+from tests.helpers.tiny import assert_packed_equals_padded, tiny_batch, tiny_config
 
 
 def _identity_sca(dim: int) -> SpatialCrossAttention:
@@ -274,14 +274,8 @@ def test_packed_sca_equals_the_padded_batch_values_and_gradients(chunk):
     value = torch.randn(b, n, 5 * 7 + 3 * 4, 8, dtype=dt, requires_grad=True)
     plan = RebatchPlan.build(qbatch, ref, visible, n, b)
     assert torch.equal(plan.pair_group, plan.pair_group.sort().values)  # sorted by group
-    results = []
-    for packed in (True, False):
-        sca.packed = packed
-        out = sca(query, qbatch, None, None, value, ((5, 7), (3, 4)), b, plan=plan)
-        results.append((out, *torch.autograd.grad((out * torch.linspace(-1, 1, 8, dtype=dt)).sum(), (query, value))))
-    for got, want in zip(*results):
-        torch.testing.assert_close(got, want, atol=1e-12, rtol=1e-12)
-    assert (results[1][0] - query).abs().amax() > 0.1  # the attention did something
+    padded = assert_packed_equals_padded(sca, query, qbatch, value, ((5, 7), (3, 4)), b, plan)
+    assert (padded - query).abs().amax() > 0.1  # the attention did something
 
 
 def test_packed_attention_rejects_bad_pair_shapes():
