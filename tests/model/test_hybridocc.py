@@ -30,7 +30,10 @@ def test_every_preset_builds(preset):
         assert isinstance(model, HybridOcc)
         assert len(model.transformer) == 4 and model.branch is not None and model.branch.level_ids == (1, 2, 3)
         assert [len(lv.layers) for lv in model.transformer] == list(cfg.model.transformer.num_layers)
-        assert [lv.layers[0].cross_attn.deform.num_points for lv in model.transformer] == list(cfg.model.transformer.num_points)
+        deform = [lv.layers[0].cross_attn.deform for lv in model.transformer]
+        assert [d.points_per_anchor for d in deform] == list(cfg.model.transformer.num_points)
+        assert {d.num_anchors for d in deform} == {1 + len(cfg.model.transformer.column_anchors)}
+        assert [d.num_points for d in deform] == [d.num_anchors * p for d, p in zip(deform, cfg.model.transformer.num_points)]
 
 
 def test_paper_preset_numbers():

@@ -46,6 +46,7 @@ class MSDeformableAttention3D(nn.Module):
         if anchors < 1:
             raise ValueError(f"MSDeformableAttention3D: anchors must be >= 1, got {anchors}")
         self.dim, self.num_heads, self.num_levels, self.num_anchors = dim, num_heads, num_levels, anchors
+        self.points_per_anchor = num_points
         self.num_points = num_points * anchors  # per head and level, over all anchors
         self.chunk_size = chunk_size
         self.value_proj = nn.Linear(dim, dim)
