@@ -109,7 +109,8 @@ def test_model_with_anchors_trains_and_the_default_is_unchanged():
     batch = tiny_batch()
     out = model(batch)
     crit(out, batch)["total"].backward()
-    missing = [n for n, p in model.named_parameters() if p.requires_grad and (p.grad is None or not torch.isfinite(p.grad).all())]
+    missing = [n for n, p in model.named_parameters()
+               if p.requires_grad and (p.grad is None or not torch.isfinite(p.grad).all())]
     assert missing == []
     # the anchor's points read the images: moving the anchor changes the prediction
     model.eval()
@@ -123,7 +124,8 @@ def test_model_with_anchors_trains_and_the_default_is_unchanged():
 
 @pytest.mark.parametrize("extra, match", [
     (["model.transformer.column_anchors=[-40.0]"], "outside the grid's z range"),
-    (["model.transformer.column_anchors=[-1.0]", "model.arch=surroundocc"], "set model.transformer.column_anchors=\\[\\]"),
+    (["model.transformer.column_anchors=[-1.0]", "model.arch=surroundocc"],
+     "set model.transformer.column_anchors=\\[\\]"),
 ])
 def test_column_anchors_refusals(extra, match):
     with pytest.raises(ValueError, match=match):

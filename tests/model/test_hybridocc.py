@@ -33,7 +33,8 @@ def test_every_preset_builds(preset):
         deform = [lv.layers[0].cross_attn.deform for lv in model.transformer]
         assert [d.points_per_anchor for d in deform] == list(cfg.model.transformer.num_points)
         assert {d.num_anchors for d in deform} == {1 + len(cfg.model.transformer.column_anchors)}
-        assert [d.num_points for d in deform] == [d.num_anchors * p for d, p in zip(deform, cfg.model.transformer.num_points)]
+        points = cfg.model.transformer.num_points
+        assert [d.num_points for d in deform] == [d.num_anchors * p for d, p in zip(deform, points)]
 
 
 def test_paper_preset_numbers():

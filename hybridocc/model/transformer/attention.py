@@ -3,8 +3,8 @@
 Every query owns one reference point (its voxel centre), projected into every camera, and optionally
 A more anchors (``anchors`` = 1 + A: BEVFormer's pillar anchors on SurroundOcc's voxel queries), each with
 its own deformable points. Each visible (query, camera) pair attends to that camera's feature map(s) with
-multi-scale deformable attention, and the results are averaged over the cameras that see the voxel. Invisible queries receive zeros (then the
-residual keeps them unchanged). By default the pairs attend unpadded, on a mosaic of the cameras' maps
+multi-scale deformable attention, and the results are averaged over the cameras that see the voxel.
+Invisible queries receive zeros (then the residual keeps them unchanged). By default the pairs attend unpadded, on a mosaic of the cameras' maps
 (``MSDeformableAttention3D.forward_packed``); the plain form re-batches the visible queries of each
 (batch, camera) with ONE padded gather (``SpatialCrossAttention.packed = False``; same values).
 
@@ -85,12 +85,11 @@ class MSDeformableAttention3D(nn.Module):
         rounding. The work is V pairs instead of G x max-per-group (nuScenes: 25 % less at every level).
         Pairs sorted by group keep each chunk's reads within one map (cache locality)."""
         shapes = level_shapes(spatial_shapes)
-        d = self.num_anchors
-        pair_ref = (query.shape[0], 2) if d == 1 else (query.shape[0], d, 2)
+        pair_ref = self._reference_shape(query.shape[0])
         if query.dim() != 2 or tuple(reference.shape) != pair_ref or group.shape != query.shape[:1]:
-            want = "(V, 2)" if d == 1 else f"(V, {d}, 2)"
-            raise ValueError(f"MSDeformableAttention3D.forward_packed: need query (V, C), reference {want}, group (V,); "
-                             f"got {tuple(query.shape)}, {tuple(reference.shape)}, {tuple(group.shape)}")
+            want = str(self._reference_shape("V")).replace("'", "")
+            raise ValueError(f"MSDeformableAttention3D.forward_packed: need query (V, C), reference {want}, "
+                             f"group (V,); got {tuple(query.shape)}, {tuple(reference.shape)}, {tuple(group.shape)}")
         g = value.shape[0]
         m, md = self.num_heads, self.dim
         locations, weights = self._locations_weights(query.unsqueeze(0), reference.unsqueeze(0), shapes)
@@ -130,7 +129,7 @@ class MSDeformableAttention3D(nn.Module):
         points of all D anchors, anchor-major."""
         g, lq, _ = query.shape
         m, nl, p, d = self.num_heads, self.num_levels, self.num_points, self.num_anchors
-        want = (g, lq, 2) if d == 1 else (g, lq, d, 2)
+        want = self._reference_shape(g, lq)
         if tuple(reference.shape) != want:
             raise ValueError(f"MSDeformableAttention3D: built for {d} anchor(s), reference must be {want}, got "
                              f"{tuple(reference.shape)}")
@@ -146,12 +145,15 @@ class MSDeformableAttention3D(nn.Module):
             raise ValueError(f"MSDeformableAttention3D: built for {nl} feature levels, spatial_shapes has {len(shapes)}")
         # offsets in pixels of level l -> normalised: reference + (x / W_l, y / H_l), one fused op
         scale = self._offset_scale(shapes, reference)  # (L, 1, 2)
-        if d == 1:
-            locations = torch.addcmul(reference[:, :, None, None, None, :], offsets, scale)  # (G, Lq, M, L, P, 2)
-        else:  # anchor a's points (G, Lq, M, L, a, P/D, 2) around reference[:, :, a]
-            locations = torch.addcmul(reference[:, :, None, None, :, None, :], offsets.unflatten(4, (d, p // d)),
-                                      scale.unsqueeze(1)).flatten(4, 5)
+        anchors = reference if d > 1 else reference.unsqueeze(2)  # (G, Lq, D, 2)
+        # anchor a's points (G, Lq, M, L, a, P/D, 2) around anchors[:, :, a] -> (G, Lq, M, L, P, 2)
+        locations = torch.addcmul(anchors[:, :, None, None, :, None, :], offsets.unflatten(4, (d, p // d)),
+                                  scale.unsqueeze(1)).flatten(4, 5)
         return locations, weights
+
+    def _reference_shape(self, *lead) -> tuple:
+        """The reference points' shape after the ``lead`` dims: (..., 2), or (..., D, 2) with D > 1 anchors."""
+        return (*lead, 2) if self.num_anchors == 1 else (*lead, self.num_anchors, 2)
 
     def _offset_scale(self, shapes: Sequence[tuple[int, int]], like: Tensor) -> Tensor:
         """(L, 1, 2) [1 / W_l, 1 / H_l] in ``like``'s dtype and device, made once per feature-map shapes (a
