@@ -146,6 +146,14 @@ class TransformerConfig:
     SurroundOcc's voxel queries). A height at the ground shows each query where its column meets the ground in
     the image, a cue to its depth along the ray. Empty: one reference point, the voxel centre (SurroundOcc,
     the paper)."""
+    depth_cue: bool = False
+    """A per-pixel depth distribution (``depth_bins`` uniform bins of [0, data.depth_max), LSS / BEVDepth) on the
+    finest FPN map, trained by a CE against the nearest LiDAR point of each map cell (``loss.depth_cue_weight``);
+    every level's initial queries embed what it says of their voxel: the probability that the surface seen at
+    the projected centre lies in front of the voxel and inside it (``hybridocc.model.transformer.depth_cue``).
+    Not in the paper (false): its queries read depth along a camera ray only through the attention."""
+    depth_bins: int = F(48, ge=2)
+    """Bins of the depth cue's distribution."""
     num_heads: int = F(8, ge=1)
     """Attention heads."""
     sparse_conv: bool = True
@@ -362,6 +370,9 @@ class LossConfig:
     the rays whose hit lies inside the grid: the ray must stop at the hit (0 = the paper's L_imp)."""
     ray_margin: float = F(0.05, ge=0.0, le=0.95)
     """Relative margin of those two terms: free space before (1 - m) x LiDAR depth, opaque by (1 + m) x."""
+    depth_cue_weight: float = F(1.0, ge=0.0)
+    """Weight of the depth cue's CE on its depth bins (``model.transformer.depth_cue``), a term of L beside L_exp
+    and β L_imp."""
     empty_weight: float = F(1.0, gt=0.0)
     """CE weight of class 0 (empty); others 1. 1.0 = unweighted CE as in SurroundOcc."""
     class_weights: str = F("none", choices=("none", "semantickitti"))

@@ -19,6 +19,7 @@ from hybridocc.model.criterion import HybridOccCriterion
 from hybridocc.model.hybridocc import HybridOcc, ProjectedFeatureHead, SurroundOccModel
 from hybridocc.model.nerf import NerfBranch
 from hybridocc.model.transformer import TransformerLevel
+from hybridocc.model.transformer.depth_cue import DepthDistributionHead
 from hybridocc.model.transformer.surroundocc import SurroundOccVolume
 
 NO_IMPLICIT_BRANCH = "none"
@@ -111,12 +112,26 @@ def _check_column_anchors(cfg: Config) -> None:
                          f"[{lo:g}, {hi:g}] m (data.grid.lo / hi, the grid frame)")
 
 
+def uses_depth_cue(cfg: Config) -> bool:
+    """Whether the model built from ``cfg`` has the depth cue: ``model.transformer.depth_cue`` on HybridOcc's
+    Transformer (without the Transformer, like every ``model.transformer`` key, it is not read). Refused on the
+    surroundocc architecture."""
+    t = cfg.model.transformer
+    if not t.depth_cue:
+        return False
+    if cfg.model.arch != "hybridocc":
+        raise ValueError(f"model.transformer.depth_cue=true feeds HybridOcc's Transformer queries; the "
+                         f"{cfg.model.arch} architecture has none: set model.transformer.depth_cue=false")
+    return bool(t.enabled)
+
+
 def build_model(cfg: Config) -> nn.Module:
     """Config -> HybridOcc or SurroundOccModel (random init unless backbone.pretrained is set). The implicit
     branch is the ``from_config`` of the class :func:`implicit_branch_class` finds for ``model.implicit.kind``."""
     grid = build_grid(cfg)
     grids = grid.pyramid(NUM_LEVELS)
     _check_column_anchors(cfg)
+    uses_depth_cue(cfg)  # refuses it where it cannot be read
     encoder = build_encoder(cfg)
     num_cams = len(cfg.data.cameras)
     c_in = encoder.out_channels
@@ -142,7 +157,8 @@ def build_model(cfg: Config) -> nn.Module:
             TransformerLevel(grids[l], c_in, t.embed_dims[l], None if l == 0 else t.embed_dims[l - 1],
                              t.num_layers[l], t.num_heads, t.num_points[l], t.ffn_ratio, t.dropout,
                              cfg.data.num_classes, num_cams, t.sparse_conv, r.conv_backend, r.query_chunk,
-                             t.conv_depth[l], prior=l in prior_levels, column_anchors=t.column_anchors)
+                             t.conv_depth[l], prior=l in prior_levels, column_anchors=t.column_anchors,
+                             depth_cue=t.depth_cue)
             for l in range(NUM_LEVELS)
         )
     if transformer is not None:
@@ -157,7 +173,9 @@ def build_model(cfg: Config) -> nn.Module:
     return HybridOcc(encoder, grids, transformer, branch, cfg.data.num_classes, t.threshold, t.max_queries, head,
                      cap_explicit_first=t.cap_explicit_first, oracle=n.oracle, oracle_recall=n.oracle_recall,
                      oracle_precision=n.oracle_precision, oracle_seed=cfg.train.seed,
-                     train_proposals=n.train_proposals)
+                     train_proposals=n.train_proposals,
+                     depth_head=DepthDistributionHead(c_in, t.depth_bins, cfg.data.depth_max) if uses_depth_cue(cfg)
+                     else None)
 
 
 def implicit_kind(cfg: Config) -> str:
@@ -187,10 +205,10 @@ def implicit_branch_class(cfg: Config) -> type | None:
 
 
 def branch_needs_depth(cfg: Config) -> bool:
-    """Whether the model built from ``cfg`` trains on LiDAR depth: its implicit branch's ``needs_depth``
-    (False without one). Nothing is built; the datasets read it where loading LiDAR is optional."""
+    """Whether the model built from ``cfg`` trains on LiDAR depth: its implicit branch's ``needs_depth``, or the
+    depth cue (:func:`uses_depth_cue`). Nothing is built; the datasets read it where loading LiDAR is optional."""
     cls = implicit_branch_class(cfg)
-    return cls is not None and bool(cls.needs_depth)
+    return (cls is not None and bool(cls.needs_depth)) or uses_depth_cue(cfg)
 
 
 def _set_checkpoint(module: nn.Module, on: bool) -> None:
@@ -210,4 +228,5 @@ def build_criterion(cfg: Config) -> HybridOccCriterion:
     if l.empty_weight != 1.0:
         weights = torch.ones(cfg.data.num_classes) if weights is None else weights.clone()
         weights[0] = weights[0] * l.empty_weight
-    return HybridOccCriterion(NUM_LEVELS, l.level_decay, l.beta_imp, l.scal, weights)
+    return HybridOccCriterion(NUM_LEVELS, l.level_decay, l.beta_imp, l.scal, weights,
+                              depth_cue_weight=l.depth_cue_weight)

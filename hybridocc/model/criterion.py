@@ -4,7 +4,9 @@ L_exp = Σ_l α_l CE_l over the level's query voxels (+ geo/sem scal when enable
 predicted empty by construction and carry no gradient. L_imp = Σ_l α_l branch_loss_l: the implicit
 branch's own loss at each level it serves (NeRF: w_d SILog_l + w_b BCE_l (+ a Gaussian-mean depth term for
 the probabilistic sampler), see ``hybridocc.model.nerf.loss``); the criterion only weighs and logs its
-terms as ``<name>_<l+1>``. α_l = decay^(L - l). Targets come from the batch's label pyramid.
+terms as ``<name>_<l+1>``. α_l = decay^(L - l). Targets come from the batch's label pyramid. With the depth
+cue (``model.transformer.depth_cue``), L also has w_c · CE of its depth bins against the batch's LiDAR depth
+(``depth_cue``, ``hybridocc.model.transformer.depth_cue``).
 
 Every term is computed per sample and then averaged over the B samples of the batch, so each sample weighs
 the same whatever its number of query voxels or rays. This makes a 1-process batch of B exactly the mean of
@@ -21,12 +23,14 @@ from torch import Tensor
 from hybridocc.data.batch import OccBatch
 from hybridocc.losses import ce_loss_per_sample, geo_scal_loss_per_sample, level_weights, sem_scal_loss_per_sample
 from hybridocc.model.outputs import HybridOccOutput
+from hybridocc.model.transformer.depth_cue import depth_bin_targets, depth_ce_per_sample
 
 
 class HybridOccCriterion:
     def __init__(self, num_levels: int = 4, level_decay: float = 0.5, beta_imp: float = 0.5, scal: bool = False,
-                 class_weights: Tensor | None = None, ignore_index: int = 255):
+                 class_weights: Tensor | None = None, ignore_index: int = 255, depth_cue_weight: float = 1.0):
         self.alpha = level_weights(num_levels, level_decay)
+        self.depth_cue_weight = float(depth_cue_weight)
         self.num_levels = num_levels
         self.beta, self.scal = beta_imp, scal
         self.class_weights, self.ignore_index = class_weights, ignore_index
@@ -79,5 +83,16 @@ class HybridOccCriterion:
                 l_imp = l_imp + self.alpha[l] * loss.value
             terms["loss_imp"] = l_imp.detach()
             total = total + self.beta * l_imp
+        if output.depth is not None:
+            logits = output.depth.logits  # (B, N, D, h, w)
+            if batch.depth is None or tuple(batch.depth.shape[:2]) != tuple(logits.shape[:2]):
+                raise ValueError("the depth cue (model.transformer.depth_cue) trains on the batch's LiDAR depth "
+                                 f"(OccBatch.depth (B, N, H, W)), got "
+                                 f"{None if batch.depth is None else tuple(batch.depth.shape)} for logits "
+                                 f"{tuple(logits.shape)}")
+            targets = depth_bin_targets(batch.depth, tuple(logits.shape[-2:]), logits.shape[2], output.depth.far)
+            cue = depth_ce_per_sample(logits, targets).mean()  # (B,) -> ()
+            terms["depth_cue"] = cue.detach()
+            total = total + self.depth_cue_weight * cue
         terms["total"] = total
         return terms, l_exp, l_imp

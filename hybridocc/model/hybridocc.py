@@ -38,6 +38,7 @@ from torch import Tensor, nn
 from hybridocc.data.batch import OccBatch
 from hybridocc.geometry import CameraViews, VoxelGrid
 from hybridocc.model.outputs import (
+    DepthDistribution,
     HybridOccOutput,
     ImplicitBranch,
     LevelOutput,
@@ -48,6 +49,7 @@ from hybridocc.model.outputs import (
     dense_prediction,
 )
 from hybridocc.model.transformer import QuerySet, TransformerLevel, cap_mask, project_queries, rebatch_visible
+from hybridocc.model.transformer.depth_cue import DepthDistributionHead, voxel_depth_evidence
 from hybridocc.model.transformer.level import OccupancyHead
 from hybridocc.model.transformer.queries import select_children
 from hybridocc.ops import scatter_mean
@@ -166,6 +168,8 @@ class HybridOcc(nn.Module):
     to ``oracle_recall`` / ``oracle_precision`` (one value per sparse level V2..V4; draws seeded from
     ``oracle_seed``, the sample's position, the level and a training-forward counter in training, the sample's
     token in eval). train_proposals: False = O_imp joins the union in eval only (``model.nerf.train_proposals``).
+    depth_head: the depth cue's per-pixel distribution on the finest map (``model.transformer.depth_cue``;
+    every Transformer level is then built with ``depth_cue``), or None.
     """
 
     def __init__(self, encoder: nn.Module, grids: list[VoxelGrid], transformer: nn.ModuleList | None,
@@ -173,8 +177,11 @@ class HybridOcc(nn.Module):
                  max_queries: tuple[int, ...] = (0, 0, 0, 0), nerf_only_head: nn.Module | None = None,
                  cap_explicit_first: bool = True, oracle: str = "none",
                  oracle_recall: Sequence[float] = (1.0, 1.0, 1.0), oracle_precision: Sequence[float] = (1.0, 1.0, 1.0),
-                 oracle_seed: int | None = None, train_proposals: bool = True):
+                 oracle_seed: int | None = None, train_proposals: bool = True,
+                 depth_head: DepthDistributionHead | None = None):
         super().__init__()
+        if depth_head is not None and transformer is None:
+            raise ValueError("HybridOcc: the depth cue feeds the Transformer's queries; it needs the Transformer")
         if transformer is None and branch is None:
             raise ValueError("HybridOcc needs the Transformer branch, an implicit branch, or both")
         if transformer is None and nerf_only_head is None:
@@ -201,6 +208,7 @@ class HybridOcc(nn.Module):
         self.oracle_calls = 0
         """Training forwards seen by the degraded oracle (each draws anew)."""
         self.train_proposals = bool(train_proposals)
+        self.depth_head = depth_head
 
     def backbone_param_names(self) -> set[str]:
         return backbone_param_names(self.encoder)
@@ -240,12 +248,18 @@ class HybridOcc(nn.Module):
 
         if self.transformer is None:
             return HybridOccOutput(self._branch_only_levels(feats, batch, run_branch))
-        return HybridOccOutput(self._hybrid_levels(feats, batch, run_branch))
+        depth = None
+        if self.depth_head is not None:
+            depth = DepthDistribution(self.depth_head(feats[-1]), self.depth_head.far)
+        return HybridOccOutput(self._hybrid_levels(feats, batch, run_branch, depth), depth)
 
-    def _hybrid_levels(self, feats: list[Tensor], batch: OccBatch, run_branch) -> list[LevelOutput]:
+    def _hybrid_levels(self, feats: list[Tensor], batch: OccBatch, run_branch,
+                       depth: DepthDistribution | None = None) -> list[LevelOutput]:
         """Paper Fig. 2: V1 dense; V_l (l >= 2) over the union of the explicit proposals (children of the
-        occupied V_{l-1} voxels) and the implicit branch's proposals."""
+        occupied V_{l-1} voxels) and the implicit branch's proposals. ``depth``: the depth cue's distribution
+        (each level's queries then read it at their voxels), or None."""
         b = batch.batch_size
+        probability = None if depth is None else depth.logits.float().softmax(dim=2)  # (B, N, D, h, w)
         levels: list[LevelOutput] = []
         prev: tuple[Tensor, QuerySet] | None = None
         for l, grid in enumerate(self.grids):
@@ -282,8 +296,12 @@ class HybridOcc(nn.Module):
                 level.stats = ProposalStats(level.explicit.sum(), implicit.sum(), qs.size, b * grid.num_voxels)
                 if branch is not None and branch.prior is not None:
                     prior = qs.gather_dense(branch.prior)  # (B, X, Y, Z) -> (M,)
-            # the level refuses a prior it was not built for, and a missing one it needs
-            feat, logits = self.transformer[l](feats[l], qs, batch.views, prev, prior=prior)
+            cue = None
+            if probability is not None:  # (M, 3) front / inside / seen
+                cue = voxel_depth_evidence(probability, qs.centers(), qs.batch, batch.views,
+                                           0.5 * max(grid.voxel_size), depth.far)
+            # the level refuses a prior (a cue) it was not built for, and a missing one it needs
+            feat, logits = self.transformer[l](feats[l], qs, batch.views, prev, prior=prior, cue=cue)
             level.prediction = LevelPrediction(qs, logits)
             levels.append(level)
             prev = (feat, qs)

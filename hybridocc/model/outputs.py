@@ -261,9 +261,21 @@ class LevelOutput:
 
 
 @dataclass
+class DepthDistribution:
+    """The per-pixel depth distribution of the depth cue (``model.transformer.depth_cue``)."""
+
+    logits: Tensor
+    """(B, N, D, h, w) logits over D uniform bins of [0, far) on the finest FPN map."""
+    far: float
+    """The bins' far end (metres, camera z-depth)."""
+
+
+@dataclass
 class HybridOccOutput:
     levels: list[LevelOutput] = field(default_factory=list)
     """V1..V4 (coarse -> fine), one entry per level."""
+    depth: DepthDistribution | None = None
+    """The depth cue's distribution (its CE is a criterion term), None without the cue."""
 
     @property
     def predictions(self) -> list[LevelPrediction | None]:

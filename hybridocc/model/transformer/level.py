@@ -37,12 +37,16 @@ class TransformerLevel(nn.Module):
     column_anchors: heights (grid-frame metres) at which every query also samples the images, at the point of
     its own column (x, y), with num_points deformable points per height (``model.transformer.column_anchors``;
     empty: SurroundOcc's one reference point, the voxel centre).
+
+    depth_cue: the initial queries also embed (an MLP whose last layer starts at 0) the depth cue (M, 3) of
+    their voxels (``model.transformer.depth_cue``, :mod:`hybridocc.model.transformer.depth_cue`).
     """
 
     def __init__(self, grid: VoxelGrid, in_channels: int, dim: int, prev_dim: int | None, num_layers: int,
                  num_heads: int, num_points: int, ffn_ratio: int, dropout: float, num_classes: int,
                  num_cams: int, sparse_conv: bool = True, conv_backend: str = "auto", chunk_size: int = 32768,
-                 conv_depth: int = 2, prior: bool = False, column_anchors: Sequence[float] = ()):
+                 conv_depth: int = 2, prior: bool = False, column_anchors: Sequence[float] = (),
+                 depth_cue: bool = False):
         super().__init__()
         self.column_anchors = tuple(float(z) for z in column_anchors)
         self.grid, self.dense = grid, prev_dim is None
@@ -60,6 +64,11 @@ class TransformerLevel(nn.Module):
             self.empty_parent = nn.Parameter(torch.zeros(prev_dim))
             conv = "sparse" if sparse_conv else None
         self.prior = nn.Sequential(nn.Linear(1, dim), nn.ReLU(inplace=True), nn.Linear(dim, dim)) if prior else None
+        self.cue = None
+        if depth_cue:  # starts as the level without the cue: the last layer is 0
+            self.cue = nn.Sequential(nn.Linear(3, dim), nn.ReLU(inplace=True), nn.Linear(dim, dim))
+            nn.init.zeros_(self.cue[2].weight)
+            nn.init.zeros_(self.cue[2].bias)
         self.layers = nn.ModuleList(
             VoxelEncoderLayer(dim, dim * ffn_ratio, num_heads, num_points, 1, dropout, conv, conv_backend, chunk_size,
                               conv_depth, 1 + len(self.column_anchors))
@@ -82,10 +91,11 @@ class TransformerLevel(nn.Module):
         return value + self.cams_embed[camera_ids][:, :, None, :], shapes
 
     def forward(self, feats: Tensor, qs: QuerySet, views: CameraViews,
-                prev: tuple[Tensor, QuerySet] | None = None, prior: Tensor | None = None) -> tuple[Tensor, Tensor]:
+                prev: tuple[Tensor, QuerySet] | None = None, prior: Tensor | None = None,
+                cue: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """feats (B, N, C_in, h, w); qs: this level's queries; views: the batch's cameras; prior (M,) float: the
-        queries' prior, exactly when built with ``prior`` -> (features (M, dim), logits (M, classes) or None when
-        built with num_classes=0)."""
+        queries' prior, exactly when built with ``prior``; cue (M, 3): the queries' depth cue, exactly when built
+        with ``depth_cue`` -> (features (M, dim), logits (M, classes) or None when built with num_classes=0)."""
         if (prior is None) != (self.prior is None):
             raise ValueError("TransformerLevel: a level built with prior=True (model.nerf.query_prior) needs the "
                              "queries' prior (M,) and one built without takes none; built with "
@@ -94,6 +104,12 @@ class TransformerLevel(nn.Module):
         if prior is not None and tuple(prior.shape) != (qs.size,):
             raise ValueError(f"TransformerLevel: prior must be ({qs.size},), one value per query, got "
                              f"{tuple(prior.shape)}")
+        if (cue is None) != (self.cue is None):
+            raise ValueError("TransformerLevel: a level built with depth_cue=True (model.transformer.depth_cue) needs "
+                             "the queries' depth cue (M, 3) and one built without takes none; built with "
+                             f"depth_cue={self.cue is not None}, given {'none' if cue is None else tuple(cue.shape)}")
+        if cue is not None and tuple(cue.shape) != (qs.size, 3):
+            raise ValueError(f"TransformerLevel: cue must be ({qs.size}, 3), one row per query, got {tuple(cue.shape)}")
         if self.dense:
             if qs.size != qs.batch_size * self.grid.num_voxels:
                 raise ValueError("dense level expects QuerySet.dense(...) queries")
@@ -110,6 +126,8 @@ class TransformerLevel(nn.Module):
             if self.prior is not None:
                 query = query + self.prior(prior.to(query.dtype).unsqueeze(1))  # (M,) -> (M, 1) -> (M, dim)
             skip = self.skip_proj(parent)
+        if self.cue is not None:
+            query = query + self.cue(cue.to(query.dtype))  # (M, 3) -> (M, dim)
         if qs.size == 0:
             # no query (no coarse voxel over θ and no implicit proposal): nothing to attend. The empty output
             # stays in the graph of what the level uses otherwise (its input maps and every parameter: value
