@@ -436,6 +436,10 @@ def _print_eval(result: dict) -> None:
     for r in result.get("depth") or ():
         print(f"rendered depth V{r['level']}: AbsRel {_f(r['abs_rel'])}, RMSE {_f(r['rmse'])} m, "
               f"delta1 {_f(r['delta1'])} over {r['rays']} LiDAR rays inside the grid")
+    if result.get("depth_cue"):
+        c = result["depth_cue"]
+        print(f"depth cue (mean of its distribution): AbsRel {_f(c['abs_rel'])}, RMSE {_f(c['rmse'])} m, "
+              f"delta1 {_f(c['delta1'])} over {c['cells']} map cells with a LiDAR point")
 
 
 def _predict(args) -> int:

@@ -206,7 +206,8 @@ def _metric_dict(m: dict, names: list[str]) -> dict:
     out = {"iou": m["iou"], "miou": m["miou"], "per_class_iou": m["per_class_iou"],
            "per_class": {n: v for n, v in zip(names[1:], m["per_class_iou"])},
            "precision": m.get("precision"), "recall": m.get("recall")}
-    for key in ("above_ground", "non_ground", "by_height", "depth", "nerf_proposals", "proposals", "rayiou"):
+    for key in ("above_ground", "non_ground", "by_height", "depth", "depth_cue", "nerf_proposals", "proposals",
+                "rayiou"):
         if m.get(key) is not None:
             out[key] = m[key]
     return out

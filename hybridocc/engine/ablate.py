@@ -151,7 +151,7 @@ DEFAULT_NUM_VAL = _DEMO_DEFAULTS["num_val"]
 DATA_SEED = 14
 """Seed of the benchmark scenes (fixed: every row and seed trains and evaluates on the same scenes)."""
 EVAL_KEYS = ("iou", "miou", "per_class_iou", "precision", "recall", "visible", "occluded", "range", "non_ground",
-             "above_ground", "by_height", "depth", "nerf_proposals", "proposals")
+             "above_ground", "by_height", "depth", "depth_cue", "nerf_proposals", "proposals")
 """The evaluation results a run's result.json carries (those of ``hybridocc eval``; null where not defined)."""
 RUN_MARKER = "ablate_run.json"
 """In a run folder from the start of its training: the overrides and code version it trains with."""
@@ -529,7 +529,7 @@ SCALARS: dict[str, Callable[[dict], Any]] = {
 """Summary values per run beside SC IoU / mIoU: non-ground and above-ground SC IoU, V4's rendered-depth AbsRel,
 V4's NeRF-proposal precision and its recall on the GT voxels O_exp misses (None where the run has none, e.g. no
 NeRF branch)."""
-RUN_KEYS = ("non_ground", "above_ground", "by_height", "depth", "nerf_proposals", "proposals")
+RUN_KEYS = ("non_ground", "above_ground", "by_height", "depth", "depth_cue", "nerf_proposals", "proposals")
 """Eval results copied from a run's result.json into its results.json entry."""
 
 

@@ -10,7 +10,7 @@ from hybridocc.config import Config
 from hybridocc.engine.distributed import DistInfo, ResumableSampler
 from hybridocc.engine.loader import make_loader
 from hybridocc.metrics import Occ3DMetric, SSCMetric
-from hybridocc.metrics.depth import RenderedDepthMetric
+from hybridocc.metrics.depth import DepthMetric, RenderedDepthMetric
 from hybridocc.metrics.proposals import NerfProposalMetric, ProposalRecall
 from hybridocc.ops.precision import warn_if_slow_bf16
 
@@ -117,6 +117,8 @@ def evaluate_model(model, dataset, cfg: Config, info: DistInfo | None = None, pr
     depth_range = None if branch is None else branch.depth_range  # None: a branch that renders no depth
     depth_levels = tuple(branch.level_ids) if depth_range is not None else ()
     depth = RenderedDepthMetric(depth_levels, max_depth=depth_range[1]) if depth_levels else None
+    # the depth cue's distribution (model.transformer.depth_cue): its mean depth per map cell against LiDAR
+    cue = DepthMetric(max_depth=cfg.data.depth_max) if getattr(model, "depth_head", None) is not None else None
     rayiou = make_rayiou(cfg, dataset)
     bar = None
     if progress and info.is_main:
@@ -143,6 +145,8 @@ def evaluate_model(model, dataset, cfg: Config, info: DistInfo | None = None, pr
             if batch.labels is not None and len(output.levels) == proposals.num_levels:
                 proposals.update(output.levels, batch.labels)
                 nerf_props.update(output.levels, batch.labels)
+            if cue is not None and output.depth is not None and batch.depth is not None:
+                _update_depth_cue(cue, output.depth, batch.depth)
             if depth is not None:
                 for l in depth_levels:
                     if output.levels[l].rendered is not None:
@@ -172,7 +176,21 @@ def evaluate_model(model, dataset, cfg: Config, info: DistInfo | None = None, pr
         rows = depth.all_reduce().compute()
         if rows:
             result["depth"] = rows
+    if cue is not None:
+        m = cue.all_reduce().compute()
+        if m["count"] > 0:
+            result["depth_cue"] = {"abs_rel": m["abs_rel"], "rmse": m["rmse"], "delta1": m["a1"],
+                                   "cells": int(m["count"])}
     return result
+
+
+def _update_depth_cue(metric: DepthMetric, dist, depth: torch.Tensor) -> None:
+    """The depth cue's mean depth (``DepthDistribution``) at every map cell that holds a LiDAR point, against
+    the nearest point of the cell (its training target)."""
+    from hybridocc.model.transformer.depth_cue import expected_depth, nearest_cell_depth
+
+    gt = nearest_cell_depth(depth, tuple(dist.logits.shape[-2:]), dist.far)  # (B, N, h, w), 0 = no point
+    metric.update(expected_depth(dist.logits, dist.far), gt, gt > 0)
 
 
 def _forward_measured(model, batch, levels: tuple[int, ...], seed: int):

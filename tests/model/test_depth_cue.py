@@ -9,15 +9,18 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from torch import nn
 
 from helpers.tiny import tiny_batch, tiny_config
 from hybridocc.geometry import CameraViews, project_points
 from hybridocc.model.build import branch_needs_depth, build_criterion, build_model
+from hybridocc.model.outputs import DepthDistribution, HybridOccOutput, LevelOutput, dense_prediction
 from hybridocc.model.transformer.depth_cue import (
     IGNORE_BIN,
     bin_cdf,
     depth_bin_targets,
     depth_ce_per_sample,
+    expected_depth,
     voxel_depth_evidence,
 )
 
@@ -40,7 +43,7 @@ def test_bin_targets_take_each_cells_nearest_point():
     assert got.dtype == torch.int64
     np.testing.assert_array_equal(got.numpy(), want)
     assert got[0, 0, 0, 0] == IGNORE_BIN and got[1, 2, 1, 2] == IGNORE_BIN
-    with pytest.raises(ValueError, match="must divide"):
+    with pytest.raises(ValueError, match="must divide the depth image"):
         depth_bin_targets(depth, (3, 3), bins, far)
 
 
@@ -54,8 +57,8 @@ def test_depth_ce_is_the_mean_over_each_samples_supervised_cells():
     cells = [(n, r, c) for n in range(2) for r in range(3) for c in range(4) if targets[0, n, r, c] != IGNORE_BIN]
     want0 = sum(float(F.cross_entropy(logits.detach()[0, n, :, r, c][None], targets[0, n, r, c][None])) for n, r, c in cells)
     assert got.shape == (2,)
-    assert float(got[0]) == pytest.approx(want0 / len(cells), rel=1e-6)
-    assert float(got[1]) == 0.0
+    assert float(got[0].detach()) == pytest.approx(want0 / len(cells), rel=1e-6)
+    assert float(got[1].detach()) == 0.0
     got.sum().backward()
     assert torch.isfinite(logits.grad).all() and logits.grad[1].abs().max() == 0
 
@@ -202,3 +205,84 @@ def test_refusals_and_where_the_cue_is_not_read():
     assert model.depth_head is None
     assert branch_needs_depth(tiny_config("model.nerf.enabled=false", "model.transformer.depth_cue=true"))
     assert not branch_needs_depth(tiny_config("model.nerf.enabled=false"))
+
+
+def test_expected_depth_is_the_mean_over_bin_centres():
+    logits = torch.full((1, 1, 4, 1, 2), -1e9)
+    logits[0, 0, 1, 0, 0] = 0.0  # all mass in bin 1 of [0, 8): centre 3 m
+    logits[0, 0, 2:, 0, 1] = 0.0  # half in bin 2 (5 m), half in bin 3 (7 m)
+    torch.testing.assert_close(expected_depth(logits, 8.0), torch.tensor([[[[3.0, 6.0]]]]))
+
+
+class _ConstantDepth(nn.Module):
+    """A model whose finest level predicts empty everywhere and whose depth cue puts every cell at bin ``k``."""
+
+    def __init__(self, grid, num_classes: int, bins: int, k: int, far: float, stride: int):
+        super().__init__()
+        self.grid, self.num_classes, self.bins, self.k, self.far, self.stride = grid, num_classes, bins, k, far, stride
+        self.depth_head = nn.Identity()  # what the evaluation looks for: the model has a depth cue
+
+    def forward(self, batch) -> HybridOccOutput:
+        b, n, hh, ww = batch.depth.shape
+        logits = torch.full((b, n, self.bins, hh // self.stride, ww // self.stride), -1e9)
+        logits[:, :, self.k] = 0.0
+        occ = torch.zeros(b, self.num_classes, *self.grid.shape)
+        occ[:, 0] = 10.0
+        return HybridOccOutput([LevelOutput(), LevelOutput(), LevelOutput(),
+                                LevelOutput(prediction=dense_prediction(occ, self.grid))],
+                               DepthDistribution(logits, self.far))
+
+
+def test_eval_writes_the_cues_depth_error(engine_data):
+    from tests.helpers.engine_data import engine_config
+
+    from hybridocc.data.batch import collate
+    from hybridocc.data.datasets import build_dataset
+    from hybridocc.engine.evaluate import evaluate_model
+    from hybridocc.model.build import build_grid
+
+    cfg = engine_config()
+    val = build_dataset(cfg, "val", str(engine_data))
+    far, bins, k, stride = cfg.data.depth_max, 10, 3, 4
+    model = _ConstantDepth(build_grid(cfg), cfg.data.num_classes, bins, k, far, stride)
+    res = evaluate_model(model, val, cfg, progress=False, max_samples=0)
+    centre = (k + 0.5) * far / bins
+    errors = []
+    for i in range(len(val)):  # every cell's nearest LiDAR point, one cell at a time
+        depth = collate([val[i]]).depth[0].numpy()
+        n, hh, ww = depth.shape
+        for c, r, q in np.ndindex(n, hh // stride, ww // stride):
+            cell = depth[c, r * stride:(r + 1) * stride, q * stride:(q + 1) * stride].ravel()
+            cell = cell[(cell > 0) & (cell < far)]
+            if cell.size:
+                errors.append(abs(centre - cell.min()) / cell.min())
+    assert errors and res["depth_cue"]["cells"] == len(errors)
+    assert res["depth_cue"]["abs_rel"] == pytest.approx(float(np.mean(errors)), rel=1e-6)
+    assert {"abs_rel", "rmse", "delta1", "cells"} == set(res["depth_cue"])
+
+
+def test_eval_of_a_model_without_the_cue_writes_none(engine_data):
+    from tests.helpers.engine_data import engine_config
+
+    from hybridocc.data.datasets import build_dataset
+    from hybridocc.engine.evaluate import evaluate_model
+    from hybridocc.model.build import build_grid
+
+    cfg = engine_config()
+    model = _ConstantDepth(build_grid(cfg), cfg.data.num_classes, 10, 3, cfg.data.depth_max, 4)
+    model.depth_head = None
+    res = evaluate_model(model, build_dataset(cfg, "val", str(engine_data)), cfg, progress=False, max_samples=0)
+    assert "depth_cue" not in res
+
+
+def test_eval_prints_the_cue():
+    from hybridocc.cli import _print_eval
+
+    import contextlib
+    import io
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        _print_eval({"num_samples": 2, "iou": 0.5, "miou": 0.25,
+                     "depth_cue": {"abs_rel": 0.125, "rmse": 2.0, "delta1": 0.75, "cells": 40}})
+    assert "depth cue (mean of its distribution): AbsRel 0.1250" in buf.getvalue()

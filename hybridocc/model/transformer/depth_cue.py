@@ -48,23 +48,38 @@ class DepthDistributionHead(nn.Module):
         return self.net(feats.flatten(0, 1)).unflatten(0, (b, n))  # (B·N, C, h, w) -> (B·N, D, h, w) -> (B, N, D, h, w)
 
 
-def depth_bin_targets(depth: Tensor, hw: tuple[int, int], num_bins: int, far: float) -> Tensor:
-    """depth (B, N, H, W) sparse LiDAR z-depth at input pixels (0 = no point) -> (B, N, h, w) int64 bin of the
-    nearest point in each (H / h) x (W / w) cell, ``IGNORE_BIN`` where the cell has no point in (0, far).
+def nearest_cell_depth(depth: Tensor, hw: tuple[int, int], far: float) -> Tensor:
+    """depth (B, N, H, W) sparse LiDAR z-depth at input pixels (0 = no point) -> (B, N, h, w) the depth of the
+    nearest point in (0, far) in each (H / h) x (W / w) cell (BEVDepth's target), 0 where the cell has none.
 
     H and W must be multiples of h and w (the encoder's maps cover the padded input exactly)."""
     if depth.dim() != 4:
-        raise ValueError(f"depth_bin_targets: depth must be (B, N, H, W), got {tuple(depth.shape)}")
+        raise ValueError(f"depth cue targets: depth must be (B, N, H, W), got {tuple(depth.shape)}")
     b, n, hh, ww = depth.shape
     h, w = int(hw[0]), int(hw[1])
     if h < 1 or w < 1 or hh % h or ww % w:
-        raise ValueError(f"depth_bin_targets: the map {h}x{w} must divide the depth image {hh}x{ww}")
+        raise ValueError(f"depth cue targets: the map {h}x{w} must divide the depth image {hh}x{ww}")
     sy, sx = hh // h, ww // w
     valid = (depth > 0) & (depth < far)
     d = torch.where(valid, depth, torch.full_like(depth, float("inf")))
     nearest = d.reshape(b, n, h, sy, w, sx).amin(dim=(3, 5))  # (B, N, h, sy, w, sx) -> (B, N, h, w)
+    return torch.where(torch.isfinite(nearest), nearest, torch.zeros_like(nearest))
+
+
+def depth_bin_targets(depth: Tensor, hw: tuple[int, int], num_bins: int, far: float) -> Tensor:
+    """depth (B, N, H, W) sparse LiDAR z-depth at input pixels (0 = no point) -> (B, N, h, w) int64 bin of
+    :func:`nearest_cell_depth`, ``IGNORE_BIN`` where the cell has no point in (0, far)."""
+    nearest = nearest_cell_depth(depth, hw, far)
     bins = (nearest * (num_bins / far)).floor().clamp(0, num_bins - 1)
-    return torch.where(torch.isfinite(nearest), bins, torch.full_like(bins, IGNORE_BIN)).long()
+    return torch.where(nearest > 0, bins, torch.full_like(bins, IGNORE_BIN)).long()
+
+
+def expected_depth(logits: Tensor, far: float) -> Tensor:
+    """logits (B, N, D, h, w) over D uniform bins of [0, far) -> (B, N, h, w) the distribution's mean depth
+    (bin centres)."""
+    d = logits.shape[2]
+    centres = (torch.arange(d, device=logits.device, dtype=torch.float32) + 0.5) * (far / d)
+    return (logits.float().softmax(dim=2) * centres.view(1, 1, d, 1, 1)).sum(dim=2)
 
 
 def depth_ce_per_sample(logits: Tensor, targets: Tensor) -> Tensor:
