@@ -48,10 +48,10 @@ SURROUNDOCC = (
     "model.arch=surroundocc", "model.nerf.enabled=false", "loss.scal=true",
     "model.surroundocc.embed_dims=[64,64,48]", "model.surroundocc.num_layers=[2,1,1]",
     "model.surroundocc.num_points=[4,4,2]", "model.surroundocc.decoder_dims=[64,48,32,32]",
-    "model.transformer.column_anchors=[]",
+    "model.transformer.column_anchors=[]", "model.transformer.depth_cue=false",
 )
 """The SurroundOcc baseline at the synthetic preset's widths (its queries as wide as HybridOcc's levels), with
-SurroundOcc's one reference point per voxel (the demo's recipe adds column anchors to HybridOcc)."""
+SurroundOcc's one reference point per voxel and no depth cue (the demo's recipe adds both to HybridOcc)."""
 
 ORACLE_PRECISION = (0.89, 0.93, 0.89)
 """The real branch's measured NeRF-proposal precision per level (V2, V3, V4): O_imp of the demo recipe's

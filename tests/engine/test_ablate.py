@@ -62,6 +62,7 @@ def test_rows_and_tables_are_the_papers():
 GOLDEN_RECIPE = ("loss.scal=true", "model.backbone.name=resnet10t", "model.backbone.out_indices=[1,2,3]",
                  "model.backbone.stem=plain", "model.nerf.rays_per_camera=64", "model.transformer.num_layers=[2,1,2,2]",
                  "model.transformer.conv_depth=[2,2,2,1]", "model.transformer.column_anchors=[-1.8]",
+                 "model.transformer.depth_cue=true",
                  "loss.empty_weight=0.5", "train.lr=2e-3")
 """Golden: the demo's recipe on preset synthetic, written out by hand (what preset demo sets at the model, loss and
 optimisation keys)."""

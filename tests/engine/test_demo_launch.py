@@ -21,6 +21,7 @@ GOLDEN_DEMO_SETS = ("train.ckpt_every=60", "train.val_every=270", "loss.scal=tru
                     "model.backbone.out_indices=[1,2,3]", "model.backbone.stem=plain",
                     "model.nerf.rays_per_camera=64", "model.transformer.num_layers=[2,1,2,2]",
                     "model.transformer.conv_depth=[2,2,2,1]", "model.transformer.column_anchors=[-1.8]",
+                    "model.transformer.depth_cue=true",
                     "loss.empty_weight=0.5", "train.lr=2e-3")
 """Golden: preset ``demo`` written out by hand as ``--set`` overrides on preset ``synthetic`` (with ``data.root`` and
 ``train.max_steps`` first): the preset must resolve to the same config."""

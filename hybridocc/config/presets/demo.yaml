@@ -27,6 +27,10 @@ model:
     # at -1.84 m in the LiDAR frame): a cue to its depth along the camera ray, which the voxel centre alone
     # does not give (docs/performance.md, "Column anchors")
     column_anchors: [-1.8]
+    # a LiDAR-supervised depth distribution per pixel, whose evidence about each voxel (the surface seen at its
+    # centre lies in front of it, inside it) every query embeds: the depth along the camera ray that image
+    # features alone do not give (docs/performance.md, "The depth cue")
+    depth_cue: true
   nerf:
     # a step ~5 % shorter than with synthetic's 96, SC IoU / mIoU equal within the spread of 3 paired seeds
     rays_per_camera: 64
