@@ -55,7 +55,8 @@ def test_depth_ce_is_the_mean_over_each_samples_supervised_cells():
     targets[1] = IGNORE_BIN  # a sample without depth
     got = depth_ce_per_sample(logits, targets)
     cells = [(n, r, c) for n in range(2) for r in range(3) for c in range(4) if targets[0, n, r, c] != IGNORE_BIN]
-    want0 = sum(float(F.cross_entropy(logits.detach()[0, n, :, r, c][None], targets[0, n, r, c][None])) for n, r, c in cells)
+    want0 = sum(float(F.cross_entropy(logits.detach()[0, n, :, r, c][None], targets[0, n, r, c][None]))
+                for n, r, c in cells)
     assert got.shape == (2,)
     assert float(got[0].detach()) == pytest.approx(want0 / len(cells), rel=1e-6)
     assert float(got[1].detach()) == 0.0

@@ -45,7 +45,8 @@ class DepthDistributionHead(nn.Module):
 
     def forward(self, feats: Tensor) -> Tensor:
         b, n = feats.shape[:2]
-        return self.net(feats.flatten(0, 1)).unflatten(0, (b, n))  # (B·N, C, h, w) -> (B·N, D, h, w) -> (B, N, D, h, w)
+        # (B·N, C, h, w) -> (B·N, D, h, w) -> (B, N, D, h, w)
+        return self.net(feats.flatten(0, 1)).unflatten(0, (b, n))
 
 
 def nearest_cell_depth(depth: Tensor, hw: tuple[int, int], far: float) -> Tensor:
