@@ -313,6 +313,14 @@ class NerfConfig:
     a small MLP, beside the parent feature and the position embedding. The field is trained on LiDAR depth,
     the Transformer's classifier only on voxel labels: this hands the classifier the field's depth cue along the
     camera rays. Needs the Transformer branch and an implicit branch."""
+    depth_prior: bool = False
+    """False = the density field reads the sphere maps' image features and the point's positional encoding (the
+    paper, SceneRF). True = it also reads, at each point, what the depth cue's distribution
+    (``model.transformer.depth_cue``, needed) of the point's camera says at the pixel the point projects to: the
+    probability that the surface seen there lies in front of the point's depth, that it lies in the point's depth
+    bin, and whether the image sees the point (3 more feature inputs; the distribution detached, so that only the
+    cue's CE trains it; without the Transformer, which holds the cue, not read). The cue is trained on every LiDAR cell of the finest map, the field's depth only on the
+    branch's rays: this hands the field the denser depth evidence."""
     train_proposals: bool = True
     """True = the implicit proposals join the query set in training as in eval (the paper). False = in training
     only the explicit proposals (children of occupied coarse voxels) are queries; eval adds O_imp as usual. The

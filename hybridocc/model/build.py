@@ -147,6 +147,9 @@ def build_model(cfg: Config) -> nn.Module:
     _check_levels(cfg, encoder, NUM_LEVELS)
     t, n, r = cfg.model.transformer, cfg.model.nerf, cfg.runtime
     transformer = None
+    if n.depth_prior and t.enabled and implicit_branch_class(cfg) is NerfBranch and not uses_depth_cue(cfg):
+        raise ValueError("model.nerf.depth_prior=true: the NeRF field reads the depth cue's distribution, which "
+                         "needs model.transformer.depth_cue=true; or set model.nerf.depth_prior=false")
     if n.query_prior and not (t.enabled and implicit_branch_class(cfg) is NerfBranch):
         raise ValueError("model.nerf.query_prior=true feeds the NeRF branch's occupancy into the Transformer's "
                          "queries: it needs model.transformer.enabled=true and the NeRF branch "

@@ -214,8 +214,9 @@ class HybridOcc(nn.Module):
         return backbone_param_names(self.encoder)
 
     def _run_branch(self, l: int, feats: Tensor, batch: OccBatch, guide: OccupancyGuide | None,
-                    diagnose: tuple[int, ...], ray_budget: int | None):
-        """The implicit branch at level l, or None where there is none."""
+                    diagnose: tuple[int, ...], ray_budget: int | None, depth: DepthDistribution | None = None):
+        """The implicit branch at level l, or None where there is none. ``depth``: the depth cue's distribution,
+        for a branch whose field reads it (``model.nerf.depth_prior``)."""
         if self.branch is None or l not in self.branch.level_ids:
             return None
         targets = None
@@ -223,6 +224,8 @@ class HybridOcc(nn.Module):
             labels = batch.labels
             targets = LevelTargets(None if labels is None else labels[l], batch.depth, ray_budget,
                                    None if labels is None else labels[-1])
+        if getattr(self.branch, "depth_prior", False):
+            return self.branch(l, feats, batch.views, self.grids[l], guide, targets, depth=depth)
         return self.branch(l, feats, batch.views, self.grids[l], guide, targets)
 
     def forward(self, batch: OccBatch, diagnose: tuple[int, ...] = (), ray_budget: int | None = None) -> HybridOccOutput:
@@ -235,8 +238,12 @@ class HybridOcc(nn.Module):
         if self.training and batch.voxels is not None and batch.labels is None:
             raise ValueError("OccBatch.labels (the label pyramid) is missing: build batches with data.batch.collate")
 
+        depth = None
+        if self.depth_head is not None:
+            depth = DepthDistribution(self.depth_head(feats[-1]), self.depth_head.far)
+
         def run_branch(l: int, guide: OccupancyGuide | None):
-            return self._run_branch(l, feats[l], batch, guide, diagnose, ray_budget)
+            return self._run_branch(l, feats[l], batch, guide, diagnose, ray_budget, depth)
 
         if self.oracle != "none":
             if batch.labels is None:
@@ -248,9 +255,6 @@ class HybridOcc(nn.Module):
 
         if self.transformer is None:
             return HybridOccOutput(self._branch_only_levels(feats, batch, run_branch))
-        depth = None
-        if self.depth_head is not None:
-            depth = DepthDistribution(self.depth_head(feats[-1]), self.depth_head.far)
         return HybridOccOutput(self._hybrid_levels(feats, batch, run_branch, depth), depth)
 
     def _hybrid_levels(self, feats: list[Tensor], batch: OccBatch, run_branch,

@@ -61,7 +61,8 @@ from hybridocc.model.nerf.render import INTERVALS, density_to_occupancy, render_
 from hybridocc.model.nerf.sampling import closest_mean_distance
 from hybridocc.model.nerf.sphere_unet import SphereUNet
 from hybridocc.model.nerf.spherical import SphereGeometry, SphericalFeatures
-from hybridocc.model.outputs import BranchOutput, LevelTargets, OccupancyGuide, RenderedDepth
+from hybridocc.model.outputs import BranchOutput, DepthDistribution, LevelTargets, OccupancyGuide, RenderedDepth
+from hybridocc.model.transformer.depth_cue import CameraDepth
 
 FIELDS: dict[str, tuple[type[nn.Module], int, int]] = {"resnet": (ResnetField, 512, 3), "tiny": (TinyField, 64, 2)}
 """Field name (``model.nerf.field``) -> (class, default width, default blocks)."""
@@ -236,6 +237,9 @@ BCE_TARGETS = ("any", "fraction")
 """``model.nerf.bce_target``: the level's own label, or the fraction of occupied finest-level voxels in it."""
 FIELD_INITS = {"kaiming": 1.0, "half": 0.5, "small": 1e-2}
 """``model.nerf.field_init`` -> factor on the Kaiming-initialised output layer's weights."""
+DEPTH_PRIOR_CHANNELS = 3
+"""What a ``depth_prior`` field reads of the depth cue at a point: (F_p(z), p_k(z), seen)."""
+
 DEPTH_OUTSIDE = ("keep", "drop")
 """``model.nerf.depth_outside``: what the depth loss does with LiDAR hits outside the grid."""
 PROPOSAL_BINS = 20
@@ -415,7 +419,9 @@ class NerfBranch(nn.Module):
     whose image holds its projection; the margin cameras only for a voxel that no image sees), see
     :func:`proposal_pairs` (the config sets these five together, :data:`PROPOSAL_MODES`); encoder_grad: False = the branch reads its image features detached (L_imp trains
     the fields and sphere U-Nets only, never the encoder); query_prior: also return ``BranchOutput.prior``, the
-    field's occupancy at every voxel the level can query (``model.nerf.query_prior``).
+    field's occupancy at every voxel the level can query (``model.nerf.query_prior``); depth_prior: the field
+    also reads the depth cue's distribution at each point (:data:`DEPTH_PRIOR_CHANNELS` more feature inputs, from
+    the ``depth`` given to ``forward`` / ``build_sphere``; ``model.nerf.depth_prior``).
 
     Built from the config by :meth:`from_config` (``model.nerf`` and the loss weights of ``loss``).
     """
@@ -457,6 +463,8 @@ class NerfBranch(nn.Module):
             bce_target=n.bce_target, field_init=n.field_init, depth_outside=n.depth_outside,
             proposal_precision=n.proposal_precision, proposal_threshold=n.proposal_threshold, threshold=t.threshold,
             grad_warmup=n.grad_warmup, encoder_grad=n.encoder_grad, query_prior=n.query_prior,
+            # like the cue it reads, not read without the Transformer (build_model refuses it without the cue)
+            depth_prior=bool(n.depth_prior and t.enabled and t.depth_cue),
         )
 
     def __init__(
@@ -502,6 +510,7 @@ class NerfBranch(nn.Module):
         grad_warmup: int = 0,
         encoder_grad: bool = True,
         query_prior: bool = False,
+        depth_prior: bool = False,
     ) -> None:
         super().__init__()
         if field not in FIELDS:
@@ -547,6 +556,7 @@ class NerfBranch(nn.Module):
         self.grad_warmup = int(grad_warmup)
         self.encoder_grad = bool(encoder_grad)
         self.query_prior = bool(query_prior)
+        self.depth_prior = bool(depth_prior)
         self.proposal_precision, self.threshold = float(proposal_precision), float(threshold)
         self.fixed_threshold = float(proposal_threshold)
         self.candidates, self.skip_explicit = candidates, bool(skip_explicit)
@@ -576,7 +586,9 @@ class NerfBranch(nn.Module):
         self.register_buffer("steps_seen", torch.zeros((), dtype=torch.int64) if self.grad_warmup > 0 else None)
 
         self.pe = PositionalEncoding(pe_freqs, include_input=True, scale=float(pe_scale) if pe_scale else self.far)
-        feat_dim, in_dim = self.feat_channels + 1, self.pe.out_dim  # +1: the sphere validity channel
+        # +1: the sphere validity channel; + DEPTH_PRIOR_CHANNELS: the depth cue's evidence at the point
+        feat_dim = self.feat_channels + 1 + (DEPTH_PRIOR_CHANNELS if self.depth_prior else 0)
+        in_dim = self.pe.out_dim
         num_fields = 1 if shared_field else self.num_levels
         cls, default_width, default_blocks = FIELDS[field]
         self.fields = nn.ModuleList(cls(feat_dim, in_dim, width or default_width, num_blocks or default_blocks)
@@ -601,13 +613,24 @@ class NerfBranch(nn.Module):
         return self.near, self.far
 
     # ------------------------------------------------------------------------------ helpers
-    def build_sphere(self, feats: Tensor, views: CameraViews, level_idx: int = 0) -> SphericalFeatures:
+    def build_sphere(self, feats: Tensor, views: CameraViews, level_idx: int = 0,
+                     depth: DepthDistribution | None = None) -> SphericalFeatures:
         """Sphere maps of feats (B, N, C, h, w) with this branch's margin (through the level's sphere U-Net
         when ``sphere_unet``), to pass to ``forward_level`` and ``propose`` of the same level (built once
         instead of twice). The camera geometry comes from ``geometry_cache`` (made once for the levels of
-        one forward); the maps are those of a separate ``SphericalFeatures.build``, bit for bit."""
+        one forward); the maps are those of a separate ``SphericalFeatures.build``, bit for bit. ``depth``:
+        the depth cue's distribution of the same cameras, which a ``depth_prior`` field reads (needed then,
+        ignored otherwise)."""
+        camera_depth = None
+        if self.depth_prior:
+            if depth is None:
+                raise ValueError("NerfBranch: depth_prior=True: the field reads the depth cue's distribution, "
+                                 "pass it (build_sphere(..., depth=...), forward(..., depth=...)); the model needs "
+                                 "model.transformer.depth_cue=true")
+            camera_depth = CameraDepth.of(depth.logits, depth.far, views)
         geometry = self.geometry_cache.get(views.cam2img, views.image_hw, self.margin_deg, feats.device)
         sphere = SphericalFeatures.build(feats, views.cam2img, views.image_hw, self.margin_deg, geometry=geometry)
+        sphere.depth = camera_depth
         if self.sphere_nets is None:
             return sphere
         b, n, cc, hs, ws = sphere.maps.shape
@@ -616,7 +639,7 @@ class NerfBranch(nn.Module):
         # without autograd the U-Net adds into the fresh maps (one map volume less at the memory peak)
         inplace = not torch.is_grad_enabled() and flat.is_contiguous(memory_format=torch.channels_last)
         maps = net(flat, inplace=inplace).reshape(b, n, cc, hs, ws)  # -> U-Net -> (B, N, C', Hs, Ws)
-        return SphericalFeatures(maps=maps, h_range=sphere.h_range, v_range=sphere.v_range)
+        return SphericalFeatures(maps=maps, h_range=sphere.h_range, v_range=sphere.v_range, depth=camera_depth)
 
     def prior_shift(self, level_idx: int) -> Tensor:
         """Log-odds added to this level's proposal occupancy, a 0-d float64 tensor on the buffers' device:
@@ -689,9 +712,21 @@ class NerfBranch(nn.Module):
             raise ValueError(f"NerfBranch: level_idx must be in [0, {self.num_levels}), got {level_idx}")
         return 0 if self.shared_field else level_idx
 
+    def _lookup(self, sphere: SphericalFeatures, camera: Tensor, points: Tensor) -> Tensor:
+        """The field's feature input at camera-frame points (P, 3), each in camera ``camera`` (P,) flat b * N + n
+        -> (P, F): the sphere maps' features and validity, with ``depth_prior`` then the depth cue's
+        (F_p(z), p_k(z), seen) at the point (``point_depth_evidence``)."""
+        feat, _ = sphere.lookup_flat(camera, points)  # (P, C + 1)
+        if not self.depth_prior:
+            return feat
+        if sphere.depth is None:
+            raise ValueError("NerfBranch: depth_prior=True, but the sphere maps carry no depth cue distribution "
+                             "(build them with build_sphere(..., depth=...))")
+        return torch.cat([feat, sphere.depth.at(camera, points).to(feat.dtype)], dim=1)  # (P, C + 1 + 3)
+
     def _evaluate(self, field: nn.Module, sphere: SphericalFeatures, camera: Tensor, points: Tensor) -> Tensor:
         """Field at camera-frame points (..., 3), each in camera ``camera`` (...) flat b * N + n -> sigma (...)."""
-        feat, _ = sphere.lookup_flat(camera.reshape(-1), points.reshape(-1, 3))  # (...) -> (P,), (..., 3) -> (P, 3)
+        feat = self._lookup(sphere, camera.reshape(-1), points.reshape(-1, 3))  # (...) -> (P,), (..., 3) -> (P, 3)
         sigma = field(feat.to(points.dtype), self.pe(points.reshape(-1, 3)))  # (P, F), (P, E) -> (P,)
         return sigma.reshape(points.shape[:-1])  # (P,) -> (...)
 
@@ -807,7 +842,7 @@ class NerfBranch(nn.Module):
 
         def inputs(t: Tensor) -> tuple[Tensor, Tensor]:  # t (R, S) -> (feat (R·S, F), PE (R·S, P))
             pts = cam_rays.at(t).reshape(-1, 3)  # (R, S, 3) -> (R·S, 3)
-            feat, _ = sphere.lookup_flat(camera.repeat_interleave(t.shape[1]), pts)
+            feat = self._lookup(sphere, camera.repeat_interleave(t.shape[1]), pts)
             return feat.to(dtype), self.pe(pts)
 
         rays = RayBatch(cam_rays, grid_rays, ray_batch, self.near, self.far, jitter, generator, guide, guide_grid,
@@ -995,12 +1030,14 @@ class NerfBranch(nn.Module):
 
     # ------------------------------------------------------------------------------ ImplicitBranch
     def forward(self, level: int, features: Tensor, views: CameraViews, grid: VoxelGrid,
-                guide: OccupancyGuide | None, targets: LevelTargets | None) -> BranchOutput:
+                guide: OccupancyGuide | None, targets: LevelTargets | None,
+                depth: DepthDistribution | None = None) -> BranchOutput:
         """The ``ImplicitBranch`` call at model level ``level`` (one of ``level_ids``): rays through the
         targets' LiDAR pixels when targets are given (their loss in training mode), then the occupancy
         proposal on ``grid`` (no gradients). The sphere feature maps are built once and shared by both; the
         cameras' sphere geometry is worked out at the first level of a forward (``level_ids[0]``) and reused
-        by the later levels of the same cameras."""
+        by the later levels of the same cameras. ``depth``: the depth cue's distribution of the same cameras,
+        which a ``depth_prior`` field reads (needed then, ignored otherwise)."""
         if level not in self.level_ids:
             raise ValueError(f"NerfBranch: serves model levels {self.level_ids}, got level {level}")
         idx = self.level_ids.index(level)
@@ -1011,7 +1048,7 @@ class NerfBranch(nn.Module):
         # encoder_grad=False: the features detached (no graph back into the encoder is kept at all)
         features = features.detach() if not self.encoder_grad else scale_gradient(features,
                                                                                   self.encoder_gradient_scale())
-        sphere = self.build_sphere(features, views, idx)
+        sphere = self.build_sphere(features, views, idx, depth)
         diagnostics = loss = None
         if targets is not None:
             diagnostics = self.forward_level(

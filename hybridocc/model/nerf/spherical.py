@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -32,6 +33,9 @@ from torch import Tensor
 
 from hybridocc.geometry import direction_angles
 from hybridocc.ops.bilinear import bilinear_taps
+
+if TYPE_CHECKING:
+    from hybridocc.model.transformer.depth_cue import CameraDepth
 
 MAX_SPHERE_SCALE = 32.0
 """Bound on (sphere cells) / (feature-map cells) per camera; nuScenes / KITTI cameras need about 2-3."""
@@ -254,6 +258,9 @@ class SphericalFeatures:
     maps: Tensor
     h_range: Tensor
     v_range: Tensor
+    depth: "CameraDepth | None" = None
+    """The depth cue's distributions of the same cameras, which the NeRF field also reads at each point
+    (``model.nerf.depth_prior``; ``hybridocc.model.transformer.depth_cue.CameraDepth``), else None."""
 
     # --------------------------------------------------------------------------- building
     @classmethod

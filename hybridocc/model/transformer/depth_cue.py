@@ -17,6 +17,8 @@ The CDF inside a bin is linear (the bin's mass spread uniformly over it).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -130,3 +132,65 @@ def bin_cdf(p: Tensor, t: Tensor, far: float) -> Tensor:
     before = torch.cumsum(p, dim=1) - p  # (P, D) mass of the bins below each bin
     rows = torch.arange(p.shape[0], device=p.device)
     return before[rows, i] + frac * p[rows, i]
+
+
+def point_depth_evidence(probability: Tensor, camera: Tensor, points: Tensor, cam2img: Tensor,
+                         image_hw: tuple[int, int], far: float) -> Tensor:
+    """What the depth distribution of one camera says of points in that camera's frame (the NeRF field's
+    depth prior, ``model.nerf.depth_prior``).
+
+    probability (B, N, D, h, w): the softmax over D uniform bins of [0, far); camera (P,) long flat index
+    b * N + n; points (P, 3) in that camera's frame (OpenCV, z forward); cam2img (B, N, 4, 4); image_hw (H, W)
+    of the input -> (P, 3) float: (F_p(z), p_k(z), seen), with p the map cell the point projects into, F_p its
+    CDF at the point's depth z (the surface seen there lies in front of the point) and p_k(z) the probability of
+    the bin holding z (the surface lies at the point's depth); all 0 where the point projects outside the image
+    or lies behind the camera (seen = 0)."""
+    b, n, d, h, w = probability.shape
+    if points.dim() != 2 or points.shape[1] != 3 or camera.shape != points.shape[:1]:
+        raise ValueError(f"point_depth_evidence: need camera (P,) and points (P, 3), got {tuple(camera.shape)} and "
+                         f"{tuple(points.shape)}")
+    out = probability.new_zeros(points.shape[0], 3)
+    if points.shape[0] == 0:
+        return out
+    k = cam2img.reshape(b * n, 4, 4)[camera].to(points.dtype)  # (P, 4, 4)
+    pix = (k[:, :3, :3] @ points.unsqueeze(-1)).squeeze(-1) + k[:, :3, 3]  # (P, 3): (u·z, v·z, z)
+    z = points[:, 2]
+    u = pix[:, 0] / pix[:, 2].clamp_min(1e-5) / float(image_hw[1])
+    v = pix[:, 1] / pix[:, 2].clamp_min(1e-5) / float(image_hw[0])
+    seen = (z > 1e-5) & (u > 0) & (u < 1) & (v > 0) & (v < 1)
+    idx = seen.nonzero(as_tuple=True)[0]
+    col = (u[idx] * w).long().clamp(0, w - 1)
+    row = (v[idx] * h).long().clamp(0, h - 1)
+    cell = (camera[idx] * h + row) * w + col  # index into (B·N, h, w)
+    p = probability.movedim(2, -1).reshape(-1, d)[cell]  # (B, N, h, w, D) -> (B·N·h·w, D) -> (S, D)
+    depth = z[idx].to(p.dtype)
+    k_bin = (depth * (d / far)).floor().long().clamp(0, d - 1)
+    at = torch.where(depth < far, p[torch.arange(p.shape[0], device=p.device), k_bin], torch.zeros_like(depth))
+    out[idx] = torch.stack([bin_cdf(p, depth, far), at, torch.ones_like(depth)], dim=1)
+    return out
+
+
+@dataclass
+class CameraDepth:
+    """The depth cue's distributions with the cameras they were predicted in: what the NeRF field's depth prior
+    reads at camera-frame points (``model.nerf.depth_prior``).
+
+    probability (B, N, D, h, w) the softmax over D uniform bins of [0, far), detached (the field reads the
+    distribution; only the cue's CE trains it); cam2img (B, N, 4, 4); image_hw (H, W) of the input."""
+
+    probability: Tensor
+    cam2img: Tensor
+    image_hw: tuple[int, int]
+    far: float
+
+    @classmethod
+    def of(cls, logits: Tensor, far: float, views: CameraViews) -> "CameraDepth":
+        """logits (B, N, D, h, w) of :class:`DepthDistributionHead` and the batch's cameras -> CameraDepth."""
+        if logits.dim() != 5 or tuple(logits.shape[:2]) != tuple(views.cam2img.shape[:2]):
+            raise ValueError(f"CameraDepth: logits must be (B, N, D, h, w) with (B, N) = "
+                             f"{tuple(views.cam2img.shape[:2])} like the views, got {tuple(logits.shape)}")
+        return cls(logits.detach().float().softmax(dim=2), views.cam2img, views.image_hw, float(far))
+
+    def at(self, camera: Tensor, points: Tensor) -> Tensor:
+        """camera (P,) flat b * N + n, points (P, 3) in that camera's frame -> (P, 3) :func:`point_depth_evidence`."""
+        return point_depth_evidence(self.probability, camera, points, self.cam2img, self.image_hw, self.far)
