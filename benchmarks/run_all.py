@@ -3,14 +3,15 @@ write results write ``benchmarks/results/<script>.json`` (benchmarks/harness.py)
 
     python benchmarks/run_all.py                    # every script that needs no input, with its defaults
     python benchmarks/run_all.py --quick            # bench_ops / bench_model at their small sizes
-    python benchmarks/run_all.py --checkpoint CKPT --data DIR   # + bench_candidates, bf16_parity on them
+    python benchmarks/run_all.py --checkpoint CKPT --data DIR   # + bench_candidates, bf16_parity, depth_breakdown
     python benchmarks/run_all.py --demo-data runs/demo/data     # + bench_demo_throughput (minutes of training)
     python benchmarks/run_all.py --only bench_fpn bench_bf16
 
 Without inputs: bench_ops, bench_model (the real nuScenes keyframe and Occ3D frame of ../shared/fixtures),
 bench_fpn, bench_bf16, profile_train_step and depth_floor (the rendered-depth floor of voxel occupancy, on
 generated demo scenes). ``--checkpoint`` and ``--data`` (a trained checkpoint and its
-dataset) add bench_candidates and bf16_parity; ``--demo-data`` (the demo's synthetic dataset) adds
+dataset) add bench_candidates, bf16_parity and depth_breakdown (where the rendered NeRF depth goes wrong);
+``--demo-data`` (the demo's synthetic dataset) adds
 bench_demo_throughput. gpu_check.py is ``make gpu-check``, not run here. ``--quick`` and ``--device`` go to
 the scripts that have them. Exit status 1 when a script failed (the others still run).
 """
@@ -41,6 +42,7 @@ def plan(args: argparse.Namespace) -> list[tuple[str, list[str] | None, str]]:
         ("depth_floor", [], ""),
         ("bench_candidates", None if trained is None else [*trained, *device], "needs --checkpoint and --data"),
         ("bf16_parity", trained, "needs --checkpoint and --data"),
+        ("depth_breakdown", trained, "needs --checkpoint and --data"),
         ("bench_demo_throughput", ["--data", args.demo_data] if args.demo_data else None,
          "needs --demo-data (the demo's dataset)"),
     ]

@@ -12,7 +12,7 @@ import pytest
 from tests.helpers.bench_scripts import BENCHMARKS, load_benchmark
 
 WRITERS = ("bench_model", "bench_candidates", "bench_demo_throughput", "bf16_parity", "profile_train_step",
-           "gpu_check", "depth_floor")
+           "gpu_check", "depth_floor", "depth_breakdown")
 """The scripts that write a result (each to benchmarks/results/<script>.json unless given --json PATH)."""
 
 
