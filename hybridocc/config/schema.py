@@ -319,8 +319,9 @@ class NerfConfig:
     (``model.transformer.depth_cue``, needed) of the point's camera says at the pixel the point projects to: the
     probability that the surface seen there lies in front of the point's depth, that it lies in the point's depth
     bin, and whether the image sees the point (3 more feature inputs; the distribution detached, so that only the
-    cue's CE trains it; without the Transformer, which holds the cue, not read). The cue is trained on every LiDAR cell of the finest map, the field's depth only on the
-    branch's rays: this hands the field the denser depth evidence."""
+    cue's CE trains it; without the Transformer, which holds the cue, not read). The cue is trained on every
+    LiDAR cell of the finest map, the field's depth only on the branch's rays: this hands the field the denser
+    depth evidence."""
     train_proposals: bool = True
     """True = the implicit proposals join the query set in training as in eval (the paper). False = in training
     only the explicit proposals (children of occupied coarse voxels) are queries; eval adds O_imp as usual. The

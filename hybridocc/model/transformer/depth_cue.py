@@ -111,15 +111,22 @@ def voxel_depth_evidence(probability: Tensor, centers: Tensor, query_batch: Tens
     uv, z, visible = project_points(centers.unsqueeze(1), views.grid2img[query_batch], views.image_hw)
     uv, z, visible = uv[:, :, 0], z[:, :, 0], visible[:, :, 0]  # (M, N, 1, ·) -> (M, N, ·)
     q_idx, cam = visible.nonzero(as_tuple=True)  # the visible (query, camera) pairs (P,)
-    col = (uv[q_idx, cam, 0] * w).long().clamp(0, w - 1)
-    row = (uv[q_idx, cam, 1] * h).long().clamp(0, h - 1)
-    cell = ((query_batch[q_idx] * n + cam) * h + row) * w + col  # index into (B, N, h, w)
-    p = probability.movedim(2, -1).reshape(-1, d)[cell]  # (B, N, h, w, D) -> (B·N·h·w, D) -> (P, D)
+    p = _cell_distribution(probability, query_batch[q_idx] * n + cam, uv[q_idx, cam])  # (P, D)
     depth = z[q_idx, cam].to(p.dtype)
     front = bin_cdf(p, depth - half_size, far)
     inside = bin_cdf(p, depth + half_size, far) - front
     pairs = torch.stack([front, inside, torch.ones_like(front)], dim=1)  # (P, 3)
     return scatter_mean(pairs, q_idx, m) * visible.any(dim=1, keepdim=True).to(p.dtype)  # (M, 3); unseen: 0
+
+
+def _cell_distribution(probability: Tensor, camera: Tensor, uv: Tensor) -> Tensor:
+    """probability (B, N, D, h, w), camera (P,) long flat b * N + n, uv (P, 2) normalised (u / W, v / H) inside
+    the image -> (P, D): the distribution of the map cell each uv falls in."""
+    d, h, w = probability.shape[2:]
+    col = (uv[:, 0] * w).long().clamp(0, w - 1)
+    row = (uv[:, 1] * h).long().clamp(0, h - 1)
+    cell = (camera * h + row) * w + col  # index into (B·N, h, w)
+    return probability.movedim(2, -1).reshape(-1, d)[cell]  # (B, N, h, w, D) -> (B·N·h·w, D) -> (P, D)
 
 
 def bin_cdf(p: Tensor, t: Tensor, far: float) -> Tensor:
@@ -145,25 +152,18 @@ def point_depth_evidence(probability: Tensor, camera: Tensor, points: Tensor, ca
     CDF at the point's depth z (the surface seen there lies in front of the point) and p_k(z) the probability of
     the bin holding z (the surface lies at the point's depth); all 0 where the point projects outside the image
     or lies behind the camera (seen = 0)."""
-    b, n, d, h, w = probability.shape
+    b, n, d = probability.shape[:3]
     if points.dim() != 2 or points.shape[1] != 3 or camera.shape != points.shape[:1]:
         raise ValueError(f"point_depth_evidence: need camera (P,) and points (P, 3), got {tuple(camera.shape)} and "
                          f"{tuple(points.shape)}")
     out = probability.new_zeros(points.shape[0], 3)
     if points.shape[0] == 0:
         return out
-    k = cam2img.reshape(b * n, 4, 4)[camera].to(points.dtype)  # (P, 4, 4)
-    pix = (k[:, :3, :3] @ points.unsqueeze(-1)).squeeze(-1) + k[:, :3, 3]  # (P, 3): (u·z, v·z, z)
-    z = points[:, 2]
-    u = pix[:, 0] / pix[:, 2].clamp_min(1e-5) / float(image_hw[1])
-    v = pix[:, 1] / pix[:, 2].clamp_min(1e-5) / float(image_hw[0])
-    seen = (z > 1e-5) & (u > 0) & (u < 1) & (v > 0) & (v < 1)
-    idx = seen.nonzero(as_tuple=True)[0]
-    col = (u[idx] * w).long().clamp(0, w - 1)
-    row = (v[idx] * h).long().clamp(0, h - 1)
-    cell = (camera[idx] * h + row) * w + col  # index into (B·N, h, w)
-    p = probability.movedim(2, -1).reshape(-1, d)[cell]  # (B, N, h, w, D) -> (B·N·h·w, D) -> (S, D)
-    depth = z[idx].to(p.dtype)
+    # each point into its own camera: (P, 1, 3) x (P, 1, 4, 4) -> uv (P, 1, 1, 2), z and seen (P, 1, 1)
+    uv, z, seen = project_points(points.unsqueeze(1), cam2img.reshape(b * n, 1, 4, 4)[camera], image_hw)
+    idx = seen[:, 0, 0].nonzero(as_tuple=True)[0]
+    p = _cell_distribution(probability, camera[idx], uv[idx, 0, 0])  # (S, D)
+    depth = z[idx, 0, 0].to(p.dtype)
     k_bin = (depth * (d / far)).floor().long().clamp(0, d - 1)
     at = torch.where(depth < far, p[torch.arange(p.shape[0], device=p.device), k_bin], torch.zeros_like(depth))
     out[idx] = torch.stack([bin_cdf(p, depth, far), at, torch.ones_like(depth)], dim=1)
